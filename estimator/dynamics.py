@@ -1,0 +1,124 @@
+"""The transition model: Eq. (14) joined with the excitation oscillators, discretised exactly.
+
+State ``x = (alpha, alpha', z)``: ``N_EF`` modal amplitudes (mm), their rates, and the
+``N_TE (2 N_TP + 1)`` oscillator states of the time parts ``p_i`` (see
+:mod:`estimator.excitation`). In continuous time::
+
+    x' = F x + noise,   F = [[F_14, G X S],      Q_c = [[G (sigma_w^2 I) G^T, 0],
+                             [0,      Omega]],          [0, sigma_theta^2 I]],
+
+where ``F_14 = E^+ A`` and ``G = E^+ B`` come from Eq. (14), ``X`` maps the time parts
+to forces at the collocation points (Eq. (12)) and ``S`` reads ``p`` from ``z``. The
+system is linear and time-invariant, so for any step ``dt`` the exact discrete model is
+``Phi = expm(F dt)`` and ``Q = int_0^dt expm(F s) Q_c expm(F s)^T ds``, the latter by Van
+Loan's method (C. F. Van Loan, "Computing integrals involving the matrix exponential",
+IEEE TAC 23(3), 1978).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+from scipy.linalg import expm
+
+from .config import MembraneConfig
+from .excitation import oscillator_bank
+from .model import CollocationSystem, ModalBasis, collocation_system
+
+__all__ = ["MembraneDynamics", "van_loan"]
+
+
+def van_loan(F: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation of ``x' = F x + w``, ``E[w w^T] = Qc delta``, over ``dt``.
+
+    Returns
+    -------
+    Phi, Q : ndarray of shape (n, n)
+    """
+    n = F.shape[0]
+    C = np.zeros((2 * n, 2 * n))
+    C[:n, :n] = -F
+    C[:n, n:] = Qc
+    C[n:, n:] = F.T
+    Ed = expm(C * dt)
+    Phi = Ed[n:, n:].T
+    Q = Phi @ Ed[:n, n:]
+    return Phi, 0.5 * (Q + Q.T)
+
+
+class MembraneDynamics:
+    """Continuous model of a config and its cached exact discretisations.
+
+    Attributes
+    ----------
+    basis : ModalBasis
+    colloc : CollocationSystem
+    F : ndarray of shape (n, n)
+        Continuous generator of ``x = (alpha, alpha', z)``.
+    Qc : ndarray of shape (n, n)
+        Continuous process-noise intensity.
+    S : ndarray of shape (N_TE, n_z)
+        ``p = S z``.
+    n_ef, n_z : int
+        Sizes of ``alpha`` and ``z``; ``n = 2 n_ef + n_z``.
+    """
+
+    def __init__(self, config: MembraneConfig, *, cache_size: int = 256):
+        c = config
+        self.basis = ModalBasis(c.M, c.N, c.radius_mm)
+        r_c, phi_c = c.collocation_points()
+        self.colloc: CollocationSystem = collocation_system(
+            self.basis, r_c, phi_c, mu=c.mu, d=c.d, rho=c.rho, excitation=c.excitation, n_te=c.n_te
+        )
+        Omega, S = oscillator_bank(c.n_te, c.n_tp, c.omega)
+        self.n_ef, self.n_z = self.basis.size, Omega.shape[0]
+        nb = 2 * self.n_ef
+        n = nb + self.n_z
+        F = np.zeros((n, n))
+        F[:nb, :nb] = self.colloc.F
+        F[:nb, nb:] = self.colloc.G @ self.colloc.X @ S
+        F[nb:, nb:] = Omega
+        Qc = np.zeros((n, n))
+        Qc[:nb, :nb] = c.sigma_w**2 * (self.colloc.G @ self.colloc.G.T)
+        Qc[nb:, nb:] = c.sigma_theta**2 * np.eye(self.n_z)
+        self.F, self.Qc, self.S = F, Qc, S
+        self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._phi_cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._cache_size = cache_size
+
+    @property
+    def n(self) -> int:
+        return self.F.shape[0]
+
+    @staticmethod
+    def _key(dt: float) -> int:
+        if not np.isfinite(dt) or dt < 0:
+            raise ValueError(f"time step dt={dt!r} must be finite and >= 0 (timestamps must not go backwards)")
+        return int(round(dt * 1e9))  # 1 ns resolution
+
+    def _remember(self, cache: OrderedDict, key: int, value):
+        cache[key] = value
+        if len(cache) > self._cache_size:
+            cache.popitem(last=False)
+        return value
+
+    def discretize(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi, Q)`` for a step ``dt`` >= 0 s (cached at 1 ns resolution)."""
+        key = self._key(dt)
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        return self._remember(self._cache, key, van_loan(self.F, self.Qc, key * 1e-9))
+
+    def transition(self, dt: float) -> np.ndarray:
+        """``Phi = expm(F dt)`` alone, for predicting means (cheaper than :meth:`discretize`)."""
+        key = self._key(dt)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit[0]
+        hit = self._phi_cache.get(key)
+        if hit is not None:
+            return hit
+        return self._remember(self._phi_cache, key, expm(self.F * (key * 1e-9)))

@@ -1,0 +1,286 @@
+"""The model-based motion estimator: the paper's ``update`` / ``estimate`` interface (IV-C).
+
+:class:`MembraneEstimator` holds the filter state of one membrane. Each frame::
+
+    prior = est.estimate(t_k)                  # prediction step: deflections at all markers
+    report = est.update(u_k, mask_k, t_k)      # filter step with the available measurements
+
+``estimate`` does not change the filter; it caches the prediction it made so that an
+``update`` at the same time reuses it. Deflection mean and standard deviation at any
+point ``(r, phi)`` and on a mesh of the disk are available at any time >= the last update.
+
+Excitation reconstruction (``config.method``):
+
+``'augmented'``
+    The oscillator states ``z`` of the Fourier series are part of the Kalman state and
+    estimated jointly with ``alpha, alpha'`` (linear, so the filter stays optimal for the
+    model); ``sigma_theta`` is their random-walk drift.
+``'setpoint'``
+    The paper's method. The filter state is ``beta = (alpha, alpha')``; ``z`` is a known
+    input computed from Fourier coefficients fitted to setpoints. After each filter step
+    ``alpha''`` is taken as the backward difference of the posterior ``alpha'``,
+    ``(alpha'_k - alpha'_k-1) / dt``; this is a central difference at the midpoint of the
+    step, so the setpoint ``p^S = X^+ (rho Psi alpha'' + d Psi alpha' - mu Psi_mu alpha)``
+    (Eq. (12) solved for ``p``) is formed there, with ``alpha``, ``alpha'`` averaged over
+    the step, and assigned the midpoint time. ``theta`` is fitted over a sliding window
+    (Eq. (13), :class:`~estimator.excitation.SlidingFourierFit`) and the fitted series
+    drives the next prediction (exactly, through the oscillator states). Steps longer than
+    a tenth of a period give no setpoint (the difference would not resolve the excitation).
+    The discrete process noise of ``beta`` includes the effect of the input's drift
+    ``sigma_theta`` within a step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kalman
+from .config import MembraneConfig
+from .dynamics import MembraneDynamics
+from .excitation import SlidingFourierFit, coefficients_to_state, state_to_coefficients
+from .model import disk_mesh
+
+__all__ = ["MembraneEstimator", "StepReport"]
+
+
+@dataclass(frozen=True, eq=False)
+class StepReport:
+    """What one ``update`` did.
+
+    Attributes
+    ----------
+    t : float
+        Time of the update, s.
+    used : ndarray of bool, shape (n_measurement,)
+        Measurements that entered the filter.
+    rejected : ndarray of bool, shape (n_measurement,)
+        Measurements rejected by the chi-square gate.
+    n_nan : int
+        Measurements marked available but NaN (counted as missing).
+    innovation : ndarray of shape (n_used,)
+    S : ndarray of shape (n_used, n_used)
+    log_likelihood : float
+    """
+
+    t: float
+    used: np.ndarray
+    rejected: np.ndarray
+    n_nan: int
+    innovation: np.ndarray
+    S: np.ndarray
+    log_likelihood: float
+
+    @property
+    def n_used(self) -> int:
+        return int(self.used.sum())
+
+
+class MembraneEstimator:
+    """Kalman filter of the collocation membrane model with excitation reconstruction.
+
+    Parameters
+    ----------
+    config : MembraneConfig
+
+    Attributes
+    ----------
+    x : ndarray of shape (2 N_EF + n_z,)
+        Posterior mean of ``(alpha, alpha', z)`` after the last update.
+    P : ndarray of shape (n_f, n_f)
+        Its covariance, of all states (``augmented``) or of ``beta`` (``setpoint``).
+    t : float or None
+        Time of the last update.
+    log_likelihood : float
+        Sum of the per-step log-likelihoods.
+    n_nan : int
+        NaN measurements seen so far.
+    """
+
+    def __init__(self, config: MembraneConfig):
+        self.config = c = config
+        self.dynamics = dyn = MembraneDynamics(config)
+        self.basis = dyn.basis
+        self.n_ef, self.n_z = dyn.n_ef, dyn.n_z
+        self._nb = 2 * self.n_ef
+        self._nf = dyn.n if c.method == "augmented" else self._nb
+        r, phi = np.asarray(c.marker_r_mm), np.asarray(c.marker_phi)
+        self.H_markers = self.basis.values(r, phi)                   # (n_markers, N_EF)
+        self.H = self.H_markers[list(c.measurement)]                  # (n_measurement, N_EF)
+        self._r_var = c.sigma_v_mm**2
+        self._gate = kalman.gate_threshold(c.gate_probability) if c.gate_probability is not None else None
+        # Setpoints, Eq. (12) solved for p: p^S = W_acc a'' + W_vel a' + W_pos a.
+        # Eq. (12) is projected onto the modes by Psi^+ (as the reduced system (14) is) and
+        # then solved for p with b = Psi^+ X: p^S = b^+ Psi^+ (rho Psi a'' + d Psi a' - mu Psi_mu a).
+        # Solving Eq. (12) with X^+ directly would return gamma p for a motion of the model
+        # itself, gamma = |proj_Psi X|^2 / |X|^2 < 1 whenever X is not in the range of Psi
+        # (uniform pressure is not): a systematic under-estimate of the excitation.
+        col = dyn.colloc
+        Psi_p = np.linalg.pinv(col.Psi)
+        Wp = np.linalg.pinv(Psi_p @ col.X) @ Psi_p
+        self._W_acc = c.rho * Wp @ col.Psi
+        self._W_vel = c.d * Wp @ col.Psi
+        self._W_pos = -c.mu * Wp @ col.Psi_mu
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Back to the prior before any measurement."""
+        c = self.config
+        w = np.sqrt(c.mu / c.rho) * self.basis.k
+        force = c.initial_std_mm * c.mu * self.basis.k[0] ** 2
+        std = np.concatenate([np.full(self.n_ef, c.initial_std_mm), c.initial_std_mm * w, np.full(self.n_z, force)])
+        self.x = np.zeros(self.dynamics.n)
+        self.P = np.diag(std[: self._nf] ** 2)
+        self.t: float | None = None
+        self.log_likelihood = 0.0
+        self.n_nan = 0
+        self.n_updates = 0
+        self._cached: tuple[float, np.ndarray, np.ndarray] | None = None
+        self._fit = (
+            SlidingFourierFit(c.n_te, c.n_tp, c.omega, c.setpoint_window_s) if c.method == "setpoint" else None
+        )
+
+    @property
+    def n_measurement(self) -> int:
+        return self.H.shape[0]
+
+    def _check_time(self, t) -> float:
+        t = float(t)
+        if not np.isfinite(t):
+            raise ValueError(f"t must be finite, got {t!r}")
+        if self.t is not None and t < self.t:
+            raise ValueError(f"t={t!r} s is before the last update at t={self.t!r} s: timestamps must not go backwards")
+        return t
+
+    def _prior(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Prediction of ``(x, P)`` to time ``t`` (cached for the next update)."""
+        if self._cached is not None and self._cached[0] == t:
+            return self._cached[1], self._cached[2]
+        if self.t is None:
+            x, P = self.x, self.P
+        else:
+            Phi, Q = self.dynamics.discretize(t - self.t)
+            x, P = kalman.predict(self.x, self.P, Phi, Q)
+        self._cached = (t, x, P)
+        return x, P
+
+    # -------------------------------------------------------------- interface
+    def update(self, u, mask, t: float) -> StepReport:
+        """Filter step with the measured deflections ``u`` at time ``t``.
+
+        Parameters
+        ----------
+        u : array_like of shape (n_measurement,)
+            Measured deflections at the measurement points, mm. NaN counts as missing.
+        mask : array_like of bool, shape (n_measurement,), or None
+            Which measurements are available (None: all that are not NaN).
+        t : float
+            Time, s; not before the previous update.
+        """
+        t = self._check_time(t)
+        u = np.asarray(u, dtype=np.float64)
+        m = self.n_measurement
+        if u.shape != (m,):
+            raise ValueError(f"u must have shape ({m},) (one value per measurement point), got {u.shape}")
+        if mask is None:
+            mask = np.ones(m, bool)
+        else:
+            mask = np.asarray(mask)
+            if mask.shape != (m,):
+                raise ValueError(f"mask must have shape ({m},), got {mask.shape}")
+            mask = mask.astype(bool)
+        nan = np.isnan(u)
+        n_nan = int((nan & mask).sum())
+        offered = mask & ~nan
+        if np.isinf(u[offered]).any():
+            raise ValueError("u contains infinite values")
+        x_prior, P_prior = self._prior(t)
+        x, P, inn = kalman.update(x_prior, P_prior, u, self.H, self._r_var, offered=offered, gate=self._gate)
+        if self._fit is not None:
+            self._reconstruct_excitation(x, t)
+        self.x, self.P, self._cached = x, P, None
+        self.t = t
+        self.log_likelihood += inn.log_likelihood
+        self.n_nan += n_nan
+        self.n_updates += 1
+        return StepReport(t, inn.used, inn.rejected, n_nan, inn.y, inn.S, inn.log_likelihood)
+
+    def _reconstruct_excitation(self, x: np.ndarray, t: float) -> None:
+        """The setpoint method: fit Eq. (13) and write the fitted series into ``x[z]``."""
+        n, nb = self.n_ef, self._nb
+        if self.t is not None and 0 < t - self.t <= 0.1 * 2 * np.pi / self.config.omega:
+            dt = t - self.t
+            a0, v0 = self.x[:n], self.x[n:nb]
+            a1, v1 = x[:n], x[n:nb]
+            acc = (v1 - v0) / dt
+            setpoint = self._W_acc @ acc + self._W_vel @ (0.5 * (v0 + v1)) + self._W_pos @ (0.5 * (a0 + a1))
+            self._fit.add(t - 0.5 * dt, setpoint)
+        x[nb:] = coefficients_to_state(self._fit.coefficients(), t, self.config.omega)
+
+    def estimate(self, t: float, *, return_std: bool = False):
+        """Prediction step: deflections at all markers at time ``t`` >= the last update.
+
+        Returns
+        -------
+        mean : ndarray of shape (n_markers,)
+            mm; with ``return_std``, also the standard deviation of the same shape.
+        """
+        return self.deflection_at(self.H_markers, t, return_std=return_std)
+
+    def deflection_at(self, psi: np.ndarray, t: float | None = None, *, return_std: bool = True):
+        """Deflection for precomputed eigenfunction rows ``psi`` (P, N_EF) (see ``basis.values``)."""
+        if t is None:
+            x, P = self.x, self.P
+        else:
+            x, P = self._prior(self._check_time(t))
+        mean = psi @ x[: self.n_ef]
+        if not return_std:
+            return mean
+        Paa = P[: self.n_ef, : self.n_ef]
+        var = np.einsum("ij,ij->i", psi @ Paa, psi)
+        return mean, np.sqrt(np.maximum(var, 0.0))
+
+    def deflection(self, r, phi, t: float | None = None):
+        """Deflection mean and standard deviation at points ``(r, phi)``, Eq. (7).
+
+        Parameters
+        ----------
+        r, phi : array_like of shape (P,)
+            Polar membrane coordinates, mm and rad (``r <= radius_mm``).
+        t : float, optional
+            Time (>= the last update); default the time of the last update (posterior).
+
+        Returns
+        -------
+        mean, std : ndarray of shape (P,), mm
+        """
+        r = np.atleast_1d(np.asarray(r, dtype=np.float64))
+        if np.any(~np.isfinite(r) | (r < 0) | (r > self.config.radius_mm)):
+            raise ValueError(f"r must lie in [0, radius_mm={self.config.radius_mm}]")
+        return self.deflection_at(self.basis.values(r, phi), t)
+
+    def mesh(self, n_rings: int = 12, n_sectors: int = 48, t: float | None = None):
+        """Deflection on a triangulated disk (see :func:`estimator.model.disk_mesh`).
+
+        Returns
+        -------
+        xy : ndarray of shape (V, 2)
+        faces : ndarray of int, shape (T, 3)
+        mean, std : ndarray of shape (V,), mm
+        """
+        xy, faces = disk_mesh(self.config.radius_mm, n_rings, n_sectors)
+        r, phi = np.hypot(xy[:, 0], xy[:, 1]), np.arctan2(xy[:, 1], xy[:, 0])
+        mean, std = self.deflection_at(self.basis.values(r, phi), t)
+        return xy, faces, mean, std
+
+    def excitation(self, t: float | None = None) -> np.ndarray:
+        """Reconstructed time parts ``p_i(t)`` of shape (N_TE,), Eq. (10)."""
+        x = self.x if t is None else self._prior(self._check_time(t))[0]
+        return self.dynamics.S @ x[self._nb :]
+
+    def fourier_coefficients(self) -> np.ndarray:
+        """Current ``theta`` of shape (N_TE, 2 N_TP + 1), ``(c, a_1, b_1, ...)`` of Eq. (10)."""
+        t = 0.0 if self.t is None else self.t
+        return state_to_coefficients(self.x[self._nb :], t, self.config.omega, self.config.n_te)
