@@ -95,7 +95,7 @@ class MembraneDynamics:
     def _key(dt: float) -> int:
         if not np.isfinite(dt) or dt < 0:
             raise ValueError(f"time step dt={dt!r} must be finite and >= 0 (timestamps must not go backwards)")
-        return int(round(dt * 1e9))  # 1 ns resolution
+        return int(round(dt * 1e12))  # 1 ps: merges round-off jitter of t_k+1 - t_k
 
     def _remember(self, cache: OrderedDict, key: int, value):
         cache[key] = value
@@ -104,13 +104,13 @@ class MembraneDynamics:
         return value
 
     def discretize(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(Phi, Q)`` for a step ``dt`` >= 0 s (cached at 1 ns resolution)."""
+        """``(Phi, Q)`` for a step ``dt`` >= 0 s (cached at 1 ps resolution)."""
         key = self._key(dt)
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        return self._remember(self._cache, key, van_loan(self.F, self.Qc, key * 1e-9))
+        return self._remember(self._cache, key, van_loan(self.F, self.Qc, key * 1e-12))
 
     def transition(self, dt: float) -> np.ndarray:
         """``Phi = expm(F dt)`` alone, for predicting means (cheaper than :meth:`discretize`)."""
@@ -121,4 +121,4 @@ class MembraneDynamics:
         hit = self._phi_cache.get(key)
         if hit is not None:
             return hit
-        return self._remember(self._phi_cache, key, expm(self.F * (key * 1e-9)))
+        return self._remember(self._phi_cache, key, expm(self.F * (key * 1e-12)))
