@@ -1,0 +1,76 @@
+"""``membrane run`` end to end on tracks files."""
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from estimator import ModalBasis
+from vision.formats import Tracks, load_results, save_tracks
+from vision.geometry import MembraneFrame
+
+from ..conftest import HEART_PHANTOM
+
+
+def _synthetic_tracks(path, F=300, fps=72.0, n=40, missing=0.5, seed=0):
+    """A membrane moving in its fundamental mode, seen through a tilted frame (closed form)."""
+    rng = np.random.default_rng(seed)
+    a = 60.0
+    frame = MembraneFrame.from_plane([3.0, -2.0, 300.0], [0.1, -0.2, -1.0], a)
+    r = a * np.sqrt(rng.uniform(0.02, 0.8, n))
+    phi = rng.uniform(-np.pi, np.pi, n)
+    t = np.arange(F) / fps
+    shape = ModalBasis(1, 0, a).values(r, phi)[:, 0]
+    u = 8.0 * np.sin(2 * np.pi * 0.653 * t)[:, None] * shape[None, :]
+    xy = np.column_stack([r * np.cos(phi), r * np.sin(phi)])
+    pos = frame.to_world(np.broadcast_to(xy, (F, n, 2)), u)
+    pos[rng.uniform(size=(F, n)) < missing] = np.nan
+    save_tracks(path, Tracks(t, pos, frame))
+    return u, frame
+
+
+def test_run_writes_valid_results(tmp_path, validate_format, capsys):
+    u, frame = _synthetic_tracks(tmp_path / "tracks.npz")
+    out = tmp_path / "results.npz"
+    assert main(["run", str(tmp_path / "tracks.npz"), "--out", str(out), "--horizons", "0,0.1",
+                 "--excitation", "modes", "--sigma-w", "0.1"]) == 0
+    validate_format(out)
+    res = load_results(out)
+    assert res.is_measurement.sum() == 30 and res.ahead_mm.shape == (2, 300, 40)
+    # measured deflections are the truth where present (exact geometry, no noise)
+    seen = np.isfinite(res.measured_mm)
+    np.testing.assert_allclose(res.measured_mm[seen], u[seen], atol=1e-9)
+    held = ~res.is_measurement
+    err = np.abs(res.prior_mm[150:, held] - u[150:, held])
+    assert err.mean() < 0.1
+    np.testing.assert_allclose(res.ahead_mm[0], res.posterior_mm)  # zero horizon is the posterior
+    assert json.loads(str(res.extra["config_json"]))["M"] == 3
+    assert "held out" in capsys.readouterr().out
+
+
+def test_heart_phantom_runs_with_one_mode(tmp_path, validate_format):
+    if not HEART_PHANTOM.is_file():
+        pytest.fail(f"heart-phantom data absent at {HEART_PHANTOM} (set MEMBRANE_SHARED)")
+    out = tmp_path / "hp.npz"
+    assert main(["run", str(HEART_PHANTOM), "--out", str(out), "--M", "1", "--N", "1",
+                 "--measurement-markers", "1,2,3"]) == 0
+    validate_format(out)
+    res = load_results(out)
+    assert res.is_measurement.tolist() == [False, True, True, True]
+    assert np.all(np.isfinite(res.prior_mm))
+
+
+def test_clear_errors(tmp_path, capsys):
+    _synthetic_tracks(tmp_path / "tracks.npz", F=20)
+    args = ["run", str(tmp_path / "tracks.npz"), "--out", str(tmp_path / "r.npz")]
+    assert main(args + ["--n-measurement", "12"]) == 2
+    assert "at least 21 collocation points" in capsys.readouterr().err
+    assert main(args + ["--mu", "-1"]) == 2
+    assert "mu must be" in capsys.readouterr().err
+    assert main(args + ["--measurement-markers", "1,99"]) == 2
+    assert "[99] do not exist" in capsys.readouterr().err
+    assert main(["run", str(tmp_path / "none.npz"), "--out", str(tmp_path / "r.npz")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(args + ["--horizons", "0.1,x"])

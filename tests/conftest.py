@@ -1,0 +1,26 @@
+"""Shared test helpers: where shared/ is, and the format validator that checks what commands write."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SHARED = Path(os.environ.get("MEMBRANE_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+VALIDATOR = SHARED / "checks" / "validate_format.py"
+HEART_PHANTOM = SHARED / "data" / "heart-phantom" / "tracks.npz"
+
+
+@pytest.fixture
+def validate_format():
+    """Run shared/checks/validate_format.py on paths; fails the test on any problem."""
+    if not VALIDATOR.is_file():
+        pytest.fail(f"the format validator is missing: {VALIDATOR} (set MEMBRANE_SHARED to the shared/ folder)")
+
+    def check(*paths):
+        proc = subprocess.run([sys.executable, str(VALIDATOR), *map(str, paths)], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        return proc.stdout
+
+    return check
