@@ -134,6 +134,7 @@ class SlidingFourierFit:
             )
         self.n_te, self.n_tp, self.omega, self.window_s = n_te, n_tp, omega, window_s
         self.period = period
+        self._jw = omega * np.arange(1, n_tp + 1)
         self.ridge = ridge
         p = 2 * n_tp + 1
         self._rows: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
@@ -148,17 +149,21 @@ class SlidingFourierFit:
 
     def add(self, t: float, setpoint: np.ndarray) -> None:
         """Add the setpoints ``p^S(t)`` of shape (n_te,) and drop rows older than the window."""
-        phi = fourier_design(t, self.n_tp, self.omega)[0]
+        jwt = self._jw * t
+        phi = np.empty(self._AtA.shape[0])
+        phi[0] = 1.0
+        phi[1::2] = np.cos(jwt)
+        phi[2::2] = np.sin(jwt)
         setpoint = np.asarray(setpoint, dtype=np.float64)
         self._rows.append((t, phi, setpoint))
-        self._AtA += np.outer(phi, phi)
-        self._Atb += np.outer(phi, setpoint)
-        while self._rows and self._rows[0][0] < t - self.window_s:
+        self._AtA += phi[:, None] * phi
+        self._Atb += phi[:, None] * setpoint
+        while self._rows[0][0] < t - self.window_s:
             _, old_phi, old_p = self._rows.popleft()
-            self._AtA -= np.outer(old_phi, old_phi)
-            self._Atb -= np.outer(old_phi, old_p)
+            self._AtA -= old_phi[:, None] * old_phi
+            self._Atb -= old_phi[:, None] * old_p
         self._since_refresh += 1
-        if self._since_refresh >= max(len(self._rows), 1):
+        if self._since_refresh >= len(self._rows):
             Phi = np.array([r[1] for r in self._rows])
             P = np.array([r[2] for r in self._rows])
             self._AtA, self._Atb = Phi.T @ Phi, Phi.T @ P
@@ -173,8 +178,8 @@ class SlidingFourierFit:
             # Harmonics are not resolved by less than a period of setpoints: the mean only.
             theta[:, 0] = self._Atb[0] / len(self._rows)
             return theta
-        lam = self.ridge * len(self._rows)
-        M = self._AtA + np.diag(lam * self._penalty + 1e-300)
+        M = self._AtA.copy()
+        M.ravel()[:: M.shape[0] + 1] += self.ridge * len(self._rows) * self._penalty
         c, info = lapack.dpotrf(M, lower=1)
         if info == 0:
             sol, info = lapack.dpotrs(c, self._Atb, lower=1)

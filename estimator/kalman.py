@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 from scipy.stats import chi2
 
 __all__ = ["Innovation", "predict", "update", "gate_threshold"]
@@ -55,15 +55,19 @@ def gate_threshold(probability: float) -> float:
     return float(chi2.ppf(probability, df=1))
 
 
-def predict(x: np.ndarray, P: np.ndarray, Phi: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def predict(x: np.ndarray, P: np.ndarray, Phi: np.ndarray, Q: np.ndarray, *, out: np.ndarray | None = None):
     """Prediction step. ``P`` may cover only the leading ``len(P)`` states of ``x``.
 
     x- = Phi x;   P- = Phi_f P Phi_f^T + Q_f   (``_f``: the leading block of size len(P))
+
+    ``out``, a scratch array of P's shape, avoids one allocation in hot loops.
     """
     nf = P.shape[0]
     x_pred = Phi @ x                                   # x- = Phi x
     Pf = Phi[:nf, :nf]
-    P_pred = Pf @ P @ Pf.T + Q[:nf, :nf]               # P- = Phi P Phi^T + Q
+    tmp = np.matmul(Pf, P, out=out)
+    P_pred = tmp @ Pf.T                                # P- = Phi P Phi^T ...
+    P_pred += Q[:nf, :nf]                              # ... + Q
     return x_pred, P_pred
 
 
@@ -103,39 +107,45 @@ def update(
     m_all, n_lead = H.shape
     offered = np.ones(m_all, bool) if offered is None else np.asarray(offered, bool)
     rejected = np.zeros(m_all, bool)
-    idx = np.flatnonzero(offered)
+    idx = offered.nonzero()[0]
     if idx.size and gate is not None:
         Hv = H[idx]
-        PHt = P[:, :n_lead] @ Hv.T
-        s_diag = np.einsum("ij,ji->i", Hv, PHt[:n_lead]) + r_var
+        s_diag = np.einsum("ij,ij->i", Hv @ P[:n_lead, :n_lead], Hv) + r_var
         y = z[idx] - Hv @ x[:n_lead]
-        bad = y * y > gate * s_diag
+        bad = y * y > gate * s_diag                    # normalised innovation squared, chi2(1)
         if bad.any():
             rejected[idx[bad]] = True
             idx = idx[~bad]
     used = np.zeros(m_all, bool)
     used[idx] = True
-    if idx.size == 0:
+    m = idx.size
+    if m == 0:
         return x, P, Innovation(used, rejected, np.zeros(0), np.zeros((0, 0)), 0.0)
 
     Hv = H[idx]
     PHt = P[:, :n_lead] @ Hv.T                         # P H^T           (nf, m)
     S = Hv @ PHt[:n_lead]                              # S = H P H^T + R (m, m)
-    S[np.diag_indices_from(S)] += r_var
+    S.ravel()[:: m + 1] += r_var
     y = z[idx] - Hv @ x[:n_lead]                       # y = z - H x-
     L, info = lapack.dpotrf(S, lower=1, clean=1)       # S = L L^T
     if info != 0:
         raise np.linalg.LinAlgError(f"innovation covariance S is not positive definite (dpotrf info={info})")
-    S_inv, _ = lapack.dpotri(L, lower=1)               # S^-1 from its Cholesky factor
-    S_inv = np.tril(S_inv) + np.tril(S_inv, -1).T
-    K = PHt @ S_inv                                    # K = P H^T S^-1
+    W = blas.dtrsm(1.0, L, PHt, side=1, lower=1, trans_a=1)   # W = P H^T L^-T
+    K = blas.dtrsm(1.0, L, W, side=1, lower=1)                # K = W L^-1 = P H^T S^-1
+    yw = blas.dtrsv(L, y, lower=1)                            # L^-1 y
     nf = P.shape[0]
     x_post = x.copy()
-    x_post[:nf] += K @ y                               # x+ = x- + K y
-    LP = P - K @ PHt.T                                 # (I - K H) P
-    P_post = LP + (r_var * K - LP[:, :n_lead] @ Hv.T) @ K.T   # ... (I - K H)^T + K R K^T
-    P_post = 0.5 * (P_post + P_post.T)
-    mahal = float(y @ S_inv @ y)
-    log_det = 2.0 * float(np.log(np.diag(L)).sum())
-    ll = -0.5 * (mahal + log_det + idx.size * _LOG_2PI)
+    x_post[:nf] += W @ yw                              # x+ = x- + K y
+    # Joseph form, factored: (I - K H) P = P - K (P H^T)^T, then
+    # P+ = (I - K H) P (I - K H)^T + K R K^T = LP + (r K - LP H^T) K^T
+    LP = blas.dgemm(-1.0, K, PHt, beta=1.0, c=P, trans_b=1)
+    Mj = r_var * K
+    Mj -= LP[:, :n_lead] @ Hv.T
+    P_post = blas.dgemm(1.0, Mj, K, beta=1.0, c=LP, trans_b=1, overwrite_c=1)
+    # Symmetrise: the factored product is symmetric only up to round-off, and without this
+    # the antisymmetric part grows over a long run (undamped oscillator states) until S
+    # loses positive definiteness.
+    P_post += P_post.T
+    P_post *= 0.5
+    ll = -0.5 * (float(yw @ yw) + 2.0 * float(np.log(L.diagonal()).sum()) + m * _LOG_2PI)
     return x_post, P_post, Innovation(used, rejected, y, S, ll)

@@ -1,0 +1,148 @@
+"""Estimator benchmark: speed against filterpy, and setpoint vs augmented accuracy.
+
+    python benchmarks/estimator_speed.py [--seconds 20] [--repeat 3]
+
+1. Per-frame ``estimate`` + ``update`` of the paper configuration (M = N = 3, 30 measurement
+   markers of 40, about half visible per frame, 72 fps), against filterpy's ``KalmanFilter``
+   doing the same arithmetic (predict with the same Phi, Q; update with the visible rows),
+   BLAS pinned to one thread, with the largest difference of the posteriors.
+2. The one-frame-ahead error at the 10 held-out markers of both excitation methods on a
+   synthetic run whose truth is independent of the estimator's collocation model: the
+   steady-state Galerkin modal series (12 axisymmetric modes) of a uniformly loaded membrane
+   driven by a heart-like periodic pressure (steep rise, slow relaxation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from scipy.special import j1
+from threadpoolctl import threadpool_limits
+
+from estimator import MembraneEstimator, ModalBasis, choose_measurement_markers, preset
+
+
+def heart_pressure(n_harmonics: int = 8):
+    """Fourier coefficients of a heart-like pressure pulse (steep rise, slower relaxation)."""
+    s = np.linspace(0, 1, 4096, endpoint=False)
+    pulse = np.where(s < 0.15, np.sin(np.pi * s / 0.3) ** 2, np.exp(-((s - 0.15) / 0.22)))
+    pulse = 10.0 * pulse
+    spec = np.fft.rfft(pulse) / s.size
+    c = spec[0].real
+    a = 2 * spec[1 : n_harmonics + 1].real
+    b = -2 * spec[1 : n_harmonics + 1].imag
+    return c, a, b
+
+
+def synthetic_truth(cfg, t, r, phi):
+    """Deflection (T, P) of a uniformly loaded membrane: Galerkin modal series in closed form."""
+    basis = ModalBasis(12, 0, cfg.radius_mm)
+    c_mn = basis.k * cfg.radius_mm
+    b = 2.0 / (c_mn * j1(c_mn))  # projection of 1 onto J0(k r) over the disk
+    psi = basis.values(r, phi)
+    c0, a, bb = heart_pressure()
+    alpha = np.tile(c0 * b / (cfg.mu * basis.k**2), (t.size, 1))
+    for j, (aj, bj) in enumerate(zip(a, bb), start=1):
+        w = j * cfg.omega
+        H = b / (cfg.mu * basis.k**2 - cfg.rho * w**2 + 1j * cfg.d * w)
+        alpha += np.real((aj - 1j * bj) * np.exp(1j * w * t)[:, None] * H[None, :])
+    return alpha @ psi.T
+
+
+def scenario(seconds: float, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    n = 40
+    r = 60 * np.sqrt(rng.uniform(0.01, 0.8, n))
+    phi = rng.uniform(-np.pi, np.pi, n)
+    meas = choose_measurement_markers(n, 30, seed)
+    cfg = preset("paper", marker_r_mm=r, marker_phi=phi, measurement=meas)
+    t = np.arange(0, seconds, 1 / 72)
+    truth = synthetic_truth(cfg, t, r, phi)
+    y = truth[:, list(meas)] + rng.normal(0, cfg.sigma_v_mm, (t.size, 30))
+    mask = rng.uniform(size=(t.size, 30)) < 0.5
+    return cfg, t, truth, y, mask
+
+
+def run_ours(cfg, t, y, mask):
+    est = MembraneEstimator(cfg)
+    priors = np.empty((t.size, cfg.n_markers))
+    posts = np.empty((t.size, est.P.shape[0]))
+    with threadpool_limits(1, user_api="blas"):
+        t0 = time.perf_counter()
+        for k in range(t.size):
+            priors[k] = est.estimate(t[k])
+            est.update(y[k], mask[k], t[k])
+            posts[k] = est.x[: est.P.shape[0]]
+        elapsed = time.perf_counter() - t0
+    return elapsed / t.size, priors, posts, est
+
+
+def run_filterpy(cfg, t, y, mask, est_ref):
+    """filterpy on the same model, for the augmented method (no external input needed)."""
+    est = MembraneEstimator(cfg)
+    nf = est.P.shape[0]
+    kf = KalmanFilter(dim_x=nf, dim_z=y.shape[1])
+    kf.x, kf.P = est.x[:nf].reshape(-1, 1).copy(), est.P.copy()
+    Phi, Q = est.dynamics.discretize(t[1] - t[0])
+    H = np.hstack([est.H, np.zeros((est.H.shape[0], nf - est.n_ef))])
+    R = cfg.sigma_v_mm**2 * np.eye(y.shape[1])
+    posts = np.empty((t.size, nf))
+    with threadpool_limits(1, user_api="blas"):
+        t0 = time.perf_counter()
+        for k in range(t.size):
+            if k:
+                Phi, Q = est.dynamics.discretize(t[k] - t[k - 1])  # cached, as in ours
+                kf.predict(F=Phi, Q=Q)
+            _ = H @ kf.x  # the prior at the markers, as estimate() returns it
+            m = mask[k]
+            if m.any():
+                kf.update(y[k, m].reshape(-1, 1), R=R[np.ix_(m, m)], H=H[m])
+            posts[k] = kf.x.ravel()
+        elapsed = time.perf_counter() - t0
+    return elapsed / t.size, posts
+
+
+def accuracy(cfg, t, truth, y, mask, warmup_s=5.0):
+    held = np.setdiff1d(np.arange(cfg.n_markers), cfg.measurement)
+    _, priors, _, _ = run_ours(cfg, t, y, mask)
+    late = t >= warmup_s
+    err = np.abs(priors[late][:, held] - truth[late][:, held])
+    return err.mean(), err.max(), np.sqrt((err**2).mean())
+
+
+def main(seconds: float = 20.0, repeat: int = 3) -> None:
+    cfg, t, truth, y, mask = scenario(seconds)
+    print(f"paper configuration: N_EF = {cfg.n_ef}, N_CP = {cfg.n_cp}, {cfg.n_markers} markers, "
+          f"{t.size} frames at 72 fps, {mask.mean() * 30:.1f} of 30 measurements per frame")
+    print(f"truth amplitude: {np.abs(truth).max():.1f} mm peak, {truth.std():.1f} mm rms")
+    print("\n== speed (estimate + update per frame, BLAS pinned to 1 thread) ==")
+    for method in ("augmented", "setpoint"):
+        c = cfg.replace(method=method)
+        ours = min(run_ours(c, t, y, mask)[0] for _ in range(repeat))
+        print(f"  ours, {method:9s}: {ours * 1e6:7.1f} us/frame  (n_state = {MembraneEstimator(c).P.shape[0]})")
+    c = cfg.replace(method="augmented")
+    ours, _, post_ours, est = run_ours(c, t, y, mask)
+    ours = min([ours] + [run_ours(c, t, y, mask)[0] for _ in range(repeat - 1)])
+    fp, post_fp = min((run_filterpy(c, t, y, mask, est) for _ in range(repeat)), key=lambda r: r[0])
+    diff = np.abs(post_ours - post_fp).max() / np.abs(post_fp).max()
+    print(f"  filterpy, augmented: {fp * 1e6:7.1f} us/frame")
+    print(f"  ratio filterpy / ours: {fp / ours:.1f}x; largest relative difference of posteriors: {diff:.1e}")
+    print("\n== one-frame-ahead error at the 10 held-out markers (after 5 s), mm ==")
+    print(f"  {'method':9s} {'sigma_w':>7s} {'sigma_th':>8s}  {'mean':>6s} {'max':>6s} {'rms':>6s}")
+    for method in ("augmented", "setpoint"):
+        for sw in (0.5, 2.0, 5.0):
+            for st in (0.5, 2.0):
+                m, mx, rms = accuracy(cfg.replace(method=method, sigma_w=sw, sigma_theta=st), t, truth, y, mask)
+                print(f"  {method:9s} {sw:7.1f} {st:8.1f}  {m:6.3f} {mx:6.3f} {rms:6.3f}")
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--repeat", type=int, default=3)
+    a = p.parse_args()
+    main(a.seconds, a.repeat)
