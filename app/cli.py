@@ -1,6 +1,7 @@
 """The ``membrane`` command.
 
     membrane run TRACKS.npz --out results.npz [--preset paper] [model options]
+    membrane simulate --preset paper --out DIR [--seconds 20] [--seed 0]
 """
 
 from __future__ import annotations
@@ -95,6 +96,13 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_simulate(args) -> int:
+    from vision.simulator import simulate_recording
+
+    simulate_recording(args.out, preset_name=args.preset, seconds=args.seconds, seed=args.seed, workers=args.workers)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="membrane", description="Model-based motion estimation of elastic surfaces")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -103,6 +111,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", required=True, help="results .npz to write")
     _add_model_options(run)
     run.set_defaults(func=_cmd_run)
+
+    from vision.simulator.scene import PRESETS as SIM_PRESETS
+
+    sim = sub.add_parser("simulate", help="generate a synthetic stereo recording with ground truth")
+    sim.add_argument("--preset", default="paper", choices=sorted(SIM_PRESETS))
+    sim.add_argument("--out", required=True, help="recording directory to create")
+    sim.add_argument("--seconds", type=float, default=20.0)
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--workers", type=int, default=2, help="render processes")
+    sim.set_defaults(func=_cmd_simulate)
     return parser
 
 

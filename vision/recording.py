@@ -227,7 +227,7 @@ class Recording:
         except ValueError as e:
             raise RecordingError(f"{file}: not a CSV of times in seconds ({e})") from None
         if t.shape[1] != 1:
-            t = t[:, -1:] if t.shape[1] > 0 else t
+            raise RecordingError(f"{file}: expected one time per line, found {t.shape[1]} columns")
         t = t.ravel()
         if t.size != self.n_frames:
             raise RecordingError(f"{file}: {t.size} timestamps but frame_count is {self.n_frames}")

@@ -180,6 +180,7 @@ def _render_calibration(scene: SimulatedScene, out_dir: Path, seed: int) -> int:
     target = scene.frame.center_mm + 20 * scene.frame.normal
     corners_b = np.array([[i * sq, j * sq, 0.0] for j in (-1.5, rows + 0.5) for i in (-1.5, cols + 0.5)])
     written, attempts = 0, 0
+    poses_R, poses_t = [], []
     while written < p.calibration_pairs and attempts < 500:
         attempts += 1
         R, t = board_pose(rng, target, cols, rows, sq)
@@ -200,7 +201,11 @@ def _render_calibration(scene: SimulatedScene, out_dir: Path, seed: int) -> int:
             lin = render_chessboard(cam, ray, R, t, cols, rows, sq, ss)
             img = finish_image(lin, ss, p.image_size, blur_px=p.blur_px, noise_gray=p.noise_gray, rng=rng)
             cv2.imwrite(str(out_dir / f"{side}_{written:02d}.png"), img)
+        poses_R.append(R)
+        poses_t.append(t)
         written += 1
+    # the true board poses (X_world = R X_board + t), an extra file for checking calibrations
+    np.savez(out_dir / "board_poses.npz", R=np.array(poses_R), t=np.array(poses_t), cols=cols, rows=rows, square_mm=sq)
     return written
 
 
