@@ -1,0 +1,308 @@
+"""Marker extraction (Section IV-B): Canny edges and ellipse fitting, and a windowed tracker.
+
+Two detectors return the same :class:`Detections`:
+
+:func:`detect_markers`
+    The paper's method, on the whole image (or a region): ``cv2.Canny`` edges, contours,
+    ``cv2.fitEllipse``, filtered by size, axis ratio, how well the contour follows the
+    ellipse, and contrast (dark inside, bright around). Used to initialise and to
+    re-acquire.
+:func:`measure_in_windows`
+    For steady-state tracking: a window around each predicted marker position (the
+    paper's "search areas"), the dark blob's centre and shape from image moments, checked
+    against the expected marker size and a bright surround. All windows at once.
+
+Both refine the centre to sub-pixel precision as the dark-weighted centroid
+``sum w (u, v) / sum w`` with ``w = max(background - I - tau, 0)`` inside the marker's
+ellipse grown by 1.5 px, where the background is the image's morphological closing (the
+markers removed). For a 5 mm circle at 300 mm the centre of the projected ellipse and the
+projection of the circle's centre differ by ``f r^2 sin(2 theta) / (4 Z^2)`` (theta the
+tilt), below 0.01 px here, so the centroid is taken as the projected centre.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["MarkerParams", "Detections", "detect_markers", "measure_in_windows", "background"]
+
+
+@dataclass(frozen=True)
+class MarkerParams:
+    """Expected marker appearance and detector thresholds.
+
+    Attributes
+    ----------
+    diameter_px : float
+        Expected marker diameter in the image, px (from the marker size and distance).
+    size_tolerance : float
+        Accepted ratio of a detection's mean diameter to ``diameter_px`` (1/t .. t).
+    min_axis_ratio : float
+        Minor / major axis of the fitted ellipse.
+    min_contrast : float
+        Background minus marker intensity, gray levels.
+    canny_low, canny_high : float
+        Canny thresholds.
+    max_fit_residual_px : float
+        RMS distance of the contour points from the fitted ellipse.
+    """
+
+    diameter_px: float = 11.0
+    size_tolerance: float = 1.45
+    min_axis_ratio: float = 0.6
+    min_contrast: float = 40.0
+    canny_low: float = 40.0
+    canny_high: float = 110.0
+    max_fit_residual_px: float = 0.6
+
+    def __post_init__(self):
+        if not self.diameter_px > 2:
+            raise ValueError(f"diameter_px must be > 2 px, got {self.diameter_px!r}")
+        if not self.size_tolerance > 1:
+            raise ValueError(f"size_tolerance must be > 1, got {self.size_tolerance!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class Detections:
+    """Markers found in one image.
+
+    Attributes
+    ----------
+    uv : ndarray of shape (N, 2)
+        Sub-pixel centres (u, v), px, distorted image coordinates.
+    axes : ndarray of shape (N, 2)
+        Full major and minor axis lengths, px.
+    angle : ndarray of shape (N,)
+        Ellipse orientation, degrees (OpenCV's convention).
+    contrast : ndarray of shape (N,)
+        Background minus the darkest marker intensities, gray levels.
+    """
+
+    uv: np.ndarray
+    axes: np.ndarray
+    angle: np.ndarray
+    contrast: np.ndarray
+
+    def __len__(self) -> int:
+        return self.uv.shape[0]
+
+    @classmethod
+    def empty(cls) -> "Detections":
+        return cls(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+
+
+def background(gray: np.ndarray, diameter_px: float) -> np.ndarray:
+    """The image without the markers: a morphological closing wider than a marker, float32."""
+    k = int(np.ceil(1.6 * diameter_px)) | 1
+    return cv2.morphologyEx(gray, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))).astype(np.float32)
+
+
+def _refine(gray_f: np.ndarray, bg: np.ndarray, uv: np.ndarray, axes: np.ndarray, angle: np.ndarray):
+    """Dark-weighted centroids inside each grown ellipse, all at once; returns (uv, contrast, ok)."""
+    H, W = gray_f.shape
+    n = len(uv)
+    half = int(np.ceil(0.5 * axes.max() + 2.0)) if n else 0
+    ci = np.rint(uv).astype(int)
+    ok = (ci[:, 0] >= half) & (ci[:, 1] >= half) & (ci[:, 0] < W - half) & (ci[:, 1] < H - half)
+    out, contrast = uv.copy(), np.zeros(n)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return out, contrast, ok
+    off = np.arange(-half, half + 1)
+    rows = ci[idx, 1][:, None, None] + off[None, :, None]
+    cols = ci[idx, 0][:, None, None] + off[None, None, :]
+    diff = bg[rows, cols] - gray_f[rows, cols]
+    c = diff.reshape(idx.size, -1).max(axis=1)
+    du = cols - uv[idx, 0][:, None, None]
+    dv = rows - uv[idx, 1][:, None, None]
+    th = np.deg2rad(angle[idx])[:, None, None]
+    a_ = (0.5 * axes[idx, 0] + 1.5)[:, None, None]
+    b_ = (0.5 * axes[idx, 1] + 1.5)[:, None, None]
+    inside = ((du * np.cos(th) + dv * np.sin(th)) / a_) ** 2 + ((-du * np.sin(th) + dv * np.cos(th)) / b_) ** 2 <= 1
+    w = np.where(inside, np.clip(diff - 0.25 * c[:, None, None], 0, None), 0.0)
+    s = w.sum(axis=(1, 2))
+    good = s > 0
+    s = np.where(good, s, 1)
+    out[idx, 0] = (w * cols).sum(axis=(1, 2)) / s
+    out[idx, 1] = (w * rows).sum(axis=(1, 2)) / s
+    contrast[idx] = c
+    ok[idx] &= good
+    return out, contrast, ok
+
+
+def _ellipse(c, d, t, params, residual):
+    """``(u, v, A, B, angle)`` of ``cv2.fitEllipse`` of a contour, or None when it is not a
+    marker-like ellipse (size within ``d / t .. d t``, axis ratio, RMS fit residual)."""
+    if not np.pi * d / t * 0.7 <= len(c) <= np.pi * d * t * 2.2:
+        return None
+    (cu, cv_), (A, B), ang = cv2.fitEllipse(c)
+    major, minor = max(A, B), min(A, B)
+    if minor <= 0 or minor / major < params.min_axis_ratio or not d / t <= 0.5 * (A + B) <= d * t:
+        return None
+    p = c.reshape(-1, 2).astype(np.float64) - (cu, cv_)
+    th = np.deg2rad(ang)
+    xr = p[:, 0] * np.cos(th) + p[:, 1] * np.sin(th)
+    yr = -p[:, 0] * np.sin(th) + p[:, 1] * np.cos(th)
+    rho = np.sqrt((xr / (0.5 * A)) ** 2 + (yr / (0.5 * B)) ** 2)
+    if np.sqrt(np.mean(((rho - 1) * 0.25 * (A + B)) ** 2)) > residual:
+        return None
+    return (cu, cv_, A, B, ang)
+
+
+def _dark_fraction(gray_f, bg, center, radius, contrast) -> float:
+    """Fraction of the pixels within ``radius`` of ``center`` that are marker-dark."""
+    H, W = gray_f.shape
+    r = int(np.ceil(radius))
+    cu, cv_ = int(round(center[0])), int(round(center[1]))
+    if cu - r < 0 or cv_ - r < 0 or cu + r >= W or cv_ + r >= H:
+        return 0.0
+    yy, xx = np.mgrid[cv_ - r:cv_ + r + 1, cu - r:cu + r + 1]
+    disc = (xx - center[0]) ** 2 + (yy - center[1]) ** 2 <= radius**2
+    dark = (bg[cv_ - r:cv_ + r + 1, cu - r:cu + r + 1] - gray_f[cv_ - r:cv_ + r + 1, cu - r:cu + r + 1]) > 0.5 * contrast
+    return float(dark[disc].mean()) if disc.any() else 0.0
+
+
+def detect_markers(gray: np.ndarray, params: MarkerParams = MarkerParams(), *, region=None,
+                   bg: np.ndarray | None = None) -> Detections:
+    """The paper's detector: Canny, contours, ``cv2.fitEllipse`` and filters, sub-pixel centres.
+
+    Contours are the outer boundaries of the connected edge components (``RETR_CCOMP``,
+    top level): a clean marker's edge ring is a component of its own. A marker whose ring
+    touches other edges (an instrument's silhouette beside it, or over part of it) merges
+    into a larger, non-elliptic component; the holes of such a component are considered
+    under stricter size and fit tests (a marker cut by an instrument leaves a hole too,
+    and only a clean ellipse of the expected size is taken).
+
+    Parameters
+    ----------
+    gray : ndarray of uint8, shape (H, W)
+    params : MarkerParams
+    region : (x0, y0, x1, y1), optional
+        Only look inside this pixel rectangle (the paper's search area).
+    bg : ndarray, optional
+        Precomputed :func:`background`.
+    """
+    if gray.ndim != 2 or gray.dtype != np.uint8:
+        raise ValueError(f"detect_markers needs an 8-bit grayscale image, got {gray.dtype} {gray.shape}")
+    H, W = gray.shape
+    x0, y0, x1, y1 = (0, 0, W, H) if region is None else region
+    x0, y0, x1, y1 = max(int(x0), 0), max(int(y0), 0), min(int(x1), W), min(int(y1), H)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return Detections.empty()
+    edges = cv2.Canny(gray[y0:y1, x0:x1], params.canny_low, params.canny_high, L2gradient=True)
+    contours, hierarchy = cv2.findContours(edges, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hierarchy is None:
+        return Detections.empty()
+    d, t = params.diameter_px, params.size_tolerance
+    cand, merged = [], set()
+    for i, h in enumerate(hierarchy[0]):
+        if h[3] < 0:
+            fit = _ellipse(contours[i], d, t, params, params.max_fit_residual_px)
+            if fit is None:
+                merged.add(i)
+            else:
+                cand.append(fit)
+    n_clean = len(cand)
+    for i, h in enumerate(hierarchy[0]):
+        if h[3] in merged:
+            fit = _ellipse(contours[i], d, min(t, 1.12), params, 0.5 * params.max_fit_residual_px)
+            if fit is not None:
+                cand.append(fit)
+    if not cand:
+        return Detections.empty()
+    cand = np.array(cand)
+    cand[:, :2] += (x0, y0)
+    if bg is None:
+        bg = background(gray, d)
+    gray_f = gray.astype(np.float32)
+    uv, contrast, ok = _refine(gray_f, bg, cand[:, :2], cand[:, 2:4], cand[:, 4])
+    ok &= contrast >= params.min_contrast
+    if len(cand) > n_clean:
+        # A hole of a merged component is a marker only if the disc a whole marker would
+        # cover there (the median size of this image's clean markers, 1 px inside its edge)
+        # is dark: an instrument lying over part of the marker is brighter than the marker.
+        ref = float(np.median(0.5 * (cand[:n_clean, 2] + cand[:n_clean, 3]))) if n_clean >= 3 else d
+        for j in range(n_clean, len(cand)):
+            if ok[j]:
+                ok[j] = _dark_fraction(gray_f, bg, uv[j], 0.5 * ref - 1.0, contrast[j]) >= 0.95
+    # a marker is dark in the middle: the centre pixel is well below the background
+    ui, vi = np.clip(np.rint(uv[:, 0]).astype(int), 0, W - 1), np.clip(np.rint(uv[:, 1]).astype(int), 0, H - 1)
+    ok &= bg[vi, ui] - gray[vi, ui] > 0.5 * contrast
+    return Detections(uv[ok], cand[ok, 2:4], cand[ok, 4], contrast[ok])
+
+
+def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params: MarkerParams = MarkerParams(),
+                       *, bg: np.ndarray | None = None):
+    """Measure one marker in each square window around predicted centres (all at once).
+
+    In each window ``[c - half, c + half]`` the dark part ``w = max(bg - I - 0.25 c, 0)``
+    (``c`` the window's contrast) gives, by image moments, the centre, the area and the
+    second moments of the blob. A window is accepted when its contrast is high enough, its
+    blob's equivalent diameter and axis ratio fit the expected marker, the blob is compact
+    (its moments explain its area: a marker, not a marker plus an instrument) and the
+    window's border is bright (nothing dark reaches into it).
+
+    Parameters
+    ----------
+    centers : ndarray of shape (K, 2)
+        Predicted marker centres, px.
+    half : int
+        Half the window size, px.
+
+    Returns
+    -------
+    uv : ndarray of shape (K, 2)
+        Measured centres (NaN where not accepted).
+    ok : ndarray of bool, shape (K,)
+    """
+    H, W = gray.shape
+    K = centers.shape[0]
+    uv = np.full((K, 2), np.nan)
+    ok = np.zeros(K, bool)
+    if K == 0:
+        return uv, ok
+    if bg is None:
+        bg = background(gray, params.diameter_px)
+    ci = np.rint(centers).astype(int)
+    inside = (ci[:, 0] >= half) & (ci[:, 1] >= half) & (ci[:, 0] < W - half) & (ci[:, 1] < H - half)
+    inside &= np.all(np.isfinite(centers), axis=1)
+    idx = np.flatnonzero(inside)
+    if idx.size == 0:
+        return uv, ok
+    off = np.arange(-half, half + 1)
+    rows = ci[idx, 1][:, None, None] + off[None, :, None]
+    cols = ci[idx, 0][:, None, None] + off[None, None, :]
+    diff = bg[rows, cols] - gray[rows, cols].astype(np.float32)        # (K, n, n)
+    c = diff.reshape(len(idx), -1).max(axis=1)
+    w = np.clip(diff - 0.25 * c[:, None, None], 0, None)
+    s = w.sum(axis=(1, 2))
+    s_safe = np.where(s > 0, s, 1)
+    mu = (w * off[None, None, :]).sum(axis=(1, 2)) / s_safe          # mean column offset
+    mv = (w * off[None, :, None]).sum(axis=(1, 2)) / s_safe
+    du = off[None, None, :] - mu[:, None, None]
+    dv = off[None, :, None] - mv[:, None, None]
+    cuu = (w * du * du).sum(axis=(1, 2)) / s_safe
+    cvv = (w * dv * dv).sum(axis=(1, 2)) / s_safe
+    cuv = (w * du * dv).sum(axis=(1, 2)) / s_safe
+    tr, det = cuu + cvv, cuu * cvv - cuv * cuv
+    disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+    l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 1e-9)
+    # A uniform disc of diameter D has second moments D^2 / 16; the clipped weight profile is
+    # close to uniform, so its equivalent diameter is 4 sqrt(lambda).
+    dmean = 2 * (np.sqrt(l1) + np.sqrt(l2))
+    area = (w > 0).sum(axis=(1, 2))
+    d, t = params.diameter_px, params.size_tolerance
+    good = c >= params.min_contrast
+    good &= (dmean >= d / t) & (dmean <= d * t)
+    good &= np.sqrt(l2 / l1) >= params.min_axis_ratio
+    good &= area <= 1.6 * np.pi * (dmean / 2 + 1.0) ** 2
+    border = np.concatenate([diff[:, 0, :], diff[:, -1, :], diff[:, :, 0], diff[:, :, -1]], axis=1)
+    good &= border.max(axis=1) < 0.5 * c
+    sel = idx[good]
+    uv[sel, 0] = ci[sel, 0] + mu[good]
+    uv[sel, 1] = ci[sel, 1] + mv[good]
+    ok[sel] = True
+    return uv, ok
