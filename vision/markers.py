@@ -235,15 +235,19 @@ def detect_markers(gray: np.ndarray, params: MarkerParams = MarkerParams(), *, r
 
 
 def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params: MarkerParams = MarkerParams(),
-                       *, bg: np.ndarray | None = None):
+                       *, bg: np.ndarray | None = None, expected_diameter: np.ndarray | None = None,
+                       expected_ratio: np.ndarray | None = None, radius: np.ndarray | None = None,
+                       diameter_range=(0.88, 1.06), min_ratio_fraction: float = 0.88):
     """Measure one marker in each square window around predicted centres (all at once).
 
-    In each window ``[c - half, c + half]`` the dark part ``w = max(bg - I - 0.25 c, 0)``
-    (``c`` the window's contrast) gives, by image moments, the centre, the area and the
-    second moments of the blob. A window is accepted when its contrast is high enough, its
-    blob's equivalent diameter and axis ratio fit the expected marker, the blob is compact
-    (its moments explain its area: a marker, not a marker plus an instrument) and the
-    window's border is bright (nothing dark reaches into it).
+    In each window ``[c - half, c + half]``, within the disc ``radius`` around the predicted
+    centre (the marker's radius plus the prediction's spread: what lies beyond, an
+    instrument or a neighbour, is ignored), the dark part ``w = max(bg - I - 0.25 c, 0)``
+    (``c`` the disc's contrast) gives, by image moments, the centre and the second moments
+    of the blob, hence its equivalent diameter ``2 (sqrt(l1) + sqrt(l2))`` and axis ratio
+    ``sqrt(l2 / l1)``. A window is accepted when its contrast is high enough, its blob has
+    the expected size and foreshortening (a marker partly hidden by an instrument is
+    smaller or flatter, and its centroid would be biased) and the blob is compact.
 
     Parameters
     ----------
@@ -251,6 +255,17 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
         Predicted marker centres, px.
     half : int
         Half the window size, px.
+    expected_diameter, expected_ratio : ndarray of shape (K,), optional
+        The projected marker's diameter (px) and minor/major axis ratio; default
+        ``params.diameter_px`` and no foreshortening check beyond ``params.min_axis_ratio``.
+    radius : ndarray of shape (K,), optional
+        Radius of the disc searched in each window, px (default: the whole window).
+    diameter_range : (low, high)
+        Accepted ratio of the moment diameter to the expected one. The clipped weight
+        profile of a blurred disc gives about 0.96 of the true diameter (measured on
+        simulator images: 0.90 .. 1.05 for wholly visible markers).
+    min_ratio_fraction : float
+        Smallest accepted axis ratio as a fraction of the expected one.
 
     Returns
     -------
@@ -266,9 +281,10 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
         return uv, ok
     if bg is None:
         bg = background(gray, params.diameter_px)
-    ci = np.rint(centers).astype(int)
+    exp_d = np.full(K, params.diameter_px) if expected_diameter is None else np.asarray(expected_diameter, float)
+    exp_r = None if expected_ratio is None else np.asarray(expected_ratio, float)
+    ci = np.rint(np.nan_to_num(centers, nan=-1e6)).astype(int)
     inside = (ci[:, 0] >= half) & (ci[:, 1] >= half) & (ci[:, 0] < W - half) & (ci[:, 1] < H - half)
-    inside &= np.all(np.isfinite(centers), axis=1)
     idx = np.flatnonzero(inside)
     if idx.size == 0:
         return uv, ok
@@ -276,6 +292,10 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     rows = ci[idx, 1][:, None, None] + off[None, :, None]
     cols = ci[idx, 0][:, None, None] + off[None, None, :]
     diff = bg[rows, cols] - gray[rows, cols].astype(np.float32)        # (K, n, n)
+    rad = np.full(len(idx), float(half)) if radius is None else np.minimum(np.asarray(radius, float)[idx], half)
+    frac = centers[idx] - ci[idx]                                      # prediction within its pixel
+    d2 = (off[None, None, :] - frac[:, 0, None, None]) ** 2 + (off[None, :, None] - frac[:, 1, None, None]) ** 2
+    diff = np.where(d2 <= (rad**2)[:, None, None], diff, 0.0)
     c = diff.reshape(len(idx), -1).max(axis=1)
     w = np.clip(diff - 0.25 * c[:, None, None], 0, None)
     s = w.sum(axis=(1, 2))
@@ -289,18 +309,15 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     cuv = (w * du * dv).sum(axis=(1, 2)) / s_safe
     tr, det = cuu + cvv, cuu * cvv - cuv * cuv
     disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
-    l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 1e-9)
-    # A uniform disc of diameter D has second moments D^2 / 16; the clipped weight profile is
-    # close to uniform, so its equivalent diameter is 4 sqrt(lambda).
+    l1, l2 = np.maximum(tr / 2 + disc, 1e-9), np.maximum(tr / 2 - disc, 1e-9)
+    # a uniform disc of diameter D has second moments D^2 / 16 along every axis
     dmean = 2 * (np.sqrt(l1) + np.sqrt(l2))
+    ratio = np.sqrt(l2 / l1)
     area = (w > 0).sum(axis=(1, 2))
-    d, t = params.diameter_px, params.size_tolerance
-    good = c >= params.min_contrast
-    good &= (dmean >= d / t) & (dmean <= d * t)
-    good &= np.sqrt(l2 / l1) >= params.min_axis_ratio
+    good = (c >= params.min_contrast) & (s > 0)
+    good &= (dmean >= diameter_range[0] * exp_d[idx]) & (dmean <= diameter_range[1] * exp_d[idx])
+    good &= ratio >= (params.min_axis_ratio if exp_r is None else min_ratio_fraction * exp_r[idx])
     good &= area <= 1.6 * np.pi * (dmean / 2 + 1.0) ** 2
-    border = np.concatenate([diff[:, 0, :], diff[:, -1, :], diff[:, :, 0], diff[:, :, -1]], axis=1)
-    good &= border.max(axis=1) < 0.5 * c
     sel = idx[good]
     uv[sel, 0] = ci[sel, 0] + mu[good]
     uv[sel, 1] = ci[sel, 1] + mv[good]

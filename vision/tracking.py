@@ -1,0 +1,351 @@
+"""Model-guided marker tracking (Sections IV-C and V): identities across frames.
+
+Each marker keeps its identity by its place on the membrane. Markers move (in the model)
+only along the membrane normal, so a marker is its rest position ``(x, y)`` in the membrane
+frame (:class:`MarkerMap`) plus a deflection. Per frame (:meth:`StereoTracker.track`):
+
+1. Each marker's predicted deflection (from the estimator, or, without one, its own last
+   measurement) and its standard deviation give a predicted 3-D position and, projected
+   into both images, a predicted centre with a pixel covariance ``J J^T s_u^2 + s_0^2 I``
+   (``J`` the image motion per mm of deflection).
+2. Markers with a confident prediction are measured in a search window around it in each
+   image (:func:`vision.markers.measure_in_windows`); the measured centre must pass a
+   chi-square gate on that covariance, and the left/right pair the epipolar check.
+3. The other markers (no prediction yet, or lost for long) are looked for by the full
+   detector (:func:`vision.markers.detect_markers`), stereo-matched, triangulated and
+   assigned to markers by their in-plane position (and, when a prediction exists, gated
+   by it).
+
+Vision never imports the estimator: predictions arrive as plain arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.stats import chi2
+
+from .calibration import StereoCalibration
+from .geometry import MembraneFrame
+from .markers import MarkerParams, background, detect_markers, measure_in_windows
+from .stereo import match_stereo, sampson_distance, triangulate, undistort
+
+__all__ = ["TrackerParams", "MarkerMap", "FrameTracks", "StereoTracker", "build_marker_map", "marker_params_for"]
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    """Tracking settings (units px, mm, s).
+
+    Attributes
+    ----------
+    marker : MarkerParams
+    max_window_half_px : int
+        Largest search window half-size; markers needing more go to the full detector.
+    gate_probability : float
+        Chi-square (2 dof) gate of a measured centre against its prediction.
+    pixel_floor_px : float
+        Standard deviation added to every predicted centre (detection noise, lateral motion).
+    max_sampson_px : float
+        Epipolar check of a left/right pair.
+    inplane_gate_mm : float
+        Largest in-plane distance of a full detection from its marker's rest position.
+    max_deflection_mm : float
+        The slab around the rim plane where the membrane can be (relative-position constraint).
+    coast_growth_mm_per_s : float
+        Without an estimator: growth of a marker's deflection uncertainty while unseen.
+    """
+
+    marker: MarkerParams = MarkerParams()
+    max_window_half_px: int = 13
+    gate_probability: float = 0.9999
+    pixel_floor_px: float = 0.7
+    max_sampson_px: float = 1.5
+    inplane_gate_mm: float = 3.0
+    max_deflection_mm: float = 30.0
+    coast_growth_mm_per_s: float = 60.0
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerMap:
+    """The tracked markers: rest positions in the membrane frame, in a fixed order.
+
+    Attributes
+    ----------
+    xy_mm : ndarray of shape (M, 2)
+    seen : ndarray of int, shape (M,)
+        In how many initialisation frames each marker was found.
+    """
+
+    xy_mm: np.ndarray
+    seen: np.ndarray
+
+    def __len__(self) -> int:
+        return self.xy_mm.shape[0]
+
+
+@dataclass(frozen=True, eq=False)
+class FrameTracks:
+    """What tracking one stereo frame produced, per marker (M,).
+
+    ``position_mm`` (M, 3) is NaN where not measured; ``uv_left``/``uv_right`` (M, 2) the
+    measured centres; ``predicted_left``/``predicted_right`` (M, 2) the predicted centres and
+    ``window_half`` (M,) the search windows (0 where the full detector was used);
+    ``source`` (M,) is 0 (not measured), 1 (window) or 2 (full detection); ``rejected`` (M,)
+    marks measurements refused by the gate or the epipolar check.
+    """
+
+    position_mm: np.ndarray
+    uv_left: np.ndarray
+    uv_right: np.ndarray
+    predicted_left: np.ndarray
+    predicted_right: np.ndarray
+    window_half: np.ndarray
+    source: np.ndarray
+    rejected: np.ndarray
+
+    @property
+    def measured(self) -> np.ndarray:
+        return self.source > 0
+
+
+def marker_params_for(cal: StereoCalibration, frame: MembraneFrame, marker_diameter_mm: float) -> MarkerParams:
+    """Marker detector settings for the expected image size of the markers."""
+    f = 0.5 * (cal.K1[0, 0] + cal.K1[1, 1] + cal.K2[0, 0] + cal.K2[1, 1]) / 2
+    dist = 0.5 * (np.linalg.norm(frame.center_mm) + np.linalg.norm(frame.center_mm - cal.right_center))
+    return MarkerParams(diameter_px=float(f * marker_diameter_mm / dist))
+
+
+def build_marker_map(cal: StereoCalibration, frame: MembraneFrame, frames, params: TrackerParams, *,
+                     cluster_mm: float = 2.5, min_fraction: float = 0.15) -> MarkerMap:
+    """Markers from several initialisation frames: full detection, stereo matching,
+    triangulation, and clustering of the in-plane positions (markers move along the normal,
+    so a marker seen in any frame lands at its rest position). A marker must be found in at
+    least ``min_fraction`` of the frames. Ordered row by row (y descending, then x)."""
+    pts = []
+    n = 0
+    for left, right in frames:
+        n += 1
+        X = _full_detections(cal, frame, left, right, params)[0]
+        if len(X):
+            pts.append(frame.to_membrane(X)[0])
+    if not pts:
+        raise ValueError("marker initialisation: no markers were found in the initialisation frames")
+    allxy = np.vstack(pts)
+    centres, counts = [], []
+    for p in allxy:
+        if centres:
+            d = np.hypot(*(np.array(centres) - p).T)
+            j = int(np.argmin(d))
+            if d[j] < cluster_mm:
+                counts[j] += 1
+                centres[j] = centres[j] + (p - centres[j]) / counts[j]
+                continue
+        centres.append(p.copy())
+        counts.append(1)
+    centres, counts = np.array(centres), np.array(counts)
+    keep = counts >= max(2, min_fraction * n)
+    centres, counts = centres[keep], counts[keep]
+    order = np.lexsort((centres[:, 0], -np.round(centres[:, 1] / 6.0)))
+    return MarkerMap(centres[order], counts[order])
+
+
+def _full_detections(cal, frame, left, right, params: TrackerParams, bg_left=None, bg_right=None):
+    dl = detect_markers(left, params.marker, bg=bg_left)
+    dr = detect_markers(right, params.marker, bg=bg_right)
+    pairs, X, _ = match_stereo(cal, dl.uv, dr.uv, frame=frame, max_sampson_px=params.max_sampson_px,
+                               max_deflection_mm=params.max_deflection_mm)
+    return X, dl.uv[pairs[:, 0]], dr.uv[pairs[:, 1]]
+
+
+class StereoTracker:
+    """Tracks the markers of a :class:`MarkerMap` through stereo frames.
+
+    Parameters
+    ----------
+    cal : StereoCalibration
+    frame : MembraneFrame
+    markers : MarkerMap
+    params : TrackerParams
+    """
+
+    def __init__(self, cal: StereoCalibration, frame: MembraneFrame, markers: MarkerMap,
+                 params: TrackerParams = TrackerParams(), *, marker_diameter_mm: float = 5.0):
+        self.cal, self.frame, self.markers, self.params = cal, frame, markers, params
+        self.marker_diameter_mm = float(marker_diameter_mm)
+        self._rvec2 = cv2.Rodrigues(cal.R)[0]
+        self._gate = float(chi2.ppf(params.gate_probability, 2))
+        M = len(markers)
+        self._last_u = np.full(M, np.nan)
+        self._last_t = np.full(M, -np.inf)
+
+    def _project(self, X: np.ndarray):
+        pl = cv2.projectPoints(X.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.cal.K1, self.cal.D1)[0]
+        pr = cv2.projectPoints(X.reshape(-1, 1, 3), self._rvec2, self.cal.T, self.cal.K2, self.cal.D2)[0]
+        return pl.reshape(-1, 2), pr.reshape(-1, 2)
+
+    def predict_pixels(self, u: np.ndarray, std: np.ndarray):
+        """Predicted centres, covariances and marker shapes in both images.
+
+        Returns, per camera, ``(uv (M, 2), cov (M, 2, 2), diameter (M,), axis_ratio (M,))``:
+        the projection of each marker's predicted centre, ``J J^T std^2 + s_0^2 I``, and the
+        size and foreshortening of its projected circle.
+        """
+        xy = self.markers.xy_mm
+        X = self.frame.to_world(xy, u)
+        d = 0.5
+        lp, rp = self._project(np.vstack([X, X + d * self.frame.normal]))
+        M = len(xy)
+        out = []
+        for p, (K, R, center) in zip((lp, rp), ((self.cal.K1, np.eye(3), np.zeros(3)),
+                                                (self.cal.K2, self.cal.R, self.cal.right_center))):
+            J = (p[M:] - p[:M]) / d
+            cov = J[:, :, None] * J[:, None, :] * (std**2)[:, None, None]
+            cov += self.params.pixel_floor_px**2 * np.eye(2)
+            ray = X - center
+            depth = ray @ R[2]
+            diameter = 0.5 * (K[0, 0] + K[1, 1]) * self.marker_diameter_mm / depth
+            ratio = np.abs((ray / np.linalg.norm(ray, axis=1, keepdims=True)) @ self.frame.normal)
+            out.append((p[:M], cov, diameter, ratio))
+        return out
+
+    def track(self, left: np.ndarray, right: np.ndarray, t: float, predicted_u=None, predicted_std=None) -> FrameTracks:
+        """Measure every marker in one stereo frame.
+
+        Parameters
+        ----------
+        left, right : ndarray of uint8 (H, W)
+        t : float
+            Frame time, s (for the coasting prediction without an estimator).
+        predicted_u, predicted_std : ndarray of shape (M,), optional
+            The estimator's predicted deflection and its standard deviation, mm (NaN where
+            unknown). Without them each marker's last measured deflection is used.
+        """
+        p = self.params
+        M = len(self.markers)
+        if predicted_u is None:
+            u = np.where(np.isfinite(self._last_u), self._last_u, 0.0)
+            std = np.where(np.isfinite(self._last_u), 0.3 + p.coast_growth_mm_per_s * (t - self._last_t), np.inf)
+        else:
+            u = np.asarray(predicted_u, float)
+            std = np.asarray(predicted_std, float)
+            bad = ~np.isfinite(u) | ~np.isfinite(std)
+            u, std = np.where(bad, 0.0, u), np.where(bad, np.inf, std)
+        std_c = np.minimum(std, 1e3)
+        (pl, cl, dl_exp, rl_exp), (pr, cr, dr_exp, rr_exp) = self.predict_pixels(u, std_c)
+        bg_l = background(left, p.marker.diameter_px)
+        bg_r = background(right, p.marker.diameter_px)
+        # window sizes from the predicted spread (3 sigma along the larger axis) and the marker
+        rad = 0.5 * p.marker.diameter_px * p.marker.size_tolerance
+        spread_l = 3 * np.sqrt(np.linalg.eigvalsh(cl)[:, 1])
+        spread_r = 3 * np.sqrt(np.linalg.eigvalsh(cr)[:, 1])
+        half = np.ceil(rad + np.maximum(spread_l, spread_r) + 1.0)
+        windowed = np.isfinite(std) & (half <= p.max_window_half_px)
+        position = np.full((M, 3), np.nan)
+        uvl, uvr = np.full((M, 2), np.nan), np.full((M, 2), np.nan)
+        source = np.zeros(M, np.int8)
+        rejected = np.zeros(M, bool)
+        win_half = np.where(windowed, half, 0).astype(int)
+        idx = np.flatnonzero(windowed)
+        if idx.size:
+            h = int(win_half[idx].max())
+            ml, okl = measure_in_windows(left, pl[idx], h, p.marker, bg=bg_l, expected_diameter=dl_exp[idx],
+                                         expected_ratio=rl_exp[idx], radius=0.53 * dl_exp[idx] + 1.5 + spread_l[idx])
+            mr, okr = measure_in_windows(right, pr[idx], h, p.marker, bg=bg_r, expected_diameter=dr_exp[idx],
+                                         expected_ratio=rr_exp[idx], radius=0.53 * dr_exp[idx] + 1.5 + spread_r[idx])
+            both = okl & okr
+            both &= _mahalanobis2(ml - pl[idx], cl[idx]) <= self._gate
+            both &= _mahalanobis2(mr - pr[idx], cr[idx]) <= self._gate
+            rejected[idx] = okl & okr & ~both
+            sel = idx[both]
+            if sel.size:
+                xl = undistort(ml[both], self.cal.K1, self.cal.D1)
+                xr = undistort(mr[both], self.cal.K2, self.cal.D2)
+                samp = np.abs(_pair_sampson(self.cal.F, xl, xr))
+                ok = samp <= p.max_sampson_px
+                rejected[sel[~ok]] = True
+                sel, xl, xr = sel[ok], xl[ok], xr[ok]
+                position[sel] = triangulate(self.cal, xl, xr)
+                uvl[sel], uvr[sel] = ml[both][ok], mr[both][ok]
+                source[sel] = 1
+        rest = np.flatnonzero(~windowed)
+        if rest.size:
+            X, dl, dr = _full_detections(self.cal, self.frame, left, right, p, bg_l, bg_r)
+            if len(X):
+                xy, uu = self.frame.to_membrane(X)
+                cost = np.hypot(xy[:, None, 0] - self.markers.xy_mm[None, rest, 0],
+                                xy[:, None, 1] - self.markers.xy_mm[None, rest, 1])
+                ok = cost <= p.inplane_gate_mm
+                known = np.isfinite(std[rest])
+                if known.any():  # gate by the prediction where one exists
+                    z = np.abs(uu[:, None] - u[None, rest]) / np.sqrt(std_c[None, rest] ** 2 + 0.25)
+                    ok &= ~known[None, :] | (z <= np.sqrt(self._gate))
+                # markers already measured in a window are not candidates
+                taken = np.zeros(len(X), bool)
+                if idx.size and (source > 0).any():
+                    dd = np.hypot(*(xy[:, None, :] - self.markers.xy_mm[None, source > 0, :]).transpose(2, 0, 1))
+                    taken = (dd < p.inplane_gate_mm).any(axis=1)
+                ok &= ~taken[:, None]
+                r, c = linear_sum_assignment(np.where(ok, cost, 1e6))
+                good = ok[r, c]
+                r, c = r[good], rest[c[good]]
+                position[c], uvl[c], uvr[c] = X[r], dl[r], dr[r]
+                source[c] = 2
+        measured = source > 0
+        if measured.any():
+            _, um = self.frame.to_membrane(position[measured])
+            self._last_u[measured] = um
+            self._last_t[measured] = t
+        return FrameTracks(position, uvl, uvr, pl, pr, win_half, source, rejected)
+
+
+def _mahalanobis2(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    det = a * c - b * b
+    return (c * d[:, 0] ** 2 - 2 * b * d[:, 0] * d[:, 1] + a * d[:, 1] ** 2) / det
+
+
+def _pair_sampson(F: np.ndarray, xl: np.ndarray, xr: np.ndarray) -> np.ndarray:
+    """Sampson distance of corresponding pairs (N,)."""
+    hl = np.column_stack([xl, np.ones(len(xl))])
+    hr = np.column_stack([xr, np.ones(len(xr))])
+    Fx, Ftx = hl @ F.T, hr @ F
+    num = np.einsum("ij,ij->i", hr, Fx)
+    return num / np.sqrt(Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2)
+
+
+def initialise(rec, cal: StereoCalibration, *, params: TrackerParams | None = None, n_rim_frames: int = 30,
+               n_marker_frames: int = 40):
+    """Membrane frame and marker map from frames spread evenly over the recording.
+
+    The paper picks the measuring points in one initialisation frame; with instruments
+    covering up to half of the markers at any time, frames spread over the recording find
+    every marker that is ever visible. Returns ``(frame, markers, params)``."""
+    from .rim import find_rim
+
+    ks = np.unique(np.linspace(0, rec.n_frames - 1, min(n_rim_frames, rec.n_frames)).astype(int))
+    grays = [rec.gray(int(k)) for k in ks]
+    frame, _ = find_rim(cal, [g[0] for g in grays], [g[1] for g in grays])
+    if params is None:
+        diameter = float((rec.meta.get("membrane") or {}).get("marker_diameter_mm", 5.0))
+        params = TrackerParams(marker=marker_params_for(cal, frame, diameter))
+    ks = np.unique(np.linspace(0, rec.n_frames - 1, min(n_marker_frames, rec.n_frames)).astype(int))
+    markers = build_marker_map(cal, frame, (rec.gray(int(k)) for k in ks), params)
+    return frame, markers, params
+
+
+def track_recording(rec, cal: StereoCalibration, frame: MembraneFrame, markers: MarkerMap,
+                    params: TrackerParams, *, progress=None) -> list[FrameTracks]:
+    """Vision only: track every frame, each marker predicted by its own last measurement."""
+    diameter = float((rec.meta.get("membrane") or {}).get("marker_diameter_mm", 5.0))
+    tracker = StereoTracker(cal, frame, markers, params, marker_diameter_mm=diameter)
+    out = []
+    for k in range(rec.n_frames):
+        left, right = rec.gray(k)
+        out.append(tracker.track(left, right, float(rec.t[k])))
+        if progress is not None:
+            progress(k + 1, rec.n_frames)
+    return out
