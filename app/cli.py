@@ -1,7 +1,9 @@
 """The ``membrane`` command.
 
-    membrane run TRACKS.npz --out results.npz [--preset paper] [model options]
+    membrane run TRACKS.npz|REC --out results.npz [--preset paper] [model options]
     membrane simulate --preset paper --out DIR [--seconds 20] [--seed 0]
+    membrane calibrate REC [--out FILE]
+    membrane track REC --out tracks.npz
 """
 
 from __future__ import annotations
@@ -72,27 +74,111 @@ def _model_params(args) -> dict:
     return params
 
 
+class _Progress:
+    """A one-line progress bar on stderr."""
+
+    def __init__(self, label: str):
+        self.label, self.t0, self.last = label, time.perf_counter(), -1.0
+
+    def __call__(self, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if done < total and now - self.last < 0.2:
+            return
+        self.last = now
+        frac = done / max(total, 1)
+        sys.stderr.write(f"\r{self.label:8s} [{'#' * int(30 * frac):30s}] {100 * frac:5.1f}% ({done}/{total}) "
+                         f"{now - self.t0:6.1f} s")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
 def _cmd_run(args) -> int:
-    from vision.formats import load_tracks, save_results
+    from pathlib import Path
 
-    from .pipeline import run_tracks
+    from vision.formats import load_tracks, save_results, save_tracks
+    from vision.recording import Recording
 
-    tracks = load_tracks(args.input)
-    n_meas = args.n_measurement
-    if args.measurement_markers is None and n_meas is None:
-        n_meas = min(PAPER_N_MEASUREMENT, tracks.n_markers)
-    extra = {} if args.radius_margin is None else {"radius_margin": args.radius_margin}
+    from .pipeline import run_recording, run_tracks
+
     t0 = time.perf_counter()
-    results = run_tracks(tracks, measurement_markers=args.measurement_markers, n_measurement=n_meas, seed=args.seed,
-                         horizons_s=args.horizons, preset_name=args.preset, **extra, **_model_params(args))
+    if Path(args.input).is_dir():
+        rec = Recording(args.input)
+        run = run_recording(rec, measurement_markers=args.measurement_markers,
+                            n_measurement=args.n_measurement if args.n_measurement is not None else PAPER_N_MEASUREMENT,
+                            seed=args.seed, horizons_s=args.horizons, preset_name=args.preset,
+                            progress=_Progress("run"), **_model_params(args))
+        results, n_frames, duration = run.results, rec.n_frames, rec.t[-1] - rec.t[0]
+        if args.tracks_out:
+            save_tracks(args.tracks_out, run.tracks)
+    else:
+        tracks = load_tracks(args.input)
+        n_meas = args.n_measurement
+        if args.measurement_markers is None and n_meas is None:
+            n_meas = min(PAPER_N_MEASUREMENT, tracks.n_markers)
+        extra = {} if args.radius_margin is None else {"radius_margin": args.radius_margin}
+        results = run_tracks(tracks, measurement_markers=args.measurement_markers, n_measurement=n_meas,
+                             seed=args.seed, horizons_s=args.horizons, preset_name=args.preset, **extra,
+                             **_model_params(args))
+        n_frames, duration = tracks.n_frames, tracks.t[-1] - tracks.t[0]
     elapsed = time.perf_counter() - t0
     save_results(args.out, results)
     n_used = results.extra["used"].sum(axis=1)
-    duration = tracks.t[-1] - tracks.t[0]
-    print(f"{args.input}: {tracks.n_frames} frames, {tracks.n_markers} markers "
-          f"({int(results.is_measurement.sum())} measurement, {int((~results.is_measurement).sum())} held out), "
-          f"{n_used.mean():.1f} measurements used per frame on average")
-    print(f"ran in {elapsed:.2f} s ({duration / max(elapsed, 1e-9):.0f}x real time); wrote {args.out}")
+    M = results.is_measurement.size
+    print(f"{args.input}: {n_frames} frames, {M} markers ({int(results.is_measurement.sum())} measurement, "
+          f"{int((~results.is_measurement).sum())} held out), {n_used.mean():.1f} measurements used per frame on average")
+    print(f"ran in {elapsed:.2f} s ({duration / max(elapsed, 1e-9):.1f}x real time); wrote {args.out}")
+    return 0
+
+
+def _cmd_calibrate(args) -> int:
+    from pathlib import Path
+
+    from vision.calibrate import calibrate_stereo
+    from vision.calibration import save_calibration
+    from vision.recording import Recording
+
+    rec = Recording(args.recording)
+    if rec.board is None:
+        raise ValueError(f"{rec.path / 'recording.json'}: no 'board' (cols, rows, square_mm) to calibrate with")
+    pairs = rec.calibration_pairs()
+    if not pairs:
+        raise ValueError(f"{rec.path}: no chessboard pairs in calibration/")
+    b = rec.board
+    cal, rep = calibrate_stereo(pairs, b["cols"], b["rows"], b["square_mm"], rec.image_size)
+    print(f"{len(rep.pairs_used)} of {len(pairs)} pairs used" + (f" (board not found in {', '.join(rep.pairs_rejected)})"
+                                                              if rep.pairs_rejected else ""))
+    print(f"RMS reprojection error: left {rep.rms_left:.4f} px, right {rep.rms_right:.4f} px, "
+          f"stereo {rep.rms_stereo:.4f} px")
+    print(f"focal lengths: left {cal.K1[0, 0]:.2f} / {cal.K1[1, 1]:.2f} px, right {cal.K2[0, 0]:.2f} / "
+          f"{cal.K2[1, 1]:.2f} px; baseline {cal.baseline_mm:.3f} mm")
+    ref = rec.calibration
+    if ref is not None:
+        rel = lambda a, b: 100 * (a / b - 1)  # noqa: E731
+        print(f"against the recording's {rec.meta.get('calibration', 'calibration.yaml')}: focal "
+              f"{rel(cal.K1[0, 0], ref.K1[0, 0]):+.3f}% / {rel(cal.K1[1, 1], ref.K1[1, 1]):+.3f}% (left), "
+              f"{rel(cal.K2[0, 0], ref.K2[0, 0]):+.3f}% / {rel(cal.K2[1, 1], ref.K2[1, 1]):+.3f}% (right), "
+              f"baseline {rel(cal.baseline_mm, ref.baseline_mm):+.3f}%")
+    out = Path(args.out) if args.out else rec.path / rec.meta.get("calibration", "calibration.yaml")
+    if out.exists() and not args.force:
+        raise ValueError(f"{out} exists; use --out FILE or --force to replace it")
+    save_calibration(out, cal, rms_px=rep.rms_stereo)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_track(args) -> int:
+    from vision.formats import save_tracks
+    from vision.recording import Recording
+
+    from .pipeline import track_only
+
+    rec = Recording(args.recording)
+    tracks = track_only(rec, progress=_Progress("track"))
+    save_tracks(args.out, tracks)
+    seen = tracks.available()
+    print(f"{rec.n_frames} frames, {tracks.n_markers} markers, {seen.sum(axis=1).mean():.1f} measured per frame; "
+          f"wrote {args.out}")
     return 0
 
 
@@ -106,9 +192,10 @@ def _cmd_simulate(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="membrane", description="Model-based motion estimation of elastic surfaces")
     sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run the estimator over a tracks file and write results")
-    run.add_argument("input", help="tracks .npz (spec: shared/spec/recording-format.md)")
+    run = sub.add_parser("run", help="run the estimator over a tracks file or a recording and write results")
+    run.add_argument("input", help="tracks .npz or recording directory (spec: shared/spec/recording-format.md)")
     run.add_argument("--out", required=True, help="results .npz to write")
+    run.add_argument("--tracks-out", help="with a recording: also write the measured tracks here")
     _add_model_options(run)
     run.set_defaults(func=_cmd_run)
 
@@ -121,6 +208,17 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--workers", type=int, default=2, help="render processes")
     sim.set_defaults(func=_cmd_simulate)
+
+    cal = sub.add_parser("calibrate", help="stereo calibration from the recording's chessboard pairs")
+    cal.add_argument("recording")
+    cal.add_argument("--out", help="calibration file to write (default: the recording's calibration.yaml)")
+    cal.add_argument("--force", action="store_true", help="replace an existing file")
+    cal.set_defaults(func=_cmd_calibrate)
+
+    trk = sub.add_parser("track", help="vision only: 3-D marker tracks of a recording")
+    trk.add_argument("recording")
+    trk.add_argument("--out", required=True, help="tracks .npz to write")
+    trk.set_defaults(func=_cmd_track)
     return parser
 
 

@@ -16,7 +16,8 @@ from estimator import MembraneConfig, MembraneEstimator, choose_measurement_mark
 from vision.formats import Results, Tracks
 from vision.geometry import DEFAULT_RADIUS_MARGIN, MembraneFrame, fit_frame_to_points
 
-__all__ = ["marker_geometry", "select_measurement", "make_config", "run_estimator", "run_tracks", "ahead_predictions"]
+__all__ = ["marker_geometry", "select_measurement", "make_config", "run_estimator", "run_tracks", "ahead_predictions",
+           "recording_calibration", "track_only", "run_recording", "RecordingRun"]
 
 
 def marker_geometry(tracks: Tracks, *, radius_margin: float = DEFAULT_RADIUS_MARGIN):
@@ -157,3 +158,124 @@ def run_tracks(tracks: Tracks, *, measurement_markers=None, n_measurement: int |
         extra=dict(posterior_std_mm=out["posterior_std_mm"], used=out["used"], rejected=out["rejected"],
                    log_likelihood=out["log_likelihood"], config_json=np.array(cfg_json)),
     )
+
+
+# ----------------------------------------------------------------------------- recordings
+def recording_calibration(rec, *, log=print):
+    """The recording's calibration: ``calibration.yaml``, or computed from ``calibration/``."""
+    from vision.calibrate import calibrate_stereo
+
+    if rec.calibration is not None:
+        return rec.calibration, None
+    if rec.board is None:
+        raise ValueError(f"{rec.path}: no calibration file, and recording.json has no 'board' to calibrate from")
+    b = rec.board
+    cal, report = calibrate_stereo(rec.calibration_pairs(), b["cols"], b["rows"], b["square_mm"], rec.image_size)
+    log(f"calibrated from {len(report.pairs_used)} chessboard pairs: RMS {report.rms_left:.3f} / "
+        f"{report.rms_right:.3f} / stereo {report.rms_stereo:.3f} px")
+    return cal, report
+
+
+def _tracks_from(frame, markers, t, positions, frames_tracks) -> Tracks:
+    extra = dict(
+        marker_rest_xy_mm=markers.xy_mm,
+        uv_left=np.stack([f.uv_left for f in frames_tracks]),
+        uv_right=np.stack([f.uv_right for f in frames_tracks]),
+        source=np.stack([f.source for f in frames_tracks]),
+    )
+    return Tracks(np.asarray(t, float), positions, frame, extra)
+
+
+def track_only(rec, *, progress=None, log=print) -> Tracks:
+    """``membrane track``: vision only (each marker predicted by its own last measurement)."""
+    from vision.tracking import initialise, track_recording
+
+    cal, _ = recording_calibration(rec, log=log)
+    frame, markers, params = initialise(rec, cal)
+    log(f"rim: centre {np.round(frame.center_mm, 2).tolist()} mm, radius {frame.radius_mm:.2f} mm; "
+        f"{len(markers)} markers")
+    ft = track_recording(rec, cal, frame, markers, params, progress=progress)
+    return _tracks_from(frame, markers, rec.t, np.stack([f.position_mm for f in ft]), ft)
+
+
+class RecordingRun:
+    """A recording tracked with the estimator in the loop (Fig. 4 of the paper).
+
+    Attributes
+    ----------
+    tracks : Tracks
+        The measured marker positions (and per-frame image measurements in ``extra``).
+    results : Results
+    frame_tracks : list of FrameTracks
+        Per frame: measured and predicted image positions and search windows.
+    """
+
+    def __init__(self, tracks, results, frame_tracks, config, calibration, markers):
+        self.tracks, self.results, self.frame_tracks = tracks, results, frame_tracks
+        self.config, self.calibration, self.markers = config, calibration, markers
+
+
+def run_recording(rec, *, measurement_markers=None, n_measurement: int | None = 30, seed: int = 0,
+                  horizons_s=(0.05, 0.1, 0.2), preset_name: str = "paper", progress=None, log=print,
+                  **params) -> RecordingRun:
+    """``membrane run REC``: calibration, rim and markers, model-guided tracking, estimation."""
+    import cv2
+
+    from vision.tracking import StereoTracker, initialise
+
+    cal, _ = recording_calibration(rec, log=log)
+    frame, markers, tparams = initialise(rec, cal)
+    M = len(markers)
+    if n_measurement is not None and measurement_markers is None:
+        n_measurement = min(n_measurement, M)
+    meas = select_measurement(M, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
+    config = make_config(markers.xy_mm, frame, meas, preset_name=preset_name, **params)
+    est = MembraneEstimator(config)
+    diameter = float((rec.meta.get("membrane") or {}).get("marker_diameter_mm", 5.0))
+    tracker = StereoTracker(cal, frame, markers, tparams, marker_diameter_mm=diameter)
+    F = rec.n_frames
+    t = rec.t
+    measured = np.full((F, M), np.nan)
+    positions = np.full((F, M, 3), np.nan)
+    prior, prior_std = np.empty((F, M)), np.empty((F, M))
+    post, post_std = np.empty((F, M)), np.empty((F, M))
+    used, rejected = np.zeros((F, M), bool), np.zeros((F, M), bool)
+    ll = np.empty(F)
+    states = np.empty((F, est.x.size))
+    frame_tracks = []
+    meas_idx = list(meas)
+    cv2_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(1, user_api="blas"):
+            for k in range(F):
+                prior[k], prior_std[k] = est.estimate(t[k], return_std=True)
+                left, right = rec.gray(k)
+                ft = tracker.track(left, right, float(t[k]), prior[k], prior_std[k])
+                frame_tracks.append(ft)
+                positions[k] = ft.position_mm
+                ok = ft.measured
+                if ok.any():
+                    measured[k, ok] = frame.to_membrane(ft.position_mm[ok])[1]
+                report = est.update(measured[k, meas_idx], None, t[k])
+                post[k], post_std[k] = est.deflection_at(est.H_markers)
+                used[k, meas_idx], rejected[k, meas_idx] = report.used, report.rejected
+                ll[k] = report.log_likelihood
+                states[k] = est.x
+                if progress is not None:
+                    progress(k + 1, F)
+            ahead = ahead_predictions(est, t, states, horizons_s)
+    finally:
+        cv2.setNumThreads(cv2_threads)
+    is_meas = np.zeros(M, bool)
+    is_meas[meas_idx] = True
+    tracks = _tracks_from(frame, markers, t, positions, frame_tracks)
+    results = Results(
+        t=np.asarray(t, float), frame=frame, marker_xy_mm=markers.xy_mm, marker_rest_mm=frame.to_world(markers.xy_mm),
+        is_measurement=is_meas, measured_mm=measured, prior_mm=prior, posterior_mm=post, prior_std_mm=prior_std,
+        horizons_s=np.asarray(horizons_s, float), ahead_mm=ahead,
+        extra=dict(posterior_std_mm=post_std, used=used, rejected=rejected, log_likelihood=ll,
+                   tracking_rejected=np.stack([f.rejected for f in frame_tracks]),
+                   config_json=np.array(json.dumps(asdict(config)))),
+    )
+    return RecordingRun(tracks, results, frame_tracks, config, cal, markers)

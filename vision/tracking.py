@@ -120,7 +120,7 @@ def marker_params_for(cal: StereoCalibration, frame: MembraneFrame, marker_diame
 
 
 def build_marker_map(cal: StereoCalibration, frame: MembraneFrame, frames, params: TrackerParams, *,
-                     cluster_mm: float = 2.5, min_fraction: float = 0.15) -> MarkerMap:
+                     cluster_mm: float = 2.5, min_fraction: float = 0.05) -> MarkerMap:
     """Markers from several initialisation frames: full detection, stereo matching,
     triangulation, and clustering of the in-plane positions (markers move along the normal,
     so a marker seen in any frame lands at its rest position). A marker must be found in at

@@ -5,7 +5,7 @@ import pytest
 from scipy.special import j0, j1, jn_zeros
 
 from vision.recording import Recording
-from vision.simulator import build_scene, disk_fem_mesh, simulate_recording
+from vision.simulator import build_scene, disk_fem_mesh
 from vision.simulator.physics import MembraneFem
 from vision.simulator.render import MembraneScene
 from vision.simulator.simulate import _SS, marker_visibility, run_physics
@@ -44,19 +44,12 @@ def test_fem_converges_to_the_bessel_series():
     assert e3_late < 1.2 * e3 + 0.01  # Newmark stepping stays on the periodic solution
 
 
-@pytest.fixture(scope="module")
-def short_recording(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "rec"
-    simulate_recording(out, preset_name="paper", seconds=1.0, seed=3, workers=2, progress=False)
-    return out
-
-
 def test_recording_follows_the_spec(short_recording, validate_format):
     validate_format(short_recording)
     rec = Recording(short_recording)
-    assert rec.n_frames == 72 and rec.image_size == (320, 320)
+    assert rec.n_frames == 108 and rec.image_size == (320, 320)
     tr = rec.truth
-    assert tr.position_mm.shape == (72, 40, 3)
+    assert tr.position_mm.shape == (108, 40, 3)
     assert len(rec.calibration_pairs()) == 14
     scene = build_scene("paper", 3)
     left, right = scene.cameras
@@ -65,7 +58,7 @@ def test_recording_follows_the_spec(short_recording, validate_format):
     np.testing.assert_allclose(rec.calibration.T, right.t)
     # the truth positions are the membrane frame applied to (x, y, deflection)
     np.testing.assert_allclose(tr.position_mm, scene.frame.to_world(
-        np.broadcast_to(tr.marker_xy_mm, (72, 40, 2)), tr.deflection_mm), atol=1e-9)
+        np.broadcast_to(tr.marker_xy_mm, (108, 40, 2)), tr.deflection_mm), atol=1e-9)
 
 
 def test_marker_centres_agree_with_projectPoints(short_recording):
@@ -75,7 +68,7 @@ def test_marker_centres_agree_with_projectPoints(short_recording):
     tr, cal = rec.truth, rec.calibration
     errs = []
     yy, xx = np.mgrid[0:19, 0:19]
-    for k in range(0, 72, 6):
+    for k in range(0, 108, 6):
         for side, img, vis in zip(("left", "right"), rec.gray(k), (tr.visible_left[k], tr.visible_right[k])):
             uv = cal.project(tr.position_mm[k], side)
             for m in np.flatnonzero(vis):
@@ -110,7 +103,7 @@ def test_visibility_flags_agree_with_the_rendered_images(short_recording):
                            scene.grid, ss=_SS) for cam in scene.cameras]
     checked_hidden = checked_visible = 0
     n = scene.grid[2]
-    for k in (5, 30, 55, 70):
+    for k in (5, 30, 55, 100):
         np.testing.assert_array_equal(marker_visibility(scene, fields[k], tr.t[k])[0], tr.visible_left[k])
         u = (I_grid @ fields[k]).reshape(n, n).astype(np.float32)
         uy, ux = np.gradient(u, scene.grid[1])

@@ -246,7 +246,9 @@ def simulate_recording(out_dir, *, preset_name: str = "paper", seconds: float = 
     if workers > 1:
         import multiprocessing as mp
 
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"), initializer=_init_worker,
+        # forkserver, not fork: forking a process whose OpenCV or BLAS thread pools are running
+        # can deadlock the children (seen when tests had used cv2 before simulating).
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("forkserver"), initializer=_init_worker,
                                  initargs=(scene, str(out), seed)) as pool:
             for n in pool.map(_render_chunk, jobs):
                 done += n
