@@ -57,6 +57,7 @@ class MembraneFrame:
         object.__setattr__(self, "normal", n)
         object.__setattr__(self, "x_axis", x)
         object.__setattr__(self, "radius_mm", float(self.radius_mm))
+        object.__setattr__(self, "_R", np.stack([x, np.cross(n, x), n]))
 
     @classmethod
     def from_plane(cls, center_mm, normal, radius_mm: float) -> "MembraneFrame":
@@ -72,22 +73,23 @@ class MembraneFrame:
 
     @property
     def y_axis(self) -> np.ndarray:
-        return np.cross(self.normal, self.x_axis)
+        return self._R[1].copy()
 
     def rotation(self) -> np.ndarray:
         """``R`` of shape (3, 3) with rows x, y, z: membrane = R (world - centre)."""
-        return np.stack([self.x_axis, self.y_axis, self.normal])
+        return self._R.copy()
 
     def to_membrane(self, points_mm) -> tuple[np.ndarray, np.ndarray]:
         """World points of shape (..., 3) to membrane ``(x, y)`` (..., 2) and deflection (...,)."""
-        p = (np.asarray(points_mm, dtype=np.float64) - self.center_mm) @ self.rotation().T
+        p = (np.asarray(points_mm, dtype=np.float64) - self.center_mm) @ self._R.T
         return p[..., :2], p[..., 2]
 
     def to_world(self, xy, u=0.0) -> np.ndarray:
         """Membrane ``(x, y)`` of shape (..., 2) and deflection to world points (..., 3)."""
         xy = np.asarray(xy, dtype=np.float64)
         u = np.broadcast_to(np.asarray(u, dtype=np.float64), xy.shape[:-1])
-        return self.center_mm + xy[..., :1] * self.x_axis + xy[..., 1:2] * self.y_axis + u[..., None] * self.normal
+        R = self._R
+        return self.center_mm + xy[..., :1] * R[0] + xy[..., 1:2] * R[1] + u[..., None] * R[2]
 
 
 def fit_frame_to_points(points_mm, *, radius_margin: float = DEFAULT_RADIUS_MARGIN) -> MembraneFrame:

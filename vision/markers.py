@@ -281,6 +281,7 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
         return uv, ok
     if bg is None:
         bg = background(gray, params.diameter_px)
+    gray = gray.astype(np.float32)
     exp_d = np.full(K, params.diameter_px) if expected_diameter is None else np.asarray(expected_diameter, float)
     exp_r = None if expected_ratio is None else np.asarray(expected_ratio, float)
     ci = np.rint(np.nan_to_num(centers, nan=-1e6)).astype(int)
@@ -288,32 +289,34 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     idx = np.flatnonzero(inside)
     if idx.size == 0:
         return uv, ok
-    off = np.arange(-half, half + 1)
-    rows = ci[idx, 1][:, None, None] + off[None, :, None]
-    cols = ci[idx, 0][:, None, None] + off[None, None, :]
-    diff = bg[rows, cols] - gray[rows, cols].astype(np.float32)        # (K, n, n)
-    rad = np.full(len(idx), float(half)) if radius is None else np.minimum(np.asarray(radius, float)[idx], half)
-    frac = centers[idx] - ci[idx]                                      # prediction within its pixel
-    d2 = (off[None, None, :] - frac[:, 0, None, None]) ** 2 + (off[None, :, None] - frac[:, 1, None, None]) ** 2
-    diff = np.where(d2 <= (rad**2)[:, None, None], diff, 0.0)
-    c = diff.reshape(len(idx), -1).max(axis=1)
-    w = np.clip(diff - 0.25 * c[:, None, None], 0, None)
-    s = w.sum(axis=(1, 2))
+    n = 2 * half + 1
+    off = np.arange(-half, half + 1, dtype=np.float32)
+    ox, oy = np.tile(off, n), np.repeat(off, n)                       # window coordinates, flattened
+    flat = (ci[idx, 1][:, None] + oy.astype(int)[None]) * W + (ci[idx, 0][:, None] + ox.astype(int)[None])
+    diff = bg.ravel()[flat] - gray.ravel()[flat]                       # (K, n*n) float32
+    rad = np.full(idx.size, float(half)) if radius is None else np.minimum(np.asarray(radius, float)[idx], half)
+    frac = (centers[idx] - ci[idx]).astype(np.float32)                 # prediction within its pixel
+    d2 = (ox[None] - frac[:, :1]) ** 2 + (oy[None] - frac[:, 1:]) ** 2
+    diff[d2 > (rad.astype(np.float32) ** 2)[:, None]] = 0.0
+    c = diff.max(axis=1)
+    w = diff - 0.25 * c[:, None]
+    np.maximum(w, 0, out=w)
+    # raw moments as matrix products, then central moments
+    basis = np.stack([np.ones_like(ox), ox, oy, ox * ox, oy * oy, ox * oy], axis=1)   # (n*n, 6)
+    m = (w @ basis).astype(np.float64)                                 # (K, 6)
+    s = m[:, 0]
     s_safe = np.where(s > 0, s, 1)
-    mu = (w * off[None, None, :]).sum(axis=(1, 2)) / s_safe          # mean column offset
-    mv = (w * off[None, :, None]).sum(axis=(1, 2)) / s_safe
-    du = off[None, None, :] - mu[:, None, None]
-    dv = off[None, :, None] - mv[:, None, None]
-    cuu = (w * du * du).sum(axis=(1, 2)) / s_safe
-    cvv = (w * dv * dv).sum(axis=(1, 2)) / s_safe
-    cuv = (w * du * dv).sum(axis=(1, 2)) / s_safe
+    mu, mv = m[:, 1] / s_safe, m[:, 2] / s_safe
+    cuu = m[:, 3] / s_safe - mu * mu
+    cvv = m[:, 4] / s_safe - mv * mv
+    cuv = m[:, 5] / s_safe - mu * mv
     tr, det = cuu + cvv, cuu * cvv - cuv * cuv
     disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
     l1, l2 = np.maximum(tr / 2 + disc, 1e-9), np.maximum(tr / 2 - disc, 1e-9)
     # a uniform disc of diameter D has second moments D^2 / 16 along every axis
     dmean = 2 * (np.sqrt(l1) + np.sqrt(l2))
     ratio = np.sqrt(l2 / l1)
-    area = (w > 0).sum(axis=(1, 2))
+    area = (w > 0).sum(axis=1)
     good = (c >= params.min_contrast) & (s > 0)
     good &= (dmean >= diameter_range[0] * exp_d[idx]) & (dmean <= diameter_range[1] * exp_d[idx])
     good &= ratio >= (params.min_axis_ratio if exp_r is None else min_ratio_fraction * exp_r[idx])
