@@ -248,9 +248,8 @@ def run_recording(rec, *, measurement_markers=None, n_measurement: int | None = 
     cv2.setNumThreads(1)
     try:
         with threadpool_limits(1, user_api="blas"):
-            for k in range(F):
+            for k, (left, right) in enumerate(rec.iter_gray()):
                 prior[k], prior_std[k] = est.estimate(t[k], return_std=True)
-                left, right = rec.gray(k)
                 ft = tracker.track(left, right, float(t[k]), prior[k], prior_std[k])
                 frame_tracks.append(ft)
                 positions[k] = ft.position_mm

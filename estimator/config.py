@@ -64,6 +64,8 @@ class MembraneConfig:
         ``n_te - 1`` eigenfunctions; ``'modes'`` the first ``n_te`` eigenfunctions.
     sigma_w : float
         Spectral density (per sqrt(s)) of the white force noise at each collocation point.
+        The defaults of the three noise levels (0.5, 0.3 mm, 0.5) were tuned on a simulated
+        20 s ``paper`` recording with the vision stage in the loop (benchmarks/evaluate_paper.py).
     sigma_v_mm : float
         Standard deviation of a deflection measurement, mm.
     sigma_theta : float
@@ -98,9 +100,9 @@ class MembraneConfig:
     n_te: int = 1
     n_tp: int = 5
     excitation: str = "uniform"
-    sigma_w: float = 2.0
+    sigma_w: float = 0.5
     sigma_v_mm: float = 0.3
-    sigma_theta: float = 2.0
+    sigma_theta: float = 0.5
     method: str = "augmented"
     window_s: float | None = None
     initial_std_mm: float = 20.0

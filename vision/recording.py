@@ -267,6 +267,33 @@ class Recording:
                                      f"{self.image_size[0]}x{self.image_size[1]}")
         return left, right
 
+    def iter_gray(self, start: int = 0, stop: int | None = None, *, read_ahead: int = 8, threads: int = 2):
+        """Frames ``start .. stop - 1`` as grayscale pairs, decoded ahead in worker threads.
+
+        ``cv2.imread`` releases the GIL, so decoding overlaps with whatever the caller does
+        with the previous frames (PNG decoding is the largest cost of a run).
+        """
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        stop = self.n_frames if stop is None else min(stop, self.n_frames)
+        if self._left.kind == "video" or threads < 1:  # a video is read sequentially
+            for k in range(start, stop):
+                yield self.gray(k)
+            return
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            pending = deque()
+            nxt = start
+            while nxt < stop and len(pending) < read_ahead:
+                pending.append(pool.submit(self.gray, nxt))
+                nxt += 1
+            while pending:
+                frame = pending.popleft().result()
+                if nxt < stop:
+                    pending.append(pool.submit(self.gray, nxt))
+                    nxt += 1
+                yield frame
+
     def gray(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``k`` of both cameras as 8-bit grayscale."""
         return tuple(img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4
