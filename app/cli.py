@@ -4,6 +4,7 @@
     membrane simulate --preset paper --out DIR [--seconds 20] [--seed 0]
     membrane calibrate REC [--out FILE]
     membrane track REC --out tracks.npz
+    membrane evaluate RESULTS.npz|REC [--truth truth.npz] --report DIR
 """
 
 from __future__ import annotations
@@ -189,6 +190,40 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _cmd_evaluate(args) -> int:
+    from pathlib import Path
+
+    from vision.formats import load_results, save_results
+    from vision.recording import Recording, load_truth
+
+    from .evaluate import evaluate, print_table, write_report
+    from .pipeline import run_recording
+
+    src = Path(args.input)
+    truth = None
+    if src.is_dir():
+        rec = Recording(src)
+        n_meas = args.n_measurement if args.n_measurement is not None else PAPER_N_MEASUREMENT
+        run = run_recording(rec, measurement_markers=args.measurement_markers, n_measurement=n_meas, seed=args.seed,
+                            horizons_s=(0.05, 0.1, 0.2, 0.5), preset_name=args.preset,
+                            progress=_Progress("run"), **_model_params(args))
+        results = run.results
+        Path(args.report).mkdir(parents=True, exist_ok=True)
+        save_results(Path(args.report) / "results.npz", results)
+        truth = rec.truth
+        title = f"Evaluation of {src}"
+    else:
+        results = load_results(src)
+        title = f"Evaluation of {src.name}"
+    if args.truth:
+        truth = load_truth(args.truth, results.t.size)
+    metrics = evaluate(results, truth, skip_s=args.skip, point=args.point)
+    path = write_report(results, metrics, args.report, title=title)
+    print_table(metrics)
+    print(f"wrote {path}, {Path(args.report) / 'metrics.json'} and figures")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="membrane", description="Model-based motion estimation of elastic surfaces")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -219,6 +254,15 @@ def build_parser() -> argparse.ArgumentParser:
     trk.add_argument("recording")
     trk.add_argument("--out", required=True, help="tracks .npz to write")
     trk.set_defaults(func=_cmd_track)
+
+    ev = sub.add_parser("evaluate", help="the paper's table and figures, against baselines")
+    ev.add_argument("input", help="results .npz, or a recording directory (run, then evaluate)")
+    ev.add_argument("--truth", help="truth.npz of the recording the results come from")
+    ev.add_argument("--report", required=True, help="directory for report.md, metrics.json and figures")
+    ev.add_argument("--skip", type=float, default=3.0, help="start-up not scored, s")
+    ev.add_argument("--point", type=int, help="marker shown in the deflection figure (default: a held-out one)")
+    _add_model_options(ev)
+    ev.set_defaults(func=_cmd_evaluate)
     return parser
 
 
