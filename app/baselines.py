@@ -65,6 +65,7 @@ def fourier(t, measured, horizons, *, omega: float, n_harmonics: int = 5, window
             ridge: float = 1e-2, **_):
     """(H, F, M) predictions of a per-point Fourier series refitted at every frame.
 
+    The window reaches ``window_periods`` periods back from the point's newest measurement.
     The fit needs samples over at least one period and ``4 (2 n_harmonics + 1)`` samples in
     its window (occlusions leave gaps); a ridge keeps harmonics that gaps leave
     undetermined from extrapolating wildly. Before that it predicts nothing.
