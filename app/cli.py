@@ -5,6 +5,7 @@
     membrane calibrate REC [--out FILE]
     membrane track REC --out tracks.npz
     membrane evaluate RESULTS.npz|REC [--truth truth.npz] --report DIR
+    membrane app [REC] [--port 8080]
 """
 
 from __future__ import annotations
@@ -224,6 +225,13 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _cmd_app(args) -> int:
+    from .viewer import serve
+
+    serve(args.recording, host=args.host, port=args.port)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="membrane", description="Model-based motion estimation of elastic surfaces")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -263,6 +271,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--point", type=int, help="marker shown in the deflection figure (default: a held-out one)")
     _add_model_options(ev)
     ev.set_defaults(func=_cmd_evaluate)
+
+    ap = sub.add_parser("app", help="the web app: play back a recording, inspect tracking, tune the model")
+    ap.add_argument("recording", nargs="?", help="recording directory (default: the sample recording)")
+    ap.add_argument("--port", type=int, default=8080)
+    ap.add_argument("--host", default="127.0.0.1", help="address to listen on (default: this machine only)")
+    ap.set_defaults(func=_cmd_app)
     return parser
 
 

@@ -103,7 +103,8 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
     return out
 
 
-def run_estimator(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, horizons_s=(0.05, 0.1, 0.2)):
+def run_estimator(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, horizons_s=(0.05, 0.1, 0.2),
+                  keep_covariance: bool = False, should_stop=None, progress=None):
     """Run the filter over all frames.
 
     Parameters
@@ -114,10 +115,17 @@ def run_estimator(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *
         Measured deflection of every marker, NaN where missing; only the measurement
         markers are fed to the filter.
 
+    keep_covariance : bool
+        Also return ``alpha_cov`` (F, N_EF, N_EF), the posterior covariance of the modal
+        amplitudes per frame (for standard deviations anywhere on the membrane).
+    should_stop : callable, optional
+        Checked every 64 frames; when it returns True the run stops and None is returned.
+    progress : callable(done, total), optional
+
     Returns
     -------
     dict of arrays: ``prior_mm``, ``prior_std_mm``, ``posterior_mm``, ``posterior_std_mm``,
-    ``ahead_mm``, ``used``, ``rejected``, ``log_likelihood``, ``states``.
+    ``ahead_mm``, ``used``, ``rejected``, ``log_likelihood``, ``states`` (and ``alpha_cov``).
     """
     est = MembraneEstimator(config)
     F, M = measured.shape
@@ -127,17 +135,28 @@ def run_estimator(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *
     used, rejected = np.zeros((F, M), bool), np.zeros((F, M), bool)
     ll = np.empty(F)
     states = np.empty((F, est.x.size))
+    cov = np.empty((F, est.n_ef, est.n_ef)) if keep_covariance else None
     with threadpool_limits(1, user_api="blas"):
         for k in range(F):
+            if should_stop is not None and k % 64 == 0:
+                if should_stop():
+                    return None
+                if progress is not None:
+                    progress(k, F)
             prior[k], prior_std[k] = est.estimate(t[k], return_std=True)
             report = est.update(measured[k, meas], None, t[k])
             post[k], post_std[k] = est.deflection_at(est.H_markers)
             used[k, meas], rejected[k, meas] = report.used, report.rejected
             ll[k] = report.log_likelihood
             states[k] = est.x
+            if cov is not None:
+                cov[k] = est.P[: est.n_ef, : est.n_ef]
         ahead = ahead_predictions(est, t, states, horizons_s)
-    return dict(prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post, posterior_std_mm=post_std,
-                ahead_mm=ahead, used=used, rejected=rejected, log_likelihood=ll, states=states, estimator=est)
+    out = dict(prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post, posterior_std_mm=post_std,
+               ahead_mm=ahead, used=used, rejected=rejected, log_likelihood=ll, states=states, estimator=est)
+    if cov is not None:
+        out["alpha_cov"] = cov
+    return out
 
 
 def run_tracks(tracks: Tracks, *, measurement_markers=None, n_measurement: int | None = None, seed: int = 0,

@@ -1,0 +1,384 @@
+"""``membrane app``: the viser web app over a :class:`app.session.Session`.
+
+The only module that imports viser. The GUI reads the session's results and never computes
+them: model changes go to :meth:`Session.set_params` (background re-run, latest wins), and
+every frame is drawn from :meth:`Session.frame_view` into handles created once and updated
+in place (``server.atomic()`` batches a frame's updates). All browser tabs share one state.
+
+Scene (world = left camera frame, shown in metres): the reconstructed membrane in colour
+bands of its deflection or standard deviation (one mesh per band, so colours change by
+moving faces between band meshes, without re-adding nodes), measured markers (green),
+predicted markers (blue, the prediction made before the frame's update), held-out markers
+(orange, their measured or true position with an error segment to the prediction),
+markers not measured (grey) or rejected (red), the rim circle and membrane frame, and the
+two cameras as frusta showing their current images.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import viser
+import viser.uplot as uplot
+
+from estimator import METHODS
+
+from .session import ModelParams, Session
+
+__all__ = ["MembraneApp", "serve"]
+
+_M = 1e-3  # mm -> m for the scene
+_N_BANDS = 9
+
+
+def _band_colors(n: int) -> list[tuple[int, int, int]]:
+    """A perceptually ordered blue - white - red ramp (deflection) sampled at n bands."""
+    out = []
+    for i in range(n):
+        s = i / (n - 1)
+        if s < 0.5:
+            a = s / 0.5
+            c = (40 + a * 200, 90 + a * 150, 200 + a * 45)
+        else:
+            a = (s - 0.5) / 0.5
+            c = (240 - a * 20, 240 - a * 180, 245 - a * 200)
+        out.append(tuple(int(v) for v in c))
+    return out
+
+
+def _rot_to_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
+    """Quaternion (w, x, y, z) of a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return (float(w), float(x), float(y), float(z))
+
+
+class MembraneApp:
+    """The scene and GUI for one session; :meth:`show` draws a frame."""
+
+    def __init__(self, server: viser.ViserServer, session: Session):
+        self.server, self.s = server, session
+        self.frame = 0
+        self.selected_marker = int(np.flatnonzero(~session.current["is_measurement"])[0]) if (
+            ~session.current["is_measurement"]).any() else 0
+        self.selected_point = None
+        self._lock = threading.RLock()
+        self._playing = False
+        self._color_by = "deflection"
+        self._suppress = False
+        server.gui.configure_theme(show_share_button=False, control_width="large", control_layout="fixed")
+        self._scale_mm = max(2.0, float(np.nanmax(np.abs(session.measured))) if np.isfinite(session.measured).any() else 10.0)
+        self._build_scene()
+        self._build_gui()
+        session.listeners.append(self._on_results)
+        self.show(0)
+
+    # ------------------------------------------------------------------- scene
+    def _build_scene(self) -> None:
+        sc, s = self.server.scene, self.s
+        fr = s.frame
+        sc.set_up_direction("-y")
+        self.server.initial_camera.position = tuple(np.array([0.0, -0.06, -0.12]))
+        self.server.initial_camera.look_at = tuple(fr.center_mm * _M)
+        self.server.initial_camera.up = (0.0, -1.0, 0.0)
+        colors = _band_colors(_N_BANDS)
+        self.bands = [sc.add_mesh_simple(f"/membrane/band{i}", np.zeros((3, 3), np.float32),
+                                         np.zeros((1, 3), np.uint32), color=colors[i], side="double",
+                                         flat_shading=False) for i in range(_N_BANDS)]
+        for h in self.bands:
+            h.on_click(self._on_membrane_click)
+        ang = np.linspace(0, 2 * np.pi, 121)
+        rim = fr.to_world(np.column_stack([fr.radius_mm * np.cos(ang), fr.radius_mm * np.sin(ang)]))
+        sc.add_line_segments("/rim", np.stack([rim[:-1], rim[1:]], axis=1) * _M, colors=(30, 30, 30), line_width=2.0)
+        sc.add_frame("/membrane_frame", wxyz=_rot_to_wxyz(fr.rotation().T), position=tuple(fr.center_mm * _M),
+                     axes_length=0.02, axes_radius=0.0008)
+        empty = np.zeros((0, 3), np.float32)
+        self.pc = {name: sc.add_point_cloud(f"/markers/{name}", empty, colors=col, point_size=0.0025,
+                                            point_shape="circle")
+                   for name, col in (("measured", (30, 170, 60)), ("predicted", (40, 90, 230)),
+                                     ("held_out", (245, 140, 20)), ("missing", (150, 150, 150)),
+                                     ("rejected", (220, 30, 30)))}
+        self.err_lines = sc.add_line_segments("/markers/errors", np.zeros((1, 2, 3), np.float32), colors=(245, 140, 20),
+                                              line_width=2.0)
+        self.selected_pc = sc.add_point_cloud("/selected", empty, colors=(250, 0, 200), point_size=0.004,
+                                              point_shape="diamond")
+        cal = s.calibration
+        w, h = cal.image_size
+        self.frusta = []
+        for name, K, R, c in (("left", cal.K1, np.eye(3), np.zeros(3)), ("right", cal.K2, cal.R, cal.right_center)):
+            fov = 2 * np.arctan(0.5 * h / K[1, 1])
+            self.frusta.append(sc.add_camera_frustum(f"/cameras/{name}", fov=float(fov), aspect=w / h, scale=0.04,
+                                                     wxyz=_rot_to_wxyz(R.T), position=tuple(c * _M),
+                                                     color=(60, 60, 60)))
+
+    # --------------------------------------------------------------------- GUI
+    def _build_gui(self) -> None:
+        gui, s = self.server.gui, self.s
+        F = s.n_frames
+        with gui.add_folder("Playback"):
+            self.g_frame = gui.add_slider("Frame", min=0, max=F - 1, step=1, initial_value=0)
+            self.g_play = gui.add_checkbox("Play", initial_value=False)
+            self.g_speed = gui.add_slider("Speed", min=0.1, max=2.0, step=0.1, initial_value=1.0)
+            with gui.add_folder("Step", expand_by_default=False):
+                b1 = gui.add_button("Previous frame")
+                b2 = gui.add_button("Next frame")
+            self.g_time = gui.add_markdown("")
+        b1.on_click(lambda _: self.show(self.frame - 1))
+        b2.on_click(lambda _: self.show(self.frame + 1))
+        self.g_frame.on_update(lambda _: None if self._suppress else self.show(int(self.g_frame.value)))
+        self.g_play.on_update(lambda _: self._set_playing(bool(self.g_play.value)))
+        p = s.params
+        with gui.add_folder("Model"):
+            self.g_M = gui.add_number("M (radial modes)", initial_value=p.M, min=1, max=12, step=1)
+            self.g_N = gui.add_number("N (angular order)", initial_value=p.N, min=0, max=12, step=1)
+            self.g_mu = gui.add_slider("mu", min=50.0, max=5000.0, step=10.0, initial_value=p.mu)
+            self.g_d = gui.add_slider("d", min=0.0, max=2.0, step=0.01, initial_value=p.d)
+            self.g_rho = gui.add_slider("rho", min=0.01, max=0.5, step=0.01, initial_value=p.rho)
+            self.g_omega = gui.add_slider("omega (Hz)", min=0.2, max=3.0, step=0.001, initial_value=p.omega_hz)
+            self.g_ntp = gui.add_number("N_TP (harmonics)", initial_value=p.n_tp, min=0, max=15, step=1)
+            self.g_nte = gui.add_number("N_TE (excitation shapes)", initial_value=p.n_te, min=1, max=10, step=1)
+            self.g_sw = gui.add_number("sigma_w", initial_value=p.sigma_w, min=0.0, step=0.1)
+            self.g_sv = gui.add_number("sigma_v (mm)", initial_value=p.sigma_v_mm, min=0.01, step=0.05)
+            self.g_st = gui.add_number("sigma_theta", initial_value=p.sigma_theta, min=0.0, step=0.1)
+            self.g_method = gui.add_dropdown("Excitation method", options=METHODS, initial_value=p.method)
+            self.g_nmeas = gui.add_number("Measurement points", initial_value=p.n_measurement, min=1,
+                                          max=s.n_markers, step=1)
+            self.g_seed = gui.add_number("Selection seed", initial_value=p.seed, min=0, step=1)
+            self.g_progress = gui.add_progress_bar(100.0, animated=False)
+            self.g_status = gui.add_markdown("model ready")
+        for h in (self.g_M, self.g_N, self.g_mu, self.g_d, self.g_rho, self.g_omega, self.g_ntp, self.g_nte, self.g_sw,
+                  self.g_sv, self.g_st, self.g_method, self.g_nmeas, self.g_seed):
+            h.on_update(self._on_model_change)
+        with gui.add_folder("View"):
+            self.g_color = gui.add_dropdown("Colour membrane by", options=("deflection", "std"), initial_value="deflection")
+            self.g_marker = gui.add_slider("Plotted marker", min=0, max=s.n_markers - 1, step=1,
+                                           initial_value=self.selected_marker)
+        self.g_color.on_update(lambda _: self._recolor())
+        self.g_marker.on_update(lambda _: self._select_marker(int(self.g_marker.value)))
+        with gui.add_folder("Images"):
+            w, h = s.calibration.image_size
+            blank = np.zeros((h, w, 3), np.uint8)
+            self.g_left = gui.add_image(blank, label="left", format="jpeg", jpeg_quality=85)
+            self.g_right = gui.add_image(blank, label="right", format="jpeg", jpeg_quality=85)
+        with gui.add_folder("Plots"):
+            self.g_plot = gui.add_uplot(self._plot_data(), self._plot_series(), title="deflection [mm]", aspect=1.6)
+            self.g_err = gui.add_uplot(self._err_data(), (uplot.Series(label="t [s]"),
+                                                          uplot.Series(label="|prior - reference|", stroke="red", width=1)),
+                                       title="error [mm]", aspect=2.2)
+            self.g_metrics = gui.add_markdown(self._metrics_md())
+
+    # ------------------------------------------------------------- callbacks
+    def _model_from_gui(self) -> ModelParams:
+        def as_int(h, name):
+            v = h.value
+            if v is None or not np.isfinite(v) or float(v) != int(v):
+                raise ValueError(f"{name} must be a whole number, got {v!r}")
+            return int(v)
+
+        def as_float(h, name):
+            v = h.value
+            if v is None or not np.isfinite(float(v)):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
+            return float(v)
+
+        return ModelParams(
+            M=as_int(self.g_M, "M"), N=as_int(self.g_N, "N"), mu=as_float(self.g_mu, "mu"), d=as_float(self.g_d, "d"),
+            rho=as_float(self.g_rho, "rho"), omega_hz=as_float(self.g_omega, "omega"), n_tp=as_int(self.g_ntp, "N_TP"),
+            n_te=as_int(self.g_nte, "N_TE"), sigma_w=as_float(self.g_sw, "sigma_w"),
+            sigma_v_mm=as_float(self.g_sv, "sigma_v"), sigma_theta=as_float(self.g_st, "sigma_theta"),
+            method=str(self.g_method.value), n_measurement=as_int(self.g_nmeas, "measurement points"),
+            seed=as_int(self.g_seed, "seed"))
+
+    def _on_model_change(self, event) -> None:
+        try:
+            params = self._model_from_gui()
+            self.s.set_params(params)
+        except ValueError as e:
+            self.g_status.content = f"**invalid, last valid model kept:** {e}"
+            targets = [event.client] if getattr(event, "client", None) is not None else self.server.get_clients().values()
+            for c in targets:
+                c.add_notification("Invalid model", str(e), color="red", auto_close_seconds=8.0)
+            return
+        self.g_status.content = "re-running the estimator ..."
+        threading.Thread(target=self._watch_progress, daemon=True).start()
+
+    def _watch_progress(self) -> None:
+        while self.s.busy:
+            self.g_progress.value = 100.0 * self.s.progress
+            time.sleep(0.05)
+
+    def _on_results(self, generation: int) -> None:
+        self.g_progress.value = 100.0
+        p = self.s.params
+        self.g_status.content = (f"model ready (run {generation}): M={p.M}, N={p.N}, method {p.method}, "
+                                 f"{p.n_measurement} measurement points")
+        self.g_metrics.content = self._metrics_md()
+        self._refresh_plots()
+        self.show(self.frame)
+
+    def _on_membrane_click(self, event) -> None:
+        xy = self.s.membrane_point(np.asarray(event.ray_origin) / _M, event.ray_direction)
+        if xy is None:
+            return
+        self.selected_point = xy
+        self._refresh_plots()
+        self.show(self.frame)
+
+    def _select_marker(self, m: int) -> None:
+        self.selected_marker = m
+        self.selected_point = None
+        self._refresh_plots()
+
+    def _recolor(self) -> None:
+        self._color_by = str(self.g_color.value)
+        self.show(self.frame)
+
+    def _set_playing(self, on: bool) -> None:
+        if on and not self._playing:
+            self._playing = True
+            threading.Thread(target=self._play_loop, daemon=True).start()
+        elif not on:
+            self._playing = False
+
+    def _play_loop(self) -> None:
+        fps = self.s.recording.fps
+        next_t = time.perf_counter()
+        while self._playing:
+            self.show((self.frame + 1) % self.s.n_frames)
+            next_t += 1.0 / (fps * max(float(self.g_speed.value), 1e-3))
+            time.sleep(max(0.0, next_t - time.perf_counter()))
+
+    # ------------------------------------------------------------------- drawing
+    def _plot_series(self):
+        return (uplot.Series(label="t [s]"),
+                uplot.Series(label="measured", stroke="gray", width=0, points=uplot.Series_Points(show=True, size=3)),
+                uplot.Series(label="prior", stroke="blue", width=1),
+                uplot.Series(label="posterior", stroke="green", width=1),
+                uplot.Series(label="truth", stroke="black", width=1))
+
+    def _plot_data(self):
+        s = self.s
+        if self.selected_point is not None:
+            ps = s.point_series(self.selected_point)
+            nan = np.full(s.n_frames, np.nan)
+            return (ps["t"], nan, nan, ps["mean"], nan)
+        d = s.marker_series(self.selected_marker)
+        return (d["t"], d["measured"], d["prior"], d["posterior"], d.get("truth", np.full(s.n_frames, np.nan)))
+
+    def _err_data(self):
+        s = self.s
+        d = s.marker_series(self.selected_marker)
+        ref = d.get("truth", d["measured"])
+        return (d["t"], np.abs(d["prior"] - ref))
+
+    def _refresh_plots(self) -> None:
+        self.g_plot.data = self._plot_data()
+        self.g_err.data = self._err_data()
+
+    def _metrics_md(self) -> str:
+        m = self.s.current["metrics"]
+        f = lambda x: "n/a" if x is None else f"{x:.3f}"  # noqa: E731
+        return (f"**Metrics** (against the {m['reference']}, after start-up)\n\n"
+                f"- held-out, one frame ahead: mean {f(m['held_out']['mean'])} mm, max {f(m['held_out']['max'])} mm\n"
+                f"- held-out, 100 ms ahead: mean {f(m['held_out_100ms'])} mm\n"
+                f"- measurement points: mean {f(m['measurement']['mean'])} mm, max {f(m['measurement']['max'])} mm\n"
+                f"- measurements used per frame: {m['available_per_frame']:.1f}")
+
+    def _overlay(self, img: np.ndarray, side: int, k: int) -> np.ndarray:
+        ft = self.s.frame_tracks[k]
+        out = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+        pred = ft.predicted_left if side == 0 else ft.predicted_right
+        meas = ft.uv_left if side == 0 else ft.uv_right
+        for m in range(pred.shape[0]):
+            hw = int(ft.window_half[m])
+            if hw > 0 and np.all(np.isfinite(pred[m])):
+                p = np.rint(pred[m]).astype(int)
+                cv2.rectangle(out, (p[0] - hw, p[1] - hw), (p[0] + hw, p[1] + hw), (70, 110, 255), 1)
+            if np.all(np.isfinite(meas[m])):
+                c = (40, 200, 70) if ft.source[m] == 1 else (230, 200, 20)
+                cv2.circle(out, tuple(np.rint(meas[m] * 4).astype(int)), 4 * 6, c, 1, shift=2)
+                cv2.putText(out, str(m), tuple(np.rint(meas[m] + [6, -6]).astype(int)), cv2.FONT_HERSHEY_PLAIN, 0.7,
+                            (255, 255, 0), 1)
+            elif ft.rejected[m] and np.all(np.isfinite(pred[m])):
+                cv2.drawMarker(out, tuple(np.rint(pred[m]).astype(int)), (230, 30, 30), cv2.MARKER_TILTED_CROSS, 8, 1)
+        return out
+
+    def render_frame(self, k: int) -> None:
+        """Compute and send everything of frame ``k`` (no locking; see :meth:`show`)."""
+        s = self.s
+        v = s.frame_view(k, color_by=self._color_by)
+        values = v.mesh_mean if self._color_by == "deflection" else v.mesh_std
+        lim = self._scale_mm if self._color_by == "deflection" else max(float(values.max()), 1e-3)
+        lo = -lim if self._color_by == "deflection" else 0.0
+        face_val = values[v.mesh_faces].mean(axis=1)
+        band = np.clip(((face_val - lo) / (lim - lo) * _N_BANDS).astype(int), 0, _N_BANDS - 1)
+        verts = (v.mesh_vertices * _M).astype(np.float32)
+        left, right = s.recording.gray(k)
+        ov_l, ov_r = self._overlay(left, 0, k), self._overlay(right, 1, k)
+        measured_ok = np.all(np.isfinite(v.measured), axis=1)
+        held = ~v.is_measurement
+        ref = v.truth if v.truth is not None else v.measured
+        with self.server.atomic():
+            for i, h in enumerate(self.bands):
+                faces = v.mesh_faces[band == i].astype(np.uint32)
+                h.visible = faces.shape[0] > 0
+                if faces.shape[0]:
+                    h.vertices = verts
+                    h.faces = faces
+            self.pc["measured"].points = (v.measured[measured_ok & v.is_measurement] * _M).astype(np.float32)
+            self.pc["predicted"].points = (v.predicted * _M).astype(np.float32)
+            ho = held & np.all(np.isfinite(ref), axis=1)
+            self.pc["held_out"].points = (ref[ho] * _M).astype(np.float32)
+            missing = ~measured_ok & v.is_measurement & ~v.rejected
+            self.pc["missing"].points = (v.predicted[missing] * _M).astype(np.float32)
+            self.pc["rejected"].points = (v.predicted[v.rejected] * _M).astype(np.float32)
+            if ho.any():
+                self.err_lines.points = (np.stack([ref[ho], v.predicted[ho]], axis=1) * _M).astype(np.float32)
+            if self.selected_point is not None:
+                sp = s.frame.to_world(self.selected_point, float(s.point_series(self.selected_point)["mean"][k]))
+                self.selected_pc.points = (sp[None] * _M).astype(np.float32)
+            else:
+                self.selected_pc.points = (v.predicted[self.selected_marker][None] * _M).astype(np.float32)
+            self.frusta[0].image = ov_l
+            self.frusta[1].image = ov_r
+            self.g_left.image = ov_l
+            self.g_right.image = ov_r
+            self.g_time.content = (f"frame **{k}** of {s.n_frames - 1}, t = {v.t:.3f} s, "
+                                   f"{int(measured_ok.sum())} of {len(measured_ok)} markers measured")
+            self._suppress = True
+            try:
+                self.g_frame.value = k
+            finally:
+                self._suppress = False
+
+    def show(self, k: int) -> None:
+        """Draw frame ``k`` (clamped); serialised, so tabs and playback cannot interleave."""
+        with self._lock:
+            self.frame = int(np.clip(k, 0, self.s.n_frames - 1))
+            self.render_frame(self.frame)
+
+
+def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, params: ModelParams = ModelParams(),
+          log=print, block: bool = True):
+    """Start the app on ``recording`` (default: the sample recording); returns ``(server, app)``
+    when ``block`` is False."""
+    from .sample import ensure_sample_recording
+
+    path = Path(recording) if recording is not None else ensure_sample_recording()
+    session = Session(path, params, log=log)
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    app = MembraneApp(server, session)
+    log(f"membrane app: {path} ({session.n_frames} frames, {session.n_markers} markers) at http://{host}:{server.get_port()}")
+    if not block:
+        return server, app
+    try:
+        server.sleep_forever()
+    except KeyboardInterrupt:
+        server.stop()
+    return server, app
