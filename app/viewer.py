@@ -72,7 +72,8 @@ class MembraneApp:
         self._playing = False
         self._color_by = "deflection"
         self._suppress = False
-        server.gui.configure_theme(show_share_button=False, control_width="large", control_layout="fixed")
+        server.gui.configure_theme(show_share_button=False, control_width="large")
+        server.gui.main_panel.dock_right()
         self._scale_mm = max(2.0, float(np.nanmax(np.abs(session.measured))) if np.isfinite(session.measured).any() else 10.0)
         self._build_scene()
         self._build_gui()
@@ -84,7 +85,8 @@ class MembraneApp:
         sc, s = self.server.scene, self.s
         fr = s.frame
         sc.set_up_direction("-y")
-        self.server.initial_camera.position = tuple(np.array([0.0, -0.06, -0.12]))
+        # behind and above the stereo pair, looking at the membrane
+        self.server.initial_camera.position = tuple(np.array([0.04, -0.16, -0.12]))
         self.server.initial_camera.look_at = tuple(fr.center_mm * _M)
         self.server.initial_camera.up = (0.0, -1.0, 0.0)
         colors = _band_colors(_N_BANDS)
@@ -95,7 +97,8 @@ class MembraneApp:
             h.on_click(self._on_membrane_click)
         ang = np.linspace(0, 2 * np.pi, 121)
         rim = fr.to_world(np.column_stack([fr.radius_mm * np.cos(ang), fr.radius_mm * np.sin(ang)]))
-        sc.add_line_segments("/rim", np.stack([rim[:-1], rim[1:]], axis=1) * _M, colors=(30, 30, 30), line_width=2.0)
+        sc.add_line_segments("/rim", np.stack([rim[:-1], rim[1:]], axis=1) * _M, colors=(30, 30, 30),
+                             thickness=2.0, thickness_units="screen")
         sc.add_frame("/membrane_frame", wxyz=_rot_to_wxyz(fr.rotation().T), position=tuple(fr.center_mm * _M),
                      axes_length=0.02, axes_radius=0.0008)
         empty = np.zeros((0, 3), np.float32)
@@ -105,7 +108,7 @@ class MembraneApp:
                                      ("held_out", (245, 140, 20)), ("missing", (150, 150, 150)),
                                      ("rejected", (220, 30, 30)))}
         self.err_lines = sc.add_line_segments("/markers/errors", np.zeros((1, 2, 3), np.float32), colors=(245, 140, 20),
-                                              line_width=2.0)
+                                              thickness=2.0, thickness_units="screen")
         self.selected_pc = sc.add_point_cloud("/selected", empty, colors=(250, 0, 200), point_size=0.004,
                                               point_shape="diamond")
         cal = s.calibration
@@ -113,7 +116,8 @@ class MembraneApp:
         self.frusta = []
         for name, K, R, c in (("left", cal.K1, np.eye(3), np.zeros(3)), ("right", cal.K2, cal.R, cal.right_center)):
             fov = 2 * np.arctan(0.5 * h / K[1, 1])
-            self.frusta.append(sc.add_camera_frustum(f"/cameras/{name}", fov=float(fov), aspect=w / h, scale=0.04,
+            self.frusta.append(sc.add_camera_frustum(f"/cameras/{name}", fov=float(fov), aspect=w / h, scale=0.03,
+                                                     thickness=1.5, thickness_units="screen",
                                                      wxyz=_rot_to_wxyz(R.T), position=tuple(c * _M),
                                                      color=(60, 60, 60)))
 

@@ -1,0 +1,86 @@
+"""The app in a real browser: Debian's Chromium driven by Playwright (installed by .ci/run).
+
+The page loads, the scene and the GUI appear, changing a model parameter re-runs the
+estimator and changes what is shown, typing a frame number scrubs, an invalid value shows a
+notification (and the last valid model stays). A screenshot is saved to artifacts/.
+"""
+
+import os
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+CHROMIUM = "/usr/bin/chromium"
+ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(cond, timeout=30.0, what="condition"):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if cond():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def app_server(short_recording):
+    from app.viewer import serve
+
+    port = _free_port()
+    server, app = serve(short_recording, port=port, block=False, log=lambda *a: None)
+    yield f"http://127.0.0.1:{port}", app
+    server.stop()
+
+
+def test_app_in_chromium(app_server):
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (.ci/run does)")
+    from playwright.sync_api import sync_playwright
+
+    url, app = app_server
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+            "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--disable-background-networking",
+            "--disable-component-update", "--no-first-run"])
+        page = browser.new_page(viewport={"width": 1400, "height": 900})
+        page.goto(url)
+        page.wait_for_selector("canvas", timeout=60000)
+        for label in ("Playback", "Model", "M (radial modes)", "Excitation method", "Plots"):
+            page.get_by_text(label, exact=True).first.wait_for(timeout=30000)
+        page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
+        # a model change re-runs the estimator and the page shows the new model
+        before = app.s.current["metrics"]["held_out"]["mean"]
+        box = page.get_by_label("N (angular order)")
+        box.fill("2")
+        box.press("Enter")
+        _wait(lambda: app.s.params.N == 2 and not app.s.busy, what="the re-run with N = 2")
+        page.get_by_text("M=3, N=2", exact=False).first.wait_for(timeout=30000)
+        assert app.s.current["config"].n_ef == 15
+        assert app.s.current["metrics"]["held_out"]["mean"] != before
+        # scrubbing: type a frame number
+        frame_box = page.locator("input[type=text]").first
+        frame_box.fill("50")
+        frame_box.press("Enter")
+        _wait(lambda: app.frame == 50, what="frame 50")
+        page.get_by_text("of 107, t = 0.694 s", exact=False).first.wait_for(timeout=30000)
+        # an invalid combination: more modes than the collocation points allow
+        box = page.get_by_label("N (angular order)")
+        box.fill("9")
+        box.press("Enter")
+        page.get_by_text("Invalid model", exact=True).first.wait_for(timeout=30000)
+        page.get_by_text("needs at least", exact=False).first.wait_for(timeout=30000)
+        assert app.s.params.N == 2  # the last valid model is kept
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.wait_for_timeout(1500)
+        page.screenshot(path=str(ARTIFACTS / "app.png"))
+        browser.close()
+    assert (ARTIFACTS / "app.png").stat().st_size > 10000
