@@ -72,6 +72,11 @@ class MembraneApp:
         self._playing = False
         self._color_by = "deflection"
         self._suppress = False
+        # decoded frames, read ahead in a thread during playback (decoding is ~2.4 ms a pair)
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="membrane-decode")
+        self._decoded: dict = {}
         server.gui.configure_theme(show_share_button=False, control_width="large")
         server.gui.main_panel.dock_right()
         self._scale_mm = max(2.0, float(np.nanmax(np.abs(session.measured))) if np.isfinite(session.measured).any() else 10.0)
@@ -313,6 +318,18 @@ class MembraneApp:
                 cv2.drawMarker(out, tuple(np.rint(pred[m]).astype(int)), (230, 30, 30), cv2.MARKER_TILTED_CROSS, 8, 1)
         return out
 
+    def _images(self, k: int):
+        """Frame ``k``'s images, decoded ahead when playing; the next frames are queued."""
+        fut = self._decoded.pop(k, None)
+        pair = fut.result() if fut is not None else self.s.recording.gray(k)
+        if self._playing:
+            for j in range(k + 1, min(k + 4, self.s.n_frames)):
+                if j not in self._decoded:
+                    self._decoded[j] = self._decoder.submit(self.s.recording.gray, j)
+        for j in [j for j in self._decoded if j < k or j > k + 8]:
+            self._decoded.pop(j)
+        return pair
+
     def render_frame(self, k: int) -> None:
         """Compute and send everything of frame ``k`` (no locking; see :meth:`show`)."""
         s = self.s
@@ -323,7 +340,7 @@ class MembraneApp:
         face_val = values[v.mesh_faces].mean(axis=1)
         band = np.clip(((face_val - lo) / (lim - lo) * _N_BANDS).astype(int), 0, _N_BANDS - 1)
         verts = (v.mesh_vertices * _M).astype(np.float32)
-        left, right = s.recording.gray(k)
+        left, right = self._images(k)
         ov_l, ov_r = self._overlay(left, 0, k), self._overlay(right, 1, k)
         measured_ok = np.all(np.isfinite(v.measured), axis=1)
         held = ~v.is_measurement
