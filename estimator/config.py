@@ -75,6 +75,9 @@ class MembraneConfig:
         Excitation reconstruction: the paper's setpoint fit, or oscillators in the state.
     window_s : float or None
         Sliding window of the setpoint fit, s; ``None`` means two periods.
+    setpoint_warmup_periods : float
+        The setpoint method takes no setpoints during this many periods after the first
+        update (the filter's start-up transient).
     initial_std_mm : float
         Prior standard deviation of each modal amplitude at the first update, mm (the
         velocities get ``initial_std_mm`` times the mode's angular frequency, the
@@ -105,6 +108,7 @@ class MembraneConfig:
     sigma_theta: float = 0.5
     method: str = "augmented"
     window_s: float | None = None
+    setpoint_warmup_periods: float = 1.0
     initial_std_mm: float = 20.0
     gate_probability: float | None = None
 
@@ -172,6 +176,8 @@ class MembraneConfig:
                 raise ValueError(
                     f"window_s={self.window_s!r} must be at least one period 2 pi / omega = {period:.4g} s"
                 )
+        if not (math.isfinite(self.setpoint_warmup_periods) and self.setpoint_warmup_periods >= 0):
+            raise ValueError(f"setpoint_warmup_periods must be >= 0, got {self.setpoint_warmup_periods!r}")
         if self.gate_probability is not None and not (0 < self.gate_probability < 1):
             raise ValueError(f"gate_probability must be in (0, 1) or None, got {self.gate_probability!r}")
 

@@ -26,6 +26,9 @@ Excitation reconstruction (``config.method``):
     (Eq. (13), :class:`~estimator.excitation.SlidingFourierFit`) and the fitted series
     drives the next prediction (exactly, through the oscillator states). Steps longer than
     a tenth of a period give no setpoint (the difference would not resolve the excitation).
+    No setpoints are taken during the first ``setpoint_warmup_periods`` periods: the filter's
+    start-up transient (from the prior) makes huge accelerations, and fed back as the input
+    they could drive the fit away (seen on simulated recordings).
     The discrete process noise of ``beta`` includes the effect of the input's drift
     ``sigma_theta`` within a step.
 """
@@ -141,6 +144,7 @@ class MembraneEstimator:
         self._fit = (
             SlidingFourierFit(c.n_te, c.n_tp, c.omega, c.setpoint_window_s) if c.method == "setpoint" else None
         )
+        self._t_first: float | None = None
 
     @property
     def n_measurement(self) -> int:
@@ -210,7 +214,11 @@ class MembraneEstimator:
     def _reconstruct_excitation(self, x: np.ndarray, t: float) -> None:
         """The setpoint method: fit Eq. (13) and write the fitted series into ``x[z]``."""
         n, nb = self.n_ef, self._nb
-        if self.t is not None and 0 < t - self.t <= 0.1 * 2 * np.pi / self.config.omega:
+        period = 2 * np.pi / self.config.omega
+        if self._t_first is None:
+            self._t_first = t
+        warm = t - self._t_first >= self.config.setpoint_warmup_periods * period
+        if warm and self.t is not None and 0 < t - self.t <= 0.1 * period:
             dt = t - self.t
             a0, v0 = self.x[:n], self.x[n:nb]
             a1, v1 = x[:n], x[n:nb]

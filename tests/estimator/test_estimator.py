@@ -152,7 +152,8 @@ def test_nan_counts_as_missing():
     [("M", 0, "M must be"), ("N", -1, "N must be"), ("mu", 0.0, "mu must be"), ("rho", -1.0, "rho must be"),
      ("d", -0.1, "d must be"), ("omega", 0.0, "omega must be"), ("sigma_v_mm", 0.0, "sigma_v_mm"),
      ("method", "ekf", "method must be"), ("n_tp", -1, "n_tp"), ("mu", float("nan"), "mu must be"),
-     ("window_s", 0.5, "window_s"), ("gate_probability", 1.0, "gate_probability")],
+     ("window_s", 0.5, "window_s"), ("gate_probability", 1.0, "gate_probability"),
+     ("setpoint_warmup_periods", -1.0, "setpoint_warmup_periods")],
 )
 def test_bad_parameters_name_themselves(field, value, match):
     with pytest.raises(ValueError, match=match):
