@@ -303,9 +303,15 @@ class StereoTracker:
 
 
 def _mahalanobis2(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distances of offsets d (K, 2) under covariances (K, 2, 2); inf where
+    d is NaN (not measured: computed only on the finite rows, since NaN arithmetic would emit
+    a RuntimeWarning per call, which costs more than the arithmetic)."""
+    out = np.full(d.shape[0], np.inf)
+    ok = np.isfinite(d).all(axis=1)
+    d, cov = d[ok], cov[ok]
     a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
-    det = a * c - b * b
-    return (c * d[:, 0] ** 2 - 2 * b * d[:, 0] * d[:, 1] + a * d[:, 1] ** 2) / det
+    out[ok] = (c * d[:, 0] ** 2 - 2 * b * d[:, 0] * d[:, 1] + a * d[:, 1] ** 2) / (a * c - b * b)
+    return out
 
 
 def _pair_sampson(F: np.ndarray, xl: np.ndarray, xr: np.ndarray) -> np.ndarray:
