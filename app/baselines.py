@@ -27,6 +27,17 @@ def last_frame_before(t: np.ndarray, horizon: float) -> np.ndarray:
     return np.searchsorted(t, t - horizon + 1e-9, side="right") - 1
 
 
+def _at_horizons(t: np.ndarray, known: np.ndarray, horizons) -> np.ndarray:
+    """(H, F, ...) with frame k of horizon h taken from ``known`` at the last frame j with
+    ``t_j <= t_k - h`` (``known[j]`` is what was known at frame j), NaN where none."""
+    out = np.full((len(horizons), *known.shape), np.nan)
+    for h, lead in enumerate(horizons):
+        j = last_frame_before(t, lead)
+        ok = j >= 0
+        out[h, ok] = known[j[ok]]
+    return out
+
+
 def _ffill(measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Last finite value at or before each frame, and its frame index (-1 before any)."""
     F, M = measured.shape
@@ -38,13 +49,7 @@ def _ffill(measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def last_value(t, measured, horizons, **_) -> np.ndarray:
     """(H, F, M) zero-order-hold predictions."""
-    vals, _ = _ffill(measured)
-    out = np.full((len(horizons), *measured.shape), np.nan)
-    for h, lead in enumerate(horizons):
-        j = last_frame_before(t, lead)
-        ok = j >= 0
-        out[h, ok] = vals[j[ok]]
-    return out
+    return _at_horizons(t, _ffill(measured)[0], horizons)
 
 
 def mean_value(t, measured, horizons, **_) -> np.ndarray:
@@ -52,13 +57,7 @@ def mean_value(t, measured, horizons, **_) -> np.ndarray:
     finite = np.isfinite(measured)
     csum = np.cumsum(np.where(finite, measured, 0.0), axis=0)
     cnt = np.cumsum(finite, axis=0)
-    mean = np.where(cnt > 0, csum / np.maximum(cnt, 1), np.nan)
-    out = np.full((len(horizons), *measured.shape), np.nan)
-    for h, lead in enumerate(horizons):
-        j = last_frame_before(t, lead)
-        ok = j >= 0
-        out[h, ok] = mean[j[ok]]
-    return out
+    return _at_horizons(t, np.where(cnt > 0, csum / np.maximum(cnt, 1), np.nan), horizons)
 
 
 def fourier(t, measured, horizons, *, omega: float, n_harmonics: int = 5, window_periods: float = 2.0,

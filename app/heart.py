@@ -107,16 +107,12 @@ def evaluate_heart_phantom(path) -> dict:
     coef = np.linalg.lstsq(A[ok], u[ok, 0], rcond=None)[0]
     lin = A @ coef
     mean3 = u[:, 1:4].mean(axis=1)
-    from .baselines import last_frame_before
+    from .baselines import _at_horizons
 
     for name, sig in (("linear regression on the 3 others (fitted on samples < 600)", lin),
                       ("mean of the 3 others", mean3)):
-        arr = np.full((len(horizons) + 1, t.size, 1), np.nan)
-        arr[0, :, 0] = sig
-        for h, lead in enumerate(horizons, start=1):
-            j = last_frame_before(t, lead)
-            okj = j >= 0
-            arr[h, okj, 0] = sig[j[okj]]  # the reconstruction, held for the horizon
+        # the reconstruction now, then held for each horizon
+        arr = np.concatenate([sig[None, :, None], _at_horizons(t, sig[:, None], horizons)], axis=0)
         b[name] = _scores(arr, u[:, :1], np.array([0]), rows)
     res["reconstruction"] = b
     res["reconstruction_params"] = {k: float(v) for k, v in g_b.items()}

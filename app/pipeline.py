@@ -103,6 +103,40 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
     return out
 
 
+class _FilterLog:
+    """Per-frame outputs of an estimator run, recorded the same way by every run loop."""
+
+    def __init__(self, est: MembraneEstimator, F: int, M: int, keep_covariance: bool = False):
+        self.prior, self.prior_std = np.empty((F, M)), np.empty((F, M))
+        self.post, self.post_std = np.empty((F, M)), np.empty((F, M))
+        self.used, self.rejected = np.zeros((F, M), bool), np.zeros((F, M), bool)
+        self.ll = np.empty(F)
+        self.states = np.empty((F, est.x.size))
+        self.cov = np.empty((F, est.n_ef, est.n_ef)) if keep_covariance else None
+        self.meas = list(est.config.measurement)
+
+    def predict(self, k: int, est: MembraneEstimator, t: float):
+        self.prior[k], self.prior_std[k] = est.estimate(t, return_std=True)
+        return self.prior[k], self.prior_std[k]
+
+    def update(self, k: int, est: MembraneEstimator, u_markers: np.ndarray, t: float) -> None:
+        report = est.update(u_markers[self.meas], None, t)
+        self.post[k], self.post_std[k] = est.deflection_at(est.H_markers)
+        self.used[k, self.meas], self.rejected[k, self.meas] = report.used, report.rejected
+        self.ll[k] = report.log_likelihood
+        self.states[k] = est.x
+        if self.cov is not None:
+            self.cov[k] = est.P[: est.n_ef, : est.n_ef]
+
+    def arrays(self, est: MembraneEstimator, t: np.ndarray, horizons_s) -> dict:
+        out = dict(prior_mm=self.prior, prior_std_mm=self.prior_std, posterior_mm=self.post,
+                   posterior_std_mm=self.post_std, ahead_mm=ahead_predictions(est, t, self.states, horizons_s),
+                   used=self.used, rejected=self.rejected, log_likelihood=self.ll, states=self.states, estimator=est)
+        if self.cov is not None:
+            out["alpha_cov"] = self.cov
+        return out
+
+
 def run_estimator(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, horizons_s=(0.05, 0.1, 0.2),
                   keep_covariance: bool = False, should_stop=None, progress=None):
     """Run the filter over all frames.
@@ -129,13 +163,7 @@ def run_estimator(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *
     """
     est = MembraneEstimator(config)
     F, M = measured.shape
-    meas = list(config.measurement)
-    prior, prior_std = np.empty((F, M)), np.empty((F, M))
-    post, post_std = np.empty((F, M)), np.empty((F, M))
-    used, rejected = np.zeros((F, M), bool), np.zeros((F, M), bool)
-    ll = np.empty(F)
-    states = np.empty((F, est.x.size))
-    cov = np.empty((F, est.n_ef, est.n_ef)) if keep_covariance else None
+    log = _FilterLog(est, F, M, keep_covariance)
     with threadpool_limits(1, user_api="blas"):
         for k in range(F):
             if should_stop is not None and k % 64 == 0:
@@ -143,20 +171,9 @@ def run_estimator(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *
                     return None
                 if progress is not None:
                     progress(k, F)
-            prior[k], prior_std[k] = est.estimate(t[k], return_std=True)
-            report = est.update(measured[k, meas], None, t[k])
-            post[k], post_std[k] = est.deflection_at(est.H_markers)
-            used[k, meas], rejected[k, meas] = report.used, report.rejected
-            ll[k] = report.log_likelihood
-            states[k] = est.x
-            if cov is not None:
-                cov[k] = est.P[: est.n_ef, : est.n_ef]
-        ahead = ahead_predictions(est, t, states, horizons_s)
-    out = dict(prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post, posterior_std_mm=post_std,
-               ahead_mm=ahead, used=used, rejected=rejected, log_likelihood=ll, states=states, estimator=est)
-    if cov is not None:
-        out["alpha_cov"] = cov
-    return out
+            log.predict(k, est, t[k])
+            log.update(k, est, measured[k], t[k])
+        return log.arrays(est, t, horizons_s)
 
 
 def run_tracks(tracks: Tracks, *, measurement_markers=None, n_measurement: int | None = None, seed: int = 0,
@@ -256,11 +273,7 @@ def run_recording(rec, *, measurement_markers=None, n_measurement: int | None = 
     t = rec.t
     measured = np.full((F, M), np.nan)
     positions = np.full((F, M, 3), np.nan)
-    prior, prior_std = np.empty((F, M)), np.empty((F, M))
-    post, post_std = np.empty((F, M)), np.empty((F, M))
-    used, rejected = np.zeros((F, M), bool), np.zeros((F, M), bool)
-    ll = np.empty(F)
-    states = np.empty((F, est.x.size))
+    log = _FilterLog(est, F, M)
     frame_tracks = []
     meas_idx = list(meas)
     cv2_threads = cv2.getNumThreads()
@@ -268,21 +281,17 @@ def run_recording(rec, *, measurement_markers=None, n_measurement: int | None = 
     try:
         with threadpool_limits(1, user_api="blas"):
             for k, (left, right) in enumerate(rec.iter_gray()):
-                prior[k], prior_std[k] = est.estimate(t[k], return_std=True)
-                ft = tracker.track(left, right, float(t[k]), prior[k], prior_std[k])
+                prior, prior_std = log.predict(k, est, t[k])
+                ft = tracker.track(left, right, float(t[k]), prior, prior_std)
                 frame_tracks.append(ft)
                 positions[k] = ft.position_mm
                 ok = ft.measured
                 if ok.any():
                     measured[k, ok] = frame.to_membrane(ft.position_mm[ok])[1]
-                report = est.update(measured[k, meas_idx], None, t[k])
-                post[k], post_std[k] = est.deflection_at(est.H_markers)
-                used[k, meas_idx], rejected[k, meas_idx] = report.used, report.rejected
-                ll[k] = report.log_likelihood
-                states[k] = est.x
+                log.update(k, est, measured[k], t[k])
                 if progress is not None:
                     progress(k + 1, F)
-            ahead = ahead_predictions(est, t, states, horizons_s)
+            out = log.arrays(est, t, horizons_s)
     finally:
         cv2.setNumThreads(cv2_threads)
     is_meas = np.zeros(M, bool)
@@ -290,9 +299,10 @@ def run_recording(rec, *, measurement_markers=None, n_measurement: int | None = 
     tracks = _tracks_from(frame, markers, t, positions, frame_tracks)
     results = Results(
         t=np.asarray(t, float), frame=frame, marker_xy_mm=markers.xy_mm, marker_rest_mm=frame.to_world(markers.xy_mm),
-        is_measurement=is_meas, measured_mm=measured, prior_mm=prior, posterior_mm=post, prior_std_mm=prior_std,
-        horizons_s=np.asarray(horizons_s, float), ahead_mm=ahead,
-        extra=dict(posterior_std_mm=post_std, used=used, rejected=rejected, log_likelihood=ll,
+        is_measurement=is_meas, measured_mm=measured, prior_mm=out["prior_mm"], posterior_mm=out["posterior_mm"],
+        prior_std_mm=out["prior_std_mm"], horizons_s=np.asarray(horizons_s, float), ahead_mm=out["ahead_mm"],
+        extra=dict(posterior_std_mm=out["posterior_std_mm"], used=out["used"], rejected=out["rejected"],
+                   log_likelihood=out["log_likelihood"],
                    tracking_rejected=np.stack([f.rejected for f in frame_tracks]),
                    config_json=np.array(json.dumps(asdict(config)))),
     )

@@ -1,8 +1,9 @@
 """The app in a real browser: Debian's Chromium driven by Playwright (installed by .ci/run).
 
 The page loads, the scene and the GUI appear, changing a model parameter re-runs the
-estimator and changes what is shown, typing a frame number scrubs, an invalid value shows a
-notification (and the last valid model stays). A screenshot is saved to artifacts/.
+estimator and changes what is shown (in a second tab too), typing a frame number scrubs, an
+invalid value shows a notification (and the last valid model stays). A screenshot is saved
+to artifacts/.
 """
 
 import os
@@ -54,6 +55,9 @@ def test_app_in_chromium(app_server):
         page = browser.new_page(viewport={"width": 1400, "height": 900})
         page.goto(url)
         page.wait_for_selector("canvas", timeout=60000)
+        other = browser.new_page(viewport={"width": 1000, "height": 800})  # a second tab, same state
+        other.goto(url)
+        other.wait_for_selector("canvas", timeout=60000)
         for label in ("Playback", "Model", "M (radial modes)", "Excitation method", "Plots"):
             page.get_by_text(label, exact=True).first.wait_for(timeout=30000)
         page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
@@ -64,6 +68,7 @@ def test_app_in_chromium(app_server):
         box.press("Enter")
         _wait(lambda: app.s.params.N == 2 and not app.s.busy, what="the re-run with N = 2")
         page.get_by_text("M=3, N=2", exact=False).first.wait_for(timeout=30000)
+        other.get_by_text("M=3, N=2", exact=False).first.wait_for(timeout=30000)  # the other tab sees it too
         assert app.s.current["config"].n_ef == 15
         assert app.s.current["metrics"]["held_out"]["mean"] != before
         # scrubbing: type a frame number
