@@ -19,7 +19,7 @@ import numpy as np
 
 from estimator import SlidingFourierFit, fourier_design
 
-__all__ = ["last_frame_before", "last_value", "mean_value", "fourier", "autoregressive", "BASELINES"]
+__all__ = ["last_frame_before", "at_horizons", "last_value", "mean_value", "fourier", "autoregressive", "BASELINES"]
 
 
 def last_frame_before(t: np.ndarray, horizon: float) -> np.ndarray:
@@ -27,7 +27,7 @@ def last_frame_before(t: np.ndarray, horizon: float) -> np.ndarray:
     return np.searchsorted(t, t - horizon + 1e-9, side="right") - 1
 
 
-def _at_horizons(t: np.ndarray, known: np.ndarray, horizons) -> np.ndarray:
+def at_horizons(t: np.ndarray, known: np.ndarray, horizons) -> np.ndarray:
     """(H, F, ...) with frame k of horizon h taken from ``known`` at the last frame j with
     ``t_j <= t_k - h`` (``known[j]`` is what was known at frame j), NaN where none."""
     out = np.full((len(horizons), *known.shape), np.nan)
@@ -49,7 +49,7 @@ def _ffill(measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def last_value(t, measured, horizons, **_) -> np.ndarray:
     """(H, F, M) zero-order-hold predictions."""
-    return _at_horizons(t, _ffill(measured)[0], horizons)
+    return at_horizons(t, _ffill(measured)[0], horizons)
 
 
 def mean_value(t, measured, horizons, **_) -> np.ndarray:
@@ -57,7 +57,7 @@ def mean_value(t, measured, horizons, **_) -> np.ndarray:
     finite = np.isfinite(measured)
     csum = np.cumsum(np.where(finite, measured, 0.0), axis=0)
     cnt = np.cumsum(finite, axis=0)
-    return _at_horizons(t, np.where(cnt > 0, csum / np.maximum(cnt, 1), np.nan), horizons)
+    return at_horizons(t, np.where(cnt > 0, csum / np.maximum(cnt, 1), np.nan), horizons)
 
 
 def fourier(t, measured, horizons, *, omega: float, n_harmonics: int = 5, window_periods: float = 2.0,

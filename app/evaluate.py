@@ -16,7 +16,6 @@ Frames before ``skip_s`` (the filter's start-up) are not scored.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,7 @@ import numpy as np
 from vision.formats import Results
 
 from .baselines import BASELINES
-from .pipeline import ahead_predictions, make_config, run_estimator
+from .pipeline import make_config, run_estimator
 
 __all__ = ["error_stats", "reference_deflection", "method_predictions", "evaluate", "write_report",
            "DEFAULT_HORIZONS"]
@@ -87,14 +86,14 @@ def method_predictions(results: Results, horizons, *, methods=("augmented", "set
                 arr[i] = results.ahead_mm[j]
         out["results file"] = arr
     if baselines:
-        omega = float(params["omega"]) if params is not None else _dominant_omega(t, results.measured_mm)
+        omega = float(params["omega"]) if params is not None else dominant_omega(t, results.measured_mm)
         only_meas = np.where(results.is_measurement[None, :], results.measured_mm, np.nan)
         for name, fn in BASELINES.items():
             out[name] = fn(t, only_meas, horizons, omega=omega)
     return out
 
 
-def _dominant_omega(t: np.ndarray, measured: np.ndarray) -> float:
+def dominant_omega(t: np.ndarray, measured: np.ndarray) -> float:
     """The fundamental angular frequency of the mean measured deflection (FFT peak)."""
     x = np.nanmean(measured, axis=1)
     x = np.where(np.isfinite(x), x, np.nanmean(x)) - np.nanmean(x)
@@ -162,7 +161,7 @@ def write_report(results: Results, metrics: dict, report_dir, *, title: str = "E
 
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
-    preds, ref, rows = metrics["_preds"], metrics["_ref"], metrics["_rows"]
+    ref = metrics["_ref"]
     horizons = metrics["horizons_s"]
     clean = {k: v for k, v in metrics.items() if not k.startswith("_")}
     (out / "metrics.json").write_text(json.dumps(clean, indent=2))

@@ -28,7 +28,7 @@ import numpy as np
 from vision.formats import load_tracks
 
 from .baselines import BASELINES
-from .evaluate import _dominant_omega
+from .evaluate import dominant_omega
 from .pipeline import make_config, marker_geometry, run_estimator
 
 __all__ = ["evaluate_heart_phantom", "STEPS", "SCORE_FROM"]
@@ -64,7 +64,7 @@ def evaluate_heart_phantom(path) -> dict:
     dt = float(np.median(np.diff(t)))
     horizons = tuple(s * dt for s in STEPS)
     train = t < t[SCORE_FROM]
-    omega = _dominant_omega(t[train], u[train])
+    omega = dominant_omega(t[train], u[train])
     rows = np.arange(t.size) >= SCORE_FROM
     tune_rows = (np.arange(t.size) >= 300) & train
     common = dict(M=1, N=1, omega=omega, n_te=1, sigma_v_mm=0.1, method="augmented")
@@ -107,12 +107,12 @@ def evaluate_heart_phantom(path) -> dict:
     coef = np.linalg.lstsq(A[ok], u[ok, 0], rcond=None)[0]
     lin = A @ coef
     mean3 = u[:, 1:4].mean(axis=1)
-    from .baselines import _at_horizons
+    from .baselines import at_horizons
 
     for name, sig in (("linear regression on the 3 others (fitted on samples < 600)", lin),
                       ("mean of the 3 others", mean3)):
         # the reconstruction now, then held for each horizon
-        arr = np.concatenate([sig[None, :, None], _at_horizons(t, sig[:, None], horizons)], axis=0)
+        arr = np.concatenate([sig[None, :, None], at_horizons(t, sig[:, None], horizons)], axis=0)
         b[name] = _scores(arr, u[:, :1], np.array([0]), rows)
     res["reconstruction"] = b
     res["reconstruction_params"] = {k: float(v) for k, v in g_b.items()}

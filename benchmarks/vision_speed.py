@@ -68,11 +68,9 @@ def main(rec_path: str | None, n_frames: int) -> None:
     ks = np.linspace(0, rec.n_frames - 1, 30).astype(int)
     grays = [rec.gray(int(k)) for k in ks]
     for name, c in (("true", cal_true), ("computed", cal)):
+        # (the computed calibration's world frame is its own left camera, slightly rotated:
+        # absolute positions differ by that rotation, see the aligned 3-D error below)
         frame, info = find_rim(c, [g[0] for g in grays], [g[1] for g in grays])
-        if name == "computed":
-            # the computed calibration's world frame is the computed left camera: compare after
-            # aligning it to the true left camera through the triangulated marker positions
-            frame_c = frame
         ang = np.degrees(np.arccos(np.clip(frame.normal @ tf.normal, -1, 1)))
         print(f"  {name:8s}: centre {np.linalg.norm(frame.center_mm - tf.center_mm):.3f} mm, normal {ang:.3f} deg, "
               f"radius {frame.radius_mm - tf.radius_mm:+.3f} mm, RMS {info['rms_px']:.3f} px  (targets 0.5 mm, 0.5 deg, 0.5 mm)")
@@ -118,7 +116,6 @@ def main(rec_path: str | None, n_frames: int) -> None:
     print(f"  3-D error: median {acc['median_error_mm']:.3f} mm, 95% {acc['p95_error_mm']:.3f} mm (target median 0.3 mm)")
     print(f"  identity swaps: {acc['swaps']} in {acc['marker_frames']} marker-frames = {acc['swaps_per_1000']:.3f} per 1000 (target 0)")
     # with the computed calibration: rigid alignment of the triangulated centres to the truth
-    run_c = None
     try:
         from vision.tracking import track_recording
 
@@ -132,9 +129,8 @@ def main(rec_path: str | None, n_frames: int) -> None:
         e = np.linalg.norm(A @ R.T + t - B, axis=1)
         print(f"  computed calibration, vision only, after a rigid alignment: 3-D median {np.median(e):.3f} mm, "
               f"95% {np.percentile(e, 95):.3f} mm")
-    except ValueError as exc:  # pragma: no cover - reported, not hidden
+    except ValueError as exc:  # reported, not hidden
         print(f"  computed calibration: {exc}")
-    del run_c
     # ellipse-centre bias of a projected circle, closed form f r^2 sin(2 theta) / (4 Z^2)
     f = cal_true.K1[0, 0]
     theta = np.arccos(abs(tf.normal @ (tf.center_mm / np.linalg.norm(tf.center_mm))))

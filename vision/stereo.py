@@ -28,12 +28,18 @@ def undistort(uv: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
     return cv2.undistortPoints(np.asarray(uv, np.float64).reshape(-1, 1, 2), K, D, None, None, K, crit).reshape(-1, 2)
 
 
-def sampson_distance(F: np.ndarray, xl: np.ndarray, xr: np.ndarray) -> np.ndarray:
-    """Sampson distances (px) of all pairs: ``xl`` (N, 2), ``xr`` (M, 2) undistorted -> (N, M)."""
+def sampson_distance(F: np.ndarray, xl: np.ndarray, xr: np.ndarray, *, pairwise: bool = False) -> np.ndarray:
+    """Sampson distances (px) under ``F`` of undistorted points ``xl`` (N, 2), ``xr`` (M, 2).
+
+    All pairs, (N, M); or, with ``pairwise``, of corresponding rows (N,) (N = M).
+    """
     hl = np.column_stack([xl, np.ones(len(xl))])
     hr = np.column_stack([xr, np.ones(len(xr))])
     Fx = hl @ F.T            # (N, 3): F x_l
     Ftx = hr @ F             # (M, 3): F^T x_r
+    if pairwise:
+        num = np.einsum("ij,ij->i", hr, Fx)
+        return np.abs(num) / np.sqrt(Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2)
     num = hr @ Fx.T          # (M, N): x_r^T F x_l
     den = Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + (Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2)[:, None]
     return (np.abs(num) / np.sqrt(den)).T

@@ -264,7 +264,7 @@ class StereoTracker:
             if sel.size:
                 xl = undistort(ml[both], self.cal.K1, self.cal.D1)
                 xr = undistort(mr[both], self.cal.K2, self.cal.D2)
-                samp = np.abs(_pair_sampson(self.cal.F, xl, xr))
+                samp = sampson_distance(self.cal.F, xl, xr, pairwise=True)
                 ok = samp <= p.max_sampson_px
                 rejected[sel[~ok]] = True
                 sel, xl, xr = sel[ok], xl[ok], xr[ok]
@@ -312,15 +312,6 @@ def _mahalanobis2(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
     a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
     out[ok] = (c * d[:, 0] ** 2 - 2 * b * d[:, 0] * d[:, 1] + a * d[:, 1] ** 2) / (a * c - b * b)
     return out
-
-
-def _pair_sampson(F: np.ndarray, xl: np.ndarray, xr: np.ndarray) -> np.ndarray:
-    """Sampson distance of corresponding pairs (N,)."""
-    hl = np.column_stack([xl, np.ones(len(xl))])
-    hr = np.column_stack([xr, np.ones(len(xr))])
-    Fx, Ftx = hl @ F.T, hr @ F
-    num = np.einsum("ij,ij->i", hr, Fx)
-    return num / np.sqrt(Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2)
 
 
 def initialise(rec, cal: StereoCalibration, *, params: TrackerParams | None = None, n_rim_frames: int = 30,

@@ -1,7 +1,6 @@
 """The simulator: its solver against the closed-form Bessel series, its images against OpenCV."""
 
 import numpy as np
-import pytest
 from scipy.special import j0, j1, jn_zeros
 
 from vision.recording import Recording

@@ -2,7 +2,6 @@
 
 import cv2
 import numpy as np
-import pytest
 
 from vision.accuracy import match_markers_to_truth, tracking_accuracy
 from vision.calibrate import board_points, calibrate_stereo, find_board

@@ -16,8 +16,6 @@ given Gaussian noise.
 
 from __future__ import annotations
 
-import math
-
 import cv2
 import numpy as np
 
@@ -306,6 +304,3 @@ def board_pose(rng: np.random.Generator, target: np.ndarray, cols: int, rows: in
     t = target + offset - R @ centre_b
     return R, t
 
-
-def rot_angle_deg(R: np.ndarray) -> float:
-    return math.degrees(float(np.linalg.norm(cv2.Rodrigues(R)[0])))
