@@ -4,7 +4,8 @@ Two detectors return the same :class:`Detections`:
 
 :func:`detect_markers`
     The paper's method, on the whole image (or a region): ``cv2.Canny`` edges, contours,
-    ``cv2.fitEllipse``, filtered by size, axis ratio, how well the contour follows the
+    an OpenCV ellipse fit (``cv2.fitEllipseDirect``, Fitzgibbon's direct least squares,
+    which always returns an ellipse and is 3x faster than ``cv2.fitEllipse``), filtered by size, axis ratio, how well the contour follows the
     ellipse, and contrast (dark inside, bright around). Used to initialise and to
     re-acquire.
 :func:`measure_in_windows`
@@ -22,6 +23,7 @@ tilt), below 0.01 px here, so the centroid is taken as the projected centre.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -134,20 +136,21 @@ def _refine(gray_f: np.ndarray, bg: np.ndarray, uv: np.ndarray, axes: np.ndarray
 
 
 def _ellipse(c, d, t, params, residual):
-    """``(u, v, A, B, angle)`` of ``cv2.fitEllipse`` of a contour, or None when it is not a
+    """``(u, v, A, B, angle)`` of ``cv2.fitEllipseDirect`` of a contour, or None when it is not a
     marker-like ellipse (size within ``d / t .. d t``, axis ratio, RMS fit residual)."""
     if not np.pi * d / t * 0.7 <= len(c) <= np.pi * d * t * 2.2:
         return None
-    (cu, cv_), (A, B), ang = cv2.fitEllipse(c)
+    (cu, cv_), (A, B), ang = cv2.fitEllipseDirect(c)
     major, minor = max(A, B), min(A, B)
     if minor <= 0 or minor / major < params.min_axis_ratio or not d / t <= 0.5 * (A + B) <= d * t:
         return None
-    p = c.reshape(-1, 2).astype(np.float64) - (cu, cv_)
-    th = np.deg2rad(ang)
-    xr = p[:, 0] * np.cos(th) + p[:, 1] * np.sin(th)
-    yr = -p[:, 0] * np.sin(th) + p[:, 1] * np.cos(th)
-    rho = np.sqrt((xr / (0.5 * A)) ** 2 + (yr / (0.5 * B)) ** 2)
-    if np.sqrt(np.mean(((rho - 1) * 0.25 * (A + B)) ** 2)) > residual:
+    # RMS distance of the contour from the ellipse (radial, in the ellipse's frame)
+    th = math.radians(ang)
+    ct, st = math.cos(th), math.sin(th)
+    p = c.reshape(-1, 2) - np.array([cu, cv_])
+    rho = np.hypot(p @ np.array([2 * ct / A, 2 * st / A]), p @ np.array([-2 * st / B, 2 * ct / B]))
+    rho -= 1.0
+    if math.sqrt(float(rho @ rho) / rho.size) * 0.25 * (A + B) > residual:
         return None
     return (cu, cv_, A, B, ang)
 
