@@ -74,3 +74,48 @@ def test_clear_errors(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(args + ["--horizons", "0.1,x"])
+
+
+def _copy_without(src, dst, *names):
+    import shutil
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(*names))
+    return dst
+
+
+def test_recording_without_calibration_file_or_truth(short_recording, tmp_path, validate_format, capsys):
+    """Someone else's recording: no calibration.yaml (calibrate from the chessboards), no truth."""
+    rec = _copy_without(short_recording, tmp_path / "foreign", "calibration.yaml", "truth.npz")
+    out = tmp_path / "r.npz"
+    assert main(["run", str(rec), "--out", str(out), "--tracks-out", str(tmp_path / "t.npz")]) == 0
+    validate_format(out)
+    validate_format(tmp_path / "t.npz")
+    res = load_results(out)
+    # against the original recording's truth. The computed calibration's world frame is rotated
+    # slightly against the true one, so positions are compared in-plane (tolerant) and the
+    # deflection (relative to the rim plane, independent of that rotation) strictly.
+    from vision.accuracy import match_markers_to_truth
+    from vision.recording import Recording
+
+    truth = Recording(short_recording).truth
+    ids = match_markers_to_truth(res.frame, res.marker_xy_mm, truth, tol_mm=5.0)
+    ok = ids >= 0
+    assert ok.mean() > 0.9
+    err = np.abs(res.measured_mm[:, ok] - truth.deflection_mm[:, ids[ok]])
+    assert np.nanmedian(err) < 0.3
+    # membrane calibrate writes the calibration.yaml the recording lacks, and then refuses to overwrite it
+    assert main(["calibrate", str(rec)]) == 0
+    assert "baseline" in capsys.readouterr().out
+    assert (rec / "calibration.yaml").is_file()
+    assert main(["calibrate", str(rec)]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
+def test_app_session_without_truth(short_recording, tmp_path):
+    from app.session import ModelParams, Session
+
+    rec = _copy_without(short_recording, tmp_path / "notruth", "truth.npz")
+    s = Session(rec, ModelParams(n_measurement=24), log=lambda *a: None)
+    assert s.truth_deflection is None and s.current["metrics"]["reference"] == "measured"
+    v = s.frame_view(10)
+    assert v.truth is None and np.isfinite(v.mesh_mean).all()
