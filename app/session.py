@@ -163,8 +163,9 @@ class Session:
     def set_params(self, params: ModelParams, *, wait: bool = False) -> int:
         """Validate (raising ValueError, the current model kept) and re-run in the background.
 
-        Returns the generation number of the run; :attr:`listeners` are called with it when
-        its results are installed. The latest call wins.
+        Returns the generation number of the run; :attr:`listeners` are called as
+        ``fn(generation, error)`` when its results are installed (``error`` None) or when it
+        failed (``error`` the message; the last valid model stays). The latest call wins.
         """
         self.validate(params)
         with self._lock:
@@ -174,17 +175,21 @@ class Session:
         self.progress = 0.0
 
         def work():
+            error = None
             try:
                 out = self._compute(params, gen)
             except Exception as e:  # reported to the GUI, the last valid model kept
-                self.last_error = f"{type(e).__name__}: {e}"
-                out = None
-            if out is not None and gen == self._generation:
+                out, error = None, f"{type(e).__name__}: {e}"
+                self.last_error = error
+            if gen != self._generation:
+                return  # a newer change has taken over
+            if out is not None:
                 self._install(out)
+            if out is not None or error is not None:
                 self.busy = False
                 self.progress = 1.0
                 for fn in list(self.listeners):
-                    fn(gen)
+                    fn(gen, error)
 
         th = threading.Thread(target=work, daemon=True, name=f"membrane-rerun-{gen}")
         th.start()

@@ -221,8 +221,13 @@ class MembraneApp:
             self.g_progress.value = 100.0 * self.s.progress
             time.sleep(0.05)
 
-    def _on_results(self, generation: int) -> None:
+    def _on_results(self, generation: int, error: str | None = None) -> None:
         self.g_progress.value = 100.0
+        if error is not None:
+            self.g_status.content = f"**the re-run failed, last valid model kept:** {error}"
+            for c in self.server.get_clients().values():
+                c.add_notification("Model failed", error, color="red", auto_close_seconds=10.0)
+            return
         p = self.s.params
         self.g_status.content = (f"model ready (run {generation}): M={p.M}, N={p.N}, method {p.method}, "
                                  f"{p.n_measurement} measurement points")
@@ -239,7 +244,7 @@ class MembraneApp:
         self.show(self.frame)
 
     def _select_marker(self, m: int) -> None:
-        self.selected_marker = m
+        self.selected_marker = int(np.clip(m, 0, self.s.n_markers - 1))
         self.selected_point = None
         self._refresh_plots()
 

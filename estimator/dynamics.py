@@ -20,6 +20,8 @@ from __future__ import annotations
 from collections import OrderedDict
 
 import numpy as np
+import warnings
+
 from scipy.linalg import expm
 
 from .config import MembraneConfig
@@ -38,10 +40,13 @@ def van_loan(F: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.n
     """
     n = F.shape[0]
     C = np.zeros((2 * n, 2 * n))
+    # (overflow here is reported by the caller as a ValueError, not as a warning)
     C[:n, :n] = -F
     C[:n, n:] = Qc
     C[n:, n:] = F.T
-    Ed = expm(C * dt)
+    with np.errstate(over="ignore", invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        Ed = expm(C * dt)
     Phi = Ed[n:, n:].T
     Q = Phi @ Ed[:n, n:]
     return Phi, 0.5 * (Q + Q.T)
@@ -110,7 +115,17 @@ class MembraneDynamics:
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        return self._remember(self._cache, key, van_loan(self.F, self.Qc, key * 1e-12))
+        Phi, Q = van_loan(self.F, self.Qc, key * 1e-12)
+        self._check(Phi, Q, key * 1e-12)
+        return self._remember(self._cache, key, (Phi, Q))
+
+    def _check(self, Phi, Q, dt) -> None:
+        if not (np.all(np.isfinite(Phi)) and (Q is None or np.all(np.isfinite(Q)))):
+            raise ValueError(
+                f"the model cannot be discretised over dt={dt:.4g} s (non-finite transition): the modes are too "
+                f"stiff or too fast for the step (largest |eigenvalue| of F x dt = "
+                f"{np.abs(np.linalg.eigvals(self.F)).max() * dt:.3g}); check mu, rho and d"
+            )
 
     def transition(self, dt: float) -> np.ndarray:
         """``Phi = expm(F dt)`` alone, for predicting means (cheaper than :meth:`discretize`)."""
@@ -121,4 +136,6 @@ class MembraneDynamics:
         hit = self._phi_cache.get(key)
         if hit is not None:
             return hit
-        return self._remember(self._phi_cache, key, expm(self.F * (key * 1e-12)))
+        Phi = expm(self.F * (key * 1e-12))
+        self._check(Phi, None, key * 1e-12)
+        return self._remember(self._phi_cache, key, Phi)

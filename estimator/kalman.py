@@ -129,7 +129,10 @@ def update(
     y = z[idx] - Hv @ x[:n_lead]                       # y = z - H x-
     L, info = lapack.dpotrf(S, lower=1, clean=1)       # S = L L^T
     if info != 0:
-        raise np.linalg.LinAlgError(f"innovation covariance S is not positive definite (dpotrf info={info})")
+        raise np.linalg.LinAlgError(
+            f"innovation covariance S is not positive definite (dpotrf info={info}): a numerical breakdown, "
+            f"typically sigma_v_mm far too small or sigma_w / sigma_theta far too large for the data"
+        )
     W = blas.dtrsm(1.0, L, PHt, side=1, lower=1, trans_a=1)   # W = P H^T L^-T
     K = blas.dtrsm(1.0, L, W, side=1, lower=1)                # K = W L^-1 = P H^T S^-1
     yw = blas.dtrsv(L, y, lower=1)                            # L^-1 y

@@ -57,7 +57,8 @@ def test_latest_change_wins(session):
     done = []
     ev = threading.Event()
 
-    def listener(gen):
+    def listener(gen, error):
+        assert error is None
         done.append(gen)
         ev.set()
 
@@ -76,3 +77,17 @@ def test_latest_change_wins(session):
     finally:
         session.listeners.remove(listener)
         session.set_params(ModelParams(n_measurement=24), wait=True)
+
+
+def test_a_failing_run_is_reported_and_the_model_kept(session):
+    """Valid-looking values can break the numbers (rho = 1e-9: modes far too fast for the
+    frame step): the background run fails, the listeners hear why, the last model stays."""
+    before = session.params
+    heard = []
+    session.listeners.append(lambda gen, err: heard.append(err))
+    try:
+        session.set_params(replace(before, rho=1e-9), wait=True)
+    finally:
+        session.listeners.pop()
+    assert heard and heard[-1] is not None and "cannot be discretised" in heard[-1]
+    assert session.params == before and np.isfinite(session.current["prior_mm"]).all()
