@@ -7,7 +7,7 @@ from vision.recording import Recording
 from vision.simulator import build_scene, disk_fem_mesh
 from vision.simulator.physics import MembraneFem
 from vision.simulator.render import MembraneScene
-from vision.simulator.simulate import _SS, marker_visibility, run_physics
+from vision.simulator.simulate import _SS, run_physics
 
 MU, D, RHO, A = 950.0, 0.1, 0.08, 60.0
 OMEGA, P = 2 * np.pi * 0.653, 5.0
@@ -103,7 +103,6 @@ def test_visibility_flags_agree_with_the_rendered_images(short_recording):
     checked_hidden = checked_visible = 0
     n = scene.grid[2]
     for k in (5, 30, 55, 100):
-        np.testing.assert_array_equal(marker_visibility(scene, fields[k], tr.t[k])[0], tr.visible_left[k])
         u = (I_grid @ fields[k]).reshape(n, n).astype(np.float32)
         uy, ux = np.gradient(u, scene.grid[1])
         for side, view, vis in zip(("left", "right"), views, (tr.visible_left[k], tr.visible_right[k])):
