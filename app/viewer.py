@@ -349,6 +349,7 @@ class MembraneApp:
         measured_ok = np.all(np.isfinite(v.measured), axis=1)
         held = ~v.is_measurement
         ref = v.truth if v.truth is not None else v.measured
+        lift = s.frame.normal * 1.0  # draw markers 1 mm above the surface (display only: no depth fight)
         with self.server.atomic():
             for i, h in enumerate(self.bands):
                 faces = v.mesh_faces[band == i].astype(np.uint32)
@@ -356,13 +357,13 @@ class MembraneApp:
                 if faces.shape[0]:
                     h.vertices = verts
                     h.faces = faces
-            self.pc["measured"].points = (v.measured[measured_ok & v.is_measurement] * _M).astype(np.float32)
-            self.pc["predicted"].points = (v.predicted * _M).astype(np.float32)
+            self.pc["measured"].points = ((v.measured[measured_ok & v.is_measurement] + lift) * _M).astype(np.float32)
+            self.pc["predicted"].points = ((v.predicted + lift) * _M).astype(np.float32)
             ho = held & np.all(np.isfinite(ref), axis=1)
-            self.pc["held_out"].points = (ref[ho] * _M).astype(np.float32)
+            self.pc["held_out"].points = ((ref[ho] + lift) * _M).astype(np.float32)
             missing = ~measured_ok & v.is_measurement & ~v.rejected
-            self.pc["missing"].points = (v.predicted[missing] * _M).astype(np.float32)
-            self.pc["rejected"].points = (v.predicted[v.rejected] * _M).astype(np.float32)
+            self.pc["missing"].points = ((v.predicted[missing] + lift) * _M).astype(np.float32)
+            self.pc["rejected"].points = ((v.predicted[v.rejected] + lift) * _M).astype(np.float32)
             if ho.any():
                 self.err_lines.points = (np.stack([ref[ho], v.predicted[ho]], axis=1) * _M).astype(np.float32)
             if self.selected_point is not None:
