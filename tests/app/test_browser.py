@@ -1,7 +1,8 @@
 """The app in a real browser: Debian's Chromium driven by Playwright (installed by .ci/run).
 
 The page loads, the scene and the GUI appear, changing a model parameter re-runs the
-estimator and changes what is shown (in a second tab too), typing a frame number scrubs, an
+estimator and changes what is shown (in a second tab too), typing a frame number scrubs,
+clicking the membrane selects the point that is plotted, an
 invalid value shows a notification (and the last valid model stays). A screenshot is saved
 to artifacts/.
 """
@@ -11,6 +12,7 @@ import socket
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 CHROMIUM = "/usr/bin/chromium"
@@ -77,6 +79,12 @@ def test_app_in_chromium(app_server):
         frame_box.press("Enter")
         _wait(lambda: app.frame == 50, what="frame 50")
         page.get_by_text("of 107, t = 0.694 s", exact=False).first.wait_for(timeout=30000)
+        # clicking the membrane selects a point whose deflection is then plotted
+        page.mouse.click(505, 430)
+        _wait(lambda: app.selected_point is not None, what="a membrane point selected by a click")
+        xy = app.selected_point
+        assert np.hypot(*xy) < app.s.frame.radius_mm
+        np.testing.assert_allclose(app.g_plot.data[3], app.s.point_series(xy)["mean"])
         # an invalid combination: more modes than the collocation points allow
         box = page.get_by_label("N (angular order)")
         box.fill("9")
