@@ -107,6 +107,10 @@ class Session:
             if np.all(ids >= 0) and rec.truth.t.shape == self.t.shape:
                 self.truth_deflection = self.frame.to_membrane(rec.truth.position_mm[:, ids])[1]
         self.mesh_xy, self.mesh_faces = disk_mesh(self.frame.radius_mm, *mesh)
+        if params.n_measurement > self.n_markers:  # a recording with fewer markers than asked for
+            log(f"{params.n_measurement} measurement points asked for, the recording has {self.n_markers} markers: "
+                f"using {self.n_markers - 1} and holding one out" if self.n_markers > 1 else "")
+            params = replace(params, n_measurement=max(1, self.n_markers - 1))
         self.params = params
         self._install(self._compute(params, None))
 

@@ -91,3 +91,9 @@ def test_a_failing_run_is_reported_and_the_model_kept(session):
         session.listeners.pop()
     assert heard and heard[-1] is not None and "cannot be discretised" in heard[-1]
     assert session.params == before and np.isfinite(session.current["prior_mm"]).all()
+
+
+def test_more_measurement_points_than_markers_are_clamped(short_recording):
+    s = Session(short_recording, ModelParams(n_measurement=500), log=lambda *a: None)
+    assert s.params.n_measurement == s.n_markers - 1
+    assert (~s.current["is_measurement"]).sum() == 1
