@@ -238,11 +238,13 @@ class StereoTracker:
         (pl, cl, dl_exp, rl_exp), (pr, cr, dr_exp, rr_exp) = self.predict_pixels(u, std_c)
         bg_l = background(left, p.marker.diameter_px)
         bg_r = background(right, p.marker.diameter_px)
-        # window sizes from the predicted spread (3 sigma along the larger axis) and the marker
-        rad = 0.5 * p.marker.diameter_px * p.marker.size_tolerance
+        # search discs: the marker's expected radius (+6 %, the accepted size range) plus 1.5 px of
+        # edge blur plus 3 sigma of the prediction along its larger axis; windows just hold them
         spread_l = 3 * np.sqrt(np.linalg.eigvalsh(cl)[:, 1])
         spread_r = 3 * np.sqrt(np.linalg.eigvalsh(cr)[:, 1])
-        half = np.ceil(rad + np.maximum(spread_l, spread_r) + 1.0)
+        disc_l = 0.53 * dl_exp + 1.5 + spread_l
+        disc_r = 0.53 * dr_exp + 1.5 + spread_r
+        half = np.ceil(np.maximum(disc_l, disc_r) + 0.5)
         windowed = np.isfinite(std) & (half <= p.max_window_half_px)
         position = np.full((M, 3), np.nan)
         uvl, uvr = np.full((M, 2), np.nan), np.full((M, 2), np.nan)
@@ -253,9 +255,9 @@ class StereoTracker:
         if idx.size:
             h = int(win_half[idx].max())
             ml, okl = measure_in_windows(left, pl[idx], h, p.marker, bg=bg_l, expected_diameter=dl_exp[idx],
-                                         expected_ratio=rl_exp[idx], radius=0.53 * dl_exp[idx] + 1.5 + spread_l[idx])
+                                         expected_ratio=rl_exp[idx], radius=disc_l[idx])
             mr, okr = measure_in_windows(right, pr[idx], h, p.marker, bg=bg_r, expected_diameter=dr_exp[idx],
-                                         expected_ratio=rr_exp[idx], radius=0.53 * dr_exp[idx] + 1.5 + spread_r[idx])
+                                         expected_ratio=rr_exp[idx], radius=disc_r[idx])
             both = okl & okr
             both &= _mahalanobis2(ml - pl[idx], cl[idx]) <= self._gate
             both &= _mahalanobis2(mr - pr[idx], cr[idx]) <= self._gate
