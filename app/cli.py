@@ -15,6 +15,8 @@ import math
 import sys
 import time
 
+import numpy as np
+
 from estimator import METHODS, PAPER_N_MEASUREMENT, PRESETS
 from estimator.model import EXCITATION_SHAPES
 
@@ -213,9 +215,24 @@ def _cmd_evaluate(args) -> int:
         save_results(Path(args.report) / "results.npz", results)
         truth = rec.truth
         title = f"Evaluation of {src}"
-    else:
+    elif "prior_mm" in np.load(src).files:
         results = load_results(src)
         title = f"Evaluation of {src.name}"
+    else:  # a tracks file: run the estimator over it first, then score against the measurements
+        from vision.formats import load_tracks
+
+        from .pipeline import run_tracks
+
+        tracks = load_tracks(src)
+        n_meas = args.n_measurement
+        if args.measurement_markers is None and n_meas is None:
+            n_meas = min(PAPER_N_MEASUREMENT, tracks.n_markers)
+        dt = float(np.median(np.diff(tracks.t)))
+        results = run_tracks(tracks, measurement_markers=args.measurement_markers, n_measurement=n_meas,
+                             seed=args.seed, horizons_s=(dt, 0.5), preset_name=args.preset, **_model_params(args))
+        Path(args.report).mkdir(parents=True, exist_ok=True)
+        save_results(Path(args.report) / "results.npz", results)
+        title = f"Evaluation of the tracks {src.name}"
     if args.truth:
         truth = load_truth(args.truth, results.t.size)
     metrics = evaluate(results, truth, skip_s=args.skip, point=args.point)
@@ -264,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     trk.set_defaults(func=_cmd_track)
 
     ev = sub.add_parser("evaluate", help="the paper's table and figures, against baselines")
-    ev.add_argument("input", help="results .npz, or a recording directory (run, then evaluate)")
+    ev.add_argument("input", help="results .npz, or tracks .npz or a recording directory (run, then evaluate)")
     ev.add_argument("--truth", help="truth.npz of the recording the results come from")
     ev.add_argument("--report", required=True, help="directory for report.md, metrics.json and figures")
     ev.add_argument("--skip", type=float, default=3.0, help="start-up not scored, s")

@@ -114,3 +114,19 @@ def test_heart_phantom_evaluation():
     ref = np.mean(np.abs(np.diff(u[599:], axis=0)))
     assert res["prediction"]["last value"][0]["mae"] == pytest.approx(ref, rel=1e-9)
     assert "POI" in format_heart_report(res)
+
+
+def test_evaluate_a_tracks_file(tmp_path):
+    """Tracks from elsewhere (here the real phantom): run, then scored against the measurements."""
+    if not HEART_PHANTOM.is_file():
+        pytest.fail(f"heart-phantom data absent at {HEART_PHANTOM} (set MEMBRANE_SHARED to the shared/ folder)")
+    report = tmp_path / "hp"
+    assert main(["evaluate", str(HEART_PHANTOM), "--report", str(report), "--M", "1", "--N", "1",
+                 "--measurement-markers", "1,2,3", "--omega-hz", "1.49", "--skip", "2"]) == 0
+    m = json.loads((report / "metrics.json").read_text())
+    assert m["reference"] == "measured" and m["held_out"] == 1 and m["measurement"] == 3
+    res = load_results(report / "results.npz")
+    # the paper-table mean at the POI, recomputed here from the results file
+    rows = res.t >= res.t[0] + 2
+    ref = np.nanmean(np.abs(res.prior_mm[rows, 0] - res.measured_mm[rows, 0]))
+    assert m["paper_table"]["prior_held_out"]["mean"] == pytest.approx(ref, rel=1e-9)
