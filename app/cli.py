@@ -40,6 +40,18 @@ def _float_list(text: str) -> list[float]:
     return vals
 
 
+def _omega_hz(text: str):
+    if text == "auto":
+        return "auto"
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a frequency in Hz or 'auto', got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"the frequency must be > 0 Hz, got {text!r}")
+    return v
+
+
 def _add_model_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model (defaults: the preset)")
     g.add_argument("--preset", default="paper", choices=sorted(PRESETS))
@@ -48,7 +60,10 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mu", type=float, help="membrane tension (mm units, see docs)")
     g.add_argument("--d", type=float, help="damping")
     g.add_argument("--rho", type=float, help="mass density")
-    g.add_argument("--omega-hz", type=float, help="excitation fundamental, Hz")
+    g.add_argument("--omega-hz", type=_omega_hz,
+                   help="excitation fundamental, Hz, or 'auto' (tracks: the measurements' spectral peak; recordings: "
+                        "the excitation_hz hint); "
+                        "default: the recording's excitation_hz hint, else the preset")
     g.add_argument("--n-tp", type=int, help="harmonics N_TP")
     g.add_argument("--n-te", type=int, help="spatial excitation functions N_TE")
     g.add_argument("--excitation", choices=EXCITATION_SHAPES, help="spatial excitation functions")
@@ -73,9 +88,22 @@ def _model_params(args) -> dict:
                   excitation=args.excitation, sigma_w=args.sigma_w, sigma_v_mm=args.sigma_v,
                   sigma_theta=args.sigma_theta, method=args.method, window_s=args.window_s,
                   gate_probability=args.gate_probability)
-    if args.omega_hz is not None:
+    if args.omega_hz is not None and args.omega_hz != "auto":
         params["omega"] = 2 * math.pi * args.omega_hz
     return params
+
+
+def _auto_omega(args, tracks, params: dict) -> dict:
+    """``--omega-hz auto`` on tracks: the spectral peak of the mean measured deflection."""
+    if args.omega_hz != "auto":
+        return params
+    from .evaluate import dominant_omega
+    from .pipeline import marker_geometry
+
+    _, _, u = marker_geometry(tracks)
+    omega = dominant_omega(tracks.t, u)
+    print(f"--omega-hz auto: {omega / (2 * math.pi):.4f} Hz (the measurements' spectral peak)")
+    return {**params, "omega": omega}
 
 
 class _Progress:
@@ -123,7 +151,7 @@ def _cmd_run(args) -> int:
         extra = {} if args.radius_margin is None else {"radius_margin": args.radius_margin}
         results = run_tracks(tracks, measurement_markers=args.measurement_markers, n_measurement=n_meas,
                              seed=args.seed, horizons_s=args.horizons, preset_name=args.preset, **extra,
-                             **_model_params(args))
+                             **_auto_omega(args, tracks, _model_params(args)))
         n_frames, duration = tracks.n_frames, tracks.t[-1] - tracks.t[0]
     elapsed = time.perf_counter() - t0
     save_results(args.out, results)
@@ -229,7 +257,8 @@ def _cmd_evaluate(args) -> int:
             n_meas = min(PAPER_N_MEASUREMENT, tracks.n_markers)
         dt = float(np.median(np.diff(tracks.t)))
         results = run_tracks(tracks, measurement_markers=args.measurement_markers, n_measurement=n_meas,
-                             seed=args.seed, horizons_s=(dt, 0.5), preset_name=args.preset, **_model_params(args))
+                             seed=args.seed, horizons_s=(dt, 0.5), preset_name=args.preset,
+                             **_auto_omega(args, tracks, _model_params(args)))
         Path(args.report).mkdir(parents=True, exist_ok=True)
         save_results(Path(args.report) / "results.npz", results)
         title = f"Evaluation of the tracks {src.name}"

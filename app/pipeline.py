@@ -262,6 +262,10 @@ def run_recording(rec, *, measurement_markers=None, n_measurement: int | None = 
     cal, _ = recording_calibration(rec, log=log)
     frame, markers, tparams = initialise(rec, cal)
     M = len(markers)
+    hint = rec.meta.get("excitation_hz")
+    if params.get("omega") is None and isinstance(hint, (int, float)) and hint > 0:
+        params["omega"] = 2 * np.pi * float(hint)  # the recording's hint, not the preset's rate
+        log(f"excitation frequency {hint} Hz from recording.json")
     if n_measurement is not None and measurement_markers is None:
         n_measurement = min(n_measurement, M)
     meas = select_measurement(M, markers=measurement_markers, n_measurement=n_measurement, seed=seed)

@@ -33,7 +33,7 @@ class ModelParams:
     mu: float = 950.0
     d: float = 0.1
     rho: float = 0.08
-    omega_hz: float = 0.653
+    omega_hz: float | None = None   # None: the recording's excitation_hz hint, else the preset's 0.653
     n_tp: int = 5
     n_te: int = 1
     sigma_w: float = 0.5
@@ -47,7 +47,8 @@ class ModelParams:
         d = asdict(self)
         d.pop("n_measurement")
         d.pop("seed")
-        d["omega"] = 2 * math.pi * d.pop("omega_hz")
+        hz = d.pop("omega_hz")
+        d["omega"] = None if hz is None else 2 * math.pi * hz
         return d
 
 
@@ -89,6 +90,9 @@ class Session:
         self.last_error: str | None = None
         self.listeners: list = []
         rec = self.recording
+        if params.omega_hz is None:
+            hint = rec.meta.get("excitation_hz")
+            params = replace(params, omega_hz=float(hint) if isinstance(hint, (int, float)) and hint > 0 else 0.653)
         kw = params.config_kwargs()
         run = run_recording(rec, n_measurement=params.n_measurement, seed=params.seed, progress=progress, log=log, **kw)
         self.calibration, self.markers = run.calibration, run.markers

@@ -119,3 +119,21 @@ def test_app_session_without_truth(short_recording, tmp_path):
     assert s.truth_deflection is None and s.current["metrics"]["reference"] == "measured"
     v = s.frame_view(10)
     assert v.truth is None and np.isfinite(v.mesh_mean).all()
+
+
+def test_excitation_hint_and_auto_frequency(short_recording, tmp_path):
+    import json as _json
+
+    rec = _copy_without(short_recording, tmp_path / "hinted")
+    meta = _json.loads((rec / "recording.json").read_text())
+    meta["excitation_hz"] = 0.71
+    (rec / "recording.json").write_text(_json.dumps(meta))
+    out = tmp_path / "r.npz"
+    assert main(["run", str(rec), "--out", str(out)]) == 0
+    assert _json.loads(str(load_results(out).extra["config_json"]))["omega"] == pytest.approx(2 * np.pi * 0.71)
+    if HEART_PHANTOM.is_file():
+        out2 = tmp_path / "hp.npz"
+        assert main(["run", str(HEART_PHANTOM), "--out", str(out2), "--M", "1", "--N", "1",
+                     "--measurement-markers", "1,2,3", "--omega-hz", "auto"]) == 0
+        omega = _json.loads(str(load_results(out2).extra["config_json"]))["omega"]
+        assert 1.3 < omega / (2 * np.pi) < 1.7  # about 90 beats per minute at the assumed 25 Hz
