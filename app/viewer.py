@@ -397,6 +397,11 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, params: 
     from .sample import ensure_sample_recording
 
     path = Path(recording) if recording is not None else ensure_sample_recording()
+    # The app's matrix products are small (per-frame mesh and marker updates): BLAS threads
+    # only slow them on these 2-core machines, so the whole app process uses one.
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")
     session = Session(path, params, log=log)
     server = viser.ViserServer(host=host, port=port, verbose=False)
     app = MembraneApp(server, session)
