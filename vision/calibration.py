@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -50,12 +51,12 @@ class StereoCalibration:
     T: np.ndarray
     image_size: tuple[int, int]
 
-    @property
+    @cached_property
     def E(self) -> np.ndarray:
         """Essential matrix ``[T]_x R`` (x_right^T E x_left = 0 for normalised points)."""
         return skew(self.T) @ self.R
 
-    @property
+    @cached_property
     def F(self) -> np.ndarray:
         """Fundamental matrix (pixels; for undistorted points): ``K2^-T E K1^-1``."""
         F = np.linalg.inv(self.K2).T @ self.E @ np.linalg.inv(self.K1)
