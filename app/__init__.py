@@ -1,11 +1,14 @@
-"""The headless pipeline, the evaluation, the app session and the ``membrane`` command.
+"""The headless pipeline, the evaluation, the app session, the viewer and the ``membrane`` command.
 
-Only :mod:`app.viewer` imports viser (and is imported by ``membrane app`` alone), so
-everything else runs and is tested without a browser.
+- :mod:`app.pipeline`: runs over tracks and recordings (one frame loop), results files;
+- :mod:`app.evaluation`: metrics, baselines and the report of ``membrane evaluate``;
+- :mod:`app.session`: the app's headless state (cached tracking, background re-runs);
+- :mod:`app.viewer`: the viser app (the only module that imports viser);
+- :mod:`app.cli`: the ``membrane`` command; :mod:`app.sample`: the sample recording.
 """
 
-from .pipeline import RecordingRun, run_estimator, run_recording, run_tracks, track_only
-from .session import FrameView, ModelParams, Session
+from .pipeline import MarkerGeometry, RunResult, run_recording, run_tracks, track_only
+from .session import FrameView, Selection, Session
 
-__all__ = ["FrameView", "ModelParams", "RecordingRun", "Session", "run_estimator", "run_recording", "run_tracks",
+__all__ = ["FrameView", "MarkerGeometry", "RunResult", "Selection", "Session", "run_recording", "run_tracks",
            "track_only"]

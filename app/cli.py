@@ -17,8 +17,7 @@ import time
 
 import numpy as np
 
-from estimator import METHODS, PAPER_N_MEASUREMENT, PRESETS
-from estimator.model import EXCITATION_SHAPES
+from estimator import EXCITATION_SHAPES, METHODS, PAPER_N_MEASUREMENT, PRESETS, ModelParams
 
 __all__ = ["main", "build_parser"]
 
@@ -83,27 +82,15 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
                    help="without a membrane frame in the tracks: radius = margin x largest marker radius (1.25)")
 
 
-def _model_params(args) -> dict:
-    params = dict(M=args.M, N=args.N, mu=args.mu, d=args.d, rho=args.rho, n_tp=args.n_tp, n_te=args.n_te,
-                  excitation=args.excitation, sigma_w=args.sigma_w, sigma_v_mm=args.sigma_v,
-                  sigma_theta=args.sigma_theta, method=args.method, window_s=args.window_s,
-                  gate_probability=args.gate_probability)
-    if args.omega_hz is not None and args.omega_hz != "auto":
-        params["omega"] = 2 * math.pi * args.omega_hz
-    return params
-
-
-def _auto_omega(args, tracks, params: dict) -> dict:
-    """``--omega-hz auto`` on tracks: the spectral peak of the mean measured deflection."""
-    if args.omega_hz != "auto":
-        return params
-    from .evaluate import dominant_omega
-    from .pipeline import marker_geometry
-
-    _, _, u = marker_geometry(tracks)
-    omega = dominant_omega(tracks.t, u)
-    print(f"--omega-hz auto: {omega / (2 * math.pi):.4f} Hz (the measurements' spectral peak)")
-    return {**params, "omega": omega}
+def _model_from_args(args) -> ModelParams:
+    """The model of the preset with the options given on the command line (omega aside:
+    :func:`app.pipeline.excitation_omega` decides it)."""
+    changes = dict(M=args.M, N=args.N, mu=args.mu, d=args.d, rho=args.rho, n_tp=args.n_tp, n_te=args.n_te,
+                   excitation=args.excitation, sigma_w=args.sigma_w, sigma_v_mm=args.sigma_v,
+                   sigma_theta=args.sigma_theta, method=args.method, window_s=args.window_s,
+                   gate_probability=args.gate_probability)
+    base = ModelParams(**PRESETS[args.preset])
+    return base.replace(**{k: v for k, v in changes.items() if v is not None})
 
 
 class _Progress:
@@ -128,36 +115,36 @@ class _Progress:
 def _cmd_run(args) -> int:
     from pathlib import Path
 
-    from vision.formats import load_tracks, save_results, save_tracks
+    from formats import load_tracks, save_results, save_tracks
     from vision.recording import Recording
 
-    from .pipeline import run_recording, run_tracks
+    from .pipeline import marker_geometry, run_recording, run_tracks, with_excitation_omega
 
     t0 = time.perf_counter()
+    model = _model_from_args(args)
     if Path(args.input).is_dir():
         rec = Recording(args.input)
-        run = run_recording(rec, measurement_markers=args.measurement_markers,
-                            n_measurement=args.n_measurement if args.n_measurement is not None else PAPER_N_MEASUREMENT,
-                            seed=args.seed, horizons_s=args.horizons, preset_name=args.preset,
-                            progress=_Progress("run"), **_model_params(args))
-        results, n_frames, duration = run.results, rec.n_frames, rec.t[-1] - rec.t[0]
+        model = with_excitation_omega(model, args.omega_hz, hint_hz=rec.meta.excitation_hz)
+        run = run_recording(rec, model, measurement_markers=args.measurement_markers,
+                            n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons,
+                            progress=_Progress("run"))
+        n_frames, duration = rec.n_frames, rec.t[-1] - rec.t[0]
         if args.tracks_out:
             save_tracks(args.tracks_out, run.tracks)
     else:
         tracks = load_tracks(args.input)
-        n_meas = args.n_measurement
-        if args.measurement_markers is None and n_meas is None:
-            n_meas = min(PAPER_N_MEASUREMENT, tracks.n_markers)
-        extra = {} if args.radius_margin is None else {"radius_margin": args.radius_margin}
-        results = run_tracks(tracks, measurement_markers=args.measurement_markers, n_measurement=n_meas,
-                             seed=args.seed, horizons_s=args.horizons, preset_name=args.preset, **extra,
-                             **_auto_omega(args, tracks, _model_params(args)))
+        margin = {} if args.radius_margin is None else {"radius_margin": args.radius_margin}
+        measured = marker_geometry(tracks, **margin).measured_mm if args.omega_hz == "auto" else None
+        model = with_excitation_omega(model, args.omega_hz, t=tracks.t, measured=measured)
+        run = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
+                         n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons, **margin)
         n_frames, duration = tracks.n_frames, tracks.t[-1] - tracks.t[0]
     elapsed = time.perf_counter() - t0
+    results = run.results
     save_results(args.out, results)
-    n_used = results.extra["used"].sum(axis=1)
-    M = results.is_measurement.size
-    print(f"{args.input}: {n_frames} frames, {M} markers ({int(results.is_measurement.sum())} measurement, "
+    n_used = results.used.sum(axis=1)
+    n = results.is_measurement.size
+    print(f"{args.input}: {n_frames} frames, {n} markers ({int(results.is_measurement.sum())} measurement, "
           f"{int((~results.is_measurement).sum())} held out), {n_used.mean():.1f} measurements used per frame on average")
     print(f"ran in {elapsed:.2f} s ({duration / max(elapsed, 1e-9):.1f}x real time); wrote {args.out}")
     return 0
@@ -187,11 +174,11 @@ def _cmd_calibrate(args) -> int:
     ref = rec.calibration
     if ref is not None:
         rel = lambda a, b: 100 * (a / b - 1)  # noqa: E731
-        print(f"against the recording's {rec.meta.get('calibration', 'calibration.yaml')}: focal "
+        print(f"against the recording's {rec.meta.calibration}: focal "
               f"{rel(cal.K1[0, 0], ref.K1[0, 0]):+.3f}% / {rel(cal.K1[1, 1], ref.K1[1, 1]):+.3f}% (left), "
               f"{rel(cal.K2[0, 0], ref.K2[0, 0]):+.3f}% / {rel(cal.K2[1, 1], ref.K2[1, 1]):+.3f}% (right), "
               f"baseline {rel(cal.baseline_mm, ref.baseline_mm):+.3f}%")
-    out = Path(args.out) if args.out else rec.path / rec.meta.get("calibration", "calibration.yaml")
+    out = Path(args.out) if args.out else rec.path / rec.meta.calibration
     if out.exists() and not args.force:
         raise ValueError(f"{out} exists; use --out FILE or --force to replace it")
     save_calibration(out, cal, rms_px=rep.rms_stereo)
@@ -200,7 +187,7 @@ def _cmd_calibrate(args) -> int:
 
 
 def _cmd_track(args) -> int:
-    from vision.formats import save_tracks
+    from formats import save_tracks
     from vision.recording import Recording
 
     from .pipeline import track_only
@@ -215,7 +202,7 @@ def _cmd_track(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
-    from vision.simulator import simulate_recording
+    from simulator import simulate_recording
 
     simulate_recording(args.out, preset_name=args.preset, seconds=args.seconds, seed=args.seed, workers=args.workers)
     return 0
@@ -224,49 +211,43 @@ def _cmd_simulate(args) -> int:
 def _cmd_evaluate(args) -> int:
     from pathlib import Path
 
-    from vision.formats import load_results, save_results
-    from vision.recording import Recording, load_truth
+    from formats import load_results, load_tracks, load_truth, read_npz, save_results
+    from vision.recording import Recording
 
-    from .evaluate import evaluate, print_table, write_report
-    from .pipeline import run_recording
+    from .evaluation import evaluate, print_table, write_report
+    from .pipeline import marker_geometry, run_recording, run_tracks, with_excitation_omega
 
     src = Path(args.input)
     truth = None
+    model = _model_from_args(args)
     if src.is_dir():
         rec = Recording(src)
-        n_meas = args.n_measurement if args.n_measurement is not None else PAPER_N_MEASUREMENT
-        run = run_recording(rec, measurement_markers=args.measurement_markers, n_measurement=n_meas, seed=args.seed,
-                            horizons_s=(0.05, 0.1, 0.2, 0.5), preset_name=args.preset,
-                            progress=_Progress("run"), **_model_params(args))
-        results = run.results
+        model = with_excitation_omega(model, args.omega_hz, hint_hz=rec.meta.excitation_hz)
+        results = run_recording(rec, model, measurement_markers=args.measurement_markers,
+                                n_measurement=args.n_measurement, seed=args.seed,
+                                horizons_s=(0.05, 0.1, 0.2, 0.5), progress=_Progress("run")).results
         Path(args.report).mkdir(parents=True, exist_ok=True)
         save_results(Path(args.report) / "results.npz", results)
         truth = rec.truth
         title = f"Evaluation of {src}"
-    elif "prior_mm" in np.load(src).files:
+    elif "prior_mm" in read_npz(src):
         results = load_results(src)
         title = f"Evaluation of {src.name}"
     else:  # a tracks file: run the estimator over it first, then score against the measurements
-        from vision.formats import load_tracks
-
-        from .pipeline import run_tracks
-
         tracks = load_tracks(src)
-        n_meas = args.n_measurement
-        if args.measurement_markers is None and n_meas is None:
-            n_meas = min(PAPER_N_MEASUREMENT, tracks.n_markers)
+        measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
+        model = with_excitation_omega(model, args.omega_hz, t=tracks.t, measured=measured)
         dt = float(np.median(np.diff(tracks.t)))
-        results = run_tracks(tracks, measurement_markers=args.measurement_markers, n_measurement=n_meas,
-                             seed=args.seed, horizons_s=(dt, 0.5), preset_name=args.preset,
-                             **_auto_omega(args, tracks, _model_params(args)))
+        results = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
+                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=(dt, 0.5)).results
         Path(args.report).mkdir(parents=True, exist_ok=True)
         save_results(Path(args.report) / "results.npz", results)
         title = f"Evaluation of the tracks {src.name}"
     if args.truth:
         truth = load_truth(args.truth, results.t.size)
-    metrics = evaluate(results, truth, skip_s=args.skip, point=args.point)
-    path = write_report(results, metrics, args.report, title=title)
-    print_table(metrics)
+    ev = evaluate(results, truth, skip_s=args.skip, point=args.point)
+    path = write_report(results, ev, args.report, title=title)
+    print_table(ev)
     print(f"wrote {path}, {Path(args.report) / 'metrics.json'} and figures")
     return 0
 
@@ -288,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_options(run)
     run.set_defaults(func=_cmd_run)
 
-    from vision.simulator.scene import PRESETS as SIM_PRESETS
+    from simulator import SIM_PRESETS
 
     sim = sub.add_parser("simulate", help="generate a synthetic stereo recording with ground truth")
     sim.add_argument("--preset", default="paper", choices=sorted(SIM_PRESETS))

@@ -1,38 +1,87 @@
 """The headless pipeline: measurements in, the estimator over every frame, results out.
 
-This is what ``membrane run`` and the app drive; it imports no GUI code, so tests and
-benchmarks run it directly.
+This is what ``membrane run``, ``membrane evaluate``, the app and the benchmarks drive; it
+imports no GUI code, so tests run it directly. Both kinds of input go through the one frame
+loop :func:`estimator.run_filter`: a tracks file supplies the measured deflections as an
+array, a recording supplies them frame by frame from the model-guided tracker (Fig. 4 of
+the paper). The policies a run needs are decided here, once: the excitation frequency it
+starts with (:func:`excitation_omega`), the membrane geometry of tracks
+(:func:`marker_geometry`) and how a results file is assembled (:func:`assemble_results`).
 """
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict
+import math
+from dataclasses import dataclass
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
-from estimator import MembraneConfig, MembraneEstimator, choose_measurement_markers, preset
-from vision.formats import Results, Tracks
-from vision.geometry import DEFAULT_RADIUS_MARGIN, MembraneFrame, fit_frame_to_points
+from estimator import FilterRun, MembraneConfig, ModelParams, dominant_omega, run_filter, select_measurement
+from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Results, Tracks, fit_frame_to_points
 
-__all__ = ["marker_geometry", "select_measurement", "make_config", "run_estimator", "run_tracks", "ahead_predictions",
-           "recording_calibration", "track_only", "run_recording", "RecordingRun"]
+__all__ = ["MarkerGeometry", "RunResult", "marker_geometry", "make_config", "excitation_omega", "with_excitation_omega",
+           "assemble_results",
+           "run_tracks", "run_recording", "recording_calibration", "track_only", "DEFAULT_HORIZONS_S"]
+
+#: Leads of ``ahead_mm`` when none are asked for, s.
+DEFAULT_HORIZONS_S = (0.05, 0.1, 0.2)
 
 
-def marker_geometry(tracks: Tracks, *, radius_margin: float = DEFAULT_RADIUS_MARGIN):
+@dataclass(frozen=True, eq=False)
+class MarkerGeometry:
+    """Where the markers of a run are.
+
+    Attributes
+    ----------
+    frame : MembraneFrame
+    xy_mm : ndarray of shape (n_markers, 2)
+        Membrane coordinates of each marker.
+    measured_mm : ndarray of shape (F, n_markers)
+        Measured deflection, NaN where the marker is missing.
+    """
+
+    frame: MembraneFrame
+    xy_mm: np.ndarray
+    measured_mm: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class RunResult:
+    """A run's result: the results file and everything behind it.
+
+    Attributes
+    ----------
+    results : formats.Results
+        What ``membrane run`` writes.
+    filter : estimator.FilterRun
+        Everything the filter computed (states, covariances if kept, log-likelihoods).
+    config : estimator.MembraneConfig
+    tracks : formats.Tracks
+        The measured marker positions (for a recording: with the image measurements in
+        ``extra``, as ``membrane track`` writes them).
+    frame_tracks : list of vision.FrameTracks or None
+        Recordings only: per frame, the measured and predicted image positions and windows.
+    calibration : vision.StereoCalibration or None
+        Recordings only.
+    markers : vision.MarkerMap or None
+        Recordings only: the tracked markers' rest positions.
+    """
+
+    results: Results
+    filter: FilterRun
+    config: MembraneConfig
+    tracks: Tracks
+    frame_tracks: list | None = None
+    calibration: object | None = None
+    markers: object | None = None
+
+
+def marker_geometry(tracks: Tracks, *, radius_margin: float = DEFAULT_RADIUS_MARGIN) -> MarkerGeometry:
     """Membrane frame, marker membrane coordinates and measured deflections of tracks.
 
     Each marker's ``(x, y)`` is its mean position over the frames where it was seen,
     projected into the rim plane. Without a frame in the file, the plane is fitted through
-    the markers' mean positions (:func:`vision.geometry.fit_frame_to_points`).
-
-    Returns
-    -------
-    frame : MembraneFrame
-    xy : ndarray of shape (M, 2)
-    measured : ndarray of shape (F, M)
-        Deflection, NaN where the marker is missing.
+    the markers' mean positions (:func:`formats.fit_frame_to_points`).
     """
     seen = tracks.available()
     never = np.flatnonzero(~seen.any(axis=0))
@@ -43,26 +92,11 @@ def marker_geometry(tracks: Tracks, *, radius_margin: float = DEFAULT_RADIUS_MAR
     frame = tracks.frame if tracks.frame is not None else fit_frame_to_points(mean_pos, radius_margin=radius_margin)
     xy, _ = frame.to_membrane(mean_pos)
     _, u = frame.to_membrane(tracks.position_mm)
-    return frame, xy, np.where(seen, u, np.nan)
+    return MarkerGeometry(frame, xy, np.where(seen, u, np.nan))
 
 
-def select_measurement(n_markers: int, *, markers=None, n_measurement: int | None = None, seed: int = 0):
-    """Indices of the measurement (collocation) markers: explicit, or ``n_measurement`` at random."""
-    if markers is not None:
-        idx = tuple(int(i) for i in markers)
-        bad = [i for i in idx if not 0 <= i < n_markers]
-        if bad:
-            raise ValueError(f"measurement markers {bad} do not exist (markers are 0..{n_markers - 1})")
-        return idx
-    if n_measurement is None:
-        return tuple(range(n_markers))
-    if n_measurement > n_markers:
-        raise ValueError(f"--n-measurement {n_measurement} is more than the {n_markers} markers in the data")
-    return choose_measurement_markers(n_markers, n_measurement, seed)
-
-
-def make_config(xy: np.ndarray, frame: MembraneFrame, measurement, *, preset_name: str = "paper", **params) -> MembraneConfig:
-    """An estimator config for markers at membrane coordinates ``xy`` (M, 2)."""
+def make_config(xy: np.ndarray, frame: MembraneFrame, measurement, model: ModelParams) -> MembraneConfig:
+    """An estimator config of ``model`` for markers at membrane coordinates ``xy`` (n_markers, 2)."""
     r = np.hypot(xy[:, 0], xy[:, 1])
     outside = np.flatnonzero(r >= frame.radius_mm)
     if outside.size:
@@ -70,130 +104,66 @@ def make_config(xy: np.ndarray, frame: MembraneFrame, measurement, *, preset_nam
             f"markers {outside.tolist()} lie at r = {r[outside].round(2).tolist()} mm, outside the membrane "
             f"radius {frame.radius_mm:.2f} mm"
         )
-    params = {k: v for k, v in params.items() if v is not None}
-    return preset(preset_name, marker_r_mm=r, marker_phi=np.arctan2(xy[:, 1], xy[:, 0]),
-                  measurement=tuple(measurement), radius_mm=frame.radius_mm, **params)
+    return MembraneConfig.from_model(model, marker_r_mm=r, marker_phi=np.arctan2(xy[:, 1], xy[:, 0]),
+                                     measurement=tuple(measurement), radius_mm=frame.radius_mm)
 
 
-def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray, horizons_s) -> np.ndarray:
-    """Predictions of frame k from the data up to ``t_k - h`` for each horizon ``h``.
+def excitation_omega(option, *, hint_hz: float | None = None, t: np.ndarray | None = None,
+                     measured: np.ndarray | None = None, log=print) -> float | None:
+    """The excitation fundamental (rad/s) a run starts with: the one place this is decided.
 
-    The prediction starts from the posterior state of the last frame ``j`` with
-    ``t_j <= t_k - h`` (so the actual lead ``t_k - t_j`` is at least ``h``) and uses the
-    model and, for ``setpoint``, the excitation fitted at ``j``. NaN where no such frame.
+    ``option`` is the user's choice: a frequency in Hz, ``'auto'`` or None.
 
-    Returns
-    -------
-    ndarray of shape (H, F, n_markers)
+    - a frequency: that one;
+    - ``'auto'``: the spectral peak of the measured deflections ``measured`` at times ``t``
+      (:func:`estimator.dominant_omega`); without measurements, the recording's hint;
+    - None: the recording's ``excitation_hz`` hint when there is one.
+
+    Returns None when nothing decides it: the model's own default (the preset's) stays.
     """
-    horizons = np.asarray(horizons_s, dtype=np.float64)
-    out = np.full((horizons.size, t.size, est.config.n_markers), np.nan)
-    n_ef = est.n_ef
-    for h, lead in enumerate(horizons):
-        j = np.searchsorted(t, t - lead + 1e-9, side="right") - 1
-        ok = np.flatnonzero(j >= 0)
-        if not ok.size:
-            continue
-        dt = t[ok] - t[j[ok]]
-        keys = np.round(dt * 1e12).astype(np.int64)
-        for key in np.unique(keys):
-            sel = ok[keys == key]
-            Phi_a = est.dynamics.transition(key * 1e-12)[:n_ef]
-            out[h, sel] = (states[j[sel]] @ Phi_a.T) @ est.H_markers.T
-    return out
+    if option is not None and option != "auto":
+        return 2 * math.pi * float(option)
+    if option == "auto" and measured is not None:
+        omega = dominant_omega(t, measured)
+        log(f"--omega-hz auto: {omega / (2 * math.pi):.4f} Hz (the measurements' spectral peak)")
+        return omega
+    if hint_hz is not None:
+        log(f"excitation frequency {hint_hz:g} Hz from recording.json")
+        return 2 * math.pi * float(hint_hz)
+    return None
 
 
-class _FilterLog:
-    """Per-frame outputs of an estimator run, recorded the same way by every run loop."""
-
-    def __init__(self, est: MembraneEstimator, F: int, M: int, keep_covariance: bool = False):
-        self.prior, self.prior_std = np.empty((F, M)), np.empty((F, M))
-        self.post, self.post_std = np.empty((F, M)), np.empty((F, M))
-        self.used, self.rejected = np.zeros((F, M), bool), np.zeros((F, M), bool)
-        self.ll = np.empty(F)
-        self.states = np.empty((F, est.x.size))
-        self.cov = np.empty((F, est.n_ef, est.n_ef)) if keep_covariance else None
-        self.meas = list(est.config.measurement)
-
-    def predict(self, k: int, est: MembraneEstimator, t: float):
-        self.prior[k], self.prior_std[k] = est.estimate(t, return_std=True)
-        return self.prior[k], self.prior_std[k]
-
-    def update(self, k: int, est: MembraneEstimator, u_markers: np.ndarray, t: float) -> None:
-        report = est.update(u_markers[self.meas], None, t)
-        self.post[k], self.post_std[k] = est.deflection_at(est.H_markers)
-        self.used[k, self.meas], self.rejected[k, self.meas] = report.used, report.rejected
-        self.ll[k] = report.log_likelihood
-        self.states[k] = est.x
-        if self.cov is not None:
-            self.cov[k] = est.P[: est.n_ef, : est.n_ef]
-
-    def arrays(self, est: MembraneEstimator, t: np.ndarray, horizons_s) -> dict:
-        out = dict(prior_mm=self.prior, prior_std_mm=self.prior_std, posterior_mm=self.post,
-                   posterior_std_mm=self.post_std, ahead_mm=ahead_predictions(est, t, self.states, horizons_s),
-                   used=self.used, rejected=self.rejected, log_likelihood=self.ll, states=self.states, estimator=est)
-        if self.cov is not None:
-            out["alpha_cov"] = self.cov
-        return out
+def with_excitation_omega(model: ModelParams, option=None, *, hint_hz: float | None = None,
+                          t: np.ndarray | None = None, measured: np.ndarray | None = None, log=print) -> ModelParams:
+    """``model`` with the frequency :func:`excitation_omega` decides (unchanged when nothing decides)."""
+    omega = excitation_omega(option, hint_hz=hint_hz, t=t, measured=measured, log=log)
+    return model if omega is None else model.replace(omega=omega)
 
 
-def run_estimator(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, horizons_s=(0.05, 0.1, 0.2),
-                  keep_covariance: bool = False, should_stop=None, progress=None):
-    """Run the filter over all frames.
-
-    Parameters
-    ----------
-    config : MembraneConfig
-    t : ndarray of shape (F,)
-    measured : ndarray of shape (F, n_markers)
-        Measured deflection of every marker, NaN where missing; only the measurement
-        markers are fed to the filter.
-
-    keep_covariance : bool
-        Also return ``alpha_cov`` (F, N_EF, N_EF), the posterior covariance of the modal
-        amplitudes per frame (for standard deviations anywhere on the membrane).
-    should_stop : callable, optional
-        Checked every 64 frames; when it returns True the run stops and None is returned.
-    progress : callable(done, total), optional
-
-    Returns
-    -------
-    dict of arrays: ``prior_mm``, ``prior_std_mm``, ``posterior_mm``, ``posterior_std_mm``,
-    ``ahead_mm``, ``used``, ``rejected``, ``log_likelihood``, ``states`` (and ``alpha_cov``).
-    """
-    est = MembraneEstimator(config)
-    F, M = measured.shape
-    log = _FilterLog(est, F, M, keep_covariance)
-    with threadpool_limits(1, user_api="blas"):
-        for k in range(F):
-            if should_stop is not None and k % 64 == 0:
-                if should_stop():
-                    return None
-                if progress is not None:
-                    progress(k, F)
-            log.predict(k, est, t[k])
-            log.update(k, est, measured[k], t[k])
-        return log.arrays(est, t, horizons_s)
-
-
-def run_tracks(tracks: Tracks, *, measurement_markers=None, n_measurement: int | None = None, seed: int = 0,
-               horizons_s=(0.05, 0.1, 0.2), radius_margin: float = DEFAULT_RADIUS_MARGIN,
-               preset_name: str = "paper", **params) -> Results:
-    """``membrane run`` on tracks: frame, measurement selection, filter, results."""
-    frame, xy, measured = marker_geometry(tracks, radius_margin=radius_margin)
-    meas = select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
-    config = make_config(xy, frame, meas, preset_name=preset_name, **params)
-    out = run_estimator(config, tracks.t, measured, horizons_s=horizons_s)
-    is_meas = np.zeros(tracks.n_markers, bool)
-    is_meas[list(meas)] = True
-    cfg_json = json.dumps({k: v for k, v in asdict(config).items()})
+def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measured: np.ndarray, *,
+                     tracking_rejected: np.ndarray | None = None) -> Results:
+    """The results file of a run: the one place it is assembled."""
+    cfg = run.config
+    is_meas = np.zeros(cfg.n_markers, bool)
+    is_meas[list(cfg.measurement)] = True
     return Results(
-        t=tracks.t, frame=frame, marker_xy_mm=xy, marker_rest_mm=frame.to_world(xy), is_measurement=is_meas,
-        measured_mm=measured, prior_mm=out["prior_mm"], posterior_mm=out["posterior_mm"],
-        prior_std_mm=out["prior_std_mm"], horizons_s=np.asarray(horizons_s, dtype=np.float64), ahead_mm=out["ahead_mm"],
-        extra=dict(posterior_std_mm=out["posterior_std_mm"], used=out["used"], rejected=out["rejected"],
-                   log_likelihood=out["log_likelihood"], config_json=np.array(cfg_json)),
+        t=run.t, frame=frame, marker_xy_mm=np.asarray(xy, float), marker_rest_mm=frame.to_world(xy),
+        is_measurement=is_meas, measured_mm=measured, prior_mm=run.prior_mm, posterior_mm=run.posterior_mm,
+        prior_std_mm=run.prior_std_mm, horizons_s=run.horizons_s, ahead_mm=run.ahead_mm,
+        log_likelihood=run.log_likelihood, rejected=run.rejected, params_json=cfg.to_json(),
+        posterior_std_mm=run.posterior_std_mm, used=run.used, tracking_rejected=tracking_rejected,
     )
+
+
+def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
+               seed: int = 0, horizons_s=DEFAULT_HORIZONS_S,
+               radius_margin: float = DEFAULT_RADIUS_MARGIN) -> RunResult:
+    """``membrane run`` on tracks: frame, measurement selection, filter, results."""
+    geo = marker_geometry(tracks, radius_margin=radius_margin)
+    meas = select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
+    config = make_config(geo.xy_mm, geo.frame, meas, model)
+    run = run_filter(config, tracks.t, geo.measured_mm, horizons_s=horizons_s)
+    return RunResult(assemble_results(run, geo.frame, geo.xy_mm, geo.measured_mm), run, config, tracks)
 
 
 # ----------------------------------------------------------------------------- recordings
@@ -212,14 +182,15 @@ def recording_calibration(rec, *, log=print):
     return cal, report
 
 
-def _tracks_from(frame, markers, t, positions, frames_tracks) -> Tracks:
+def _tracks_from(frame, markers, t, frame_tracks) -> Tracks:
+    """Tracks of a tracked recording, with the image measurements as extra arrays."""
     extra = dict(
         marker_rest_xy_mm=markers.xy_mm,
-        uv_left=np.stack([f.uv_left for f in frames_tracks]),
-        uv_right=np.stack([f.uv_right for f in frames_tracks]),
-        source=np.stack([f.source for f in frames_tracks]),
+        uv_left=np.stack([f.uv_left for f in frame_tracks]),
+        uv_right=np.stack([f.uv_right for f in frame_tracks]),
+        source=np.stack([f.source for f in frame_tracks]),
     )
-    return Tracks(np.asarray(t, float), positions, frame, extra)
+    return Tracks(np.asarray(t, float), np.stack([f.position_mm for f in frame_tracks]), frame, extra)
 
 
 def track_only(rec, *, progress=None, log=print) -> Tracks:
@@ -231,83 +202,48 @@ def track_only(rec, *, progress=None, log=print) -> Tracks:
     log(f"rim: centre {np.round(frame.center_mm, 2).tolist()} mm, radius {frame.radius_mm:.2f} mm; "
         f"{len(markers)} markers")
     ft = track_recording(rec, cal, frame, markers, params, progress=progress)
-    return _tracks_from(frame, markers, rec.t, np.stack([f.position_mm for f in ft]), ft)
+    return _tracks_from(frame, markers, rec.t, ft)
 
 
-class RecordingRun:
-    """A recording tracked with the estimator in the loop (Fig. 4 of the paper).
+def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
+                  seed: int = 0, horizons_s=DEFAULT_HORIZONS_S, progress=None, log=print) -> RunResult:
+    """``membrane run REC``: calibration, rim and markers, model-guided tracking, estimation.
 
-    Attributes
-    ----------
-    tracks : Tracks
-        The measured marker positions (and per-frame image measurements in ``extra``).
-    results : Results
-    frame_tracks : list of FrameTracks
-        Per frame: measured and predicted image positions and search windows.
+    ``model.omega`` is used as given (see :func:`excitation_omega` for the recording's hint).
     """
-
-    def __init__(self, tracks, results, frame_tracks, config, calibration, markers):
-        self.tracks, self.results, self.frame_tracks = tracks, results, frame_tracks
-        self.config, self.calibration, self.markers = config, calibration, markers
-
-
-def run_recording(rec, *, measurement_markers=None, n_measurement: int | None = 30, seed: int = 0,
-                  horizons_s=(0.05, 0.1, 0.2), preset_name: str = "paper", progress=None, log=print,
-                  **params) -> RecordingRun:
-    """``membrane run REC``: calibration, rim and markers, model-guided tracking, estimation."""
     import cv2
 
     from vision.tracking import StereoTracker, initialise
 
     cal, _ = recording_calibration(rec, log=log)
     frame, markers, tparams = initialise(rec, cal)
-    M = len(markers)
-    hint = rec.meta.get("excitation_hz")
-    if params.get("omega") is None and isinstance(hint, (int, float)) and hint > 0:
-        params["omega"] = 2 * np.pi * float(hint)  # the recording's hint, not the preset's rate
-        log(f"excitation frequency {hint} Hz from recording.json")
-    if n_measurement is not None and measurement_markers is None:
-        n_measurement = min(n_measurement, M)
-    meas = select_measurement(M, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
-    config = make_config(markers.xy_mm, frame, meas, preset_name=preset_name, **params)
-    est = MembraneEstimator(config)
-    diameter = float((rec.meta.get("membrane") or {}).get("marker_diameter_mm", 5.0))
-    tracker = StereoTracker(cal, frame, markers, tparams, marker_diameter_mm=diameter)
+    n_markers = len(markers)
+    meas = select_measurement(n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
+    config = make_config(markers.xy_mm, frame, meas, model)
+    tracker = StereoTracker(cal, frame, markers, tparams, marker_diameter_mm=rec.marker_diameter_mm)
     F = rec.n_frames
-    t = rec.t
-    measured = np.full((F, M), np.nan)
-    positions = np.full((F, M, 3), np.nan)
-    log = _FilterLog(est, F, M)
+    measured = np.full((F, n_markers), np.nan)
     frame_tracks = []
-    meas_idx = list(meas)
+    images = rec.iter_gray()
+
+    def measure(k, prior, prior_std):
+        left, right = next(images)
+        ft = tracker.track(left, right, float(rec.t[k]), prior, prior_std)
+        frame_tracks.append(ft)
+        if ft.measured.any():
+            measured[k, ft.measured] = frame.to_membrane(ft.position_mm[ft.measured])[1]
+        if progress is not None:
+            progress(k + 1, F)
+        return measured[k]
+
     cv2_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        with threadpool_limits(1, user_api="blas"):
-            for k, (left, right) in enumerate(rec.iter_gray()):
-                prior, prior_std = log.predict(k, est, t[k])
-                ft = tracker.track(left, right, float(t[k]), prior, prior_std)
-                frame_tracks.append(ft)
-                positions[k] = ft.position_mm
-                ok = ft.measured
-                if ok.any():
-                    measured[k, ok] = frame.to_membrane(ft.position_mm[ok])[1]
-                log.update(k, est, measured[k], t[k])
-                if progress is not None:
-                    progress(k + 1, F)
-            out = log.arrays(est, t, horizons_s)
+        run = run_filter(config, rec.t, measure=measure, horizons_s=horizons_s)
     finally:
         cv2.setNumThreads(cv2_threads)
-    is_meas = np.zeros(M, bool)
-    is_meas[meas_idx] = True
-    tracks = _tracks_from(frame, markers, t, positions, frame_tracks)
-    results = Results(
-        t=np.asarray(t, float), frame=frame, marker_xy_mm=markers.xy_mm, marker_rest_mm=frame.to_world(markers.xy_mm),
-        is_measurement=is_meas, measured_mm=measured, prior_mm=out["prior_mm"], posterior_mm=out["posterior_mm"],
-        prior_std_mm=out["prior_std_mm"], horizons_s=np.asarray(horizons_s, float), ahead_mm=out["ahead_mm"],
-        extra=dict(posterior_std_mm=out["posterior_std_mm"], used=out["used"], rejected=out["rejected"],
-                   log_likelihood=out["log_likelihood"],
-                   tracking_rejected=np.stack([f.rejected for f in frame_tracks]),
-                   config_json=np.array(json.dumps(asdict(config)))),
-    )
-    return RecordingRun(tracks, results, frame_tracks, config, cal, markers)
+        images.close()
+    results = assemble_results(run, frame, markers.xy_mm, measured,
+                               tracking_rejected=np.stack([f.rejected for f in frame_tracks]))
+    return RunResult(results, run, config, _tracks_from(frame, markers, rec.t, frame_tracks), frame_tracks, cal,
+                     markers)

@@ -29,7 +29,7 @@ def recordings_dir() -> Path:
 
 def ensure_sample_recording(path: Path | None = None, *, seconds: float = SAMPLE_SECONDS) -> Path:
     """The sample recording's directory, generated first if it is not there."""
-    from vision.simulator import simulate_recording
+    from simulator import simulate_recording
 
     path = Path(path) if path is not None else recordings_dir() / "sample"
     if (path / "recording.json").is_file():

@@ -4,70 +4,149 @@
 processed once: detections, identities and measured deflections are cached), then every
 model change re-runs only the estimator over the cached measurements, in a background
 thread; the latest change wins (older runs stop early and their results are dropped). The
-GUI reads :meth:`frame_view` and :meth:`point_series`; everything here is testable without
-a browser.
+GUI reads :meth:`Session.frame_view`, :meth:`Session.point_series` and
+:meth:`Session.marker_series`; everything here is testable without a browser.
 """
 
 from __future__ import annotations
 
 import math
 import threading
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from estimator import METHODS, MembraneEstimator, ModalBasis, disk_mesh
+from estimator import (FilterRun, MembraneConfig, MembraneEstimator, ModalBasis, ModelParams, deflection_series,
+                       disk_mesh, modal_std, run_filter, select_measurement)
 from vision.recording import Recording
 
-from .pipeline import make_config, run_estimator, run_recording, select_measurement
+from .evaluation.metrics import DEFAULT_SKIP_S, ErrorStats, error_stats
+from .pipeline import make_config, run_recording, with_excitation_omega
 
-__all__ = ["ModelParams", "Session", "FrameView"]
+__all__ = ["Selection", "PanelMetrics", "SessionModel", "FrameView", "PointSeries", "MarkerSeries", "Session",
+           "COLOR_BY"]
+
+#: What the membrane can be coloured by.
+COLOR_BY = ("deflection", "std")
 
 
 @dataclass(frozen=True)
-class ModelParams:
-    """Everything the user can tune in the app (units as in :class:`estimator.MembraneConfig`)."""
+class Selection:
+    """Which markers are measurement (collocation) points: ``n_measurement`` chosen at random
+    with ``seed`` (None: the default, :func:`estimator.select_measurement`)."""
 
-    M: int = 3
-    N: int = 3
-    mu: float = 950.0
-    d: float = 0.1
-    rho: float = 0.08
-    omega_hz: float | None = None   # None: the recording's excitation_hz hint, else the preset's 0.653
-    n_tp: int = 5
-    n_te: int = 1
-    sigma_w: float = 0.5
-    sigma_v_mm: float = 0.3
-    sigma_theta: float = 0.5
-    method: str = "augmented"
-    n_measurement: int = 30
+    n_measurement: int | None = None
     seed: int = 0
 
-    def config_kwargs(self) -> dict:
-        d = asdict(self)
-        d.pop("n_measurement")
-        d.pop("seed")
-        hz = d.pop("omega_hz")
-        d["omega"] = None if hz is None else 2 * math.pi * hz
-        return d
+
+@dataclass(frozen=True)
+class PanelMetrics:
+    """The app panel's numbers, after the start-up (``skip_s``), against ``reference``.
+
+    ``held_out`` and ``measurement`` are the one-frame-ahead errors (the paper's), and
+    ``held_out_100ms`` the held-out error 0.1 s ahead; ``available_per_frame`` the
+    measurements that entered the filter per frame.
+    """
+
+    reference: str
+    skip_s: float
+    held_out: ErrorStats
+    measurement: ErrorStats
+    held_out_100ms: ErrorStats
+    available_per_frame: float
+
+
+@dataclass(frozen=True, eq=False)
+class SessionModel:
+    """A model installed in the session and everything computed from it.
+
+    Attributes
+    ----------
+    model : ModelParams
+    selection : Selection
+        With ``n_measurement`` resolved to a number.
+    config : MembraneConfig
+    run : FilterRun
+        The run over the cached measurements (with ``alpha_cov``).
+    basis : ModalBasis
+    mesh_psi : ndarray of shape (V, N_EF)
+        Eigenfunctions at the mesh vertices.
+    is_measurement : ndarray of bool, shape (n_markers,)
+    metrics : PanelMetrics
+    """
+
+    model: ModelParams
+    selection: Selection
+    config: MembraneConfig
+    run: FilterRun
+    basis: ModalBasis
+    mesh_psi: np.ndarray
+    is_measurement: np.ndarray
+    metrics: PanelMetrics
 
 
 @dataclass(frozen=True, eq=False)
 class FrameView:
-    """What the GUI shows for one frame (world frame, mm)."""
+    """What the GUI shows for one frame (world frame, mm; n_markers markers, V mesh vertices).
+
+    Attributes
+    ----------
+    k : int
+    t : float
+    mesh_vertices : ndarray of shape (V, 3)
+        The reconstructed membrane.
+    mesh_faces : ndarray of int, shape (T, 3)
+    mesh_mean, mesh_std : ndarray of shape (V,)
+        Posterior deflection and its standard deviation at the vertices.
+    color_by : str
+        What ``mesh_values`` is (one of :data:`COLOR_BY`).
+    mesh_values : ndarray of shape (V,)
+        The values to colour the mesh by.
+    measured : ndarray of shape (n_markers, 3)
+        Measured marker positions, NaN where not measured.
+    predicted, posterior : ndarray of shape (n_markers, 3)
+        The prior (prediction before this frame's update) and the posterior.
+    truth : ndarray of shape (n_markers, 3) or None
+        True positions when known.
+    is_measurement : ndarray of bool, shape (n_markers,)
+    rejected : ndarray of bool, shape (n_markers,)
+        Rejected by the tracking gates or the filter's gate.
+    """
 
     k: int
     t: float
-    mesh_vertices: np.ndarray      # (V, 3) the reconstructed membrane
-    mesh_faces: np.ndarray         # (T, 3)
-    mesh_mean: np.ndarray          # (V,) deflection
-    mesh_std: np.ndarray           # (V,)
-    measured: np.ndarray           # (M, 3) measured marker positions, NaN where not measured
-    predicted: np.ndarray          # (M, 3) prior (prediction before this frame's update)
-    posterior: np.ndarray          # (M, 3)
-    truth: np.ndarray | None       # (M, 3) true positions when known
-    is_measurement: np.ndarray     # (M,) bool
-    rejected: np.ndarray           # (M,) rejected by tracking gates or the filter's gate
+    mesh_vertices: np.ndarray
+    mesh_faces: np.ndarray
+    mesh_mean: np.ndarray
+    mesh_std: np.ndarray
+    color_by: str
+    mesh_values: np.ndarray
+    measured: np.ndarray
+    predicted: np.ndarray
+    posterior: np.ndarray
+    truth: np.ndarray | None
+    is_measurement: np.ndarray
+    rejected: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class PointSeries:
+    """Posterior deflection over time at a membrane point: ``t``, ``mean``, ``std``, each (F,)."""
+
+    t: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerSeries:
+    """One marker over time, each (F,): measured (NaN where missing), prior, posterior, truth (or None)."""
+
+    t: np.ndarray
+    measured: np.ndarray
+    prior: np.ndarray
+    posterior: np.ndarray
+    truth: np.ndarray | None
 
 
 class Session:
@@ -76,12 +155,18 @@ class Session:
     Parameters
     ----------
     recording : path
-    params : ModelParams
+    model : ModelParams, optional
+        Default: the preset, with the frequency of the recording's ``excitation_hz`` hint.
+    selection : Selection
     log : callable
+    progress : callable(done, total), optional
+        Progress of the initial tracking.
+    mesh : (n_rings, n_sectors)
     """
 
-    def __init__(self, recording, params: ModelParams = ModelParams(), *, log=print, progress=None, mesh=(12, 48)):
-        self.recording = Recording(recording)
+    def __init__(self, recording, model: ModelParams | None = None, selection: Selection = Selection(), *,
+                 log=print, progress=None, mesh=(12, 48)):
+        self.recording = rec = Recording(recording)
         self._lock = threading.RLock()
         self._generation = 0
         self.log = log
@@ -89,19 +174,17 @@ class Session:
         self.progress = 0.0
         self.last_error: str | None = None
         self.listeners: list = []
-        rec = self.recording
-        if params.omega_hz is None:
-            hint = rec.meta.get("excitation_hz")
-            params = replace(params, omega_hz=float(hint) if isinstance(hint, (int, float)) and hint > 0 else 0.653)
-        kw = params.config_kwargs()
-        run = run_recording(rec, n_measurement=params.n_measurement, seed=params.seed, progress=progress, log=log, **kw)
+        if model is None:
+            model = with_excitation_omega(ModelParams(), hint_hz=rec.meta.excitation_hz, log=log)
+        run = run_recording(rec, model, n_measurement=selection.n_measurement, seed=selection.seed,
+                            progress=progress, log=log)
         self.calibration, self.markers = run.calibration, run.markers
         self.frame = run.results.frame
         self.t = run.results.t
-        self.measured = run.results.measured_mm                       # (F, M) the cached measurements
-        self.positions = run.tracks.position_mm                        # (F, M, 3)
+        self.measured = run.results.measured_mm                       # (F, n_markers) the cached measurements
+        self.positions = run.tracks.position_mm                        # (F, n_markers, 3)
         self.frame_tracks = run.frame_tracks
-        self.tracking_rejected = run.results.extra["tracking_rejected"]
+        self.tracking_rejected = run.results.tracking_rejected
         self.xy = run.results.marker_xy_mm
         self.truth_deflection = None
         if rec.truth is not None:
@@ -111,12 +194,7 @@ class Session:
             if np.all(ids >= 0) and rec.truth.t.shape == self.t.shape:
                 self.truth_deflection = self.frame.to_membrane(rec.truth.position_mm[:, ids])[1]
         self.mesh_xy, self.mesh_faces = disk_mesh(self.frame.radius_mm, *mesh)
-        if params.n_measurement > self.n_markers:  # a recording with fewer markers than asked for
-            log(f"{params.n_measurement} measurement points asked for, the recording has {self.n_markers} markers: "
-                f"using {self.n_markers - 1} and holding one out" if self.n_markers > 1 else "")
-            params = replace(params, n_measurement=max(1, self.n_markers - 1))
-        self.params = params
-        self._install(self._compute(params, None))
+        self.current: SessionModel = self._compute(model, selection, None)
 
     # --------------------------------------------------------------------- model
     @property
@@ -127,20 +205,26 @@ class Session:
     def n_markers(self) -> int:
         return self.xy.shape[0]
 
-    def validate(self, params: ModelParams):
-        """The config for ``params``; a ValueError naming the problem when they are invalid."""
-        if params.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {params.method!r}")
-        if not 1 <= params.n_measurement <= self.n_markers:
-            raise ValueError(f"measurement points: {params.n_measurement} is not between 1 and the "
-                             f"{self.n_markers} markers")
-        meas = select_measurement(self.n_markers, n_measurement=params.n_measurement, seed=params.seed)
-        cfg = make_config(self.xy, self.frame, meas, **params.config_kwargs())
-        MembraneEstimator(cfg)  # builds the collocation system: too few points is an error here
-        return cfg
+    @property
+    def model(self) -> ModelParams:
+        return self.current.model
 
-    def _compute(self, params: ModelParams, generation: int | None):
-        cfg = self.validate(params)
+    @property
+    def selection(self) -> Selection:
+        return self.current.selection
+
+    def validate(self, model: ModelParams, selection: Selection) -> tuple[MembraneConfig, Selection]:
+        """The config for ``model`` and ``selection`` (resolved); a ValueError naming the problem
+        when they are invalid."""
+        if not isinstance(model, ModelParams):
+            raise ValueError(f"expected ModelParams, got {type(model).__name__}")
+        meas = select_measurement(self.n_markers, n_measurement=selection.n_measurement, seed=selection.seed)
+        cfg = make_config(self.xy, self.frame, meas, model.model())
+        MembraneEstimator(cfg)  # builds the collocation system: a degenerate arrangement is an error here
+        return cfg, replace(selection, n_measurement=len(meas))
+
+    def _compute(self, model: ModelParams, selection: Selection, generation: int | None) -> SessionModel | None:
+        cfg, selection = self.validate(model, selection)
 
         def stop():
             return generation is not None and generation != self._generation
@@ -148,34 +232,26 @@ class Session:
         def prog(done, total):
             self.progress = done / max(total, 1)
 
-        out = run_estimator(cfg, self.t, self.measured, horizons_s=(0.1,), keep_covariance=True,
-                            should_stop=stop, progress=prog)
-        if out is None:
+        run = run_filter(cfg, self.t, self.measured, horizons_s=(0.1,), keep_covariance=True, should_stop=stop,
+                         progress=prog)
+        if run is None:
             return None
-        est = out.pop("estimator")
-        out["config"] = cfg
-        out["params"] = params
-        out["basis"] = ModalBasis(cfg.M, cfg.N, cfg.radius_mm)
+        basis = ModalBasis(cfg.M, cfg.N, cfg.radius_mm)
         r = np.hypot(self.mesh_xy[:, 0], self.mesh_xy[:, 1])
-        out["mesh_psi"] = out["basis"].values(r, np.arctan2(self.mesh_xy[:, 1], self.mesh_xy[:, 0]))
-        out["is_measurement"] = np.isin(np.arange(self.n_markers), cfg.measurement)
-        out["n_ef"] = est.n_ef
-        out["metrics"] = self._metrics(out)
-        return out
+        is_meas = np.isin(np.arange(self.n_markers), cfg.measurement)
+        return SessionModel(model=model.model(), selection=selection, config=cfg, run=run, basis=basis,
+                            mesh_psi=basis.values(r, np.arctan2(self.mesh_xy[:, 1], self.mesh_xy[:, 0])),
+                            is_measurement=is_meas, metrics=self._metrics(run, is_meas))
 
-    def _install(self, out) -> None:
-        with self._lock:
-            self.current = out
-            self.params = out["params"]
-
-    def set_params(self, params: ModelParams, *, wait: bool = False) -> int:
+    def set_model(self, model: ModelParams, selection: Selection | None = None, *, wait: bool = False) -> int:
         """Validate (raising ValueError, the current model kept) and re-run in the background.
 
         Returns the generation number of the run; :attr:`listeners` are called as
         ``fn(generation, error)`` when its results are installed (``error`` None) or when it
         failed (``error`` the message; the last valid model stays). The latest call wins.
         """
-        self.validate(params)
+        selection = self.selection if selection is None else selection
+        self.validate(model, selection)
         with self._lock:
             self._generation += 1
             gen = self._generation
@@ -185,14 +261,15 @@ class Session:
         def work():
             error = None
             try:
-                out = self._compute(params, gen)
+                out = self._compute(model, selection, gen)
             except Exception as e:  # reported to the GUI, the last valid model kept
                 out, error = None, f"{type(e).__name__}: {e}"
                 self.last_error = error
             if gen != self._generation:
                 return  # a newer change has taken over
             if out is not None:
-                self._install(out)
+                with self._lock:
+                    self.current = out
             if out is not None or error is not None:
                 self.busy = False
                 self.progress = 1.0
@@ -205,68 +282,62 @@ class Session:
             th.join()
         return gen
 
-    def replace_params(self, **changes) -> int:
-        return self.set_params(replace(self.params, **changes))
+    def replace_model(self, **changes) -> int:
+        """:meth:`set_model` with some model parameters changed."""
+        return self.set_model(self.model.replace(**changes))
 
     # ------------------------------------------------------------------- reading
-    def _metrics(self, out) -> dict:
+    def _metrics(self, run: FilterRun, is_meas: np.ndarray) -> PanelMetrics:
         ref = self.truth_deflection if self.truth_deflection is not None else self.measured
-        held = ~out["is_measurement"]
-        rows = self.t >= self.t[0] + min(3.0, 0.3 * (self.t[-1] - self.t[0]))
-        res = {"reference": "truth" if self.truth_deflection is not None else "measured"}
-        for name, sel in (("held_out", held), ("measurement", ~held)):
-            e = np.abs(out["prior_mm"][rows][:, sel] - ref[rows][:, sel])
-            e = e[np.isfinite(e)]
-            res[name] = {"mean": float(e.mean()) if e.size else None, "max": float(e.max()) if e.size else None}
-        e = np.abs(out["ahead_mm"][0][rows][:, held] - ref[rows][:, held])
-        e = e[np.isfinite(e)]
-        res["held_out_100ms"] = float(e.mean()) if e.size else None
-        res["available_per_frame"] = float(out["used"].sum(axis=1).mean())
-        return res
+        # the evaluation's start-up (DEFAULT_SKIP_S), shortened on a short recording
+        skip = min(DEFAULT_SKIP_S, 0.3 * (self.t[-1] - self.t[0]))
+        rows = self.t >= self.t[0] + skip
+        return PanelMetrics(
+            reference="truth" if self.truth_deflection is not None else "measured", skip_s=float(skip),
+            held_out=error_stats(run.prior_mm, ref, ~is_meas, rows),
+            measurement=error_stats(run.prior_mm, ref, is_meas, rows),
+            held_out_100ms=error_stats(run.ahead_mm[0], ref, ~is_meas, rows),
+            available_per_frame=float(run.used.sum(axis=1).mean()))
 
-    def frame_view(self, k: int, *, color_by: str = "mean") -> FrameView:
-        """Everything the GUI draws for frame ``k``."""
+    def frame_view(self, k: int, *, color_by: str = "deflection") -> FrameView:
+        """Everything the GUI draws for frame ``k`` (clamped to the recording)."""
+        if color_by not in COLOR_BY:
+            raise ValueError(f"color_by must be one of {COLOR_BY}, got {color_by!r}")
         k = int(np.clip(k, 0, self.n_frames - 1))
         with self._lock:
-            out = self.current
-        n = out["n_ef"]
-        alpha = out["states"][k, :n]
-        psi = out["mesh_psi"]
-        mean = psi @ alpha
-        std = np.sqrt(np.maximum(np.einsum("ij,ij->i", psi @ out["alpha_cov"][k], psi), 0))
+            cur = self.current
+        run, psi = cur.run, cur.mesh_psi
+        mean = psi @ run.states[k, : cur.config.n_ef]
+        std = modal_std(psi, run.alpha_cov[k])
         fr = self.frame
-        truth = None
-        if self.truth_deflection is not None:
-            truth = fr.to_world(self.xy, self.truth_deflection[k])
+        truth = None if self.truth_deflection is None else fr.to_world(self.xy, self.truth_deflection[k])
+        rejected = run.rejected[k] if self.tracking_rejected is None else self.tracking_rejected[k] | run.rejected[k]
         return FrameView(
             k=k, t=float(self.t[k]), mesh_vertices=fr.to_world(self.mesh_xy, mean), mesh_faces=self.mesh_faces,
-            mesh_mean=mean, mesh_std=std, measured=self.positions[k],
-            predicted=fr.to_world(self.xy, out["prior_mm"][k]), posterior=fr.to_world(self.xy, out["posterior_mm"][k]),
-            truth=truth, is_measurement=out["is_measurement"],
-            rejected=self.tracking_rejected[k] | out["rejected"][k],
+            mesh_mean=mean, mesh_std=std, color_by=color_by, mesh_values=mean if color_by == "deflection" else std,
+            measured=self.positions[k], predicted=fr.to_world(self.xy, run.prior_mm[k]),
+            posterior=fr.to_world(self.xy, run.posterior_mm[k]), truth=truth, is_measurement=cur.is_measurement,
+            rejected=rejected,
         )
 
-    def point_series(self, xy_mm) -> dict:
+    def point_series(self, xy_mm) -> PointSeries:
         """Deflection over time at any membrane point: posterior mean and std, from the states."""
         with self._lock:
-            out = self.current
+            cur = self.current
         x, y = float(xy_mm[0]), float(xy_mm[1])
         r = min(math.hypot(x, y), self.frame.radius_mm)
-        psi = out["basis"].values([r], [math.atan2(y, x)])[0]
-        n = out["n_ef"]
-        mean = out["states"][:, :n] @ psi
-        std = np.sqrt(np.maximum(np.einsum("i,kij,j->k", psi, out["alpha_cov"], psi), 0))
-        return {"t": self.t, "mean": mean, "std": std}
+        psi = cur.basis.values([r], [math.atan2(y, x)])[0]
+        mean, std = deflection_series(cur.run, psi)
+        return PointSeries(self.t, mean, std)
 
-    def marker_series(self, m: int) -> dict:
+    def marker_series(self, m: int) -> MarkerSeries:
         """Measured, prior, posterior and (when known) true deflection of marker ``m``."""
+        if not 0 <= m < self.n_markers:
+            raise ValueError(f"marker {m} does not exist (markers are 0..{self.n_markers - 1})")
         with self._lock:
-            out = self.current
-        d = {"t": self.t, "measured": self.measured[:, m], "prior": out["prior_mm"][:, m],
-             "posterior": out["posterior_mm"][:, m]}
-        if self.truth_deflection is not None:
-            d["truth"] = self.truth_deflection[:, m]
-        return d
+            run = self.current.run
+        truth = None if self.truth_deflection is None else self.truth_deflection[:, m]
+        return MarkerSeries(self.t, self.measured[:, m], run.prior_mm[:, m], run.posterior_mm[:, m], truth)
 
     def membrane_point(self, ray_origin, ray_direction) -> np.ndarray | None:
         """Membrane ``(x, y)`` where a ray (world, mm) meets the rim plane, or None outside."""

@@ -27,7 +27,9 @@ import viser.uplot as uplot
 
 from estimator import METHODS
 
-from .session import ModelParams, Session
+from estimator import ModelParams
+
+from .session import COLOR_BY, Selection, Session
 
 __all__ = ["MembraneApp", "serve"]
 
@@ -64,11 +66,11 @@ class MembraneApp:
     def __init__(self, server: viser.ViserServer, session: Session):
         self.server, self.s = server, session
         self.frame = 0
-        self.selected_marker = int(np.flatnonzero(~session.current["is_measurement"])[0]) if (
-            ~session.current["is_measurement"]).any() else 0
+        held = np.flatnonzero(~session.current.is_measurement)
+        self.selected_marker = int(held[0]) if held.size else 0
         self.selected_point = None
         self._lock = threading.RLock()
-        self._playing = False
+        self.playing = False  # while True, the next frames are decoded ahead
         self._color_by = "deflection"
         self._suppress = False
         # decoded frames, read ahead in a thread during playback (decoding is ~2.4 ms a pair)
@@ -141,30 +143,31 @@ class MembraneApp:
         b2.on_click(lambda _: self.show(self.frame + 1))
         self.g_frame.on_update(lambda _: None if self._suppress else self.show(int(self.g_frame.value)))
         self.g_play.on_update(lambda _: self._set_playing(bool(self.g_play.value)))
-        p = s.params
+        p, sel = s.model, s.selection
         with gui.add_folder("Model"):
             self.g_M = gui.add_number("M (radial modes)", initial_value=p.M, min=1, max=12, step=1)
             self.g_N = gui.add_number("N (angular order)", initial_value=p.N, min=0, max=12, step=1)
             self.g_mu = gui.add_slider("mu", min=50.0, max=5000.0, step=10.0, initial_value=p.mu)
             self.g_d = gui.add_slider("d", min=0.0, max=2.0, step=0.01, initial_value=p.d)
             self.g_rho = gui.add_slider("rho", min=0.01, max=0.5, step=0.01, initial_value=p.rho)
-            self.g_omega = gui.add_slider("omega (Hz)", min=0.2, max=3.0, step=0.001, initial_value=p.omega_hz)
+            self.g_omega = gui.add_slider("omega (Hz)", min=0.2, max=3.0, step=0.001,
+                                          initial_value=float(np.clip(p.omega / (2 * np.pi), 0.2, 3.0)))
             self.g_ntp = gui.add_number("N_TP (harmonics)", initial_value=p.n_tp, min=0, max=15, step=1)
             self.g_nte = gui.add_number("N_TE (excitation shapes)", initial_value=p.n_te, min=1, max=10, step=1)
             self.g_sw = gui.add_number("sigma_w", initial_value=p.sigma_w, min=0.0, step=0.1)
             self.g_sv = gui.add_number("sigma_v (mm)", initial_value=p.sigma_v_mm, min=0.01, step=0.05)
             self.g_st = gui.add_number("sigma_theta", initial_value=p.sigma_theta, min=0.0, step=0.1)
             self.g_method = gui.add_dropdown("Excitation method", options=METHODS, initial_value=p.method)
-            self.g_nmeas = gui.add_number("Measurement points", initial_value=p.n_measurement, min=1,
+            self.g_nmeas = gui.add_number("Measurement points", initial_value=sel.n_measurement, min=1,
                                           max=s.n_markers, step=1)
-            self.g_seed = gui.add_number("Selection seed", initial_value=p.seed, min=0, step=1)
+            self.g_seed = gui.add_number("Selection seed", initial_value=sel.seed, min=0, step=1)
             self.g_progress = gui.add_progress_bar(100.0, animated=False)
             self.g_status = gui.add_markdown("model ready")
         for h in (self.g_M, self.g_N, self.g_mu, self.g_d, self.g_rho, self.g_omega, self.g_ntp, self.g_nte, self.g_sw,
                   self.g_sv, self.g_st, self.g_method, self.g_nmeas, self.g_seed):
             h.on_update(self._on_model_change)
         with gui.add_folder("View"):
-            self.g_color = gui.add_dropdown("Colour membrane by", options=("deflection", "std"), initial_value="deflection")
+            self.g_color = gui.add_dropdown("Colour membrane by", options=COLOR_BY, initial_value=COLOR_BY[0])
             self.g_marker = gui.add_slider("Plotted marker", min=0, max=s.n_markers - 1, step=1,
                                            initial_value=self.selected_marker)
         self.g_color.on_update(lambda _: self._recolor())
@@ -182,7 +185,7 @@ class MembraneApp:
             self.g_metrics = gui.add_markdown(self._metrics_md())
 
     # ------------------------------------------------------------- callbacks
-    def _model_from_gui(self) -> ModelParams:
+    def _model_from_gui(self) -> tuple[ModelParams, Selection]:
         def as_int(h, name):
             v = h.value
             if v is None or not np.isfinite(v) or float(v) != int(v):
@@ -195,18 +198,18 @@ class MembraneApp:
                 raise ValueError(f"{name} must be a finite number, got {v!r}")
             return float(v)
 
-        return ModelParams(
+        model = self.s.model.replace(
             M=as_int(self.g_M, "M"), N=as_int(self.g_N, "N"), mu=as_float(self.g_mu, "mu"), d=as_float(self.g_d, "d"),
-            rho=as_float(self.g_rho, "rho"), omega_hz=as_float(self.g_omega, "omega"), n_tp=as_int(self.g_ntp, "N_TP"),
-            n_te=as_int(self.g_nte, "N_TE"), sigma_w=as_float(self.g_sw, "sigma_w"),
+            rho=as_float(self.g_rho, "rho"), omega=2 * np.pi * as_float(self.g_omega, "omega"),
+            n_tp=as_int(self.g_ntp, "N_TP"), n_te=as_int(self.g_nte, "N_TE"), sigma_w=as_float(self.g_sw, "sigma_w"),
             sigma_v_mm=as_float(self.g_sv, "sigma_v"), sigma_theta=as_float(self.g_st, "sigma_theta"),
-            method=str(self.g_method.value), n_measurement=as_int(self.g_nmeas, "measurement points"),
-            seed=as_int(self.g_seed, "seed"))
+            method=str(self.g_method.value))
+        return model, Selection(as_int(self.g_nmeas, "measurement points"), as_int(self.g_seed, "seed"))
 
     def _on_model_change(self, event) -> None:
         try:
-            params = self._model_from_gui()
-            self.s.set_params(params)
+            model, selection = self._model_from_gui()
+            self.s.set_model(model, selection)
         except ValueError as e:
             self.g_status.content = f"**invalid, last valid model kept:** {e}"
             targets = [event.client] if getattr(event, "client", None) is not None else self.server.get_clients().values()
@@ -228,9 +231,9 @@ class MembraneApp:
             for c in self.server.get_clients().values():
                 c.add_notification("Model failed", error, color="red", auto_close_seconds=10.0)
             return
-        p = self.s.params
+        p, sel = self.s.model, self.s.selection
         self.g_status.content = (f"model ready (run {generation}): M={p.M}, N={p.N}, method {p.method}, "
-                                 f"{p.n_measurement} measurement points")
+                                 f"{sel.n_measurement} measurement points")
         self.g_metrics.content = self._metrics_md()
         self._refresh_plots()
         self.show(self.frame)
@@ -253,16 +256,16 @@ class MembraneApp:
         self.show(self.frame)
 
     def _set_playing(self, on: bool) -> None:
-        if on and not self._playing:
-            self._playing = True
+        if on and not self.playing:
+            self.playing = True
             threading.Thread(target=self._play_loop, daemon=True).start()
         elif not on:
-            self._playing = False
+            self.playing = False
 
     def _play_loop(self) -> None:
         fps = self.s.recording.fps
         next_t = time.perf_counter()
-        while self._playing:
+        while self.playing:
             self.show((self.frame + 1) % self.s.n_frames)
             next_t += 1.0 / (fps * max(float(self.g_speed.value), 1e-3))
             time.sleep(max(0.0, next_t - time.perf_counter()))
@@ -277,31 +280,31 @@ class MembraneApp:
 
     def _plot_data(self):
         s = self.s
+        nan = np.full(s.n_frames, np.nan)
         if self.selected_point is not None:
             ps = s.point_series(self.selected_point)
-            nan = np.full(s.n_frames, np.nan)
-            return (ps["t"], nan, nan, ps["mean"], nan)
+            return (ps.t, nan, nan, ps.mean, nan)
         d = s.marker_series(self.selected_marker)
-        return (d["t"], d["measured"], d["prior"], d["posterior"], d.get("truth", np.full(s.n_frames, np.nan)))
+        return (d.t, d.measured, d.prior, d.posterior, nan if d.truth is None else d.truth)
 
     def _err_data(self):
         s = self.s
         d = s.marker_series(self.selected_marker)
-        ref = d.get("truth", d["measured"])
-        return (d["t"], np.abs(d["prior"] - ref))
+        ref = d.measured if d.truth is None else d.truth
+        return (d.t, np.abs(d.prior - ref))
 
     def _refresh_plots(self) -> None:
         self.g_plot.data = self._plot_data()
         self.g_err.data = self._err_data()
 
     def _metrics_md(self) -> str:
-        m = self.s.current["metrics"]
+        m = self.s.current.metrics
         f = lambda x: "n/a" if x is None else f"{x:.3f}"  # noqa: E731
-        return (f"**Metrics** (against the {m['reference']}, after start-up)\n\n"
-                f"- held-out, one frame ahead: mean {f(m['held_out']['mean'])} mm, max {f(m['held_out']['max'])} mm\n"
-                f"- held-out, 100 ms ahead: mean {f(m['held_out_100ms'])} mm\n"
-                f"- measurement points: mean {f(m['measurement']['mean'])} mm, max {f(m['measurement']['max'])} mm\n"
-                f"- measurements used per frame: {m['available_per_frame']:.1f}")
+        return (f"**Metrics** (against the {m.reference}, after the first {m.skip_s:.1f} s)\n\n"
+                f"- held-out, one frame ahead: mean {f(m.held_out.mean)} mm, max {f(m.held_out.max)} mm\n"
+                f"- held-out, 100 ms ahead: mean {f(m.held_out_100ms.mean)} mm\n"
+                f"- measurement points: mean {f(m.measurement.mean)} mm, max {f(m.measurement.max)} mm\n"
+                f"- measurements used per frame: {m.available_per_frame:.1f}")
 
     def _overlay(self, img: np.ndarray, side: int, k: int) -> np.ndarray:
         ft = self.s.frame_tracks[k]
@@ -326,7 +329,7 @@ class MembraneApp:
         """Frame ``k``'s images, decoded ahead when playing; the next frames are queued."""
         fut = self._decoded.pop(k, None)
         pair = fut.result() if fut is not None else self.s.recording.gray(k)
-        if self._playing:
+        if self.playing:
             for j in range(k + 1, min(k + 4, self.s.n_frames)):
                 if j not in self._decoded:
                     self._decoded[j] = self._decoder.submit(self.s.recording.gray, j)
@@ -338,7 +341,7 @@ class MembraneApp:
         """Compute and send everything of frame ``k`` (no locking; see :meth:`show`)."""
         s = self.s
         v = s.frame_view(k, color_by=self._color_by)
-        values = v.mesh_mean if self._color_by == "deflection" else v.mesh_std
+        values = v.mesh_values
         lim = self._scale_mm if self._color_by == "deflection" else max(float(values.max()), 1e-3)
         lo = -lim if self._color_by == "deflection" else 0.0
         face_val = values[v.mesh_faces].mean(axis=1)
@@ -367,7 +370,7 @@ class MembraneApp:
             if ho.any():
                 self.err_lines.points = (np.stack([ref[ho], v.predicted[ho]], axis=1) * _M).astype(np.float32)
             if self.selected_point is not None:
-                sp = s.frame.to_world(self.selected_point, float(s.point_series(self.selected_point)["mean"][k]))
+                sp = s.frame.to_world(self.selected_point, float(s.point_series(self.selected_point).mean[k]))
                 self.selected_pc.points = (sp[None] * _M).astype(np.float32)
             else:
                 self.selected_pc.points = (v.predicted[self.selected_marker][None] * _M).astype(np.float32)
@@ -390,8 +393,8 @@ class MembraneApp:
             self.render_frame(self.frame)
 
 
-def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, params: ModelParams = ModelParams(),
-          log=print, block: bool = True):
+def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: ModelParams | None = None,
+          selection: Selection = Selection(), log=print, block: bool = True):
     """Start the app on ``recording`` (default: the sample recording); returns ``(server, app)``
     when ``block`` is False."""
     from .sample import ensure_sample_recording
@@ -402,7 +405,7 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, params: 
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1, user_api="blas")
-    session = Session(path, params, log=log)
+    session = Session(path, model, selection, log=log)
     server = viser.ViserServer(host=host, port=port, verbose=False)
     app = MembraneApp(server, session)
     log(f"membrane app: {path} ({session.n_frames} frames, {session.n_markers} markers) at http://{host}:{server.get_port()}")

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import replace
-
 import numpy as np
 
 from app.viewer import serve
@@ -25,13 +23,13 @@ def main(rec=None) -> None:
     for k in range(n):
         app.show(k)
     total = (time.perf_counter() - t0) / n
-    app._playing = True  # as in playback: the next frames are decoded ahead in a thread
+    app.playing = True  # as in playback: the next frames are decoded ahead in a thread
     t0 = time.perf_counter()
     for k in range(n):
         app.show(k)
         time.sleep(0.0)
     playing = (time.perf_counter() - t0) / n
-    app._playing = False
+    app.playing = False
     t0 = time.perf_counter()
     for k in range(n):
         s.recording.gray(k)
@@ -47,7 +45,7 @@ def main(rec=None) -> None:
     times = []
     for M, N in ((2, 2), (3, 3), (2, 3)):
         t0 = time.perf_counter()
-        s.set_params(replace(s.params, M=M, N=N), wait=True)
+        s.set_model(s.model.replace(M=M, N=N), wait=True)
         times.append(time.perf_counter() - t0)
     dur = s.t[-1] - s.t[0]
     print(f"model change on a {dur:.1f} s recording: {np.mean(times):.3f} s mean, {max(times):.3f} s max (target 1 s)")

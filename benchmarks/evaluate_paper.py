@@ -18,31 +18,33 @@ import tempfile
 import time
 from pathlib import Path
 
-from app.evaluate import evaluate, print_table, write_report
-from app.heart import evaluate_heart_phantom, format_heart_report
-from app.pipeline import run_recording
-from vision.recording import Recording
+from heart_phantom import HEART, evaluate_heart_phantom, format_heart_report
 
-HEART = Path(__file__).resolve().parents[2] / "shared" / "data" / "heart-phantom" / "tracks.npz"
+from app.evaluation import evaluate, print_table, write_report
+from app.pipeline import run_recording, with_excitation_omega
+from estimator import ModelParams
+from vision.recording import Recording
 
 
 def main(recording: str | None, seed: int, report: str) -> None:
     if recording is None:
-        from vision.simulator import simulate_recording
+        from simulator import simulate_recording
 
         recording = str(Path(tempfile.mkdtemp()) / f"paper20-seed{seed}")
         simulate_recording(recording, preset_name="paper", seconds=20.0, seed=seed)
     rec = Recording(recording)
     t0 = time.perf_counter()
-    run = run_recording(rec, n_measurement=30, seed=seed, horizons_s=(0.05, 0.1, 0.2, 0.5), log=lambda *a: None)
+    quiet = lambda *a: None  # noqa: E731
+    model = with_excitation_omega(ModelParams(), hint_hz=rec.meta.excitation_hz, log=quiet)
+    run = run_recording(rec, model, n_measurement=30, seed=seed, horizons_s=(0.05, 0.1, 0.2, 0.5), log=quiet)
     print(f"membrane run: {rec.n_frames} frames in {time.perf_counter() - t0:.1f} s")
-    metrics = evaluate(run.results, rec.truth)
-    path = write_report(run.results, metrics, report, title=f"The paper's configuration on {recording}")
-    print_table(metrics)
-    p = metrics["paper_table"]["prior_held_out"]
-    ahead = metrics["methods"]["estimator (augmented)"]["0.1000"]["held_out"]
-    print(f"\ntargets: one frame ahead mean {p['mean']:.3f} <= 0.3 mm: {p['mean'] <= 0.3}; max {p['max']:.3f} <= 1.5 mm: "
-          f"{p['max'] <= 1.5}; 100 ms ahead mean {ahead['mean']:.3f} <= 0.5 mm: {ahead['mean'] <= 0.5}")
+    ev = evaluate(run.results, rec.truth)
+    path = write_report(run.results, ev, report, title=f"The paper's configuration on {recording}")
+    print_table(ev)
+    p = ev.paper_table["prior_held_out"]
+    ahead = ev.scores("estimator (augmented)", 0.1).held_out
+    print(f"\ntargets: one frame ahead mean {p.mean:.3f} <= 0.3 mm: {p.mean <= 0.3}; max {p.max:.3f} <= 1.5 mm: "
+          f"{p.max <= 1.5}; 100 ms ahead mean {ahead.mean:.3f} <= 0.5 mm: {ahead.mean <= 0.5}")
     if HEART.is_file():
         res = evaluate_heart_phantom(HEART)
         text = format_heart_report(res)

@@ -27,10 +27,10 @@ from threadpoolctl import threadpool_limits
 
 from vision.accuracy import match_markers_to_truth, tracking_accuracy
 from vision.calibrate import calibrate_stereo
-from vision.geometry import MembraneFrame
+from formats import MembraneFrame
 from vision.recording import Recording
 from vision.rim import find_rim
-from vision.tracking import StereoTracker, _full_detections, initialise
+from vision.tracking import StereoTracker, detect_and_triangulate, initialise
 
 
 def _rigid_align(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -45,7 +45,7 @@ def _rigid_align(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def main(rec_path: str | None, n_frames: int) -> None:
     cv2.setNumThreads(1)
     if rec_path is None:
-        from vision.simulator import simulate_recording
+        from simulator import simulate_recording
 
         tmp = Path(tempfile.mkdtemp()) / "paper20"
         print(f"generating a 20 s paper recording into {tmp} ...")
@@ -86,7 +86,7 @@ def main(rec_path: str | None, n_frames: int) -> None:
     with threadpool_limits(1):
         t0 = time.perf_counter()
         for left, right in frames:
-            _full_detections(cal_true, frame, left, right, params)
+            detect_and_triangulate(cal_true, frame, left, right, params)
         full = (time.perf_counter() - t0) / F
         t0 = time.perf_counter()
         out = []
@@ -101,10 +101,12 @@ def main(rec_path: str | None, n_frames: int) -> None:
           f"  [{(src == 1).mean() * 100:.1f}% window, {(src == 2).mean() * 100:.2f}% full]")
 
     print("\n== end to end: membrane run (the estimator in the loop) ==")
-    from app.pipeline import run_recording
+    from app.pipeline import run_recording, with_excitation_omega
+    from estimator import ModelParams
 
     t0 = time.perf_counter()
-    run = run_recording(rec, log=lambda *a: None)
+    model = with_excitation_omega(ModelParams(), hint_hz=rec.meta.excitation_hz, log=lambda *a: None)
+    run = run_recording(rec, model, log=lambda *a: None)
     el = time.perf_counter() - t0
     dur = rec.t[-1] - rec.t[0] + 1 / rec.fps
     print(f"  {rec.n_frames} frames ({dur:.1f} s) in {el:.2f} s = {dur / el:.1f}x real time  (target 10x)")

@@ -1,4 +1,7 @@
-"""The estimator's configuration: one frozen dataclass, validated on construction.
+"""The estimator's configuration: frozen dataclasses, validated on construction.
+
+:class:`ModelParams` is the model (modes, material, excitation, noise, method);
+:class:`MembraneConfig` adds where the markers are. Each default is decided once, here.
 
 Units are mm, s and rad throughout. The material constants ``mu``, ``d``, ``rho`` are
 those of Eq. (5) in these units: with ``u`` in mm and ``t`` in s, ``mu / rho`` is a
@@ -15,14 +18,16 @@ fundamental mode is at 0.70 Hz, close to the excitation at 0.653 Hz.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
 from .model import EXCITATION_SHAPES
 
-__all__ = ["MembraneConfig", "METHODS", "PRESETS", "PAPER_N_MEASUREMENT", "preset", "choose_measurement_markers"]
+__all__ = ["ModelParams", "MembraneConfig", "METHODS", "PRESETS", "PAPER_N_MEASUREMENT", "preset",
+           "choose_measurement_markers", "select_measurement"]
 
 METHODS = ("setpoint", "augmented")
 
@@ -34,23 +39,19 @@ def _as_tuple(values, name: str) -> tuple[float, ...]:
     return tuple(float(v) for v in arr)
 
 
-@dataclass(frozen=True)
-class MembraneConfig:
-    """Everything that defines an estimator (the paper's ``init(M, N, N_CP, ...)``).
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelParams:
+    """The model of Sections III-A and III-B: everything of a config but where the markers are.
+
+    The defaults are the paper's testbed (the ``paper`` preset, module docstring). This is
+    what ``--params`` files and the results' ``params_json`` hold.
 
     Parameters
     ----------
-    marker_r_mm, marker_phi : sequence of float, length n_markers
-        Polar membrane coordinates of every marker whose deflection is estimated
-        (measurement markers and held-out ones), mm and rad.
-    measurement : sequence of int
-        0-based indices into the markers of the measurement points, in the order of the
-        ``u`` and ``mask`` vectors given to ``update``. Default: all markers.
-    collocation_r_mm, collocation_phi : sequence of float or None
-        Collocation points; ``None`` (default, as in the paper) uses the measurement
-        markers. ``N_CP`` is their number.
-    radius_mm : float
-        Membrane radius ``a``.
     M, N : int
         Radial mode count and highest angular order: ``N_EF = M (2 N + 1)``.
     mu, d, rho : float
@@ -88,12 +89,6 @@ class MembraneConfig:
         disables gating.
     """
 
-    marker_r_mm: tuple[float, ...]
-    marker_phi: tuple[float, ...]
-    measurement: tuple[int, ...] | None = None
-    collocation_r_mm: tuple[float, ...] | None = None
-    collocation_phi: tuple[float, ...] | None = None
-    radius_mm: float = 60.0
     M: int = 3
     N: int = 3
     mu: float = 950.0
@@ -114,21 +109,16 @@ class MembraneConfig:
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
-        set_("marker_r_mm", _as_tuple(self.marker_r_mm, "marker_r_mm"))
-        set_("marker_phi", _as_tuple(self.marker_phi, "marker_phi"))
-        n = len(self.marker_r_mm)
-        if n == 0:
-            raise ValueError("marker_r_mm: at least one marker is needed")
-        if len(self.marker_phi) != n:
-            raise ValueError(f"marker_phi has {len(self.marker_phi)} entries, marker_r_mm has {n}")
-        for name in ("radius_mm", "mu", "rho", "omega", "initial_std_mm"):
+        for name in ("mu", "rho", "omega", "initial_std_mm"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if not (_is_number(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+            set_(name, float(v))
         for name in ("d", "sigma_w", "sigma_v_mm", "sigma_theta"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if not (_is_number(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+            set_(name, float(v))
         if self.sigma_v_mm == 0:
             raise ValueError("sigma_v_mm must be > 0 (a zero measurement noise makes S singular)")
         for name, low in (("M", 1), ("N", 0), ("n_te", 1), ("n_tp", 0)):
@@ -140,6 +130,97 @@ class MembraneConfig:
             raise ValueError(f"excitation must be one of {EXCITATION_SHAPES}, got {self.excitation!r}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.window_s is not None:
+            period = 2 * math.pi / self.omega
+            if not (_is_number(self.window_s) and self.window_s >= period * (1 - 1e-9)):
+                raise ValueError(
+                    f"window_s={self.window_s!r} must be at least one period 2 pi / omega = {period:.4g} s"
+                )
+        if not (_is_number(self.setpoint_warmup_periods) and self.setpoint_warmup_periods >= 0):
+            raise ValueError(f"setpoint_warmup_periods must be >= 0, got {self.setpoint_warmup_periods!r}")
+        if self.gate_probability is not None and not (_is_number(self.gate_probability)
+                                                       and 0 < self.gate_probability < 1):
+            raise ValueError(f"gate_probability must be in (0, 1) or None, got {self.gate_probability!r}")
+
+    # derived quantities ---------------------------------------------------------------
+    @property
+    def n_ef(self) -> int:
+        """Number of eigenfunctions ``N_EF = M (2N + 1)``."""
+        return self.M * (2 * self.N + 1)
+
+    @property
+    def setpoint_window_s(self) -> float:
+        return self.window_s if self.window_s is not None else 2 * (2 * math.pi / self.omega)
+
+    def replace(self, **changes):
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def model(self) -> "ModelParams":
+        """The model parameters alone (a :class:`ModelParams`, also of a :class:`MembraneConfig`)."""
+        return ModelParams(**{f.name: getattr(self, f.name) for f in fields(ModelParams)})
+
+    def to_json(self) -> str:
+        """The model parameters as a JSON object (what ``params_json`` and ``--params`` hold)."""
+        return json.dumps({f.name: getattr(self, f.name) for f in fields(ModelParams)})
+
+    @classmethod
+    def from_mapping(cls, values: dict, *, source: str = "parameters") -> "ModelParams":
+        """Model parameters from a mapping of field names; unknown names are an error naming them."""
+        if not isinstance(values, dict):
+            raise ValueError(f"{source}: expected an object of model parameters, got {type(values).__name__}")
+        known = {f.name for f in fields(ModelParams)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"{source}: unknown model parameters {unknown}; known: {sorted(known)}")
+        try:
+            return ModelParams(**values)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{source}: {e}") from None
+
+
+@dataclass(frozen=True, kw_only=True)
+class MembraneConfig(ModelParams):
+    """Everything that defines an estimator (the paper's ``init(M, N, N_CP, ...)``): the model
+    (:class:`ModelParams`, whose fields it has) and where the markers are.
+
+    Parameters
+    ----------
+    marker_r_mm, marker_phi : sequence of float, length n_markers
+        Polar membrane coordinates of every marker whose deflection is estimated
+        (measurement markers and held-out ones), mm and rad.
+    measurement : sequence of int
+        0-based indices into the markers of the measurement points, in the order of the
+        ``u`` and ``mask`` vectors given to ``update``. Default: all markers.
+    collocation_r_mm, collocation_phi : sequence of float or None
+        Collocation points; ``None`` (default, as in the paper) uses the measurement
+        markers. ``N_CP`` is their number.
+    radius_mm : float
+        Membrane radius ``a``.
+    **model
+        The fields of :class:`ModelParams`.
+    """
+
+    marker_r_mm: tuple[float, ...]
+    marker_phi: tuple[float, ...]
+    measurement: tuple[int, ...] | None = None
+    collocation_r_mm: tuple[float, ...] | None = None
+    collocation_phi: tuple[float, ...] | None = None
+    radius_mm: float = 60.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
+        if not (_is_number(self.radius_mm) and self.radius_mm > 0):
+            raise ValueError(f"radius_mm must be a finite number > 0, got {self.radius_mm!r}")
+        set_("radius_mm", float(self.radius_mm))
+        set_("marker_r_mm", _as_tuple(self.marker_r_mm, "marker_r_mm"))
+        set_("marker_phi", _as_tuple(self.marker_phi, "marker_phi"))
+        n = len(self.marker_r_mm)
+        if n == 0:
+            raise ValueError("marker_r_mm: at least one marker is needed")
+        if len(self.marker_phi) != n:
+            raise ValueError(f"marker_phi has {len(self.marker_phi)} entries, marker_r_mm has {n}")
         r = np.asarray(self.marker_r_mm)
         bad = np.flatnonzero(~np.isfinite(r) | (r < 0) | (r >= self.radius_mm))
         if bad.size:
@@ -170,35 +251,26 @@ class MembraneConfig:
                 raise ValueError("collocation_r_mm and collocation_phi differ in length")
             if np.any(~np.isfinite(rc) | (rc < 0) | (rc >= self.radius_mm)):
                 raise ValueError(f"collocation_r_mm: every point must lie in [0, radius_mm={self.radius_mm})")
-        if self.window_s is not None:
-            period = 2 * math.pi / self.omega
-            if not (math.isfinite(self.window_s) and self.window_s >= period * (1 - 1e-9)):
-                raise ValueError(
-                    f"window_s={self.window_s!r} must be at least one period 2 pi / omega = {period:.4g} s"
-                )
-        if not (math.isfinite(self.setpoint_warmup_periods) and self.setpoint_warmup_periods >= 0):
-            raise ValueError(f"setpoint_warmup_periods must be >= 0, got {self.setpoint_warmup_periods!r}")
-        if self.gate_probability is not None and not (0 < self.gate_probability < 1):
-            raise ValueError(f"gate_probability must be in (0, 1) or None, got {self.gate_probability!r}")
+        if self.n_cp < self.n_ef:  # cheap, before any matrix is built
+            raise ValueError(
+                f"collocation points: {self.n_cp} points for M={self.M}, N={self.N}, which has "
+                f"N_EF = {self.n_ef} eigenfunctions and needs at least {self.n_ef} collocation points in "
+                f"general position (spread over radius and angle): add points or lower M or N"
+            )
 
-    # derived quantities ---------------------------------------------------------------
+    @classmethod
+    def from_model(cls, model: ModelParams, **geometry) -> "MembraneConfig":
+        """A config of ``model`` for the markers (and radius) given as keywords."""
+        return cls(**{f.name: getattr(model, f.name) for f in fields(ModelParams)}, **geometry)
+
     @property
     def n_markers(self) -> int:
         return len(self.marker_r_mm)
 
     @property
-    def n_ef(self) -> int:
-        """Number of eigenfunctions ``N_EF = M (2N + 1)``."""
-        return self.M * (2 * self.N + 1)
-
-    @property
     def n_cp(self) -> int:
         """Number of collocation points ``N_CP``."""
         return len(self.collocation_r_mm) if self.collocation_r_mm is not None else len(self.measurement)
-
-    @property
-    def setpoint_window_s(self) -> float:
-        return self.window_s if self.window_s is not None else 2 * (2 * math.pi / self.omega)
 
     def collocation_points(self) -> tuple[np.ndarray, np.ndarray]:
         """``(r, phi)`` of the collocation points, each of shape (N_CP,)."""
@@ -207,17 +279,11 @@ class MembraneConfig:
         idx = list(self.measurement)
         return np.asarray(self.marker_r_mm)[idx], np.asarray(self.marker_phi)[idx]
 
-    def replace(self, **changes) -> "MembraneConfig":
-        """A copy with some fields changed (validated again)."""
-        return dataclasses.replace(self, **changes)
 
-
-#: Model parameters of the named presets (markers come from the data).
+#: Named presets: overrides of the :class:`ModelParams` defaults, which are the paper's
+#: testbed (so ``paper`` overrides nothing).
 PRESETS: dict[str, dict] = {
-    "paper": dict(
-        radius_mm=60.0, M=3, N=3, mu=950.0, d=0.1, rho=0.08, omega=2 * math.pi * 0.653,
-        n_te=1, n_tp=5, excitation="uniform",
-    ),
+    "paper": {},
 }
 
 #: The paper uses 30 measurement (= collocation) points.
@@ -240,3 +306,33 @@ def choose_measurement_markers(n_markers: int, n_measurement: int, seed: int = 0
         raise ValueError(f"n_measurement={n_measurement} must be between 1 and the {n_markers} markers")
     rng = np.random.default_rng(seed)
     return tuple(sorted(int(i) for i in rng.choice(n_markers, size=n_measurement, replace=False)))
+
+
+def select_measurement(n_markers: int, *, markers=None, n_measurement: int | None = None,
+                       seed: int = 0) -> tuple[int, ...]:
+    """The measurement (collocation) markers of a run: the one place this is decided.
+
+    ``markers`` (explicit 0-based indices) or ``n_measurement`` chosen at random with
+    ``seed``; giving both is an error. With neither, the paper's 30, or all markers when
+    there are fewer (:data:`PAPER_N_MEASUREMENT`). Asking for more than there are is an error.
+    """
+    if markers is not None:
+        if n_measurement is not None:
+            raise ValueError("give either explicit measurement markers or a number of them to choose at random, "
+                             "not both")
+        idx = tuple(int(i) for i in markers)
+        bad = [i for i in idx if not 0 <= i < n_markers]
+        if bad:
+            raise ValueError(f"measurement markers {bad} do not exist (markers are 0..{n_markers - 1})")
+        if not idx:
+            raise ValueError("the list of measurement markers is empty")
+        if len(set(idx)) != len(idx):
+            raise ValueError(f"measurement markers repeat: {list(idx)}")
+        return idx
+    if n_measurement is None:
+        n_measurement = min(PAPER_N_MEASUREMENT, n_markers)
+    if isinstance(n_measurement, bool) or int(n_measurement) != n_measurement or n_measurement < 1:
+        raise ValueError(f"the number of measurement points must be a whole number >= 1, got {n_measurement!r}")
+    if n_measurement > n_markers:
+        raise ValueError(f"{n_measurement} measurement points asked for, but the data has only {n_markers} markers")
+    return choose_measurement_markers(n_markers, int(n_measurement), seed)

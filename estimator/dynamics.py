@@ -4,14 +4,15 @@ State ``x = (alpha, alpha', z)``: ``N_EF`` modal amplitudes (mm), their rates, a
 ``N_TE (2 N_TP + 1)`` oscillator states of the time parts ``p_i`` (see
 :mod:`estimator.excitation`). In continuous time::
 
-    x' = F x + noise,   F = [[F_14, G X S],      Q_c = [[G (sigma_w^2 I) G^T, 0],
-                             [0,      Omega]],          [0, sigma_theta^2 I]],
+    x' = A_c x + noise,   A_c = [[A_r, B_r X C],      Q_c = [[B_r (sigma_w^2 I) B_r^T, 0],
+                                 [0,   Omega]],             [0, sigma_theta^2 I]],
 
-where ``F_14 = E^+ A`` and ``G = E^+ B`` come from Eq. (14), ``X`` maps the time parts
-to forces at the collocation points (Eq. (12)) and ``S`` reads ``p`` from ``z``. The
-system is linear and time-invariant, so for any step ``dt`` the exact discrete model is
-``Phi = expm(F dt)`` and ``Q = int_0^dt expm(F s) Q_c expm(F s)^T ds``, the latter by Van
-Loan's method (C. F. Van Loan, "Computing integrals involving the matrix exponential",
+where ``A_r = E^+ A`` and ``B_r = E^+ B`` are the reduced Eq. (14), ``X`` maps the time
+parts to forces at the collocation points (Eq. (12)) and ``C`` reads ``p`` from ``z``
+(``A_c`` is the continuous generator; filterpy's and Stone Soup's ``F`` is the discrete
+``Phi``). The system is linear and time-invariant, so for any step ``dt`` the exact
+discrete model is ``Phi = expm(A_c dt)`` and ``Q = int_0^dt expm(A_c s) Q_c expm(A_c s)^T ds``,
+the latter by Van Loan's method (C. F. Van Loan, "Computing integrals involving the matrix exponential",
 IEEE TAC 23(3), 1978).
 """
 
@@ -19,9 +20,9 @@ from __future__ import annotations
 
 from collections import OrderedDict
 
-import numpy as np
 import warnings
 
+import numpy as np
 from scipy.linalg import expm
 
 from .config import MembraneConfig
@@ -31,19 +32,19 @@ from .model import CollocationSystem, ModalBasis, collocation_system
 __all__ = ["MembraneDynamics", "van_loan"]
 
 
-def van_loan(F: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact discretisation of ``x' = F x + w``, ``E[w w^T] = Qc delta``, over ``dt``.
+def van_loan(A_c: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation of ``x' = A_c x + w``, ``E[w w^T] = Qc delta``, over ``dt``.
 
     Returns
     -------
     Phi, Q : ndarray of shape (n, n)
     """
-    n = F.shape[0]
+    n = A_c.shape[0]
     C = np.zeros((2 * n, 2 * n))
     # (overflow here is reported by the caller as a ValueError, not as a warning)
-    C[:n, :n] = -F
+    C[:n, :n] = -A_c
     C[:n, n:] = Qc
-    C[n:, n:] = F.T
+    C[n:, n:] = A_c.T
     with np.errstate(over="ignore", invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         Ed = expm(C * dt)
@@ -59,12 +60,12 @@ class MembraneDynamics:
     ----------
     basis : ModalBasis
     colloc : CollocationSystem
-    F : ndarray of shape (n, n)
+    A_c : ndarray of shape (n, n)
         Continuous generator of ``x = (alpha, alpha', z)``.
     Qc : ndarray of shape (n, n)
         Continuous process-noise intensity.
-    S : ndarray of shape (N_TE, n_z)
-        ``p = S z``.
+    readout : ndarray of shape (N_TE, n_z)
+        ``C`` of ``p = C z``: the time parts from the oscillator states.
     n_ef, n_z : int
         Sizes of ``alpha`` and ``z``; ``n = 2 n_ef + n_z``.
     """
@@ -76,25 +77,25 @@ class MembraneDynamics:
         self.colloc: CollocationSystem = collocation_system(
             self.basis, r_c, phi_c, mu=c.mu, d=c.d, rho=c.rho, excitation=c.excitation, n_te=c.n_te
         )
-        Omega, S = oscillator_bank(c.n_te, c.n_tp, c.omega)
+        Omega, C = oscillator_bank(c.n_te, c.n_tp, c.omega)
         self.n_ef, self.n_z = self.basis.size, Omega.shape[0]
         nb = 2 * self.n_ef
         n = nb + self.n_z
-        F = np.zeros((n, n))
-        F[:nb, :nb] = self.colloc.F
-        F[:nb, nb:] = self.colloc.G @ self.colloc.X @ S
-        F[nb:, nb:] = Omega
+        A_c = np.zeros((n, n))
+        A_c[:nb, :nb] = self.colloc.A_r
+        A_c[:nb, nb:] = self.colloc.B_r @ self.colloc.X @ C
+        A_c[nb:, nb:] = Omega
         Qc = np.zeros((n, n))
-        Qc[:nb, :nb] = c.sigma_w**2 * (self.colloc.G @ self.colloc.G.T)
+        Qc[:nb, :nb] = c.sigma_w**2 * (self.colloc.B_r @ self.colloc.B_r.T)
         Qc[nb:, nb:] = c.sigma_theta**2 * np.eye(self.n_z)
-        self.F, self.Qc, self.S = F, Qc, S
+        self.A_c, self.Qc, self.readout = A_c, Qc, C
         self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._phi_cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._cache_size = cache_size
 
     @property
     def n(self) -> int:
-        return self.F.shape[0]
+        return self.A_c.shape[0]
 
     @staticmethod
     def _key(dt: float) -> int:
@@ -115,7 +116,7 @@ class MembraneDynamics:
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        Phi, Q = van_loan(self.F, self.Qc, key * 1e-12)
+        Phi, Q = van_loan(self.A_c, self.Qc, key * 1e-12)
         self._check(Phi, Q, key * 1e-12)
         return self._remember(self._cache, key, (Phi, Q))
 
@@ -123,12 +124,12 @@ class MembraneDynamics:
         if not (np.all(np.isfinite(Phi)) and (Q is None or np.all(np.isfinite(Q)))):
             raise ValueError(
                 f"the model cannot be discretised over dt={dt:.4g} s (non-finite transition): the modes are too "
-                f"stiff or too fast for the step (largest |eigenvalue| of F x dt = "
-                f"{np.abs(np.linalg.eigvals(self.F)).max() * dt:.3g}); check mu, rho and d"
+                f"stiff or too fast for the step (largest |eigenvalue| of A_c x dt = "
+                f"{np.abs(np.linalg.eigvals(self.A_c)).max() * dt:.3g}); check mu, rho and d"
             )
 
     def transition(self, dt: float) -> np.ndarray:
-        """``Phi = expm(F dt)`` alone, for predicting means (cheaper than :meth:`discretize`)."""
+        """``Phi = expm(A_c dt)`` alone, for predicting means (cheaper than :meth:`discretize`)."""
         key = self._key(dt)
         hit = self._cache.get(key)
         if hit is not None:
@@ -136,6 +137,6 @@ class MembraneDynamics:
         hit = self._phi_cache.get(key)
         if hit is not None:
             return hit
-        Phi = expm(self.F * (key * 1e-12))
+        Phi = expm(self.A_c * (key * 1e-12))
         self._check(Phi, None, key * 1e-12)
         return self._remember(self._phi_cache, key, Phi)

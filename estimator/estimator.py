@@ -45,7 +45,28 @@ from .dynamics import MembraneDynamics
 from .excitation import SlidingFourierFit, coefficients_to_state, state_to_coefficients
 from .model import disk_mesh
 
-__all__ = ["MembraneEstimator", "StepReport"]
+__all__ = ["MembraneEstimator", "StepReport", "modal_std"]
+
+
+def modal_std(psi: np.ndarray, P_alpha: np.ndarray) -> np.ndarray:
+    """Standard deviation of the deflection ``psi^T alpha`` (Eq. (7)) under ``cov(alpha) = P_alpha``.
+
+    Parameters
+    ----------
+    psi : ndarray of shape (P, N_EF) or (N_EF,)
+        Eigenfunction rows of the points (``basis.values``).
+    P_alpha : ndarray of shape (N_EF, N_EF), or (F, N_EF, N_EF) for a series of frames
+
+    Returns
+    -------
+    ndarray of shape (P,), (F, P), (F,) or ()
+    """
+    psi = np.asarray(psi, dtype=np.float64)
+    if P_alpha.ndim == 2:
+        var = np.einsum("...i,ij,...j->...", psi, P_alpha, psi)
+    else:
+        var = np.einsum("...i,kij,...j->k...", psi, P_alpha, psi)
+    return np.sqrt(np.maximum(var, 0.0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,6 +130,8 @@ class MembraneEstimator:
         self._nb = 2 * self.n_ef
         self._nf = dyn.n if c.method == "augmented" else self._nb
         r, phi = np.asarray(c.marker_r_mm), np.asarray(c.marker_phi)
+        # The measurement model: Eq. (7), u(r, phi) = psi(r, phi)^T alpha, at the measurement
+        # points is Eq. (2), y = H x + v, with H = [Psi(r_m, phi_m), 0] (only alpha is seen).
         self.H_markers = self.basis.values(r, phi)                   # (n_markers, N_EF)
         self.H = self.H_markers[list(c.measurement)]                  # (n_measurement, N_EF)
         self._r_var = c.sigma_v_mm**2
@@ -246,9 +269,7 @@ class MembraneEstimator:
         mean = psi @ x[: self.n_ef]
         if not return_std:
             return mean
-        Paa = P[: self.n_ef, : self.n_ef]
-        var = np.einsum("ij,ij->i", psi @ Paa, psi)
-        return mean, np.sqrt(np.maximum(var, 0.0))
+        return mean, modal_std(psi, P[: self.n_ef, : self.n_ef])
 
     def deflection(self, r, phi, t: float | None = None):
         """Deflection mean and standard deviation at points ``(r, phi)``, Eq. (7).
@@ -286,7 +307,7 @@ class MembraneEstimator:
     def excitation(self, t: float | None = None) -> np.ndarray:
         """Reconstructed time parts ``p_i(t)`` of shape (N_TE,), Eq. (10)."""
         x = self.x if t is None else self._prior(self._check_time(t))[0]
-        return self.dynamics.S @ x[self._nb :]
+        return self.dynamics.readout @ x[self._nb :]
 
     def fourier_coefficients(self) -> np.ndarray:
         """Current ``theta`` of shape (N_TE, 2 N_TP + 1), ``(c, a_1, b_1, ...)`` of Eq. (10)."""

@@ -38,20 +38,20 @@ def oscillator_bank(n_te: int, n_tp: int, omega: float) -> tuple[np.ndarray, np.
     -------
     Omega : ndarray of shape (n_z, n_z), ``n_z = n_te (2 n_tp + 1)``
         ``z' = Omega z``.
-    S : ndarray of shape (n_te, n_z)
-        ``p = S z``.
+    C : ndarray of shape (n_te, n_z)
+        The read-out ``p = C z``.
     """
     per = 2 * n_tp + 1
     Omega = np.zeros((n_te * per, n_te * per))
-    S = np.zeros((n_te, n_te * per))
+    C = np.zeros((n_te, n_te * per))
     for i in range(n_te):
         o = i * per
-        S[i, o] = 1.0
+        C[i, o] = 1.0
         for j in range(1, n_tp + 1):
             a, b = o + 2 * j - 1, o + 2 * j
             Omega[a, b], Omega[b, a] = j * omega, -j * omega
-            S[i, a] = 1.0
-    return Omega, S
+            C[i, a] = 1.0
+    return Omega, C
 
 
 def fourier_design(t, n_tp: int, omega: float) -> np.ndarray:

@@ -23,7 +23,7 @@ eigenfunctions at the points, and ``X`` the excitation shapes there. With the st
 ``beta = (alpha, alpha')`` this is Eq. (14), ``E beta' = A beta + B (u + w)``, where
 ``u = X p`` is the force at the collocation points and ``w`` force noise there.
 For ``N_CP >= N_EF`` and ``rank(Psi) = N_EF`` the least-squares pseudo-inverse of ``E``
-gives ``beta' = F beta + G (u + w)``, which is exactly the decoupled modal system
+gives ``beta' = A_r beta + B_r (u + w)``, which is exactly the decoupled modal system
 ``rho alpha'' + d alpha' + mu k**2 alpha = Psi^+ (X p + w)``.
 
 References
@@ -214,9 +214,9 @@ class CollocationSystem:
     E, A : ndarray of shape (N_EF + N_CP, 2 N_EF)
     B : ndarray of shape (N_EF + N_CP, N_CP)
         Eq. (14), ``E beta' = A beta + B (u + w)``, ``beta = (alpha, alpha')``.
-    F : ndarray of shape (2 N_EF, 2 N_EF)
-    G : ndarray of shape (2 N_EF, N_CP)
-        ``F = E^+ A``, ``G = E^+ B``: ``beta' = F beta + G (u + w)``.
+    A_r : ndarray of shape (2 N_EF, 2 N_EF)
+    B_r : ndarray of shape (2 N_EF, N_CP)
+        The reduced system ``A_r = E^+ A``, ``B_r = E^+ B``: ``beta' = A_r beta + B_r (u + w)``.
     """
 
     Psi: np.ndarray
@@ -225,8 +225,8 @@ class CollocationSystem:
     E: np.ndarray
     A: np.ndarray
     B: np.ndarray
-    F: np.ndarray
-    G: np.ndarray
+    A_r: np.ndarray
+    B_r: np.ndarray
 
 
 def collocation_system(
@@ -263,7 +263,7 @@ def collocation_system(
     A = np.block([[Z, I], [mu * Psi_mu, -d * Psi]])
     B = np.vstack([np.zeros((n_ef, n_cp)), np.eye(n_cp)])
     E_pinv = np.linalg.pinv(E)
-    return CollocationSystem(Psi=Psi, Psi_mu=Psi_mu, X=X, E=E, A=A, B=B, F=E_pinv @ A, G=E_pinv @ B)
+    return CollocationSystem(Psi=Psi, Psi_mu=Psi_mu, X=X, E=E, A=A, B=B, A_r=E_pinv @ A, B_r=E_pinv @ B)
 
 
 def disk_mesh(radius_mm: float, n_rings: int = 12, n_sectors: int = 48) -> tuple[np.ndarray, np.ndarray]:

@@ -29,7 +29,7 @@ def validate_format():
 @pytest.fixture(scope="session")
 def short_recording(tmp_path_factory):
     """A 1.5 s `paper` recording with truth, made once per test session (about 12 s)."""
-    from vision.simulator import simulate_recording
+    from simulator import simulate_recording
 
     out = tmp_path_factory.mktemp("sim") / "rec"
     simulate_recording(out, preset_name="paper", seconds=1.5, seed=3, workers=2, progress=False)

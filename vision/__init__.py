@@ -1,21 +1,21 @@
 """Stereo vision: recordings, calibration, marker detection, stereo matching, rim, tracking.
 
-numpy, scipy and OpenCV only; never imports the estimator (predictions come in as arrays).
-The simulator that makes synthetic recordings lives in :mod:`vision.simulator`.
+numpy, scipy and OpenCV only, plus the file formats of :mod:`formats`; never imports the
+estimator (predictions come in as plain arrays). The simulator that makes synthetic
+recordings is the separate package :mod:`simulator`.
 """
 
-from .calibration import StereoCalibration, load_calibration, save_calibration
-from .formats import FormatError, Results, Tracks, load_results, load_tracks, save_results, save_tracks
-from .geometry import MembraneFrame, fit_frame_to_points
+from .calibrate import CalibrationReport, calibrate_stereo
+from .calibration import CalibrationError, StereoCalibration, load_calibration, save_calibration
 from .markers import Detections, MarkerParams, detect_markers, measure_in_windows
-from .recording import Recording, RecordingError, Truth, load_truth
+from .recording import Recording
+from .rim import find_rim
 from .stereo import match_stereo, sampson_distance, triangulate, undistort
 from .tracking import FrameTracks, MarkerMap, StereoTracker, TrackerParams, initialise, track_recording
 
 __all__ = [
-    "Detections", "FormatError", "FrameTracks", "MarkerMap", "MarkerParams", "MembraneFrame", "Recording",
-    "RecordingError", "Results", "StereoCalibration", "StereoTracker", "TrackerParams", "Tracks", "Truth",
-    "detect_markers", "fit_frame_to_points", "initialise", "load_calibration", "load_results", "load_tracks",
-    "load_truth", "match_stereo", "measure_in_windows", "sampson_distance", "save_calibration", "save_results",
-    "save_tracks", "track_recording", "triangulate", "undistort",
+    "CalibrationError", "CalibrationReport", "Detections", "FrameTracks", "MarkerMap", "MarkerParams", "Recording",
+    "StereoCalibration", "StereoTracker", "TrackerParams", "calibrate_stereo", "detect_markers", "find_rim",
+    "initialise", "load_calibration", "match_stereo", "measure_in_windows", "sampson_distance", "save_calibration",
+    "track_recording", "triangulate", "undistort",
 ]

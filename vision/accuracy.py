@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import MembraneFrame
+from formats import MembraneFrame
 
 __all__ = ["match_markers_to_truth", "tracking_accuracy"]
 

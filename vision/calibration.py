@@ -9,6 +9,7 @@ recomputed on reading.
 from __future__ import annotations
 
 import os
+import tempfile
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -145,18 +146,38 @@ def load_calibration(path) -> StereoCalibration:
 
 
 def save_calibration(path, cal: StereoCalibration, *, rms_px: float | None = None) -> None:
-    """Write ``calibration.yaml`` with all the spec's nodes (and ``E``, ``F``)."""
-    fs = cv2.FileStorage(os.fspath(path), cv2.FILE_STORAGE_WRITE)
-    fs.write("image_width", int(cal.image_size[0]))
-    fs.write("image_height", int(cal.image_size[1]))
-    fs.write("K1", cal.K1)
-    fs.write("D1", cal.D1.reshape(1, -1))
-    fs.write("K2", cal.K2)
-    fs.write("D2", cal.D2.reshape(1, -1))
-    fs.write("R", cal.R)
-    fs.write("T", cal.T.reshape(3, 1))
-    fs.write("E", cal.E)
-    fs.write("F", cal.F)
-    if rms_px is not None:
-        fs.write("rms_px", float(rms_px))
-    fs.release()
+    """Write ``calibration.yaml`` with all the spec's nodes (and ``E``, ``F``), atomically.
+
+    ``cv2.FileStorage`` writes a temporary ``.yaml`` beside ``path``, which is then renamed
+    over it: an interrupted write leaves the previous file intact.
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(path) or "."
+    if not os.path.isdir(folder):
+        raise OSError(f"{path}: the folder {folder} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".partial.yaml", dir=folder)
+    os.close(fd)
+    try:
+        fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
+        if not fs.isOpened():
+            raise OSError(f"{path}: cv2.FileStorage cannot write {tmp}")
+        fs.write("image_width", int(cal.image_size[0]))
+        fs.write("image_height", int(cal.image_size[1]))
+        fs.write("K1", cal.K1)
+        fs.write("D1", cal.D1.reshape(1, -1))
+        fs.write("K2", cal.K2)
+        fs.write("D2", cal.D2.reshape(1, -1))
+        fs.write("R", cal.R)
+        fs.write("T", cal.T.reshape(3, 1))
+        fs.write("E", cal.E)
+        fs.write("F", cal.F)
+        if rms_px is not None:
+            fs.write("rms_px", float(rms_px))
+        fs.release()
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

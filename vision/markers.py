@@ -276,7 +276,6 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
         Measured centres (NaN where not accepted).
     ok : ndarray of bool, shape (K,)
     """
-    H, W = gray.shape
     K = centers.shape[0]
     uv = np.full((K, 2), np.nan)
     ok = np.zeros(K, bool)
@@ -284,29 +283,11 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
         return uv, ok
     if bg is None:
         bg = background(gray, params.diameter_px)
-    gray = gray.astype(np.float32)
     exp_d = np.full(K, params.diameter_px) if expected_diameter is None else np.asarray(expected_diameter, float)
-    exp_r = None if expected_ratio is None else np.asarray(expected_ratio, float)
-    ci = np.rint(np.nan_to_num(centers, nan=-1e6)).astype(int)
-    inside = (ci[:, 0] >= half) & (ci[:, 1] >= half) & (ci[:, 0] < W - half) & (ci[:, 1] < H - half)
-    idx = np.flatnonzero(inside)
+    idx, ci, diff = _window_darkness(gray, bg, centers, half, radius)
     if idx.size == 0:
         return uv, ok
-    n = 2 * half + 1
-    off = np.arange(-half, half + 1, dtype=np.float32)
-    ox, oy = np.tile(off, n), np.repeat(off, n)                       # window coordinates, flattened
-    flat = (ci[idx, 1][:, None] + oy.astype(int)[None]) * W + (ci[idx, 0][:, None] + ox.astype(int)[None])
-    diff = bg.ravel()[flat] - gray.ravel()[flat]                       # (K, n*n) float32
-    rad = np.full(idx.size, float(half)) if radius is None else np.minimum(np.asarray(radius, float)[idx], half)
-    frac = (centers[idx] - ci[idx]).astype(np.float32)                 # prediction within its pixel
-    d2 = (ox[None] - frac[:, :1]) ** 2 + (oy[None] - frac[:, 1:]) ** 2
-    diff[d2 > (rad.astype(np.float32) ** 2)[:, None]] = 0.0
-    c = diff.max(axis=1)
-    w = diff - 0.25 * c[:, None]
-    np.maximum(w, 0, out=w)
-    # raw moments as matrix products, then central moments
-    basis = np.stack([np.ones_like(ox), ox, oy, ox * ox, oy * oy, ox * oy], axis=1)   # (n*n, 6)
-    m = (w @ basis).astype(np.float64)                                 # (K, 6)
+    c, m = _blob_moments(diff, half)
     s = m[:, 0]
     s_safe = np.where(s > 0, s, 1)
     mu, mv = m[:, 1] / s_safe, m[:, 2] / s_safe
@@ -319,13 +300,56 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     # a uniform disc of diameter D has second moments D^2 / 16 along every axis
     dmean = 2 * (np.sqrt(l1) + np.sqrt(l2))
     ratio = np.sqrt(l2 / l1)
-    area = (w > 0).sum(axis=1)
     good = (c >= params.min_contrast) & (s > 0)
     good &= (dmean >= diameter_range[0] * exp_d[idx]) & (dmean <= diameter_range[1] * exp_d[idx])
-    good &= ratio >= (params.min_axis_ratio if exp_r is None else min_ratio_fraction * exp_r[idx])
-    good &= area <= 1.6 * np.pi * (dmean / 2 + 1.0) ** 2
+    min_ratio = params.min_axis_ratio if expected_ratio is None else min_ratio_fraction * np.asarray(expected_ratio)[idx]
+    good &= ratio >= min_ratio
+    good &= m[:, 6] <= 1.6 * np.pi * (dmean / 2 + 1.0) ** 2   # compact: the dark area of about one disc
     sel = idx[good]
     uv[sel, 0] = ci[sel, 0] + mu[good]
     uv[sel, 1] = ci[sel, 1] + mv[good]
     ok[sel] = True
     return uv, ok
+
+
+def _window_darkness(gray: np.ndarray, bg: np.ndarray, centers: np.ndarray, half: int, radius):
+    """Darkness ``bg - I`` in the square windows around the centres that fit in the image,
+    zero outside each window's search disc.
+
+    Returns ``(idx, ci, diff)``: the indices of the windows inside the image, all rounded
+    centres (K, 2) and the darkness (len(idx), (2 half + 1)**2) float32, row by row.
+    """
+    H, W = gray.shape
+    gray = gray.astype(np.float32)
+    ci = np.rint(np.nan_to_num(centers, nan=-1e6)).astype(int)
+    inside = (ci[:, 0] >= half) & (ci[:, 1] >= half) & (ci[:, 0] < W - half) & (ci[:, 1] < H - half)
+    idx = np.flatnonzero(inside)
+    if idx.size == 0:
+        return idx, ci, np.zeros((0, (2 * half + 1) ** 2), np.float32)
+    ox, oy = _window_offsets(half)
+    flat = (ci[idx, 1][:, None] + oy.astype(int)[None]) * W + (ci[idx, 0][:, None] + ox.astype(int)[None])
+    diff = bg.ravel()[flat] - gray.ravel()[flat]
+    rad = np.full(idx.size, float(half)) if radius is None else np.minimum(np.asarray(radius, float)[idx], half)
+    frac = (centers[idx] - ci[idx]).astype(np.float32)                 # the prediction within its pixel
+    d2 = (ox[None] - frac[:, :1]) ** 2 + (oy[None] - frac[:, 1:]) ** 2
+    diff[d2 > (rad.astype(np.float32) ** 2)[:, None]] = 0.0
+    return idx, ci, diff
+
+
+def _window_offsets(half: int) -> tuple[np.ndarray, np.ndarray]:
+    off = np.arange(-half, half + 1, dtype=np.float32)
+    n = off.size
+    return np.tile(off, n), np.repeat(off, n)
+
+
+def _blob_moments(diff: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+    """Contrast ``c`` (K,) of each window and the raw moments of its dark blob
+    ``w = max(diff - 0.25 c, 0)``: columns ``(sum w, sum w x, sum w y, sum w x^2, sum w y^2,
+    sum w x y, count of w > 0)``, as matrix products (K, 7)."""
+    c = diff.max(axis=1)
+    w = diff - 0.25 * c[:, None]
+    np.maximum(w, 0, out=w)
+    ox, oy = _window_offsets(half)
+    basis = np.stack([np.ones_like(ox), ox, oy, ox * ox, oy * oy, ox * oy], axis=1)   # (n*n, 6)
+    m = (w @ basis).astype(np.float64)
+    return c, np.column_stack([m, (w > 0).sum(axis=1)])

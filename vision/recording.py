@@ -1,81 +1,25 @@
 """Reading a stereo recording directory (``shared/spec/recording-format.md``, version 1).
 
-:class:`Recording` opens a directory lazily: it reads ``recording.json``, checks that the
-frame files exist (or the videos open and count ``frame_count`` frames), reads the first
-frame of each camera to check their sizes, the timestamps and the calibration; frames are
-decoded only when asked for. Anything that breaks the spec is a :class:`RecordingError`
-naming the file and what is wrong.
+:class:`Recording` opens a directory lazily: it reads ``recording.json`` (checked by
+:func:`formats.read_recording_meta`), checks that the frame files exist (or the videos open
+and count ``frame_count`` frames), reads the first frame of each camera to check their
+sizes, the timestamps and the calibration; frames are decoded only when asked for.
+Anything that breaks the spec is a :class:`formats.RecordingError` naming the file and
+what is wrong.
 """
 
 from __future__ import annotations
 
-import json
-import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from formats import RecordingError, RecordingMeta, Truth, load_truth, read_recording_meta, read_timestamps
+
 from .calibration import CalibrationError, StereoCalibration, load_calibration
-from .formats import FormatError
 
-__all__ = ["Recording", "RecordingError", "Truth", "load_truth", "REQUIRED_KEYS"]
-
-REQUIRED_KEYS = ("format", "version", "fps", "frame_count", "left", "right")
-
-
-class RecordingError(ValueError):
-    """A recording that does not follow the spec."""
-
-
-@dataclass(frozen=True, eq=False)
-class Truth:
-    """Ground truth of a synthetic recording (``truth.npz``); arrays as in the spec."""
-
-    t: np.ndarray
-    radius_mm: float
-    membrane_center_mm: np.ndarray
-    membrane_normal: np.ndarray
-    membrane_x_axis: np.ndarray
-    marker_xy_mm: np.ndarray
-    position_mm: np.ndarray
-    deflection_mm: np.ndarray
-    visible_left: np.ndarray
-    visible_right: np.ndarray
-    extra: dict
-
-    @property
-    def n_markers(self) -> int:
-        return self.marker_xy_mm.shape[0]
-
-
-_TRUTH_SHAPES = {"t": ("F",), "radius_mm": (), "membrane_center_mm": (3,), "membrane_normal": (3,),
-                 "membrane_x_axis": (3,), "marker_xy_mm": ("M", 2), "position_mm": ("F", "M", 3),
-                 "deflection_mm": ("F", "M"), "visible_left": ("F", "M"), "visible_right": ("F", "M")}
-
-
-def load_truth(path, n_frames: int | None = None) -> Truth:
-    """Read and check ``truth.npz``."""
-    path = os.fspath(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as e:
-        raise FormatError(f"{path}: not a readable .npz file ({e})") from e
-    dims = {} if n_frames is None else {"F": n_frames}
-    for k, shape in _TRUTH_SHAPES.items():
-        if k not in data:
-            raise FormatError(f"{path}: required array '{k}' missing")
-        a = data[k]
-        if a.ndim != len(shape):
-            raise FormatError(f"{path}: '{k}' has shape {a.shape}, expected {shape}")
-        for n, s in zip(a.shape, shape):
-            if isinstance(s, int) and n != s or isinstance(s, str) and dims.setdefault(s, n) != n:
-                raise FormatError(f"{path}: '{k}' has shape {a.shape}, inconsistent with {shape} ({dims})")
-    extra = {k: v for k, v in data.items() if k not in _TRUTH_SHAPES}
-    return Truth(**{k: data[k] for k in _TRUTH_SHAPES if k != "radius_mm"}, radius_mm=float(data["radius_mm"]),
-                 extra=extra)
+__all__ = ["Recording"]
 
 
 class _Source:
@@ -146,8 +90,8 @@ class Recording:
     Attributes
     ----------
     path : Path
-    meta : dict
-        ``recording.json``.
+    meta : formats.RecordingMeta
+        ``recording.json``, checked (hints included).
     fps : float
     n_frames : int
     t : ndarray of shape (F,)
@@ -161,44 +105,19 @@ class Recording:
 
     def __init__(self, path):
         self.path = root = Path(path)
-        meta_path = root / "recording.json"
-        if not root.is_dir():
-            raise RecordingError(f"{root}: not a recording directory")
-        if not meta_path.is_file():
-            raise RecordingError(f"{meta_path}: missing (every recording needs recording.json)")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise RecordingError(f"{meta_path}: not valid JSON ({e})") from None
-        if not isinstance(meta, dict):
-            raise RecordingError(f"{meta_path}: must hold a JSON object")
-        for k in REQUIRED_KEYS:
-            if k not in meta:
-                raise RecordingError(f"{meta_path}: required key '{k}' missing")
-        if meta["format"] != "membrane-recording":
-            raise RecordingError(f"{meta_path}: unknown format {meta['format']!r} (expected 'membrane-recording')")
-        if meta["version"] != 1 or isinstance(meta["version"], bool):
-            raise RecordingError(f"{meta_path}: unknown version {meta['version']!r} (this reader knows version 1)")
-        fps = meta["fps"]
-        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not np.isfinite(fps) or fps <= 0:
-            raise RecordingError(f"{meta_path}: 'fps' must be a positive number, got {fps!r}")
-        n = meta["frame_count"]
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise RecordingError(f"{meta_path}: 'frame_count' must be a positive integer, got {n!r}")
-        for side in ("left", "right"):
-            if not isinstance(meta[side], str) or not meta[side]:
-                raise RecordingError(f"{meta_path}: '{side}' must be a file pattern or video name, got {meta[side]!r}")
-        self.meta, self.fps, self.n_frames = meta, float(fps), n
-        self.t = self._times(meta_path)
-        self._left = _Source(root, meta["left"], "left", n)
-        self._right = _Source(root, meta["right"], "right", n)
+        self.meta: RecordingMeta = read_recording_meta(root)
+        self.fps, self.n_frames = self.meta.fps, self.meta.frame_count
+        n = self.n_frames
+        self.t = read_timestamps(self.meta)
+        self._left = _Source(root, self.meta.left, "left", n)
+        self._right = _Source(root, self.meta.right, "right", n)
         left, right = self._left.read(0), self._right.read(0)
         if left.shape[:2] != right.shape[:2]:
             raise RecordingError(f"{root}: left frames are {left.shape[1]}x{left.shape[0]} px but right frames are "
                                  f"{right.shape[1]}x{right.shape[0]} px")
         self._shape = left.shape[:2]
         self.image_size = (left.shape[1], left.shape[0])
-        cal_name = meta.get("calibration", "calibration.yaml")
+        cal_name = self.meta.calibration
         cal_dir = root / "calibration"
         self.calibration_dir = cal_dir if cal_dir.is_dir() else None
         self.calibration: StereoCalibration | None = None
@@ -212,45 +131,13 @@ class Recording:
                                      f"but frames are {self.image_size} px")
         elif self.calibration_dir is None:
             raise RecordingError(f"{root}: neither {cal_name} nor calibration/ present")
-        self.board = self._board(meta_path, meta.get("board"))
+        self.board = self.meta.board
         self._truth: Truth | None = None
 
-    def _times(self, meta_path: Path) -> np.ndarray:
-        name = self.meta.get("timestamps")
-        if name is None:
-            return np.arange(self.n_frames) / self.fps
-        file = self.path / name
-        if not file.is_file():
-            raise RecordingError(f"{file}: timestamps file missing")
-        try:
-            t = np.loadtxt(file, delimiter=",", ndmin=2, dtype=np.float64)
-        except ValueError as e:
-            raise RecordingError(f"{file}: not a CSV of times in seconds ({e})") from None
-        if t.shape[1] != 1:
-            raise RecordingError(f"{file}: expected one time per line, found {t.shape[1]} columns")
-        t = t.ravel()
-        if t.size != self.n_frames:
-            raise RecordingError(f"{file}: {t.size} timestamps but frame_count is {self.n_frames}")
-        if not np.all(np.isfinite(t)):
-            raise RecordingError(f"{file}: timestamps are not all finite")
-        bad = np.flatnonzero(np.diff(t) <= 0)
-        if bad.size:
-            k = int(bad[0])
-            raise RecordingError(f"{file}: timestamps not increasing at frame {k + 1} ({t[k]} then {t[k + 1]})")
-        return t
-
-    @staticmethod
-    def _board(meta_path: Path, board):
-        if board is None:
-            return None
-        if not isinstance(board, dict) or any(k not in board for k in ("cols", "rows", "square_mm")):
-            raise RecordingError(f"{meta_path}: 'board' must have 'cols', 'rows' and 'square_mm', got {board!r}")
-        cols, rows, sq = board["cols"], board["rows"], board["square_mm"]
-        if not (isinstance(cols, int) and isinstance(rows, int) and cols >= 2 and rows >= 2):
-            raise RecordingError(f"{meta_path}: board 'cols' and 'rows' must be integers >= 2")
-        if not (isinstance(sq, (int, float)) and sq > 0):
-            raise RecordingError(f"{meta_path}: board 'square_mm' must be > 0")
-        return {"cols": cols, "rows": rows, "square_mm": float(sq)}
+    @property
+    def marker_diameter_mm(self) -> float:
+        """The markers' diameter: the recording's hint, else the default 5 mm."""
+        return self.meta.marker_diameter_mm
 
     def __len__(self) -> int:
         return self.n_frames

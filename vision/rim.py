@@ -18,8 +18,9 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from formats import MembraneFrame
+
 from .calibration import StereoCalibration
-from .geometry import MembraneFrame
 from .stereo import triangulate, undistort
 
 __all__ = ["static_image", "rim_ellipse", "rim_edge_points", "fit_rim_circle", "find_rim"]

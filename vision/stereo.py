@@ -14,8 +14,9 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from formats import MembraneFrame
+
 from .calibration import StereoCalibration
-from .geometry import MembraneFrame
 
 __all__ = ["undistort", "sampson_distance", "triangulate", "match_stereo"]
 

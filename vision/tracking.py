@@ -28,12 +28,14 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.stats import chi2
 
+from formats import MembraneFrame
+
 from .calibration import StereoCalibration
-from .geometry import MembraneFrame
 from .markers import MarkerParams, background, detect_markers, measure_in_windows
 from .stereo import match_stereo, sampson_distance, triangulate, undistort
 
-__all__ = ["TrackerParams", "MarkerMap", "FrameTracks", "StereoTracker", "build_marker_map", "marker_params_for"]
+__all__ = ["TrackerParams", "MarkerMap", "FrameTracks", "StereoTracker", "build_marker_map", "marker_params_for",
+           "detect_and_triangulate", "initialise", "track_recording"]
 
 
 @dataclass(frozen=True)
@@ -129,7 +131,7 @@ def build_marker_map(cal: StereoCalibration, frame: MembraneFrame, frames, param
     n = 0
     for left, right in frames:
         n += 1
-        X = _full_detections(cal, frame, left, right, params)[0]
+        X = detect_and_triangulate(cal, frame, left, right, params)[0]
         if len(X):
             pts.append(frame.to_membrane(X)[0])
     if not pts:
@@ -153,7 +155,12 @@ def build_marker_map(cal: StereoCalibration, frame: MembraneFrame, frames, param
     return MarkerMap(centres[order], counts[order])
 
 
-def _full_detections(cal, frame, left, right, params: TrackerParams, bg_left=None, bg_right=None):
+def detect_and_triangulate(cal: StereoCalibration, frame: MembraneFrame, left: np.ndarray, right: np.ndarray,
+                           params: TrackerParams, bg_left=None, bg_right=None):
+    """Full-image detection in both images, stereo matching and triangulation.
+
+    Returns ``(X (P, 3) world points, uv_left (P, 2), uv_right (P, 2))`` of the matched pairs.
+    """
     dl = detect_markers(left, params.marker, bg=bg_left)
     dr = detect_markers(right, params.marker, bg=bg_right)
     pairs, X, _ = match_stereo(cal, dl.uv, dr.uv, frame=frame, max_sampson_px=params.max_sampson_px,
@@ -212,96 +219,110 @@ class StereoTracker:
             out.append((p[:M], cov, diameter, ratio))
         return out
 
+    def _prediction(self, t: float, predicted_u, predicted_std) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted deflection and its standard deviation per marker (inf where unknown)."""
+        p = self.params
+        if predicted_u is None:  # no estimator: each marker's own last measurement, growing uncertain
+            known = np.isfinite(self._last_u)
+            u = np.where(known, self._last_u, 0.0)
+            std = np.where(known, 0.3 + p.coast_growth_mm_per_s * (t - self._last_t), np.inf)
+            return u, std
+        u = np.asarray(predicted_u, float)
+        std = np.asarray(predicted_std, float)
+        bad = ~np.isfinite(u) | ~np.isfinite(std)
+        return np.where(bad, 0.0, u), np.where(bad, np.inf, std)
+
+    def _measure_windows(self, left, right, idx, pred, bg, out: dict) -> None:
+        """Step 2: measure markers ``idx`` in their search windows, gate, check epipolar, triangulate."""
+        p = self.params
+        (pl, cl, dl_exp, rl_exp, disc_l), (pr, cr, dr_exp, rr_exp, disc_r) = pred
+        h = int(out["window_half"][idx].max())
+        ml, okl = measure_in_windows(left, pl[idx], h, p.marker, bg=bg[0], expected_diameter=dl_exp[idx],
+                                     expected_ratio=rl_exp[idx], radius=disc_l[idx])
+        mr, okr = measure_in_windows(right, pr[idx], h, p.marker, bg=bg[1], expected_diameter=dr_exp[idx],
+                                     expected_ratio=rr_exp[idx], radius=disc_r[idx])
+        both = okl & okr
+        both &= _mahalanobis2(ml - pl[idx], cl[idx]) <= self._gate
+        both &= _mahalanobis2(mr - pr[idx], cr[idx]) <= self._gate
+        out["rejected"][idx] = okl & okr & ~both
+        sel = idx[both]
+        if not sel.size:
+            return
+        xl = undistort(ml[both], self.cal.K1, self.cal.D1)
+        xr = undistort(mr[both], self.cal.K2, self.cal.D2)
+        ok = sampson_distance(self.cal.F, xl, xr, pairwise=True) <= p.max_sampson_px
+        out["rejected"][sel[~ok]] = True
+        sel, xl, xr = sel[ok], xl[ok], xr[ok]
+        out["position"][sel] = triangulate(self.cal, xl, xr)
+        out["uv_left"][sel], out["uv_right"][sel] = ml[both][ok], mr[both][ok]
+        out["source"][sel] = 1
+
+    def _reacquire(self, left, right, rest, u, std, bg, out: dict) -> None:
+        """Step 3: markers ``rest`` from full-image detections, assigned by in-plane position."""
+        p = self.params
+        X, dl, dr = detect_and_triangulate(self.cal, self.frame, left, right, p, bg[0], bg[1])
+        if not len(X):
+            return
+        xy, uu = self.frame.to_membrane(X)
+        rest_xy = self.markers.xy_mm[rest]
+        cost = np.hypot(xy[:, None, 0] - rest_xy[None, :, 0], xy[:, None, 1] - rest_xy[None, :, 1])
+        ok = cost <= p.inplane_gate_mm
+        known = np.isfinite(std[rest])
+        if known.any():  # gate by the prediction where one exists
+            std_c = np.minimum(std[rest], 1e3)
+            z = np.abs(uu[:, None] - u[None, rest]) / np.sqrt(std_c[None, :] ** 2 + 0.25)
+            ok &= ~known[None, :] | (z <= np.sqrt(self._gate))
+        measured = out["source"] > 0
+        if measured.any():  # detections of markers already measured in a window are not candidates
+            dd = np.hypot(*(xy[:, None, :] - self.markers.xy_mm[None, measured, :]).transpose(2, 0, 1))
+            ok &= ~(dd < p.inplane_gate_mm).any(axis=1)[:, None]
+        r, c = linear_sum_assignment(np.where(ok, cost, 1e6))
+        good = ok[r, c]
+        r, c = r[good], rest[c[good]]
+        out["position"][c], out["uv_left"][c], out["uv_right"][c] = X[r], dl[r], dr[r]
+        out["source"][c] = 2
+
     def track(self, left: np.ndarray, right: np.ndarray, t: float, predicted_u=None, predicted_std=None) -> FrameTracks:
-        """Measure every marker in one stereo frame.
+        """Measure every marker in one stereo frame (steps 1-3 of the module docstring).
 
         Parameters
         ----------
         left, right : ndarray of uint8 (H, W)
         t : float
             Frame time, s (for the coasting prediction without an estimator).
-        predicted_u, predicted_std : ndarray of shape (M,), optional
+        predicted_u, predicted_std : ndarray of shape (n_markers,), optional
             The estimator's predicted deflection and its standard deviation, mm (NaN where
             unknown). Without them each marker's last measured deflection is used.
         """
         p = self.params
-        M = len(self.markers)
-        if predicted_u is None:
-            u = np.where(np.isfinite(self._last_u), self._last_u, 0.0)
-            std = np.where(np.isfinite(self._last_u), 0.3 + p.coast_growth_mm_per_s * (t - self._last_t), np.inf)
-        else:
-            u = np.asarray(predicted_u, float)
-            std = np.asarray(predicted_std, float)
-            bad = ~np.isfinite(u) | ~np.isfinite(std)
-            u, std = np.where(bad, 0.0, u), np.where(bad, np.inf, std)
-        std_c = np.minimum(std, 1e3)
-        (pl, cl, dl_exp, rl_exp), (pr, cr, dr_exp, rr_exp) = self.predict_pixels(u, std_c)
-        bg_l = background(left, p.marker.diameter_px)
-        bg_r = background(right, p.marker.diameter_px)
+        n = len(self.markers)
+        u, std = self._prediction(t, predicted_u, predicted_std)
+        # step 1: predicted centres, pixel covariances and expected shapes in both images
+        (pl, cl, dl_exp, rl_exp), (pr, cr, dr_exp, rr_exp) = self.predict_pixels(u, np.minimum(std, 1e3))
+        bg = (background(left, p.marker.diameter_px), background(right, p.marker.diameter_px))
         # search discs: the marker's expected radius (+6 %, the accepted size range) plus 1.5 px of
         # edge blur plus 3 sigma of the prediction along its larger axis; windows just hold them
-        spread_l = 3 * np.sqrt(np.linalg.eigvalsh(cl)[:, 1])
-        spread_r = 3 * np.sqrt(np.linalg.eigvalsh(cr)[:, 1])
-        disc_l = 0.53 * dl_exp + 1.5 + spread_l
-        disc_r = 0.53 * dr_exp + 1.5 + spread_r
+        disc_l = 0.53 * dl_exp + 1.5 + 3 * np.sqrt(np.linalg.eigvalsh(cl)[:, 1])
+        disc_r = 0.53 * dr_exp + 1.5 + 3 * np.sqrt(np.linalg.eigvalsh(cr)[:, 1])
         half = np.ceil(np.maximum(disc_l, disc_r) + 0.5)
         windowed = np.isfinite(std) & (half <= p.max_window_half_px)
-        position = np.full((M, 3), np.nan)
-        uvl, uvr = np.full((M, 2), np.nan), np.full((M, 2), np.nan)
-        source = np.zeros(M, np.int8)
-        rejected = np.zeros(M, bool)
-        win_half = np.where(windowed, half, 0).astype(int)
+        out = dict(position=np.full((n, 3), np.nan), uv_left=np.full((n, 2), np.nan),
+                   uv_right=np.full((n, 2), np.nan), source=np.zeros(n, np.int8), rejected=np.zeros(n, bool),
+                   window_half=np.where(windowed, half, 0).astype(int))
         idx = np.flatnonzero(windowed)
         if idx.size:
-            h = int(win_half[idx].max())
-            ml, okl = measure_in_windows(left, pl[idx], h, p.marker, bg=bg_l, expected_diameter=dl_exp[idx],
-                                         expected_ratio=rl_exp[idx], radius=disc_l[idx])
-            mr, okr = measure_in_windows(right, pr[idx], h, p.marker, bg=bg_r, expected_diameter=dr_exp[idx],
-                                         expected_ratio=rr_exp[idx], radius=disc_r[idx])
-            both = okl & okr
-            both &= _mahalanobis2(ml - pl[idx], cl[idx]) <= self._gate
-            both &= _mahalanobis2(mr - pr[idx], cr[idx]) <= self._gate
-            rejected[idx] = okl & okr & ~both
-            sel = idx[both]
-            if sel.size:
-                xl = undistort(ml[both], self.cal.K1, self.cal.D1)
-                xr = undistort(mr[both], self.cal.K2, self.cal.D2)
-                samp = sampson_distance(self.cal.F, xl, xr, pairwise=True)
-                ok = samp <= p.max_sampson_px
-                rejected[sel[~ok]] = True
-                sel, xl, xr = sel[ok], xl[ok], xr[ok]
-                position[sel] = triangulate(self.cal, xl, xr)
-                uvl[sel], uvr[sel] = ml[both][ok], mr[both][ok]
-                source[sel] = 1
+            pred = ((pl, cl, dl_exp, rl_exp, disc_l), (pr, cr, dr_exp, rr_exp, disc_r))
+            self._measure_windows(left, right, idx, pred, bg, out)
         rest = np.flatnonzero(~windowed)
         if rest.size:
-            X, dl, dr = _full_detections(self.cal, self.frame, left, right, p, bg_l, bg_r)
-            if len(X):
-                xy, uu = self.frame.to_membrane(X)
-                cost = np.hypot(xy[:, None, 0] - self.markers.xy_mm[None, rest, 0],
-                                xy[:, None, 1] - self.markers.xy_mm[None, rest, 1])
-                ok = cost <= p.inplane_gate_mm
-                known = np.isfinite(std[rest])
-                if known.any():  # gate by the prediction where one exists
-                    z = np.abs(uu[:, None] - u[None, rest]) / np.sqrt(std_c[None, rest] ** 2 + 0.25)
-                    ok &= ~known[None, :] | (z <= np.sqrt(self._gate))
-                # markers already measured in a window are not candidates
-                taken = np.zeros(len(X), bool)
-                if idx.size and (source > 0).any():
-                    dd = np.hypot(*(xy[:, None, :] - self.markers.xy_mm[None, source > 0, :]).transpose(2, 0, 1))
-                    taken = (dd < p.inplane_gate_mm).any(axis=1)
-                ok &= ~taken[:, None]
-                r, c = linear_sum_assignment(np.where(ok, cost, 1e6))
-                good = ok[r, c]
-                r, c = r[good], rest[c[good]]
-                position[c], uvl[c], uvr[c] = X[r], dl[r], dr[r]
-                source[c] = 2
-        measured = source > 0
+            self._reacquire(left, right, rest, u, std, bg, out)
+        measured = out["source"] > 0
         if measured.any():
-            _, um = self.frame.to_membrane(position[measured])
+            _, um = self.frame.to_membrane(out["position"][measured])
             self._last_u[measured] = um
             self._last_t[measured] = t
-        return FrameTracks(position, uvl, uvr, pl, pr, win_half, source, rejected)
+        return FrameTracks(out["position"], out["uv_left"], out["uv_right"], pl, pr, out["window_half"], out["source"],
+                           out["rejected"])
 
 
 def _mahalanobis2(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -329,8 +350,7 @@ def initialise(rec, cal: StereoCalibration, *, params: TrackerParams | None = No
     grays = [rec.gray(int(k)) for k in ks]
     frame, _ = find_rim(cal, [g[0] for g in grays], [g[1] for g in grays])
     if params is None:
-        diameter = float((rec.meta.get("membrane") or {}).get("marker_diameter_mm", 5.0))
-        params = TrackerParams(marker=marker_params_for(cal, frame, diameter))
+        params = TrackerParams(marker=marker_params_for(cal, frame, rec.marker_diameter_mm))
     ks = np.unique(np.linspace(0, rec.n_frames - 1, min(n_marker_frames, rec.n_frames)).astype(int))
     markers = build_marker_map(cal, frame, (rec.gray(int(k)) for k in ks), params)
     return frame, markers, params
@@ -339,8 +359,7 @@ def initialise(rec, cal: StereoCalibration, *, params: TrackerParams | None = No
 def track_recording(rec, cal: StereoCalibration, frame: MembraneFrame, markers: MarkerMap,
                     params: TrackerParams, *, progress=None) -> list[FrameTracks]:
     """Vision only: track every frame, each marker predicted by its own last measurement."""
-    diameter = float((rec.meta.get("membrane") or {}).get("marker_diameter_mm", 5.0))
-    tracker = StereoTracker(cal, frame, markers, params, marker_diameter_mm=diameter)
+    tracker = StereoTracker(cal, frame, markers, params, marker_diameter_mm=rec.marker_diameter_mm)
     out = []
     for k in range(rec.n_frames):
         left, right = rec.gray(k)

@@ -7,8 +7,7 @@ import pytest
 
 from app.cli import main
 from estimator import ModalBasis
-from vision.formats import Tracks, load_results, save_tracks
-from vision.geometry import MembraneFrame
+from formats import MembraneFrame, Tracks, load_results, save_tracks
 
 from ..conftest import HEART_PHANTOM
 
@@ -45,7 +44,7 @@ def test_run_writes_valid_results(tmp_path, validate_format, capsys):
     err = np.abs(res.prior_mm[150:, held] - u[150:, held])
     assert err.mean() < 0.1
     np.testing.assert_allclose(res.ahead_mm[0], res.posterior_mm)  # zero horizon is the posterior
-    assert json.loads(str(res.extra["config_json"]))["M"] == 3
+    assert json.loads(res.params_json)["M"] == 3
     assert "held out" in capsys.readouterr().out
 
 
@@ -112,11 +111,11 @@ def test_recording_without_calibration_file_or_truth(short_recording, tmp_path, 
 
 
 def test_app_session_without_truth(short_recording, tmp_path):
-    from app.session import ModelParams, Session
+    from app.session import Selection, Session
 
     rec = _copy_without(short_recording, tmp_path / "notruth", "truth.npz")
-    s = Session(rec, ModelParams(n_measurement=24), log=lambda *a: None)
-    assert s.truth_deflection is None and s.current["metrics"]["reference"] == "measured"
+    s = Session(rec, selection=Selection(n_measurement=24), log=lambda *a: None)
+    assert s.truth_deflection is None and s.current.metrics.reference == "measured"
     v = s.frame_view(10)
     assert v.truth is None and np.isfinite(v.mesh_mean).all()
 
@@ -130,10 +129,10 @@ def test_excitation_hint_and_auto_frequency(short_recording, tmp_path):
     (rec / "recording.json").write_text(_json.dumps(meta))
     out = tmp_path / "r.npz"
     assert main(["run", str(rec), "--out", str(out)]) == 0
-    assert _json.loads(str(load_results(out).extra["config_json"]))["omega"] == pytest.approx(2 * np.pi * 0.71)
+    assert _json.loads(load_results(out).params_json)["omega"] == pytest.approx(2 * np.pi * 0.71)
     if HEART_PHANTOM.is_file():
         out2 = tmp_path / "hp.npz"
         assert main(["run", str(HEART_PHANTOM), "--out", str(out2), "--M", "1", "--N", "1",
                      "--measurement-markers", "1,2,3", "--omega-hz", "auto"]) == 0
-        omega = _json.loads(str(load_results(out2).extra["config_json"]))["omega"]
+        omega = _json.loads(load_results(out2).params_json)["omega"]
         assert 1.3 < omega / (2 * np.pi) < 1.7  # about 90 beats per minute at the assumed 25 Hz

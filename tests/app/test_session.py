@@ -1,17 +1,16 @@
 """The app's headless session: cached tracking, background re-runs, what the GUI reads."""
 
 import threading
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
-from app.session import ModelParams, Session
+from app.session import Selection, Session
+from estimator import ModelParams
 
 
 @pytest.fixture(scope="module")
 def session(short_recording):
-    return Session(short_recording, ModelParams(n_measurement=24), log=lambda *a: None)
+    return Session(short_recording, selection=Selection(n_measurement=24), log=lambda *a: None)
 
 
 def test_frame_view_geometry_and_truth(session):
@@ -29,12 +28,14 @@ def test_frame_view_geometry_and_truth(session):
 
 
 def test_marker_and_point_series(session):
-    m = int(np.flatnonzero(~session.current["is_measurement"])[0])
+    m = int(np.flatnonzero(~session.current.is_measurement)[0])
     d = session.marker_series(m)
     ps = session.point_series(session.xy[m])
-    np.testing.assert_allclose(ps["mean"], d["posterior"], atol=1e-9)  # a point at the marker is the marker
+    np.testing.assert_allclose(ps.mean, d.posterior, atol=1e-9)  # a point at the marker is the marker
     late = session.t > 0.5
-    assert np.nanmean(np.abs(d["prior"][late] - d["truth"][late])) < 0.6
+    assert np.nanmean(np.abs(d.prior[late] - d.truth[late])) < 0.6
+    # its std is the posterior std the filter reported at the marker (a point at the marker is the marker)
+    np.testing.assert_allclose(ps.std, session.current.run.posterior_std_mm[:, m], rtol=1e-9, atol=1e-12)
     # a ray straight down the normal through a membrane point finds that point
     xy = np.array([12.0, -7.0])
     origin = session.frame.to_world(xy, 50.0)
@@ -43,14 +44,16 @@ def test_marker_and_point_series(session):
 
 
 def test_invalid_model_is_refused_and_the_last_kept(session):
-    before = session.params
+    before = session.model
     with pytest.raises(ValueError, match="collocation points"):
-        session.set_params(replace(before, M=3, N=5))       # 33 eigenfunctions, 24 points
+        session.set_model(before.replace(M=3, N=5))       # 33 eigenfunctions, 24 points
     with pytest.raises(ValueError, match="method must be"):
-        session.set_params(replace(before, method="magic"))
+        session.set_model(before.replace(method="magic"))
     with pytest.raises(ValueError, match="mu must be"):
-        session.set_params(replace(before, mu=-1.0))
-    assert session.params == before
+        session.set_model(before.replace(mu=-1.0))
+    with pytest.raises(ValueError, match=f"only {session.n_markers} markers"):
+        session.set_model(before, Selection(n_measurement=session.n_markers + 1))
+    assert session.model == before
 
 
 def test_latest_change_wins(session):
@@ -64,36 +67,47 @@ def test_latest_change_wins(session):
 
     session.listeners.append(listener)
     try:
-        g1 = session.set_params(replace(session.params, M=2, N=2))
-        g2 = session.set_params(replace(session.params, M=1, N=1, method="setpoint"))
+        g1 = session.set_model(session.model.replace(M=2, N=2))
+        g2 = session.set_model(session.model.replace(M=1, N=1, method="setpoint"))
         for _ in range(100):
             if g2 in done:
                 break
             ev.wait(0.2)
             ev.clear()
         assert g2 in done and g2 > g1
-        assert session.params.M == 1 and session.params.method == "setpoint"
-        assert session.current["config"].n_ef == 3
+        assert session.model.M == 1 and session.model.method == "setpoint"
+        assert session.current.config.n_ef == 3
     finally:
         session.listeners.remove(listener)
-        session.set_params(ModelParams(n_measurement=24), wait=True)
+        session.set_model(ModelParams(), Selection(n_measurement=24), wait=True)
 
 
 def test_a_failing_run_is_reported_and_the_model_kept(session):
     """Valid-looking values can break the numbers (rho = 1e-9: modes far too fast for the
     frame step): the background run fails, the listeners hear why, the last model stays."""
-    before = session.params
+    before = session.model
     heard = []
     session.listeners.append(lambda gen, err: heard.append(err))
     try:
-        session.set_params(replace(before, rho=1e-9), wait=True)
+        session.set_model(before.replace(rho=1e-9), wait=True)
     finally:
         session.listeners.pop()
     assert heard and heard[-1] is not None and "cannot be discretised" in heard[-1]
-    assert session.params == before and np.isfinite(session.current["prior_mm"]).all()
+    assert session.model == before and np.isfinite(session.current.run.prior_mm).all()
 
 
-def test_more_measurement_points_than_markers_are_clamped(short_recording):
-    s = Session(short_recording, ModelParams(n_measurement=500), log=lambda *a: None)
-    assert s.params.n_measurement == s.n_markers - 1
-    assert (~s.current["is_measurement"]).sum() == 1
+def test_frame_view_colours_by_what_is_asked(session):
+    v = session.frame_view(40, color_by="std")
+    np.testing.assert_array_equal(v.mesh_values, v.mesh_std)
+    np.testing.assert_array_equal(session.frame_view(40).mesh_values, v.mesh_mean)
+    with pytest.raises(ValueError, match="color_by"):
+        session.frame_view(40, color_by="error")
+
+
+def test_default_measurement_count_and_too_many(short_recording):
+    """The default is the paper's 30 (or all markers when fewer); asking for more than there are is an error."""
+    s = Session(short_recording, log=lambda *a: None)
+    n = min(30, s.n_markers)
+    assert s.selection.n_measurement == n and s.current.is_measurement.sum() == n
+    with pytest.raises(ValueError, match="500 measurement points asked for"):
+        Session(short_recording, selection=Selection(n_measurement=500), log=lambda *a: None)

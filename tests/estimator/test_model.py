@@ -79,15 +79,15 @@ def test_reduced_system_is_the_decoupled_modal_equations(n_cp):
     sys = collocation_system(basis, r, phi, mu=mu, d=d, rho=rho, excitation="uniform", n_te=1)
     n = basis.size
     # rho a'' + d a' + mu k^2 a = b (p + w~):  a'' = -(mu/rho) k^2 a - (d/rho) a' + Psi^+ (X p + w) / rho
-    F_ref = np.block([[np.zeros((n, n)), np.eye(n)], [-np.diag(mu / rho * basis.k**2), -d / rho * np.eye(n)]])
+    A_ref = np.block([[np.zeros((n, n)), np.eye(n)], [-np.diag(mu / rho * basis.k**2), -d / rho * np.eye(n)]])
     Psi_pinv = np.linalg.lstsq(basis.values(r, phi), np.eye(n_cp), rcond=None)[0]
-    G_ref = np.vstack([np.zeros((n, n_cp)), Psi_pinv / rho])
-    np.testing.assert_allclose(sys.F, F_ref, atol=1e-7 * np.abs(F_ref).max())
-    np.testing.assert_allclose(sys.G, G_ref, atol=1e-9 * np.abs(G_ref).max())
+    B_ref = np.vstack([np.zeros((n, n_cp)), Psi_pinv / rho])
+    np.testing.assert_allclose(sys.A_r, A_ref, atol=1e-7 * np.abs(A_ref).max())
+    np.testing.assert_allclose(sys.B_r, B_ref, atol=1e-9 * np.abs(B_ref).max())
     # and E beta' = A beta + B u holds for the reduced solution when N_CP = N_EF (exactly determined)
     if n_cp == n:
         beta, u = np.random.default_rng(1).normal(size=2 * n), np.random.default_rng(2).normal(size=n_cp)
-        np.testing.assert_allclose(sys.E @ (sys.F @ beta + sys.G @ u), sys.A @ beta + sys.B @ u, atol=1e-9)
+        np.testing.assert_allclose(sys.E @ (sys.A_r @ beta + sys.B_r @ u), sys.A @ beta + sys.B @ u, atol=1e-9)
 
 
 def test_too_few_collocation_points_says_how_many():

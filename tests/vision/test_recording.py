@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from vision.calibration import StereoCalibration, load_calibration, save_calibration
-from vision.recording import Recording, RecordingError
+from formats import RecordingError
+from vision.recording import Recording
 
 
 def _calibration(size=(64, 48)):

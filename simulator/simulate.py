@@ -20,16 +20,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..calibration import StereoCalibration, save_calibration
-from ..geometry import MembraneFrame
+from formats import MembraneFrame, write_npz_atomic, write_text_atomic
+from vision.calibration import StereoCalibration, save_calibration
+
 from .physics import MembraneFem, disk_fem_mesh
 from .render import MembraneScene, board_pose, finish_image, pixel_rays, ray_hits_rods, render_chessboard
 from .scene import (Camera, Excitation, SimPreset, heart_pulse_coefficients, load_shape_function, make_cameras,
-                    make_instruments, membrane_pose, place_markers, preset)
+                    make_instruments, membrane_pose, place_markers, sim_preset)
 
-__all__ = ["simulate_recording", "SimulatedScene", "build_scene", "marker_visibility"]
+__all__ = ["simulate_recording", "SimulatedScene", "build_scene", "marker_visibility", "run_physics",
+           "RENDER_SUPERSAMPLING"]
 
-_SS = 2
+#: Samples per pixel along each axis when rendering frames.
+RENDER_SUPERSAMPLING = 2
 _GRID_STEP = 0.25
 
 
@@ -60,7 +63,7 @@ class SimulatedScene:
 
 
 def build_scene(preset_name: str, seed: int = 0, **overrides) -> SimulatedScene:
-    return SimulatedScene(preset(preset_name, **overrides), seed)
+    return SimulatedScene(sim_preset(preset_name, **overrides), seed)
 
 
 def _progress(label: str, done: int, total: int, t0: float, stream=sys.stderr) -> None:
@@ -148,7 +151,7 @@ def _init_worker(scene: SimulatedScene, out_dir: str, seed: int) -> None:
     _WORKER.update(
         scene=scene, out_dir=out_dir, seed=seed,
         views=[MembraneScene(cam, scene.frame.center_mm, scene.frame.rotation(), p.radius_mm, scene.marker_xy,
-                             0.5 * p.marker_diameter_mm, scene.grid, ss=_SS, seed=seed + 11 * i)
+                             0.5 * p.marker_diameter_mm, scene.grid, ss=RENDER_SUPERSAMPLING, seed=seed + 11 * i)
                for i, cam in enumerate(scene.cameras)],
         I_grid=scene.mesh.interpolation(np.column_stack([X.ravel(), Y.ravel()])),
     )
@@ -166,7 +169,7 @@ def _render_chunk(args) -> int:
         rods = scene.rods_world(float(tk))
         for side, view in zip(("left", "right"), views):
             lin = view.render(u, ux, uy, rods)
-            img = finish_image(lin, _SS, p.image_size, blur_px=p.blur_px, noise_gray=p.noise_gray, rng=rng)
+            img = finish_image(lin, RENDER_SUPERSAMPLING, p.image_size, blur_px=p.blur_px, noise_gray=p.noise_gray, rng=rng)
             cv2.imwrite(os.path.join(out_dir, side, f"{k:06d}.png"), img)
     return len(frame_ids)
 
@@ -266,13 +269,12 @@ def simulate_recording(out_dir, *, preset_name: str = "paper", seconds: float = 
     T = right.t - R @ left.t
     save_calibration(out / "calibration.yaml", StereoCalibration(left.K, left.D, right.K, right.D, R, T, p.image_size))
     rods = np.array([[np.concatenate([tip, e, [rad]]) for tip, e, rad in scene.rods_world(float(tk))] for tk in t])
-    np.savez_compressed(
-        out / "truth.npz", t=t, radius_mm=np.float64(p.radius_mm), membrane_center_mm=scene.frame.center_mm,
+    write_npz_atomic(out / "truth.npz", dict(
+        t=t, radius_mm=np.float64(p.radius_mm), membrane_center_mm=scene.frame.center_mm,
         membrane_normal=scene.frame.normal, membrane_x_axis=scene.frame.x_axis, marker_xy_mm=scene.marker_xy,
         position_mm=position, deflection_mm=deflection, visible_left=vis_l, visible_right=vis_r,
         pressure=exc(t), instruments=rods, fem_nodes_mm=scene.mesh.nodes, preset_json=np.array(json.dumps(
-            {k: v for k, v in asdict(p).items() if k != "extra"})),
-    )
+            {k: v for k, v in asdict(p).items() if k != "extra"}))))
     meta = {
         "format": "membrane-recording", "version": 1, "fps": p.fps, "frame_count": n_frames,
         "left": "left/%06d.png", "right": "right/%06d.png", "timestamps": None, "calibration": "calibration.yaml",
@@ -281,7 +283,7 @@ def simulate_recording(out_dir, *, preset_name: str = "paper", seconds: float = 
         "excitation_hz": p.heart_hz,
         "description": f"membrane simulate --preset {p.name} --seconds {seconds:g} --seed {seed}: {p.description}",
     }
-    (out / "recording.json").write_text(json.dumps(meta, indent=2) + "\n")
+    write_text_atomic(out / "recording.json", json.dumps(meta, indent=2) + "\n")
     if progress:
         hidden = ~(vis_l & vis_r)
         print(f"wrote {out}: {n_frames} frames, {n_cal} calibration pairs, {hidden.mean() * p.n_markers:.1f} of "

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vision.geometry import MembraneFrame, fit_frame_to_points
+from formats import MembraneFrame, fit_frame_to_points
 
 
 def test_frame_follows_the_spec_conventions():

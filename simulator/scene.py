@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-__all__ = ["SimPreset", "PRESETS", "Camera", "make_cameras", "heart_pulse_coefficients", "Excitation",
+__all__ = ["SimPreset", "SIM_PRESETS", "sim_preset", "Camera", "make_cameras", "heart_pulse_coefficients", "Excitation",
            "place_markers", "Instrument", "make_instruments", "membrane_pose"]
 
 
@@ -57,7 +57,7 @@ class SimPreset:
     extra: dict = field(default_factory=dict)
 
 
-PRESETS = {
+SIM_PRESETS = {
     "paper": SimPreset(
         name="paper",
         description="the paper's testbed (Section IV-A): a = 60 mm, 0.653 Hz, 72 fps, 320x320, 40 markers of 5 mm",
@@ -70,10 +70,11 @@ PRESETS = {
 }
 
 
-def preset(name: str, **overrides) -> SimPreset:
-    if name not in PRESETS:
-        raise ValueError(f"unknown simulator preset {name!r}; known: {sorted(PRESETS)}")
-    return replace(PRESETS[name], **overrides)
+def sim_preset(name: str, **overrides) -> SimPreset:
+    """A simulator preset by name, with fields overridden."""
+    if name not in SIM_PRESETS:
+        raise ValueError(f"unknown simulator preset {name!r}; known: {sorted(SIM_PRESETS)}")
+    return replace(SIM_PRESETS[name], **overrides)
 
 
 # --------------------------------------------------------------------------- cameras

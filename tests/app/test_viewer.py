@@ -64,15 +64,15 @@ def test_app_in_chromium(app_server):
             page.get_by_text(label, exact=True).first.wait_for(timeout=30000)
         page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
         # a model change re-runs the estimator and the page shows the new model
-        before = app.s.current["metrics"]["held_out"]["mean"]
+        before = app.s.current.metrics.held_out.mean
         box = page.get_by_label("N (angular order)")
         box.fill("2")
         box.press("Enter")
-        _wait(lambda: app.s.params.N == 2 and not app.s.busy, what="the re-run with N = 2")
+        _wait(lambda: app.s.model.N == 2 and not app.s.busy, what="the re-run with N = 2")
         page.get_by_text("M=3, N=2", exact=False).first.wait_for(timeout=30000)
         other.get_by_text("M=3, N=2", exact=False).first.wait_for(timeout=30000)  # the other tab sees it too
-        assert app.s.current["config"].n_ef == 15
-        assert app.s.current["metrics"]["held_out"]["mean"] != before
+        assert app.s.current.config.n_ef == 15
+        assert app.s.current.metrics.held_out.mean != before
         # scrubbing: type a frame number
         frame_box = page.locator("input[type=text]").first
         frame_box.fill("50")
@@ -84,14 +84,14 @@ def test_app_in_chromium(app_server):
         _wait(lambda: app.selected_point is not None, what="a membrane point selected by a click")
         xy = app.selected_point
         assert np.hypot(*xy) < app.s.frame.radius_mm
-        np.testing.assert_allclose(app.g_plot.data[3], app.s.point_series(xy)["mean"])
+        np.testing.assert_allclose(app.g_plot.data[3], app.s.point_series(xy).mean)
         # an invalid combination: more modes than the collocation points allow
         box = page.get_by_label("N (angular order)")
         box.fill("9")
         box.press("Enter")
         page.get_by_text("Invalid model", exact=True).first.wait_for(timeout=30000)
         page.get_by_text("needs at least", exact=False).first.wait_for(timeout=30000)
-        assert app.s.params.N == 2  # the last valid model is kept
+        assert app.s.model.N == 2  # the last valid model is kept
         ARTIFACTS.mkdir(exist_ok=True)
         page.wait_for_timeout(1500)
         page.screenshot(path=str(ARTIFACTS / "app.png"))

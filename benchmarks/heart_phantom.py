@@ -1,5 +1,7 @@
 """Evaluation on the real beating-heart phantom trajectories (``shared/data/heart-phantom``).
 
+    python benchmarks/heart_phantom.py [TRACKS]
+
 Four points on a phantom heart, 750 samples, 25 Hz assumed (the source does not say),
 already in the tracks format (marker 0 is the point of interest, POI). The membrane model
 predicts only the displacement along the normal of the plane fitted through the points'
@@ -25,13 +27,17 @@ import math
 
 import numpy as np
 
-from vision.formats import load_tracks
+import sys
+from pathlib import Path
 
-from .baselines import BASELINES
-from .evaluate import dominant_omega
-from .pipeline import make_config, marker_geometry, run_estimator
+from app.evaluation.baselines import at_horizons, baseline_predictions
+from app.pipeline import make_config, marker_geometry
+from estimator import ModelParams, dominant_omega, run_filter
+from formats import load_tracks
 
-__all__ = ["evaluate_heart_phantom", "STEPS", "SCORE_FROM"]
+__all__ = ["evaluate_heart_phantom", "format_heart_report", "STEPS", "SCORE_FROM", "HEART"]
+
+HEART = Path(__file__).resolve().parents[2] / "shared" / "data" / "heart-phantom" / "tracks.npz"
 
 STEPS = (1, 10, 20, 40)
 SCORE_FROM = 600
@@ -60,25 +66,26 @@ def evaluate_heart_phantom(path) -> dict:
     """All numbers of the heart-phantom evaluation (see the module docstring)."""
     tracks = load_tracks(path)
     t = tracks.t
-    frame, xy, u = marker_geometry(tracks)
+    geo = marker_geometry(tracks)
+    frame, xy, u = geo.frame, geo.xy_mm, geo.measured_mm
     dt = float(np.median(np.diff(t)))
     horizons = tuple(s * dt for s in STEPS)
     train = t < t[SCORE_FROM]
     omega = dominant_omega(t[train], u[train])
     rows = np.arange(t.size) >= SCORE_FROM
     tune_rows = (np.arange(t.size) >= 300) & train
-    common = dict(M=1, N=1, omega=omega, n_te=1, sigma_v_mm=0.1, method="augmented")
+    common = ModelParams(M=1, N=1, omega=omega, n_te=1, sigma_v_mm=0.1, method="augmented")
 
     def best(meas, target_cols):
         """The grid point with the smallest one-step error on the training rows."""
         scores = []
         for g in _model_grid(omega, frame.radius_mm):
             try:
-                cfg = make_config(xy, frame, meas, **common, **g)
+                cfg = make_config(xy, frame, meas, common.replace(**g))
             except ValueError:
                 continue
-            out = run_estimator(cfg, t, u, horizons_s=horizons[:1])
-            e = np.abs(out["ahead_mm"][0][tune_rows][:, target_cols] - u[tune_rows][:, target_cols])
+            out = run_filter(cfg, t, u, horizons_s=horizons[:1])
+            e = np.abs(out.ahead_mm[0][tune_rows][:, target_cols] - u[tune_rows][:, target_cols])
             scores.append((float(np.nanmean(e)), g))
         return min(scores, key=lambda s: s[0])
 
@@ -88,27 +95,26 @@ def evaluate_heart_phantom(path) -> dict:
                  "deflection_std_mm": u[rows].std(axis=0).tolist()}
     # (a) prediction of each point
     _, g_a = best(tuple(all4), all4)
-    cfg = make_config(xy, frame, tuple(all4), **common, **g_a)
-    model = run_estimator(cfg, t, u, horizons_s=horizons)["ahead_mm"]
+    cfg = make_config(xy, frame, tuple(all4), common.replace(**g_a))
+    model = run_filter(cfg, t, u, horizons_s=horizons).ahead_mm
     a = {"membrane model": _scores(model, u, all4, rows)}
-    for name, fn in BASELINES.items():
-        # at 25 Hz two periods are only 33 samples: the Fourier fit gets four periods
-        a[name] = _scores(fn(t, u, horizons, omega=omega, window=250, window_periods=4.0), u, all4, rows)
+    # at 25 Hz two periods are only 33 samples: the Fourier fit gets four periods, AR 250 samples
+    for name, pred in baseline_predictions(t, u, horizons, omega=omega, fourier_window_periods=4.0,
+                                           ar_window=250).items():
+        a[name] = _scores(pred, u, all4, rows)
     res["prediction"] = a
     res["prediction_params"] = {k: float(v) for k, v in g_a.items()}
     # (b) the POI from the other three
     others = (1, 2, 3)
     _, g_b = best(others, np.array([0]))
-    cfg = make_config(xy, frame, others, **common, **g_b)
-    out = run_estimator(cfg, t, u, horizons_s=(0.0,) + horizons)
-    b = {"membrane model": _scores(out["ahead_mm"], u, np.array([0]), rows)}
+    cfg = make_config(xy, frame, others, common.replace(**g_b))
+    out = run_filter(cfg, t, u, horizons_s=(0.0,) + horizons)
+    b = {"membrane model": _scores(out.ahead_mm, u, np.array([0]), rows)}
     A = np.column_stack([u[:, 1:4], np.ones(t.size)])
     ok = train & np.all(np.isfinite(A), axis=1) & np.isfinite(u[:, 0])
     coef = np.linalg.lstsq(A[ok], u[ok, 0], rcond=None)[0]
     lin = A @ coef
     mean3 = u[:, 1:4].mean(axis=1)
-    from .baselines import at_horizons
-
     for name, sig in (("linear regression on the 3 others (fitted on samples < 600)", lin),
                       ("mean of the 3 others", mean3)):
         # the reconstruction now, then held for each horizon
@@ -141,3 +147,10 @@ def format_heart_report(res: dict) -> str:
               + ", ".join(f"{k}={v:.4g}" for k, v in res["prediction_params"].items()) + "; (b) "
               + ", ".join(f"{k}={v:.4g}" for k, v in res["reconstruction_params"].items()) + ".", ""]
     return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    src = Path(sys.argv[1]) if len(sys.argv) > 1 else HEART
+    if not src.is_file():
+        sys.exit(f"heart-phantom data absent at {src}")
+    print(format_heart_report(evaluate_heart_phantom(src)))

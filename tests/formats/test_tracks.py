@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from vision.formats import FormatError, Tracks, load_results, load_tracks, save_tracks
-from vision.geometry import MembraneFrame
+from formats import FormatError, MembraneFrame, Tracks, load_results, load_tracks, save_tracks
 
 
 def _tracks(F=5, M=3):

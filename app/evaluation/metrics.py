@@ -1,0 +1,257 @@
+"""The metrics of ``membrane evaluate`` (and of the app's panel): errors by method and horizon.
+
+For a results file (and, when known, the truth) :func:`evaluate` computes, per method and
+prediction horizon, the mean, maximum and RMS error at the held-out markers (the paper's
+non-collocation points) and at the measurement markers, and the average number of
+measurements available per frame (the paper: 15 of 30). The estimator is re-run over the
+same measured deflections with both excitation methods, and the per-point baselines of
+:mod:`app.evaluation.baselines` run on the same data; per-point methods have no data at
+held-out markers, which the table says (that is the paper's point).
+
+Errors are taken against the true deflection where a truth file exists (the truth's marker
+positions expressed in the run's membrane frame), else against the measured deflection.
+Frames before ``skip_s`` (the filter's start-up) are not scored (:func:`scored_frames`).
+The error statistics are :func:`error_stats`, the one place they are computed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from estimator import ModelParams, dominant_omega, run_filter
+from formats import Results
+
+from ..pipeline import make_config
+from .baselines import BASELINE_NAMES, baseline_predictions
+
+__all__ = ["ErrorStats", "HorizonScores", "Evaluation", "error_stats", "scored_frames", "reference_deflection",
+           "method_predictions", "evaluate", "DEFAULT_HORIZONS", "DEFAULT_SKIP_S", "ESTIMATOR_METHODS"]
+
+DEFAULT_HORIZONS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5)  # and one frame period first
+#: The filter's start-up that is not scored, s.
+DEFAULT_SKIP_S = 3.0
+ESTIMATOR_METHODS = ("augmented", "setpoint")
+
+
+@dataclass(frozen=True)
+class ErrorStats:
+    """Mean, maximum and RMS of absolute errors (mm), over ``n`` values (None when n = 0)."""
+
+    mean: float | None
+    max: float | None
+    rms: float | None
+    n: int
+
+    def to_dict(self) -> dict:
+        return {"mean": self.mean, "max": self.max, "rms": self.rms, "n": self.n}
+
+
+def error_stats(pred: np.ndarray, ref: np.ndarray, columns: np.ndarray, rows: np.ndarray) -> ErrorStats:
+    """Mean, max and RMS of ``|pred - ref|`` over the selected frames and markers (NaN-aware).
+
+    Parameters
+    ----------
+    pred, ref : ndarray of shape (F, n_markers)
+    columns : ndarray of bool, shape (n_markers,)
+    rows : ndarray of bool, shape (F,)
+    """
+    columns, rows = np.asarray(columns, bool), np.asarray(rows, bool)
+    if not columns.any():
+        return ErrorStats(None, None, None, 0)
+    e = np.abs(pred[rows][:, columns] - ref[rows][:, columns])
+    e = e[np.isfinite(e)]
+    if e.size == 0:
+        return ErrorStats(None, None, None, 0)
+    return ErrorStats(float(e.mean()), float(e.max()), float(np.sqrt((e**2).mean())), int(e.size))
+
+
+def scored_frames(t: np.ndarray, skip_s: float = DEFAULT_SKIP_S) -> np.ndarray:
+    """(F,) bool: the frames scored, those at least ``skip_s`` after the first."""
+    if not (np.isfinite(skip_s) and skip_s >= 0):
+        raise ValueError(f"the start-up to skip must be a finite number of seconds >= 0, got {skip_s!r}")
+    rows = t >= t[0] + skip_s
+    if not rows.any():
+        raise ValueError(f"the recording ({t[-1] - t[0]:.3g} s) is shorter than the {skip_s:g} s start-up that is "
+                         f"not scored (--skip)")
+    return rows
+
+
+def reference_deflection(results: Results, truth=None, *, tol_mm: float = 3.0) -> tuple[np.ndarray, str]:
+    """The deflection to score against, (F, n_markers), and its name ('truth' or 'measured')."""
+    if truth is None:
+        return results.measured_mm, "measured"
+    from vision.accuracy import match_markers_to_truth
+
+    if truth.t.shape != results.t.shape or not np.allclose(truth.t, results.t):
+        raise ValueError("the truth's frame times differ from the results' (is it the same recording?)")
+    ids = match_markers_to_truth(results.frame, results.marker_xy_mm, truth, tol_mm=tol_mm)
+    ref = np.full(results.measured_mm.shape, np.nan)
+    ok = ids >= 0
+    ref[:, ok] = results.frame.to_membrane(truth.position_mm[:, ids[ok]])[1]
+    return ref, "truth"
+
+
+def _model_of(results: Results) -> ModelParams | None:
+    """The run's model parameters from its results file (older files: the whole config)."""
+    params = results.params()
+    if params is None:
+        return None
+    known = {f.name for f in fields(ModelParams)}
+    return ModelParams.from_mapping({k: v for k, v in params.items() if k in known}, source="results params_json")
+
+
+def method_predictions(results: Results, horizons, *, methods=ESTIMATOR_METHODS, baselines: bool = True,
+                       fourier_window_periods: float = 2.0, ar_window: int = 150) -> dict[str, np.ndarray]:
+    """Predictions (H, F, n_markers) of every method at the given horizons, from the results' data."""
+    out: dict[str, np.ndarray] = {}
+    model = _model_of(results)
+    meas = np.flatnonzero(results.is_measurement)
+    if model is not None:
+        for method in methods:
+            cfg = make_config(results.marker_xy_mm, results.frame, meas, model.replace(method=method))
+            out[f"estimator ({method})"] = run_filter(cfg, results.t, results.measured_mm, horizons_s=horizons).ahead_mm
+    else:  # a foreign results file: only what it holds, at its own horizons
+        hs = list(results.horizons_s)
+        arr = np.full((len(horizons), *results.prior_mm.shape), np.nan)
+        for i, h in enumerate(horizons):
+            if h in hs:
+                arr[i] = results.ahead_mm[hs.index(h)]
+        out["results file"] = arr
+    if baselines:
+        omega = model.omega if model is not None else dominant_omega(results.t, results.measured_mm)
+        only_meas = np.where(results.is_measurement[None, :], results.measured_mm, np.nan)
+        out.update(baseline_predictions(results.t, only_meas, horizons, omega=omega,
+                                        fourier_window_periods=fourier_window_periods, ar_window=ar_window))
+    return out
+
+
+@dataclass(frozen=True)
+class HorizonScores:
+    """Errors of one method at one horizon: at the held-out markers (None for a per-point
+    method, which has nothing there) and at the measurement markers."""
+
+    held_out: ErrorStats | None
+    measurement: ErrorStats
+
+
+@dataclass(frozen=True, eq=False)
+class Evaluation:
+    """All metrics of a run.
+
+    Attributes
+    ----------
+    reference : {'truth', 'measured'}
+        What the errors are taken against.
+    frames, frames_scored : int
+    skip_s : float
+        The start-up not scored, s.
+    markers, held_out, measurement : int
+        Marker counts.
+    available_per_frame : float
+        Measurements that entered the filter per scored frame, on average (the paper: 15 of 30).
+    horizons_s : tuple of float
+    paper_table : dict of str to ErrorStats
+        The paper's numbers (Section V) for this run: ``prior_held_out`` (one frame ahead at
+        the non-collocation points), ``prior_measurement``, ``posterior_held_out``.
+    methods : dict of str to list of HorizonScores
+        Per method, one entry per horizon.
+    per_marker_mean_error : ndarray of shape (n_markers,)
+        Mean error one frame ahead of each marker.
+    point : int
+        The marker shown in the deflection figure.
+    predictions : dict of str to ndarray of shape (H, F, n_markers)
+    reference_mm : ndarray of shape (F, n_markers)
+    rows : ndarray of bool, shape (F,)
+        The frames scored.
+    """
+
+    reference: str
+    frames: int
+    frames_scored: int
+    skip_s: float
+    markers: int
+    held_out: int
+    measurement: int
+    available_per_frame: float
+    horizons_s: tuple[float, ...]
+    paper_table: dict[str, ErrorStats]
+    methods: dict[str, list[HorizonScores]]
+    per_marker_mean_error: np.ndarray
+    point: int
+    predictions: dict[str, np.ndarray] = field(repr=False)
+    reference_mm: np.ndarray = field(repr=False)
+    rows: np.ndarray = field(repr=False)
+
+    def scores(self, method: str, horizon_s: float) -> HorizonScores:
+        """The scores of ``method`` at the horizon nearest ``horizon_s``."""
+        h = int(np.argmin(np.abs(np.asarray(self.horizons_s) - horizon_s)))
+        return self.methods[method][h]
+
+    def to_json(self) -> dict:
+        """What ``metrics.json`` holds (horizons keyed as ``'%.4f'`` seconds)."""
+        def h_key(h):
+            return f"{h:.4f}"
+
+        methods = {name: {h_key(h): {"held_out": None if s.held_out is None else s.held_out.to_dict(),
+                                     "measurement": s.measurement.to_dict()}
+                          for h, s in zip(self.horizons_s, per_h)}
+                   for name, per_h in self.methods.items()}
+        return {
+            "reference": self.reference, "frames": self.frames, "frames_scored": self.frames_scored,
+            "skip_s": self.skip_s, "markers": self.markers, "held_out": self.held_out,
+            "measurement": self.measurement, "available_per_frame": self.available_per_frame,
+            "horizons_s": list(self.horizons_s), "paper_table": {k: v.to_dict() for k, v in self.paper_table.items()},
+            "methods": methods, "per_marker_mean_error": [None if not np.isfinite(v) else float(v)
+                                                          for v in self.per_marker_mean_error],
+            "point": self.point,
+        }
+
+
+def _default_point(results: Results) -> int:
+    """A held-out marker near 0.7 of the radius (the paper's Fig. 5 shows p = (0.63, 0.38))."""
+    held = ~results.is_measurement
+    cand = np.flatnonzero(held) if held.any() else np.arange(held.size)
+    r = np.hypot(*results.marker_xy_mm[cand].T)
+    return int(cand[np.argmin(np.abs(r - 0.7 * results.frame.radius_mm))])
+
+
+def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEFAULT_SKIP_S, baselines: bool = True,
+             methods=ESTIMATOR_METHODS, point: int | None = None) -> Evaluation:
+    """All metrics of a run (see the module docstring).
+
+    ``horizons`` default: one frame period, then 0.05 .. 0.5 s.
+    """
+    n_markers = results.n_markers
+    if point is not None and not 0 <= point < n_markers:
+        raise ValueError(f"--point {point}: the results have markers 0..{n_markers - 1}")
+    if horizons is None:
+        dt = float(np.median(np.diff(results.t))) if results.t.size > 1 else 0.0
+        horizons = (dt,) + tuple(h for h in DEFAULT_HORIZONS if h > dt + 1e-9)
+    horizons = tuple(float(h) for h in horizons)
+    rows = scored_frames(results.t, skip_s)
+    ref, ref_name = reference_deflection(results, truth)
+    preds = method_predictions(results, horizons, methods=methods, baselines=baselines)
+    held, meas = ~results.is_measurement, results.is_measurement
+    available = (np.isfinite(results.measured_mm[:, meas]).sum(axis=1) if results.used is None
+                 else results.used[:, meas].sum(axis=1))
+    table = {name: [HorizonScores(None if name in BASELINE_NAMES else error_stats(pred[h], ref, held, rows),
+                                  error_stats(pred[h], ref, meas, rows)) for h in range(len(horizons))]
+             for name, pred in preds.items()}
+    paper = {"prior_held_out": error_stats(results.prior_mm, ref, held, rows),
+             "prior_measurement": error_stats(results.prior_mm, ref, meas, rows),
+             "posterior_held_out": error_stats(results.posterior_mm, ref, held, rows)}
+    with np.errstate(invalid="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a marker never measured: NaN
+            per_marker = np.nanmean(np.abs(results.prior_mm - ref)[rows], axis=0)
+    return Evaluation(
+        reference=ref_name, frames=int(results.t.size), frames_scored=int(rows.sum()), skip_s=float(skip_s),
+        markers=int(n_markers), held_out=int(held.sum()), measurement=int(meas.sum()),
+        available_per_frame=float(available[rows].mean()), horizons_s=horizons, paper_table=paper, methods=table,
+        per_marker_mean_error=per_marker, point=_default_point(results) if point is None else int(point),
+        predictions=preds, reference_mm=ref, rows=rows,
+    )

@@ -1,0 +1,164 @@
+"""The report of ``membrane evaluate``: ``report.md``, ``metrics.json`` and three figures.
+
+One function per figure (the paper's Fig. 5 and Fig. 6, and an error map), one for the
+markdown, and :func:`write_report` writing them all, each file atomically. matplotlib is
+needed (the ``evaluate`` extra).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from formats import Results, write_bytes_atomic, write_text_atomic
+
+from .baselines import BASELINE_NAMES
+from .metrics import Evaluation
+
+__all__ = ["write_report", "report_markdown", "print_table", "figure_deflection", "figure_error_vs_horizon",
+           "figure_error_map"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    _plt().close(fig)
+    return buf.getvalue()
+
+
+def figure_deflection(results: Results, ev: Evaluation) -> bytes:
+    """Fig. 5: measured, true and predicted deflection at a (held-out) point, PNG."""
+    plt = _plt()
+    t, m = results.t, ev.point
+    fig, ax = plt.subplots(figsize=(9, 3.6))
+    ax.plot(t, results.measured_mm[:, m], ".", ms=2.5, color="0.5", label="measured")
+    if ev.reference == "truth":
+        ax.plot(t, ev.reference_mm[:, m], "-", lw=1.0, color="k", label="true")
+    ax.plot(t, results.prior_mm[:, m], "-", lw=1.0, color="C3", label="predicted (one frame ahead)")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("deflection [mm]")
+    xy = results.marker_xy_mm[m] / results.frame.radius_mm
+    ax.set_title(f"marker {m} at (x, y)/a = ({xy[0]:.2f}, {xy[1]:.2f}), "
+                 f"{'held out' if not results.is_measurement[m] else 'measurement point'}")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def figure_error_vs_horizon(ev: Evaluation) -> bytes:
+    """Fig. 6: mean error against the prediction horizon for every method, PNG."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for name, per_h in ev.methods.items():
+        per_point = name in BASELINE_NAMES
+        ys = [(s.measurement if per_point else s.held_out) for s in per_h]
+        ys = [np.nan if s is None or s.mean is None else s.mean for s in ys]
+        if np.all(np.isnan(ys)):
+            continue
+        ax.plot(ev.horizons_s, ys, "o-", ms=3, label=f"{name} ({'measurement' if per_point else 'held-out'} pts)")
+    ax.set_xlabel("prediction horizon [s]")
+    ax.set_ylabel("mean |error| [mm]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def figure_error_map(results: Results, ev: Evaluation) -> bytes:
+    """Mean error one frame ahead of every marker, over the membrane, PNG."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5, 4.6))
+    a = results.frame.radius_mm
+    ax.add_patch(plt.Circle((0, 0), a, fill=False, color="k"))
+    e = ev.per_marker_mean_error
+    vmax = float(np.nanmax(e)) if np.isfinite(e).any() else 1.0
+    sc = None
+    for sel, marker, lab in ((results.is_measurement, "o", "measurement"), (~results.is_measurement, "^", "held out")):
+        if sel.any():
+            sc = ax.scatter(*results.marker_xy_mm[sel].T, c=e[sel], marker=marker, cmap="viridis", vmin=0,
+                            vmax=vmax, s=60, edgecolors="k", label=lab)
+    if sc is not None:
+        fig.colorbar(sc, ax=ax, label="mean |error| one frame ahead [mm]")
+    ax.set_aspect("equal")
+    ax.set_xlim(-1.05 * a, 1.05 * a)
+    ax.set_ylim(-1.05 * a, 1.05 * a)
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _fmt(x) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
+
+
+def report_markdown(ev: Evaluation, *, title: str = "Evaluation") -> str:
+    """The text of ``report.md``."""
+    p = ev.paper_table
+    lines = [f"# {title}", "",
+             f"Scored against the **{ev.reference}** deflection over {ev.frames_scored} of {ev.frames} frames (the "
+             f"first {ev.skip_s:g} s are the filter's start-up). {ev.measurement} measurement (collocation) markers, "
+             f"{ev.held_out} held out; on average **{ev.available_per_frame:.1f} of {ev.measurement}** measurements "
+             "available per frame.", "",
+             "## Prediction error by method and horizon (mm)", "",
+             "Per-point methods need the point's own past measurements, so at held-out points they have "
+             "nothing (n/a); the membrane model predicts there from the other points.", "",
+             "| method | horizon [s] | held-out mean | held-out max | held-out RMS | measurement mean | measurement max |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, per_h in ev.methods.items():
+        for h, s in zip(ev.horizons_s, per_h):
+            ho = s.held_out
+            lines.append(f"| {name} | {h:.3f} | {_fmt(ho and ho.mean)} | {_fmt(ho and ho.max)} | {_fmt(ho and ho.rms)} | "
+                         f"{_fmt(s.measurement.mean)} | {_fmt(s.measurement.max)} |")
+    lines += ["", "## The paper's numbers (Section V) beside this run", "",
+              "| | paper | this run |", "| --- | ---: | ---: |",
+              f"| mean prediction error at non-collocation points, one frame ahead (mm) | 1.39 | "
+              f"{_fmt(p['prior_held_out'].mean)} |",
+              f"| maximum (mm) | 6.8 | {_fmt(p['prior_held_out'].max)} |",
+              f"| RMS (mm) | - | {_fmt(p['prior_held_out'].rms)} |",
+              f"| same at measurement points, mean / max (mm) | - | {_fmt(p['prior_measurement'].mean)} / "
+              f"{_fmt(p['prior_measurement'].max)} |",
+              f"| measurement points available per frame | 15 of 30 | {ev.available_per_frame:.1f} of "
+              f"{ev.measurement} |", "",
+              "## Figures", "", "![deflection](deflection.png)", "", "![error vs horizon](error_vs_horizon.png)", "",
+              "![error map](error_map.png)", ""]
+    return "\n".join(lines)
+
+
+def write_report(results: Results, ev: Evaluation, report_dir, *, title: str = "Evaluation") -> Path:
+    """``report.md``, ``metrics.json`` and figures in ``report_dir``; returns the report path."""
+    out = Path(report_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    figures = {"deflection.png": figure_deflection(results, ev), "error_vs_horizon.png": figure_error_vs_horizon(ev),
+               "error_map.png": figure_error_map(results, ev)}
+    text = report_markdown(ev, title=title)
+    write_text_atomic(out / "metrics.json", json.dumps(ev.to_json(), indent=2))
+    for name, png in figures.items():
+        write_bytes_atomic(out / name, png)
+    return write_text_atomic(out / "report.md", text)
+
+
+def print_table(ev: Evaluation) -> None:
+    """The table of errors by method and horizon, and the paper's numbers, on stdout."""
+    print(f"{'method':24s} {'horizon':>8s} {'held-out mean':>14s} {'max':>7s} {'meas. mean':>11s} {'max':>7s}")
+    for name, per_h in ev.methods.items():
+        for h, s in zip(ev.horizons_s, per_h):
+            ho = s.held_out
+            print(f"{name:24s} {h:8.3f} {_fmt(ho and ho.mean):>14s} {_fmt(ho and ho.max):>7s} "
+                  f"{_fmt(s.measurement.mean):>11s} {_fmt(s.measurement.max):>7s}")
+    p = ev.paper_table["prior_held_out"]
+    print(f"paper: mean 1.39 mm, max 6.8 mm at non-collocation points; this run: mean {_fmt(p.mean)} mm, max "
+          f"{_fmt(p.max)} mm; {ev.available_per_frame:.1f} of {ev.measurement} measurements per frame")

@@ -1,0 +1,206 @@
+"""A whole run of the estimator over the frames of a recording or a tracks file.
+
+:func:`run_filter` is the one frame loop: each frame it predicts (the prior at every
+marker), obtains the frame's measured deflections (from an array, or from a callback that
+tracks the frame's images with that prior, Fig. 4 of the paper), updates, and records
+everything in a :class:`FilterRun`. The predictions ``horizons_s`` ahead are then made from
+the recorded posterior states (:func:`ahead_predictions`), by the rule of the results
+format, :func:`lead_source_frames`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from .config import MembraneConfig
+from .estimator import MembraneEstimator, modal_std
+
+__all__ = ["FilterRun", "FilterRecorder", "run_filter", "ahead_predictions", "lead_source_frames", "deflection_series"]
+
+
+def lead_source_frames(t: np.ndarray, horizon_s: float) -> np.ndarray:
+    """For each frame k, the last frame j with ``t_j <= t_k - horizon_s`` (-1 where none).
+
+    The rule of the results' ``ahead_mm`` ("a prediction for frame k made from data up to
+    ``t_k - h``", so the actual lead ``t_k - t_j`` is at least ``h``), used by the
+    estimator's predictions and by every baseline.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    return np.searchsorted(t, t - horizon_s + 1e-9, side="right") - 1
+
+
+@dataclass(frozen=True, eq=False)
+class FilterRun:
+    """What a run of the estimator computed, frame by frame (F frames, n_markers markers).
+
+    Attributes
+    ----------
+    config : MembraneConfig
+    t : ndarray of shape (F,)
+    prior_mm, prior_std_mm : ndarray of shape (F, n_markers)
+        Prediction for frame k from the data before frame k, and its standard deviation.
+    posterior_mm, posterior_std_mm : ndarray of shape (F, n_markers)
+        Estimate after frame k's update, and its standard deviation.
+    horizons_s : ndarray of shape (H,)
+    ahead_mm : ndarray of shape (H, F, n_markers)
+        Prediction for frame k from the data up to ``t_k - horizons_s[h]`` (NaN where none).
+    used, rejected : ndarray of bool, shape (F, n_markers)
+        Measurements that entered the filter, and those the gate rejected (False at
+        held-out markers).
+    log_likelihood : ndarray of shape (F,)
+        Innovation log-likelihood of each update (0 where nothing was measured).
+    states : ndarray of shape (F, n_state)
+        Posterior mean of the state ``(alpha, alpha', z)`` after each update.
+    alpha_cov : ndarray of shape (F, N_EF, N_EF) or None
+        Posterior covariance of the modal amplitudes (when asked for).
+    """
+
+    config: MembraneConfig
+    t: np.ndarray
+    prior_mm: np.ndarray
+    prior_std_mm: np.ndarray
+    posterior_mm: np.ndarray
+    posterior_std_mm: np.ndarray
+    horizons_s: np.ndarray
+    ahead_mm: np.ndarray
+    used: np.ndarray
+    rejected: np.ndarray
+    log_likelihood: np.ndarray
+    states: np.ndarray
+    alpha_cov: np.ndarray | None = None
+
+    @property
+    def total_log_likelihood(self) -> float:
+        return float(self.log_likelihood.sum())
+
+
+class FilterRecorder:
+    """Per-frame outputs of a run, recorded the same way whatever supplies the measurements."""
+
+    def __init__(self, est: MembraneEstimator, n_frames: int, *, keep_covariance: bool = False):
+        F, n = n_frames, est.config.n_markers
+        self.prior, self.prior_std = np.empty((F, n)), np.empty((F, n))
+        self.post, self.post_std = np.empty((F, n)), np.empty((F, n))
+        self.used, self.rejected = np.zeros((F, n), bool), np.zeros((F, n), bool)
+        self.ll = np.zeros(F)
+        self.states = np.empty((F, est.x.size))
+        self.cov = np.empty((F, est.n_ef, est.n_ef)) if keep_covariance else None
+        self.meas = list(est.config.measurement)
+
+    def predict(self, k: int, est: MembraneEstimator, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The prior of frame ``k`` at every marker (mean, std), recorded and returned."""
+        self.prior[k], self.prior_std[k] = est.estimate(t, return_std=True)
+        return self.prior[k], self.prior_std[k]
+
+    def update(self, k: int, est: MembraneEstimator, u_markers: np.ndarray, t: float) -> None:
+        """Frame ``k``'s update with the deflections of every marker (only measurement markers are used)."""
+        report = est.update(u_markers[self.meas], None, t)
+        self.post[k], self.post_std[k] = est.deflection_at(est.H_markers)
+        self.used[k, self.meas], self.rejected[k, self.meas] = report.used, report.rejected
+        self.ll[k] = report.log_likelihood
+        self.states[k] = est.x
+        if self.cov is not None:
+            self.cov[k] = est.P[: est.n_ef, : est.n_ef]
+
+    def finish(self, est: MembraneEstimator, t: np.ndarray, horizons_s) -> FilterRun:
+        horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
+        return FilterRun(config=est.config, t=np.asarray(t, dtype=np.float64), prior_mm=self.prior,
+                         prior_std_mm=self.prior_std, posterior_mm=self.post, posterior_std_mm=self.post_std,
+                         horizons_s=horizons, ahead_mm=ahead_predictions(est, t, self.states, horizons),
+                         used=self.used, rejected=self.rejected, log_likelihood=self.ll, states=self.states,
+                         alpha_cov=self.cov)
+
+
+#: ``measure(k, prior_mm, prior_std_mm) -> deflection of every marker at frame k (NaN where missing)``
+Measure = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
+
+
+def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | None = None, *,
+               measure: Measure | None = None, horizons_s=(0.05, 0.1, 0.2), keep_covariance: bool = False,
+               should_stop: Callable[[], bool] | None = None,
+               progress: Callable[[int, int], None] | None = None) -> FilterRun | None:
+    """Run the filter over all frames (the one frame loop of every run).
+
+    Parameters
+    ----------
+    config : MembraneConfig
+    t : ndarray of shape (F,)
+        Frame times, s, increasing.
+    measured : ndarray of shape (F, n_markers), optional
+        Measured deflection of every marker, NaN where missing; only the measurement
+        markers are fed to the filter.
+    measure : callable, optional
+        Instead of ``measured``: called each frame with the frame index and the prior at
+        every marker (mean and std, mm), returns that frame's deflections (the model-guided
+        tracking of a recording).
+    horizons_s : sequence of float
+        Leads of ``ahead_mm``, s.
+    keep_covariance : bool
+        Also keep ``alpha_cov``, the posterior covariance of the modal amplitudes per frame.
+    should_stop : callable, optional
+        Checked every 64 frames; when it returns True the run stops and None is returned.
+    progress : callable(done, total), optional
+    """
+    t = np.asarray(t, dtype=np.float64)
+    if (measured is None) == (measure is None):
+        raise ValueError("run_filter needs either the measured deflections or a measure callback")
+    if measured is not None:
+        measured = np.asarray(measured, dtype=np.float64)
+        if measured.shape != (t.size, config.n_markers):
+            raise ValueError(f"measured has shape {measured.shape}, expected (F={t.size}, "
+                             f"n_markers={config.n_markers})")
+        measure = lambda k, prior, std: measured[k]  # noqa: E731
+    est = MembraneEstimator(config)
+    rec = FilterRecorder(est, t.size, keep_covariance=keep_covariance)
+    with threadpool_limits(1, user_api="blas"):
+        for k in range(t.size):
+            if k % 64 == 0:
+                if should_stop is not None and should_stop():
+                    return None
+                if progress is not None:
+                    progress(k, t.size)
+            prior, prior_std = rec.predict(k, est, t[k])
+            rec.update(k, est, measure(k, prior, prior_std), t[k])
+        if progress is not None:
+            progress(t.size, t.size)
+        return rec.finish(est, t, horizons_s)
+
+
+def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray, horizons_s) -> np.ndarray:
+    """Predictions of frame k from the data up to ``t_k - h`` for each horizon ``h``.
+
+    The prediction starts from the posterior state of the frame ``j`` that
+    :func:`lead_source_frames` gives and uses the model and, for ``setpoint``, the
+    excitation fitted at ``j``. NaN where there is no such frame.
+
+    Returns
+    -------
+    ndarray of shape (H, F, n_markers)
+    """
+    horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
+    out = np.full((horizons.size, t.size, est.config.n_markers), np.nan)
+    n_ef = est.n_ef
+    for h, lead in enumerate(horizons):
+        j = lead_source_frames(t, lead)
+        ok = np.flatnonzero(j >= 0)
+        if not ok.size:
+            continue
+        keys = np.round((t[ok] - t[j[ok]]) * 1e12).astype(np.int64)
+        for key in np.unique(keys):
+            sel = ok[keys == key]
+            Phi_alpha = est.dynamics.transition(key * 1e-12)[:n_ef]
+            out[h, sel] = (states[j[sel]] @ Phi_alpha.T) @ est.H_markers.T
+    return out
+
+
+def deflection_series(run: FilterRun, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Posterior deflection mean (F, P) at points with eigenfunction rows ``psi`` (P, N_EF), and
+    its standard deviation when the run kept ``alpha_cov`` (else None)."""
+    n_ef = psi.shape[-1]
+    mean = run.states[:, :n_ef] @ np.asarray(psi).T
+    std = None if run.alpha_cov is None else modal_std(psi, run.alpha_cov)
+    return mean, std

@@ -1,0 +1,108 @@
+"""Reading and writing the ``.npz`` files of the spec: checked reads, atomic writes.
+
+Every ``.npz`` of the spec (tracks, results, truth) is read through :func:`read_npz`, which
+turns every way a file can be unreadable into a :class:`FormatError` naming the file, and
+checked array by array with :func:`require`. Every output is written by
+:func:`write_npz_atomic`: into a temporary file in the target's folder, flushed to disk,
+then renamed over the target, so that an interrupted or failed write (a signal, a full
+disk) leaves the previous file intact and no partial file behind.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["FormatError", "read_npz", "require", "check_times", "write_npz_atomic", "write_text_atomic",
+           "write_bytes_atomic"]
+
+
+class FormatError(ValueError):
+    """A file that does not follow the recording/tracks/results format."""
+
+
+def read_npz(path) -> dict[str, np.ndarray]:
+    """All arrays of an ``.npz`` file (no pickles); a :class:`FormatError` when it cannot be read."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FormatError(f"{path}: no such file")
+    try:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):  # a .npy file holds one unnamed array
+            raise FormatError(f"{path}: a single .npy array, not an .npz archive of named arrays")
+        with z:
+            return {k: z[k] for k in z.files}
+    except FormatError:
+        raise
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError, RuntimeError) as e:
+        raise FormatError(f"{path}: not a readable .npz file ({type(e).__name__}: {e})") from e
+
+
+def require(path, data: dict, key: str, ndim: int, kinds: str = "fiu") -> np.ndarray:
+    """Array ``key`` of ``data``: present, with ``ndim`` dimensions and a dtype kind in ``kinds``."""
+    if key not in data:
+        raise FormatError(f"{path}: required array '{key}' missing")
+    a = data[key]
+    if a.ndim != ndim:
+        raise FormatError(f"{path}: '{key}' has shape {a.shape}, expected {ndim} dimensions")
+    if a.dtype.kind not in kinds:
+        raise FormatError(f"{path}: '{key}' has dtype {a.dtype}, expected a numeric array")
+    return a
+
+
+def check_times(path, t: np.ndarray) -> np.ndarray:
+    """Frame times as float64: non-empty, finite and strictly increasing."""
+    t = np.asarray(t).astype(np.float64)
+    if t.ndim != 1 or t.size == 0:
+        raise FormatError(f"{path}: 't' is empty or not 1-D (shape {t.shape})")
+    if not np.all(np.isfinite(t)):
+        raise FormatError(f"{path}: 't' has non-finite values")
+    if t.size > 1 and not np.all(np.diff(t) > 0):
+        k = int(np.flatnonzero(np.diff(t) <= 0)[0])
+        raise FormatError(f"{path}: 't' is not strictly increasing (t[{k}]={t[k]}, t[{k + 1}]={t[k + 1]})")
+    return t
+
+
+def _atomic(path, write) -> Path:
+    """Run ``write(file object)`` into a temporary file beside ``path``, fsync, rename over ``path``."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise OSError(f"{path}: the folder {folder} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(e, OSError) and not str(path) in str(e):
+            raise OSError(e.errno, f"{path}: could not be written ({e.strerror or e}); the previous file, if any, "
+                                   f"is unchanged") from e
+        raise
+    return path
+
+
+def write_npz_atomic(path, arrays: dict[str, np.ndarray], *, compress: bool = True) -> Path:
+    """Write ``arrays`` to exactly ``path`` (no ``.npz`` appended), atomically; returns the path."""
+    save = np.savez_compressed if compress else np.savez
+    return _atomic(path, lambda f: save(f, **arrays))
+
+
+def write_text_atomic(path, text: str) -> Path:
+    """Write UTF-8 ``text`` to ``path`` atomically; returns the path."""
+    return _atomic(path, lambda f: f.write(text.encode("utf-8")))
+
+
+def write_bytes_atomic(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path."""
+    return _atomic(path, lambda f: f.write(data))

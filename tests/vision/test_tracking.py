@@ -1,0 +1,59 @@
+"""Detection, stereo matching and tracking on a simulated recording, against its truth."""
+
+import numpy as np
+
+from formats import MembraneFrame
+from vision.accuracy import match_markers_to_truth, tracking_accuracy
+from vision.markers import MarkerParams, detect_markers
+from vision.recording import Recording
+from vision.stereo import match_stereo
+from vision.tracking import initialise, track_recording
+
+
+def _true_frame(truth):
+    return MembraneFrame(truth.membrane_center_mm, truth.membrane_normal, truth.membrane_x_axis, truth.radius_mm)
+
+
+def test_detection_and_stereo_against_truth(short_recording):
+    rec = Recording(short_recording)
+    tr, cal = rec.truth, rec.calibration
+    tf = _true_frame(tr)
+    found = total = 0
+    errs, err3 = [], []
+    for k in range(0, rec.n_frames, 9):
+        left, right = rec.gray(k)
+        dets = []
+        for side, img, vis in (("left", left, tr.visible_left[k]), ("right", right, tr.visible_right[k])):
+            d = detect_markers(img, MarkerParams(diameter_px=10.9))
+            dets.append(d)
+            uv = cal.project(tr.position_mm[k], side)
+            dist = np.linalg.norm(d.uv[:, None] - uv[None], axis=2)
+            for m in np.flatnonzero(vis):
+                total += 1
+                if dist[:, m].min() < 2:
+                    found += 1
+                    errs.append(dist[:, m].min())
+        pairs, X, _ = match_stereo(cal, dets[0].uv, dets[1].uv, frame=tf)
+        dist3 = np.linalg.norm(X[:, None] - tr.position_mm[k][None], axis=2)
+        err3.extend(dist3.min(axis=1))
+        assert np.all(dist3.min(axis=1) < 2.0)  # every stereo pair is a real marker
+    assert found / total >= 0.99
+    assert np.median(errs) < 0.06
+    assert np.median(err3) < 0.3
+
+
+def test_vision_only_tracking(short_recording):
+    rec = Recording(short_recording)
+    frame, markers, params = initialise(rec, rec.calibration)
+    ft = track_recording(rec, rec.calibration, frame, markers, params)
+    pos = np.stack([f.position_mm for f in ft])
+    acc = tracking_accuracy(frame, markers.xy_mm, pos, rec.truth)
+    ids = match_markers_to_truth(frame, markers.xy_mm, rec.truth)
+    assert np.all(ids >= 0) and np.unique(ids).size == ids.size
+    # every marker visible in both cameras in at least 20 % of the frames is in the map
+    vis = rec.truth.visible_left & rec.truth.visible_right
+    assert set(np.flatnonzero(vis.mean(axis=0) >= 0.2)) <= set(ids)
+    assert acc["swaps"] == 0
+    assert acc["detection_rate"] >= 0.98
+    assert acc["median_error_mm"] < 0.3
+    assert acc["hidden_measured_fraction"] < 0.05
