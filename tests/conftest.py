@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 SHARED = Path(os.environ.get("MEMBRANE_SHARED", Path(__file__).resolve().parents[2] / "shared"))
@@ -34,3 +35,21 @@ def short_recording(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "rec"
     simulate_recording(out, preset_name="paper", seconds=1.5, seed=3, workers=2, progress=False)
     return out
+
+
+def synthetic_tracks(F=200, n=12, with_frame=True, seed=0):
+    """Tracks of a membrane in its fundamental mode at 0.9 Hz in a tilted frame (closed form), 30 %
+    missing: ``(tracks, frame, xy, u)``."""
+    from estimator import ModalBasis
+    from formats import MembraneFrame, Tracks
+
+    rng = np.random.default_rng(seed)
+    frame = MembraneFrame.from_plane([3.0, -2.0, 300.0], [0.1, -0.2, -1.0], 60.0)
+    r = 60 * np.sqrt(rng.uniform(0.02, 0.8, n))
+    phi = rng.uniform(-np.pi, np.pi, n)
+    t = np.arange(F) / 72
+    u = 5 * np.sin(2 * np.pi * 0.9 * t)[:, None] * ModalBasis(1, 0, 60.0).values(r, phi)[None, :, 0]
+    xy = np.column_stack([r * np.cos(phi), r * np.sin(phi)])
+    pos = frame.to_world(np.broadcast_to(xy, (F, n, 2)), u)
+    pos[rng.uniform(size=(F, n)) < 0.3] = np.nan
+    return Tracks(t, pos, frame if with_frame else None), frame, xy, u

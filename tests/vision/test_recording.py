@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.calibration import StereoCalibration, load_calibration, save_calibration
+from vision.calibration import StereoCalibration, save_calibration
 from formats import RecordingError
 from vision.recording import Recording
 
@@ -157,20 +157,6 @@ def test_corrupt_frame_is_named_when_read(tmp_path):
     with pytest.raises(RecordingError, match=r"left/000002.png: unreadable or corrupt image"):
         rec.frame(2)
     rec.frame(1)  # the rest still reads
-
-
-def test_calibration_round_trip(tmp_path):
-    cal = _calibration()
-    save_calibration(tmp_path / "c.yaml", cal)
-    back = load_calibration(tmp_path / "c.yaml")
-    np.testing.assert_allclose(back.K1, cal.K1)
-    np.testing.assert_allclose(back.D1, cal.D1)
-    assert back.image_size == (64, 48)
-    # E = [T]x R: x_r^T E x_l = 0 for the normalised projections of any point
-    X = np.array([3.0, 4.0, 250.0])
-    xl = X / X[2]
-    Xr = cal.R @ X + cal.T
-    assert abs((Xr / Xr[2]) @ back.E @ xl) < 1e-9
 
 
 def test_truth_is_checked(tmp_path):

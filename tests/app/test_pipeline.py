@@ -1,0 +1,62 @@
+"""The pipeline's policies and a run over tracks, against closed forms."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from app.pipeline import excitation_omega, marker_geometry, run_tracks, with_excitation_omega
+from estimator import ModelParams
+from formats import Tracks, save_results
+
+from ..conftest import synthetic_tracks
+
+
+def test_excitation_frequency_policy():
+    quiet = lambda *a: None  # noqa: E731
+    assert excitation_omega(1.5, hint_hz=0.7, log=quiet) == pytest.approx(2 * math.pi * 1.5)   # the option wins
+    assert excitation_omega(None, hint_hz=0.7, log=quiet) == pytest.approx(2 * math.pi * 0.7)  # then the hint
+    assert excitation_omega(None, log=quiet) is None                                            # then the model's
+    tracks, _, _, _ = synthetic_tracks()
+    geo = marker_geometry(tracks)
+    omega = excitation_omega("auto", t=tracks.t, measured=geo.measured_mm, log=quiet)
+    assert omega / (2 * math.pi) == pytest.approx(0.9, rel=0.02)
+    assert with_excitation_omega(ModelParams(), None, log=quiet) == ModelParams()
+
+
+def test_geometry_with_and_without_a_frame_in_the_file():
+    tracks, frame, xy, u = synthetic_tracks()
+    geo = marker_geometry(tracks)
+    np.testing.assert_allclose(geo.xy_mm, xy, atol=1e-9)
+    seen = np.isfinite(geo.measured_mm)
+    np.testing.assert_allclose(geo.measured_mm[seen], u[seen], atol=1e-9)
+    # without a frame: the plane through the markers' mean positions, radius 1.25 x the farthest marker
+    geo2 = marker_geometry(Tracks(tracks.t, tracks.position_mm))
+    mean_pos = np.nanmean(tracks.position_mm, axis=0)
+    np.testing.assert_allclose(geo2.frame.center_mm, mean_pos.mean(axis=0), atol=1e-9)
+    np.testing.assert_allclose((mean_pos - geo2.frame.center_mm) @ geo2.frame.normal,
+                               np.nanmean(geo2.measured_mm, axis=0), atol=1e-9)
+    assert geo2.frame.radius_mm == pytest.approx(1.25 * np.hypot(*geo2.xy_mm.T).max())
+
+
+def test_a_marker_never_seen_is_named():
+    tracks, _, _, _ = synthetic_tracks()
+    tracks.position_mm[:, 4] = np.nan
+    with pytest.raises(ValueError, match=r"markers \[4\] have no finite position"):
+        marker_geometry(tracks)
+
+
+def test_run_over_tracks_assembles_the_results(tmp_path, validate_format):
+    tracks, _, _, u = synthetic_tracks()
+    model = ModelParams(M=1, N=0, excitation="modes", omega=2 * np.pi * 0.9, n_tp=1, sigma_w=0.1)
+    run = run_tracks(tracks, model, measurement_markers=[0, 1, 2, 3, 4, 5, 6, 7], horizons_s=(0.0, 0.1))
+    res = run.results
+    save_results(tmp_path / "r.npz", res)
+    validate_format(tmp_path / "r.npz")
+    assert res.is_measurement.tolist() == [True] * 8 + [False] * 4
+    assert json.loads(res.params_json)["M"] == 1 and run.config.model() == model.model()
+    np.testing.assert_allclose(res.marker_rest_mm, res.frame.to_world(res.marker_xy_mm))
+    late = tracks.t > 1.5
+    assert np.abs(res.prior_mm[late, 8:] - u[late, 8:]).mean() < 0.05       # held-out markers, the closed form
+    assert res.used[:, 8:].sum() == 0 and res.used.sum() == np.isfinite(res.measured_mm[:, :8]).sum()

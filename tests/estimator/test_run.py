@@ -1,0 +1,67 @@
+"""A whole run: the horizon rule by brute force, predictions ahead against scipy's expm."""
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from estimator import MembraneConfig, MembraneDynamics, ModalBasis, deflection_series, lead_source_frames, run_filter
+
+
+def test_lead_source_frames_by_brute_force():
+    t = np.cumsum(np.random.default_rng(0).choice([1 / 72, 2 / 72, 0.05], 200))
+    for h in (0.0, 1 / 72, 0.1, 0.37):
+        j = lead_source_frames(t, h)
+        for k in range(t.size):
+            earlier = [i for i in range(t.size) if t[i] <= t[k] - h + 1e-9]
+            assert j[k] == (earlier[-1] if earlier else -1)
+
+
+def _single_mode_config(**kw):
+    rng = np.random.default_rng(2)
+    n = 8
+    return MembraneConfig(marker_r_mm=60 * np.sqrt(rng.uniform(0.02, 0.8, n)), marker_phi=rng.uniform(-3, 3, n),
+                          measurement=tuple(range(6)), M=1, N=0, n_tp=2, excitation="modes", **kw)
+
+
+def test_predictions_ahead_against_expm_of_the_generator():
+    cfg = _single_mode_config()
+    t = np.arange(0, 3, 1 / 72)
+    shape = ModalBasis(1, 0, 60.0).values(cfg.marker_r_mm, cfg.marker_phi)[:, 0]
+    u = 4 * np.sin(2 * np.pi * 0.653 * t)[:, None] * shape[None, :]
+    u[::3, 2] = np.nan
+    run = run_filter(cfg, t, u, horizons_s=(0.0, 0.1), keep_covariance=True)
+    np.testing.assert_allclose(run.ahead_mm[0], run.posterior_mm, atol=1e-12)   # zero lead: the posterior
+    A_c = MembraneDynamics(cfg).A_c
+    k = 150
+    j = lead_source_frames(t, 0.1)[k]
+    alpha = (expm(A_c * (t[k] - t[j])) @ run.states[j])[:1]
+    np.testing.assert_allclose(run.ahead_mm[1, k], shape * alpha[0], rtol=1e-9)
+    assert np.all(np.isnan(run.ahead_mm[1, :7]))                                # nothing 0.1 s before the start
+    # the posterior at the markers from the states, and its std from the kept covariance
+    mean, std = deflection_series(run, ModalBasis(1, 0, 60.0).values([cfg.marker_r_mm[7]], [cfg.marker_phi[7]]))
+    np.testing.assert_allclose(mean[:, 0], run.posterior_mm[:, 7], rtol=1e-12)
+    np.testing.assert_allclose(std[:, 0], run.posterior_std_mm[:, 7], rtol=1e-9)
+    assert run.total_log_likelihood == pytest.approx(run.log_likelihood.sum())
+
+
+def test_run_needs_one_source_of_measurements():
+    cfg = _single_mode_config()
+    with pytest.raises(ValueError, match="either"):
+        run_filter(cfg, np.arange(3.0))
+    with pytest.raises(ValueError, match=r"expected \(F=3, n_markers=8\)"):
+        run_filter(cfg, np.arange(3.0), np.zeros((3, 7)))
+
+
+def test_measure_callback_sees_the_prior():
+    cfg = _single_mode_config()
+    seen = []
+
+    def measure(k, prior, std):
+        seen.append((prior.copy(), std.copy()))
+        return np.zeros(cfg.n_markers)
+
+    run = run_filter(cfg, np.arange(5) / 72, measure=measure)
+    assert len(seen) == 5
+    for k, (prior, std) in enumerate(seen):
+        np.testing.assert_array_equal(prior, run.prior_mm[k])
+        np.testing.assert_array_equal(std, run.prior_std_mm[k])
