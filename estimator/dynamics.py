@@ -98,10 +98,12 @@ class MembraneDynamics:
         return self.A_c.shape[0]
 
     @staticmethod
-    def _key(dt: float) -> int:
+    def key(dt: float) -> int:
+        """The cache key of a step: ``dt`` in whole picoseconds (merges round-off jitter of
+        ``t_k+1 - t_k``); a negative or non-finite step is an error."""
         if not np.isfinite(dt) or dt < 0:
             raise ValueError(f"time step dt={dt!r} must be finite and >= 0 (timestamps must not go backwards)")
-        return int(round(dt * 1e12))  # 1 ps: merges round-off jitter of t_k+1 - t_k
+        return int(round(dt * 1e12))
 
     def _remember(self, cache: OrderedDict, key: int, value):
         cache[key] = value
@@ -111,13 +113,17 @@ class MembraneDynamics:
 
     def discretize(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """``(Phi, Q)`` for a step ``dt`` >= 0 s (cached at 1 ps resolution)."""
-        key = self._key(dt)
+        key = self.key(dt)
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        Phi, Q = van_loan(self.A_c, self.Qc, key * 1e-12)
-        self._check(Phi, Q, key * 1e-12)
+        dt = key * 1e-12
+        # Phi from its own expm: inside Van Loan's block matrix a large Qc (sigma_w = 1e9) takes the
+        # scaling and squaring with it, and Phi came out with relative errors of 1e-6
+        _, Q = van_loan(self.A_c, self.Qc, dt)
+        Phi = self._expm(dt)
+        self._check(Phi, Q, dt)
         return self._remember(self._cache, key, (Phi, Q))
 
     def _check(self, Phi, Q, dt) -> None:
@@ -129,14 +135,30 @@ class MembraneDynamics:
             )
 
     def transition(self, dt: float) -> np.ndarray:
-        """``Phi = expm(A_c dt)`` alone, for predicting means (cheaper than :meth:`discretize`)."""
-        key = self._key(dt)
+        """``Phi = expm(A_c dt)`` alone, for predicting means (cheaper than :meth:`discretize`).
+
+        A step that is a whole multiple ``k <= 256`` of a step already discretised is
+        ``Phi(dt / k) ** k`` (repeated squaring: the predictions ahead of a run at a fixed
+        frame rate cost a few products instead of an ``expm`` each).
+        """
+        key = self.key(dt)
         hit = self._cache.get(key)
         if hit is not None:
             return hit[0]
         hit = self._phi_cache.get(key)
         if hit is not None:
             return hit
-        Phi = expm(self.A_c * (key * 1e-12))
+        for base, (Phi_b, _) in self._cache.items():
+            k = round(key / base) if base > 0 else 0
+            if 1 < k <= 256 and abs(key - k * base) <= 2:   # a multiple, to 2 ps of round-off
+                Phi = np.linalg.matrix_power(Phi_b, k)
+                break
+        else:
+            Phi = self._expm(key * 1e-12)
         self._check(Phi, None, key * 1e-12)
         return self._remember(self._phi_cache, key, Phi)
+
+    def _expm(self, dt: float) -> np.ndarray:
+        with np.errstate(over="ignore", invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)   # reported by _check as a ValueError
+            return expm(self.A_c * dt)

@@ -39,11 +39,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kalman
+from . import kalman, kernel
 from .config import MembraneConfig
 from .dynamics import MembraneDynamics
 from .excitation import SlidingFourierFit, coefficients_to_state, state_to_coefficients
-from .model import disk_mesh
+from .model import disk_mesh, eigenfunctions_at
 
 __all__ = ["MembraneEstimator", "StepReport", "modal_std"]
 
@@ -83,22 +83,36 @@ class StepReport:
         Measurements rejected by the chi-square gate.
     n_nan : int
         Measurements marked available but NaN (counted as missing).
-    innovation : ndarray of shape (n_used,)
-    S : ndarray of shape (n_used, n_used)
     log_likelihood : float
+        ``log N(y; 0, S)`` of the innovation of the used measurements (0 when none).
+    nis : float
+        Normalised innovation squared ``y^T S^-1 y`` (NaN when nothing was used).
     """
 
     t: float
     used: np.ndarray
     rejected: np.ndarray
     n_nan: int
-    innovation: np.ndarray
-    S: np.ndarray
     log_likelihood: float
+    nis: float
 
     @property
     def n_used(self) -> int:
         return int(self.used.sum())
+
+
+def choose_backend(backend: str | None) -> str:
+    """``'numba'`` (the compiled kernel of :mod:`estimator.kernel`) when available, else ``'numpy'``."""
+    if backend is None:
+        return "numba" if kernel.HAVE_NUMBA else "numpy"
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "numba" and not kernel.HAVE_NUMBA:
+        raise ValueError("backend 'numba' asked for, but numba is not installed (pip install numba)")
+    return backend
+
+
+BACKENDS = ("numba", "numpy")
 
 
 class MembraneEstimator:
@@ -107,6 +121,9 @@ class MembraneEstimator:
     Parameters
     ----------
     config : MembraneConfig
+    backend : {'numba', 'numpy'}, optional
+        The compiled structured kernel (:mod:`estimator.kernel`, default when numba is
+        installed) or the numpy steps of :mod:`estimator.kalman`; the two agree to round-off.
 
     Attributes
     ----------
@@ -120,10 +137,19 @@ class MembraneEstimator:
         Sum of the per-step log-likelihoods.
     n_nan : int
         NaN measurements seen so far.
+    H : ndarray of shape (n_measurement, N_EF)
+        The measurement matrix on ``alpha``, Eq. (7) at the measurement points.
+    H_markers : ndarray of shape (n_markers, N_EF)
+        The same at every marker (the read-out of ``estimate``).
+    measurement_variance : float
+        ``sigma_v_mm ** 2``.
+    gate_threshold : float or None
+        The chi-square gate on the normalised innovation squared (None: no gate).
     """
 
-    def __init__(self, config: MembraneConfig):
+    def __init__(self, config: MembraneConfig, *, backend: str | None = None):
         self.config = c = config
+        self.backend = choose_backend(backend)
         self.dynamics = dyn = MembraneDynamics(config)
         self.basis = dyn.basis
         self.n_ef, self.n_z = dyn.n_ef, dyn.n_z
@@ -132,10 +158,10 @@ class MembraneEstimator:
         r, phi = np.asarray(c.marker_r_mm), np.asarray(c.marker_phi)
         # The measurement model: Eq. (7), u(r, phi) = psi(r, phi)^T alpha, at the measurement
         # points is Eq. (2), y = H x + v, with H = [Psi(r_m, phi_m), 0] (only alpha is seen).
-        self.H_markers = self.basis.values(r, phi)                   # (n_markers, N_EF)
+        self.H_markers = eigenfunctions_at(self.basis, r, phi)[0]     # (n_markers, N_EF)
         self.H = self.H_markers[list(c.measurement)]                  # (n_measurement, N_EF)
-        self._r_var = c.sigma_v_mm**2
-        self._gate = kalman.gate_threshold(c.gate_probability) if c.gate_probability is not None else None
+        self.measurement_variance = c.sigma_v_mm**2
+        self.gate_threshold = kalman.gate_threshold(c.gate_probability) if c.gate_probability is not None else None
         # Setpoints, Eq. (12) solved for p: p^S = W_acc a'' + W_vel a' + W_pos a.
         # Eq. (12) is projected onto the modes by Psi^+ (as the reduced system (14) is) and
         # then solved for p with b = Psi^+ X: p^S = b^+ Psi^+ (rho Psi a'' + d Psi a' - mu Psi_mu a).
@@ -148,6 +174,16 @@ class MembraneEstimator:
         self._W_acc = c.rho * Wp @ col.Psi
         self._W_vel = c.d * Wp @ col.Psi
         self._W_pos = -c.mu * Wp @ col.Psi_mu
+        if self.backend == "numba":
+            self._ws = kernel.Workspace(dyn.n, self._nb, self.H.shape[0], self.n_ef, self.H.shape[0])
+            self._cols = np.arange(self.n_ef)
+            self._Hc = np.ascontiguousarray(self.H)
+            self._Hm = np.ascontiguousarray(self.H_markers)
+            self._blocks: dict[int, tuple] = {}
+            self._used = np.zeros(self.H.shape[0], bool)
+            self._rejected = np.zeros(self.H.shape[0], bool)
+            self._read = (np.empty(c.n_markers), np.empty(c.n_markers), kernel.Workspace(
+                dyn.n, self._nb, 1, self.n_ef, c.n_markers).G)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -159,6 +195,7 @@ class MembraneEstimator:
         std = np.concatenate([np.full(self.n_ef, c.initial_std_mm), c.initial_std_mm * w, np.full(self.n_z, force)])
         self.x = np.zeros(self.dynamics.n)
         self.P = np.diag(std[: self._nf] ** 2)
+        self._xb, self._Pb = np.empty_like(self.x), np.empty_like(self.P)   # the prior's buffers
         self.t: float | None = None
         self.log_likelihood = 0.0
         self.n_nan = 0
@@ -187,11 +224,43 @@ class MembraneEstimator:
             return self._cached[1], self._cached[2]
         if self.t is None:
             x, P = self.x, self.P
+        elif self.backend == "numba" and self._blocks_for(t - self.t) is not None:
+            Bd, C, D, Q = self.kernel_blocks(t - self.t)
+            x, P = self._xb, self._Pb
+            x[:] = self.x
+            P[:] = self.P
+            ws = self._ws
+            kernel.predict(x, P, self._nf, Bd, C, D, Q, ws.U, ws.V, ws.T, ws.Pg, ws.xg, ws.iw, ws.dw, ws.ch)
         else:
             Phi, Q = self.dynamics.discretize(t - self.t)
             x, P = kalman.predict(self.x, self.P, Phi, Q)
         self._cached = (t, x, P)
         return x, P
+
+    def _blocks_for(self, dt: float):
+        """The kernel's blocks, or None after switching to the numpy path for good (a transition
+        without the block structure: collocation points so ill-placed that the modes couple)."""
+        try:
+            return self.kernel_blocks(dt)
+        except ValueError as e:
+            if "block-structured" not in str(e):
+                raise
+            self.backend = "numpy"
+            return None
+
+    def kernel_blocks(self, dt: float):
+        """The transition's blocks in the kernel's layout and ``Q``, for a step ``dt`` (cached);
+        a ValueError when the transition lacks the block structure."""
+        key = self.dynamics.key(dt)
+        hit = self._blocks.get(key)
+        if hit is None:
+            Phi, Q = self.dynamics.discretize(dt)
+            Bd, C, D = kernel.kernel_blocks(Phi, self._nb)
+            hit = (Bd, C, D, np.ascontiguousarray(Q[: self._nf, : self._nf]))
+            if len(self._blocks) >= 256:
+                self._blocks.pop(next(iter(self._blocks)))
+            self._blocks[key] = hit
+        return hit
 
     # -------------------------------------------------------------- interface
     def update(self, u, mask, t: float) -> StepReport:
@@ -224,15 +293,32 @@ class MembraneEstimator:
         if np.isinf(u[offered]).any():
             raise ValueError("u contains infinite values")
         x_prior, P_prior = self._prior(t)
-        x, P, inn = kalman.update(x_prior, P_prior, u, self.H, self._r_var, offered=offered, gate=self._gate)
+        if self.backend == "numba":
+            x, P = self._xb, self._Pb
+            if x_prior is not x:          # the first update: no prediction was made into the buffers
+                x[:] = x_prior
+                P[:] = P_prior
+            ws = self._ws
+            n_used, ll, nis = kernel.update(
+                x, P, self._nf, u, offered, self._Hc, self._cols, self.measurement_variance,
+                0.0 if self.gate_threshold is None else self.gate_threshold, self._used, self._rejected, ws.Wt, ws.Hs, ws.Pc, ws.S,
+                ws.y, ws.idx, ws.iw, ws.dw, ws.ch)
+            if n_used < 0:
+                raise np.linalg.LinAlgError(kalman.NOT_POSITIVE_DEFINITE)
+            used, rejected = self._used.copy(), self._rejected.copy()
+        else:
+            x, P, inn = kalman.update(x_prior, P_prior, u, self.H, self.measurement_variance, offered=offered, gate=self.gate_threshold)
+            used, rejected, ll, nis = inn.used, inn.rejected, inn.log_likelihood, inn.nis
         if self._fit is not None:
             self._reconstruct_excitation(x, t)
+        if self.backend == "numba":   # the posterior becomes the state, the old state the next prior's buffers
+            self._xb, self._Pb = self.x, self.P
         self.x, self.P, self._cached = x, P, None
         self.t = t
-        self.log_likelihood += inn.log_likelihood
+        self.log_likelihood += ll
         self.n_nan += n_nan
         self.n_updates += 1
-        return StepReport(t, inn.used, inn.rejected, n_nan, inn.y, inn.S, inn.log_likelihood)
+        return StepReport(t, used, rejected, n_nan, ll, nis)
 
     def _reconstruct_excitation(self, x: np.ndarray, t: float) -> None:
         """The setpoint method: fit Eq. (13) and write the fitted series into ``x[z]``."""
@@ -258,6 +344,12 @@ class MembraneEstimator:
         mean : ndarray of shape (n_markers,)
             mm; with ``return_std``, also the standard deviation of the same shape.
         """
+        if self.backend == "numba" and return_std:
+            x, P = self._prior(self._check_time(t))
+            mean, std, G = self._read
+            ws = self._ws
+            kernel.readout(x, P, self._Hm, self._cols, mean, std, G, ws.iw, ws.dw, ws.ch)
+            return mean.copy(), std.copy()
         return self.deflection_at(self.H_markers, t, return_std=return_std)
 
     def deflection_at(self, psi: np.ndarray, t: float | None = None, *, return_std: bool = True):

@@ -20,9 +20,11 @@ import numpy as np
 from scipy.linalg import blas, lapack
 from scipy.stats import chi2
 
-__all__ = ["Innovation", "predict", "update", "gate_threshold"]
+__all__ = ["Innovation", "predict", "update", "gate_threshold", "NOT_POSITIVE_DEFINITE"]
 
 _LOG_2PI = float(np.log(2 * np.pi))
+NOT_POSITIVE_DEFINITE = ("innovation covariance S is not positive definite: a numerical breakdown, typically "
+                         "sigma_v_mm far too small or sigma_w / sigma_theta far too large for the data")
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,6 +43,8 @@ class Innovation:
         Its covariance ``H P- H^T + R``.
     log_likelihood : float
         ``log N(y; 0, S)`` (0 when nothing was used).
+    nis : float
+        Normalised innovation squared ``y^T S^-1 y`` (NaN when nothing was used).
     """
 
     used: np.ndarray
@@ -48,6 +52,7 @@ class Innovation:
     y: np.ndarray
     S: np.ndarray
     log_likelihood: float
+    nis: float = float("nan")
 
 
 def gate_threshold(probability: float) -> float:
@@ -129,10 +134,7 @@ def update(
     y = z[idx] - Hv @ x[:n_lead]                       # y = z - H x-
     L, info = lapack.dpotrf(S, lower=1, clean=1)       # S = L L^T
     if info != 0:
-        raise np.linalg.LinAlgError(
-            f"innovation covariance S is not positive definite (dpotrf info={info}): a numerical breakdown, "
-            f"typically sigma_v_mm far too small or sigma_w / sigma_theta far too large for the data"
-        )
+        raise np.linalg.LinAlgError(f"{NOT_POSITIVE_DEFINITE} (dpotrf info={info})")
     W = blas.dtrsm(1.0, L, PHt, side=1, lower=1, trans_a=1)   # W = P H^T L^-T
     K = blas.dtrsm(1.0, L, W, side=1, lower=1)                # K = W L^-1 = P H^T S^-1
     yw = blas.dtrsv(L, y, lower=1)                            # L^-1 y
@@ -150,5 +152,6 @@ def update(
     # loses positive definiteness.
     P_post += P_post.T
     P_post *= 0.5
-    ll = -0.5 * (float(yw @ yw) + 2.0 * float(np.log(L.diagonal()).sum()) + m * _LOG_2PI)
-    return x_post, P_post, Innovation(used, rejected, y, S, ll)
+    nis = float(yw @ yw)
+    ll = -0.5 * (nis + 2.0 * float(np.log(L.diagonal()).sum()) + m * _LOG_2PI)
+    return x_post, P_post, Innovation(used, rejected, y, S, ll, nis)

@@ -34,6 +34,7 @@ Elastic Surfaces for Minimally Invasive Cardiac Surgery", Sections III-A and III
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,7 @@ __all__ = [
     "excitation_shapes",
     "collocation_system",
     "disk_mesh",
+    "eigenfunctions_at",
     "EXCITATION_SHAPES",
 ]
 
@@ -229,6 +231,28 @@ class CollocationSystem:
     B_r: np.ndarray
 
 
+_EVALUATED: OrderedDict = OrderedDict()
+
+
+def eigenfunctions_at(basis: ModalBasis, r, phi) -> tuple[np.ndarray, np.ndarray]:
+    """``(values, laplacian)`` of the eigenfunctions at points, each (P, N_EF), remembered for the
+    last 64 point sets (a fit rebuilds the model for new material constants at the same points).
+    The arrays returned are read-only."""
+    r, phi = _polar(r, phi)
+    key = (basis.M, basis.N, basis.radius_mm, r.tobytes(), phi.tobytes())
+    hit = _EVALUATED.get(key)
+    if hit is None:
+        hit = (basis.values(r, phi), basis.laplacian(r, phi))
+        for a in hit:
+            a.flags.writeable = False
+        _EVALUATED[key] = hit
+        if len(_EVALUATED) > 64:
+            _EVALUATED.popitem(last=False)
+    else:
+        _EVALUATED.move_to_end(key)
+    return hit
+
+
 def collocation_system(
     basis: ModalBasis, r, phi, *, mu: float, d: float, rho: float, excitation: str = "uniform", n_te: int = 1
 ) -> CollocationSystem:
@@ -240,8 +264,7 @@ def collocation_system(
         When ``rank(E) < 2 N_EF``: too few collocation points (or points in a degenerate
         arrangement) for the modes asked for. The message says how many are needed.
     """
-    Psi = basis.values(r, phi)
-    Psi_mu = basis.laplacian(r, phi)
+    Psi, Psi_mu = eigenfunctions_at(basis, r, phi)
     X = excitation_shapes(excitation, n_te, basis, r, phi)
     n_cp, n_ef = Psi.shape
     rank = np.linalg.matrix_rank(Psi)

@@ -14,12 +14,14 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
+from . import kalman
 from .config import MembraneConfig
 from .estimator import MembraneEstimator, modal_std
 
-__all__ = ["FilterRun", "FilterRecorder", "run_filter", "ahead_predictions", "lead_source_frames", "deflection_series"]
+__all__ = ["FilterRun", "FilterRecorder", "run_filter", "ahead_predictions", "lead_source_frames", "deflection_series",
+           "one_blas_thread"]
 
 
 def lead_source_frames(t: np.ndarray, horizon_s: float) -> np.ndarray:
@@ -115,15 +117,28 @@ class FilterRecorder:
                          alpha_cov=self.cov)
 
 
+_THREADPOOLS = ThreadpoolController()
+
+
+def one_blas_thread():
+    """A context in which BLAS uses one thread (its threads only slow the filter's small products
+    on these 2-core machines); the controller is made once, not per run."""
+    return _THREADPOOLS.limit(limits=1, user_api="blas")
+
+
 #: ``measure(k, prior_mm, prior_std_mm) -> deflection of every marker at frame k (NaN where missing)``
 Measure = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 
 
 def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | None = None, *,
                measure: Measure | None = None, horizons_s=(0.05, 0.1, 0.2), keep_covariance: bool = False,
-               should_stop: Callable[[], bool] | None = None,
-               progress: Callable[[int, int], None] | None = None) -> FilterRun | None:
+               should_stop: Callable[[], bool] | None = None, progress: Callable[[int, int], None] | None = None,
+               backend: str | None = None) -> FilterRun | None:
     """Run the filter over all frames (the one frame loop of every run).
+
+    With the measured deflections given as an array and the ``augmented`` method, the whole
+    run is one call of the compiled kernel (:func:`estimator.kernel.run`, in chunks of
+    frames, with ``should_stop`` and ``progress`` between chunks); otherwise frame by frame.
 
     Parameters
     ----------
@@ -154,9 +169,16 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
             raise ValueError(f"measured has shape {measured.shape}, expected (F={t.size}, "
                              f"n_markers={config.n_markers})")
         measure = lambda k, prior, std: measured[k]  # noqa: E731
-    est = MembraneEstimator(config)
+    est = MembraneEstimator(config, backend=backend)
+    if measured is not None and est.backend == "numba" and config.method == "augmented":
+        try:
+            return _run_compiled(est, t, measured, horizons_s, keep_covariance, should_stop, progress)
+        except ValueError as e:  # a transition without the block structure: the numpy path, frame by frame
+            if "block-structured" not in str(e):
+                raise
+            est = MembraneEstimator(config, backend="numpy")
     rec = FilterRecorder(est, t.size, keep_covariance=keep_covariance)
-    with threadpool_limits(1, user_api="blas"):
+    with one_blas_thread():
         for k in range(t.size):
             if k % 64 == 0:
                 if should_stop is not None and should_stop():
@@ -168,6 +190,68 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
         if progress is not None:
             progress(t.size, t.size)
         return rec.finish(est, t, horizons_s)
+
+
+#: Frames per call of the compiled whole-run kernel (the transitions of a chunk's distinct
+#: time steps are tabulated for it).
+CHUNK_FRAMES = 2048
+
+
+def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covariance, should_stop, progress):
+    """The whole run in the compiled kernel, chunk by chunk (see :func:`run_filter`)."""
+    from . import kernel
+
+    cfg = est.config
+    F, n_markers = t.size, cfg.n_markers
+    meas = list(cfg.measurement)
+    Z = np.ascontiguousarray(measured[:, meas])
+    offered = np.isfinite(Z)
+    if np.isinf(Z).any():
+        raise ValueError("the measured deflections contain infinite values")
+    prior, prior_std = np.empty((F, n_markers)), np.empty((F, n_markers))
+    post, post_std = np.empty((F, n_markers)), np.empty((F, n_markers))
+    used_m, rejected_m = np.zeros((F, len(meas)), bool), np.zeros((F, len(meas)), bool)
+    ll, nis = np.zeros(F), np.full(F, np.nan)
+    states = np.empty((F, est.x.size))
+    cov = np.empty((F if keep_covariance else 0, est.n_ef, est.n_ef))
+    ws = kernel.Workspace(est.dynamics.n, 2 * est.n_ef, len(meas), est.n_ef, n_markers)
+    x, P = est.x.copy(), est.P.copy()
+    gate = 0.0 if est.gate_threshold is None else est.gate_threshold
+    H, Hm, cols = np.ascontiguousarray(est.H), np.ascontiguousarray(est.H_markers), np.arange(est.n_ef)
+    keys = np.zeros(F, np.int64)
+    if F > 1:
+        est.dynamics.key(float(np.diff(t).min()))          # checks the steps (finite, not backwards)
+        keys[1:] = np.round(np.diff(t) * 1e12).astype(np.int64)
+    with one_blas_thread():
+        for lo in range(0, F, CHUNK_FRAMES):
+            hi = min(F, lo + CHUNK_FRAMES)
+            if should_stop is not None and should_stop():
+                return None
+            if progress is not None:
+                progress(lo, F)
+            uniq, step = np.unique(keys[lo:hi], return_inverse=True)
+            blocks = [est.kernel_blocks(k * 1e-12) for k in uniq]
+            Bds, Cs, Ds, Qs = (np.ascontiguousarray(np.stack([b[i] for b in blocks])) for i in range(4))
+            step = step.astype(np.int64)
+            if lo == 0:
+                step[0] = -1                              # the first frame: the prior as it is
+            sl = slice(lo, hi)
+            done = kernel.run(x, P, P.shape[0], Z[sl], offered[sl], step, Bds, Cs, Ds, Qs, H, cols,
+                              est.measurement_variance, gate, Hm, cols, prior[sl], prior_std[sl], post[sl], post_std[sl],
+                              states[sl], used_m[sl], rejected_m[sl], ll[sl], nis[sl],
+                              cov[sl] if keep_covariance else cov, *ws.args())
+            if done < hi - lo:
+                raise np.linalg.LinAlgError(f"frame {lo + done} (t = {t[lo + done]:.4g} s): "
+                                            f"{kalman.NOT_POSITIVE_DEFINITE}")
+        if progress is not None:
+            progress(F, F)
+    est.x, est.P, est.t = x, P, float(t[-1])
+    used, rejected = np.zeros((F, n_markers), bool), np.zeros((F, n_markers), bool)
+    used[:, meas], rejected[:, meas] = used_m, rejected_m
+    return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
+                     posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
+                     ahead_mm=ahead_predictions(est, t, states, horizons_s), used=used, rejected=rejected,
+                     log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None)
 
 
 def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray, horizons_s) -> np.ndarray:
@@ -184,16 +268,18 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
     horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
     out = np.full((horizons.size, t.size, est.config.n_markers), np.nan)
     n_ef = est.n_ef
-    for h, lead in enumerate(horizons):
-        j = lead_source_frames(t, lead)
-        ok = np.flatnonzero(j >= 0)
-        if not ok.size:
-            continue
-        keys = np.round((t[ok] - t[j[ok]]) * 1e12).astype(np.int64)
-        for key in np.unique(keys):
-            sel = ok[keys == key]
-            Phi_alpha = est.dynamics.transition(key * 1e-12)[:n_ef]
-            out[h, sel] = (states[j[sel]] @ Phi_alpha.T) @ est.H_markers.T
+    with one_blas_thread():
+        for h, lead in enumerate(horizons):
+            j = lead_source_frames(t, lead)
+            ok = np.flatnonzero(j >= 0)
+            if not ok.size:
+                continue
+            # the actual leads, to 2 ps (round-off of t_k - t_j is not a different step)
+            keys = np.round((t[ok] - t[j[ok]]) * 5e11).astype(np.int64)
+            for key in np.unique(keys):
+                sel = ok[keys == key]
+                G = est.dynamics.transition(key * 2e-12)[:n_ef].T @ est.H_markers.T    # (n, n_markers)
+                out[h, sel] = states[j[sel]] @ G
     return out
 
 

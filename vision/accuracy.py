@@ -33,13 +33,13 @@ def tracking_accuracy(frame: MembraneFrame, marker_xy: np.ndarray, position_mm: 
     own, or farther than ``swap_mm`` from its own.
     """
     ids = match_markers_to_truth(frame, marker_xy, truth)
-    F, M, _ = position_mm.shape
+    F, n_markers, _ = position_mm.shape
     measured = np.all(np.isfinite(position_mm), axis=2)
     visible = truth.visible_left & truth.visible_right                      # (F, M_true)
     ok_id = ids >= 0
-    vis_ours = np.zeros((F, M), bool)
+    vis_ours = np.zeros((F, n_markers), bool)
     vis_ours[:, ok_id] = visible[:, ids[ok_id]]
-    true_pos = np.full((F, M, 3), np.nan)
+    true_pos = np.full((F, n_markers, 3), np.nan)
     true_pos[:, ok_id] = truth.position_mm[:, ids[ok_id]]
     err = np.linalg.norm(position_mm - true_pos, axis=2)
     # distance of each measurement to every true marker, for swaps
@@ -53,7 +53,7 @@ def tracking_accuracy(frame: MembraneFrame, marker_xy: np.ndarray, position_mm: 
     e = err[measured & ok_id]
     # deflection error (frame-invariant up to the estimated plane)
     return dict(
-        markers_tracked=M, markers_true=truth.n_markers, markers_unmatched=int((~ok_id).sum()),
+        markers_tracked=n_markers, markers_true=truth.n_markers, markers_unmatched=int((~ok_id).sum()),
         detection_rate=float((measured & vis_ours).sum() / max(vis_ours.sum(), 1)),
         hidden_measured=int((measured & ~vis_ours & ok_id).sum()),
         hidden_measured_fraction=float((measured & ~vis_ours & ok_id).sum() / max(n_meas, 1)),

@@ -185,9 +185,9 @@ class StereoTracker:
         self.marker_diameter_mm = float(marker_diameter_mm)
         self._rvec2 = cv2.Rodrigues(cal.R)[0]
         self._gate = float(chi2.ppf(params.gate_probability, 2))
-        M = len(markers)
-        self._last_u = np.full(M, np.nan)
-        self._last_t = np.full(M, -np.inf)
+        n_markers = len(markers)
+        self._last_u = np.full(n_markers, np.nan)
+        self._last_t = np.full(n_markers, -np.inf)
 
     def _project(self, X: np.ndarray):
         pl = cv2.projectPoints(X.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.cal.K1, self.cal.D1)[0]
@@ -205,18 +205,18 @@ class StereoTracker:
         X = self.frame.to_world(xy, u)
         d = 0.5
         lp, rp = self._project(np.vstack([X, X + d * self.frame.normal]))
-        M = len(xy)
+        n = len(xy)
         out = []
         for p, (K, R, center) in zip((lp, rp), ((self.cal.K1, np.eye(3), np.zeros(3)),
                                                 (self.cal.K2, self.cal.R, self.cal.right_center))):
-            J = (p[M:] - p[:M]) / d
+            J = (p[n:] - p[:n]) / d
             cov = J[:, :, None] * J[:, None, :] * (std**2)[:, None, None]
             cov += self.params.pixel_floor_px**2 * np.eye(2)
             ray = X - center
             depth = ray @ R[2]
             diameter = 0.5 * (K[0, 0] + K[1, 1]) * self.marker_diameter_mm / depth
             ratio = np.abs((ray / np.linalg.norm(ray, axis=1, keepdims=True)) @ self.frame.normal)
-            out.append((p[:M], cov, diameter, ratio))
+            out.append((p[:n], cov, diameter, ratio))
         return out
 
     def _prediction(self, t: float, predicted_u, predicted_std) -> tuple[np.ndarray, np.ndarray]:

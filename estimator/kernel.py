@@ -1,0 +1,440 @@
+"""The compiled filter kernel: predict and update that exploit the model's structure.
+
+The state is ``x = (beta, g)``: ``beta = (alpha, alpha')`` of the ``N_EF`` modes
+(``nb = 2 N_EF``) and ``ng`` further states ``g`` (the excitation oscillators ``z``, and
+the residual-frame states when present). The transition has the block form
+
+    Phi = [[B, C],      B: one 2 x 2 block per mode, on (alpha_i, alpha'_i) (the modes of
+           [0, D]]         Eq. (14) are decoupled, see :mod:`estimator.model`);
+                        C: nb x ng, the modes driven by the oscillators; D: ng x ng,
+
+and the measurement ``H`` acts on a few columns only (``alpha``, and the frame states):
+``y = H x[cols] + v``, ``R = r I``. The kernel works in place on ``x`` and ``P`` with scratch
+arrays allocated once (:class:`Workspace`) and uses the symmetric form ``P+ = P- - W W^T``,
+``W = P- H^T L^-T`` (``S = L L^T``): with exact arithmetic the Joseph form of
+:mod:`estimator.kalman` (the gain is optimal); in floating point they agree to round-off
+(the tests keep both equal to 1e-9, and equal to filterpy's ``KalmanFilter``). Every
+symmetric result is computed on one triangle and mirrored, so ``P`` stays exactly symmetric.
+
+The 2 x 2 mode blocks are applied by compiled loops; the dense products go to BLAS and
+LAPACK (scipy's, through ``scipy.linalg.cython_blas``: ``dgemm``, ``dsyrk``, ``dsyr2k``,
+``dtrsm``, ``dtrsv``, ``dgemv``, ``dpotrf``), called from the compiled code without the
+interpreter and without allocation.
+
+Floating-point work per frame, paper configuration (``N_EF = 21``, ``nb = 42``, ``ng = 11``,
+``n = 53``, ``m`` measurements used, about 15; a multiply-add counts as 2 flops):
+
+======================================  ===============================  ==========
+step                                    operation                        flops
+======================================  ===============================  ==========
+predict: ``B P_bb B^T``                 2 x 2 blocks, rows then columns  14 k
+predict: ``C P_gg``, ``B P_bg``, D      dgemm and loops                  14 k
+predict: ``V C^T + C V^T``              dsyr2k, lower triangle           39 k
+update: ``P H^T``                       dgemm ``n x m x N_EF``           33 k
+update: ``S``, ``L``, ``L^-1``          dgemm, dpotrf, dtrsm             17 k
+update: ``P - W W^T``                   dsyrk, lower triangle            43 k
+read-out: prior mean and std at 40      dgemm and dots                   36 k
+======================================  ===============================  ==========
+
+about 200 k flops a frame (``benchmarks/estimator_speed.py`` prints the rate reached).
+Compiled with numba, ``cache=True``: once per machine, on disk beside this file. Without
+numba (:data:`HAVE_NUMBA` False) the estimator uses the numpy path of :mod:`estimator.kalman`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:
+    from numba import njit
+    from numba.extending import get_cython_function_address
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only without numba
+    HAVE_NUMBA = False
+
+__all__ = ["HAVE_NUMBA", "Workspace", "structure", "kernel_blocks", "predict", "update", "readout", "run", "LOG_2PI"]
+
+LOG_2PI = math.log(2 * math.pi)
+_FM = {"contract", "reassoc"}  # fused multiply-adds and vectorised sums; NaN and inf keep their meaning
+
+
+def structure(Phi: np.ndarray, nb: int, *, tol: float = 1e-12):
+    """The blocks ``(B2, C, D)`` of a transition ``Phi`` of the form above.
+
+    ``B2`` is of shape (nb // 2, 2, 2), ``B2[i] = Phi[[i, i + ne]][:, [i, i + ne]]``.
+    Raises ValueError when ``Phi`` does not have that form (entries outside the blocks
+    larger than ``tol`` times its largest entry).
+    """
+    ne = nb // 2
+    n = Phi.shape[0]
+    idx = np.arange(ne)
+    B2 = np.empty((ne, 2, 2))
+    B2[:, 0, 0] = Phi[idx, idx]
+    B2[:, 0, 1] = Phi[idx, idx + ne]
+    B2[:, 1, 0] = Phi[idx + ne, idx]
+    B2[:, 1, 1] = Phi[idx + ne, idx + ne]
+    rest = Phi[:nb, :nb].copy()
+    rest[idx, idx] = rest[idx, idx + ne] = rest[idx + ne, idx] = rest[idx + ne, idx + ne] = 0.0
+    scale = max(float(np.abs(Phi).max()), 1e-300)
+    off = max(float(np.abs(rest).max()), float(np.abs(Phi[nb:, :nb]).max()) if n > nb else 0.0)
+    if off > tol * scale:
+        raise ValueError(f"the transition is not block-structured (largest entry outside the blocks "
+                         f"{off:.3g}, relative {off / scale:.3g})")
+    return B2, np.ascontiguousarray(Phi[:nb, nb:]), np.ascontiguousarray(Phi[nb:, nb:])
+
+
+def kernel_blocks(Phi: np.ndarray, nb: int):
+    """``(Bd, C, D)`` in the kernel's layout: the mode blocks as four rows ``b00, b01, b10, b11``
+    of shape (4, nb // 2), then ``C`` (nb, ng) and ``D`` (ng, ng), C-contiguous."""
+    B2, C, D = structure(Phi, nb)
+    Bd = np.ascontiguousarray(np.stack([B2[:, 0, 0], B2[:, 0, 1], B2[:, 1, 0], B2[:, 1, 1]]))
+    return Bd, C, D
+
+
+class Workspace:
+    """Scratch arrays of one filter, allocated once (no allocation per frame).
+
+    ``n`` states, ``nb`` modal states, up to ``m_all`` measurements on ``n_cols`` columns,
+    ``n_out`` read-out points.
+    """
+
+    def __init__(self, n: int, nb: int, m_all: int, n_cols: int, n_out: int = 1):
+        ng = max(n - nb, 0)
+        self.U = np.empty((nb, max(ng, 1)))
+        self.V = np.empty((nb, max(ng, 1)))
+        self.T = np.empty((nb, nb))
+        self.Pg = np.empty((max(ng, 1), max(ng, 1)))
+        self.xg = np.empty(max(ng, 1))
+        self.Wt = np.empty((max(m_all, 1), n))
+        self.Hs = np.empty((max(m_all, 1), n_cols))
+        self.Pc = np.empty((n_cols, n))
+        self.S = np.empty((max(m_all, 1), max(m_all, 1)))
+        self.y = np.empty(max(m_all, 1))
+        self.idx = np.empty(max(m_all, 1), np.int64)
+        self.G = np.empty((max(n_out, 1), n_cols))
+        self.iw = np.empty(8, np.int32)
+        self.dw = np.empty(4)
+        self.ch = np.frombuffer(b"NTLUR", np.uint8).copy()   # the BLAS characters, by index
+
+    def args(self):
+        """The scratch arrays in the order :func:`run` takes them."""
+        return (self.U, self.V, self.T, self.Pg, self.xg, self.Wt, self.Hs, self.Pc, self.S, self.y, self.idx,
+                self.G, self.iw, self.dw, self.ch)
+
+
+_N, _T, _L, _U, _R = 0, 1, 2, 3, 4   # indices into Workspace.ch
+
+if HAVE_NUMBA:
+    import llvmlite.binding as _llvm
+    from numba import types as _types
+
+    def _fn(lib: str, name: str, n_args: int):
+        """A BLAS/LAPACK routine of scipy as an external symbol of the compiled code (so that
+        the compiled functions can be cached on disk: the symbol is registered at import)."""
+        symbol = f"membrane_motion_{name}"
+        _llvm.add_symbol(symbol, get_cython_function_address(lib, name))
+        return _types.ExternalFunction(symbol, _types.void(*([_types.voidptr] * n_args)))
+
+    _dgemm = _fn("scipy.linalg.cython_blas", "dgemm", 13)
+    _dsyrk = _fn("scipy.linalg.cython_blas", "dsyrk", 10)
+    _dsyr2k = _fn("scipy.linalg.cython_blas", "dsyr2k", 12)
+    _dtrsm = _fn("scipy.linalg.cython_blas", "dtrsm", 11)
+    _dtrsv = _fn("scipy.linalg.cython_blas", "dtrsv", 8)
+    _dgemv = _fn("scipy.linalg.cython_blas", "dgemv", 11)
+    _dpotrf = _fn("scipy.linalg.cython_lapack", "dpotrf", 5)
+
+    # Column-major BLAS on row-major arrays: a row-major (r x c) array is the column-major
+    # (c x r) matrix, its transpose. Each wrapper takes the characters (ch), ints (iw) and
+    # scalars (dw) through small work arrays, since BLAS takes every argument by pointer.
+    @njit(cache=True)
+    def _gemm(ch, ta, tb, M, N, K, alpha, A, lda, B, ldb, beta, C, ldc, iw, dw):  # pragma: no cover
+        iw[0], iw[1], iw[2], iw[3], iw[4], iw[5] = M, N, K, lda, ldb, ldc
+        dw[0], dw[1] = alpha, beta
+        _dgemm(ch[ta:].ctypes, ch[tb:].ctypes, iw[0:].ctypes, iw[1:].ctypes, iw[2:].ctypes, dw[0:].ctypes, A.ctypes,
+               iw[3:].ctypes, B.ctypes, iw[4:].ctypes, dw[1:].ctypes, C.ctypes, iw[5:].ctypes)
+
+    @njit(cache=True)
+    def _syrk(ch, uplo, trans, N, K, alpha, A, lda, beta, C, ldc, iw, dw):  # pragma: no cover
+        iw[0], iw[1], iw[2], iw[3] = N, K, lda, ldc
+        dw[0], dw[1] = alpha, beta
+        _dsyrk(ch[uplo:].ctypes, ch[trans:].ctypes, iw[0:].ctypes, iw[1:].ctypes, dw[0:].ctypes, A.ctypes,
+               iw[2:].ctypes, dw[1:].ctypes, C.ctypes, iw[3:].ctypes)
+
+    @njit(cache=True)
+    def _syr2k(ch, uplo, trans, N, K, alpha, A, lda, B, ldb, beta, C, ldc, iw, dw):  # pragma: no cover
+        iw[0], iw[1], iw[2], iw[3], iw[4] = N, K, lda, ldb, ldc
+        dw[0], dw[1] = alpha, beta
+        _dsyr2k(ch[uplo:].ctypes, ch[trans:].ctypes, iw[0:].ctypes, iw[1:].ctypes, dw[0:].ctypes, A.ctypes,
+                iw[2:].ctypes, B.ctypes, iw[3:].ctypes, dw[1:].ctypes, C.ctypes, iw[4:].ctypes)
+
+    @njit(cache=True)
+    def _trsm(ch, side, uplo, transa, M, N, alpha, A, lda, B, ldb, iw, dw):  # pragma: no cover
+        iw[0], iw[1], iw[2], iw[3] = M, N, lda, ldb
+        dw[0] = alpha
+        _dtrsm(ch[side:].ctypes, ch[uplo:].ctypes, ch[transa:].ctypes, ch[_N:].ctypes, iw[0:].ctypes, iw[1:].ctypes,
+               dw[0:].ctypes, A.ctypes, iw[2:].ctypes, B.ctypes, iw[3:].ctypes)
+
+    @njit(cache=True)
+    def _trsv(ch, uplo, trans, N, A, lda, x, iw):  # pragma: no cover
+        iw[0], iw[1], iw[2] = N, lda, 1
+        _dtrsv(ch[uplo:].ctypes, ch[trans:].ctypes, ch[_N:].ctypes, iw[0:].ctypes, A.ctypes, iw[1:].ctypes, x.ctypes,
+               iw[2:].ctypes)
+
+    @njit(cache=True)
+    def _gemv(ch, trans, M, N, alpha, A, lda, x, beta, y, iw, dw):  # pragma: no cover
+        iw[0], iw[1], iw[2], iw[3] = M, N, lda, 1
+        dw[0], dw[1] = alpha, beta
+        _dgemv(ch[trans:].ctypes, iw[0:].ctypes, iw[1:].ctypes, dw[0:].ctypes, A.ctypes, iw[2:].ctypes, x.ctypes,
+               iw[3:].ctypes, dw[1:].ctypes, y.ctypes, iw[3:].ctypes)
+
+    @njit(cache=True)
+    def _potrf(ch, uplo, N, A, lda, iw):  # pragma: no cover
+        iw[0], iw[1], iw[2] = N, lda, 0
+        _dpotrf(ch[uplo:].ctypes, iw[0:].ctypes, A.ctypes, iw[1:].ctypes, iw[2:].ctypes)
+        return iw[2]
+
+    @njit(cache=True, fastmath=_FM)
+    def predict(x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch):  # pragma: no cover - compiled
+        """In place: ``x = Phi x`` and ``P = Phi P Phi^T + Q`` on the leading ``nf`` states
+        (``nf = nb``: the states ``g`` are a known input, the setpoint method)."""
+        ne = Bd.shape[1]
+        nb = 2 * ne
+        n = x.shape[0]
+        ng = n - nb
+        ldp = P.shape[1]
+        b00, b01, b10, b11 = Bd[0], Bd[1], Bd[2], Bd[3]
+        # the mean: beta = B beta + C g, g = D g
+        for j in range(ng):
+            xg[j] = x[nb + j]
+        for i in range(ne):
+            a, v = x[i], x[ne + i]
+            x[i] = b00[i] * a + b01[i] * v
+            x[ne + i] = b10[i] * a + b11[i] * v
+        for i in range(nb):
+            s = 0.0
+            for j in range(ng):
+                s += C[i, j] * xg[j]
+            x[i] += s
+        for i in range(ng):
+            s = 0.0
+            for j in range(ng):
+                s += D[i, j] * xg[j]
+            x[nb + i] = s
+        # P_bb <- B P_bb B^T, in place and elementwise: with B = [[b00, b01], [b10, b11]] (diagonal
+        # blocks), entry (i, j) of each output block needs only entry (i, j) of each input block
+        for i in range(ne):
+            c00, c01, c10, c11 = b00[i], b01[i], b10[i], b11[i]
+            paa, pav, pva, pvv = P[i], P[i, ne:], P[ne + i], P[ne + i, ne:]
+            for j in range(ne):
+                aa, av, va, vv = paa[j], pav[j], pva[j], pvv[j]
+                ra = b00[j] * aa + b01[j] * av        # row i of (P B^T), alpha part
+                rv = b10[j] * aa + b11[j] * av
+                sa = b00[j] * va + b01[j] * vv
+                sv = b10[j] * va + b11[j] * vv
+                paa[j] = c00 * ra + c01 * sa
+                pav[j] = c00 * rv + c01 * sv
+                pva[j] = c10 * ra + c11 * sa
+                pvv[j] = c10 * rv + c11 * sv
+        if nf > nb:
+            # U = B P_bg; V = C P_gg (dgemm: column-major V^T = P_gg C^T)
+            for i in range(ne):
+                c00, c01, c10, c11 = b00[i], b01[i], b10[i], b11[i]
+                pa, pv, ua, uv = P[i, nb:], P[ne + i, nb:], U[i], U[ne + i]
+                for j in range(ng):
+                    a, v = pa[j], pv[j]
+                    ua[j] = c00 * a + c01 * v
+                    uv[j] = c10 * a + c11 * v
+            _gemm(ch, _N, _N, ng, nb, ng, 1.0, P[nb:, nb:], ldp, C, ng, 0.0, V, ng, iw, dw)
+            for i in range(nb):
+                ui, vi = U[i], V[i]
+                for j in range(ng):
+                    cp = vi[j]
+                    vi[j] = ui[j] + 0.5 * cp            # V = U + C P_gg / 2, for P_bb
+                    ui[j] += cp                         # U + C P_gg, for P_bg
+            # P_bg = (U + C P_gg) D^T: column-major P_bg^T (ng x nb) = D (U + C P_gg)^T
+            _gemm(ch, _T, _N, ng, nb, ng, 1.0, D, ng, U, ng, 0.0, P[:, nb:], ldp, iw, dw)
+            # P_gg <- D P_gg D^T: Pg = D P_gg, then P_gg = Pg D^T
+            _gemm(ch, _N, _N, ng, ng, ng, 1.0, P[nb:, nb:], ldp, D, ng, 0.0, Pg, ng, iw, dw)
+            _gemm(ch, _T, _N, ng, ng, ng, 1.0, D, ng, Pg, ng, 0.0, P[nb:, nb:], ldp, iw, dw)
+            # T = C V^T by dgemm (column-major T^T = V C^T)
+            _gemm(ch, _T, _N, nb, nb, ng, 1.0, V, ng, C, ng, 0.0, T, nb, iw, dw)
+            # P_bb += T + T^T + Q (= V C^T + C V^T + Q), lower, mirrored; P_gb = P_bg^T + Q; P_gg + Q
+            for i in range(nb):
+                pi, ti, qi = P[i], T[i], Q[i]
+                for j in range(i + 1):
+                    v = pi[j] + ti[j] + T[j, i] + qi[j]
+                    pi[j] = v
+                    P[j, i] = v
+            for i in range(nb, n):
+                pi, qi = P[i], Q[i]
+                for j in range(nb):
+                    v = P[j, i] + qi[j]
+                    pi[j] = v
+                    P[j, i] = v
+                for j in range(nb, i + 1):
+                    v = pi[j] + qi[j]
+                    pi[j] = v
+                    P[j, i] = v
+        else:
+            # + Q on the lower triangle (row-major), mirrored
+            for i in range(nf):
+                pi, qi = P[i], Q[i]
+                for j in range(i + 1):
+                    v = pi[j] + qi[j]
+                    pi[j] = v
+                    P[j, i] = v
+        return 0
+
+    @njit(cache=True, fastmath=_FM)
+    def update(x, P, nf, z, offered, H, cols, r_var, gate, used, rejected, Wt, Hs, Pc, S, y, idx, iw, dw, ch):  # pragma: no cover
+        """In place: the filter step with the offered measurements ``z[offered]``, ``y = H x[cols]``.
+
+        A measurement whose normalised innovation squared exceeds ``gate`` (when > 0) is
+        rejected. Fills ``used`` and ``rejected``; returns ``(m, log_likelihood, nis)`` with
+        ``nis = y^T S^-1 y``: ``(0, 0, nan)`` when nothing was used, ``m = -1`` when ``S`` is
+        not positive definite.
+        """
+        m_all, nc = H.shape
+        ldp, ldw, ldc = P.shape[1], Wt.shape[1], Pc.shape[1]
+        m = 0
+        for r in range(m_all):
+            used[r] = False
+            rejected[r] = False
+            if offered[r]:
+                idx[m] = r
+                m += 1
+        if m == 0:
+            return 0, 0.0, np.nan
+        for k in range(m):                              # the offered rows of H, and the innovations
+            r = idx[k]
+            s = z[r]
+            for c in range(nc):
+                h = H[r, c]
+                Hs[k, c] = h
+                s -= h * x[cols[c]]
+            y[k] = s
+        for c in range(nc):                             # the rows of P that H acts on
+            pc, pr = Pc[c], P[cols[c]]
+            for i in range(nf):
+                pc[i] = pr[i]
+        # Wt (m x nf, row-major) = H P^T = (P H^T)^T: column-major W (nf x m) = Pc^T Hs^T
+        _gemm(ch, _N, _N, nf, m, nc, 1.0, Pc, ldc, Hs, Hs.shape[1], 0.0, Wt, ldw, iw, dw)
+        if gate > 0.0:  # chi-square gate on each measurement's own innovation variance
+            keep = 0
+            for k in range(m):
+                s = r_var
+                for c in range(nc):
+                    s += Hs[k, c] * Wt[k, cols[c]]
+                if y[k] * y[k] > gate * s:
+                    rejected[idx[k]] = True
+                else:
+                    if keep != k:
+                        idx[keep] = idx[k]
+                        y[keep] = y[k]
+                        for c in range(nc):
+                            Hs[keep, c] = Hs[k, c]
+                        for i in range(nf):
+                            Wt[keep, i] = Wt[k, i]
+                    keep += 1
+            m = keep
+            if m == 0:
+                return 0, 0.0, np.nan
+        # S = H P H^T + R (m x m; symmetric, so the layout does not matter): S = Hs (W[cols])
+        for k in range(m):
+            hk, wk = Hs[k], Wt[k]
+            for c in range(nc):
+                hk[c] = wk[cols[c]]                     # (H P)[:, cols], reusing Hs's rows ...
+        for a in range(m):
+            r = idx[a]
+            for b in range(a + 1):
+                s = 0.0
+                hb = Hs[b]
+                for c in range(nc):
+                    s += H[r, c] * hb[c]
+                S[b, a] = s                             # ... column-major lower (row-major [b, a], b <= a)
+            S[a, a] += r_var
+        ms = S.shape[1]
+        if _potrf(ch, _L, m, S, ms, iw) != 0:
+            return -1, 0.0, np.nan
+        # W^T := L^-1 W^T (rows of Wt, forward substitution; L[a, k] is row-major S[k, a]) and y := L^-1 y
+        logdet = 0.0
+        for a in range(m):
+            wa = Wt[a]
+            for k in range(a):
+                l = S[k, a]
+                wk = Wt[k]
+                for i in range(nf):
+                    wa[i] -= l * wk[i]
+                y[a] -= l * y[k]
+            d = S[a, a]
+            inv = 1.0 / d
+            for i in range(nf):
+                wa[i] *= inv
+            y[a] *= inv
+            logdet += math.log(d)
+        nis = 0.0
+        for a in range(m):
+            nis += y[a] * y[a]
+        # x += W y; P -= W W^T (column-major lower = row-major upper, mirrored)
+        _gemv(ch, _N, nf, m, 1.0, Wt, ldw, y, 1.0, x, iw, dw)
+        _syrk(ch, _L, _N, nf, m, -1.0, Wt, ldw, 1.0, P, ldp, iw, dw)
+        for i in range(nf):
+            for j in range(i + 1, nf):
+                P[j, i] = P[i, j]
+        for k in range(m):
+            used[idx[k]] = True
+        return m, -0.5 * (nis + 2.0 * logdet + m * LOG_2PI), nis
+
+    @njit(cache=True, fastmath=_FM)
+    def readout(x, P, Hm, cols, mean, std, G, iw, dw, ch):  # pragma: no cover - compiled
+        """Deflection mean ``Hm x[cols]`` and its standard deviation at the points (rows of ``Hm``);
+        ``cols`` must be a contiguous range (``alpha``)."""
+        K, nc = Hm.shape
+        c0 = cols[0]
+        for k in range(K):
+            s = 0.0
+            for c in range(nc):
+                s += Hm[k, c] * x[cols[c]]
+            mean[k] = s
+        # G (K x nc) = Hm P_cc (columns cols contiguous from c0: the kernel's layout)
+        _gemm(ch, _N, _N, nc, K, nc, 1.0, P[c0:, c0:], P.shape[1], Hm, nc, 0.0, G, nc, iw, dw)
+        for k in range(K):
+            v = 0.0
+            for c in range(nc):
+                v += G[k, c] * Hm[k, c]
+            std[k] = math.sqrt(v) if v > 0.0 else 0.0
+        return 0
+
+    @njit(cache=True)
+    def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, H, cols, r_var, gate, Hm, rcols,
+            prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov,
+            U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, iw, dw, ch):  # pragma: no cover - compiled
+        """The whole run over F frames: predict with table entry ``step[k]`` (none where
+        ``step[k] < 0``, the first frame), read out the prior, update, read out the posterior,
+        record. Returns the number of frames done (less than F when the innovation covariance
+        lost positive definiteness at that frame)."""
+        F = Z.shape[0]
+        nc = Hm.shape[1]
+        keep_cov = cov.shape[0] == F
+        for k in range(F):
+            s = step[k]
+            if s >= 0:
+                predict(x, P, nf, Bds[s], Cs[s], Ds[s], Qs[s], U, V, T, Pg, xg, iw, dw, ch)
+            readout(x, P, Hm, rcols, prior[k], prior_std[k], G, iw, dw, ch)
+            m, lk, nk = update(x, P, nf, Z[k], offered[k], H, cols, r_var, gate, used[k], rejected[k], Wt, Hs, Pc,
+                               S, y, idx, iw, dw, ch)
+            if m < 0:
+                return k
+            ll[k] = lk
+            nis[k] = nk
+            readout(x, P, Hm, rcols, post[k], post_std[k], G, iw, dw, ch)
+            for i in range(x.shape[0]):
+                states[k, i] = x[i]
+            if keep_cov:
+                for a in range(nc):
+                    for b in range(nc):
+                        cov[k, a, b] = P[rcols[a], rcols[b]]
+        return F
