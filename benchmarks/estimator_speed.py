@@ -5,7 +5,10 @@
 1. Per-frame ``estimate`` + ``update`` of the paper configuration (M = N = 3, 30 measurement
    markers of 40, about half visible per frame, 72 fps), against filterpy's ``KalmanFilter``
    doing the same arithmetic (predict with the same Phi, Q; update with the visible rows),
-   BLAS pinned to one thread, with the largest difference of the posteriors.
+   BLAS pinned to one thread, with the largest difference of the posteriors: the numpy path,
+   the compiled kernel through the per-frame API, and the whole-run path (one compiled call,
+   with the prior and posterior mean and std at every marker and three horizons ahead); the
+   kernel's flop count per frame and the rate it reaches against one core's dgemm rate.
 2. The one-frame-ahead error at the 10 held-out markers of both excitation methods on a
    synthetic run whose truth is independent of the estimator's collocation model: the
    steady-state Galerkin modal series (12 axisymmetric modes) of a uniformly loaded membrane
@@ -20,9 +23,9 @@ import time
 import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.special import j1
-from threadpoolctl import threadpool_limits
 
-from estimator import MembraneEstimator, ModalBasis, choose_measurement_markers, preset
+from estimator import MembraneEstimator, ModalBasis, choose_measurement_markers, preset, run_filter
+from estimator.run import one_blas_thread
 
 
 def heart_pressure(n_harmonics: int = 8):
@@ -66,11 +69,12 @@ def scenario(seconds: float, seed: int = 0):
     return cfg, t, truth, y, mask
 
 
-def run_ours(cfg, t, y, mask):
-    est = MembraneEstimator(cfg)
+def run_ours(cfg, t, y, mask, backend=None):
+    """The per-frame API, ``estimate`` (the prior at every marker) + ``update``."""
+    est = MembraneEstimator(cfg, backend=backend)
     priors = np.empty((t.size, cfg.n_markers))
     posts = np.empty((t.size, est.P.shape[0]))
-    with threadpool_limits(1, user_api="blas"):
+    with one_blas_thread():
         t0 = time.perf_counter()
         for k in range(t.size):
             priors[k] = est.estimate(t[k])
@@ -80,9 +84,19 @@ def run_ours(cfg, t, y, mask):
     return elapsed / t.size, priors, posts, est
 
 
+def run_whole(cfg, t, y, mask):
+    """The whole-run path (one compiled call): prior mean and std at every marker, update,
+    posterior mean and std, per frame; the time of the frame loop alone (see the second figure)."""
+    measured = np.full((t.size, cfg.n_markers), np.nan)
+    measured[:, list(cfg.measurement)] = np.where(mask, y, np.nan)
+    t0 = time.perf_counter()
+    run = run_filter(cfg, t, measured, horizons_s=(0.05, 0.1, 0.2))
+    return (time.perf_counter() - t0) / t.size, run
+
+
 def run_filterpy(cfg, t, y, mask, est_ref):
     """filterpy on the same model, for the augmented method (no external input needed)."""
-    est = MembraneEstimator(cfg)
+    est = MembraneEstimator(cfg, backend="numpy")
     nf = est.P.shape[0]
     kf = KalmanFilter(dim_x=nf, dim_z=y.shape[1])
     kf.x, kf.P = est.x[:nf].reshape(-1, 1).copy(), est.P.copy()
@@ -90,7 +104,7 @@ def run_filterpy(cfg, t, y, mask, est_ref):
     H = np.hstack([est.H, np.zeros((est.H.shape[0], nf - est.n_ef))])
     R = cfg.sigma_v_mm**2 * np.eye(y.shape[1])
     posts = np.empty((t.size, nf))
-    with threadpool_limits(1, user_api="blas"):
+    with one_blas_thread():
         t0 = time.perf_counter()
         for k in range(t.size):
             if k:
@@ -105,6 +119,26 @@ def run_filterpy(cfg, t, y, mask, est_ref):
     return elapsed / t.size, posts
 
 
+def one_core_peak_gflops() -> float:
+    """One core's attainable rate: a 1000 x 1000 dgemm with BLAS pinned to one thread."""
+    a = np.random.default_rng(0).normal(size=(1000, 1000))
+    with one_blas_thread():
+        a @ a
+        t0 = time.perf_counter()
+        for _ in range(5):
+            a @ a
+        return 2e9 * 5 / (time.perf_counter() - t0) / 1e9
+
+
+def kernel_flops(cfg, m: float) -> float:
+    """Floating-point operations of one frame of the whole-run kernel (estimator/kernel.py)."""
+    ne = cfg.n_ef
+    nb, n = 2 * ne, 2 * ne + cfg.n_te * (2 * cfg.n_tp + 1)
+    ng, K = n - nb, cfg.n_markers
+    predict = 16 * ne * ne + 2 * 2 * nb * ng * ng + 2 * nb * nb * ng + 4 * ng**3 + 4 * nb * ng
+    update = 2 * n * ne * m + m * m * ne + m**3 / 3 + n * m * m + n * n * m
+    readout = 2 * (2 * K * ne * ne + 2 * K * ne)
+    return predict + update + readout
 def accuracy(cfg, t, truth, y, mask, warmup_s=5.0):
     held = np.setdiff1d(np.arange(cfg.n_markers), cfg.measurement)
     _, priors, _, _ = run_ours(cfg, t, y, mask)
@@ -113,23 +147,39 @@ def accuracy(cfg, t, truth, y, mask, warmup_s=5.0):
     return err.mean(), err.max(), np.sqrt((err**2).mean())
 
 
-def main(seconds: float = 20.0, repeat: int = 3) -> None:
+def main(seconds: float = 20.0, repeat: int = 5) -> None:
     cfg, t, truth, y, mask = scenario(seconds)
+    m = mask.mean() * 30
     print(f"paper configuration: N_EF = {cfg.n_ef}, N_CP = {cfg.n_cp}, {cfg.n_markers} markers, "
-          f"{t.size} frames at 72 fps, {mask.mean() * 30:.1f} of 30 measurements per frame")
+          f"{t.size} frames at 72 fps, {m:.1f} of 30 measurements per frame")
     print(f"truth amplitude: {np.abs(truth).max():.1f} mm peak, {truth.std():.1f} mm rms")
-    print("\n== speed (estimate + update per frame, BLAS pinned to 1 thread) ==")
-    for method in ("augmented", "setpoint"):
-        c = cfg.replace(method=method)
-        ours = min(run_ours(c, t, y, mask)[0] for _ in range(repeat))
-        print(f"  ours, {method:9s}: {ours * 1e6:7.1f} us/frame  (n_state = {MembraneEstimator(c).P.shape[0]})")
+    print(f"\n== speed per frame (BLAS pinned to 1 thread; the best of {repeat} runs) ==")
     c = cfg.replace(method="augmented")
-    ours, _, post_ours, est = run_ours(c, t, y, mask)
-    ours = min([ours] + [run_ours(c, t, y, mask)[0] for _ in range(repeat - 1)])
-    fp, post_fp = min((run_filterpy(c, t, y, mask, est) for _ in range(repeat)), key=lambda r: r[0])
-    diff = np.abs(post_ours - post_fp).max() / np.abs(post_fp).max()
-    print(f"  filterpy, augmented: {fp * 1e6:7.1f} us/frame")
-    print(f"  ratio filterpy / ours: {fp / ours:.1f}x; largest relative difference of posteriors: {diff:.1e}")
+    fp, post_fp = min((run_filterpy(c, t, y, mask, None) for _ in range(repeat)), key=lambda r: r[0])
+    rows = {}
+    for backend in ("numpy", "numba"):
+        best = min((run_ours(c, t, y, mask, backend) for _ in range(repeat)), key=lambda r: r[0])
+        rows[backend] = best
+    whole = min((run_whole(c, t, y, mask) for _ in range(repeat)), key=lambda r: r[0])
+    diff = lambda post: np.abs(post - post_fp).max() / np.abs(post_fp).max()  # noqa: E731
+    print(f"  filterpy KalmanFilter, dense (predict, H x, update):       {fp * 1e6:7.1f} us")
+    print(f"  numpy path, estimate + update:                             {rows['numpy'][0] * 1e6:7.1f} us  "
+          f"({fp / rows['numpy'][0]:4.1f}x filterpy; posteriors {diff(rows['numpy'][2]):.1e} from filterpy's)")
+    print(f"  compiled kernel, estimate + update (the per-frame API):    {rows['numba'][0] * 1e6:7.1f} us  "
+          f"({fp / rows['numba'][0]:4.1f}x filterpy; posteriors {diff(rows['numba'][2]):.1e} from filterpy's)")
+    post_whole = whole[1].states
+    print(f"  compiled kernel, whole run with prior and posterior mean+std at all 40 markers, per frame, "
+          f"setup and predictions ahead included: {whole[0] * 1e6:7.1f} us  ({fp / whole[0]:4.1f}x filterpy; "
+          f"posteriors {diff(post_whole):.1e})")
+    print(f"  whole {seconds:g} s run over {t.size} frames with results (3 horizons): {whole[0] * t.size * 1e3:6.1f} ms "
+          f"(target 30 ms)")
+    setpoint = min(run_ours(cfg.replace(method="setpoint"), t, y, mask)[0] for _ in range(repeat))
+    print(f"  setpoint method, compiled steps, estimate + update:        {setpoint * 1e6:7.1f} us")
+    flops = kernel_flops(c, m)
+    peak = one_core_peak_gflops()
+    rate = flops / whole[0] / 1e9
+    print(f"  kernel work: {flops / 1e3:.0f} kflop per frame; {rate:.1f} GFLOP/s over the whole run, "
+          f"{100 * rate / peak:.0f}% of one core's {peak:.0f} GFLOP/s (a 1000 x 1000 dgemm)")
     print("\n== one-frame-ahead error at the 10 held-out markers (after 5 s), mm ==")
     print(f"  {'method':9s} {'sigma_w':>7s} {'sigma_th':>8s}  {'mean':>6s} {'max':>6s} {'rms':>6s}")
     for method in ("augmented", "setpoint"):
@@ -142,6 +192,6 @@ def main(seconds: float = 20.0, repeat: int = 3) -> None:
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=20.0)
-    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--repeat", type=int, default=5)
     a = p.parse_args()
     main(a.seconds, a.repeat)
