@@ -26,10 +26,13 @@ import numpy as np
 
 from .model import EXCITATION_SHAPES
 
-__all__ = ["ModelParams", "MembraneConfig", "METHODS", "PRESETS", "PAPER_N_MEASUREMENT", "preset",
+__all__ = ["ModelParams", "MembraneConfig", "METHODS", "FREQUENCY_MODES", "PRESETS", "PAPER_N_MEASUREMENT", "preset",
            "choose_measurement_markers", "select_measurement"]
 
 METHODS = ("setpoint", "augmented")
+#: The respiratory fundamental a filter starts with when none is given (until acquired), rad/s.
+RESPIRATION_GUESS = 2 * math.pi * 0.25
+FREQUENCY_MODES = ("fixed", "track")
 
 
 def _as_tuple(values, name: str) -> tuple[float, ...]:
@@ -87,6 +90,27 @@ class ModelParams:
         Chi-square gate: a measurement whose normalised innovation exceeds the
         ``gate_probability`` quantile of chi2(1) is rejected (and reported). ``None``
         disables gating.
+    n_tr : int
+        Harmonics of a second, respiratory series in each time part (0: the paper's single
+        series). Both series are oscillator states of the augmented filter.
+    omega_resp : float or None
+        Respiratory fundamental, rad/s (needed when ``n_tr > 0``, unless acquired).
+    frequency : {'fixed', 'track'}
+        ``'fixed'``: the fundamentals are known constants (the paper). ``'track'``: they are
+        states of the filter (an extended Kalman filter on the oscillator bank, which is
+        linear given the frequencies), random walks of intensity ``sigma_omega``.
+    sigma_omega : float
+        Random-walk intensity of each tracked fundamental, rad/s per sqrt(s).
+    omega_std : float
+        Prior standard deviation of each tracked fundamental, relative to it.
+    acquire_s : float or None
+        Find the fundamentals from the first ``acquire_s`` seconds of measurements
+        (:func:`estimator.frequency.find_fundamentals`, causal: the filter runs on ``omega``
+        until then) and restart the oscillators there. None: ``omega`` (and ``omega_resp``)
+        as given.
+    omega_bin : float
+        Relative width of the frequency bins of the transition tables (tracked frequencies
+        between bin centres enter to first order through the filter's frequency states).
     """
 
     M: int = 3
@@ -106,6 +130,13 @@ class ModelParams:
     setpoint_warmup_periods: float = 1.0
     initial_std_mm: float = 20.0
     gate_probability: float | None = None
+    n_tr: int = 0
+    omega_resp: float | None = None
+    frequency: str = "fixed"
+    sigma_omega: float = 0.05
+    omega_std: float = 0.05
+    acquire_s: float | None = None
+    omega_bin: float = 0.002
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -121,7 +152,7 @@ class ModelParams:
             set_(name, float(v))
         if self.sigma_v_mm == 0:
             raise ValueError("sigma_v_mm must be > 0 (a zero measurement noise makes S singular)")
-        for name, low in (("M", 1), ("N", 0), ("n_te", 1), ("n_tp", 0)):
+        for name, low in (("M", 1), ("N", 0), ("n_te", 1), ("n_tp", 0), ("n_tr", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
@@ -141,12 +172,54 @@ class ModelParams:
         if self.gate_probability is not None and not (_is_number(self.gate_probability)
                                                        and 0 < self.gate_probability < 1):
             raise ValueError(f"gate_probability must be in (0, 1) or None, got {self.gate_probability!r}")
+        if self.frequency not in FREQUENCY_MODES:
+            raise ValueError(f"frequency must be one of {FREQUENCY_MODES}, got {self.frequency!r}")
+        if self.omega_resp is not None:
+            if not (_is_number(self.omega_resp) and self.omega_resp > 0):
+                raise ValueError(f"omega_resp must be a finite number > 0 or None, got {self.omega_resp!r}")
+            set_("omega_resp", float(self.omega_resp))
+        for name in ("sigma_omega", "omega_std"):
+            v = getattr(self, name)
+            if not (_is_number(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+            set_(name, float(v))
+        if not (_is_number(self.omega_bin) and 1e-5 <= self.omega_bin <= 0.1):
+            raise ValueError(f"omega_bin must be a relative width in [1e-5, 0.1], got {self.omega_bin!r}")
+        if self.acquire_s is not None:
+            if not (_is_number(self.acquire_s) and self.acquire_s > 0):
+                raise ValueError(f"acquire_s must be a number of seconds > 0 or None, got {self.acquire_s!r}")
+            set_("acquire_s", float(self.acquire_s))
+        if self.n_tr > 0 and self.omega_resp is None and self.acquire_s is None:
+            raise ValueError("n_tr > 0 needs the respiratory fundamental: give omega_resp (--omega-resp-hz) or "
+                             "acquire it from the measurements (acquire_s)")
+        if self.method == "setpoint" and (self.n_tr > 0 or self.frequency != "fixed" or self.acquire_s is not None):
+            raise ValueError("the setpoint method supports one Fourier series at a fixed, given frequency: "
+                             "use method='augmented' for a respiratory series or tracked frequencies")
 
     # derived quantities ---------------------------------------------------------------
     @property
     def n_ef(self) -> int:
         """Number of eigenfunctions ``N_EF = M (2N + 1)``."""
         return self.M * (2 * self.N + 1)
+
+    @property
+    def omegas(self) -> tuple[float, float]:
+        """The fundamentals a filter starts with, rad/s: ``omega`` and ``omega_resp`` (with a
+        respiratory series but no ``omega_resp`` given: :data:`RESPIRATION_GUESS` until acquired;
+        without one: 0)."""
+        if self.n_tr == 0:
+            return self.omega, 0.0
+        return self.omega, self.omega_resp if self.omega_resp is not None else RESPIRATION_GUESS
+
+    @property
+    def n_freq(self) -> int:
+        """Tracked fundamentals (frequency states of the filter): 0, 1 or 2."""
+        return 0 if self.frequency == "fixed" else (2 if self.n_tr > 0 else 1)
+
+    @property
+    def n_z(self) -> int:
+        """Oscillator states ``N_TE (1 + 2 N_TP + 2 N_TR)``."""
+        return self.n_te * (1 + 2 * self.n_tp + 2 * self.n_tr)
 
     @property
     def setpoint_window_s(self) -> float:

@@ -26,7 +26,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from .config import MembraneConfig
-from .excitation import oscillator_bank
+from .excitation import frequency_generators, oscillator_bank
 from .model import CollocationSystem, ModalBasis, collocation_system
 
 __all__ = ["MembraneDynamics", "van_loan"]
@@ -77,7 +77,8 @@ class MembraneDynamics:
         self.colloc: CollocationSystem = collocation_system(
             self.basis, r_c, phi_c, mu=c.mu, d=c.d, rho=c.rho, excitation=c.excitation, n_te=c.n_te
         )
-        Omega, C = oscillator_bank(c.n_te, c.n_tp, c.omega)
+        self.omegas = c.omegas                               # the fundamentals of A_c
+        Omega, C = oscillator_bank(c.n_te, c.n_tp, c.omega, n_tr=c.n_tr, omega_resp=self.omegas[1])
         self.n_ef, self.n_z = self.basis.size, Omega.shape[0]
         nb = 2 * self.n_ef
         n = nb + self.n_z
@@ -89,8 +90,12 @@ class MembraneDynamics:
         Qc[:nb, :nb] = c.sigma_w**2 * (self.colloc.B_r @ self.colloc.B_r.T)
         Qc[nb:, nb:] = c.sigma_theta**2 * np.eye(self.n_z)
         self.A_c, self.Qc, self.readout = A_c, Qc, C
-        self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-        self._phi_cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        Gc, Gr = frequency_generators(c.n_te, c.n_tp, c.n_tr)
+        self.G_omega = np.zeros((2, n, n))          # d A_c / d omega_c, d A_c / d omega_r
+        self.G_omega[0, nb:, nb:], self.G_omega[1, nb:, nb:] = Gc, Gr
+        self._cache: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._phi_cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._q_cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._cache_size = cache_size
 
     @property
@@ -111,20 +116,51 @@ class MembraneDynamics:
             cache.popitem(last=False)
         return value
 
-    def discretize(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(Phi, Q)`` for a step ``dt`` >= 0 s (cached at 1 ps resolution)."""
-        key = self.key(dt)
+    def generator(self, omegas=None) -> np.ndarray:
+        """``A_c`` at the fundamentals ``omegas = (omega_c, omega_r)`` (default: the config's)."""
+        if omegas is None or tuple(omegas) == self.omegas:
+            return self.A_c
+        d0, d1 = omegas[0] - self.omegas[0], omegas[1] - self.omegas[1]
+        return self.A_c + d0 * self.G_omega[0] + d1 * self.G_omega[1]
+
+    def _okey(self, omegas) -> tuple[int, int]:
+        om = self.omegas if omegas is None else omegas
+        return int(round(om[0] * 1e9)), int(round(om[1] * 1e9))
+
+    #: Relative grid of the fundamentals at which ``Q`` is computed for tracked frequencies.
+    Q_GRID = 0.02
+
+    def discretize(self, dt: float, omegas=None) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi, Q)`` for a step ``dt`` >= 0 s (cached at 1 ps resolution) at the fundamentals
+        ``omegas`` (default: the config's, exactly). At other fundamentals (tracking) ``Phi`` is
+        exact and ``Q`` is that of the nearest point of a 2 % grid of the fundamentals (the
+        excitation's noise reaches the modes through the oscillators; it changes little)."""
+        key = (self.key(dt), *self._okey(omegas))
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        dt = key * 1e-12
+        dt = key[0] * 1e-12
+        A = self.generator(omegas)
+        if omegas is None or tuple(omegas) == self.omegas:
+            _, Q = van_loan(A, self.Qc, dt)
+        else:
+            Q = self._q_near(dt, omegas)
         # Phi from its own expm: inside Van Loan's block matrix a large Qc (sigma_w = 1e9) takes the
         # scaling and squaring with it, and Phi came out with relative errors of 1e-6
-        _, Q = van_loan(self.A_c, self.Qc, dt)
-        Phi = self._expm(dt)
+        Phi = self._expm(A, dt)
         self._check(Phi, Q, dt)
         return self._remember(self._cache, key, (Phi, Q))
+
+    def _q_near(self, dt: float, omegas) -> np.ndarray:
+        g = np.log1p(self.Q_GRID)
+        near = tuple(float(np.exp(np.round(np.log(w) / g) * g)) if w > 0 else 0.0 for w in omegas)
+        key = (self.key(dt), *self._okey(near))
+        Q = self._q_cache.get(key)
+        if Q is None:
+            _, Q = van_loan(self.generator(near), self.Qc, dt)
+            Q = self._remember(self._q_cache, key, Q)
+        return Q
 
     def _check(self, Phi, Q, dt) -> None:
         if not (np.all(np.isfinite(Phi)) and (Q is None or np.all(np.isfinite(Q)))):
@@ -134,31 +170,32 @@ class MembraneDynamics:
                 f"{np.abs(np.linalg.eigvals(self.A_c)).max() * dt:.3g}); check mu, rho and d"
             )
 
-    def transition(self, dt: float) -> np.ndarray:
+    def transition(self, dt: float, omegas=None) -> np.ndarray:
         """``Phi = expm(A_c dt)`` alone, for predicting means (cheaper than :meth:`discretize`).
 
-        A step that is a whole multiple ``k <= 256`` of a step already discretised is
-        ``Phi(dt / k) ** k`` (repeated squaring: the predictions ahead of a run at a fixed
-        frame rate cost a few products instead of an ``expm`` each).
+        A step that is a whole multiple ``k <= 256`` of a step already discretised (at the same
+        fundamentals) is ``Phi(dt / k) ** k`` (repeated squaring: the predictions ahead of a
+        run at a fixed frame rate cost a few products instead of an ``expm`` each).
         """
-        key = self.key(dt)
+        okey = self._okey(omegas)
+        key = (self.key(dt), *okey)
         hit = self._cache.get(key)
         if hit is not None:
             return hit[0]
         hit = self._phi_cache.get(key)
         if hit is not None:
             return hit
-        for base, (Phi_b, _) in self._cache.items():
-            k = round(key / base) if base > 0 else 0
-            if 1 < k <= 256 and abs(key - k * base) <= 2:   # a multiple, to 2 ps of round-off
+        for (base, *ok), (Phi_b, _) in self._cache.items():
+            k = round(key[0] / base) if base > 0 and tuple(ok) == okey else 0
+            if 1 < k <= 256 and abs(key[0] - k * base) <= 2:   # a multiple, to 2 ps of round-off
                 Phi = np.linalg.matrix_power(Phi_b, k)
                 break
         else:
-            Phi = self._expm(key * 1e-12)
-        self._check(Phi, None, key * 1e-12)
+            Phi = self._expm(self.generator(omegas), key[0] * 1e-12)
+        self._check(Phi, None, key[0] * 1e-12)
         return self._remember(self._phi_cache, key, Phi)
 
-    def _expm(self, dt: float) -> np.ndarray:
+    def _expm(self, A: np.ndarray, dt: float) -> np.ndarray:
         with np.errstate(over="ignore", invalid="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)   # reported by _check as a ValueError
-            return expm(self.A_c * dt)
+            return expm(A * dt)

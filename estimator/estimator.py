@@ -43,6 +43,7 @@ from . import kalman, kernel
 from .config import MembraneConfig
 from .dynamics import MembraneDynamics
 from .excitation import SlidingFourierFit, coefficients_to_state, state_to_coefficients
+from .frequency import CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ, find_fundamentals
 from .model import disk_mesh, eigenfunctions_at
 
 __all__ = ["MembraneEstimator", "StepReport", "modal_std"]
@@ -113,6 +114,8 @@ def choose_backend(backend: str | None) -> str:
 
 
 BACKENDS = ("numba", "numpy")
+#: Breathing needs more periods than a heartbeat to be found, s.
+RESPIRATION_ACQUIRE_S = 15.0
 
 
 class MembraneEstimator:
@@ -154,7 +157,12 @@ class MembraneEstimator:
         self.basis = dyn.basis
         self.n_ef, self.n_z = dyn.n_ef, dyn.n_z
         self._nb = 2 * self.n_ef
-        self._nf = dyn.n if c.method == "augmented" else self._nb
+        self.n_base = dyn.n                              # (alpha, alpha', z)
+        self.n_freq = c.n_freq                           # tracked fundamentals, states after z
+        self.n_state = self.n_base + self.n_freq
+        self._nf = self.n_state if c.method == "augmented" else self._nb
+        G = dyn.G_omega[:, self._nb:, self._nb:]
+        self._Gf = np.ascontiguousarray(G[: self.n_freq])    # d Omega / d omega of the tracked ones
         r, phi = np.asarray(c.marker_r_mm), np.asarray(c.marker_phi)
         # The measurement model: Eq. (7), u(r, phi) = psi(r, phi)^T alpha, at the measurement
         # points is Eq. (2), y = H x + v, with H = [Psi(r_m, phi_m), 0] (only alpha is seen).
@@ -175,7 +183,7 @@ class MembraneEstimator:
         self._W_vel = c.d * Wp @ col.Psi
         self._W_pos = -c.mu * Wp @ col.Psi_mu
         if self.backend == "numba":
-            self._ws = kernel.Workspace(dyn.n, self._nb, self.H.shape[0], self.n_ef, self.H.shape[0])
+            self._ws = kernel.Workspace(self.n_state, self._nb, self.H.shape[0], self.n_ef, self.H.shape[0])
             self._cols = np.arange(self.n_ef)
             self._Hc = np.ascontiguousarray(self.H)
             self._Hm = np.ascontiguousarray(self.H_markers)
@@ -183,7 +191,7 @@ class MembraneEstimator:
             self._used = np.zeros(self.H.shape[0], bool)
             self._rejected = np.zeros(self.H.shape[0], bool)
             self._read = (np.empty(c.n_markers), np.empty(c.n_markers), kernel.Workspace(
-                dyn.n, self._nb, 1, self.n_ef, c.n_markers).G)
+                self.n_state, self._nb, 1, self.n_ef, c.n_markers).G)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -192,9 +200,16 @@ class MembraneEstimator:
         c = self.config
         w = np.sqrt(c.mu / c.rho) * self.basis.k
         force = c.initial_std_mm * c.mu * self.basis.k[0] ** 2
-        std = np.concatenate([np.full(self.n_ef, c.initial_std_mm), c.initial_std_mm * w, np.full(self.n_z, force)])
-        self.x = np.zeros(self.dynamics.n)
+        self.omega_ref = np.array(c.omegas)
+        std = np.concatenate([np.full(self.n_ef, c.initial_std_mm), c.initial_std_mm * w, np.full(self.n_z, force),
+                              c.omega_std * self.omega_ref[: self.n_freq]])
+        self._prior_std = std
+        self.x = np.zeros(self.n_state)
         self.P = np.diag(std[: self._nf] ** 2)
+        self.acquisitions: list = []                    # (t, Fundamentals) of each acquisition
+        self._acq_t: list[float] = []
+        self._acq_u: list[np.ndarray] = []
+        self._acquired = {"cardiac": c.acquire_s is None, "respiratory": c.acquire_s is None or c.n_tr == 0}
         self._xb, self._Pb = np.empty_like(self.x), np.empty_like(self.P)   # the prior's buffers
         self.t: float | None = None
         self.log_likelihood = 0.0
@@ -226,13 +241,16 @@ class MembraneEstimator:
             x, P = self.x, self.P
         elif self.backend == "numba" and self._blocks_for(t - self.t) is not None:
             Bd, C, D, Q = self.kernel_blocks(t - self.t)
+            if self.n_freq:
+                D = D.copy()
+                self.fill_frequency_columns(D, t - self.t, self.x)
             x, P = self._xb, self._Pb
             x[:] = self.x
             P[:] = self.P
             ws = self._ws
             kernel.predict(x, P, self._nf, Bd, C, D, Q, ws.U, ws.V, ws.T, ws.Pg, ws.xg, ws.iw, ws.dw, ws.ch)
         else:
-            Phi, Q = self.dynamics.discretize(t - self.t)
+            Phi, Q = self._dense_transition(t - self.t)
             x, P = kalman.predict(self.x, self.P, Phi, Q)
         self._cached = (t, x, P)
         return x, P
@@ -248,19 +266,62 @@ class MembraneEstimator:
             self.backend = "numpy"
             return None
 
+    def _omegas(self):
+        """The fundamentals of the transition tables: the config's (exactly) until tracking or
+        an acquisition moves them."""
+        om = (float(self.omega_ref[0]), float(self.omega_ref[1]))
+        return None if om == self.dynamics.omegas else om
+
     def kernel_blocks(self, dt: float):
-        """The transition's blocks in the kernel's layout and ``Q``, for a step ``dt`` (cached);
-        a ValueError when the transition lacks the block structure."""
-        key = self.dynamics.key(dt)
+        """The transition's blocks in the kernel's layout and ``Q``, for a step ``dt`` at the
+        current reference fundamentals (cached); a ValueError when the transition lacks the
+        block structure. With tracked frequencies, ``C`` and ``D`` cover ``g = (z, d_omega)``
+        (the frequency states are random walks; their columns of ``D`` are left zero here and
+        filled per step by :meth:`fill_frequency_columns`) and ``Q`` adds their noise."""
+        key = (self.dynamics.key(dt), *self.dynamics._okey(self._omegas()))
         hit = self._blocks.get(key)
         if hit is None:
-            Phi, Q = self.dynamics.discretize(dt)
+            Phi, Q = self.dynamics.discretize(dt, self._omegas())
             Bd, C, D = kernel.kernel_blocks(Phi, self._nb)
+            if self.n_freq:
+                nf, nz = self.n_freq, self.n_z
+                C = np.ascontiguousarray(np.hstack([C, np.zeros((self._nb, nf))]))
+                D = np.block([[D, np.zeros((nz, nf))], [np.zeros((nf, nz)), np.eye(nf)]])
+                Q = np.block([[Q, np.zeros((self.n_base, nf))],
+                              [np.zeros((nf, self.n_base)), self.config.sigma_omega**2 * dt * np.eye(nf)]])
             hit = (Bd, C, D, np.ascontiguousarray(Q[: self._nf, : self._nf]))
             if len(self._blocks) >= 256:
                 self._blocks.pop(next(iter(self._blocks)))
             self._blocks[key] = hit
         return hit
+
+    def fill_frequency_columns(self, D: np.ndarray, dt: float, x: np.ndarray) -> None:
+        """The extended Kalman filter's Jacobian: ``z+ = D(omega) z`` moves with each tracked
+        fundamental by ``dt G_i D z`` (``G_i = d Omega / d omega_i``), evaluated at the
+        posterior ``x``; written into the frequency columns of ``D`` (in place)."""
+        nb, nz = self._nb, self.n_z
+        Dz = D[:nz, :nz] @ x[nb : nb + nz]
+        for i in range(self.n_freq):
+            D[:nz, nz + i] = dt * (self._Gf[i] @ Dz)
+
+    def _dense_transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi, Q)`` of the whole state (the numpy path): the model's, extended by the
+        frequency states and their Jacobian columns."""
+        Phi, Q = self.dynamics.discretize(dt, self._omegas())
+        if not self.n_freq:
+            return Phi, Q
+        n, nb, nz, nf = self.n_state, self._nb, self.n_z, self.n_freq
+        Phi_x = np.zeros((n, n))
+        Phi_x[: self.n_base, : self.n_base] = Phi
+        Phi_x[self.n_base :, self.n_base :] = np.eye(nf)
+        D = np.zeros((nz + nf, nz + nf))
+        D[:nz, :nz] = Phi[nb:, nb:]
+        self.fill_frequency_columns(D, dt, self.x)
+        Phi_x[nb : self.n_base, self.n_base :] = D[:nz, nz:]
+        Q_x = np.zeros((n, n))
+        Q_x[: self.n_base, : self.n_base] = Q
+        Q_x[self.n_base :, self.n_base :] = self.config.sigma_omega**2 * dt * np.eye(nf)
+        return Phi_x, Q_x
 
     # -------------------------------------------------------------- interface
     def update(self, u, mask, t: float) -> StepReport:
@@ -307,18 +368,103 @@ class MembraneEstimator:
                 raise np.linalg.LinAlgError(kalman.NOT_POSITIVE_DEFINITE)
             used, rejected = self._used.copy(), self._rejected.copy()
         else:
-            x, P, inn = kalman.update(x_prior, P_prior, u, self.H, self.measurement_variance, offered=offered, gate=self.gate_threshold)
+            x, P, inn = kalman.update(x_prior, P_prior, u, self.H, self.measurement_variance, offered=offered,
+                                      gate=self.gate_threshold)
             used, rejected, ll, nis = inn.used, inn.rejected, inn.log_likelihood, inn.nis
         if self._fit is not None:
             self._reconstruct_excitation(x, t)
         if self.backend == "numba":   # the posterior becomes the state, the old state the next prior's buffers
             self._xb, self._Pb = self.x, self.P
         self.x, self.P, self._cached = x, P, None
+        if self._t_first is None:
+            self._t_first = t
         self.t = t
+        if self.n_freq:
+            self._rebin()
+        if not all(self._acquired.values()):
+            self._acquire(t, np.where(offered & used, u, np.nan) if self.gate_threshold is not None else
+                          np.where(offered, u, np.nan))
         self.log_likelihood += ll
         self.n_nan += n_nan
         self.n_updates += 1
         return StepReport(t, used, rejected, n_nan, ll, nis)
+
+    # ---------------------------------------------------------- frequencies
+    @property
+    def omegas(self) -> np.ndarray:
+        """The fundamentals (cardiac, respiratory) now, rad/s: the reference plus the tracked
+        deviations (the respiratory one is 0 without a respiratory series)."""
+        om = self.omega_ref.copy()
+        om[: self.n_freq] += self.x[self.n_base :]
+        if self.config.n_tr == 0:
+            om[1] = 0.0
+        return om
+
+    @property
+    def omegas_std(self) -> np.ndarray:
+        """Their standard deviations, rad/s (0 when not tracked)."""
+        out = np.zeros(2)
+        if self.n_freq:
+            idx = np.arange(self.n_base, self.n_state)
+            out[: self.n_freq] = np.sqrt(np.maximum(self.P[idx, idx], 0.0))
+        return out
+
+    def _rebin(self) -> None:
+        """Move the reference fundamentals to the estimate when a tracked deviation leaves its
+        bin (``omega_bin``, relative): the transition tables follow, the oscillators' phases are
+        untouched. The fundamentals are kept in their physiological bands."""
+        half = 0.5 * self.config.omega_bin
+        bands = (CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ)
+        for i in range(self.n_freq):
+            j = self.n_base + i
+            if abs(self.x[j]) > half * self.omega_ref[i]:
+                lo, hi = (2 * np.pi * 0.5 * bands[i][0], 2 * np.pi * 1.5 * bands[i][1])
+                self.omega_ref[i] = float(np.clip(self.omega_ref[i] + self.x[j], lo, hi))
+                self.x[j] = 0.0
+
+    def _acquire(self, t: float, u: np.ndarray) -> None:
+        """Buffer the measurements until the fundamentals can be found (``acquire_s``; breathing
+        needs longer, ``RESPIRATION_ACQUIRE_S``), then restart the oscillators there."""
+        c = self.config
+        self._acq_t.append(t)
+        self._acq_u.append(np.array(u, dtype=np.float64))
+        span = t - self._t_first
+        need_c = not self._acquired["cardiac"] and span >= c.acquire_s
+        need_r = not self._acquired["respiratory"] and span >= max(c.acquire_s, RESPIRATION_ACQUIRE_S)
+        if not (need_c or need_r):
+            return
+        try:
+            found = find_fundamentals(np.array(self._acq_t), np.array(self._acq_u))
+        except ValueError:
+            return                                      # too little data yet: try again next frame
+        self.acquisitions.append((t, found))
+        new = self.omega_ref.copy()
+        if need_c:
+            new[0] = 2 * np.pi * found.cardiac_hz
+            self._acquired["cardiac"] = True
+        if need_r and (found.respiratory_hz is not None or span >= 2 * RESPIRATION_ACQUIRE_S):
+            if found.respiratory_hz is not None:
+                new[1] = 2 * np.pi * found.respiratory_hz
+            self._acquired["respiratory"] = True
+        if all(self._acquired.values()):
+            self._acq_t, self._acq_u = [], []
+        if not np.array_equal(new, self.omega_ref):
+            self._restart_excitation(new)
+
+    def _restart_excitation(self, omega_ref: np.ndarray) -> None:
+        """New reference fundamentals: the oscillator and frequency states back to their prior
+        (the filter learns the series again at the new frequencies), the modes kept."""
+        self.omega_ref = np.asarray(omega_ref, dtype=np.float64)
+        nb = self._nb
+        self.x[nb:] = 0.0
+        if self._nf > nb:
+            self.P[nb:, :] = 0.0
+            self.P[:, nb:] = 0.0
+            std = self._prior_std.copy()
+            std[self.n_base :] = self.config.omega_std * self.omega_ref[: self.n_freq]
+            idx = np.arange(nb, self._nf)
+            self.P[idx, idx] = std[nb : self._nf] ** 2
+        self._cached = None
 
     def _reconstruct_excitation(self, x: np.ndarray, t: float) -> None:
         """The setpoint method: fit Eq. (13) and write the fitted series into ``x[z]``."""
@@ -399,9 +545,12 @@ class MembraneEstimator:
     def excitation(self, t: float | None = None) -> np.ndarray:
         """Reconstructed time parts ``p_i(t)`` of shape (N_TE,), Eq. (10)."""
         x = self.x if t is None else self._prior(self._check_time(t))[0]
-        return self.dynamics.readout @ x[self._nb :]
+        return self.dynamics.readout @ x[self._nb : self.n_base]
 
     def fourier_coefficients(self) -> np.ndarray:
         """Current ``theta`` of shape (N_TE, 2 N_TP + 1), ``(c, a_1, b_1, ...)`` of Eq. (10)."""
         t = 0.0 if self.t is None else self.t
-        return state_to_coefficients(self.x[self._nb :], t, self.config.omega, self.config.n_te)
+        if self.config.n_tr or self.n_freq or self.config.acquire_s is not None:
+            raise ValueError("Fourier coefficients in the paper's form exist for one series at its fixed, given "
+                             "frequency only")
+        return state_to_coefficients(self.x[self._nb : self.n_base], t, self.config.omega, self.config.n_te)

@@ -24,6 +24,7 @@ from scipy.linalg import lapack
 
 __all__ = [
     "oscillator_bank",
+    "frequency_generators",
     "fourier_design",
     "coefficients_to_state",
     "state_to_coefficients",
@@ -31,27 +32,48 @@ __all__ = [
 ]
 
 
-def oscillator_bank(n_te: int, n_tp: int, omega: float) -> tuple[np.ndarray, np.ndarray]:
+def oscillator_bank(n_te: int, n_tp: int, omega: float, *, n_tr: int = 0,
+                    omega_resp: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Generator and read-out of the oscillator bank.
+
+    Each of the ``n_te`` time parts carries a constant, ``n_tp`` harmonics of the cardiac
+    fundamental ``omega`` and ``n_tr`` harmonics of the respiratory fundamental
+    ``omega_resp`` (the dual Fourier series of Richa et al., ICRA 2010):
+    ``z_i = (c_i, x_i1, y_i1, ..., x_iJ, y_iJ, x'_i1, y'_i1, ..., x'_iL, y'_iL)``.
 
     Returns
     -------
-    Omega : ndarray of shape (n_z, n_z), ``n_z = n_te (2 n_tp + 1)``
-        ``z' = Omega z``.
+    Omega : ndarray of shape (n_z, n_z), ``n_z = n_te (1 + 2 n_tp + 2 n_tr)``
+        ``z' = Omega z``, ``Omega = omega G_c + omega_resp G_r`` (:func:`frequency_generators`).
     C : ndarray of shape (n_te, n_z)
         The read-out ``p = C z``.
     """
-    per = 2 * n_tp + 1
-    Omega = np.zeros((n_te * per, n_te * per))
+    Gc, Gr = frequency_generators(n_te, n_tp, n_tr)
+    per = 1 + 2 * n_tp + 2 * n_tr
     C = np.zeros((n_te, n_te * per))
     for i in range(n_te):
         o = i * per
         C[i, o] = 1.0
+        C[i, o + 1 : o + per : 2] = 1.0
+    return omega * Gc + omega_resp * Gr, C
+
+
+def frequency_generators(n_te: int, n_tp: int, n_tr: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``(G_c, G_r)`` of shape (n_z, n_z): the oscillator generator per unit cardiac and
+    respiratory fundamental, ``j [[0, 1], [-1, 0]]`` on the j-th harmonic's pair (the
+    derivative of ``Omega`` with respect to each fundamental)."""
+    per = 1 + 2 * n_tp + 2 * n_tr
+    Gc = np.zeros((n_te * per, n_te * per))
+    Gr = np.zeros_like(Gc)
+    for i in range(n_te):
+        o = i * per
         for j in range(1, n_tp + 1):
             a, b = o + 2 * j - 1, o + 2 * j
-            Omega[a, b], Omega[b, a] = j * omega, -j * omega
-            C[i, a] = 1.0
-    return Omega, C
+            Gc[a, b], Gc[b, a] = j, -j
+        for j in range(1, n_tr + 1):
+            a, b = o + 2 * n_tp + 2 * j - 1, o + 2 * n_tp + 2 * j
+            Gr[a, b], Gr[b, a] = j, -j
+    return Gc, Gr
 
 
 def fourier_design(t, n_tp: int, omega: float) -> np.ndarray:

@@ -1,14 +1,36 @@
 """Excitation frequencies from measured deflections.
 
-:func:`dominant_omega` is the spectral peak of the mean measured deflection: what
-``--omega-hz auto`` and the per-point Fourier baseline use when no frequency is given.
+:func:`find_fundamentals` finds the cardiac fundamental, and a respiratory one when the
+data have it, in a stretch of measurements: the power spectrum of every marker (gaps filled
+by linear interpolation, each marker normalised to unit variance, summed), then a weighted
+search of each physiological band for its largest peak ``f_p``. That peak may be a
+harmonic: the fundamental is the lowest ``f_p / k`` (k = 1..4) in the band at which the
+spectrum has a peak of its own (a local maximum of at least 10 % of ``f_p``'s power), so a
+second harmonic stronger than the first still gives the fundamental, and a sub-harmonic
+where nothing is is never taken. The estimate is then refined from the power-weighted
+positions of the harmonics' peaks. :func:`dominant_omega` is the plain
+spectral peak of the mean deflection.
 """
 
 from __future__ import annotations
 
+import warnings
+from dataclasses import dataclass
+
 import numpy as np
 
-__all__ = ["dominant_omega"]
+__all__ = ["dominant_omega", "find_fundamentals", "Fundamentals", "CARDIAC_BAND_HZ", "RESPIRATORY_BAND_HZ"]
+
+#: Where a heartbeat's fundamental can lie (36 to 210 beats per minute), Hz.
+CARDIAC_BAND_HZ = (0.6, 3.5)
+#: Where breathing's fundamental can lie (6 to 36 breaths per minute), Hz.
+RESPIRATORY_BAND_HZ = (0.1, 0.6)
+
+
+def _mean_rows(measured: np.ndarray) -> np.ndarray:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN frames
+        return np.nanmean(measured, axis=1)
 
 
 def dominant_omega(t: np.ndarray, measured: np.ndarray, *, min_hz: float = 0.2) -> float:
@@ -26,12 +48,7 @@ def dominant_omega(t: np.ndarray, measured: np.ndarray, *, min_hz: float = 0.2) 
     measured = np.asarray(measured, dtype=np.float64)
     if t.size < 4:
         raise ValueError(f"a frequency needs at least 4 frames, got {t.size}")
-    with np.errstate(invalid="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN frames
-            x = np.nanmean(measured, axis=1)
+    x = _mean_rows(measured)
     if not np.isfinite(x).any():
         raise ValueError("no measurement in any frame: no frequency can be estimated")
     x = np.where(np.isfinite(x), x, np.nanmean(x)) - np.nanmean(x)
@@ -41,3 +58,141 @@ def dominant_omega(t: np.ndarray, measured: np.ndarray, *, min_hz: float = 0.2) 
     spec = np.abs(np.fft.rfft(x, n))
     spec[f < min_hz] = 0
     return 2 * np.pi * float(f[np.argmax(spec)])
+
+
+@dataclass(frozen=True)
+class Fundamentals:
+    """The fundamentals found in a stretch of measurements.
+
+    Attributes
+    ----------
+    cardiac_hz : float
+    respiratory_hz : float or None
+        None when the respiratory band holds no clear peak.
+    cardiac_share, respiratory_share : float
+        The share of the signal's power at each series' harmonics (0..1).
+    """
+
+    cardiac_hz: float
+    respiratory_hz: float | None
+    cardiac_share: float
+    respiratory_share: float
+
+
+def _spectrum(t: np.ndarray, measured: np.ndarray, pad: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Frequencies and the summed normalised power spectrum of the markers (uniform resampling
+    at the median step, gaps filled linearly, Hann window)."""
+    dt = float(np.median(np.diff(t)))
+    grid = np.arange(t[0], t[-1] + 0.5 * dt, dt)
+    power = None
+    win = np.hanning(grid.size)
+    for m in range(measured.shape[1]):
+        ok = np.isfinite(measured[:, m])
+        if ok.sum() < max(8, 0.3 * t.size):
+            continue
+        x = np.interp(grid, t[ok], measured[ok, m])
+        x = x - x.mean()
+        s = x.std()
+        if s <= 0:
+            continue
+        p = np.abs(np.fft.rfft(win * x / s, pad * grid.size)) ** 2
+        power = p if power is None else power + p
+    if power is None:
+        raise ValueError("too few measurements to find a frequency (every marker is missing in most frames)")
+    return np.fft.rfftfreq(pad * grid.size, dt), power
+
+
+def _refine(f: np.ndarray, power: np.ndarray, f0: float, n_harmonics: int, tol: float) -> float:
+    """The fundamental from the power-weighted positions of its harmonics' peaks (each peak
+    located by a parabola through the log-power around its maximum)."""
+    df = f[1] - f[0]
+    num = den = 0.0
+    for h in range(1, n_harmonics + 1):
+        sel = np.flatnonzero(np.abs(f - h * f0) <= tol)
+        if sel.size < 3:
+            continue
+        i = int(sel[np.argmax(power[sel])])
+        if not 0 < i < f.size - 1:
+            continue
+        a, b, c = np.log(power[i - 1 : i + 2] + 1e-300)
+        d = a - 2 * b + c
+        fi = f[i] + (0.5 * (a - c) / d * df if d < 0 else 0.0)
+        num += power[i] * fi / h
+        den += power[i]
+    return num / den if den > 0 else f0
+
+
+def find_fundamentals(t: np.ndarray, measured: np.ndarray, *, cardiac_band_hz=CARDIAC_BAND_HZ,
+                      respiratory_band_hz=RESPIRATORY_BAND_HZ, n_harmonics: int = 6,
+                      min_respiratory_share: float = 0.05) -> Fundamentals:
+    """The cardiac fundamental and, when present, the respiratory one, of measurements.
+
+    Parameters
+    ----------
+    t : ndarray of shape (F,)
+        Frame times, s; a few periods of each series are needed (about 4 s for a heartbeat,
+        15 s for breathing).
+    measured : ndarray of shape (F, n_markers)
+        Deflections, NaN where missing.
+    min_respiratory_share : float
+        A respiratory series is reported when its first three harmonics hold at least this
+        share of the power and its peak stands out of the band's median by a factor of 10.
+
+    The respiratory series is looked for first; its first three harmonics are then removed
+    from the spectrum before the cardiac fundamental is searched (breathing's harmonics fall
+    in the heart's band).
+    """
+    t = np.asarray(t, dtype=np.float64)
+    measured = np.asarray(measured, dtype=np.float64).reshape(t.size, -1)
+    if t.size < 16:
+        raise ValueError(f"finding a frequency needs at least 16 frames, got {t.size}")
+    f, power = _spectrum(t, measured)
+    span = t[-1] - t[0]
+    res = 2.0 / span                                       # the Hann window's main lobe half-width, Hz
+    total = power[f > 0.05].sum()
+
+    def share(f0, harmonics, p):
+        return float(sum(p[np.abs(f - h * f0) <= res].sum() for h in range(1, harmonics + 1)) / max(total, 1e-300))
+
+    def search(band, harmonics, p):
+        lo, hi = band
+        sel = (f >= lo) & (f <= min(hi, f[-1] / 1.5))
+        if not sel.any():
+            return None
+        i = np.flatnonzero(sel)[int(np.argmax(p[sel]))]
+        fp, pp = f[i], p[i]
+        # the largest peak may be a harmonic: the lowest fp / k (k <= 4) in the band where the
+        # spectrum has a peak of its own (a local maximum of at least 10 % of the largest)
+        for k in (4, 3, 2, 1):
+            f0 = fp / k
+            if f0 < lo:
+                continue
+            near = np.flatnonzero(np.abs(f - f0) <= 0.25 * res)
+            if near.size == 0:
+                continue
+            j = near[int(np.argmax(p[near]))]
+            local_max = 0 < j < f.size - 1 and p[j] >= p[j - 1] and p[j] >= p[j + 1]
+            if k == 1 or (local_max and p[j] >= 0.1 * pp):
+                break
+        f0 = _refine(f, p, f0, harmonics, 0.25 * res)
+        return float(np.clip(f0, lo, hi))
+
+    fr = search(respiratory_band_hz, 3, power) if span * respiratory_band_hz[0] >= 1.0 else None
+    share_r = 0.0
+    cardiac_power = power
+    if fr is not None:
+        band = (f >= respiratory_band_hz[0]) & (f <= respiratory_band_hz[1])
+        share_r = share(fr, 3, power)
+        peak = power[np.abs(f - fr) <= 0.5 * res].max()
+        if span < 2.0 / fr or share_r < min_respiratory_share or not peak > 10 * np.median(power[band]):
+            fr, share_r = None, 0.0
+        else:
+            cardiac_power = power.copy()
+            for h in range(1, 4):
+                cardiac_power[np.abs(f - h * fr) <= res] = 0.0
+    cardiac_power = cardiac_power.copy() if cardiac_power is power else cardiac_power
+    cardiac_power[f < 0.8 * cardiac_band_hz[0]] = 0.0       # breathing and drift leak below the band
+    fc = search(cardiac_band_hz, n_harmonics, cardiac_power)
+    if fc is None:
+        raise ValueError(f"the cardiac band {cardiac_band_hz} Hz lies above the sampling's Nyquist frequency")
+    return Fundamentals(fc, fr, share(fc, n_harmonics, power), share_r)

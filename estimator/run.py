@@ -59,6 +59,12 @@ class FilterRun:
         Posterior mean of the state ``(alpha, alpha', z)`` after each update.
     alpha_cov : ndarray of shape (F, N_EF, N_EF) or None
         Posterior covariance of the modal amplitudes (when asked for).
+    omega_hz, omega_std_hz : ndarray of shape (F, E)
+        The excitation fundamentals after each update (E = 1: cardiac; 2: cardiac, respiratory)
+        and their standard deviations (0 when not tracked), Hz.
+    omega_ref : ndarray of shape (F, 2)
+        The reference fundamentals of the transition at each frame, rad/s (the predictions
+        ahead use them).
     """
 
     config: MembraneConfig
@@ -74,6 +80,9 @@ class FilterRun:
     log_likelihood: np.ndarray
     states: np.ndarray
     alpha_cov: np.ndarray | None = None
+    omega_hz: np.ndarray | None = None
+    omega_std_hz: np.ndarray | None = None
+    omega_ref: np.ndarray | None = None
 
     @property
     def total_log_likelihood(self) -> float:
@@ -92,6 +101,9 @@ class FilterRecorder:
         self.states = np.empty((F, est.x.size))
         self.cov = np.empty((F, est.n_ef, est.n_ef)) if keep_covariance else None
         self.meas = list(est.config.measurement)
+        E = 2 if est.config.n_tr else 1
+        self.omega, self.omega_std = np.empty((F, E)), np.empty((F, E))
+        self.omega_ref = np.empty((F, 2))
 
     def predict(self, k: int, est: MembraneEstimator, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The prior of frame ``k`` at every marker (mean, std), recorded and returned."""
@@ -107,14 +119,20 @@ class FilterRecorder:
         self.states[k] = est.x
         if self.cov is not None:
             self.cov[k] = est.P[: est.n_ef, : est.n_ef]
+        E = self.omega.shape[1]
+        self.omega[k] = est.omegas[:E] / (2 * np.pi)
+        self.omega_std[k] = est.omegas_std[:E] / (2 * np.pi)
+        self.omega_ref[k] = est.omega_ref
 
     def finish(self, est: MembraneEstimator, t: np.ndarray, horizons_s) -> FilterRun:
         horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
         return FilterRun(config=est.config, t=np.asarray(t, dtype=np.float64), prior_mm=self.prior,
                          prior_std_mm=self.prior_std, posterior_mm=self.post, posterior_std_mm=self.post_std,
-                         horizons_s=horizons, ahead_mm=ahead_predictions(est, t, self.states, horizons),
+                         horizons_s=horizons,
+                         ahead_mm=ahead_predictions(est, t, self.states, horizons, omega_ref=self.omega_ref),
                          used=self.used, rejected=self.rejected, log_likelihood=self.ll, states=self.states,
-                         alpha_cov=self.cov)
+                         alpha_cov=self.cov, omega_hz=self.omega, omega_std_hz=self.omega_std,
+                         omega_ref=self.omega_ref)
 
 
 _THREADPOOLS = ThreadpoolController()
@@ -170,7 +188,8 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
                              f"n_markers={config.n_markers})")
         measure = lambda k, prior, std: measured[k]  # noqa: E731
     est = MembraneEstimator(config, backend=backend)
-    if measured is not None and est.backend == "numba" and config.method == "augmented":
+    if (measured is not None and est.backend == "numba" and config.method == "augmented" and not est.n_freq
+            and config.acquire_s is None):
         try:
             return _run_compiled(est, t, measured, horizons_s, keep_covariance, should_stop, progress)
         except ValueError as e:  # a transition without the block structure: the numpy path, frame by frame
@@ -251,15 +270,19 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
     return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
                      ahead_mm=ahead_predictions(est, t, states, horizons_s), used=used, rejected=rejected,
-                     log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None)
+                     log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
+                     omega_hz=np.tile(np.asarray(cfg.omegas[: 2 if cfg.n_tr else 1]) / (2 * np.pi), (F, 1)),
+                     omega_std_hz=np.zeros((F, 2 if cfg.n_tr else 1)), omega_ref=np.tile(cfg.omegas, (F, 1)))
 
 
-def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray, horizons_s) -> np.ndarray:
+def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray, horizons_s, *,
+                      omega_ref: np.ndarray | None = None) -> np.ndarray:
     """Predictions of frame k from the data up to ``t_k - h`` for each horizon ``h``.
 
     The prediction starts from the posterior state of the frame ``j`` that
     :func:`lead_source_frames` gives and uses the model and, for ``setpoint``, the
-    excitation fitted at ``j``. NaN where there is no such frame.
+    excitation fitted at ``j``, at the reference fundamentals of frame ``j`` (``omega_ref``,
+    (F, 2), when they moved during the run). NaN where there is no such frame.
 
     Returns
     -------
@@ -276,10 +299,20 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
                 continue
             # the actual leads, to 2 ps (round-off of t_k - t_j is not a different step)
             keys = np.round((t[ok] - t[j[ok]]) * 5e11).astype(np.int64)
-            for key in np.unique(keys):
-                sel = ok[keys == key]
-                G = est.dynamics.transition(key * 2e-12)[:n_ef].T @ est.H_markers.T    # (n, n_markers)
-                out[h, sel] = states[j[sel]] @ G
+            if omega_ref is None or np.all(omega_ref == omega_ref[0]):
+                groups = [(key, None, ok[keys == key]) for key in np.unique(keys)]
+                om0 = None if omega_ref is None else tuple(omega_ref[0])
+                groups = [(key, om0, sel) for key, _, sel in groups]
+            else:
+                okeys = np.round(omega_ref[j[ok]] * 1e9).astype(np.int64)
+                combo = np.column_stack([keys, okeys])
+                uniq, inv = np.unique(combo, axis=0, return_inverse=True)
+                groups = [(u[0], tuple(u[1:] * 1e-9), ok[inv.ravel() == i]) for i, u in enumerate(uniq)]
+            nbase = est.n_base
+            for key, om, sel in groups:
+                om = None if om is None or om == est.dynamics.omegas else om
+                G = est.dynamics.transition(key * 2e-12, om)[:n_ef].T @ est.H_markers.T    # (n_base, n_markers)
+                out[h, sel] = states[j[sel], :nbase] @ G
     return out
 
 
