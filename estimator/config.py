@@ -101,6 +101,10 @@ class ModelParams:
         linear given the frequencies), random walks of intensity ``sigma_omega``.
     sigma_omega : float
         Random-walk intensity of each tracked fundamental, rad/s per sqrt(s).
+    sigma_omega_rate : float
+        With a value > 0, each tracked fundamental also has a rate of change as a state, a
+        random walk of this intensity (rad/s^2 per sqrt(s)): a drifting rate is followed
+        without lag.
     omega_std : float
         Prior standard deviation of each tracked fundamental, relative to it.
     acquire_s : float or None
@@ -134,6 +138,7 @@ class ModelParams:
     omega_resp: float | None = None
     frequency: str = "fixed"
     sigma_omega: float = 0.05
+    sigma_omega_rate: float = 0.0
     omega_std: float = 0.05
     acquire_s: float | None = None
     omega_bin: float = 0.002
@@ -178,7 +183,7 @@ class ModelParams:
             if not (_is_number(self.omega_resp) and self.omega_resp > 0):
                 raise ValueError(f"omega_resp must be a finite number > 0 or None, got {self.omega_resp!r}")
             set_("omega_resp", float(self.omega_resp))
-        for name in ("sigma_omega", "omega_std"):
+        for name in ("sigma_omega", "sigma_omega_rate", "omega_std"):
             v = getattr(self, name)
             if not (_is_number(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -215,6 +220,12 @@ class ModelParams:
     def n_freq(self) -> int:
         """Tracked fundamentals (frequency states of the filter): 0, 1 or 2."""
         return 0 if self.frequency == "fixed" else (2 if self.n_tr > 0 else 1)
+
+    @property
+    def n_freq_states(self) -> int:
+        """The filter's frequency states: each tracked fundamental, and its rate when
+        ``sigma_omega_rate > 0``."""
+        return self.n_freq * (2 if self.sigma_omega_rate > 0 else 1)
 
     @property
     def n_z(self) -> int:

@@ -158,11 +158,13 @@ class MembraneEstimator:
         self.n_ef, self.n_z = dyn.n_ef, dyn.n_z
         self._nb = 2 * self.n_ef
         self.n_base = dyn.n                              # (alpha, alpha', z)
-        self.n_freq = c.n_freq                           # tracked fundamentals, states after z
-        self.n_state = self.n_base + self.n_freq
+        self.n_freq = c.n_freq                           # tracked fundamentals: states after z ...
+        self.n_rate = c.n_freq if c.sigma_omega_rate > 0 else 0     # ... and their rates after them
+        self.n_state = self.n_base + self.n_freq + self.n_rate
         self._nf = self.n_state if c.method == "augmented" else self._nb
         G = dyn.G_omega[:, self._nb:, self._nb:]
         self._Gf = np.ascontiguousarray(G[: self.n_freq])    # d Omega / d omega of the tracked ones
+        self.frequency_generators = self._Gf
         r, phi = np.asarray(c.marker_r_mm), np.asarray(c.marker_phi)
         # The measurement model: Eq. (7), u(r, phi) = psi(r, phi)^T alpha, at the measurement
         # points is Eq. (2), y = H x + v, with H = [Psi(r_m, phi_m), 0] (only alpha is seen).
@@ -202,7 +204,7 @@ class MembraneEstimator:
         force = c.initial_std_mm * c.mu * self.basis.k[0] ** 2
         self.omega_ref = np.array(c.omegas)
         std = np.concatenate([np.full(self.n_ef, c.initial_std_mm), c.initial_std_mm * w, np.full(self.n_z, force),
-                              c.omega_std * self.omega_ref[: self.n_freq]])
+                              self._frequency_prior_std()])
         self._prior_std = std
         self.x = np.zeros(self.n_state)
         self.P = np.diag(std[: self._nf] ** 2)
@@ -210,6 +212,7 @@ class MembraneEstimator:
         self._acq_t: list[float] = []
         self._acq_u: list[np.ndarray] = []
         self._acquired = {"cardiac": c.acquire_s is None, "respiratory": c.acquire_s is None or c.n_tr == 0}
+        self._last_try = -np.inf
         self._xb, self._Pb = np.empty_like(self.x), np.empty_like(self.P)   # the prior's buffers
         self.t: float | None = None
         self.log_likelihood = 0.0
@@ -284,11 +287,11 @@ class MembraneEstimator:
             Phi, Q = self.dynamics.discretize(dt, self._omegas())
             Bd, C, D = kernel.kernel_blocks(Phi, self._nb)
             if self.n_freq:
-                nf, nz = self.n_freq, self.n_z
+                nf, nz = self.n_state - self.n_base, self.n_z
+                F_f, Q_f = self._frequency_dynamics(dt)
                 C = np.ascontiguousarray(np.hstack([C, np.zeros((self._nb, nf))]))
-                D = np.block([[D, np.zeros((nz, nf))], [np.zeros((nf, nz)), np.eye(nf)]])
-                Q = np.block([[Q, np.zeros((self.n_base, nf))],
-                              [np.zeros((nf, self.n_base)), self.config.sigma_omega**2 * dt * np.eye(nf)]])
+                D = np.block([[D, np.zeros((nz, nf))], [np.zeros((nf, nz)), F_f]])
+                Q = np.block([[Q, np.zeros((self.n_base, nf))], [np.zeros((nf, self.n_base)), Q_f]])
             hit = (Bd, C, D, np.ascontiguousarray(Q[: self._nf, : self._nf]))
             if len(self._blocks) >= 256:
                 self._blocks.pop(next(iter(self._blocks)))
@@ -302,7 +305,30 @@ class MembraneEstimator:
         nb, nz = self._nb, self.n_z
         Dz = D[:nz, :nz] @ x[nb : nb + nz]
         for i in range(self.n_freq):
-            D[:nz, nz + i] = dt * (self._Gf[i] @ Dz)
+            g = self._Gf[i] @ Dz
+            D[:nz, nz + i] = dt * g
+            if self.n_rate:                              # the rate's effect within the step
+                D[:nz, nz + self.n_freq + i] = 0.5 * dt * dt * g
+
+    def _frequency_prior_std(self) -> np.ndarray:
+        c = self.config
+        std = c.omega_std * self.omega_ref[: self.n_freq]
+        if self.n_rate:                                   # a rate of 2 % of the frequency per second
+            std = np.concatenate([std, 0.02 * self.omega_ref[: self.n_freq]])
+        return std
+
+    def _frequency_dynamics(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Transition and noise of the frequency states: random walks, or with rates
+        ``[[1, dt], [0, 1]]`` and the integrated random walk's noise."""
+        c, nf = self.config, self.n_freq
+        qw = c.sigma_omega**2 * dt
+        if not self.n_rate:
+            return np.eye(nf), qw * np.eye(nf)
+        qa = c.sigma_omega_rate**2
+        F = np.block([[np.eye(nf), dt * np.eye(nf)], [np.zeros((nf, nf)), np.eye(nf)]])
+        Q = np.block([[(qw + qa * dt**3 / 3) * np.eye(nf), qa * dt**2 / 2 * np.eye(nf)],
+                      [qa * dt**2 / 2 * np.eye(nf), qa * dt * np.eye(nf)]])
+        return F, Q
 
     def _dense_transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """``(Phi, Q)`` of the whole state (the numpy path): the model's, extended by the
@@ -310,17 +336,19 @@ class MembraneEstimator:
         Phi, Q = self.dynamics.discretize(dt, self._omegas())
         if not self.n_freq:
             return Phi, Q
-        n, nb, nz, nf = self.n_state, self._nb, self.n_z, self.n_freq
+        n, nb, nz = self.n_state, self._nb, self.n_z
+        nf = n - self.n_base
+        F_f, Q_f = self._frequency_dynamics(dt)
         Phi_x = np.zeros((n, n))
         Phi_x[: self.n_base, : self.n_base] = Phi
-        Phi_x[self.n_base :, self.n_base :] = np.eye(nf)
+        Phi_x[self.n_base :, self.n_base :] = F_f
         D = np.zeros((nz + nf, nz + nf))
         D[:nz, :nz] = Phi[nb:, nb:]
         self.fill_frequency_columns(D, dt, self.x)
         Phi_x[nb : self.n_base, self.n_base :] = D[:nz, nz:]
         Q_x = np.zeros((n, n))
         Q_x[: self.n_base, : self.n_base] = Q
-        Q_x[self.n_base :, self.n_base :] = self.config.sigma_omega**2 * dt * np.eye(nf)
+        Q_x[self.n_base :, self.n_base :] = Q_f
         return Phi_x, Q_x
 
     # -------------------------------------------------------------- interface
@@ -395,7 +423,7 @@ class MembraneEstimator:
         """The fundamentals (cardiac, respiratory) now, rad/s: the reference plus the tracked
         deviations (the respiratory one is 0 without a respiratory series)."""
         om = self.omega_ref.copy()
-        om[: self.n_freq] += self.x[self.n_base :]
+        om[: self.n_freq] += self.x[self.n_base : self.n_base + self.n_freq]
         if self.config.n_tr == 0:
             om[1] = 0.0
         return om
@@ -405,38 +433,63 @@ class MembraneEstimator:
         """Their standard deviations, rad/s (0 when not tracked)."""
         out = np.zeros(2)
         if self.n_freq:
-            idx = np.arange(self.n_base, self.n_state)
+            idx = np.arange(self.n_base, self.n_base + self.n_freq)
             out[: self.n_freq] = np.sqrt(np.maximum(self.P[idx, idx], 0.0))
         return out
 
     def _rebin(self) -> None:
         """Move the reference fundamentals to the estimate when a tracked deviation leaves its
-        bin (``omega_bin``, relative): the transition tables follow, the oscillators' phases are
-        untouched. The fundamentals are kept in their physiological bands."""
-        half = 0.5 * self.config.omega_bin
+        bin (``omega_bin``, relative to the cardiac fundamental): the transition tables follow,
+        the oscillators' phases are untouched. The fundamentals are kept in their
+        physiological bands (a filter that lost lock cannot run away)."""
+        half = 0.5 * self.config.omega_bin * self.omega_ref[0]
         bands = (CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ)
         for i in range(self.n_freq):
             j = self.n_base + i
-            if abs(self.x[j]) > half * self.omega_ref[i]:
-                lo, hi = (2 * np.pi * 0.5 * bands[i][0], 2 * np.pi * 1.5 * bands[i][1])
+            if abs(self.x[j]) > half:
+                lo, hi = 2 * np.pi * 0.8 * bands[i][0], 2 * np.pi * 1.2 * bands[i][1]
                 self.omega_ref[i] = float(np.clip(self.omega_ref[i] + self.x[j], lo, hi))
                 self.x[j] = 0.0
 
     def _acquire(self, t: float, u: np.ndarray) -> None:
-        """Buffer the measurements until the fundamentals can be found (``acquire_s``; breathing
-        needs longer, ``RESPIRATION_ACQUIRE_S``), then restart the oscillators there."""
-        c = self.config
+        """Buffer the measurements until the fundamentals can be found, then find them
+        (:meth:`acquire`)."""
         self._acq_t.append(t)
         self._acq_u.append(np.array(u, dtype=np.float64))
+        if t >= self.next_acquisition:
+            self.acquire(t, np.array(self._acq_t), np.array(self._acq_u))
+
+    @property
+    def next_acquisition(self) -> float:
+        """When the fundamentals are next looked for, s (inf when they are found or given):
+        ``acquire_s`` after the first update for the cardiac one, ``RESPIRATION_ACQUIRE_S`` for
+        the respiratory one (breathing needs more periods), then every second until found."""
+        if all(self._acquired.values()):
+            return np.inf
+        if self._t_first is None:
+            return np.inf
+        c = self.config
+        due = []
+        if not self._acquired["cardiac"]:
+            due.append(c.acquire_s)
+        if not self._acquired["respiratory"]:
+            due.append(max(c.acquire_s, RESPIRATION_ACQUIRE_S))
+        return max(self._t_first + min(due), self._last_try + 1.0)
+
+    def acquire(self, t: float, ts: np.ndarray, us: np.ndarray) -> None:
+        """Find the fundamentals in the measurements ``us`` (F, n_measurement) at times ``ts``
+        (all so far) and restart the oscillators there (:meth:`_restart_excitation`)."""
+        c = self.config
+        self._last_try = t
         span = t - self._t_first
         need_c = not self._acquired["cardiac"] and span >= c.acquire_s
         need_r = not self._acquired["respiratory"] and span >= max(c.acquire_s, RESPIRATION_ACQUIRE_S)
         if not (need_c or need_r):
             return
         try:
-            found = find_fundamentals(np.array(self._acq_t), np.array(self._acq_u))
+            found = find_fundamentals(ts, us)
         except ValueError:
-            return                                      # too little data yet: try again next frame
+            return                                      # too little data yet: later
         self.acquisitions.append((t, found))
         new = self.omega_ref.copy()
         if need_c:
@@ -461,7 +514,7 @@ class MembraneEstimator:
             self.P[nb:, :] = 0.0
             self.P[:, nb:] = 0.0
             std = self._prior_std.copy()
-            std[self.n_base :] = self.config.omega_std * self.omega_ref[: self.n_freq]
+            std[self.n_base :] = self._frequency_prior_std()
             idx = np.arange(nb, self._nf)
             self.P[idx, idx] = std[nb : self._nf] ** 2
         self._cached = None

@@ -108,6 +108,7 @@ class Workspace:
         self.T = np.empty((nb, nb))
         self.Pg = np.empty((max(ng, 1), max(ng, 1)))
         self.xg = np.empty(max(ng, 1))
+        self.Dk = np.empty((max(ng, 1), max(ng, 1)))
         self.Wt = np.empty((max(m_all, 1), n))
         self.Hs = np.empty((max(m_all, 1), n_cols))
         self.Pc = np.empty((n_cols, n))
@@ -120,9 +121,9 @@ class Workspace:
         self.ch = np.frombuffer(b"NTLUR", np.uint8).copy()   # the BLAS characters, by index
 
     def args(self):
-        """The scratch arrays in the order :func:`run` takes them."""
-        return (self.U, self.V, self.T, self.Pg, self.xg, self.Wt, self.Hs, self.Pc, self.S, self.y, self.idx,
-                self.G, self.iw, self.dw, self.ch)
+        """The scratch arrays in the order :func:`run` takes them (from ``Dk`` on)."""
+        return (self.Dk, self.U, self.V, self.T, self.Pg, self.xg, self.Wt, self.Hs, self.Pc, self.S, self.y,
+                self.idx, self.G, self.iw, self.dw, self.ch)
 
 
 _N, _T, _L, _U, _R = 0, 1, 2, 3, 4   # indices into Workspace.ch
@@ -409,25 +410,58 @@ if HAVE_NUMBA:
         return 0
 
     @njit(cache=True)
-    def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, H, cols, r_var, gate, Hm, rcols,
-            prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov,
-            U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, iw, dw, ch):  # pragma: no cover - compiled
-        """The whole run over F frames: predict with table entry ``step[k]`` (none where
+    def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, half_bin, H, cols, r_var, gate,
+            Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, omega, omega_std, k0,
+            k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, iw, dw, ch):  # pragma: no cover - compiled
+        """Frames ``k0 .. k1 - 1`` of a run: predict with table entry ``step[k]`` (none where
         ``step[k] < 0``, the first frame), read out the prior, update, read out the posterior,
-        record. Returns the number of frames done (less than F when the innovation covariance
-        lost positive definiteness at that frame)."""
-        F = Z.shape[0]
+        record.
+
+        With tracked fundamentals (``Gf`` of shape (n_freq, nz, nz), ``d Omega / d omega_i``),
+        the frequency columns of ``D`` are filled from the posterior before each prediction
+        (the extended filter's Jacobian, ``dt G_i D z`` and, with rates, ``dt^2 / 2 G_i D z``),
+        and the run returns early after a frame whose frequency deviation left its bin
+        (``|d omega_i| > half_bin``) so that the caller moves the reference and the tables.
+
+        Returns ``(k, status)``: frames done up to ``k`` (exclusive); status 0 when ``k1`` was
+        reached, 1 for a rebin after frame ``k - 1``, 2 when the innovation covariance lost
+        positive definiteness at frame ``k``."""
         nc = Hm.shape[1]
-        keep_cov = cov.shape[0] == F
-        for k in range(F):
+        keep_cov = cov.shape[0] == Z.shape[0]
+        n_freq = Gf.shape[0]
+        nz = Gf.shape[1]
+        nb = 2 * Bds.shape[2]
+        n_base = nb + nz
+        for k in range(k0, k1):
             s = step[k]
             if s >= 0:
-                predict(x, P, nf, Bds[s], Cs[s], Ds[s], Qs[s], U, V, T, Pg, xg, iw, dw, ch)
+                if n_freq > 0:
+                    D0 = Ds[s]
+                    for i in range(D0.shape[0]):
+                        for j in range(D0.shape[1]):
+                            Dk[i, j] = D0[i, j]
+                    dt = dts[s]
+                    for i in range(nz):
+                        acc = 0.0
+                        for j in range(nz):
+                            acc += D0[i, j] * x[nb + j]
+                        xg[i] = acc                       # D z
+                    for f in range(n_freq):
+                        for i in range(nz):
+                            acc = 0.0
+                            for j in range(nz):
+                                acc += Gf[f, i, j] * xg[j]
+                            Dk[i, nz + f] = dt * acc
+                            if n_rate > 0:
+                                Dk[i, nz + n_freq + f] = 0.5 * dt * dt * acc
+                    predict(x, P, nf, Bds[s], Cs[s], Dk, Qs[s], U, V, T, Pg, xg, iw, dw, ch)
+                else:
+                    predict(x, P, nf, Bds[s], Cs[s], Ds[s], Qs[s], U, V, T, Pg, xg, iw, dw, ch)
             readout(x, P, Hm, rcols, prior[k], prior_std[k], G, iw, dw, ch)
             m, lk, nk = update(x, P, nf, Z[k], offered[k], H, cols, r_var, gate, used[k], rejected[k], Wt, Hs, Pc,
                                S, y, idx, iw, dw, ch)
             if m < 0:
-                return k
+                return k, 2
             ll[k] = lk
             nis[k] = nk
             readout(x, P, Hm, rcols, post[k], post_std[k], G, iw, dw, ch)
@@ -437,4 +471,17 @@ if HAVE_NUMBA:
                 for a in range(nc):
                     for b in range(nc):
                         cov[k, a, b] = P[rcols[a], rcols[b]]
-        return F
+            rebin = False
+            for f in range(omega.shape[1]):
+                if f < n_freq:
+                    d = x[n_base + f]
+                    omega[k, f] = (omega_ref[f] + d) / (2 * math.pi)
+                    omega_std[k, f] = math.sqrt(max(P[n_base + f, n_base + f], 0.0)) / (2 * math.pi)
+                    if abs(d) > half_bin:
+                        rebin = True
+                else:
+                    omega[k, f] = omega_ref[f] / (2 * math.pi)
+                    omega_std[k, f] = 0.0
+            if rebin:
+                return k + 1, 1
+        return k1, 0

@@ -188,8 +188,7 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
                              f"n_markers={config.n_markers})")
         measure = lambda k, prior, std: measured[k]  # noqa: E731
     est = MembraneEstimator(config, backend=backend)
-    if (measured is not None and est.backend == "numba" and config.method == "augmented" and not est.n_freq
-            and config.acquire_s is None):
+    if measured is not None and est.backend == "numba" and config.method == "augmented":
         try:
             return _run_compiled(est, t, measured, horizons_s, keep_covariance, should_stop, progress)
         except ValueError as e:  # a transition without the block structure: the numpy path, frame by frame
@@ -217,7 +216,9 @@ CHUNK_FRAMES = 2048
 
 
 def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covariance, should_stop, progress):
-    """The whole run in the compiled kernel, chunk by chunk (see :func:`run_filter`)."""
+    """The whole run in the compiled kernel (see :func:`run_filter`): chunk by chunk, back to
+    Python when a tracked frequency leaves its bin (new transition tables) or when the
+    fundamentals are due to be acquired."""
     from . import kernel
 
     cfg = est.config
@@ -227,52 +228,79 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
     offered = np.isfinite(Z)
     if np.isinf(Z).any():
         raise ValueError("the measured deflections contain infinite values")
+    E = 2 if cfg.n_tr else 1
     prior, prior_std = np.empty((F, n_markers)), np.empty((F, n_markers))
     post, post_std = np.empty((F, n_markers)), np.empty((F, n_markers))
     used_m, rejected_m = np.zeros((F, len(meas)), bool), np.zeros((F, len(meas)), bool)
     ll, nis = np.zeros(F), np.full(F, np.nan)
-    states = np.empty((F, est.x.size))
+    states = np.empty((F, est.n_state))
     cov = np.empty((F if keep_covariance else 0, est.n_ef, est.n_ef))
-    ws = kernel.Workspace(est.dynamics.n, 2 * est.n_ef, len(meas), est.n_ef, n_markers)
-    x, P = est.x.copy(), est.P.copy()
+    omega, omega_std, omega_ref = np.empty((F, E)), np.empty((F, E)), np.empty((F, 2))
+    ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.n_ef, n_markers)
+    x, P = est.x, est.P                      # the kernel works on the estimator's own state
     gate = 0.0 if est.gate_threshold is None else est.gate_threshold
     H, Hm, cols = np.ascontiguousarray(est.H), np.ascontiguousarray(est.H_markers), np.arange(est.n_ef)
+    Gf = np.ascontiguousarray(est.frequency_generators)
     keys = np.zeros(F, np.int64)
     if F > 1:
         est.dynamics.key(float(np.diff(t).min()))          # checks the steps (finite, not backwards)
         keys[1:] = np.round(np.diff(t) * 1e12).astype(np.int64)
+    est._t_first = float(t[0])
+    k = 0
     with one_blas_thread():
-        for lo in range(0, F, CHUNK_FRAMES):
-            hi = min(F, lo + CHUNK_FRAMES)
+        while k < F:
             if should_stop is not None and should_stop():
                 return None
             if progress is not None:
-                progress(lo, F)
-            uniq, step = np.unique(keys[lo:hi], return_inverse=True)
-            blocks = [est.kernel_blocks(k * 1e-12) for k in uniq]
+                progress(k, F)
+            hi = min(F, k + CHUNK_FRAMES)
+            due = est.next_acquisition
+            if np.isfinite(due):                       # stop after the frame at which it is due
+                hi = max(k + 1, min(hi, int(np.searchsorted(t, due, side="left")) + 1))
+            uniq, step = np.unique(keys[k:hi], return_inverse=True)
+            blocks = [est.kernel_blocks(key * 1e-12) for key in uniq]
             Bds, Cs, Ds, Qs = (np.ascontiguousarray(np.stack([b[i] for b in blocks])) for i in range(4))
-            step = step.astype(np.int64)
-            if lo == 0:
-                step[0] = -1                              # the first frame: the prior as it is
-            sl = slice(lo, hi)
-            done = kernel.run(x, P, P.shape[0], Z[sl], offered[sl], step, Bds, Cs, Ds, Qs, H, cols,
-                              est.measurement_variance, gate, Hm, cols, prior[sl], prior_std[sl], post[sl], post_std[sl],
-                              states[sl], used_m[sl], rejected_m[sl], ll[sl], nis[sl],
-                              cov[sl] if keep_covariance else cov, *ws.args())
-            if done < hi - lo:
-                raise np.linalg.LinAlgError(f"frame {lo + done} (t = {t[lo + done]:.4g} s): "
-                                            f"{kalman.NOT_POSITIVE_DEFINITE}")
+            step = _steps(step, k, hi, F)
+            dts = uniq * 1e-12
+            half_bin = 0.5 * cfg.omega_bin * est.omega_ref[0]
+            done, status = kernel.run(
+                x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref, half_bin, H,
+                cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
+                rejected_m, ll, nis, cov, omega, omega_std, k, hi, *ws.args())
+            omega_ref[k:done] = est.omega_ref
+            if status == 2:
+                raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
+            est.t = float(t[done - 1])
+            if status == 1:
+                est._rebin()
+            elif done == hi and t[done - 1] >= due:
+                j = done
+                u = np.where(used_m[:j] if gate > 0 else offered[:j], Z[:j], np.nan)
+                est.acquire(float(t[j - 1]), t[:j], u)
+            if status == 1 or (done == hi and t[done - 1] >= due):   # recorded as the frame-by-frame path does
+                states[done - 1] = est.x
+                omega[done - 1] = est.omegas[:E] / (2 * np.pi)
+                omega_std[done - 1] = est.omegas_std[:E] / (2 * np.pi)
+                omega_ref[done - 1] = est.omega_ref
+            k = done
         if progress is not None:
             progress(F, F)
-    est.x, est.P, est.t = x, P, float(t[-1])
     used, rejected = np.zeros((F, n_markers), bool), np.zeros((F, n_markers), bool)
     used[:, meas], rejected[:, meas] = used_m, rejected_m
     return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
-                     ahead_mm=ahead_predictions(est, t, states, horizons_s), used=used, rejected=rejected,
-                     log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
-                     omega_hz=np.tile(np.asarray(cfg.omegas[: 2 if cfg.n_tr else 1]) / (2 * np.pi), (F, 1)),
-                     omega_std_hz=np.zeros((F, 2 if cfg.n_tr else 1)), omega_ref=np.tile(cfg.omegas, (F, 1)))
+                     ahead_mm=ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), used=used,
+                     rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
+                     omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref)
+
+
+def _steps(step_chunk: np.ndarray, k: int, hi: int, F: int) -> np.ndarray:
+    """The table index of every frame (the kernel reads frames k .. hi - 1; frame 0 has none)."""
+    step = np.full(F, -1, np.int64)
+    step[k:hi] = step_chunk.astype(np.int64)
+    if k == 0:
+        step[0] = -1
+    return step
 
 
 def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray, horizons_s, *,
