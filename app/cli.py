@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from estimator import EXCITATION_SHAPES, METHODS, PAPER_N_MEASUREMENT, PRESETS, ModelParams
+from estimator import EXCITATION_SHAPES, FREQUENCY_MODES, METHODS, PAPER_N_MEASUREMENT, PRESETS, ModelParams
 
 __all__ = ["main", "build_parser"]
 
@@ -51,6 +51,18 @@ def _omega_hz(text: str):
     return v
 
 
+def _acquire_s(text: str):
+    if text == "off":
+        return "off"
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds or 'off', got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"the acquisition needs a duration > 0 s, got {text!r}")
+    return v
+
+
 def _add_model_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model (defaults: the preset)")
     g.add_argument("--preset", default="paper", choices=sorted(PRESETS))
@@ -59,10 +71,21 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mu", type=float, help="membrane tension (mm units, see docs)")
     g.add_argument("--d", type=float, help="damping")
     g.add_argument("--rho", type=float, help="mass density")
+    g.add_argument("--params", help="model parameters from a JSON file (e.g. membrane fit --params-out); the "
+                                    "options given here override it")
     g.add_argument("--omega-hz", type=_omega_hz,
-                   help="excitation fundamental, Hz, or 'auto' (tracks: the measurements' spectral peak; recordings: "
-                        "the excitation_hz hint); "
-                        "default: the recording's excitation_hz hint, else the preset")
+                   help="the cardiac fundamental to start from, Hz (tracked from there with --frequency track); "
+                        "default: found in the first --acquire-s seconds of measurements, starting from the "
+                        "recording's excitation_hz hint or the preset's; 'auto': the spectral peak of a whole tracks "
+                        "file")
+    g.add_argument("--omega-resp-hz", type=float, help="the respiratory fundamental to start from, Hz (with --n-tr)")
+    g.add_argument("--n-tr", type=int, help="harmonics of a respiratory series N_TR (default 0: one series)")
+    g.add_argument("--frequency", choices=FREQUENCY_MODES, help="fixed fundamentals, or tracked by the filter "
+                                                                 "(default: track)")
+    g.add_argument("--acquire-s", type=_acquire_s, help="seconds of measurements in which the fundamentals are "
+                                                         "found when --omega-hz is not given (default 6; 'off')")
+    g.add_argument("--sigma-omega", type=float, help="random walk of a tracked fundamental, rad/s per sqrt(s)")
+    g.add_argument("--sigma-omega-rate", type=float, help="random walk of its rate, rad/s^2 per sqrt(s) (0: none)")
     g.add_argument("--n-tp", type=int, help="harmonics N_TP")
     g.add_argument("--n-te", type=int, help="spatial excitation functions N_TE")
     g.add_argument("--excitation", choices=EXCITATION_SHAPES, help="spatial excitation functions")
@@ -83,14 +106,42 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
 
 
 def _model_from_args(args) -> ModelParams:
-    """The model of the preset with the options given on the command line (omega aside:
-    :func:`app.pipeline.excitation_omega` decides it)."""
+    """The model: the preset, then a ``--params`` file, then the options given; the frequency
+    policy (:func:`app.pipeline.frequency_policy`) comes after, with the input at hand."""
     changes = dict(M=args.M, N=args.N, mu=args.mu, d=args.d, rho=args.rho, n_tp=args.n_tp, n_te=args.n_te,
                    excitation=args.excitation, sigma_w=args.sigma_w, sigma_v_mm=args.sigma_v,
                    sigma_theta=args.sigma_theta, method=args.method, window_s=args.window_s,
-                   gate_probability=args.gate_probability)
+                   gate_probability=args.gate_probability, n_tr=args.n_tr, sigma_omega=args.sigma_omega,
+                   sigma_omega_rate=args.sigma_omega_rate)
+    if args.omega_resp_hz is not None:
+        if not (math.isfinite(args.omega_resp_hz) and args.omega_resp_hz > 0):
+            raise ValueError(f"--omega-resp-hz must be > 0 Hz, got {args.omega_resp_hz}")
+        changes["omega_resp"] = 2 * math.pi * args.omega_resp_hz
     base = ModelParams(**PRESETS[args.preset])
-    return base.replace(**{k: v for k, v in changes.items() if v is not None})
+    if args.params:
+        from .pipeline import read_params
+
+        base = read_params(args.params)
+    changes = {k: v for k, v in changes.items() if v is not None}
+    frequency = args.frequency if args.frequency is not None else ("track" if not args.params else base.frequency)
+    method = changes.get("method", base.method)
+    if method == "setpoint":
+        if args.frequency == "track":
+            raise ValueError("--frequency track needs --method augmented (the setpoint method fits one series at a "
+                             "fixed frequency)")
+        frequency = "fixed"
+    changes["frequency"] = frequency
+    return base.replace(**changes)
+
+
+def _frequencies(args, model: ModelParams, *, hint_hz=None, t=None, measured=None) -> ModelParams:
+    from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy
+
+    acquire = None if args.acquire_s == "off" else (args.acquire_s or DEFAULT_ACQUIRE_S)
+    if model.method == "setpoint":
+        acquire = None
+    return frequency_policy(model, args.omega_hz, hint_hz=hint_hz, acquire_s=acquire, t=t, measured=measured,
+                            from_file=bool(args.params))
 
 
 class _Progress:
@@ -118,13 +169,13 @@ def _cmd_run(args) -> int:
     from formats import load_tracks, save_results, save_tracks
     from vision.recording import Recording
 
-    from .pipeline import marker_geometry, run_recording, run_tracks, with_excitation_omega
+    from .pipeline import marker_geometry, run_recording, run_tracks
 
     t0 = time.perf_counter()
     model = _model_from_args(args)
     if Path(args.input).is_dir():
         rec = Recording(args.input)
-        model = with_excitation_omega(model, args.omega_hz, hint_hz=rec.meta.excitation_hz)
+        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz)
         run = run_recording(rec, model, measurement_markers=args.measurement_markers,
                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons,
                             progress=_Progress("run"))
@@ -135,7 +186,7 @@ def _cmd_run(args) -> int:
         tracks = load_tracks(args.input)
         margin = {} if args.radius_margin is None else {"radius_margin": args.radius_margin}
         measured = marker_geometry(tracks, **margin).measured_mm if args.omega_hz == "auto" else None
-        model = with_excitation_omega(model, args.omega_hz, t=tracks.t, measured=measured)
+        model = _frequencies(args, model, t=tracks.t, measured=measured)
         run = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
                          n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons, **margin)
         n_frames, duration = tracks.n_frames, tracks.t[-1] - tracks.t[0]
@@ -215,14 +266,14 @@ def _cmd_evaluate(args) -> int:
     from vision.recording import Recording
 
     from .evaluation import evaluate, print_table, write_report
-    from .pipeline import marker_geometry, run_recording, run_tracks, with_excitation_omega
+    from .pipeline import marker_geometry, run_recording, run_tracks
 
     src = Path(args.input)
     truth = None
     model = _model_from_args(args)
     if src.is_dir():
         rec = Recording(src)
-        model = with_excitation_omega(model, args.omega_hz, hint_hz=rec.meta.excitation_hz)
+        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz)
         results = run_recording(rec, model, measurement_markers=args.measurement_markers,
                                 n_measurement=args.n_measurement, seed=args.seed,
                                 horizons_s=(0.05, 0.1, 0.2, 0.5), progress=_Progress("run")).results
@@ -236,7 +287,7 @@ def _cmd_evaluate(args) -> int:
     else:  # a tracks file: run the estimator over it first, then score against the measurements
         tracks = load_tracks(src)
         measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
-        model = with_excitation_omega(model, args.omega_hz, t=tracks.t, measured=measured)
+        model = _frequencies(args, model, t=tracks.t, measured=measured)
         dt = float(np.median(np.diff(tracks.t)))
         results = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
                              n_measurement=args.n_measurement, seed=args.seed, horizons_s=(dt, 0.5)).results

@@ -4,8 +4,8 @@ This is what ``membrane run``, ``membrane evaluate``, the app and the benchmarks
 imports no GUI code, so tests run it directly. Both kinds of input go through the one frame
 loop :func:`estimator.run_filter`: a tracks file supplies the measured deflections as an
 array, a recording supplies them frame by frame from the model-guided tracker (Fig. 4 of
-the paper). The policies a run needs are decided here, once: the excitation frequency it
-starts with (:func:`excitation_omega`), the membrane geometry of tracks
+the paper). The policies a run needs are decided here, once: the excitation frequencies it
+starts with (:func:`frequency_policy`), the membrane geometry of tracks
 (:func:`marker_geometry`) and how a results file is assembled (:func:`assemble_results`).
 """
 
@@ -19,12 +19,15 @@ import numpy as np
 from estimator import FilterRun, MembraneConfig, ModelParams, dominant_omega, run_filter, select_measurement
 from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Results, Tracks, fit_frame_to_points
 
-__all__ = ["MarkerGeometry", "RunResult", "marker_geometry", "make_config", "excitation_omega", "with_excitation_omega",
+__all__ = ["MarkerGeometry", "RunResult", "marker_geometry", "make_config", "frequency_policy", "read_params",
            "assemble_results",
-           "run_tracks", "run_recording", "recording_calibration", "track_only", "DEFAULT_HORIZONS_S"]
+           "run_tracks", "run_recording", "recording_calibration", "track_only", "DEFAULT_HORIZONS_S",
+           "DEFAULT_ACQUIRE_S"]
 
 #: Leads of ``ahead_mm`` when none are asked for, s.
 DEFAULT_HORIZONS_S = (0.05, 0.1, 0.2)
+#: Seconds of measurements in which the fundamentals are found when none is given.
+DEFAULT_ACQUIRE_S = 6.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,36 +111,57 @@ def make_config(xy: np.ndarray, frame: MembraneFrame, measurement, model: ModelP
                                      measurement=tuple(measurement), radius_mm=frame.radius_mm)
 
 
-def excitation_omega(option, *, hint_hz: float | None = None, t: np.ndarray | None = None,
-                     measured: np.ndarray | None = None, log=print) -> float | None:
-    """The excitation fundamental (rad/s) a run starts with: the one place this is decided.
+def frequency_policy(model: ModelParams, omega_option=None, *, hint_hz: float | None = None,
+                     acquire_s: float | None = None, t: np.ndarray | None = None, measured: np.ndarray | None = None,
+                     from_file: bool = False, log=print) -> ModelParams:
+    """The fundamentals a run starts with: the one place this is decided.
 
-    ``option`` is the user's choice: a frequency in Hz, ``'auto'`` or None.
+    ``omega_option`` is the user's choice: a frequency in Hz, ``'auto'`` or None.
 
-    - a frequency: that one;
-    - ``'auto'``: the spectral peak of the measured deflections ``measured`` at times ``t``
-      (:func:`estimator.dominant_omega`); without measurements, the recording's hint;
-    - None: the recording's ``excitation_hz`` hint when there is one.
-
-    Returns None when nothing decides it: the model's own default (the preset's) stays.
+    - a frequency: the cardiac fundamental starts there (and is tracked from there when
+      ``model.frequency`` is ``'track'``); no acquisition;
+    - ``'auto'``: the spectral peak of the whole measured deflections ``measured`` at times
+      ``t`` (:func:`estimator.dominant_omega`); no acquisition;
+    - None: with a parameters file (``from_file``), its fundamentals as they are; else they are
+      found in the first ``acquire_s`` seconds of measurements (causally; None: not at all),
+      the filter starting from the recording's ``excitation_hz`` hint, else the model's.
     """
-    if option is not None and option != "auto":
-        return 2 * math.pi * float(option)
-    if option == "auto" and measured is not None:
+    if omega_option is not None and omega_option != "auto":
+        return model.replace(omega=2 * math.pi * float(omega_option), acquire_s=None)
+    if omega_option == "auto":
+        if measured is None:
+            raise ValueError("--omega-hz auto needs measurements (a tracks file); a recording's fundamentals are "
+                             "found in its first seconds by default")
         omega = dominant_omega(t, measured)
         log(f"--omega-hz auto: {omega / (2 * math.pi):.4f} Hz (the measurements' spectral peak)")
-        return omega
+        return model.replace(omega=omega, acquire_s=None)
+    if from_file:
+        return model
     if hint_hz is not None:
-        log(f"excitation frequency {hint_hz:g} Hz from recording.json")
-        return 2 * math.pi * float(hint_hz)
-    return None
+        log(f"excitation frequency {hint_hz:g} Hz from recording.json (a starting guess)")
+        model = model.replace(omega=2 * math.pi * float(hint_hz))
+    if acquire_s is not None and model.method == "augmented":
+        model = model.replace(acquire_s=float(acquire_s))
+    return model
 
 
-def with_excitation_omega(model: ModelParams, option=None, *, hint_hz: float | None = None,
-                          t: np.ndarray | None = None, measured: np.ndarray | None = None, log=print) -> ModelParams:
-    """``model`` with the frequency :func:`excitation_omega` decides (unchanged when nothing decides)."""
-    omega = excitation_omega(option, hint_hz=hint_hz, t=t, measured=measured, log=log)
-    return model if omega is None else model.replace(omega=omega)
+def read_params(path) -> ModelParams:
+    """Model parameters from a JSON file (what ``membrane fit --params-out`` writes: the model
+    under ``"params"``, or the parameters at the top level); a clear error for anything else."""
+    import json
+
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such parameters file")
+    try:
+        data = json.loads(p.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{p}: not valid JSON ({e})") from None
+    if isinstance(data, dict) and isinstance(data.get("params"), dict):
+        data = data["params"]
+    return ModelParams.from_mapping(data, source=str(p))
 
 
 def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measured: np.ndarray, *,
@@ -152,6 +176,7 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
         prior_std_mm=run.prior_std_mm, horizons_s=run.horizons_s, ahead_mm=run.ahead_mm,
         log_likelihood=run.log_likelihood, rejected=run.rejected, params_json=cfg.to_json(),
         posterior_std_mm=run.posterior_std_mm, used=run.used, tracking_rejected=tracking_rejected,
+        omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz,
     )
 
 
@@ -209,7 +234,7 @@ def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measur
                   seed: int = 0, horizons_s=DEFAULT_HORIZONS_S, progress=None, log=print) -> RunResult:
     """``membrane run REC``: calibration, rim and markers, model-guided tracking, estimation.
 
-    ``model.omega`` is used as given (see :func:`excitation_omega` for the recording's hint).
+    ``model`` is used as given (see :func:`frequency_policy` for the recording's hint).
     """
     import cv2
 

@@ -21,7 +21,7 @@ from estimator import (FilterRun, MembraneConfig, MembraneEstimator, ModalBasis,
 from vision.recording import Recording
 
 from .evaluation.metrics import DEFAULT_SKIP_S, ErrorStats, error_stats
-from .pipeline import make_config, run_recording, with_excitation_omega
+from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy, make_config, run_recording
 
 __all__ = ["Selection", "PanelMetrics", "SessionModel", "FrameView", "PointSeries", "MarkerSeries", "Session",
            "COLOR_BY"]
@@ -175,7 +175,8 @@ class Session:
         self.last_error: str | None = None
         self.listeners: list = []
         if model is None:
-            model = with_excitation_omega(ModelParams(), hint_hz=rec.meta.excitation_hz, log=log)
+            model = frequency_policy(ModelParams(frequency="track"), hint_hz=rec.meta.excitation_hz,
+                                     acquire_s=DEFAULT_ACQUIRE_S, log=log)
         run = run_recording(rec, model, n_measurement=selection.n_measurement, seed=selection.seed,
                             progress=progress, log=log)
         self.calibration, self.markers = run.calibration, run.markers
@@ -283,8 +284,12 @@ class Session:
         return gen
 
     def replace_model(self, **changes) -> int:
-        """:meth:`set_model` with some model parameters changed."""
-        return self.set_model(self.model.replace(**changes))
+        """:meth:`set_model` with some model parameters changed (a change of method goes through
+        :meth:`estimator.ModelParams.with_method`)."""
+        model = self.model
+        if "method" in changes:
+            model = model.with_method(changes.pop("method"))
+        return self.set_model(model.replace(**changes))
 
     # ------------------------------------------------------------------- reading
     def _metrics(self, run: FilterRun, is_meas: np.ndarray) -> PanelMetrics:

@@ -198,12 +198,13 @@ class MembraneApp:
                 raise ValueError(f"{name} must be a finite number, got {v!r}")
             return float(v)
 
-        model = self.s.model.replace(
+        model = self.s.model.with_method(str(self.g_method.value)).replace(
             M=as_int(self.g_M, "M"), N=as_int(self.g_N, "N"), mu=as_float(self.g_mu, "mu"), d=as_float(self.g_d, "d"),
             rho=as_float(self.g_rho, "rho"), omega=2 * np.pi * as_float(self.g_omega, "omega"),
             n_tp=as_int(self.g_ntp, "N_TP"), n_te=as_int(self.g_nte, "N_TE"), sigma_w=as_float(self.g_sw, "sigma_w"),
-            sigma_v_mm=as_float(self.g_sv, "sigma_v"), sigma_theta=as_float(self.g_st, "sigma_theta"),
-            method=str(self.g_method.value))
+            sigma_v_mm=as_float(self.g_sv, "sigma_v"), sigma_theta=as_float(self.g_st, "sigma_theta"))
+        if abs(model.omega - self.s.model.omega) > 1e-9 * model.omega:
+            model = model.replace(acquire_s=None)          # a frequency set by hand is not searched for again
         return model, Selection(as_int(self.g_nmeas, "measurement points"), as_int(self.g_seed, "seed"))
 
     def _on_model_change(self, event) -> None:

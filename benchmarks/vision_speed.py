@@ -101,11 +101,11 @@ def main(rec_path: str | None, n_frames: int) -> None:
           f"  [{(src == 1).mean() * 100:.1f}% window, {(src == 2).mean() * 100:.2f}% full]")
 
     print("\n== end to end: membrane run (the estimator in the loop) ==")
-    from app.pipeline import run_recording, with_excitation_omega
+    from app.pipeline import frequency_policy, run_recording
     from estimator import ModelParams
 
     t0 = time.perf_counter()
-    model = with_excitation_omega(ModelParams(), hint_hz=rec.meta.excitation_hz, log=lambda *a: None)
+    model = frequency_policy(ModelParams(), hint_hz=rec.meta.excitation_hz, log=lambda *a: None)
     run = run_recording(rec, model, log=lambda *a: None)
     el = time.perf_counter() - t0
     dur = rec.t[-1] - rec.t[0] + 1 / rec.fps

@@ -13,21 +13,21 @@ model is built:
 - :mod:`estimator.run`: a whole run over the frames of a recording or tracks.
 """
 
-from .config import (METHODS, PAPER_N_MEASUREMENT, PRESETS, MembraneConfig, ModelParams, choose_measurement_markers,
+from .config import (FREQUENCY_MODES, METHODS, PAPER_N_MEASUREMENT, PRESETS, MembraneConfig, ModelParams, choose_measurement_markers,
                      preset, select_measurement)
 from .dynamics import MembraneDynamics, van_loan
 from .estimator import MembraneEstimator, StepReport, modal_std
 from .excitation import SlidingFourierFit, coefficients_to_state, fourier_design, oscillator_bank, state_to_coefficients
-from .frequency import dominant_omega
+from .frequency import Fundamentals, dominant_omega, find_fundamentals
 from .model import (EXCITATION_SHAPES, CollocationSystem, ModalBasis, bessel_zeros, collocation_system, disk_mesh,
                     excitation_shapes)
 from .run import FilterRecorder, FilterRun, ahead_predictions, deflection_series, lead_source_frames, run_filter
 
 __all__ = [
-    "EXCITATION_SHAPES", "METHODS", "PAPER_N_MEASUREMENT", "PRESETS", "CollocationSystem", "FilterRecorder",
+    "EXCITATION_SHAPES", "FREQUENCY_MODES", "METHODS", "PAPER_N_MEASUREMENT", "PRESETS", "CollocationSystem", "FilterRecorder",
     "FilterRun", "MembraneConfig", "MembraneDynamics", "MembraneEstimator", "ModalBasis", "ModelParams",
     "SlidingFourierFit", "StepReport", "ahead_predictions", "bessel_zeros", "choose_measurement_markers",
     "coefficients_to_state", "collocation_system", "deflection_series", "disk_mesh", "dominant_omega",
-    "excitation_shapes", "fourier_design", "lead_source_frames", "modal_std", "oscillator_bank", "preset",
+    "excitation_shapes", "find_fundamentals", "Fundamentals", "fourier_design", "lead_source_frames", "modal_std", "oscillator_bank", "preset",
     "run_filter", "select_measurement", "state_to_coefficients", "van_loan",
 ]

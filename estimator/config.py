@@ -138,7 +138,7 @@ class ModelParams:
     omega_resp: float | None = None
     frequency: str = "fixed"
     sigma_omega: float = 0.05
-    sigma_omega_rate: float = 0.0
+    sigma_omega_rate: float = 0.01
     omega_std: float = 0.05
     acquire_s: float | None = None
     omega_bin: float = 0.002
@@ -239,6 +239,15 @@ class ModelParams:
     def replace(self, **changes):
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+    def with_method(self, method: str, *, omega: float | None = None):
+        """A copy for another excitation method: the setpoint method fits one series at a fixed
+        frequency (``omega``, default the current one), so it drops tracking, acquisition and a
+        respiratory series."""
+        if method != "setpoint":
+            return self.replace(method=method)
+        return self.replace(method="setpoint", frequency="fixed", acquire_s=None, n_tr=0, omega_resp=None,
+                            omega=self.omega if omega is None else omega)
 
     def model(self) -> "ModelParams":
         """The model parameters alone (a :class:`ModelParams`, also of a :class:`MembraneConfig`)."""

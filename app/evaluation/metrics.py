@@ -110,7 +110,8 @@ def method_predictions(results: Results, horizons, *, methods=ESTIMATOR_METHODS,
     meas = np.flatnonzero(results.is_measurement)
     if model is not None:
         for method in methods:
-            cfg = make_config(results.marker_xy_mm, results.frame, meas, model.replace(method=method))
+            variant = model.replace(method=method) if method != "setpoint" else _setpoint_variant(model, results)
+            cfg = make_config(results.marker_xy_mm, results.frame, meas, variant)
             out[f"estimator ({method})"] = run_filter(cfg, results.t, results.measured_mm, horizons_s=horizons).ahead_mm
     else:  # a foreign results file: only what it holds, at its own horizons
         hs = list(results.horizons_s)
@@ -125,6 +126,15 @@ def method_predictions(results: Results, horizons, *, methods=ESTIMATOR_METHODS,
         out.update(baseline_predictions(results.t, only_meas, horizons, omega=omega,
                                         fourier_window_periods=fourier_window_periods, ar_window=ar_window))
     return out
+
+
+def _setpoint_variant(model: ModelParams, results: Results) -> ModelParams:
+    """The paper's setpoint method beside a run: one series at a fixed frequency, the run's
+    median cardiac fundamental when it tracked or found one (the setpoint fit has no tracking)."""
+    omega = model.omega
+    if results.omega_hz is not None and np.isfinite(results.omega_hz[:, 0]).any():
+        omega = 2 * np.pi * float(np.nanmedian(results.omega_hz[:, 0]))
+    return model.with_method("setpoint", omega=omega)
 
 
 @dataclass(frozen=True)

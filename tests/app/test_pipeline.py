@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from app.pipeline import excitation_omega, marker_geometry, run_tracks, with_excitation_omega
+from app.pipeline import frequency_policy, marker_geometry, read_params, run_tracks
 from estimator import ModelParams
 from formats import Tracks, save_results
 
@@ -15,14 +15,37 @@ from ..conftest import synthetic_tracks
 
 def test_excitation_frequency_policy():
     quiet = lambda *a: None  # noqa: E731
-    assert excitation_omega(1.5, hint_hz=0.7, log=quiet) == pytest.approx(2 * math.pi * 1.5)   # the option wins
-    assert excitation_omega(None, hint_hz=0.7, log=quiet) == pytest.approx(2 * math.pi * 0.7)  # then the hint
-    assert excitation_omega(None, log=quiet) is None                                            # then the model's
+    base = ModelParams(frequency="track")
+    m = frequency_policy(base, 1.5, hint_hz=0.7, acquire_s=6.0, log=quiet)     # the option wins: a start, no search
+    assert m.omega == pytest.approx(2 * math.pi * 1.5) and m.acquire_s is None
+    m = frequency_policy(base, None, hint_hz=0.7, acquire_s=6.0, log=quiet)    # else found, from the hint
+    assert m.omega == pytest.approx(2 * math.pi * 0.7) and m.acquire_s == 6.0
+    m = frequency_policy(base, None, acquire_s=None, log=quiet)                 # nothing: the model as it is
+    assert m == base
+    fitted = base.replace(omega=9.0)
+    assert frequency_policy(fitted, None, hint_hz=0.7, acquire_s=6.0, from_file=True, log=quiet) == fitted
     tracks, _, _, _ = synthetic_tracks()
     geo = marker_geometry(tracks)
-    omega = excitation_omega("auto", t=tracks.t, measured=geo.measured_mm, log=quiet)
-    assert omega / (2 * math.pi) == pytest.approx(0.9, rel=0.02)
-    assert with_excitation_omega(ModelParams(), None, log=quiet) == ModelParams()
+    m = frequency_policy(base, "auto", t=tracks.t, measured=geo.measured_mm, log=quiet)
+    assert m.omega / (2 * math.pi) == pytest.approx(0.9, rel=0.02) and m.acquire_s is None
+    with pytest.raises(ValueError, match="needs measurements"):
+        frequency_policy(base, "auto", log=quiet)
+
+
+def test_params_file_is_read_and_checked(tmp_path):
+    (tmp_path / "p.json").write_text('{"params": {"M": 1, "N": 1, "mu": 300.0}, "log_likelihood": -5.0}')
+    assert read_params(tmp_path / "p.json") == ModelParams(M=1, N=1, mu=300.0)
+    (tmp_path / "q.json").write_text('{"M": 2, "tension": 1}')
+    with pytest.raises(ValueError, match=r"q.json: unknown model parameters \['tension'\]"):
+        read_params(tmp_path / "q.json")
+    (tmp_path / "r.json").write_text('{"mu": NaN}')
+    with pytest.raises(ValueError, match="r.json: mu must be"):
+        read_params(tmp_path / "r.json")
+    (tmp_path / "s.json").write_text('{not json')
+    with pytest.raises(ValueError, match="s.json: not valid JSON"):
+        read_params(tmp_path / "s.json")
+    with pytest.raises(ValueError, match="no such parameters file"):
+        read_params(tmp_path / "absent.json")
 
 
 def test_geometry_with_and_without_a_frame_in_the_file():

@@ -49,6 +49,8 @@ def test_invalid_model_is_refused_and_the_last_kept(session):
         session.set_model(before.replace(M=3, N=5))       # 33 eigenfunctions, 24 points
     with pytest.raises(ValueError, match="method must be"):
         session.set_model(before.replace(method="magic"))
+    with pytest.raises(ValueError, match="setpoint method supports one Fourier series"):
+        session.set_model(before.replace(method="setpoint", frequency="track"))
     with pytest.raises(ValueError, match="mu must be"):
         session.set_model(before.replace(mu=-1.0))
     with pytest.raises(ValueError, match=f"only {session.n_markers} markers"):
@@ -68,7 +70,7 @@ def test_latest_change_wins(session):
     session.listeners.append(listener)
     try:
         g1 = session.set_model(session.model.replace(M=2, N=2))
-        g2 = session.set_model(session.model.replace(M=1, N=1, method="setpoint"))
+        g2 = session.set_model(session.model.with_method("setpoint").replace(M=1, N=1))
         for _ in range(100):
             if g2 in done:
                 break
