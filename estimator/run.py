@@ -273,11 +273,12 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
             est.t = float(t[done - 1])
             if status == 1:
                 est._rebin()
-            elif done == hi and t[done - 1] >= due:
+            acquiring = t[done - 1] >= due
+            if acquiring:
                 j = done
                 u = np.where(used_m[:j] if gate > 0 else offered[:j], Z[:j], np.nan)
                 est.acquire(float(t[j - 1]), t[:j], u)
-            if status == 1 or (done == hi and t[done - 1] >= due):   # recorded as the frame-by-frame path does
+            if status == 1 or acquiring:                # recorded as the frame-by-frame path does
                 states[done - 1] = est.x
                 omega[done - 1] = est.omegas[:E] / (2 * np.pi)
                 omega_std[done - 1] = est.omegas_std[:E] / (2 * np.pi)

@@ -139,5 +139,5 @@ def test_acquisition_from_a_wrong_guess():
     run = run_filter(cfg, t, u)
     late = t >= 14                                      # the acquired value is the first 6 s's mean rate
     assert np.abs(run.omega_hz[late, 0] / law(t[late]) - 1).max() < 0.01
-    k6 = int(np.searchsorted(t, 6.0))                  # causal: found at the first frame 6 s in, from those 6 s
+    k6 = int(np.flatnonzero(t - t[0] >= 6.0)[0])       # causal: found at the first frame 6 s in, from those 6 s
     assert abs(run.omega_hz[k6, 0] / law(3.0) - 1) < 0.02 and abs(run.omega_hz[k6 - 1, 0] / law(3.0) - 1) > 0.1

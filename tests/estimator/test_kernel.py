@@ -23,7 +23,9 @@ def _scenario(seed=0, F=400, method="augmented", **kw):
     return cfg, t, u
 
 
-@pytest.mark.parametrize("kw", [{}, {"gate_probability": 0.99}, {"method": "setpoint", "sigma_w": 3.0}])
+@pytest.mark.parametrize("kw", [{}, {"gate_probability": 0.99}, {"method": "setpoint", "sigma_w": 3.0},
+                                {"frequency": "track", "omega_bin": 0.0005},
+                                {"frequency": "track", "acquire_s": 4.0, "n_tr": 1, "sigma_omega_rate": 0.0}])
 def test_whole_run_equals_the_numpy_path(kw):
     cfg, t, u = _scenario(**kw)
     if "gate_probability" in kw:
@@ -31,7 +33,7 @@ def test_whole_run_equals_the_numpy_path(kw):
     a = run_filter(cfg, t, u, horizons_s=(0.05, 0.2), keep_covariance=True, backend="numba")
     b = run_filter(cfg, t, u, horizons_s=(0.05, 0.2), keep_covariance=True, backend="numpy")
     for name in ("prior_mm", "prior_std_mm", "posterior_mm", "posterior_std_mm", "ahead_mm", "states", "alpha_cov",
-                 "log_likelihood"):
+                 "log_likelihood", "omega_hz", "omega_std_hz", "omega_ref"):
         A, B = getattr(a, name), getattr(b, name)
         np.testing.assert_allclose(A, B, rtol=1e-9, atol=1e-9 * np.nanmax(np.abs(B)), err_msg=name)
     np.testing.assert_array_equal(a.used, b.used)
