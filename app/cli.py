@@ -80,6 +80,8 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
                         "file")
     g.add_argument("--omega-resp-hz", type=float, help="the respiratory fundamental to start from, Hz (with --n-tr)")
     g.add_argument("--n-tr", type=int, help="harmonics of a respiratory series N_TR (default 0: one series)")
+    g.add_argument("--n-sb", type=int, help="orders of respiratory sidebands of each cardiac harmonic (breathing's "
+                                            "modulation of the heartbeat; default 0)")
     g.add_argument("--frequency", choices=FREQUENCY_MODES, help="fixed fundamentals, or tracked by the filter "
                                                                  "(default: track)")
     g.add_argument("--acquire-s", type=_acquire_s, help="seconds of measurements in which the fundamentals are "
@@ -111,7 +113,8 @@ def _model_from_args(args) -> ModelParams:
     changes = dict(M=args.M, N=args.N, mu=args.mu, d=args.d, rho=args.rho, n_tp=args.n_tp, n_te=args.n_te,
                    excitation=args.excitation, sigma_w=args.sigma_w, sigma_v_mm=args.sigma_v,
                    sigma_theta=args.sigma_theta, method=args.method, window_s=args.window_s,
-                   gate_probability=args.gate_probability, n_tr=args.n_tr, sigma_omega=args.sigma_omega,
+                   gate_probability=args.gate_probability, n_tr=args.n_tr, n_sb=args.n_sb,
+                   sigma_omega=args.sigma_omega,
                    sigma_omega_rate=args.sigma_omega_rate)
     if args.omega_resp_hz is not None:
         if not (math.isfinite(args.omega_resp_hz) and args.omega_resp_hz > 0):

@@ -93,8 +93,12 @@ class ModelParams:
     n_tr : int
         Harmonics of a second, respiratory series in each time part (0: the paper's single
         series). Both series are oscillator states of the augmented filter.
+    n_sb : int
+        Breathing's modulation of the heartbeat: ``n_sb`` orders of respiratory sidebands
+        (``j omega +- l omega_resp``, l = 1..n_sb) of every cardiac harmonic j, as further
+        oscillator pairs (an amplitude and phase modulation at the respiratory rate).
     omega_resp : float or None
-        Respiratory fundamental, rad/s (needed when ``n_tr > 0``, unless acquired).
+        Respiratory fundamental, rad/s (needed when ``n_tr > 0`` or ``n_sb > 0``, unless acquired).
     frequency : {'fixed', 'track'}
         ``'fixed'``: the fundamentals are known constants (the paper). ``'track'``: they are
         states of the filter (an extended Kalman filter on the oscillator bank, which is
@@ -135,6 +139,7 @@ class ModelParams:
     initial_std_mm: float = 20.0
     gate_probability: float | None = None
     n_tr: int = 0
+    n_sb: int = 0
     omega_resp: float | None = None
     frequency: str = "fixed"
     sigma_omega: float = 0.05
@@ -157,7 +162,7 @@ class ModelParams:
             set_(name, float(v))
         if self.sigma_v_mm == 0:
             raise ValueError("sigma_v_mm must be > 0 (a zero measurement noise makes S singular)")
-        for name, low in (("M", 1), ("N", 0), ("n_te", 1), ("n_tp", 0), ("n_tr", 0)):
+        for name, low in (("M", 1), ("N", 0), ("n_te", 1), ("n_tp", 0), ("n_tr", 0), ("n_sb", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
@@ -194,10 +199,10 @@ class ModelParams:
             if not (_is_number(self.acquire_s) and self.acquire_s > 0):
                 raise ValueError(f"acquire_s must be a number of seconds > 0 or None, got {self.acquire_s!r}")
             set_("acquire_s", float(self.acquire_s))
-        if self.n_tr > 0 and self.omega_resp is None and self.acquire_s is None:
-            raise ValueError("n_tr > 0 needs the respiratory fundamental: give omega_resp (--omega-resp-hz) or "
-                             "acquire it from the measurements (acquire_s)")
-        if self.method == "setpoint" and (self.n_tr > 0 or self.frequency != "fixed" or self.acquire_s is not None):
+        if self.respiratory and self.omega_resp is None and self.acquire_s is None:
+            raise ValueError("n_tr > 0 or n_sb > 0 needs the respiratory fundamental: give omega_resp "
+                             "(--omega-resp-hz) or acquire it from the measurements (acquire_s)")
+        if self.method == "setpoint" and (self.respiratory or self.frequency != "fixed" or self.acquire_s is not None):
             raise ValueError("the setpoint method supports one Fourier series at a fixed, given frequency: "
                              "use method='augmented' for a respiratory series or tracked frequencies")
 
@@ -212,14 +217,19 @@ class ModelParams:
         """The fundamentals a filter starts with, rad/s: ``omega`` and ``omega_resp`` (with a
         respiratory series but no ``omega_resp`` given: :data:`RESPIRATION_GUESS` until acquired;
         without one: 0)."""
-        if self.n_tr == 0:
+        if not self.respiratory:
             return self.omega, 0.0
         return self.omega, self.omega_resp if self.omega_resp is not None else RESPIRATION_GUESS
 
     @property
     def n_freq(self) -> int:
         """Tracked fundamentals (frequency states of the filter): 0, 1 or 2."""
-        return 0 if self.frequency == "fixed" else (2 if self.n_tr > 0 else 1)
+        return 0 if self.frequency == "fixed" else (2 if self.respiratory else 1)
+
+    @property
+    def respiratory(self) -> bool:
+        """Whether breathing is part of the excitation (a series, or sidebands)."""
+        return self.n_tr > 0 or self.n_sb > 0
 
     @property
     def n_freq_states(self) -> int:
@@ -229,8 +239,8 @@ class ModelParams:
 
     @property
     def n_z(self) -> int:
-        """Oscillator states ``N_TE (1 + 2 N_TP + 2 N_TR)``."""
-        return self.n_te * (1 + 2 * self.n_tp + 2 * self.n_tr)
+        """Oscillator states ``N_TE (1 + 2 N_TP + 2 N_TR + 4 N_TP N_SB)``."""
+        return self.n_te * (1 + 2 * self.n_tp + 2 * self.n_tr + 4 * self.n_tp * self.n_sb)
 
     @property
     def setpoint_window_s(self) -> float:
@@ -246,7 +256,7 @@ class ModelParams:
         respiratory series."""
         if method != "setpoint":
             return self.replace(method=method)
-        return self.replace(method="setpoint", frequency="fixed", acquire_s=None, n_tr=0, omega_resp=None,
+        return self.replace(method="setpoint", frequency="fixed", acquire_s=None, n_tr=0, n_sb=0, omega_resp=None,
                             omega=self.omega if omega is None else omega)
 
     def model(self) -> "ModelParams":

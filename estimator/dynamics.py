@@ -78,7 +78,7 @@ class MembraneDynamics:
             self.basis, r_c, phi_c, mu=c.mu, d=c.d, rho=c.rho, excitation=c.excitation, n_te=c.n_te
         )
         self.omegas = c.omegas                               # the fundamentals of A_c
-        Omega, C = oscillator_bank(c.n_te, c.n_tp, c.omega, n_tr=c.n_tr, omega_resp=self.omegas[1])
+        Omega, C = oscillator_bank(c.n_te, c.n_tp, c.omega, n_tr=c.n_tr, n_sb=c.n_sb, omega_resp=self.omegas[1])
         self.n_ef, self.n_z = self.basis.size, Omega.shape[0]
         nb = 2 * self.n_ef
         n = nb + self.n_z
@@ -90,7 +90,7 @@ class MembraneDynamics:
         Qc[:nb, :nb] = c.sigma_w**2 * (self.colloc.B_r @ self.colloc.B_r.T)
         Qc[nb:, nb:] = c.sigma_theta**2 * np.eye(self.n_z)
         self.A_c, self.Qc, self.readout = A_c, Qc, C
-        Gc, Gr = frequency_generators(c.n_te, c.n_tp, c.n_tr)
+        Gc, Gr = frequency_generators(c.n_te, c.n_tp, c.n_tr, c.n_sb)
         self.G_omega = np.zeros((2, n, n))          # d A_c / d omega_c, d A_c / d omega_r
         self.G_omega[0, nb:, nb:], self.G_omega[1, nb:, nb:] = Gc, Gr
         self._cache: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()

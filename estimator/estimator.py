@@ -211,7 +211,7 @@ class MembraneEstimator:
         self.acquisitions: list = []                    # (t, Fundamentals) of each acquisition
         self._acq_t: list[float] = []
         self._acq_u: list[np.ndarray] = []
-        self._acquired = {"cardiac": c.acquire_s is None, "respiratory": c.acquire_s is None or c.n_tr == 0}
+        self._acquired = {"cardiac": c.acquire_s is None, "respiratory": c.acquire_s is None or not c.respiratory}
         self._last_try = -np.inf
         self._xb, self._Pb = np.empty_like(self.x), np.empty_like(self.P)   # the prior's buffers
         self.t: float | None = None
@@ -424,7 +424,7 @@ class MembraneEstimator:
         deviations (the respiratory one is 0 without a respiratory series)."""
         om = self.omega_ref.copy()
         om[: self.n_freq] += self.x[self.n_base : self.n_base + self.n_freq]
-        if self.config.n_tr == 0:
+        if not self.config.respiratory:
             om[1] = 0.0
         return om
 
@@ -603,7 +603,7 @@ class MembraneEstimator:
     def fourier_coefficients(self) -> np.ndarray:
         """Current ``theta`` of shape (N_TE, 2 N_TP + 1), ``(c, a_1, b_1, ...)`` of Eq. (10)."""
         t = 0.0 if self.t is None else self.t
-        if self.config.n_tr or self.n_freq or self.config.acquire_s is not None:
+        if self.config.respiratory or self.n_freq or self.config.acquire_s is not None:
             raise ValueError("Fourier coefficients in the paper's form exist for one series at its fixed, given "
                              "frequency only")
         return state_to_coefficients(self.x[self._nb : self.n_base], t, self.config.omega, self.config.n_te)

@@ -32,24 +32,26 @@ __all__ = [
 ]
 
 
-def oscillator_bank(n_te: int, n_tp: int, omega: float, *, n_tr: int = 0,
+def oscillator_bank(n_te: int, n_tp: int, omega: float, *, n_tr: int = 0, n_sb: int = 0,
                     omega_resp: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Generator and read-out of the oscillator bank.
 
     Each of the ``n_te`` time parts carries a constant, ``n_tp`` harmonics of the cardiac
-    fundamental ``omega`` and ``n_tr`` harmonics of the respiratory fundamental
-    ``omega_resp`` (the dual Fourier series of Richa et al., ICRA 2010):
-    ``z_i = (c_i, x_i1, y_i1, ..., x_iJ, y_iJ, x'_i1, y'_i1, ..., x'_iL, y'_iL)``.
+    fundamental ``omega``, ``n_tr`` harmonics of the respiratory fundamental ``omega_resp``
+    (the dual Fourier series of Richa et al., ICRA 2010), and for each cardiac harmonic j the
+    sidebands ``j omega + l omega_resp`` and ``j omega - l omega_resp``, l = 1..n_sb (the
+    heartbeat's modulation by breathing):
+    ``z_i = (c_i, x_i1, y_i1, ..., x_iJ, y_iJ, x'_i1, y'_i1, ..., x'_iL, y'_iL, sidebands)``.
 
     Returns
     -------
-    Omega : ndarray of shape (n_z, n_z), ``n_z = n_te (1 + 2 n_tp + 2 n_tr)``
+    Omega : ndarray of shape (n_z, n_z), ``n_z = n_te (1 + 2 n_tp + 2 n_tr + 4 n_tp n_sb)``
         ``z' = Omega z``, ``Omega = omega G_c + omega_resp G_r`` (:func:`frequency_generators`).
     C : ndarray of shape (n_te, n_z)
-        The read-out ``p = C z``.
+        The read-out ``p = C z`` (the constant and the first state of every pair).
     """
-    Gc, Gr = frequency_generators(n_te, n_tp, n_tr)
-    per = 1 + 2 * n_tp + 2 * n_tr
+    Gc, Gr = frequency_generators(n_te, n_tp, n_tr, n_sb)
+    per = 1 + 2 * n_tp + 2 * n_tr + 4 * n_tp * n_sb
     C = np.zeros((n_te, n_te * per))
     for i in range(n_te):
         o = i * per
@@ -58,21 +60,22 @@ def oscillator_bank(n_te: int, n_tp: int, omega: float, *, n_tr: int = 0,
     return omega * Gc + omega_resp * Gr, C
 
 
-def frequency_generators(n_te: int, n_tp: int, n_tr: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def frequency_generators(n_te: int, n_tp: int, n_tr: int = 0, n_sb: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """``(G_c, G_r)`` of shape (n_z, n_z): the oscillator generator per unit cardiac and
-    respiratory fundamental, ``j [[0, 1], [-1, 0]]`` on the j-th harmonic's pair (the
-    derivative of ``Omega`` with respect to each fundamental)."""
-    per = 1 + 2 * n_tp + 2 * n_tr
+    respiratory fundamental. The pair turning at ``j omega_c + l omega_r`` has ``j`` and
+    ``l`` times ``[[0, 1], [-1, 0]]`` on it (the derivatives of ``Omega`` with respect to each
+    fundamental)."""
+    pairs = [(j, 0) for j in range(1, n_tp + 1)] + [(0, j) for j in range(1, n_tr + 1)]
+    pairs += [(j, s * l) for j in range(1, n_tp + 1) for l in range(1, n_sb + 1) for s in (1, -1)]
+    per = 1 + 2 * len(pairs)
     Gc = np.zeros((n_te * per, n_te * per))
     Gr = np.zeros_like(Gc)
     for i in range(n_te):
         o = i * per
-        for j in range(1, n_tp + 1):
-            a, b = o + 2 * j - 1, o + 2 * j
-            Gc[a, b], Gc[b, a] = j, -j
-        for j in range(1, n_tr + 1):
-            a, b = o + 2 * n_tp + 2 * j - 1, o + 2 * n_tp + 2 * j
-            Gr[a, b], Gr[b, a] = j, -j
+        for q, (jc, jr) in enumerate(pairs):
+            a, b = o + 2 * q + 1, o + 2 * q + 2
+            Gc[a, b], Gc[b, a] = jc, -jc
+            Gr[a, b], Gr[b, a] = jr, -jr
     return Gc, Gr
 
 

@@ -101,7 +101,7 @@ class FilterRecorder:
         self.states = np.empty((F, est.x.size))
         self.cov = np.empty((F, est.n_ef, est.n_ef)) if keep_covariance else None
         self.meas = list(est.config.measurement)
-        E = 2 if est.config.n_tr else 1
+        E = 2 if est.config.respiratory else 1
         self.omega, self.omega_std = np.empty((F, E)), np.empty((F, E))
         self.omega_ref = np.empty((F, 2))
 
@@ -228,7 +228,7 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
     offered = np.isfinite(Z)
     if np.isinf(Z).any():
         raise ValueError("the measured deflections contain infinite values")
-    E = 2 if cfg.n_tr else 1
+    E = 2 if cfg.respiratory else 1
     prior, prior_std = np.empty((F, n_markers)), np.empty((F, n_markers))
     post, post_std = np.empty((F, n_markers)), np.empty((F, n_markers))
     used_m, rejected_m = np.zeros((F, len(meas)), bool), np.zeros((F, len(meas)), bool)
