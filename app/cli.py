@@ -114,6 +114,7 @@ def _model_from_args(args) -> ModelParams:
                    excitation=args.excitation, sigma_w=args.sigma_w, sigma_v_mm=args.sigma_v,
                    sigma_theta=args.sigma_theta, method=args.method, window_s=args.window_s,
                    gate_probability=args.gate_probability, n_tr=args.n_tr, n_sb=args.n_sb,
+                   radius_margin=args.radius_margin,
                    sigma_omega=args.sigma_omega,
                    sigma_omega_rate=args.sigma_omega_rate)
     if args.omega_resp_hz is not None:
@@ -187,11 +188,10 @@ def _cmd_run(args) -> int:
             save_tracks(args.tracks_out, run.tracks)
     else:
         tracks = load_tracks(args.input)
-        margin = {} if args.radius_margin is None else {"radius_margin": args.radius_margin}
-        measured = marker_geometry(tracks, **margin).measured_mm if args.omega_hz == "auto" else None
+        measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
         model = _frequencies(args, model, t=tracks.t, measured=measured)
         run = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
-                         n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons, **margin)
+                         n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons)
         n_frames, duration = tracks.n_frames, tracks.t[-1] - tracks.t[0]
     elapsed = time.perf_counter() - t0
     results = run.results

@@ -41,11 +41,27 @@ class MarkerGeometry:
         Membrane coordinates of each marker.
     measured_mm : ndarray of shape (F, n_markers)
         Measured deflection, NaN where the marker is missing.
+    rimless : bool
+        True when the frame was fitted to the markers (tracks without a membrane frame): its
+        radius is then a modelling choice (``ModelParams.radius_margin``).
     """
 
     frame: MembraneFrame
     xy_mm: np.ndarray
     measured_mm: np.ndarray
+    rimless: bool = False
+
+    def frame_for(self, model: ModelParams) -> MembraneFrame:
+        """The frame a model runs in: this one, or, without a rim, with the model's radius margin."""
+        if not self.rimless or model.radius_margin is None:
+            return self.frame
+        r = float(np.hypot(self.xy_mm[:, 0], self.xy_mm[:, 1]).max())
+        f = self.frame
+        return MembraneFrame(f.center_mm, f.normal, f.x_axis, model.radius_margin * max(r, 1e-6))
+
+    def config(self, measurement, model: ModelParams) -> MembraneConfig:
+        """The estimator config of ``model`` for these markers (see :func:`make_config`)."""
+        return make_config(self.xy_mm, self.frame_for(model), measurement, model)
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,7 +111,7 @@ def marker_geometry(tracks: Tracks, *, radius_margin: float = DEFAULT_RADIUS_MAR
     frame = tracks.frame if tracks.frame is not None else fit_frame_to_points(mean_pos, radius_margin=radius_margin)
     xy, _ = frame.to_membrane(mean_pos)
     _, u = frame.to_membrane(tracks.position_mm)
-    return MarkerGeometry(frame, xy, np.where(seen, u, np.nan))
+    return MarkerGeometry(frame, xy, np.where(seen, u, np.nan), rimless=tracks.frame is None)
 
 
 def make_config(xy: np.ndarray, frame: MembraneFrame, measurement, model: ModelParams) -> MembraneConfig:
@@ -181,14 +197,16 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
 
 
 def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
-               seed: int = 0, horizons_s=DEFAULT_HORIZONS_S,
-               radius_margin: float = DEFAULT_RADIUS_MARGIN) -> RunResult:
-    """``membrane run`` on tracks: frame, measurement selection, filter, results."""
-    geo = marker_geometry(tracks, radius_margin=radius_margin)
+               seed: int = 0, horizons_s=DEFAULT_HORIZONS_S) -> RunResult:
+    """``membrane run`` on tracks: frame, measurement selection, filter, results. Without a
+    membrane frame in the file, the rim radius is ``model.radius_margin`` times the farthest
+    marker's distance (default 1.25)."""
+    geo = marker_geometry(tracks)
     meas = select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
-    config = make_config(geo.xy_mm, geo.frame, meas, model)
+    config = geo.config(meas, model)
     run = run_filter(config, tracks.t, geo.measured_mm, horizons_s=horizons_s)
-    return RunResult(assemble_results(run, geo.frame, geo.xy_mm, geo.measured_mm), run, config, tracks)
+    frame = geo.frame_for(model)
+    return RunResult(assemble_results(run, frame, geo.xy_mm, geo.measured_mm), run, config, tracks)
 
 
 # ----------------------------------------------------------------------------- recordings

@@ -119,6 +119,21 @@ class ModelParams:
     omega_bin : float
         Relative width of the frequency bins of the transition tables (tracked frequencies
         between bin centres enter to first order through the filter's frequency states).
+    rest_offsets : bool
+        A static offset of each measurement marker as a filter state: its rest position off
+        the membrane's plane (a curved surface, a heart without a rim). Offset states are
+        constants with prior ``static_std_mm`` (random walks with ``sigma_static``).
+    frame_states : bool
+        A residual membrane frame as three filter states: an offset along the normal and two
+        tilts (mm at the rim), common to every marker: absorbs a rim plane found slightly off.
+    static_std_mm : float
+        Prior standard deviation of the offset and frame states, mm.
+    sigma_static : float
+        Random-walk intensity of the offset and frame states, mm per sqrt(s) (0: constants).
+    radius_margin : float or None
+        For data without a rim (tracks without a membrane frame): the membrane radius as a
+        multiple of the farthest marker's distance from the markers' centre (None: 1.25). On
+        a real heart there is no rim; this sets the modes' reach and is worth fitting.
     """
 
     M: int = 3
@@ -146,7 +161,12 @@ class ModelParams:
     sigma_omega_rate: float = 0.01
     omega_std: float = 0.05
     acquire_s: float | None = None
-    omega_bin: float = 0.002
+    omega_bin: float = 0.005
+    rest_offsets: bool = False
+    frame_states: bool = False
+    static_std_mm: float = 2.0
+    sigma_static: float = 0.0
+    radius_margin: float | None = None
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -188,13 +208,24 @@ class ModelParams:
             if not (_is_number(self.omega_resp) and self.omega_resp > 0):
                 raise ValueError(f"omega_resp must be a finite number > 0 or None, got {self.omega_resp!r}")
             set_("omega_resp", float(self.omega_resp))
-        for name in ("sigma_omega", "sigma_omega_rate", "omega_std"):
+        for name in ("rest_offsets", "frame_states"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+            set_(name, bool(getattr(self, name)))
+        if not (_is_number(self.static_std_mm) and self.static_std_mm > 0):
+            raise ValueError(f"static_std_mm must be a finite number > 0, got {self.static_std_mm!r}")
+        for name in ("sigma_omega", "sigma_omega_rate", "omega_std", "sigma_static"):
             v = getattr(self, name)
             if not (_is_number(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
             set_(name, float(v))
         if not (_is_number(self.omega_bin) and 1e-5 <= self.omega_bin <= 0.1):
             raise ValueError(f"omega_bin must be a relative width in [1e-5, 0.1], got {self.omega_bin!r}")
+        if self.radius_margin is not None:
+            if not (_is_number(self.radius_margin) and self.radius_margin > 1):
+                raise ValueError(f"radius_margin must be a number > 1 (markers inside the rim) or None, got "
+                                 f"{self.radius_margin!r}")
+            set_("radius_margin", float(self.radius_margin))
         if self.acquire_s is not None:
             if not (_is_number(self.acquire_s) and self.acquire_s > 0):
                 raise ValueError(f"acquire_s must be a number of seconds > 0 or None, got {self.acquire_s!r}")
@@ -369,6 +400,12 @@ class MembraneConfig(ModelParams):
     @property
     def n_markers(self) -> int:
         return len(self.marker_r_mm)
+
+    @property
+    def n_static(self) -> int:
+        """Static states: one offset per measurement marker (``rest_offsets``) and three frame
+        states (``frame_states``)."""
+        return (len(self.measurement) if self.rest_offsets else 0) + (3 if self.frame_states else 0)
 
     @property
     def n_cp(self) -> int:

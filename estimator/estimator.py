@@ -160,7 +160,9 @@ class MembraneEstimator:
         self.n_base = dyn.n                              # (alpha, alpha', z)
         self.n_freq = c.n_freq                           # tracked fundamentals: states after z ...
         self.n_rate = c.n_freq if c.sigma_omega_rate > 0 else 0     # ... and their rates after them
-        self.n_state = self.n_base + self.n_freq + self.n_rate
+        self.n_static = c.n_static                       # marker offsets, residual frame: last
+        self.static_start = self.n_base + self.n_freq + self.n_rate
+        self.n_state = self.static_start + self.n_static
         self._nf = self.n_state if c.method == "augmented" else self._nb
         G = dyn.G_omega[:, self._nb:, self._nb:]
         self._Gf = np.ascontiguousarray(G[: self.n_freq])    # d Omega / d omega of the tracked ones
@@ -168,8 +170,14 @@ class MembraneEstimator:
         r, phi = np.asarray(c.marker_r_mm), np.asarray(c.marker_phi)
         # The measurement model: Eq. (7), u(r, phi) = psi(r, phi)^T alpha, at the measurement
         # points is Eq. (2), y = H x + v, with H = [Psi(r_m, phi_m), 0] (only alpha is seen).
-        self.H_markers = eigenfunctions_at(self.basis, r, phi)[0]     # (n_markers, N_EF)
-        self.H = self.H_markers[list(c.measurement)]                  # (n_measurement, N_EF)
+        self.psi_markers = eigenfunctions_at(self.basis, r, phi)[0]   # (n_markers, N_EF)
+        # With static states (marker offsets, a residual frame) the measured deflection is
+        # psi^T alpha + the marker's offset + the frame's offset and tilts: H acts on the
+        # columns (alpha, static states), ``measurement_columns``.
+        self.measurement_columns = np.concatenate([np.arange(self.n_ef),
+                                                   self.static_start + np.arange(self.n_static)])
+        self.H_markers = self._static_rows(self.psi_markers, r, phi)  # (n_markers, N_EF + n_static)
+        self.H = self.H_markers[list(c.measurement)]                  # (n_measurement, N_EF + n_static)
         self.measurement_variance = c.sigma_v_mm**2
         self.gate_threshold = kalman.gate_threshold(c.gate_probability) if c.gate_probability is not None else None
         # Setpoints, Eq. (12) solved for p: p^S = W_acc a'' + W_vel a' + W_pos a.
@@ -185,16 +193,33 @@ class MembraneEstimator:
         self._W_vel = c.d * Wp @ col.Psi
         self._W_pos = -c.mu * Wp @ col.Psi_mu
         if self.backend == "numba":
-            self._ws = kernel.Workspace(self.n_state, self._nb, self.H.shape[0], self.n_ef, self.H.shape[0])
-            self._cols = np.arange(self.n_ef)
+            nc = self.measurement_columns.size
+            self._ws = kernel.Workspace(self.n_state, self._nb, self.H.shape[0], nc, self.H.shape[0])
+            self._cols = self.measurement_columns
             self._Hc = np.ascontiguousarray(self.H)
             self._Hm = np.ascontiguousarray(self.H_markers)
             self._blocks: dict[int, tuple] = {}
             self._used = np.zeros(self.H.shape[0], bool)
             self._rejected = np.zeros(self.H.shape[0], bool)
             self._read = (np.empty(c.n_markers), np.empty(c.n_markers), kernel.Workspace(
-                self.n_state, self._nb, 1, self.n_ef, c.n_markers).G)
+                self.n_state, self._nb, 1, nc, c.n_markers).G)
         self.reset()
+
+    def _static_rows(self, psi: np.ndarray, r: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """The read-out rows ``[psi, static]`` of points: a measurement marker's own offset state,
+        and the residual frame's offset and tilts ``[1, x / a, y / a]`` at every point."""
+        c = self.config
+        rows = [psi]
+        if c.rest_offsets:
+            off = np.zeros((psi.shape[0], len(c.measurement)))
+            if psi.shape[0] == c.n_markers:
+                for j, m in enumerate(c.measurement):
+                    off[m, j] = 1.0
+            rows.append(off)
+        if c.frame_states:
+            a = c.radius_mm
+            rows.append(np.column_stack([np.ones(r.size), r * np.cos(phi) / a, r * np.sin(phi) / a]))
+        return np.ascontiguousarray(np.hstack(rows))
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -204,7 +229,7 @@ class MembraneEstimator:
         force = c.initial_std_mm * c.mu * self.basis.k[0] ** 2
         self.omega_ref = np.array(c.omegas)
         std = np.concatenate([np.full(self.n_ef, c.initial_std_mm), c.initial_std_mm * w, np.full(self.n_z, force),
-                              self._frequency_prior_std()])
+                              self._frequency_prior_std(), np.full(self.n_static, c.static_std_mm)])
         self._prior_std = std
         self.x = np.zeros(self.n_state)
         self.P = np.diag(std[: self._nf] ** 2)
@@ -286,9 +311,9 @@ class MembraneEstimator:
         if hit is None:
             Phi, Q = self.dynamics.discretize(dt, self._omegas())
             Bd, C, D = kernel.kernel_blocks(Phi, self._nb)
-            if self.n_freq:
+            if self.n_state > self.n_base:
                 nf, nz = self.n_state - self.n_base, self.n_z
-                F_f, Q_f = self._frequency_dynamics(dt)
+                F_f, Q_f = self._extra_dynamics(dt)
                 C = np.ascontiguousarray(np.hstack([C, np.zeros((self._nb, nf))]))
                 D = np.block([[D, np.zeros((nz, nf))], [np.zeros((nf, nz)), F_f]])
                 Q = np.block([[Q, np.zeros((self.n_base, nf))], [np.zeros((nf, self.n_base)), Q_f]])
@@ -330,22 +355,37 @@ class MembraneEstimator:
                       [qa * dt**2 / 2 * np.eye(nf), qa * dt * np.eye(nf)]])
         return F, Q
 
+    def _extra_dynamics(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Transition and noise of the states after the model's: the frequency states, then the
+        static states (constants, or random walks of ``sigma_static``)."""
+        n_s = self.n_static
+        F, Q = self._frequency_dynamics(dt) if self.n_freq else (np.zeros((0, 0)), np.zeros((0, 0)))
+        if not n_s:
+            return F, Q
+        qs = self.config.sigma_static**2 * dt
+        k = F.shape[0]
+        F2, Q2 = np.eye(k + n_s), np.zeros((k + n_s, k + n_s))
+        F2[:k, :k], Q2[:k, :k] = F, Q
+        Q2[k:, k:] = qs * np.eye(n_s)
+        return F2, Q2
+
     def _dense_transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """``(Phi, Q)`` of the whole state (the numpy path): the model's, extended by the
-        frequency states and their Jacobian columns."""
+        frequency states (and their Jacobian columns) and the static states."""
         Phi, Q = self.dynamics.discretize(dt, self._omegas())
-        if not self.n_freq:
+        if self.n_state == self.n_base:
             return Phi, Q
         n, nb, nz = self.n_state, self._nb, self.n_z
         nf = n - self.n_base
-        F_f, Q_f = self._frequency_dynamics(dt)
+        F_f, Q_f = self._extra_dynamics(dt)
         Phi_x = np.zeros((n, n))
         Phi_x[: self.n_base, : self.n_base] = Phi
         Phi_x[self.n_base :, self.n_base :] = F_f
-        D = np.zeros((nz + nf, nz + nf))
-        D[:nz, :nz] = Phi[nb:, nb:]
-        self.fill_frequency_columns(D, dt, self.x)
-        Phi_x[nb : self.n_base, self.n_base :] = D[:nz, nz:]
+        if self.n_freq:
+            D = np.zeros((nz + nf, nz + nf))
+            D[:nz, :nz] = Phi[nb:, nb:]
+            self.fill_frequency_columns(D, dt, self.x)
+            Phi_x[nb : self.n_base, self.n_base :] = D[:nz, nz:]
         Q_x = np.zeros((n, n))
         Q_x[: self.n_base, : self.n_base] = Q
         Q_x[self.n_base :, self.n_base :] = Q_f
@@ -396,8 +436,8 @@ class MembraneEstimator:
                 raise np.linalg.LinAlgError(kalman.NOT_POSITIVE_DEFINITE)
             used, rejected = self._used.copy(), self._rejected.copy()
         else:
-            x, P, inn = kalman.update(x_prior, P_prior, u, self.H, self.measurement_variance, offered=offered,
-                                      gate=self.gate_threshold)
+            x, P, inn = kalman.update(x_prior, P_prior, u, self._H_numpy(), self.measurement_variance,
+                                      offered=offered, gate=self.gate_threshold)
             used, rejected, ll, nis = inn.used, inn.rejected, inn.log_likelihood, inn.nis
         if self._fit is not None:
             self._reconstruct_excitation(x, t)
@@ -514,7 +554,7 @@ class MembraneEstimator:
             self.P[nb:, :] = 0.0
             self.P[:, nb:] = 0.0
             std = self._prior_std.copy()
-            std[self.n_base :] = self._frequency_prior_std()
+            std[self.n_base : self.static_start] = self._frequency_prior_std()
             idx = np.arange(nb, self._nf)
             self.P[idx, idx] = std[nb : self._nf] ** 2
         self._cached = None
@@ -547,20 +587,33 @@ class MembraneEstimator:
             x, P = self._prior(self._check_time(t))
             mean, std, G = self._read
             ws = self._ws
-            kernel.readout(x, P, self._Hm, self._cols, mean, std, G, ws.iw, ws.dw, ws.ch)
+            kernel.readout(x, P, self._Hm, self._cols, mean, std, G, ws.Pcc, ws.iw, ws.dw, ws.ch)
             return mean.copy(), std.copy()
         return self.deflection_at(self.H_markers, t, return_std=return_std)
 
-    def deflection_at(self, psi: np.ndarray, t: float | None = None, *, return_std: bool = True):
-        """Deflection for precomputed eigenfunction rows ``psi`` (P, N_EF) (see ``basis.values``)."""
+    def _H_numpy(self) -> np.ndarray:
+        """H for the numpy path's update (which acts on the leading states): on ``alpha`` alone,
+        or dense over the filter's states when there are static states."""
+        if not self.n_static:
+            return self.H
+        Hd = np.zeros((self.H.shape[0], self._nf))
+        Hd[:, self.measurement_columns] = self.H
+        return Hd
+
+    def deflection_at(self, rows: np.ndarray, t: float | None = None, *, return_std: bool = True):
+        """Deflection for precomputed read-out rows: eigenfunction values ``psi`` (P, N_EF) (see
+        ``basis.values``: the membrane's deflection, Eq. (7)), or rows of :attr:`H_markers`
+        (P, N_EF + n_static: the deflection a marker's measurement would show)."""
         if t is None:
             x, P = self.x, self.P
         else:
             x, P = self._prior(self._check_time(t))
-        mean = psi @ x[: self.n_ef]
+        rows = np.asarray(rows)
+        cols = self.measurement_columns if rows.shape[-1] == self.measurement_columns.size else np.arange(self.n_ef)
+        mean = rows @ x[cols]
         if not return_std:
             return mean
-        return mean, modal_std(psi, P[: self.n_ef, : self.n_ef])
+        return mean, modal_std(rows, P[np.ix_(cols, cols)])
 
     def deflection(self, r, phi, t: float | None = None):
         """Deflection mean and standard deviation at points ``(r, phi)``, Eq. (7).

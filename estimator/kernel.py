@@ -116,6 +116,7 @@ class Workspace:
         self.y = np.empty(max(m_all, 1))
         self.idx = np.empty(max(m_all, 1), np.int64)
         self.G = np.empty((max(n_out, 1), n_cols))
+        self.Pcc = np.empty((n_cols, n_cols))
         self.iw = np.empty(8, np.int32)
         self.dw = np.empty(4)
         self.ch = np.frombuffer(b"NTLUR", np.uint8).copy()   # the BLAS characters, by index
@@ -123,7 +124,7 @@ class Workspace:
     def args(self):
         """The scratch arrays in the order :func:`run` takes them (from ``Dk`` on)."""
         return (self.Dk, self.U, self.V, self.T, self.Pg, self.xg, self.Wt, self.Hs, self.Pc, self.S, self.y,
-                self.idx, self.G, self.iw, self.dw, self.ch)
+                self.idx, self.G, self.Pcc, self.iw, self.dw, self.ch)
 
 
 _N, _T, _L, _U, _R = 0, 1, 2, 3, 4   # indices into Workspace.ch
@@ -390,18 +391,23 @@ if HAVE_NUMBA:
         return m, -0.5 * (nis + 2.0 * logdet + m * LOG_2PI), nis
 
     @njit(cache=True, fastmath=_FM)
-    def readout(x, P, Hm, cols, mean, std, G, iw, dw, ch):  # pragma: no cover - compiled
-        """Deflection mean ``Hm x[cols]`` and its standard deviation at the points (rows of ``Hm``);
-        ``cols`` must be a contiguous range (``alpha``)."""
+    def readout(x, P, Hm, cols, mean, std, G, Pcc, iw, dw, ch):  # pragma: no cover - compiled
+        """Deflection mean ``Hm x[cols]`` and its standard deviation at the points (rows of ``Hm``)."""
         K, nc = Hm.shape
-        c0 = cols[0]
         for k in range(K):
             s = 0.0
             for c in range(nc):
                 s += Hm[k, c] * x[cols[c]]
             mean[k] = s
-        # G (K x nc) = Hm P_cc (columns cols contiguous from c0: the kernel's layout)
-        _gemm(ch, _N, _N, nc, K, nc, 1.0, P[c0:, c0:], P.shape[1], Hm, nc, 0.0, G, nc, iw, dw)
+        c0 = cols[0]
+        if cols[nc - 1] - c0 == nc - 1:                 # contiguous columns: P's block in place
+            _gemm(ch, _N, _N, nc, K, nc, 1.0, P[c0:, c0:], P.shape[1], Hm, nc, 0.0, G, nc, iw, dw)
+        else:
+            for a in range(nc):
+                pa = P[cols[a]]
+                for b in range(nc):
+                    Pcc[a, b] = pa[cols[b]]
+            _gemm(ch, _N, _N, nc, K, nc, 1.0, Pcc, nc, Hm, nc, 0.0, G, nc, iw, dw)
         for k in range(K):
             v = 0.0
             for c in range(nc):
@@ -412,7 +418,7 @@ if HAVE_NUMBA:
     @njit(cache=True)
     def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, half_bin, H, cols, r_var, gate,
             Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, omega, omega_std, k0,
-            k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, iw, dw, ch):  # pragma: no cover - compiled
+            k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc, iw, dw, ch):  # pragma: no cover - compiled
         """Frames ``k0 .. k1 - 1`` of a run: predict with table entry ``step[k]`` (none where
         ``step[k] < 0``, the first frame), read out the prior, update, read out the posterior,
         record.
@@ -426,7 +432,6 @@ if HAVE_NUMBA:
         Returns ``(k, status)``: frames done up to ``k`` (exclusive); status 0 when ``k1`` was
         reached, 1 for a rebin after frame ``k - 1``, 2 when the innovation covariance lost
         positive definiteness at frame ``k``."""
-        nc = Hm.shape[1]
         keep_cov = cov.shape[0] == Z.shape[0]
         n_freq = Gf.shape[0]
         nz = Gf.shape[1]
@@ -457,20 +462,20 @@ if HAVE_NUMBA:
                     predict(x, P, nf, Bds[s], Cs[s], Dk, Qs[s], U, V, T, Pg, xg, iw, dw, ch)
                 else:
                     predict(x, P, nf, Bds[s], Cs[s], Ds[s], Qs[s], U, V, T, Pg, xg, iw, dw, ch)
-            readout(x, P, Hm, rcols, prior[k], prior_std[k], G, iw, dw, ch)
+            readout(x, P, Hm, rcols, prior[k], prior_std[k], G, Pcc, iw, dw, ch)
             m, lk, nk = update(x, P, nf, Z[k], offered[k], H, cols, r_var, gate, used[k], rejected[k], Wt, Hs, Pc,
                                S, y, idx, iw, dw, ch)
             if m < 0:
                 return k, 2
             ll[k] = lk
             nis[k] = nk
-            readout(x, P, Hm, rcols, post[k], post_std[k], G, iw, dw, ch)
+            readout(x, P, Hm, rcols, post[k], post_std[k], G, Pcc, iw, dw, ch)
             for i in range(x.shape[0]):
                 states[k, i] = x[i]
             if keep_cov:
-                for a in range(nc):
-                    for b in range(nc):
-                        cov[k, a, b] = P[rcols[a], rcols[b]]
+                for a in range(cov.shape[1]):
+                    for b in range(cov.shape[1]):
+                        cov[k, a, b] = P[a, b]
             rebin = False
             for f in range(omega.shape[1]):
                 if f < n_freq:

@@ -236,10 +236,10 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
     states = np.empty((F, est.n_state))
     cov = np.empty((F if keep_covariance else 0, est.n_ef, est.n_ef))
     omega, omega_std, omega_ref = np.empty((F, E)), np.empty((F, E)), np.empty((F, 2))
-    ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.n_ef, n_markers)
+    ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.measurement_columns.size, n_markers)
     x, P = est.x, est.P                      # the kernel works on the estimator's own state
     gate = 0.0 if est.gate_threshold is None else est.gate_threshold
-    H, Hm, cols = np.ascontiguousarray(est.H), np.ascontiguousarray(est.H_markers), np.arange(est.n_ef)
+    H, Hm, cols = np.ascontiguousarray(est.H), np.ascontiguousarray(est.H_markers), est.measurement_columns
     Gf = np.ascontiguousarray(est.frequency_generators)
     keys = np.zeros(F, np.int64)
     if F > 1:
@@ -337,11 +337,14 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
                 combo = np.column_stack([keys, okeys])
                 uniq, inv = np.unique(combo, axis=0, return_inverse=True)
                 groups = [(u[0], tuple(u[1:] * 1e-9), ok[inv.ravel() == i]) for i, u in enumerate(uniq)]
-            nbase = est.n_base
+            nbase, s0 = est.n_base, est.static_start
+            static = est.H_markers[:, n_ef:]                                            # (n_markers, n_static)
             for key, om, sel in groups:
                 om = None if om is None or om == est.dynamics.omegas else om
-                G = est.dynamics.transition(key * 2e-12, om)[:n_ef].T @ est.H_markers.T    # (n_base, n_markers)
+                G = est.dynamics.transition(key * 2e-12, om)[:n_ef].T @ est.psi_markers.T  # (n_base, n_markers)
                 out[h, sel] = states[j[sel], :nbase] @ G
+                if static.shape[1]:                     # the static states do not move
+                    out[h, sel] += states[j[sel], s0:] @ static.T
     return out
 
 

@@ -25,7 +25,9 @@ def _scenario(seed=0, F=400, method="augmented", **kw):
 
 @pytest.mark.parametrize("kw", [{}, {"gate_probability": 0.99}, {"method": "setpoint", "sigma_w": 3.0},
                                 {"frequency": "track", "omega_bin": 0.0005},
-                                {"frequency": "track", "acquire_s": 4.0, "n_tr": 1, "sigma_omega_rate": 0.0}])
+                                {"frequency": "track", "acquire_s": 4.0, "n_tr": 1, "sigma_omega_rate": 0.0},
+                                {"frame_states": True, "rest_offsets": True, "sigma_static": 0.01},
+                                {"frame_states": True, "frequency": "track", "gate_probability": 0.999}])
 def test_whole_run_equals_the_numpy_path(kw):
     cfg, t, u = _scenario(**kw)
     if "gate_probability" in kw:

@@ -1,0 +1,378 @@
+"""Identification: the model's parameters from the data, by maximum likelihood.
+
+The filter computes the innovation log-likelihood of every update; summed over a training
+span it is the likelihood of the parameters given the measurements (the prediction-error
+decomposition of a linear-Gaussian state-space model; Schweppe 1965, Harvey 1989, ch. 3).
+:func:`fit` maximises it over the chosen free parameters:
+
+- every free parameter is optimised as its logarithm, within bounds (a factor 100 either
+  side of its start for material and noise, +-25 % for frequencies);
+- a global stage (a scrambled Sobol design over the box, ``scipy.stats.qmc``), then a local
+  one (``scipy.optimize.minimize``, L-BFGS-B) from the best few design points;
+- approximate standard errors from a central-difference Hessian of the log-likelihood at
+  the optimum (in log space, then by the delta method), AIC and BIC, and warnings where the
+  data cannot tell parameters apart (from deflections alone only ``mu / rho``, ``d / rho``
+  and ``sigma_w / rho`` are identifiable, so ``rho`` is fixed unless asked for).
+
+:func:`select_order` compares model orders (M, N, N_TP, N_TR, N_TE and the excitation
+shapes) by BIC on the training span, with the log-likelihood of the frames after it as a
+check.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields
+from typing import Callable
+
+import numpy as np
+from scipy import optimize
+from scipy.stats import qmc
+
+from .config import MembraneConfig, ModelParams
+from .run import run_filter
+
+__all__ = ["FitResult", "OrderCandidate", "fit", "log_likelihood", "select_order", "FITTABLE", "DEFAULT_FREE",
+           "OrderSelection"]
+
+#: Parameters that can be fitted (all positive: optimised as logarithms).
+FITTABLE = ("mu", "d", "rho", "sigma_w", "sigma_v_mm", "sigma_theta", "omega", "omega_resp", "sigma_omega",
+            "sigma_omega_rate", "radius_margin")
+#: What is fitted unless ``free`` says otherwise (``omega_resp`` too when the model breathes;
+#: ``sigma_omega`` too when it tracks its frequencies).
+DEFAULT_FREE = ("mu", "d", "sigma_w", "sigma_v_mm", "sigma_theta", "omega")
+_FREQUENCIES = ("omega", "omega_resp")
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """A maximum-likelihood fit.
+
+    Attributes
+    ----------
+    params : ModelParams
+        The fitted model (the other parameters as given).
+    free : tuple of str
+        The fitted parameters.
+    values, std_errors : dict of str to float
+        Each fitted value and its approximate standard error (inf where the likelihood is
+        flat in that direction), in the parameter's units.
+    log_likelihood : float
+        At the optimum, over the training span.
+    held_out_log_likelihood : float or None
+        Of the frames after the training span, per scalar measurement (None without them).
+    n_observations : int
+        Scalar measurements in the training span.
+    aic, bic : float
+    correlations : ndarray of shape (k, k)
+        Of the log-parameters, from the inverse Hessian.
+    warnings : list of str
+    n_evaluations : int
+        Likelihood evaluations (each a run of the filter over the training span).
+    seconds : float
+    interrupted : bool
+        True when the fit was stopped (Ctrl-C) and this is the best so far.
+    """
+
+    params: ModelParams
+    free: tuple[str, ...]
+    values: dict[str, float]
+    std_errors: dict[str, float]
+    log_likelihood: float
+    held_out_log_likelihood: float | None
+    n_observations: int
+    aic: float
+    bic: float
+    correlations: np.ndarray
+    warnings: list[str] = field(default_factory=list)
+    n_evaluations: int = 0
+    seconds: float = 0.0
+    interrupted: bool = False
+
+    def to_json(self) -> dict:
+        """What ``--params-out`` writes (``"params"`` is what ``--params`` reads)."""
+        return {
+            "params": {f.name: getattr(self.params, f.name) for f in fields(ModelParams)},
+            "fitted": {k: {"value": self.values[k], "std_error": _finite(self.std_errors[k])} for k in self.free},
+            "log_likelihood": self.log_likelihood, "held_out_log_likelihood_per_measurement":
+                self.held_out_log_likelihood, "n_observations": self.n_observations, "aic": self.aic,
+            "bic": self.bic, "correlations": {"order": list(self.free),
+                                              "matrix": np.round(self.correlations, 4).tolist()},
+            "warnings": self.warnings, "n_evaluations": self.n_evaluations, "seconds": round(self.seconds, 3),
+            "interrupted": self.interrupted,
+        }
+
+
+def _finite(v: float):
+    return None if not math.isfinite(v) else v
+
+
+def log_likelihood(config: MembraneConfig, t: np.ndarray, measured: np.ndarray) -> tuple[float, int]:
+    """The innovation log-likelihood of the run over these frames, and the number of scalar
+    measurements that entered it; ``-inf`` when the model breaks down on the data (a
+    transition that cannot be computed, a covariance that is not positive definite)."""
+    try:
+        run = run_filter(config, t, measured, horizons_s=())
+    except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+        return -math.inf, 0
+    ll = run.total_log_likelihood
+    return (ll if math.isfinite(ll) else -math.inf), int(run.used.sum())
+
+
+class _Objective:
+    """``-log L`` of the log-parameters, counting evaluations and keeping the best."""
+
+    def __init__(self, base: ModelParams, build, free, t, measured, progress):
+        self.base, self.build, self.free, self.t, self.measured = base, build, tuple(free), t, measured
+        self.progress = progress
+        self.n = 0
+        self.best = (math.inf, None)
+
+    def model(self, theta: np.ndarray) -> ModelParams:
+        return self.base.replace(**{name: float(np.exp(v)) for name, v in zip(self.free, theta)})
+
+    def config(self, theta: np.ndarray) -> MembraneConfig:
+        return self.build(self.model(theta))
+
+    def __call__(self, theta: np.ndarray) -> float:
+        self.n += 1
+        try:
+            cfg = self.config(theta)
+        except ValueError:
+            return 1e300
+        ll, _ = log_likelihood(cfg, self.t, self.measured)
+        value = -ll if math.isfinite(ll) else 1e300
+        if value < self.best[0]:
+            self.best = (value, np.array(theta, dtype=float))
+        if self.progress is not None:
+            self.progress(self.n, -self.best[0])
+        return value
+
+
+def _bounds(base: ModelParams, free) -> list[tuple[float, float]]:
+    out = []
+    for name in free:
+        v = getattr(base, name)
+        if v is None or not v > 0:
+            raise ValueError(f"{name} = {v!r} cannot be fitted: its start must be a positive number")
+        if name == "radius_margin":                      # the rim beyond the markers, up to 10 times as far
+            out.append((math.log(1.02), math.log(10.0)))
+            continue
+        span = math.log(1.25) if name in _FREQUENCIES else math.log(100.0)
+        out.append((math.log(v) - span, math.log(v) + span))
+    return out
+
+
+def _hessian(f: Callable, x: np.ndarray, h: float = 1e-3) -> np.ndarray:
+    """Central-difference Hessian of ``f`` at ``x`` (2 k^2 + 1 evaluations)."""
+    k = x.size
+    H = np.zeros((k, k))
+    f0 = f(x)
+    for i in range(k):
+        ei = np.zeros(k)
+        ei[i] = h
+        H[i, i] = (f(x + ei) - 2 * f0 + f(x - ei)) / h**2
+        for j in range(i):
+            ej = np.zeros(k)
+            ej[j] = h
+            H[i, j] = H[j, i] = (f(x + ei + ej) - f(x + ei - ej) - f(x - ei + ej) + f(x - ei - ej)) / (4 * h * h)
+    return H
+
+
+def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np.ndarray, measured: np.ndarray, *,
+        free=None, train_until: float | None = None, n_design: int = 16, n_local: int = 2,
+        max_evaluations: int = 600, seed: int = 0,
+        progress: Callable[[int, float], None] | None = None) -> FitResult:
+    """Maximum-likelihood fit of ``base``'s free parameters to the measurements.
+
+    Parameters
+    ----------
+    base : ModelParams
+        The model; the free parameters' values are the starts.
+    build : callable(ModelParams) -> MembraneConfig
+        The config of a model for the data's markers (``MarkerGeometry.config``: it applies
+        ``radius_margin`` to data without a rim).
+    t : ndarray of shape (F,)
+    measured : ndarray of shape (F, n_markers)
+        Deflections, NaN where missing (held-out markers are not used by the filter).
+    free : sequence of str, optional
+        Default :data:`DEFAULT_FREE`, with ``omega_resp`` when the model breathes and
+        ``sigma_omega`` when it tracks its frequencies.
+    train_until : float, optional
+        Only frames before this time (s) are used; the later ones give the held-out check.
+    n_design, n_local : int
+        Points of the global design, and local optimisations from the best of them.
+    max_evaluations : int
+        A bound on the likelihood evaluations of the local stage (each start).
+    progress : callable(n_evaluations, best_log_likelihood), optional
+
+    A KeyboardInterrupt (Ctrl-C) stops the fit: the best parameters so far are returned,
+    with ``interrupted`` set.
+    """
+    t0 = time.perf_counter()
+    t = np.asarray(t, dtype=np.float64)
+    measured = np.asarray(measured, dtype=np.float64)
+    if free is None:
+        free = list(DEFAULT_FREE)
+        if base.respiratory:
+            free.append("omega_resp")
+        if base.frequency == "track":
+            free.append("sigma_omega")
+    free = tuple(free)
+    unknown = [name for name in free if name not in FITTABLE]
+    if unknown:
+        raise ValueError(f"cannot fit {unknown}: the fittable parameters are {list(FITTABLE)}")
+    if len(set(free)) != len(free):
+        raise ValueError(f"free parameters repeat: {list(free)}")
+    if base.acquire_s is not None and any(name in _FREQUENCIES for name in free):
+        base = base.replace(acquire_s=None)             # a fitted frequency is not searched for again
+    if train_until is None:
+        train = np.ones(t.size, bool)
+    else:
+        train = t < train_until
+        if train.sum() < 10:
+            raise ValueError(f"--train-until {train_until} s leaves {int(train.sum())} frames to fit on")
+    if "radius_margin" in free and base.radius_margin is None:
+        base = base.replace(radius_margin=1.25)
+    obj = _Objective(base, build, free, t[train], measured[train], progress)
+    bounds = _bounds(base, free)
+    x0 = np.array([math.log(getattr(base, name)) for name in free])
+    interrupted = False
+    try:
+        # global stage: the start and a scrambled Sobol design over the box
+        lo, hi = np.array(bounds).T
+        design = qmc.scale(qmc.Sobol(len(free), scramble=True, seed=seed).random(max(n_design, 1)), lo, hi)
+        points = [x0, *design]
+        values = [obj(p) for p in points]
+        order = np.argsort(values)[: max(n_local, 1)]
+        for i in order:
+            optimize.minimize(obj, points[i], method="L-BFGS-B", bounds=bounds,
+                              options={"maxfun": max_evaluations, "eps": 1e-4})
+    except KeyboardInterrupt:
+        interrupted = True
+    best_value, best_x = obj.best
+    if best_x is None:
+        raise ValueError("no parameters gave a finite likelihood: the model breaks down on these data")
+    fitted_model = obj.model(best_x)
+    fitted = obj.build(fitted_model)
+    ll, n_obs = log_likelihood(fitted, t[train], measured[train])
+    # standard errors from the Hessian of -log L in log space
+    warnings = []
+    k = len(free)
+    se = {name: math.inf for name in free}
+    corr = np.full((k, k), np.nan)
+    if not interrupted:
+        try:
+            H = _hessian(obj, best_x)
+            w, V = np.linalg.eigh(0.5 * (H + H.T))
+            if np.all(w > 0):
+                cov = V @ np.diag(1 / w) @ V.T
+                sd = np.sqrt(np.diag(cov))
+                corr = cov / np.outer(sd, sd)
+                for i, name in enumerate(free):
+                    se[name] = float(sd[i] * getattr(fitted_model, name))  # delta method: d p = p d log p
+            else:
+                flat = [free[i] for i in np.flatnonzero(np.abs(V[:, np.argmin(w)]) > 0.3)]
+                warnings.append(f"the likelihood is flat or curved the wrong way along {flat}: those parameters "
+                                f"are not identifiable from these data (standard errors left infinite)")
+        except KeyboardInterrupt:
+            interrupted = True
+    if "rho" in free:
+        warnings.append("rho is fitted, but from deflections alone only mu/rho, d/rho and sigma_w/rho are "
+                        "identifiable: expect a large standard error and strong correlations")
+    elif any(name in free for name in ("mu", "d", "sigma_w")):
+        warnings.append(f"rho is fixed at {fitted.rho:g}: from deflections alone only mu/rho, d/rho and "
+                        "sigma_w/rho are identifiable")
+    for i, name in enumerate(free):
+        lo_i, hi_i = bounds[i]
+        if min(best_x[i] - lo_i, hi_i - best_x[i]) < 1e-3:
+            warnings.append(f"{name} = {getattr(fitted_model, name):.4g} is at the bound of its search range")
+        for j in range(i):
+            if np.isfinite(corr[i, j]) and abs(corr[i, j]) > 0.95:
+                warnings.append(f"{name} and {free[j]} are strongly correlated (r = {corr[i, j]:+.2f}): the data "
+                                "hardly tell them apart")
+    held = None
+    if (~train).any():
+        ll_all, n_all = log_likelihood(fitted, t, measured)
+        if n_all > n_obs and math.isfinite(ll_all):
+            held = (ll_all - ll) / (n_all - n_obs)
+    return FitResult(params=fitted_model, free=free, values={name: float(getattr(fitted_model, name)) for name in free},
+                     std_errors=se, log_likelihood=float(ll), held_out_log_likelihood=held, n_observations=n_obs,
+                     aic=float(2 * k - 2 * ll), bic=float(k * math.log(max(n_obs, 1)) - 2 * ll),
+                     correlations=corr, warnings=warnings, n_evaluations=obj.n,
+                     seconds=time.perf_counter() - t0, interrupted=interrupted)
+
+
+@dataclass(frozen=True)
+class OrderCandidate:
+    """One model order of :func:`select_order` and its fit."""
+
+    changes: dict
+    n_states: int
+    fit: FitResult | None
+    error: str | None = None
+
+    @property
+    def bic(self) -> float:
+        return self.fit.bic if self.fit is not None else math.inf
+
+
+@dataclass(frozen=True)
+class OrderSelection:
+    """The candidates of :func:`select_order`, best (lowest BIC) first, and the chosen one."""
+
+    candidates: list[OrderCandidate]
+    chosen: OrderCandidate
+
+    def to_json(self) -> dict:
+        return {"chosen": self.chosen.changes, "candidates": [
+            {"order": c.changes, "n_states": c.n_states, "bic": _finite(c.bic),
+             "aic": None if c.fit is None else c.fit.aic,
+             "log_likelihood": None if c.fit is None else c.fit.log_likelihood,
+             "held_out_log_likelihood_per_measurement": None if c.fit is None else c.fit.held_out_log_likelihood,
+             "error": c.error} for c in self.candidates]}
+
+
+def default_orders(base: ModelParams) -> list[dict]:
+    """The candidate orders: the modes (M, N), the harmonics (N_TP, N_TR when breathing) and the
+    excitation shapes (N_TE, uniform or modes)."""
+    cands = []
+    for M, N in ((1, 0), (1, 1), (2, 1), (2, 2), (3, 3)):
+        cands.append(dict(M=M, N=N))
+    for n_tp in (3, 5, 8):
+        cands.append(dict(n_tp=n_tp))
+    for n_te, exc in ((1, "uniform"), (2, "uniform"), (1, "modes"), (3, "modes")):
+        cands.append(dict(n_te=n_te, excitation=exc))
+    if base.respiratory:
+        for n_tr in (1, 2, 3):
+            cands.append(dict(n_tr=n_tr))
+    return cands
+
+
+def select_order(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np.ndarray,
+                 measured: np.ndarray, *, candidates=None, train_until: float | None = None,
+                 progress: Callable[[int, int], None] | None = None, **fit_options) -> OrderSelection:
+    """Fit each candidate order (changes of ``base``) and choose the lowest BIC on the
+    training span; candidates that cannot be built (too few collocation points) are listed
+    with their error. ``fit_options`` go to :func:`fit` (fewer design points by default)."""
+    candidates = default_orders(base) if candidates is None else candidates
+    fit_options = {"n_design": 8, "n_local": 1, "max_evaluations": 200, **fit_options}
+    out = []
+    for i, changes in enumerate(candidates):
+        if progress is not None:
+            progress(i, len(candidates))
+        try:
+            model = base.replace(**changes)
+            build(model)                                  # a candidate that cannot be built fails here
+            n_states = 2 * model.n_ef + model.n_z + model.n_freq_states
+            res = fit(model, build, t, measured, train_until=train_until, **fit_options)
+            out.append(OrderCandidate(dict(changes), n_states, res))
+        except ValueError as e:
+            out.append(OrderCandidate(dict(changes), 0, None, str(e)))
+    if progress is not None:
+        progress(len(candidates), len(candidates))
+    out.sort(key=lambda c: c.bic)
+    if not math.isfinite(out[0].bic):
+        raise ValueError("no candidate order could be fitted: " + "; ".join(f"{c.changes}: {c.error}" for c in out))
+    return OrderSelection(out, out[0])
