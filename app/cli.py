@@ -51,6 +51,12 @@ def _omega_hz(text: str):
     return v
 
 
+def _on_off(text: str) -> bool:
+    if text in ("on", "off"):
+        return text == "on"
+    raise argparse.ArgumentTypeError(f"expected 'on' or 'off', got {text!r}")
+
+
 def _acquire_s(text: str):
     if text == "off":
         return "off"
@@ -86,6 +92,10 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
                                                                  "(default: track)")
     g.add_argument("--acquire-s", type=_acquire_s, help="seconds of measurements in which the fundamentals are "
                                                          "found when --omega-hz is not given (default 6; 'off')")
+    g.add_argument("--rest-offsets", type=_on_off, help="a rest offset per measurement marker as a filter state "
+                                                         "(default: on for tracks without a membrane frame)")
+    g.add_argument("--frame-states", type=_on_off, help="a residual membrane frame (offset, two tilts) as filter "
+                                                         "states (default off)")
     g.add_argument("--sigma-omega", type=float, help="random walk of a tracked fundamental, rad/s per sqrt(s)")
     g.add_argument("--sigma-omega-rate", type=float, help="random walk of its rate, rad/s^2 per sqrt(s) (0: none)")
     g.add_argument("--n-tp", type=int, help="harmonics N_TP")
@@ -138,9 +148,12 @@ def _model_from_args(args) -> ModelParams:
     return base.replace(**changes)
 
 
-def _frequencies(args, model: ModelParams, *, hint_hz=None, t=None, measured=None) -> ModelParams:
-    from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy
+def _frequencies(args, model: ModelParams, *, hint_hz=None, t=None, measured=None, rimless=False) -> ModelParams:
+    from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy, structure_policy
 
+    if not args.params or args.rest_offsets is not None or args.frame_states is not None:
+        model = structure_policy(model, rimless=rimless and not args.params, rest_offsets=args.rest_offsets,
+                                 frame_states=args.frame_states)
     acquire = None if args.acquire_s == "off" else (args.acquire_s or DEFAULT_ACQUIRE_S)
     if model.method == "setpoint":
         acquire = None
@@ -189,7 +202,7 @@ def _cmd_run(args) -> int:
     else:
         tracks = load_tracks(args.input)
         measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
-        model = _frequencies(args, model, t=tracks.t, measured=measured)
+        model = _frequencies(args, model, t=tracks.t, measured=measured, rimless=tracks.frame is None)
         run = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
                          n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons)
         n_frames, duration = tracks.n_frames, tracks.t[-1] - tracks.t[0]
@@ -290,7 +303,7 @@ def _cmd_evaluate(args) -> int:
     else:  # a tracks file: run the estimator over it first, then score against the measurements
         tracks = load_tracks(src)
         measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
-        model = _frequencies(args, model, t=tracks.t, measured=measured)
+        model = _frequencies(args, model, t=tracks.t, measured=measured, rimless=tracks.frame is None)
         dt = float(np.median(np.diff(tracks.t)))
         results = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
                              n_measurement=args.n_measurement, seed=args.seed, horizons_s=(dt, 0.5)).results
@@ -303,6 +316,99 @@ def _cmd_evaluate(args) -> int:
     path = write_report(results, ev, args.report, title=title)
     print_table(ev)
     print(f"wrote {path}, {Path(args.report) / 'metrics.json'} and figures")
+    return 0
+
+
+def _free_list(text: str) -> list[str]:
+    names = [v.strip() for v in text.split(",") if v.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected comma-separated parameter names")
+    return names
+
+
+def _cmd_fit(args) -> int:
+    import json
+    from pathlib import Path
+
+    from estimator import select_measurement
+    from estimator.identify import fit, select_order
+    from formats import load_tracks, write_text_atomic
+    from vision.recording import Recording
+
+    from .pipeline import MarkerGeometry, marker_geometry, run_recording
+
+    out = Path(args.params_out)
+    if not out.parent.is_dir():
+        raise ValueError(f"--params-out {out}: the folder {out.parent} does not exist")
+    if out.resolve() == Path(args.input).resolve():
+        raise ValueError(f"--params-out {out} is the input file")
+    model = _model_from_args(args)
+    src = Path(args.input)
+    if src.is_dir():
+        rec = Recording(src)
+        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz)
+        print(f"{src}: tracking with the starting model (the fit uses the measured deflections)")
+        run = run_recording(rec, model, measurement_markers=args.measurement_markers,
+                            n_measurement=args.n_measurement, seed=args.seed, horizons_s=(),
+                            progress=_Progress("track"))
+        res = run.results
+        geo = MarkerGeometry(res.frame, res.marker_xy_mm, res.measured_mm, rimless=False)
+        t, meas = res.t, tuple(run.config.measurement)
+    else:
+        tracks = load_tracks(src)
+        geo = marker_geometry(tracks)
+        model = _frequencies(args, model, t=tracks.t, measured=geo.measured_mm if args.omega_hz == "auto" else None,
+                             rimless=geo.rimless)
+        meas = select_measurement(tracks.n_markers, markers=args.measurement_markers, n_measurement=args.n_measurement,
+                                  seed=args.seed)
+        t = tracks.t
+    free = args.free
+    if free is None and geo.rimless:
+        from estimator.identify import DEFAULT_FREE
+
+        free = list(DEFAULT_FREE) + (["omega_resp"] if model.respiratory else []) + (
+            ["sigma_omega"] if model.frequency == "track" else []) + ["radius_margin"]
+    build = lambda m: geo.config(meas, m)  # noqa: E731
+    selection = None
+    if args.select_order:
+        print("comparing model orders by BIC on the training span ...")
+        selection = select_order(model, build, t, geo.measured_mm, train_until=args.train_until,
+                                 progress=_Progress("orders"))
+        model = model.replace(**selection.chosen.changes)
+        print(f"chosen order: {selection.chosen.changes}")
+    t0 = time.perf_counter()
+    last = [0.0]
+
+    def progress(n, best):
+        now = time.perf_counter()
+        if now - last[0] > 0.25:
+            last[0] = now
+            sys.stderr.write(f"\rfit      {n:5d} likelihood evaluations, best log L {best:12.2f}  {now - t0:6.1f} s "
+                             "(Ctrl-C: stop with the best so far)")
+            sys.stderr.flush()
+
+    result = fit(model, build, t, geo.measured_mm, free=free, train_until=args.train_until,
+                 max_evaluations=args.max_evaluations, progress=progress)
+    sys.stderr.write("\n")
+    doc = {"input": str(src), **result.to_json(),
+           "geometry": {"radius_mm": build(result.params).radius_mm, "rimless": geo.rimless,
+                        "measurement_markers": list(meas)}}
+    if selection is not None:
+        doc["order_selection"] = selection.to_json()
+    write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
+    print(f"{'parameter':18s} {'value':>12s} {'std error':>12s}")
+    for name in result.free:
+        se = result.std_errors[name]
+        print(f"{name:18s} {result.values[name]:12.5g} {se:12.3g}" if math.isfinite(se) else
+              f"{name:18s} {result.values[name]:12.5g} {'(flat)':>12s}")
+    ho = result.held_out_log_likelihood
+    print(f"log-likelihood {result.log_likelihood:.2f} over {result.n_observations} measurements; AIC {result.aic:.1f}, "
+          f"BIC {result.bic:.1f}" + (f"; held out {ho:.3f} per measurement" if ho is not None else ""))
+    for w in result.warnings:
+        print(f"warning: {w}")
+    print(f"{result.n_evaluations} likelihood evaluations in {result.seconds:.1f} s "
+          f"({1e3 * result.seconds / max(result.n_evaluations, 1):.0f} ms each)"
+          + ("; interrupted: the best so far" if result.interrupted else "") + f"; wrote {out}")
     return 0
 
 
@@ -353,6 +459,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_options(ev)
     ev.set_defaults(func=_cmd_evaluate)
 
+    ft = sub.add_parser("fit", help="fit the model to tracks or a recording by maximum likelihood")
+    ft.add_argument("input", help="tracks .npz or recording directory")
+    ft.add_argument("--params-out", required=True, help="JSON file of the fitted parameters (what --params reads)")
+    ft.add_argument("--free", type=_free_list, help="parameters to fit, e.g. mu,d,sigma_w,sigma_v_mm,sigma_theta,omega "
+                                                    "(default those, radius_margin without a rim)")
+    ft.add_argument("--train-until", type=float, help="fit on the frames before this time, s (the rest: held out)")
+    ft.add_argument("--select-order", action="store_true", help="first choose M, N, N_TP, N_TR, N_TE and the "
+                                                                "excitation shapes by BIC")
+    ft.add_argument("--max-evaluations", type=int, default=400, help="likelihood evaluations per local search")
+    _add_model_options(ft)
+    ft.set_defaults(func=_cmd_fit)
+
     ap = sub.add_parser("app", help="the web app: play back a recording, inspect tracking, tune the model")
     ap.add_argument("recording", nargs="?", help="recording directory (default: the sample recording)")
     ap.add_argument("--port", type=int, default=8080)
@@ -369,6 +487,9 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as e:
         print(f"membrane {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"membrane {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

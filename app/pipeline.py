@@ -19,7 +19,7 @@ import numpy as np
 from estimator import FilterRun, MembraneConfig, ModelParams, dominant_omega, run_filter, select_measurement
 from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Results, Tracks, fit_frame_to_points
 
-__all__ = ["MarkerGeometry", "RunResult", "marker_geometry", "make_config", "frequency_policy", "read_params",
+__all__ = ["MarkerGeometry", "RunResult", "marker_geometry", "make_config", "frequency_policy", "structure_policy", "read_params",
            "assemble_results",
            "run_tracks", "run_recording", "recording_calibration", "track_only", "DEFAULT_HORIZONS_S",
            "DEFAULT_ACQUIRE_S"]
@@ -159,6 +159,21 @@ def frequency_policy(model: ModelParams, omega_option=None, *, hint_hz: float | 
     if acquire_s is not None and model.method == "augmented":
         model = model.replace(acquire_s=float(acquire_s))
     return model
+
+
+def structure_policy(model: ModelParams, *, rimless: bool, rest_offsets: bool | None = None,
+                     frame_states: bool | None = None) -> ModelParams:
+    """The static states a run's model has: the one place this is decided. Data without a rim
+    (tracks without a membrane frame: a heart) get a rest offset per measurement marker (their
+    rest positions are not on one plane); the user's choice (True/False) wins over this."""
+    changes = {}
+    if rest_offsets is not None:
+        changes["rest_offsets"] = bool(rest_offsets)
+    elif rimless:
+        changes["rest_offsets"] = True
+    if frame_states is not None:
+        changes["frame_states"] = bool(frame_states)
+    return model.replace(**changes) if changes else model
 
 
 def read_params(path) -> ModelParams:

@@ -31,6 +31,7 @@ from scipy import optimize
 from scipy.stats import qmc
 
 from .config import MembraneConfig, ModelParams
+from .frequency import find_fundamentals
 from .run import run_filter
 
 __all__ = ["FitResult", "OrderCandidate", "fit", "log_likelihood", "select_order", "FITTABLE", "DEFAULT_FREE",
@@ -225,14 +226,21 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         raise ValueError(f"cannot fit {unknown}: the fittable parameters are {list(FITTABLE)}")
     if len(set(free)) != len(free):
         raise ValueError(f"free parameters repeat: {list(free)}")
-    if base.acquire_s is not None and any(name in _FREQUENCIES for name in free):
-        base = base.replace(acquire_s=None)             # a fitted frequency is not searched for again
     if train_until is None:
         train = np.ones(t.size, bool)
     else:
         train = t < train_until
         if train.sum() < 10:
             raise ValueError(f"--train-until {train_until} s leaves {int(train.sum())} frames to fit on")
+    if base.acquire_s is not None and any(name in _FREQUENCIES for name in free):
+        # the frequencies were not given: they start where the training span's spectrum puts them
+        # (find_fundamentals), and, being fitted, are not searched for again during the runs
+        meas = list(build(base).measurement)
+        found = find_fundamentals(t[train], measured[train][:, meas])
+        start = {"omega": 2 * np.pi * found.cardiac_hz, "acquire_s": None}
+        if base.respiratory and found.respiratory_hz is not None:
+            start["omega_resp"] = 2 * np.pi * found.respiratory_hz
+        base = base.replace(**start)
     if "radius_margin" in free and base.radius_margin is None:
         base = base.replace(radius_margin=1.25)
     obj = _Objective(base, build, free, t[train], measured[train], progress)
@@ -266,16 +274,21 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         try:
             H = _hessian(obj, best_x)
             w, V = np.linalg.eigh(0.5 * (H + H.T))
-            if np.all(w > 0):
-                cov = V @ np.diag(1 / w) @ V.T
-                sd = np.sqrt(np.diag(cov))
+            good = w > 1e-8 * max(float(np.abs(w).max()), 1e-300)
+            # the covariance on the directions the likelihood curves (a pseudo-inverse); a parameter
+            # that leans on a flat direction has no standard error
+            cov = (V[:, good] / w[good]) @ V[:, good].T
+            flat_load = np.abs(V[:, ~good]).max(axis=1) if (~good).any() else np.zeros(k)
+            sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+            with np.errstate(invalid="ignore", divide="ignore"):
                 corr = cov / np.outer(sd, sd)
-                for i, name in enumerate(free):
-                    se[name] = float(sd[i] * getattr(fitted_model, name))  # delta method: d p = p d log p
-            else:
-                flat = [free[i] for i in np.flatnonzero(np.abs(V[:, np.argmin(w)]) > 0.3)]
-                warnings.append(f"the likelihood is flat or curved the wrong way along {flat}: those parameters "
-                                f"are not identifiable from these data (standard errors left infinite)")
+            flat = [free[i] for i in np.flatnonzero(flat_load > 0.3)]
+            for i, name in enumerate(free):
+                if name not in flat:
+                    se[name] = float(sd[i] * getattr(fitted_model, name))   # delta method: d p = p d log p
+            if flat:
+                warnings.append(f"the likelihood is flat (or curved the wrong way) along {flat}: those parameters "
+                                f"are not identifiable from these data (their standard errors are left infinite)")
         except KeyboardInterrupt:
             interrupted = True
     if "rho" in free:
@@ -289,7 +302,8 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         if min(best_x[i] - lo_i, hi_i - best_x[i]) < 1e-3:
             warnings.append(f"{name} = {getattr(fitted_model, name):.4g} is at the bound of its search range")
         for j in range(i):
-            if np.isfinite(corr[i, j]) and abs(corr[i, j]) > 0.95:
+            both = math.isfinite(se[name]) and math.isfinite(se[free[j]])
+            if both and np.isfinite(corr[i, j]) and abs(corr[i, j]) > 0.95:
                 warnings.append(f"{name} and {free[j]} are strongly correlated (r = {corr[i, j]:+.2f}): the data "
                                 "hardly tell them apart")
     held = None
