@@ -233,9 +233,11 @@ class ModelParams:
         if self.respiratory and self.omega_resp is None and self.acquire_s is None:
             raise ValueError("n_tr > 0 or n_sb > 0 needs the respiratory fundamental: give omega_resp "
                              "(--omega-resp-hz) or acquire it from the measurements (acquire_s)")
-        if self.method == "setpoint" and (self.respiratory or self.frequency != "fixed" or self.acquire_s is not None):
-            raise ValueError("the setpoint method supports one Fourier series at a fixed, given frequency: "
-                             "use method='augmented' for a respiratory series or tracked frequencies")
+        if self.method == "setpoint" and (self.respiratory or self.frequency != "fixed" or self.acquire_s is not None
+                                          or self.rest_offsets or self.frame_states):
+            raise ValueError("the setpoint method supports one Fourier series at a fixed, given frequency and no "
+                             "static states: use method='augmented' for a respiratory series, tracked frequencies, "
+                             "rest offsets or a residual frame")
 
     # derived quantities ---------------------------------------------------------------
     @property
@@ -283,11 +285,12 @@ class ModelParams:
 
     def with_method(self, method: str, *, omega: float | None = None):
         """A copy for another excitation method: the setpoint method fits one series at a fixed
-        frequency (``omega``, default the current one), so it drops tracking, acquisition and a
-        respiratory series."""
+        frequency (``omega``, default the current one), so it drops tracking, acquisition, a
+        respiratory series and static states."""
         if method != "setpoint":
             return self.replace(method=method)
         return self.replace(method="setpoint", frequency="fixed", acquire_s=None, n_tr=0, n_sb=0, omega_resp=None,
+                            rest_offsets=False, frame_states=False,
                             omega=self.omega if omega is None else omega)
 
     def model(self) -> "ModelParams":
