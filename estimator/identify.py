@@ -5,10 +5,11 @@ span it is the likelihood of the parameters given the measurements (the predicti
 decomposition of a linear-Gaussian state-space model; Schweppe 1965, Harvey 1989, ch. 3).
 :func:`fit` maximises it over the chosen free parameters:
 
-- every free parameter is optimised as its logarithm, within bounds (a factor 100 either
+- every free parameter is optimised as its logarithm, within bounds (a factor 10^4 either
   side of its start for material and noise, +-25 % for frequencies);
-- a global stage (a scrambled Sobol design over the box, ``scipy.stats.qmc``), then a local
-  one (``scipy.optimize.minimize``, L-BFGS-B) from the best few design points;
+- a global stage (a scrambled Sobol design over a factor 10 either side, ``scipy.stats.qmc``),
+  then a local one (``scipy.optimize.minimize``, Powell's method: derivative-free, for a
+  likelihood with ridges) from the best few design points;
 - approximate standard errors from a central-difference Hessian of the log-likelihood at
   the optimum (in log space, then by the delta method), AIC and BIC, and warnings where the
   data cannot tell parameters apart (from deflections alone only ``mu / rho``, ``d / rho``
@@ -151,7 +152,9 @@ class _Objective:
         return value
 
 
-def _bounds(base: ModelParams, free) -> list[tuple[float, float]]:
+def _bounds(base: ModelParams, free, factor: float = 1e4) -> list[tuple[float, float]]:
+    """Log-space bounds: ``factor`` either side of the start for material and noise (the
+    global design uses a factor 10), +-25 % for frequencies, 1.02..10 for a radius margin."""
     out = []
     for name in free:
         v = getattr(base, name)
@@ -160,7 +163,7 @@ def _bounds(base: ModelParams, free) -> list[tuple[float, float]]:
         if name == "radius_margin":                      # the rim beyond the markers, up to 10 times as far
             out.append((math.log(1.02), math.log(10.0)))
             continue
-        span = math.log(1.25) if name in _FREQUENCIES else math.log(100.0)
+        span = math.log(1.25) if name in _FREQUENCIES else math.log(factor)
         out.append((math.log(v) - span, math.log(v) + span))
     return out
 
@@ -245,18 +248,21 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         base = base.replace(radius_margin=1.25)
     obj = _Objective(base, build, free, t[train], measured[train], progress)
     bounds = _bounds(base, free)
+    design_box = _bounds(base, free, factor=10.0)
     x0 = np.array([math.log(getattr(base, name)) for name in free])
     interrupted = False
     try:
-        # global stage: the start and a scrambled Sobol design over the box
-        lo, hi = np.array(bounds).T
+        # global stage: the start and a scrambled Sobol design over a box (a factor 10 either side)
+        lo, hi = np.array(design_box).T
         design = qmc.scale(qmc.Sobol(len(free), scramble=True, seed=seed).random(max(n_design, 1)), lo, hi)
         points = [x0, *design]
         values = [obj(p) for p in points]
         order = np.argsort(values)[: max(n_local, 1)]
+        # local stage: Powell's derivative-free search within the bounds (the likelihood of these
+        # models has ridges and a rough surface on which gradient steps stalled)
         for i in order:
-            optimize.minimize(obj, points[i], method="L-BFGS-B", bounds=bounds,
-                              options={"maxfun": max_evaluations, "eps": 1e-4})
+            optimize.minimize(obj, points[i], method="Powell", bounds=bounds,
+                              options={"maxfev": max_evaluations, "xtol": 1e-3, "ftol": 1e-5})
     except KeyboardInterrupt:
         interrupted = True
     best_value, best_x = obj.best
