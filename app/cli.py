@@ -195,7 +195,7 @@ def _cmd_run(args) -> int:
         model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz)
         run = run_recording(rec, model, measurement_markers=args.measurement_markers,
                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons,
-                            progress=_Progress("run"))
+                            progress=_Progress("run"), smooth=args.smooth)
         n_frames, duration = rec.n_frames, rec.t[-1] - rec.t[0]
         if args.tracks_out:
             save_tracks(args.tracks_out, run.tracks)
@@ -204,7 +204,8 @@ def _cmd_run(args) -> int:
         measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
         model = _frequencies(args, model, t=tracks.t, measured=measured, rimless=tracks.frame is None)
         run = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
-                         n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons)
+                         n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons,
+                         smooth=args.smooth)
         n_frames, duration = tracks.n_frames, tracks.t[-1] - tracks.t[0]
     elapsed = time.perf_counter() - t0
     results = run.results
@@ -292,7 +293,8 @@ def _cmd_evaluate(args) -> int:
         model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz)
         results = run_recording(rec, model, measurement_markers=args.measurement_markers,
                                 n_measurement=args.n_measurement, seed=args.seed,
-                                horizons_s=(0.05, 0.1, 0.2, 0.5), progress=_Progress("run")).results
+                                horizons_s=(0.05, 0.1, 0.2, 0.5), progress=_Progress("run"),
+                                smooth=args.smooth).results
         Path(args.report).mkdir(parents=True, exist_ok=True)
         save_results(Path(args.report) / "results.npz", results)
         truth = rec.truth
@@ -306,7 +308,8 @@ def _cmd_evaluate(args) -> int:
         model = _frequencies(args, model, t=tracks.t, measured=measured, rimless=tracks.frame is None)
         dt = float(np.median(np.diff(tracks.t)))
         results = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
-                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=(dt, 0.5)).results
+                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=(dt, 0.5),
+                             smooth=args.smooth).results
         Path(args.report).mkdir(parents=True, exist_ok=True)
         save_results(Path(args.report) / "results.npz", results)
         title = f"Evaluation of the tracks {src.name}"
@@ -426,6 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("input", help="tracks .npz or recording directory (spec: shared/spec/recording-format.md)")
     run.add_argument("--out", required=True, help="results .npz to write")
     run.add_argument("--tracks-out", help="with a recording: also write the measured tracks here")
+    run.add_argument("--smooth", type=_on_off, default=True, help="also the RTS-smoothed deflection from all frames "
+                                                                  "(smoothed_mm; on|off, default on)")
     _add_model_options(run)
     run.set_defaults(func=_cmd_run)
 
@@ -456,6 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--report", required=True, help="directory for report.md, metrics.json and figures")
     ev.add_argument("--skip", type=float, default=3.0, help="start-up not scored, s")
     ev.add_argument("--point", type=int, help="marker shown in the deflection figure (default: a held-out one)")
+    ev.add_argument("--smooth", type=_on_off, default=True, help="smooth the run too (the 'smoothed' row; on|off)")
     _add_model_options(ev)
     ev.set_defaults(func=_cmd_evaluate)
 

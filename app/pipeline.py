@@ -195,8 +195,20 @@ def read_params(path) -> ModelParams:
     return ModelParams.from_mapping(data, source=str(p))
 
 
+def smoothed_run(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, log=print):
+    """The RTS-smoothed run (:func:`estimator.smoother.smooth`), or None with the reason logged
+    where it does not apply (the setpoint method, too long a run for memory)."""
+    from estimator.smoother import smooth
+
+    try:
+        return smooth(config, t, measured)
+    except ValueError as e:
+        log(f"not smoothed: {e}")
+        return None
+
+
 def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measured: np.ndarray, *,
-                     tracking_rejected: np.ndarray | None = None) -> Results:
+                     tracking_rejected: np.ndarray | None = None, smoothed=None) -> Results:
     """The results file of a run: the one place it is assembled."""
     cfg = run.config
     is_meas = np.zeros(cfg.n_markers, bool)
@@ -207,21 +219,24 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
         prior_std_mm=run.prior_std_mm, horizons_s=run.horizons_s, ahead_mm=run.ahead_mm,
         log_likelihood=run.log_likelihood, rejected=run.rejected, params_json=cfg.to_json(),
         posterior_std_mm=run.posterior_std_mm, used=run.used, tracking_rejected=tracking_rejected,
-        omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz,
+        omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz, nis=run.nis,
+        smoothed_mm=None if smoothed is None else smoothed.mean_mm,
+        smoothed_std_mm=None if smoothed is None else smoothed.std_mm,
     )
 
 
 def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
-               seed: int = 0, horizons_s=DEFAULT_HORIZONS_S) -> RunResult:
-    """``membrane run`` on tracks: frame, measurement selection, filter, results. Without a
-    membrane frame in the file, the rim radius is ``model.radius_margin`` times the farthest
-    marker's distance (default 1.25)."""
+               seed: int = 0, horizons_s=DEFAULT_HORIZONS_S, smooth: bool = True, log=print) -> RunResult:
+    """``membrane run`` on tracks: frame, measurement selection, filter, (smoother,) results.
+    Without a membrane frame in the file, the rim radius is ``model.radius_margin`` times the
+    farthest marker's distance (default 1.25)."""
     geo = marker_geometry(tracks)
     meas = select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
     config = geo.config(meas, model)
     run = run_filter(config, tracks.t, geo.measured_mm, horizons_s=horizons_s)
     frame = geo.frame_for(model)
-    return RunResult(assemble_results(run, frame, geo.xy_mm, geo.measured_mm), run, config, tracks)
+    sm = smoothed_run(config, tracks.t, geo.measured_mm, log=log) if smooth else None
+    return RunResult(assemble_results(run, frame, geo.xy_mm, geo.measured_mm, smoothed=sm), run, config, tracks)
 
 
 # ----------------------------------------------------------------------------- recordings
@@ -264,8 +279,10 @@ def track_only(rec, *, progress=None, log=print) -> Tracks:
 
 
 def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
-                  seed: int = 0, horizons_s=DEFAULT_HORIZONS_S, progress=None, log=print) -> RunResult:
-    """``membrane run REC``: calibration, rim and markers, model-guided tracking, estimation.
+                  seed: int = 0, horizons_s=DEFAULT_HORIZONS_S, progress=None, smooth: bool = True,
+                  log=print) -> RunResult:
+    """``membrane run REC``: calibration, rim and markers, model-guided tracking, estimation
+    (and the RTS smoother over the tracked measurements).
 
     ``model`` is used as given (see :func:`frequency_policy` for the recording's hint).
     """
@@ -301,7 +318,8 @@ def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measur
     finally:
         cv2.setNumThreads(cv2_threads)
         images.close()
+    sm = smoothed_run(config, rec.t, measured, log=log) if smooth else None
     results = assemble_results(run, frame, markers.xy_mm, measured,
-                               tracking_rejected=np.stack([f.rejected for f in frame_tracks]))
+                               tracking_rejected=np.stack([f.rejected for f in frame_tracks]), smoothed=sm)
     return RunResult(results, run, config, _tracks_from(frame, markers, rec.t, frame_tracks), frame_tracks, cal,
                      markers)

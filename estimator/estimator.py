@@ -234,6 +234,7 @@ class MembraneEstimator:
         self.x = np.zeros(self.n_state)
         self.P = np.diag(std[: self._nf] ** 2)
         self.acquisitions: list = []                    # (t, Fundamentals) of each acquisition
+        self.n_restarts = 0                             # restarts of the excitation's states
         self._acq_t: list[float] = []
         self._acq_u: list[np.ndarray] = []
         self._acquired = {"cardiac": c.acquire_s is None, "respiratory": c.acquire_s is None or not c.respiratory}
@@ -477,6 +478,20 @@ class MembraneEstimator:
             out[: self.n_freq] = np.sqrt(np.maximum(self.P[idx, idx], 0.0))
         return out
 
+    def prior(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The prediction of the filter's state to time ``t`` >= the last update: ``(x, P)``
+        (copies), what the next update at ``t`` starts from."""
+        x, P = self._prior(self._check_time(t))
+        return x.copy(), P.copy()
+
+    def transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi, Q)`` of the whole state over a step ``dt`` from the current posterior: the
+        transition the next prediction uses (with tracked frequencies, the extended filter's
+        Jacobian at the current deviations). The ``augmented`` method only."""
+        if self.config.method != "augmented":
+            raise ValueError("the transition of the whole state exists for the augmented method only")
+        return self._dense_transition(float(dt))
+
     def _rebin(self) -> None:
         """Move the reference fundamentals to the estimate when a tracked deviation leaves its
         bin (``omega_bin``, relative to the cardiac fundamental): the transition tables follow,
@@ -548,6 +563,7 @@ class MembraneEstimator:
         """New reference fundamentals: the oscillator and frequency states back to their prior
         (the filter learns the series again at the new frequencies), the modes kept."""
         self.omega_ref = np.asarray(omega_ref, dtype=np.float64)
+        self.n_restarts += 1
         nb = self._nb
         self.x[nb:] = 0.0
         if self._nf > nb:

@@ -65,6 +65,8 @@ class FilterRun:
     omega_ref : ndarray of shape (F, 2)
         The reference fundamentals of the transition at each frame, rad/s (the predictions
         ahead use them).
+    nis : ndarray of shape (F,)
+        Normalised innovation squared of each update (NaN where nothing was measured).
     """
 
     config: MembraneConfig
@@ -83,6 +85,7 @@ class FilterRun:
     omega_hz: np.ndarray | None = None
     omega_std_hz: np.ndarray | None = None
     omega_ref: np.ndarray | None = None
+    nis: np.ndarray | None = None
 
     @property
     def total_log_likelihood(self) -> float:
@@ -98,6 +101,7 @@ class FilterRecorder:
         self.post, self.post_std = np.empty((F, n)), np.empty((F, n))
         self.used, self.rejected = np.zeros((F, n), bool), np.zeros((F, n), bool)
         self.ll = np.zeros(F)
+        self.nis = np.full(F, np.nan)
         self.states = np.empty((F, est.x.size))
         self.cov = np.empty((F, est.n_ef, est.n_ef)) if keep_covariance else None
         self.meas = list(est.config.measurement)
@@ -116,6 +120,7 @@ class FilterRecorder:
         self.post[k], self.post_std[k] = est.deflection_at(est.H_markers)
         self.used[k, self.meas], self.rejected[k, self.meas] = report.used, report.rejected
         self.ll[k] = report.log_likelihood
+        self.nis[k] = report.nis
         self.states[k] = est.x
         if self.cov is not None:
             self.cov[k] = est.P[: est.n_ef, : est.n_ef]
@@ -132,7 +137,7 @@ class FilterRecorder:
                          ahead_mm=ahead_predictions(est, t, self.states, horizons, omega_ref=self.omega_ref),
                          used=self.used, rejected=self.rejected, log_likelihood=self.ll, states=self.states,
                          alpha_cov=self.cov, omega_hz=self.omega, omega_std_hz=self.omega_std,
-                         omega_ref=self.omega_ref)
+                         omega_ref=self.omega_ref, nis=self.nis)
 
 
 _THREADPOOLS = ThreadpoolController()
@@ -292,7 +297,7 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
                      ahead_mm=ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), used=used,
                      rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
-                     omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref)
+                     omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref, nis=nis)
 
 
 def _steps(step_chunk: np.ndarray, k: int, hi: int, F: int) -> np.ndarray:

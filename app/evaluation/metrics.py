@@ -26,8 +26,9 @@ from formats import Results
 from ..pipeline import make_config
 from .baselines import BASELINE_NAMES, baseline_predictions
 
-__all__ = ["ErrorStats", "HorizonScores", "Evaluation", "error_stats", "scored_frames", "reference_deflection",
-           "method_predictions", "evaluate", "DEFAULT_HORIZONS", "DEFAULT_SKIP_S", "ESTIMATOR_METHODS"]
+__all__ = ["ErrorStats", "HorizonScores", "Evaluation", "Coverage", "Consistency", "error_stats", "coverage",
+           "consistency", "scored_frames", "reference_deflection", "method_predictions", "evaluate", "DEFAULT_HORIZONS",
+           "DEFAULT_SKIP_S", "ESTIMATOR_METHODS"]
 
 DEFAULT_HORIZONS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5)  # and one frame period first
 #: The filter's start-up that is not scored, s.
@@ -65,6 +66,88 @@ def error_stats(pred: np.ndarray, ref: np.ndarray, columns: np.ndarray, rows: np
     if e.size == 0:
         return ErrorStats(None, None, None, 0)
     return ErrorStats(float(e.mean()), float(e.max()), float(np.sqrt((e**2).mean())), int(e.size))
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """How often errors fall within one and two predicted standard deviations (a calibrated
+    Gaussian: 68.3 % and 95.4 %), over ``n`` values (None when n = 0)."""
+
+    within_1sigma: float | None
+    within_2sigma: float | None
+    n: int
+
+    def to_dict(self) -> dict:
+        return {"within_1sigma": self.within_1sigma, "within_2sigma": self.within_2sigma, "n": self.n}
+
+
+def coverage(pred: np.ndarray, std: np.ndarray, ref: np.ndarray, columns: np.ndarray, rows: np.ndarray, *,
+             extra_variance: float = 0.0) -> Coverage:
+    """The coverage of ``pred +- std`` over the chosen rows (frames) and columns (markers);
+    ``extra_variance`` is added to ``std**2`` (the measurement noise, when the reference is
+    the measured deflection rather than the truth)."""
+    e = (pred - ref)[np.ix_(rows, columns)]
+    s = np.sqrt(std[np.ix_(rows, columns)] ** 2 + extra_variance)
+    ok = np.isfinite(e) & np.isfinite(s) & (s > 0)
+    if not ok.any():
+        return Coverage(None, None, 0)
+    z = np.abs(e[ok]) / s[ok]
+    return Coverage(float(np.mean(z <= 1.0)), float(np.mean(z <= 2.0)), int(ok.sum()))
+
+
+@dataclass(frozen=True, eq=False)
+class Consistency:
+    """The filter's consistency over time.
+
+    Attributes
+    ----------
+    nis : ndarray of shape (F,)
+        Normalised innovation squared of each update divided by its degrees of freedom (the
+        measurements used): 1 on average for a consistent filter (NaN where none was used).
+    nis_band : ndarray of shape (F, 2)
+        The central 95 % interval of ``chi2(m) / m`` for each frame's m.
+    nees : ndarray of shape (F,)
+        Normalised estimation error squared of the one-frame-ahead prediction at the held-out
+        markers, per marker (``mean e^2 / sigma^2``; marginal variances): 1 on average when
+        its standard deviations are right.
+    """
+
+    nis: np.ndarray
+    nis_band: np.ndarray
+    nees: np.ndarray
+
+    def summary(self, rows: np.ndarray) -> dict:
+        nis, band, nees = self.nis[rows], self.nis_band[rows], self.nees[rows]
+        ok = np.isfinite(nis)
+        okn = np.isfinite(nees)
+        return {"mean_nis_per_dof": float(nis[ok].mean()) if ok.any() else None,
+                "nis_within_95": float(np.mean((nis[ok] >= band[ok, 0]) & (nis[ok] <= band[ok, 1]))) if ok.any()
+                else None,
+                "mean_nees_per_marker": float(nees[okn].mean()) if okn.any() else None}
+
+
+def consistency(results: Results, ref: np.ndarray, *, extra_variance: float = 0.0) -> Consistency:
+    """NIS (from the results' ``nis`` and ``used``) and NEES at the held-out markers over time."""
+    from scipy.stats import chi2
+
+    F = results.t.size
+    meas, held = results.is_measurement, ~results.is_measurement
+    if results.nis is not None and results.used is not None:
+        m = results.used[:, meas].sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nis = np.where(m > 0, results.nis / np.maximum(m, 1), np.nan)
+        band = np.column_stack([chi2.ppf(0.025, np.maximum(m, 1)), chi2.ppf(0.975, np.maximum(m, 1))]) / \
+            np.maximum(m, 1)[:, None]
+    else:
+        nis, band = np.full(F, np.nan), np.full((F, 2), np.nan)
+    e2 = (results.prior_mm - ref)[:, held] ** 2
+    v = results.prior_std_mm[:, held] ** 2 + extra_variance
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = e2 / v
+    ok = np.isfinite(r)
+    n_ok = ok.sum(axis=1)
+    nees = np.where(n_ok > 0, np.where(ok, r, 0.0).sum(axis=1) / np.maximum(n_ok, 1), np.nan)
+    return Consistency(nis=nis, nis_band=band, nees=nees)
 
 
 def scored_frames(t: np.ndarray, skip_s: float = DEFAULT_SKIP_S) -> np.ndarray:
@@ -167,6 +250,14 @@ class Evaluation:
         the non-collocation points), ``prior_measurement``, ``posterior_held_out``.
     methods : dict of str to list of HorizonScores
         Per method, one entry per horizon.
+    reconstruction : dict of str to ErrorStats
+        The deflection now (horizon 0) at the held-out and measurement markers: ``filtered``
+        (the posterior) and, when the run was smoothed, ``smoothed`` (RTS, all frames).
+    calibration : dict of str to Coverage
+        Coverage of the one-frame-ahead prediction's standard deviation (``prior``) and of the
+        smoothed one, at held-out and measurement markers.
+    consistency : Consistency
+        NIS and NEES over time.
     per_marker_mean_error : ndarray of shape (n_markers,)
         Mean error one frame ahead of each marker.
     point : int
@@ -188,6 +279,9 @@ class Evaluation:
     horizons_s: tuple[float, ...]
     paper_table: dict[str, ErrorStats]
     methods: dict[str, list[HorizonScores]]
+    reconstruction: dict[str, ErrorStats]
+    calibration: dict[str, Coverage]
+    consistency: Consistency = field(repr=False)
     per_marker_mean_error: np.ndarray
     point: int
     predictions: dict[str, np.ndarray] = field(repr=False)
@@ -213,7 +307,10 @@ class Evaluation:
             "skip_s": self.skip_s, "markers": self.markers, "held_out": self.held_out,
             "measurement": self.measurement, "available_per_frame": self.available_per_frame,
             "horizons_s": list(self.horizons_s), "paper_table": {k: v.to_dict() for k, v in self.paper_table.items()},
-            "methods": methods, "per_marker_mean_error": [None if not np.isfinite(v) else float(v)
+            "methods": methods, "reconstruction": {k: v.to_dict() for k, v in self.reconstruction.items()},
+            "calibration": {k: v.to_dict() for k, v in self.calibration.items()},
+            "consistency": self.consistency.summary(self.rows),
+            "per_marker_mean_error": [None if not np.isfinite(v) else float(v)
                                                           for v in self.per_marker_mean_error],
             "point": self.point,
         }
@@ -252,6 +349,22 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
     paper = {"prior_held_out": error_stats(results.prior_mm, ref, held, rows),
              "prior_measurement": error_stats(results.prior_mm, ref, meas, rows),
              "posterior_held_out": error_stats(results.posterior_mm, ref, held, rows)}
+    recon = {"filtered_held_out": paper["posterior_held_out"],
+             "filtered_measurement": error_stats(results.posterior_mm, ref, meas, rows)}
+    # against measurements (no truth) a standard deviation of the deflection is widened by the noise
+    model = _model_of(results)
+    noise = model.sigma_v_mm**2 if (ref_name == "measured" and model is not None) else 0.0
+    held_i, meas_i = np.flatnonzero(held), np.flatnonzero(meas)
+    calib = {"prior_held_out": coverage(results.prior_mm, results.prior_std_mm, ref, held_i, rows,
+                                        extra_variance=noise),
+             "prior_measurement": coverage(results.prior_mm, results.prior_std_mm, ref, meas_i, rows,
+                                           extra_variance=noise)}
+    if results.smoothed_mm is not None:
+        recon["smoothed_held_out"] = error_stats(results.smoothed_mm, ref, held, rows)
+        recon["smoothed_measurement"] = error_stats(results.smoothed_mm, ref, meas, rows)
+        if results.smoothed_std_mm is not None:
+            calib["smoothed_held_out"] = coverage(results.smoothed_mm, results.smoothed_std_mm, ref, held_i, rows,
+                                                  extra_variance=noise)
     with np.errstate(invalid="ignore"):
         import warnings
 
@@ -262,6 +375,7 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
         reference=ref_name, frames=int(results.t.size), frames_scored=int(rows.sum()), skip_s=float(skip_s),
         markers=int(n_markers), held_out=int(held.sum()), measurement=int(meas.sum()),
         available_per_frame=float(available[rows].mean()), horizons_s=horizons, paper_table=paper, methods=table,
+        reconstruction=recon, calibration=calib, consistency=consistency(results, ref, extra_variance=noise),
         per_marker_mean_error=per_marker, point=_default_point(results) if point is None else int(point),
         predictions=preds, reference_mm=ref, rows=rows,
     )

@@ -19,7 +19,7 @@ from .baselines import BASELINE_NAMES
 from .metrics import Evaluation
 
 __all__ = ["write_report", "report_markdown", "print_table", "figure_deflection", "figure_error_vs_horizon",
-           "figure_error_map"]
+           "figure_error_map", "figure_consistency"]
 
 
 def _plt():
@@ -101,6 +101,48 @@ def figure_error_map(results: Results, ev: Evaluation) -> bytes:
     return _png(fig)
 
 
+def figure_consistency(results: Results, ev: Evaluation) -> bytes:
+    """NIS per degree of freedom and held-out NEES per marker over time (1 when consistent),
+    each with a one-second running mean, and the 95 % band of the NIS."""
+    plt = _plt()
+    c, t = ev.consistency, results.t
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    w = max(1, int(round(1.0 / dt)))
+
+    def running(v):
+        ok = np.isfinite(v)
+        num = np.convolve(np.where(ok, v, 0.0), np.ones(w), "same")
+        den = np.convolve(ok.astype(float), np.ones(w), "same")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return num / den
+
+    ax = axes[0]
+    ax.plot(t, c.nis, ".", ms=1.5, color="0.6", label="NIS / m per frame")
+    ax.plot(t, running(c.nis), color="C0", label="1 s running mean")
+    ax.fill_between(t, c.nis_band[:, 0], c.nis_band[:, 1], color="C0", alpha=0.12, label="95 % band of chi2(m)/m")
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.set_ylabel("NIS / m")
+    ax.set_yscale("log")
+    ax.legend(fontsize=7, loc="upper right")
+    ax = axes[1]
+    ax.plot(t, c.nees, ".", ms=1.5, color="0.6", label="held-out NEES per marker")
+    ax.plot(t, running(c.nees), color="C1", label="1 s running mean")
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_ylabel("NEES / marker")
+    ax.set_xlabel("t [s]")
+    ax.legend(fontsize=7, loc="upper right")
+    for a in axes:
+        a.axvspan(t[0], t[0] + ev.skip_s, color="0.9", zorder=-1)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f} %"
+
+
 def _fmt(x) -> str:
     return "n/a" if x is None else f"{x:.3f}"
 
@@ -132,9 +174,32 @@ def report_markdown(ev: Evaluation, *, title: str = "Evaluation") -> str:
               f"| same at measurement points, mean / max (mm) | - | {_fmt(p['prior_measurement'].mean)} / "
               f"{_fmt(p['prior_measurement'].max)} |",
               f"| measurement points available per frame | 15 of 30 | {ev.available_per_frame:.1f} of "
-              f"{ev.measurement} |", "",
+              f"{ev.measurement} |", ""]
+    r = ev.reconstruction
+    lines += ["## Reconstruction now (horizon 0): filtered and smoothed (mm)", "",
+              "The filtered estimate of frame k uses frames up to k; the RTS smoother uses all frames (the best "
+              "reconstruction of occluded points when the whole recording is available).", "",
+              "| estimate | held-out mean | held-out max | held-out RMS | measurement mean |",
+              "| --- | ---: | ---: | ---: | ---: |"]
+    for name in ("filtered", "smoothed"):
+        if f"{name}_held_out" in r:
+            ho, me = r[f"{name}_held_out"], r[f"{name}_measurement"]
+            lines.append(f"| {name} | {_fmt(ho.mean)} | {_fmt(ho.max)} | {_fmt(ho.rms)} | {_fmt(me.mean)} |")
+    if "smoothed_held_out" not in r:
+        lines.append("| smoothed | (not in the results file) | | | |")
+    cons = ev.consistency.summary(ev.rows)
+    lines += ["", "## Calibration of the predicted standard deviations", "",
+              "Share of errors within one and two predicted standard deviations (calibrated: 68.3 % and 95.4 %)"
+              + ("; against measurements the measurement noise is added to the variance" if ev.reference == "measured"
+                 else "") + ".", "",
+              "| prediction | within 1 sigma | within 2 sigma | values |", "| --- | ---: | ---: | ---: |"]
+    for name, cv in ev.calibration.items():
+        lines.append(f"| {name.replace('_', ' ')} | {_pct(cv.within_1sigma)} | {_pct(cv.within_2sigma)} | {cv.n} |")
+    lines += ["", f"NIS per degree of freedom: mean {_fmt(cons['mean_nis_per_dof'])} (consistent: 1), "
+              f"{_pct(cons['nis_within_95'])} of frames inside the 95 % band; held-out NEES per marker: mean "
+              f"{_fmt(cons['mean_nees_per_marker'])} (consistent: 1).", "",
               "## Figures", "", "![deflection](deflection.png)", "", "![error vs horizon](error_vs_horizon.png)", "",
-              "![error map](error_map.png)", ""]
+              "![error map](error_map.png)", "", "![consistency](consistency.png)", ""]
     return "\n".join(lines)
 
 
@@ -143,7 +208,7 @@ def write_report(results: Results, ev: Evaluation, report_dir, *, title: str = "
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
     figures = {"deflection.png": figure_deflection(results, ev), "error_vs_horizon.png": figure_error_vs_horizon(ev),
-               "error_map.png": figure_error_map(results, ev)}
+               "error_map.png": figure_error_map(results, ev), "consistency.png": figure_consistency(results, ev)}
     text = report_markdown(ev, title=title)
     write_text_atomic(out / "metrics.json", json.dumps(ev.to_json(), indent=2))
     for name, png in figures.items():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from app.evaluation.metrics import error_stats
+from app.evaluation.metrics import consistency, coverage, error_stats
 from formats import load_results
 
 from ...conftest import HEART_PHANTOM
@@ -20,16 +20,58 @@ def test_error_stats_by_hand():
     assert error_stats(pred, ref, np.array([False, False]), np.ones(3, bool)).n == 0
 
 
+def test_coverage_of_gaussian_errors_is_the_normal_cdf():
+    from scipy.stats import norm
+
+    rng = np.random.default_rng(0)
+    std = rng.uniform(0.5, 2.0, (4000, 5))
+    pred = rng.normal(0.0, std)
+    c = coverage(pred, std, np.zeros_like(pred), np.arange(5), np.ones(4000, bool))
+    p1, p2 = norm.cdf(1) - norm.cdf(-1), norm.cdf(2) - norm.cdf(-2)
+    se = np.sqrt(p1 * (1 - p1) / c.n)
+    assert c.n == 20000 and abs(c.within_1sigma - p1) < 4 * se and abs(c.within_2sigma - p2) < 0.01
+    # errors of twice the stated std: the coverage of a std half as large
+    c2 = coverage(2 * pred, std, np.zeros_like(pred), np.arange(5), np.ones(4000, bool))
+    assert abs(c2.within_1sigma - (norm.cdf(0.5) - norm.cdf(-0.5))) < 0.015
+    # the measurement noise, when added, widens the interval: sqrt(std^2 + v)
+    c3 = coverage(pred, np.zeros_like(std), np.zeros_like(pred), np.arange(5), np.ones(4000, bool),
+                  extra_variance=4.0)
+    assert c3.within_2sigma == pytest.approx(np.mean(np.abs(pred) <= 4.0))
+
+
+def test_nis_and_nees_normalisation_by_hand():
+    from types import SimpleNamespace
+
+    from scipy.stats import chi2
+
+    F = 3
+    res = SimpleNamespace(
+        t=np.arange(F) / 10.0, is_measurement=np.array([True, True, False]),
+        nis=np.array([4.0, np.nan, 3.0]), used=np.array([[True, True, False], [False, False, False],
+                                                         [True, False, False]]),
+        prior_mm=np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 1.0], [0.0, 0.0, np.nan]]),
+        prior_std_mm=np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 2.0], [1.0, 1.0, 1.0]]))
+    c = consistency(res, np.zeros((F, 3)))
+    np.testing.assert_allclose(c.nis, [2.0, np.nan, 3.0])
+    np.testing.assert_allclose(c.nis_band[0], [chi2.ppf(0.025, 2) / 2, chi2.ppf(0.975, 2) / 2])
+    np.testing.assert_allclose(c.nees, [4.0, 0.25, np.nan])
+
+
 def test_evaluate_a_recording(short_recording, tmp_path, validate_format):
     report = tmp_path / "report"
     assert main(["evaluate", str(short_recording), "--report", str(report), "--skip", "0.5"]) == 0
-    for name in ("report.md", "metrics.json", "deflection.png", "error_vs_horizon.png", "error_map.png", "results.npz"):
+    for name in ("report.md", "metrics.json", "deflection.png", "error_vs_horizon.png", "error_map.png",
+                 "consistency.png", "results.npz"):
         assert (report / name).is_file(), name
     validate_format(report / "results.npz")
     m = json.loads((report / "metrics.json").read_text())
     res = load_results(report / "results.npz")
     assert m["reference"] == "truth" and m["held_out"] == int((~res.is_measurement).sum())
     assert max(m["horizons_s"]) >= 0.5
+    # the smoothed reconstruction (all frames) is nearer the truth than the filtered one
+    rec = m["reconstruction"]
+    assert rec["smoothed_held_out"]["mean"] < rec["filtered_held_out"]["mean"]
+    assert 0 <= m["calibration"]["prior_held_out"]["within_1sigma"] <= m["calibration"]["prior_held_out"]["within_2sigma"]
     # per-point methods have nothing at held-out points
     assert m["methods"]["last value"][f"{m['horizons_s'][0]:.4f}"]["held_out"] is None
     assert m["methods"]["estimator (augmented)"][f"{m['horizons_s'][0]:.4f}"]["held_out"]["mean"] is not None

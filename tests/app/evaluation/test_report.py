@@ -20,7 +20,7 @@ def test_report_files_and_numbers(tmp_path):
     ev = evaluate(res, skip_s=1.0, baselines=False, methods=("augmented",))
     path = write_report(res, ev, tmp_path / "rep", title="A test")
     names = sorted(p.name for p in (tmp_path / "rep").iterdir())
-    assert names == ["deflection.png", "error_map.png", "error_vs_horizon.png", "metrics.json", "report.md"]
+    assert names == ["consistency.png", "deflection.png", "error_map.png", "error_vs_horizon.png", "metrics.json", "report.md"]
     for png in ("deflection.png", "error_map.png", "error_vs_horizon.png"):
         img = cv2.imread(str(tmp_path / "rep" / png))
         assert img is not None and img.shape[0] > 200

@@ -1,0 +1,156 @@
+"""Fixed-interval smoothing: every frame's state from all frames of a run (Rauch, Tung and
+Striebel 1965).
+
+The forward pass is the filter itself (the numpy path, which gives the transitions it uses);
+it keeps each frame's prior and posterior and the transition into the frame. The backward
+pass is the RTS recursion
+
+    C_k = P_k Phi_{k+1}^T (P^-_{k+1})^{-1},
+    x^s_k = x_k + C_k (x^s_{k+1} - x^-_{k+1}),
+    P^s_k = P_k + C_k (P^s_{k+1} - P^-_{k+1}) C_k^T,
+
+with ``C_k`` from a Cholesky solve (not an inverse). Missing and gated measurements need
+nothing special: they are absent from the forward pass. Where the filter restarted its
+excitation states (an acquisition of the fundamentals: a new model from that frame on) the
+run is smoothed in segments, each from its own frames.
+
+Memory: three (F, n, n) float64 arrays, ``24 F n^2`` bytes (about 100 MB for a 20 s run at
+72 fps with the paper's 53 states).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import linalg
+
+from .config import MembraneConfig
+from .estimator import MembraneEstimator, modal_std
+from .run import one_blas_thread
+
+__all__ = ["Smoothed", "smooth", "smoother_bytes", "rts_backward"]
+
+#: The default bound on the smoother's memory, bytes.
+MAX_BYTES = 2 * 1024**3
+
+
+@dataclass(frozen=True, eq=False)
+class Smoothed:
+    """A smoothed run.
+
+    Attributes
+    ----------
+    t : ndarray of shape (F,)
+    mean_mm, std_mm : ndarray of shape (F, n_markers)
+        The smoothed deflection every marker's measurement would show (with its rest offset
+        and the residual frame, when the model has them), and its standard deviation.
+    states : ndarray of shape (F, n_state)
+        Smoothed state means.
+    segments : list of (start, stop)
+        Frame ranges smoothed independently (a restart of the excitation between them).
+    """
+
+    t: np.ndarray
+    mean_mm: np.ndarray
+    std_mm: np.ndarray
+    states: np.ndarray
+    segments: list
+
+
+def smoother_bytes(n_frames: int, config: MembraneConfig) -> int:
+    """Memory the smoother of a run needs, bytes."""
+    n = MembraneEstimator(config, backend="numpy").n_state
+    return 24 * int(n_frames) * n * n
+
+
+def rts_backward(x: np.ndarray, P: np.ndarray, x_prior: np.ndarray, P_prior: np.ndarray, Phi: np.ndarray,
+                 readout=None):
+    """The RTS backward pass over one segment.
+
+    Parameters
+    ----------
+    x, P : ndarray of shape (F, n), (F, n, n)
+        Filtered (posterior) means and covariances.
+    x_prior, P_prior : ndarray of shape (F, n), (F, n, n)
+        Each frame's prior (entry 0 is not used).
+    Phi : ndarray of shape (F, n, n)
+        ``Phi[k]`` takes frame k-1's posterior to frame k's prior (entry 0 is not used).
+    readout : callable(k, x_s, P_s), optional
+        Called with each frame's smoothed mean and covariance (from the last frame back);
+        without it the smoothed covariances are returned.
+
+    Returns
+    -------
+    x_s : ndarray of shape (F, n)
+    P_s : ndarray of shape (F, n, n) or None (with ``readout``)
+    """
+    F = x.shape[0]
+    xs = x.copy()
+    Ps_all = None if readout is not None else P.copy()
+    Ps = P[F - 1].copy()
+    if readout is not None:
+        readout(F - 1, xs[F - 1], Ps)
+    for k in range(F - 2, -1, -1):
+        A = Phi[k + 1] @ P[k]                       # Phi P_k = (P_k Phi^T)^T
+        Pp = 0.5 * (P_prior[k + 1] + P_prior[k + 1].T)
+        try:
+            Ct = linalg.cho_solve(linalg.cho_factor(Pp, check_finite=False), A, check_finite=False)
+        except linalg.LinAlgError:
+            Ct = np.linalg.lstsq(Pp, A, rcond=None)[0]
+        C = Ct.T
+        xs[k] = x[k] + C @ (xs[k + 1] - x_prior[k + 1])
+        Ps = P[k] + C @ (Ps - Pp) @ Ct
+        Ps = 0.5 * (Ps + Ps.T)
+        if readout is not None:
+            readout(k, xs[k], Ps)
+        else:
+            Ps_all[k] = Ps
+    return xs, Ps_all
+
+
+def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_bytes: int = MAX_BYTES) -> Smoothed:
+    """Smooth a run over the measured deflections of every marker (NaN where missing).
+
+    A ValueError when the method is ``setpoint`` (its excitation is not a state of the
+    filter) or the smoother would need more than ``max_bytes`` of memory.
+    """
+    if config.method != "augmented":
+        raise ValueError("smoothing needs the augmented method (the setpoint method's excitation is not a state)")
+    t = np.asarray(t, dtype=np.float64)
+    measured = np.asarray(measured, dtype=np.float64)
+    F = t.size
+    if measured.shape != (F, config.n_markers):
+        raise ValueError(f"measured has shape {measured.shape}, expected (F={F}, n_markers={config.n_markers})")
+    est = MembraneEstimator(config, backend="numpy")
+    n = est.n_state
+    need = 24 * F * n * n
+    if need > max_bytes:
+        raise ValueError(f"smoothing {F} frames of {n} states needs {need / 1e9:.1f} GB (more than "
+                         f"{max_bytes / 1e9:.1f} GB): smooth shorter spans, or run without smoothing")
+    meas = list(config.measurement)
+    x, xp = np.empty((F, n)), np.empty((F, n))
+    P, Pp, Phi = np.empty((F, n, n)), np.empty((F, n, n)), np.empty((F, n, n))
+    starts = [0]
+    with one_blas_thread():
+        for k in range(F):
+            if k:
+                Phi[k] = est.transition(t[k] - t[k - 1])[0]
+            xp[k], Pp[k] = est.prior(t[k])
+            restarts = est.n_restarts
+            est.update(measured[k, meas], None, t[k])
+            if est.n_restarts != restarts and k:
+                starts.append(k)                    # a new model from this frame's posterior on
+            x[k], P[k] = est.x, est.P
+        segments = list(zip(starts, [*starts[1:], F]))
+        rows = est.H_markers
+        cols = est.measurement_columns
+        mean, std = np.empty((F, config.n_markers)), np.empty((F, config.n_markers))
+        xs = np.empty((F, n))
+        for a, b in segments:
+            def readout(k, xk, Pk, a=a):
+                mean[a + k] = rows @ xk[cols]
+                std[a + k] = modal_std(rows, Pk[np.ix_(cols, cols)])
+
+            xs[a:b] = rts_backward(x[a:b], P[a:b], xp[a:b], Pp[a:b], Phi[a:b], readout=readout)[0]
+    return Smoothed(t=t, mean_mm=mean, std_mm=std, states=xs, segments=segments)
