@@ -386,12 +386,13 @@ def _cmd_fit(args) -> int:
         now = time.perf_counter()
         if now - last[0] > 0.25:
             last[0] = now
-            sys.stderr.write(f"\rfit      {n:5d} likelihood evaluations, best log L {best:12.2f}  {now - t0:6.1f} s "
+            label = "log L" if args.objective == "innovations" else "score"
+            sys.stderr.write(f"\rfit      {n:5d} evaluations, best {label} {best:12.2f}  {now - t0:6.1f} s "
                              "(Ctrl-C: stop with the best so far)")
             sys.stderr.flush()
 
     result = fit(model, build, t, geo.measured_mm, free=free, train_until=args.train_until,
-                 max_evaluations=args.max_evaluations, progress=progress)
+                 max_evaluations=args.max_evaluations, objective=args.objective, progress=progress)
     sys.stderr.write("\n")
     doc = {"input": str(src), **result.to_json(),
            "geometry": {"radius_mm": build(result.params).radius_mm, "rimless": geo.rimless,
@@ -407,6 +408,8 @@ def _cmd_fit(args) -> int:
     ho = result.held_out_log_likelihood
     print(f"log-likelihood {result.log_likelihood:.2f} over {result.n_observations} measurements; AIC {result.aic:.1f}, "
           f"BIC {result.bic:.1f}" + (f"; held out {ho:.3f} per measurement" if ho is not None else ""))
+    if result.marker_score is not None:
+        print(f"held-out-marker log score {result.marker_score:.3f} per value (objective: {result.objective})")
     for w in result.warnings:
         print(f"warning: {w}")
     print(f"{result.n_evaluations} likelihood evaluations in {result.seconds:.1f} s "
@@ -474,6 +477,10 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--select-order", action="store_true", help="first choose M, N, N_TP, N_TR, N_TE and the "
                                                                 "excitation shapes by BIC")
     ft.add_argument("--max-evaluations", type=int, default=400, help="likelihood evaluations per local search")
+    ft.add_argument("--objective", choices=("innovations", "held-out-markers"), default="innovations",
+                    help="maximise the innovation log-likelihood (maximum likelihood, default), or the predictive "
+                         "density of measurement markers left out in turn (cross-validation over markers: better "
+                         "for vision tracks, whose markers have errors of their own; slower)")
     _add_model_options(ft)
     ft.set_defaults(func=_cmd_fit)
 

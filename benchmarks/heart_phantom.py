@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from app.evaluation.baselines import at_horizons, baseline_predictions
+from app.evaluation.metrics import coverage
 from app.pipeline import marker_geometry
 from estimator import ModelParams, dominant_omega, run_filter
 from estimator.identify import fit, select_order
@@ -131,6 +132,9 @@ def evaluate_heart_phantom(path, *, quick: bool = False) -> dict:
                                            ar_window=250).items():
         a[name] = _scores(pred, u, all4, rows)
     res["prediction"] = a
+    # calibration of the one-sample-ahead sigma against the measurements (their noise added)
+    calib = {"(a) the four points, 1 ahead": coverage(run.prior_mm, run.prior_std_mm, u, all4, rows,
+                                                       extra_variance=model_a.sigma_v_mm**2)}
     res["prediction_model"] = {"order": sel_a.chosen.changes, "fitted": fit_a.values,
                                "std_errors": fit_a.std_errors, "bic": fit_a.bic, "warnings": fit_a.warnings}
     # (b) the POI from the other three
@@ -139,6 +143,11 @@ def evaluate_heart_phantom(path, *, quick: bool = False) -> dict:
     model_b, sel_b, fit_b = _learned(geo, others, t, u, train_until, omega, quick)
     out = run_filter(geo.config(others, model_b), t, u, horizons_s=(0.0,) + horizons)
     b["membrane model (fitted)"] = _scores(out.ahead_mm, u, np.array([0]), rows)
+    calib["(b) the POI (held out), 1 ahead"] = coverage(out.prior_mm, out.prior_std_mm, u, np.array([0]), rows,
+                                                        extra_variance=model_b.sigma_v_mm**2)
+    calib["(b) the measured three, 1 ahead"] = coverage(out.prior_mm, out.prior_std_mm, u, np.array(others), rows,
+                                                        extra_variance=model_b.sigma_v_mm**2)
+    res["calibration"] = {k: v.to_dict() for k, v in calib.items()}
     old = grid_best(others, np.array([0]))
     b["membrane model (previous wave)"] = _scores(run_filter(geo.config(others, old), t, u,
                                                              horizons_s=(0.0,) + horizons).ahead_mm, u,
@@ -178,6 +187,11 @@ def format_heart_report(res: dict) -> str:
               "| method | now | " + " | ".join(f"{s} ahead" for s in steps) + " |",
               "| --- | ---: | " + " | ".join("---:" for _ in steps) + " |"]
     lines += [_row(name, sc) for name, sc in res["reconstruction"].items()]
+    lines += ["", "### Calibration of the predicted sigma on samples 600-749 (sigma_v added: scored against "
+              "measurements)", "", "| prediction | within 1 sigma (target 68 +- 5 %) | within 2 sigma (95 +- 3 %) | n |",
+              "| --- | ---: | ---: | ---: |"]
+    for name, c in res["calibration"].items():
+        lines.append(f"| {name} | {100 * c['within_1sigma']:.1f} % | {100 * c['within_2sigma']:.1f} % | {c['n']} |")
     for key, label in (("prediction_model", "(a)"), ("reconstruction_model", "(b)")):
         m = res[key]
         fitted = ", ".join(f"{k}={v:.4g}" for k, v in m["fitted"].items())

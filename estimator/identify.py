@@ -35,8 +35,8 @@ from .config import MembraneConfig, ModelParams
 from .frequency import find_fundamentals
 from .run import run_filter
 
-__all__ = ["FitResult", "OrderCandidate", "fit", "log_likelihood", "select_order", "FITTABLE", "DEFAULT_FREE",
-           "OrderSelection"]
+__all__ = ["FitResult", "OrderCandidate", "fit", "log_likelihood", "held_out_log_score", "marker_folds",
+           "select_order", "FITTABLE", "DEFAULT_FREE", "OBJECTIVES", "OrderSelection"]
 
 #: Parameters that can be fitted (all positive: optimised as logarithms).
 FITTABLE = ("mu", "d", "rho", "sigma_w", "sigma_v_mm", "sigma_theta", "omega", "omega_resp", "sigma_omega",
@@ -91,6 +91,8 @@ class FitResult:
     n_evaluations: int = 0
     seconds: float = 0.0
     interrupted: bool = False
+    objective: str = "innovations"
+    marker_score: float | None = None
 
     def to_json(self) -> dict:
         """What ``--params-out`` writes (``"params"`` is what ``--params`` reads)."""
@@ -102,7 +104,8 @@ class FitResult:
             "bic": self.bic, "correlations": {"order": list(self.free),
                                               "matrix": np.round(self.correlations, 4).tolist()},
             "warnings": self.warnings, "n_evaluations": self.n_evaluations, "seconds": round(self.seconds, 3),
-            "interrupted": self.interrupted,
+            "interrupted": self.interrupted, "objective": self.objective,
+            "held_out_marker_score_per_value": self.marker_score,
         }
 
 
@@ -122,12 +125,63 @@ def log_likelihood(config: MembraneConfig, t: np.ndarray, measured: np.ndarray) 
     return (ll if math.isfinite(ll) else -math.inf), int(run.used.sum())
 
 
-class _Objective:
-    """``-log L`` of the log-parameters, counting evaluations and keeping the best."""
+def marker_folds(measurement, n_folds: int, need: int = 1) -> list[tuple[int, ...]]:
+    """The measurement markers dealt into at least ``n_folds`` groups (interleaved in their
+    order), more when needed for the markers left in to be at least ``need`` (the model's
+    collocation points: N_EF)."""
+    meas = tuple(measurement)
+    n = len(meas)
+    if n - 1 < need:
+        raise ValueError(f"cross-validation over markers needs more than {need} measurement markers for this model "
+                         f"(N_EF = {need}); there are {n}: lower M or N, or fit the innovations")
+    k = max(2, min(int(n_folds), n))
+    while n - math.ceil(n / k) < need:
+        k += 1
+    return [meas[i::k] for i in range(k)]
 
-    def __init__(self, base: ModelParams, build, free, t, measured, progress):
+
+def held_out_log_score(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, n_folds: int = 3
+                       ) -> tuple[float, int]:
+    """Cross-validation over markers: the measurement markers dealt into folds; for each fold,
+    the filter runs on the other markers and the fold's measurements are scored by their
+    one-frame-ahead predictive density ``N(prior, prior_std^2 + sigma_v^2)`` (marginal per
+    value). Returns the summed log density and the number of values scored (``-inf`` when the
+    model breaks down). It rewards what the model is for, predicting where it measures nothing,
+    with honest standard deviations; the innovation likelihood rewards a model flexible enough
+    to follow its measured markers' own errors."""
+    total, n = 0.0, 0
+    var_v = config.sigma_v_mm**2
+    for fold in marker_folds(config.measurement, n_folds, config.n_ef):
+        rest = tuple(m for m in config.measurement if m not in fold)
+        try:
+            run = run_filter(config.replace(measurement=rest), t, measured, horizons_s=())
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+            return -math.inf, 0
+        cols = list(fold)
+        y, mean = measured[:, cols], run.prior_mm[:, cols]
+        var = run.prior_std_mm[:, cols] ** 2 + var_v
+        ok = np.isfinite(y)
+        if not ok.any():
+            continue
+        r2 = (y[ok] - mean[ok]) ** 2 / var[ok]
+        total += float(-0.5 * (r2 + np.log(2 * np.pi * var[ok])).sum())
+        n += int(ok.sum())
+    return (total if math.isfinite(total) else -math.inf), n
+
+
+#: What :func:`fit` maximises: the innovation log-likelihood of the measured markers, or the
+#: cross-validated predictive density of markers left out (:func:`held_out_log_score`).
+OBJECTIVES = ("innovations", "held-out-markers")
+
+
+class _Objective:
+    """``-log L`` (or ``-`` the held-out score) of the log-parameters, counting evaluations and
+    keeping the best."""
+
+    def __init__(self, base: ModelParams, build, free, t, measured, progress, objective="innovations", n_folds=3):
         self.base, self.build, self.free, self.t, self.measured = base, build, tuple(free), t, measured
         self.progress = progress
+        self.objective, self.n_folds = objective, n_folds
         self.n = 0
         self.best = (math.inf, None)
 
@@ -143,7 +197,10 @@ class _Objective:
             cfg = self.config(theta)
         except ValueError:
             return 1e300
-        ll, _ = log_likelihood(cfg, self.t, self.measured)
+        if self.objective == "innovations":
+            ll, _ = log_likelihood(cfg, self.t, self.measured)
+        else:
+            ll, _ = held_out_log_score(cfg, self.t, self.measured, self.n_folds)
         value = -ll if math.isfinite(ll) else 1e300
         if value < self.best[0]:
             self.best = (value, np.array(theta, dtype=float))
@@ -186,7 +243,7 @@ def _hessian(f: Callable, x: np.ndarray, h: float = 1e-3) -> np.ndarray:
 
 def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np.ndarray, measured: np.ndarray, *,
         free=None, train_until: float | None = None, n_design: int = 16, n_local: int = 2,
-        max_evaluations: int = 600, seed: int = 0,
+        max_evaluations: int = 600, seed: int = 0, objective: str = "innovations", n_folds: int = 3,
         progress: Callable[[int, float], None] | None = None) -> FitResult:
     """Maximum-likelihood fit of ``base``'s free parameters to the measurements.
 
@@ -209,7 +266,12 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         Points of the global design, and local optimisations from the best of them.
     max_evaluations : int
         A bound on the likelihood evaluations of the local stage (each start).
-    progress : callable(n_evaluations, best_log_likelihood), optional
+    objective : {'innovations', 'held-out-markers'}
+        What is maximised: the innovation log-likelihood (maximum likelihood: the standard
+        errors, AIC and BIC are the classical ones), or the cross-validated predictive density
+        of markers left out, ``n_folds`` folds (:func:`held_out_log_score`; the standard
+        errors are then from its curvature, and AIC/BIC are of the likelihood at that point).
+    progress : callable(n_evaluations, best_objective), optional
 
     A KeyboardInterrupt (Ctrl-C) stops the fit: the best parameters so far are returned,
     with ``interrupted`` set.
@@ -224,6 +286,8 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         if base.frequency == "track":
             free.append("sigma_omega")
     free = tuple(free)
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective {objective!r}: expected one of {list(OBJECTIVES)}")
     unknown = [name for name in free if name not in FITTABLE]
     if unknown:
         raise ValueError(f"cannot fit {unknown}: the fittable parameters are {list(FITTABLE)}")
@@ -246,7 +310,7 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         base = base.replace(**start)
     if "radius_margin" in free and base.radius_margin is None:
         base = base.replace(radius_margin=1.25)
-    obj = _Objective(base, build, free, t[train], measured[train], progress)
+    obj = _Objective(base, build, free, t[train], measured[train], progress, objective, n_folds)
     bounds = _bounds(base, free)
     design_box = _bounds(base, free, factor=10.0)
     x0 = np.array([math.log(getattr(base, name)) for name in free])
@@ -312,6 +376,26 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
             if both and np.isfinite(corr[i, j]) and abs(corr[i, j]) > 0.95:
                 warnings.append(f"{name} and {free[j]} are strongly correlated (r = {corr[i, j]:+.2f}): the data "
                                 "hardly tell them apart")
+    marker_score = None
+    if objective != "innovations":
+        warnings.append("the standard errors are from the curvature of the held-out-marker score, not of a "
+                        "likelihood: read them as a guide")
+        sc, n_sc = held_out_log_score(fitted, t[train], measured[train], n_folds)
+        marker_score = sc / n_sc if n_sc and math.isfinite(sc) else None
+    elif not interrupted:
+        # the check the likelihood cannot make: does the fit predict markers it does not measure
+        # better than its start? (a model flexible enough to follow its markers' own errors does not)
+        try:
+            sc, n_sc = held_out_log_score(fitted, t[train], measured[train], n_folds)
+            sc0, _ = held_out_log_score(obj.build(base), t[train], measured[train], n_folds)
+        except ValueError:                               # too few markers to leave some out
+            sc = sc0 = n_sc = None
+        if n_sc:
+            marker_score = sc / n_sc if math.isfinite(sc) else None
+            if math.isfinite(sc0) and not sc > sc0:
+                warnings.append(f"the fitted model predicts markers left out worse than its start (log score "
+                                f"{sc / n_sc:.3f} against {sc0 / n_sc:.3f} per value): the likelihood rewards "
+                                "following the measured markers' own errors; try the held-out-markers objective")
     held = None
     if (~train).any():
         ll_all, n_all = log_likelihood(fitted, t, measured)
@@ -321,7 +405,8 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
                      std_errors=se, log_likelihood=float(ll), held_out_log_likelihood=held, n_observations=n_obs,
                      aic=float(2 * k - 2 * ll), bic=float(k * math.log(max(n_obs, 1)) - 2 * ll),
                      correlations=corr, warnings=warnings, n_evaluations=obj.n,
-                     seconds=time.perf_counter() - t0, interrupted=interrupted)
+                     seconds=time.perf_counter() - t0, interrupted=interrupted, objective=objective,
+                     marker_score=marker_score)
 
 
 @dataclass(frozen=True)

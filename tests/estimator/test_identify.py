@@ -97,3 +97,34 @@ def test_rho_with_mu_is_flagged_as_not_identifiable():
     assert res.std_errors["rho"] / res.values["rho"] > 0.1            # rho alone: poorly determined
     ratio = res.values["mu"] / res.values["rho"]
     assert abs(ratio / (truth.mu / truth.rho) - 1) < 0.05            # mu / rho: well determined
+
+
+def test_marker_folds_partition_and_leave_enough_markers():
+    from estimator.identify import marker_folds
+
+    folds = marker_folds(range(30), 3, need=21)
+    assert sorted(m for f in folds for m in f) == list(range(30))
+    assert all(30 - len(f) >= 21 for f in folds) and len(folds) == 4
+    with pytest.raises(ValueError, match="needs more than 21"):
+        marker_folds(range(21), 3, need=21)
+
+
+def test_held_out_log_score_is_the_gaussian_log_density_of_left_out_markers():
+    from scipy.stats import norm
+
+    from estimator import run_filter
+    from estimator.identify import held_out_log_score, marker_folds
+
+    truth, _, build, t, measured, _ = _problem(2, F=200)
+    cfg = build(truth)
+    score, n = held_out_log_score(cfg, t, measured, 3)
+    ref, n_ref = 0.0, 0
+    for fold in marker_folds(cfg.measurement, 3, cfg.n_ef):
+        run = run_filter(cfg.replace(measurement=tuple(m for m in cfg.measurement if m not in fold)), t, measured)
+        for m in fold:
+            ok = np.isfinite(measured[:, m])
+            sd = np.sqrt(run.prior_std_mm[ok, m] ** 2 + truth.sigma_v_mm**2)
+            ref += norm.logpdf(measured[ok, m], run.prior_mm[ok, m], sd).sum()
+            n_ref += int(ok.sum())
+    assert n == n_ref == int(np.isfinite(measured).sum())
+    assert score == pytest.approx(ref, rel=1e-12)
