@@ -169,13 +169,14 @@ class _Progress:
 
     def __call__(self, done: int, total: int) -> None:
         now = time.perf_counter()
-        if done < total and now - self.last < 0.2:
+        tty = sys.stderr.isatty()
+        if done < total and now - self.last < (0.2 if tty else 10.0):   # into a log: a line every 10 s
             return
         self.last = now
         frac = done / max(total, 1)
-        sys.stderr.write(f"\r{self.label:8s} [{'#' * int(30 * frac):30s}] {100 * frac:5.1f}% ({done}/{total}) "
-                         f"{now - self.t0:6.1f} s")
-        if done >= total:
+        sys.stderr.write(f"{chr(13) if tty else ''}{self.label:8s} [{'#' * int(30 * frac):30s}] {100 * frac:5.1f}% "
+                         f"({done}/{total}) {now - self.t0:6.1f} s")
+        if done >= total or not tty:
             sys.stderr.write("\n")
         sys.stderr.flush()
 
@@ -384,11 +385,12 @@ def _cmd_fit(args) -> int:
 
     def progress(n, best):
         now = time.perf_counter()
-        if now - last[0] > 0.25:
+        tty = sys.stderr.isatty()
+        if now - last[0] > (0.25 if tty else 10.0):      # a line every 10 s into a log, not a flood
             last[0] = now
             label = "log L" if args.objective == "innovations" else "score"
-            sys.stderr.write(f"\rfit      {n:5d} evaluations, best {label} {best:12.2f}  {now - t0:6.1f} s "
-                             "(Ctrl-C: stop with the best so far)")
+            sys.stderr.write(f"{chr(13) if tty else ''}fit      {n:5d} evaluations, best {label} {best:12.2f}  "
+                             f"{now - t0:6.1f} s (Ctrl-C: stop with the best so far){'' if tty else chr(10)}")
             sys.stderr.flush()
 
     result = fit(model, build, t, geo.measured_mm, free=free, train_until=args.train_until,
