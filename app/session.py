@@ -174,6 +174,9 @@ class Session:
         self.progress = 0.0
         self.last_error: str | None = None
         self.listeners: list = []
+        self.fit_status = ""
+        self.last_fit = None
+        self.previous_model: ModelParams | None = None
         if model is None:
             model = frequency_policy(ModelParams(frequency="track"), hint_hz=rec.meta.excitation_hz,
                                      acquire_s=DEFAULT_ACQUIRE_S, log=log)
@@ -282,6 +285,80 @@ class Session:
         if wait:
             th.join()
         return gen
+
+    def fit(self, *, free=None, train_until: float | None = None, objective: str = "innovations",
+            max_evaluations: int = 150, wait: bool = False) -> int:
+        """Fit the current model's parameters to the cached measurements in the background
+        (:func:`estimator.identify.fit`, on the same latest-wins generations as
+        :meth:`set_model`: a model change during the fit stops it), then install the fitted
+        model. The model before it is kept for :meth:`undo_fit`; :attr:`fit_status` says how
+        far it is, :attr:`last_fit` holds the result. The fit runs at fixed fundamentals
+        (started at the run's median cardiac frequency) and the model keeps its frequency mode.
+        Returns the generation."""
+        from estimator.identify import fit as ml_fit
+
+        model, selection = self.model, self.selection
+        cfg, _ = self.validate(model, selection)
+        with self._lock:
+            self._generation += 1
+            gen = self._generation
+        self.busy, self.progress = True, 0.0
+        self.fit_status = "fitting ..."
+        omega_hz = self.current.run.omega_hz
+        start = model.replace(frequency="fixed", acquire_s=None)
+        if omega_hz is not None and np.isfinite(omega_hz[:, 0]).any():
+            start = start.replace(omega=2 * np.pi * float(np.nanmedian(omega_hz[:, 0])))
+        meas = cfg.measurement
+        budget = 16 + 2 * max_evaluations
+
+        def build(m):
+            return make_config(self.xy, self.frame, meas, m.model())
+
+        def prog(n, best):
+            self.progress = min(n / budget, 0.99)
+            self.fit_status = f"fitting: {n} evaluations, best {'log L' if objective == 'innovations' else 'score'} {best:.1f}"
+
+        def work():
+            error = out = None
+            try:
+                res = ml_fit(start, build, self.t, self.measured, free=free, train_until=train_until,
+                             objective=objective, n_design=8, n_local=1, max_evaluations=max_evaluations,
+                             progress=prog, should_stop=lambda: gen != self._generation)
+                if gen != self._generation:
+                    return                                 # a newer change has taken over
+                fitted = res.params.replace(frequency=model.frequency, acquire_s=None)
+                out = self._compute(fitted, selection, gen)
+                if out is not None:
+                    self.last_fit = res
+                    self.previous_model = model
+                    self.fit_status = (f"fitted in {res.seconds:.1f} s ({res.n_evaluations} evaluations): "
+                                       + ", ".join(f"{k} = {v:.4g}" for k, v in res.values.items()))
+            except Exception as e:  # reported to the GUI, the last valid model kept
+                error = f"{type(e).__name__}: {e}"
+                self.last_error = error
+                self.fit_status = f"the fit failed: {error}"
+            if gen != self._generation:
+                return
+            if out is not None:
+                with self._lock:
+                    self.current = out
+            self.busy = False
+            self.progress = 1.0
+            for fn in list(self.listeners):
+                fn(gen, error)
+
+        th = threading.Thread(target=work, daemon=True, name=f"membrane-fit-{gen}")
+        th.start()
+        if wait:
+            th.join()
+        return gen
+
+    def undo_fit(self) -> int | None:
+        """Back to the model before the last fit (None when there was none)."""
+        if self.previous_model is None:
+            return None
+        model, self.previous_model = self.previous_model, None
+        return self.set_model(model)
 
     def replace_model(self, **changes) -> int:
         """:meth:`set_model` with some model parameters changed (a change of method goes through

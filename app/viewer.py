@@ -73,6 +73,7 @@ class MembraneApp:
         self.playing = False  # while True, the next frames are decoded ahead
         self._color_by = "deflection"
         self._suppress = False
+        self._syncing = False     # True while the model's widgets are set from the session (not a user change)
         # decoded frames, read ahead in a thread during playback (decoding is ~2.4 ms a pair)
         from concurrent.futures import ThreadPoolExecutor
 
@@ -163,6 +164,15 @@ class MembraneApp:
             self.g_seed = gui.add_number("Selection seed", initial_value=sel.seed, min=0, step=1)
             self.g_progress = gui.add_progress_bar(100.0, animated=False)
             self.g_status = gui.add_markdown("model ready")
+            with gui.add_folder("Fit to the data"):
+                self.g_fit = gui.add_button("Fit mu, d, noise and omega",
+                                            hint="maximum-likelihood fit on the cached measurements, in the background")
+                self.g_fit_objective = gui.add_dropdown("Objective", options=("innovations", "held-out-markers"),
+                                                        initial_value="innovations")
+                self.g_undo = gui.add_button("Undo fit", disabled=True)
+                self.g_fit_status = gui.add_markdown("")
+        self.g_fit.on_click(self._on_fit)
+        self.g_undo.on_click(self._on_undo)
         for h in (self.g_M, self.g_N, self.g_mu, self.g_d, self.g_rho, self.g_omega, self.g_ntp, self.g_nte, self.g_sw,
                   self.g_sv, self.g_st, self.g_method, self.g_nmeas, self.g_seed):
             h.on_update(self._on_model_change)
@@ -207,7 +217,41 @@ class MembraneApp:
             model = model.replace(acquire_s=None)          # a frequency set by hand is not searched for again
         return model, Selection(as_int(self.g_nmeas, "measurement points"), as_int(self.g_seed, "seed"))
 
+    def _on_fit(self, event) -> None:
+        try:
+            self.s.fit(objective=str(self.g_fit_objective.value))
+        except ValueError as e:
+            self.g_fit_status.content = f"**cannot fit:** {e}"
+            return
+        self._fitting = True
+        self.g_status.content = "fitting ..."
+        threading.Thread(target=self._watch_progress, daemon=True).start()
+
+    def _on_undo(self, event) -> None:
+        if self.s.undo_fit() is not None:
+            self._fitting = True        # the widgets follow the restored model when it is installed
+            self.g_undo.disabled = True
+            self.g_fit_status.content = "previous values restored"
+            threading.Thread(target=self._watch_progress, daemon=True).start()
+
+    def _sync_widgets(self) -> None:
+        """The model's widgets show the session's model (after a fit or an undo), without
+        triggering a re-run."""
+        p, sel = self.s.model, self.s.selection
+        self._syncing = True
+        try:
+            for h, v in ((self.g_M, p.M), (self.g_N, p.N), (self.g_ntp, p.n_tp), (self.g_nte, p.n_te),
+                         (self.g_sw, p.sigma_w), (self.g_sv, p.sigma_v_mm), (self.g_st, p.sigma_theta),
+                         (self.g_method, p.method), (self.g_nmeas, sel.n_measurement), (self.g_seed, sel.seed)):
+                h.value = v
+            for h, v in ((self.g_mu, p.mu), (self.g_d, p.d), (self.g_rho, p.rho), (self.g_omega, p.omega / (2 * np.pi))):
+                h.value = float(np.clip(v, h.min, h.max))    # a slider shows its end when the value is beyond it
+        finally:
+            self._syncing = False
+
     def _on_model_change(self, event) -> None:
+        if self._syncing:
+            return
         try:
             model, selection = self._model_from_gui()
             self.s.set_model(model, selection)
@@ -223,15 +267,25 @@ class MembraneApp:
     def _watch_progress(self) -> None:
         while self.s.busy:
             self.g_progress.value = 100.0 * self.s.progress
+            if getattr(self, "_fitting", False):
+                self.g_fit_status.content = self.s.fit_status
             time.sleep(0.05)
 
     def _on_results(self, generation: int, error: str | None = None) -> None:
         self.g_progress.value = 100.0
         if error is not None:
+            if getattr(self, "_fitting", False):
+                self._fitting = False
+                self.g_fit_status.content = self.s.fit_status
             self.g_status.content = f"**the re-run failed, last valid model kept:** {error}"
             for c in self.server.get_clients().values():
                 c.add_notification("Model failed", error, color="red", auto_close_seconds=10.0)
             return
+        if getattr(self, "_fitting", False):
+            self._fitting = False
+            self._sync_widgets()
+            self.g_fit_status.content = self.s.fit_status if self.s.previous_model is not None else "previous values restored"
+            self.g_undo.disabled = self.s.previous_model is None
         p, sel = self.s.model, self.s.selection
         self.g_status.content = (f"model ready (run {generation}): M={p.M}, N={p.N}, method {p.method}, "
                                  f"{sel.n_measurement} measurement points")

@@ -178,9 +178,10 @@ class _Objective:
     """``-log L`` (or ``-`` the held-out score) of the log-parameters, counting evaluations and
     keeping the best."""
 
-    def __init__(self, base: ModelParams, build, free, t, measured, progress, objective="innovations", n_folds=3):
+    def __init__(self, base: ModelParams, build, free, t, measured, progress, objective="innovations", n_folds=3,
+                 should_stop=None):
         self.base, self.build, self.free, self.t, self.measured = base, build, tuple(free), t, measured
-        self.progress = progress
+        self.progress, self.should_stop = progress, should_stop
         self.objective, self.n_folds = objective, n_folds
         self.n = 0
         self.best = (math.inf, None)
@@ -192,6 +193,8 @@ class _Objective:
         return self.build(self.model(theta))
 
     def __call__(self, theta: np.ndarray) -> float:
+        if self.should_stop is not None and self.should_stop():
+            raise KeyboardInterrupt                      # stopped from outside: the best so far is kept
         self.n += 1
         try:
             cfg = self.config(theta)
@@ -244,7 +247,8 @@ def _hessian(f: Callable, x: np.ndarray, h: float = 1e-3) -> np.ndarray:
 def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np.ndarray, measured: np.ndarray, *,
         free=None, train_until: float | None = None, n_design: int = 16, n_local: int = 2,
         max_evaluations: int = 600, seed: int = 0, objective: str = "innovations", n_folds: int = 3,
-        progress: Callable[[int, float], None] | None = None) -> FitResult:
+        progress: Callable[[int, float], None] | None = None,
+        should_stop: Callable[[], bool] | None = None) -> FitResult:
     """Maximum-likelihood fit of ``base``'s free parameters to the measurements.
 
     Parameters
@@ -272,6 +276,9 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         of markers left out, ``n_folds`` folds (:func:`held_out_log_score`; the standard
         errors are then from its curvature, and AIC/BIC are of the likelihood at that point).
     progress : callable(n_evaluations, best_objective), optional
+    should_stop : callable() -> bool, optional
+        Checked before each evaluation; True stops the fit as Ctrl-C does (the best so far,
+        ``interrupted`` set).
 
     A KeyboardInterrupt (Ctrl-C) stops the fit: the best parameters so far are returned,
     with ``interrupted`` set.
@@ -310,7 +317,7 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         base = base.replace(**start)
     if "radius_margin" in free and base.radius_margin is None:
         base = base.replace(radius_margin=1.25)
-    obj = _Objective(base, build, free, t[train], measured[train], progress, objective, n_folds)
+    obj = _Objective(base, build, free, t[train], measured[train], progress, objective, n_folds, should_stop)
     bounds = _bounds(base, free)
     design_box = _bounds(base, free, factor=10.0)
     x0 = np.array([math.log(getattr(base, name)) for name in free])

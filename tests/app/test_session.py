@@ -113,3 +113,48 @@ def test_default_measurement_count_and_too_many(short_recording):
     assert s.selection.n_measurement == n and s.current.is_measurement.sum() == n
     with pytest.raises(ValueError, match="500 measurement points asked for"):
         Session(short_recording, selection=Selection(n_measurement=500), log=lambda *a: None)
+
+
+def test_fit_installs_the_fitted_model_and_undo_restores_the_previous(session):
+    from estimator.identify import log_likelihood
+
+    session.set_model(ModelParams(), Selection(n_measurement=24), wait=True)
+    before = session.model
+    heard = []
+    session.listeners.append(lambda gen, err: heard.append(err))
+    try:
+        session.fit(free=("sigma_w", "sigma_v_mm"), max_evaluations=40, wait=True)
+    finally:
+        session.listeners.pop()
+    assert heard == [None]
+    res = session.last_fit
+    assert session.model.sigma_v_mm == pytest.approx(res.values["sigma_v_mm"])
+    assert session.model.sigma_w == pytest.approx(res.values["sigma_w"])
+    assert session.model.frequency == before.frequency and session.previous_model == before
+    assert "fitted in" in session.fit_status
+    # the fit is at least as likely as where it started (both computed afresh here)
+    cfg = session.current.config
+    start = cfg.replace(frequency="fixed", acquire_s=None, sigma_w=before.sigma_w, sigma_v_mm=before.sigma_v_mm,
+                        omega=res.params.omega)
+    ll_start, _ = log_likelihood(start, session.t, session.measured)
+    ll_fit, _ = log_likelihood(cfg.replace(frequency="fixed", acquire_s=None), session.t, session.measured)
+    assert ll_fit >= ll_start
+    session.undo_fit()
+    for _ in range(100):
+        if session.model == before and not session.busy:
+            break
+        threading.Event().wait(0.05)
+    assert session.model == before and session.previous_model is None
+    assert session.undo_fit() is None
+
+
+def test_a_model_change_during_a_fit_wins(session):
+    session.set_model(ModelParams(), Selection(n_measurement=24), wait=True)
+    session.last_fit = None
+    session.fit(max_evaluations=400)
+    wanted = session.model.replace(M=2, N=1)
+    session.set_model(wanted, wait=True)
+    for t in threading.enumerate():
+        if t.name.startswith("membrane-fit"):
+            t.join(timeout=60)
+    assert session.model == wanted and session.last_fit is None
