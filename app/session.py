@@ -24,10 +24,12 @@ from .evaluation.metrics import DEFAULT_SKIP_S, ErrorStats, error_stats
 from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy, make_config, run_recording
 
 __all__ = ["Selection", "PanelMetrics", "SessionModel", "FrameView", "PointSeries", "MarkerSeries", "Session",
-           "COLOR_BY"]
+           "COLOR_BY", "ESTIMATES"]
 
 #: What the membrane can be coloured by.
 COLOR_BY = ("deflection", "std")
+#: What the membrane shows: the filter's estimate from the frames so far, or the RTS-smoothed one from all frames.
+ESTIMATES = ("filtered", "smoothed")
 
 
 @dataclass(frozen=True)
@@ -96,8 +98,11 @@ class FrameView:
     mesh_vertices : ndarray of shape (V, 3)
         The reconstructed membrane.
     mesh_faces : ndarray of int, shape (T, 3)
+    estimate : {'filtered', 'smoothed'}
+        What the mesh shows: the filter's posterior (from frames up to k) or the RTS-smoothed
+        estimate (from all frames).
     mesh_mean, mesh_std : ndarray of shape (V,)
-        Posterior deflection and its standard deviation at the vertices.
+        That deflection and its standard deviation at the vertices.
     color_by : str
         What ``mesh_values`` is (one of :data:`COLOR_BY`).
     mesh_values : ndarray of shape (V,)
@@ -115,6 +120,7 @@ class FrameView:
 
     k: int
     t: float
+    estimate: str
     mesh_vertices: np.ndarray
     mesh_faces: np.ndarray
     mesh_mean: np.ndarray
@@ -140,13 +146,15 @@ class PointSeries:
 
 @dataclass(frozen=True, eq=False)
 class MarkerSeries:
-    """One marker over time, each (F,): measured (NaN where missing), prior, posterior, truth (or None)."""
+    """One marker over time, each (F,): measured (NaN where missing), prior, posterior, truth (or
+    None), smoothed (or None until the smoothed estimate has been computed)."""
 
     t: np.ndarray
     measured: np.ndarray
     prior: np.ndarray
     posterior: np.ndarray
     truth: np.ndarray | None
+    smoothed: np.ndarray | None = None
 
 
 class Session:
@@ -175,6 +183,7 @@ class Session:
         self.last_error: str | None = None
         self.listeners: list = []
         self.fit_status = ""
+        self._smoothed: dict = {}                      # id(SessionModel) -> (that SessionModel, Smoothed)
         self.last_fit = None
         self.previous_model: ModelParams | None = None
         if model is None:
@@ -381,21 +390,64 @@ class Session:
             held_out_100ms=error_stats(run.ahead_mm[0], ref, ~is_meas, rows),
             available_per_frame=float(run.used.sum(axis=1).mean()))
 
-    def frame_view(self, k: int, *, color_by: str = "deflection") -> FrameView:
-        """Everything the GUI draws for frame ``k`` (clamped to the recording)."""
+    def smoothed(self, *, wait: bool = True):
+        """The RTS-smoothed estimate of the current model (:func:`estimator.smoother.smooth`),
+        computed once per model: with ``wait`` False, None until it is ready (it is computed in
+        the background and :attr:`listeners` hear ``(generation, None)``). A ValueError when
+        the model cannot be smoothed (the setpoint method)."""
+        from estimator.smoother import smooth
+
+        with self._lock:
+            cur, gen = self.current, self._generation
+        if cur.config.method != "augmented":
+            raise ValueError("only the augmented method can be smoothed (the setpoint method's excitation is not a "
+                             "state of the filter)")
+        hit = self._smoothed.get(id(cur))
+        if hit is not None and hit[0] is cur:
+            return hit[1]
+
+        def work():
+            out = smooth(cur.config, self.t, self.measured, keep_alpha_cov=True,
+                         should_stop=lambda: self.current is not cur)
+            if out is not None:
+                with self._lock:
+                    self._smoothed = {id(cur): (cur, out)}
+                if not wait:
+                    for fn in list(self.listeners):
+                        fn(gen, None)
+            return out
+
+        if wait:
+            return work()
+        threading.Thread(target=work, daemon=True, name="membrane-smooth").start()
+        return None
+
+    def frame_view(self, k: int, *, color_by: str = "deflection", estimate: str = "filtered") -> FrameView:
+        """Everything the GUI draws for frame ``k`` (clamped to the recording); ``estimate``
+        'smoothed' shows the smoothed membrane when it has been computed (:meth:`smoothed`),
+        else the filtered one."""
         if color_by not in COLOR_BY:
             raise ValueError(f"color_by must be one of {COLOR_BY}, got {color_by!r}")
+        if estimate not in ESTIMATES:
+            raise ValueError(f"estimate must be one of {ESTIMATES}, got {estimate!r}")
         k = int(np.clip(k, 0, self.n_frames - 1))
         with self._lock:
             cur = self.current
+            hit = self._smoothed.get(id(cur))
         run, psi = cur.run, cur.mesh_psi
-        mean = psi @ run.states[k, : cur.config.n_ef]
-        std = modal_std(psi, run.alpha_cov[k])
+        sm = hit[1] if (estimate == "smoothed" and hit is not None and hit[0] is cur) else None
+        if sm is None:
+            estimate = "filtered"
+            mean = psi @ run.states[k, : cur.config.n_ef]
+            std = modal_std(psi, run.alpha_cov[k])
+        else:
+            mean = psi @ sm.states[k, : cur.config.n_ef]
+            std = modal_std(psi, sm.alpha_cov[k])
         fr = self.frame
         truth = None if self.truth_deflection is None else fr.to_world(self.xy, self.truth_deflection[k])
         rejected = run.rejected[k] if self.tracking_rejected is None else self.tracking_rejected[k] | run.rejected[k]
         return FrameView(
-            k=k, t=float(self.t[k]), mesh_vertices=fr.to_world(self.mesh_xy, mean), mesh_faces=self.mesh_faces,
+            k=k, t=float(self.t[k]), estimate=estimate, mesh_vertices=fr.to_world(self.mesh_xy, mean), mesh_faces=self.mesh_faces,
             mesh_mean=mean, mesh_std=std, color_by=color_by, mesh_values=mean if color_by == "deflection" else std,
             measured=self.positions[k], predicted=fr.to_world(self.xy, run.prior_mm[k]),
             posterior=fr.to_world(self.xy, run.posterior_mm[k]), truth=truth, is_measurement=cur.is_measurement,
@@ -417,9 +469,12 @@ class Session:
         if not 0 <= m < self.n_markers:
             raise ValueError(f"marker {m} does not exist (markers are 0..{self.n_markers - 1})")
         with self._lock:
-            run = self.current.run
+            cur = self.current
+            hit = self._smoothed.get(id(cur))
+        run = cur.run
         truth = None if self.truth_deflection is None else self.truth_deflection[:, m]
-        return MarkerSeries(self.t, self.measured[:, m], run.prior_mm[:, m], run.posterior_mm[:, m], truth)
+        sm = hit[1].mean_mm[:, m] if (hit is not None and hit[0] is cur) else None
+        return MarkerSeries(self.t, self.measured[:, m], run.prior_mm[:, m], run.posterior_mm[:, m], truth, sm)
 
     def membrane_point(self, ray_origin, ray_direction) -> np.ndarray | None:
         """Membrane ``(x, y)`` where a ray (world, mm) meets the rim plane, or None outside."""

@@ -29,7 +29,7 @@ from estimator import METHODS
 
 from estimator import ModelParams
 
-from .session import COLOR_BY, Selection, Session
+from .session import COLOR_BY, ESTIMATES, Selection, Session
 
 __all__ = ["MembraneApp", "serve"]
 
@@ -73,6 +73,7 @@ class MembraneApp:
         self.playing = False  # while True, the next frames are decoded ahead
         self._color_by = "deflection"
         self._suppress = False
+        self._estimate = "filtered"
         self._syncing = False     # True while the model's widgets are set from the session (not a user change)
         # decoded frames, read ahead in a thread during playback (decoding is ~2.4 ms a pair)
         from concurrent.futures import ThreadPoolExecutor
@@ -178,9 +179,12 @@ class MembraneApp:
             h.on_update(self._on_model_change)
         with gui.add_folder("View"):
             self.g_color = gui.add_dropdown("Colour membrane by", options=COLOR_BY, initial_value=COLOR_BY[0])
+            self.g_estimate = gui.add_dropdown("Estimate", options=ESTIMATES, initial_value=ESTIMATES[0],
+                                               hint="filtered: from the frames so far; smoothed (RTS): from all frames")
             self.g_marker = gui.add_slider("Plotted marker", min=0, max=s.n_markers - 1, step=1,
                                            initial_value=self.selected_marker)
         self.g_color.on_update(lambda _: self._recolor())
+        self.g_estimate.on_update(self._on_estimate)
         self.g_marker.on_update(lambda _: self._select_marker(int(self.g_marker.value)))
         with gui.add_folder("Images"):
             w, h = s.calibration.image_size
@@ -233,6 +237,22 @@ class MembraneApp:
             self.g_undo.disabled = True
             self.g_fit_status.content = "previous values restored"
             threading.Thread(target=self._watch_progress, daemon=True).start()
+
+    def _on_estimate(self, event) -> None:
+        self._estimate = str(self.g_estimate.value)
+        if self._estimate == "smoothed":
+            try:
+                if self.s.smoothed(wait=False) is None:
+                    self.g_status.content = "smoothing over all frames ..."
+                    return                      # drawn when it is ready (the session's listeners)
+            except ValueError as e:
+                self._estimate = "filtered"
+                targets = [event.client] if getattr(event, "client", None) is not None else \
+                    self.server.get_clients().values()
+                for c in targets:
+                    c.add_notification("Cannot smooth", str(e), color="yellow", auto_close_seconds=8.0)
+        self._refresh_plots()
+        self.show(self.frame)
 
     def _sync_widgets(self) -> None:
         """The model's widgets show the session's model (after a fit or an undo), without
@@ -331,16 +351,18 @@ class MembraneApp:
                 uplot.Series(label="measured", stroke="gray", width=0, points=uplot.Series_Points(show=True, size=3)),
                 uplot.Series(label="prior", stroke="blue", width=1),
                 uplot.Series(label="posterior", stroke="green", width=1),
-                uplot.Series(label="truth", stroke="black", width=1))
+                uplot.Series(label="truth", stroke="black", width=1),
+                uplot.Series(label="smoothed", stroke="orange", width=1))
 
     def _plot_data(self):
         s = self.s
         nan = np.full(s.n_frames, np.nan)
         if self.selected_point is not None:
             ps = s.point_series(self.selected_point)
-            return (ps.t, nan, nan, ps.mean, nan)
+            return (ps.t, nan, nan, ps.mean, nan, nan)
         d = s.marker_series(self.selected_marker)
-        return (d.t, d.measured, d.prior, d.posterior, nan if d.truth is None else d.truth)
+        return (d.t, d.measured, d.prior, d.posterior, nan if d.truth is None else d.truth,
+                nan if d.smoothed is None else d.smoothed)
 
     def _err_data(self):
         s = self.s
@@ -395,7 +417,7 @@ class MembraneApp:
     def render_frame(self, k: int) -> None:
         """Compute and send everything of frame ``k`` (no locking; see :meth:`show`)."""
         s = self.s
-        v = s.frame_view(k, color_by=self._color_by)
+        v = s.frame_view(k, color_by=self._color_by, estimate=self._estimate)
         values = v.mesh_values
         lim = self._scale_mm if self._color_by == "deflection" else max(float(values.max()), 1e-3)
         lo = -lim if self._color_by == "deflection" else 0.0

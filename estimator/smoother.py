@@ -49,6 +49,9 @@ class Smoothed:
         Smoothed state means.
     segments : list of (start, stop)
         Frame ranges smoothed independently (a restart of the excitation between them).
+    alpha_cov : ndarray of shape (F, N_EF, N_EF) or None
+        Smoothed covariance of the modal amplitudes (when asked for: the deflection's
+        standard deviation anywhere).
     """
 
     t: np.ndarray
@@ -56,6 +59,7 @@ class Smoothed:
     std_mm: np.ndarray
     states: np.ndarray
     segments: list
+    alpha_cov: np.ndarray | None = None
 
 
 def smoother_bytes(n_frames: int, config: MembraneConfig) -> int:
@@ -109,8 +113,12 @@ def rts_backward(x: np.ndarray, P: np.ndarray, x_prior: np.ndarray, P_prior: np.
     return xs, Ps_all
 
 
-def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_bytes: int = MAX_BYTES) -> Smoothed:
+def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_bytes: int = MAX_BYTES,
+           keep_alpha_cov: bool = False, should_stop=None) -> Smoothed | None:
     """Smooth a run over the measured deflections of every marker (NaN where missing).
+
+    ``keep_alpha_cov`` also keeps the smoothed covariance of the modal amplitudes;
+    ``should_stop`` (checked every 64 frames) returning True abandons it (None is returned).
 
     A ValueError when the method is ``setpoint`` (its excitation is not a state of the
     filter) or the smoother would need more than ``max_bytes`` of memory.
@@ -134,6 +142,8 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
     starts = [0]
     with one_blas_thread():
         for k in range(F):
+            if should_stop is not None and k % 64 == 0 and should_stop():
+                return None
             if k:
                 Phi[k] = est.transition(t[k] - t[k - 1])[0]
             xp[k], Pp[k] = est.prior(t[k])
@@ -147,10 +157,14 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
         cols = est.measurement_columns
         mean, std = np.empty((F, config.n_markers)), np.empty((F, config.n_markers))
         xs = np.empty((F, n))
+        n_ef = est.n_ef
+        acov = np.empty((F, n_ef, n_ef)) if keep_alpha_cov else None
         for a, b in segments:
             def readout(k, xk, Pk, a=a):
                 mean[a + k] = rows @ xk[cols]
                 std[a + k] = modal_std(rows, Pk[np.ix_(cols, cols)])
+                if acov is not None:
+                    acov[a + k] = Pk[:n_ef, :n_ef]
 
             xs[a:b] = rts_backward(x[a:b], P[a:b], xp[a:b], Pp[a:b], Phi[a:b], readout=readout)[0]
-    return Smoothed(t=t, mean_mm=mean, std_mm=std, states=xs, segments=segments)
+    return Smoothed(t=t, mean_mm=mean, std_mm=std, states=xs, segments=segments, alpha_cov=acov)

@@ -158,3 +158,25 @@ def test_a_model_change_during_a_fit_wins(session):
         if t.name.startswith("membrane-fit"):
             t.join(timeout=60)
     assert session.model == wanted and session.last_fit is None
+
+
+def test_smoothed_view_is_the_smoother_of_the_current_model(session):
+    from estimator.smoother import smooth
+
+    session.set_model(ModelParams(), Selection(n_measurement=24), wait=True)
+    assert session.frame_view(50, estimate="smoothed").estimate == "filtered"     # not computed yet
+    sm = session.smoothed()
+    ref = smooth(session.current.config, session.t, session.measured, keep_alpha_cov=True)
+    v = session.frame_view(50, estimate="smoothed")
+    assert v.estimate == "smoothed"
+    psi = session.current.mesh_psi
+    np.testing.assert_allclose(v.mesh_mean, psi @ ref.states[50, : session.current.config.n_ef], atol=1e-9)
+    np.testing.assert_allclose(session.marker_series(3).smoothed, ref.mean_mm[:, 3], atol=1e-9)
+    assert session.smoothed() is sm                                            # computed once per model
+    with pytest.raises(ValueError, match="estimate must be"):
+        session.frame_view(0, estimate="best")
+    session.set_model(session.model.with_method("setpoint"), wait=True)
+    with pytest.raises(ValueError, match="augmented"):
+        session.smoothed()
+    assert session.frame_view(50, estimate="smoothed").estimate == "filtered"
+    session.set_model(ModelParams(), Selection(n_measurement=24), wait=True)

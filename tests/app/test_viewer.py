@@ -2,7 +2,8 @@
 
 The page loads, the scene and the GUI appear, changing a model parameter re-runs the
 estimator and changes what is shown (in a second tab too), typing a frame number scrubs,
-clicking the membrane selects the point that is plotted, an
+clicking the membrane selects the point that is plotted, the Fit button fits and Undo fit
+restores, an
 invalid value shows a notification (and the last valid model stays). A screenshot is saved
 to artifacts/.
 """
@@ -85,6 +86,17 @@ def test_app_in_chromium(app_server):
         xy = app.selected_point
         assert np.hypot(*xy) < app.s.frame.radius_mm
         np.testing.assert_allclose(app.g_plot.data[3], app.s.point_series(xy).mean)
+        # the Fit button: a background fit, the sliders follow; Undo fit puts the previous values back
+        before_fit = app.s.model
+        page.get_by_text("Fit mu, d, noise and omega", exact=True).first.click()
+        page.get_by_text("fitted in", exact=False).first.wait_for(timeout=120000)
+        _wait(lambda: not app.s.busy and app.s.last_fit is not None, timeout=120, what="the fit installed")
+        fitted = app.s.last_fit.values
+        assert app.s.model.sigma_v_mm == fitted["sigma_v_mm"] and app.s.model != before_fit
+        assert float(app.g_sv.value) == fitted["sigma_v_mm"]
+        page.get_by_text("Undo fit", exact=True).first.click()
+        _wait(lambda: app.s.model == before_fit and not app.s.busy, timeout=120, what="the previous model back")
+        _wait(lambda: float(app.g_sv.value) == before_fit.sigma_v_mm, timeout=60, what="the widgets back")
         # an invalid combination: more modes than the collocation points allow
         box = page.get_by_label("N (angular order)")
         box.fill("9")
