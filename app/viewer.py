@@ -16,6 +16,7 @@ two cameras as frusta showing their current images.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from pathlib import Path
@@ -60,6 +61,84 @@ def _rot_to_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
     return (float(w), float(x), float(y), float(z))
 
 
+def refuse_gui_value(handle, updates: dict) -> str | None:
+    """Why a client's update of a GUI element is refused (None: it is acceptable).
+
+    Checked before viser applies or broadcasts it: one value that cannot be serialised (an
+    integer beyond 64 bits) or is not of the element's type would otherwise poison the shared
+    state for every client. Only ``value`` may be updated; it must have the element's type,
+    be finite, lie within the element's bounds and, for a dropdown, be one of its options.
+    """
+    label = getattr(handle, "label", None) or "a control"
+    if set(updates) != {"value"}:
+        return f"{label}: only its value can be changed, got {sorted(map(str, updates))}"
+    v, current = updates["value"], handle._impl.value
+    if isinstance(current, bool) or getattr(handle._impl, "is_button", False):
+        return None if isinstance(v, bool) else f"{label}: expected true or false, got {v!r:.40}"
+    if isinstance(current, (int, float)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return f"{label}: expected a number, got {v!r:.40}"
+        if not math.isfinite(v) or abs(v) > 1e15:
+            return f"{label}: {v!r:.40} is not a usable number"
+        lo, hi = getattr(handle, "min", None), getattr(handle, "max", None)
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            return f"{label}: {v:g} is outside [{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
+        return None
+    if isinstance(current, str):
+        if not isinstance(v, str) or len(v) > 10_000:
+            return f"{label}: expected a short text, got {type(v).__name__}"
+        options = getattr(handle, "options", None)
+        if options is not None and v not in options:
+            return f"{label}: {v!r:.40} is not one of {list(options)}"
+        return None
+    if isinstance(current, tuple):
+        ok = isinstance(v, (list, tuple)) and len(v) == len(current) and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and abs(x) < 1e15 for x in v)
+        return None if ok else f"{label}: expected {len(current)} finite numbers"
+    return f"{label}: cannot be changed from a browser"
+
+
+def guard_gui_messages(server: viser.ViserServer) -> None:
+    """Put :func:`refuse_gui_value` in front of viser's handling of the clients' GUI updates:
+    a refused update is dropped and its sender told why (a notification); an exception while
+    applying one is reported to that client too. Every other client is unaffected."""
+    from viser import _messages
+
+    gui = server.gui
+    handlers = gui._websock_interface._incoming_handlers.get(_messages.GuiUpdateMessage, [])
+    original = gui._handle_gui_updates
+
+    def tell(client_id, title: str, body: str) -> None:
+        client = server.get_clients().get(client_id)
+        if client is not None:
+            try:
+                client.add_notification(title, body, color="red", auto_close_seconds=8.0)
+            except Exception:  # noqa: BLE001 - a client gone while we tell it: nothing to do
+                pass
+
+    async def guarded(client_id, message) -> None:
+        handle = gui._gui_input_handle_from_uuid.get(getattr(message, "uuid", None))
+        if handle is None:
+            return                                   # unknown element: ignored, as viser does
+        try:
+            why = refuse_gui_value(handle, dict(message.updates))
+        except Exception as e:  # noqa: BLE001 - a malformed message is refused, never raised
+            why = f"malformed update ({type(e).__name__})"
+        if why is not None:
+            tell(client_id, "Value refused", why)
+            return
+        try:
+            await original(client_id, message)
+        except Exception as e:  # noqa: BLE001 - reported to the client that sent it
+            tell(client_id, "Update failed", f"{type(e).__name__}: {e}")
+
+    for i, cb in enumerate(handlers):
+        if cb == original:
+            handlers[i] = guarded
+            return
+    raise RuntimeError("viser's GUI update handler was not found: the app cannot guard its controls")
+
+
 class MembraneApp:
     """The scene and GUI for one session; :meth:`show` draws a frame."""
 
@@ -70,6 +149,8 @@ class MembraneApp:
         self.selected_marker = int(held[0]) if held.size else 0
         self.selected_point = None
         self._lock = threading.RLock()
+        self._seq_lock = threading.Lock()
+        self._seq = 0                 # requests to draw a frame, newest last (see show)
         self.playing = False  # while True, the next frames are decoded ahead
         self._color_by = "deflection"
         self._suppress = False
@@ -156,13 +237,13 @@ class MembraneApp:
                                           initial_value=float(np.clip(p.omega / (2 * np.pi), 0.2, 3.0)))
             self.g_ntp = gui.add_number("N_TP (harmonics)", initial_value=p.n_tp, min=0, max=15, step=1)
             self.g_nte = gui.add_number("N_TE (excitation shapes)", initial_value=p.n_te, min=1, max=10, step=1)
-            self.g_sw = gui.add_number("sigma_w", initial_value=p.sigma_w, min=0.0, step=0.1)
-            self.g_sv = gui.add_number("sigma_v (mm)", initial_value=p.sigma_v_mm, min=0.01, step=0.05)
-            self.g_st = gui.add_number("sigma_theta", initial_value=p.sigma_theta, min=0.0, step=0.1)
+            self.g_sw = gui.add_number("sigma_w", initial_value=p.sigma_w, min=0.0, max=1e6, step=0.1)
+            self.g_sv = gui.add_number("sigma_v (mm)", initial_value=p.sigma_v_mm, min=0.001, max=100.0, step=0.05)
+            self.g_st = gui.add_number("sigma_theta", initial_value=p.sigma_theta, min=0.0, max=1e6, step=0.1)
             self.g_method = gui.add_dropdown("Excitation method", options=METHODS, initial_value=p.method)
             self.g_nmeas = gui.add_number("Measurement points", initial_value=sel.n_measurement, min=1,
                                           max=s.n_markers, step=1)
-            self.g_seed = gui.add_number("Selection seed", initial_value=sel.seed, min=0, step=1)
+            self.g_seed = gui.add_number("Selection seed", initial_value=sel.seed, min=0, max=2**31 - 1, step=1)
             self.g_progress = gui.add_progress_bar(100.0, animated=False)
             self.g_status = gui.add_markdown("model ready")
             with gui.add_folder("Fit to the data"):
@@ -275,7 +356,7 @@ class MembraneApp:
         try:
             model, selection = self._model_from_gui()
             self.s.set_model(model, selection)
-        except ValueError as e:
+        except Exception as e:  # noqa: BLE001 - any refusal is the sender's notification, not a traceback
             self.g_status.content = f"**invalid, last valid model kept:** {e}"
             targets = [event.client] if getattr(event, "client", None) is not None else self.server.get_clients().values()
             for c in targets:
@@ -464,10 +545,18 @@ class MembraneApp:
                 self._suppress = False
 
     def show(self, k: int) -> None:
-        """Draw frame ``k`` (clamped); serialised, so tabs and playback cannot interleave."""
+        """Draw frame ``k`` (clamped); serialised, so tabs and playback cannot interleave, and
+        latest-wins: a request overtaken by a newer one while it waited is not drawn (a flood of
+        scrubbing costs one frame, not a queue of them)."""
+        k = int(np.clip(k, 0, self.s.n_frames - 1))
+        with self._seq_lock:
+            self._seq += 1
+            mine = self._seq
         with self._lock:
-            self.frame = int(np.clip(k, 0, self.s.n_frames - 1))
-            self.render_frame(self.frame)
+            if mine != self._seq:
+                return                         # a newer request is waiting: it draws
+            self.frame = k
+            self.render_frame(k)
 
 
 def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: ModelParams | None = None,
@@ -484,6 +573,7 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: M
     threadpool_limits(1, user_api="blas")
     session = Session(path, model, selection, log=log)
     server = viser.ViserServer(host=host, port=port, verbose=False)
+    guard_gui_messages(server)
     app = MembraneApp(server, session)
     log(f"membrane app: {path} ({session.n_frames} frames, {session.n_markers} markers) at http://{host}:{server.get_port()}")
     if not block:

@@ -109,3 +109,85 @@ def test_app_in_chromium(app_server):
         page.screenshot(path=str(ARTIFACTS / "app.png"))
         browser.close()
     assert (ARTIFACTS / "app.png").stat().st_size > 10000
+
+
+def _ws_client_works(url: str, seconds: float = 1.0) -> bool:
+    """A new websocket client connects and receives the state (it is refused, code 1011, once the
+    shared state cannot be serialised)."""
+    import viser
+    from websockets.sync.client import connect
+
+    with connect(url, subprotocols=[f"viser-v{viser.__version__}"], open_timeout=10, max_size=None) as ws:
+        got = 0
+        t0 = time.time()
+        while time.time() - t0 < seconds:
+            try:
+                ws.recv(timeout=0.3)
+                got += 1
+            except TimeoutError:
+                pass
+        return got > 0
+
+
+def test_hostile_websocket_messages_poison_nothing(app_server):
+    """Huge numbers, NaN, wrong types, unknown elements and properties, and a flood, sent straight
+    to the websocket: each is refused (the server's values unchanged), and new clients and valid
+    updates keep working."""
+    import msgspec
+    import viser
+    from websockets.sync.client import connect
+
+    url, app = app_server
+    ws_url = url.replace("http", "ws")
+    before = {h.label: h.value for h in (app.g_seed, app.g_frame, app.g_mu, app.g_M, app.g_method, app.g_play)}
+    hostile = [(app.g_seed, {"value": 2**64 - 1}), (app.g_seed, {"value": 1e20}), (app.g_frame, {"value": 1e300}),
+               (app.g_frame, {"value": "abc"}), (app.g_frame, {"value": -5}), (app.g_mu, {"value": float("nan")}),
+               (app.g_mu, {"value": float("inf")}), (app.g_M, {"value": [1, 2]}), (app.g_M, {"value": None}),
+               (app.g_method, {"value": "magic"}), (app.g_method, {"value": 3}), (app.g_play, {"value": "yes"}),
+               (app.g_mu, {"value": 100.0, "disabled": True}), (app.g_mu, {"label": "x"})]
+    proto = [f"viser-v{viser.__version__}"]
+    with connect(ws_url, subprotocols=proto, open_timeout=10, max_size=None) as ws:
+        for handle, updates in hostile:
+            ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": updates}))
+        ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": "no-such-element", "updates": {"value": 1}}))
+        for i in range(300):                                     # a flood of valid scrubbing
+            ws.send(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": app.g_frame._impl.uuid,
+                                            "updates": {"value": i % 100}}))
+        time.sleep(1.0)
+        assert _ws_client_works(ws_url)
+        assert {h: v for h, v in before.items() if h != "Frame"} == {
+            h.label: h.value for h in (app.g_seed, app.g_mu, app.g_M, app.g_method, app.g_play)}
+        assert 0 <= app.g_frame.value <= app.s.n_frames - 1
+    # a browser that connects now gets the page, and its valid model change still goes through
+    from playwright.sync_api import sync_playwright
+
+    n_new = 1 if app.s.model.N != 1 else 2
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--use-angle=swiftshader",
+                                                                    "--enable-unsafe-swiftshader"])
+        page = browser.new_page(viewport={"width": 1400, "height": 900})
+        page.goto(url)
+        page.get_by_text("M (radial modes)", exact=True).first.wait_for(timeout=60000)
+        box = page.get_by_label("N (angular order)")
+        box.fill(str(n_new))
+        box.press("Enter")
+        _wait(lambda: app.s.model.N == n_new and not app.s.busy, what="the valid update from a new browser")
+        browser.close()
+    assert _ws_client_works(ws_url)
+
+
+def test_refusals_name_the_control_and_the_problem():
+    from types import SimpleNamespace
+
+    from app.viewer import refuse_gui_value
+
+    def h(value, **kw):
+        return SimpleNamespace(label="Seed", _impl=SimpleNamespace(value=value, is_button=False), **kw)
+
+    assert refuse_gui_value(h(0, min=0, max=10), {"value": 5}) is None
+    assert "outside [0, 10]" in refuse_gui_value(h(0, min=0, max=10), {"value": 11})
+    assert "not a usable number" in refuse_gui_value(h(0.0), {"value": float("nan")})
+    assert "expected a number" in refuse_gui_value(h(0), {"value": "1"})
+    assert "not one of" in refuse_gui_value(h("a", options=("a", "b")), {"value": "c"})
+    assert "only its value" in refuse_gui_value(h(0), {"value": 1, "disabled": True})
+    assert "true or false" in refuse_gui_value(h(False), {"value": 1})
