@@ -51,6 +51,16 @@ def _omega_hz(text: str):
     return v
 
 
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 1 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 1..65535, got {v}")
+    return v
+
+
 def _on_off(text: str) -> bool:
     if text in ("on", "off"):
         return text == "on"
@@ -181,6 +191,31 @@ class _Progress:
         sys.stderr.flush()
 
 
+def check_output(path, option: str, *, inputs=(), folder: bool = False) -> None:
+    """Refuse, before any work, an output that cannot be written or would replace an input:
+    its folder must exist, it must not be an existing directory (a file output) and must not
+    be one of ``inputs`` (files or recording directories, also what lies inside them)."""
+    from pathlib import Path
+
+    out = Path(path)
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"{option} {out}: the folder {parent} does not exist")
+    if not folder and out.is_dir():
+        raise ValueError(f"{option} {out}: is a directory; give a file name")
+    if folder and out.exists() and not out.is_dir():
+        raise ValueError(f"{option} {out}: exists and is not a directory")
+    target = out.resolve()
+    for i in inputs:
+        if i is None:
+            continue
+        src = Path(i).resolve()
+        if target == src or (src.is_dir() and src in target.parents and not folder):
+            raise ValueError(f"{option} {out} would overwrite the input {i}: choose another output")
+        if folder and (target == src or target in src.parents):
+            raise ValueError(f"{option} {out} contains the input {i}: choose another folder")
+
+
 def _cmd_run(args) -> int:
     from pathlib import Path
 
@@ -189,6 +224,13 @@ def _cmd_run(args) -> int:
 
     from .pipeline import marker_geometry, run_recording, run_tracks
 
+    check_output(args.out, "--out", inputs=[args.input, args.params])
+    if args.tracks_out:
+        check_output(args.tracks_out, "--tracks-out", inputs=[args.input, args.params])
+        if Path(args.tracks_out).resolve() == Path(args.out).resolve():
+            raise ValueError(f"--tracks-out and --out are the same file {args.out}")
+        if not Path(args.input).is_dir():
+            raise ValueError("--tracks-out is for recordings (the input is already tracks)")
     t0 = time.perf_counter()
     model = _model_from_args(args)
     if Path(args.input).is_dir():
@@ -198,8 +240,6 @@ def _cmd_run(args) -> int:
                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons,
                             progress=_Progress("run"), smooth=args.smooth)
         n_frames, duration = rec.n_frames, rec.t[-1] - rec.t[0]
-        if args.tracks_out:
-            save_tracks(args.tracks_out, run.tracks)
     else:
         tracks = load_tracks(args.input)
         measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
@@ -211,6 +251,8 @@ def _cmd_run(args) -> int:
     elapsed = time.perf_counter() - t0
     results = run.results
     save_results(args.out, results)
+    if args.tracks_out:                                   # after the results: a failure here keeps them
+        save_tracks(args.tracks_out, run.tracks)
     n_used = results.used.sum(axis=1)
     n = results.is_measurement.size
     print(f"{args.input}: {n_frames} frames, {n} markers ({int(results.is_measurement.sum())} measurement, "
@@ -226,7 +268,12 @@ def _cmd_calibrate(args) -> int:
     from vision.calibration import save_calibration
     from vision.recording import Recording
 
-    rec = Recording(args.recording)
+    # the recording's own calibration file is not read: calibrate replaces it (even a broken one, with --force)
+    rec = Recording(args.recording, read_calibration=False)
+    out = Path(args.out) if args.out else rec.path / rec.meta.calibration
+    check_output(out, "--out")
+    if out.exists() and not args.force:                    # refused before calibrating, not after
+        raise ValueError(f"{out} exists; use --out FILE or --force to replace it")
     if rec.board is None:
         raise ValueError(f"{rec.path / 'recording.json'}: no 'board' (cols, rows, square_mm) to calibrate with")
     pairs = rec.calibration_pairs()
@@ -240,16 +287,20 @@ def _cmd_calibrate(args) -> int:
           f"stereo {rep.rms_stereo:.4f} px")
     print(f"focal lengths: left {cal.K1[0, 0]:.2f} / {cal.K1[1, 1]:.2f} px, right {cal.K2[0, 0]:.2f} / "
           f"{cal.K2[1, 1]:.2f} px; baseline {cal.baseline_mm:.3f} mm")
-    ref = rec.calibration
+    ref = None
+    if (rec.path / rec.meta.calibration).is_file():
+        try:
+            from vision.calibration import load_calibration
+
+            ref = load_calibration(rec.path / rec.meta.calibration)
+        except ValueError as e:
+            print(f"the recording's {rec.meta.calibration} is not readable ({e}); not compared")
     if ref is not None:
         rel = lambda a, b: 100 * (a / b - 1)  # noqa: E731
         print(f"against the recording's {rec.meta.calibration}: focal "
               f"{rel(cal.K1[0, 0], ref.K1[0, 0]):+.3f}% / {rel(cal.K1[1, 1], ref.K1[1, 1]):+.3f}% (left), "
               f"{rel(cal.K2[0, 0], ref.K2[0, 0]):+.3f}% / {rel(cal.K2[1, 1], ref.K2[1, 1]):+.3f}% (right), "
               f"baseline {rel(cal.baseline_mm, ref.baseline_mm):+.3f}%")
-    out = Path(args.out) if args.out else rec.path / rec.meta.calibration
-    if out.exists() and not args.force:
-        raise ValueError(f"{out} exists; use --out FILE or --force to replace it")
     save_calibration(out, cal, rms_px=rep.rms_stereo)
     print(f"wrote {out}")
     return 0
@@ -261,6 +312,7 @@ def _cmd_track(args) -> int:
 
     from .pipeline import track_only
 
+    check_output(args.out, "--out", inputs=[args.recording])
     rec = Recording(args.recording)
     tracks = track_only(rec, progress=_Progress("track"))
     save_tracks(args.out, tracks)
@@ -287,7 +339,11 @@ def _cmd_evaluate(args) -> int:
     from .pipeline import marker_geometry, run_recording, run_tracks
 
     src = Path(args.input)
+    check_output(args.report, "--report", inputs=[args.input, args.truth, args.params], folder=True)
+    if args.point is not None and args.point < 0:
+        raise ValueError(f"--point {args.point}: marker indices start at 0")
     truth = None
+    ran = False          # the results of a run are written with the report, once it is computed
     model = _model_from_args(args)
     if src.is_dir():
         rec = Recording(src)
@@ -296,8 +352,7 @@ def _cmd_evaluate(args) -> int:
                                 n_measurement=args.n_measurement, seed=args.seed,
                                 horizons_s=(0.05, 0.1, 0.2, 0.5), progress=_Progress("run"),
                                 smooth=args.smooth).results
-        Path(args.report).mkdir(parents=True, exist_ok=True)
-        save_results(Path(args.report) / "results.npz", results)
+        ran = True
         truth = rec.truth
         title = f"Evaluation of {src}"
     elif "prior_mm" in read_npz(src):
@@ -311,12 +366,14 @@ def _cmd_evaluate(args) -> int:
         results = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
                              n_measurement=args.n_measurement, seed=args.seed, horizons_s=(dt, 0.5),
                              smooth=args.smooth).results
-        Path(args.report).mkdir(parents=True, exist_ok=True)
-        save_results(Path(args.report) / "results.npz", results)
+        ran = True
         title = f"Evaluation of the tracks {src.name}"
     if args.truth:
         truth = load_truth(args.truth, results.t.size)
     ev = evaluate(results, truth, skip_s=args.skip, point=args.point)
+    Path(args.report).mkdir(parents=True, exist_ok=True)
+    if ran:
+        save_results(Path(args.report) / "results.npz", results)
     path = write_report(results, ev, args.report, title=title)
     print_table(ev)
     print(f"wrote {path}, {Path(args.report) / 'metrics.json'} and figures")
@@ -421,7 +478,21 @@ def _cmd_fit(args) -> int:
 
 
 def _cmd_app(args) -> int:
+    import socket
+
     from .viewer import serve
+
+    try:
+        infos = socket.getaddrinfo(args.host, args.port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise ValueError(f"--host {args.host!r}: not an address of this machine ({e})") from None
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as probe:   # refused now, not after the tracking
+        try:
+            probe.bind(addr)
+        except OSError as e:
+            raise ValueError(f"cannot serve at {args.host}:{args.port}: {e.strerror or e} (another app on that port? "
+                             "choose --port)") from None
 
     serve(args.recording, host=args.host, port=args.port)
     return 0
@@ -488,7 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = sub.add_parser("app", help="the web app: play back a recording, inspect tracking, tune the model")
     ap.add_argument("recording", nargs="?", help="recording directory (default: the sample recording)")
-    ap.add_argument("--port", type=int, default=8080)
+    ap.add_argument("--port", type=_port, default=8080, help="TCP port, 1..65535 (default 8080)")
     ap.add_argument("--host", default="127.0.0.1", help="address to listen on (default: this machine only)")
     ap.set_defaults(func=_cmd_app)
     return parser

@@ -573,6 +573,8 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: M
     threadpool_limits(1, user_api="blas")
     session = Session(path, model, selection, log=log)
     server = viser.ViserServer(host=host, port=port, verbose=False)
+    if port and server.get_port() != port:       # viser moves to the next free port: say so
+        log(f"membrane app: port {port} was taken; serving at port {server.get_port()} instead")
     guard_gui_messages(server)
     app = MembraneApp(server, session)
     log(f"membrane app: {path} ({session.n_frames} frames, {session.n_markers} markers) at http://{host}:{server.get_port()}")

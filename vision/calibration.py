@@ -112,6 +112,9 @@ def load_calibration(path) -> StereoCalibration:
         fs = cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
     except cv2.error as e:
         raise CalibrationError(f"{path}: cannot be parsed by cv2.FileStorage ({e.msg.strip()})") from None
+    except SystemError as e:   # some malformed YAML surfaces from OpenCV's binding as this
+        detail = " ".join(str(e.__cause__ or e).split())
+        raise CalibrationError(f"{path}: cannot be parsed by cv2.FileStorage (not valid YAML: {detail})") from None
     if not fs.isOpened():
         raise CalibrationError(f"{path}: cannot be opened by cv2.FileStorage")
     try:

@@ -103,7 +103,7 @@ class Recording:
         The chessboard pairs, when present.
     """
 
-    def __init__(self, path):
+    def __init__(self, path, *, read_calibration: bool = True):
         self.path = root = Path(path)
         self.meta: RecordingMeta = read_recording_meta(root)
         self.fps, self.n_frames = self.meta.fps, self.meta.frame_count
@@ -121,7 +121,7 @@ class Recording:
         cal_dir = root / "calibration"
         self.calibration_dir = cal_dir if cal_dir.is_dir() else None
         self.calibration: StereoCalibration | None = None
-        if (root / cal_name).is_file():
+        if (root / cal_name).is_file() and read_calibration:
             try:
                 self.calibration = load_calibration(root / cal_name)
             except CalibrationError as e:

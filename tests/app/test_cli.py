@@ -136,3 +136,89 @@ def test_excitation_hint_and_auto_frequency(short_recording, tmp_path):
                      "--measurement-markers", "1,2,3", "--omega-hz", "auto"]) == 0
         omega = _json.loads(load_results(out2).params_json)["omega"]
         assert 1.3 < omega / (2 * np.pi) < 1.7  # about 90 beats per minute at the assumed 25 Hz
+
+
+def test_outputs_are_checked_before_any_work_and_never_replace_an_input(tmp_path, capsys):
+    import hashlib
+
+    _synthetic_tracks(tmp_path / "tracks.npz", F=60)
+    digest = hashlib.sha256((tmp_path / "tracks.npz").read_bytes()).hexdigest()
+    (tmp_path / "adir").mkdir()
+    cases = [
+        (["run", "tracks.npz", "--out", "tracks.npz"], "would overwrite the input"),
+        (["run", "tracks.npz", "--out", "missing/r.npz"], "the folder missing does not exist"),
+        (["run", "tracks.npz", "--out", "adir"], "is a directory"),
+        (["run", "tracks.npz", "--out", "r.npz", "--tracks-out", "t.npz"], "--tracks-out is for recordings"),
+        (["evaluate", "tracks.npz", "--report", "tracks.npz"], "is not a directory"),
+        (["evaluate", "tracks.npz", "--report", "rep", "--point", "-1"], "start at 0"),
+        (["evaluate", "tracks.npz", "--report", "rep", "--point", "999"], "--point 999"),
+        (["fit", "tracks.npz", "--params-out", "tracks.npz"], "is the input file"),
+    ]
+    import os
+
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        for argv, match in cases:
+            assert main(argv) == 2, argv
+            err = capsys.readouterr().err
+            assert match in err, (argv, err)
+    finally:
+        os.chdir(cwd)
+    assert hashlib.sha256((tmp_path / "tracks.npz").read_bytes()).hexdigest() == digest
+    assert not (tmp_path / "rep").exists() and not (tmp_path / "r.npz").exists()
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["app", "--port", "70000"], "a port is 1..65535"),
+    (["app", "--port", "-1"], "a port is 1..65535"),
+    (["app", "--port", "http"], "expected a port number"),
+])
+def test_app_refuses_a_bad_port_at_once(argv, match, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2 and match in capsys.readouterr().err
+
+
+def test_app_refuses_a_bad_host_or_a_busy_port_before_tracking(capsys):
+    import socket
+
+    assert main(["app", "--host", "999.1.1.1"]) == 2
+    assert "not an address of this machine" in capsys.readouterr().err
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert main(["app", "--port", str(port)]) == 2
+        assert "another app on that port" in capsys.readouterr().err
+
+
+def test_written_files_get_ordinary_permissions(tmp_path):
+    import os
+    import stat
+
+    from formats import write_text_atomic
+
+    umask = os.umask(0o022)
+    try:
+        p = write_text_atomic(tmp_path / "a.txt", "x")
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644
+        os.chmod(p, 0o600)
+        write_text_atomic(p, "y")                    # a replaced file keeps its permissions
+        assert stat.S_IMODE(p.stat().st_mode) == 0o600 and p.read_text() == "y"
+    finally:
+        os.umask(umask)
+
+
+def test_calibrate_force_repairs_a_broken_calibration_file(short_recording, tmp_path, capsys):
+    import shutil
+
+    rec = tmp_path / "rec"
+    shutil.copytree(short_recording, rec)
+    (rec / "calibration.yaml").write_text("garbage: [\n")
+    assert main(["run", str(rec), "--out", str(tmp_path / "r.npz")]) == 2
+    assert "cannot be parsed" in capsys.readouterr().err
+    assert main(["calibrate", str(rec)]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert main(["calibrate", str(rec), "--force"]) == 0
+    assert main(["run", str(rec), "--out", str(tmp_path / "r.npz")]) == 0
