@@ -117,6 +117,8 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--method", choices=METHODS, help="excitation reconstruction")
     g.add_argument("--window-s", type=float, help="setpoint fit window, s (default two periods)")
     g.add_argument("--gate", type=float, dest="gate_probability", help="chi-square gate probability, e.g. 0.999")
+    g.add_argument("--max-gap-s", type=float, help="a pause in the timestamps longer than this re-initialises the "
+                                                   "filter (default 5 s; nothing is predicted across it)")
     s = p.add_argument_group("measurement points")
     s.add_argument("--n-measurement", type=int, default=None,
                    help=f"random measurement/collocation markers (default {PAPER_N_MEASUREMENT}, or all if fewer)")
@@ -134,7 +136,7 @@ def _model_from_args(args) -> ModelParams:
                    excitation=args.excitation, sigma_w=args.sigma_w, sigma_v_mm=args.sigma_v,
                    sigma_theta=args.sigma_theta, method=args.method, window_s=args.window_s,
                    gate_probability=args.gate_probability, n_tr=args.n_tr, n_sb=args.n_sb,
-                   radius_margin=args.radius_margin,
+                   radius_margin=args.radius_margin, max_gap_s=args.max_gap_s,
                    sigma_omega=args.sigma_omega,
                    sigma_omega_rate=args.sigma_omega_rate)
     if args.omega_resp_hz is not None:
@@ -257,6 +259,10 @@ def _cmd_run(args) -> int:
     n = results.is_measurement.size
     print(f"{args.input}: {n_frames} frames, {n} markers ({int(results.is_measurement.sum())} measurement, "
           f"{int((~results.is_measurement).sum())} held out), {n_used.mean():.1f} measurements used per frame on average")
+    if run.filter.gaps:
+        print(f"{len(run.filter.gaps)} pause(s) longer than max_gap_s = {run.config.max_gap_s:g} s (after t = "
+              + ", ".join(f"{g:.3f}" for g in run.filter.gaps[:5]) + (" ..." if len(run.filter.gaps) > 5 else "")
+              + " s): the filter started afresh after each, and nothing is predicted across them")
     print(f"ran in {elapsed:.2f} s ({duration / max(elapsed, 1e-9):.1f}x real time); wrote {args.out}")
     return 0
 

@@ -134,6 +134,11 @@ class ModelParams:
         For data without a rim (tracks without a membrane frame): the membrane radius as a
         multiple of the farthest marker's distance from the markers' centre (None: 1.25). On
         a real heart there is no rim; this sets the modes' reach and is worth fitting.
+    max_gap_s : float
+        A pause in the timestamps longer than this (s) re-initialises the filter: the state
+        goes back to its prior (wide), the fundamentals found so far are kept and the static
+        states (offsets, frame) keep their estimates. Predicting a membrane's motion across a
+        long pause is meaningless, and the exact transition over minutes is not computable.
     """
 
     M: int = 3
@@ -167,6 +172,7 @@ class ModelParams:
     static_std_mm: float = 2.0
     sigma_static: float = 0.0
     radius_margin: float | None = None
+    max_gap_s: float = 5.0
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -219,6 +225,8 @@ class ModelParams:
             if not (_is_number(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
             set_(name, float(v))
+        if not (_is_number(self.max_gap_s) and self.max_gap_s > 0):
+            raise ValueError(f"max_gap_s must be a number of seconds > 0, got {self.max_gap_s!r}")
         if not (_is_number(self.omega_bin) and 1e-5 <= self.omega_bin <= 0.1):
             raise ValueError(f"omega_bin must be a relative width in [1e-5, 0.1], got {self.omega_bin!r}")
         if self.radius_margin is not None:

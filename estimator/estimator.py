@@ -235,6 +235,7 @@ class MembraneEstimator:
         self.P = np.diag(std[: self._nf] ** 2)
         self.acquisitions: list = []                    # (t, Fundamentals) of each acquisition
         self.n_restarts = 0                             # restarts of the excitation's states
+        self.gaps: list = []                            # times of the last update before each long pause
         self._acq_t: list[float] = []
         self._acq_u: list[np.ndarray] = []
         self._acquired = {"cardiac": c.acquire_s is None, "respiratory": c.acquire_s is None or not c.respiratory}
@@ -268,6 +269,8 @@ class MembraneEstimator:
             return self._cached[1], self._cached[2]
         if self.t is None:
             x, P = self.x, self.P
+        elif t - self.t > self.config.max_gap_s:          # across a long pause: the prior (see reinitialise)
+            x, P = self._gap_prior()
         elif self.backend == "numba" and self._blocks_for(t - self.t) is not None:
             Bd, C, D, Q = self.kernel_blocks(t - self.t)
             if self.n_freq:
@@ -406,6 +409,8 @@ class MembraneEstimator:
             Time, s; not before the previous update.
         """
         t = self._check_time(t)
+        if self.t is not None and t - self.t > self.config.max_gap_s:
+            self.reinitialise()
         u = np.asarray(u, dtype=np.float64)
         m = self.n_measurement
         if u.shape != (m,):
@@ -477,6 +482,35 @@ class MembraneEstimator:
             idx = np.arange(self.n_base, self.n_base + self.n_freq)
             out[: self.n_freq] = np.sqrt(np.maximum(self.P[idx, idx], 0.0))
         return out
+
+    def _gap_prior(self) -> tuple[np.ndarray, np.ndarray]:
+        """The state after a long pause: the dynamic states' prior, the static states' estimates."""
+        keep = slice(self.static_start, self._nf)
+        std = self._prior_std.copy()
+        std[self.n_base : self.static_start] = self._frequency_prior_std()
+        x = np.zeros_like(self.x)
+        P = np.zeros_like(self.P)
+        idx = np.arange(self._nf)
+        P[idx, idx] = std[: self._nf] ** 2
+        x[keep], P[keep, keep] = self.x[keep], self.P[keep, keep]
+        return x, P
+
+    def reinitialise(self) -> None:
+        """After a pause longer than ``max_gap_s``: the dynamic states back to their prior (in
+        place), the static states and the fundamentals kept; the next update starts there
+        without a prediction. Recorded in :attr:`gaps`."""
+        c = self.config
+        x, P = self._gap_prior()
+        self.x[:], self.P[:] = x, P
+        if self._fit is not None:
+            self._fit = SlidingFourierFit(c.n_te, c.n_tp, c.omega, c.setpoint_window_s)
+        # a search for the fundamentals still due starts again after the pause (a spectrum
+        # across it means nothing)
+        self._acq_t, self._acq_u = [], []
+        self._t_first = None
+        self.gaps.append(self.t)
+        self.t = None
+        self._cached = None
 
     def prior(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The prediction of the filter's state to time ``t`` >= the last update: ``(x, P)``

@@ -67,6 +67,9 @@ class FilterRun:
         ahead use them).
     nis : ndarray of shape (F,)
         Normalised innovation squared of each update (NaN where nothing was measured).
+    gaps : tuple of float
+        Times of the last frame before each pause longer than ``max_gap_s``, after which the
+        filter started afresh (:meth:`MembraneEstimator.reinitialise`).
     """
 
     config: MembraneConfig
@@ -86,6 +89,7 @@ class FilterRun:
     omega_std_hz: np.ndarray | None = None
     omega_ref: np.ndarray | None = None
     nis: np.ndarray | None = None
+    gaps: tuple = ()
 
     @property
     def total_log_likelihood(self) -> float:
@@ -137,7 +141,7 @@ class FilterRecorder:
                          ahead_mm=ahead_predictions(est, t, self.states, horizons, omega_ref=self.omega_ref),
                          used=self.used, rejected=self.rejected, log_likelihood=self.ll, states=self.states,
                          alpha_cov=self.cov, omega_hz=self.omega, omega_std_hz=self.omega_std,
-                         omega_ref=self.omega_ref, nis=self.nis)
+                         omega_ref=self.omega_ref, nis=self.nis, gaps=tuple(est.gaps))
 
 
 _THREADPOOLS = ThreadpoolController()
@@ -251,21 +255,34 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
         est.dynamics.key(float(np.diff(t).min()))          # checks the steps (finite, not backwards)
         keys[1:] = np.round(np.diff(t) * 1e12).astype(np.int64)
     est._t_first = float(t[0])
-    k = 0
+    k = seg0 = 0                              # seg0: the first frame after the last long pause
     with one_blas_thread():
         while k < F:
             if should_stop is not None and should_stop():
                 return None
             if progress is not None:
                 progress(k, F)
+            if k and t[k] - t[k - 1] > cfg.max_gap_s:      # a long pause before frame k: start afresh
+                est.t = float(t[k - 1])
+                est.reinitialise()
+                est._t_first, seg0 = float(t[k]), k
             hi = min(F, k + CHUNK_FRAMES)
+            later = np.flatnonzero(np.diff(t[k:hi]) > cfg.max_gap_s)
+            if later.size:                                 # the chunk ends before the next pause
+                hi = k + int(later[0]) + 1
             due = est.next_acquisition
             if np.isfinite(due):                       # stop after the frame at which it is due
                 hi = max(k + 1, min(hi, int(np.searchsorted(t, due, side="left")) + 1))
-            uniq, step = np.unique(keys[k:hi], return_inverse=True)
+            gap_start = bool(k) and t[k] - t[k - 1] > cfg.max_gap_s
+            chunk_keys = keys[k:hi].copy()
+            if gap_start:
+                chunk_keys[0] = 0                          # the pause's step is not tabulated (not taken)
+            uniq, step = np.unique(chunk_keys, return_inverse=True)
             blocks = [est.kernel_blocks(key * 1e-12) for key in uniq]
             Bds, Cs, Ds, Qs = (np.ascontiguousarray(np.stack([b[i] for b in blocks])) for i in range(4))
             step = _steps(step, k, hi, F)
+            if gap_start:
+                step[k] = -1                               # no prediction across the pause
             dts = uniq * 1e-12
             half_bin = 0.5 * cfg.omega_bin * est.omega_ref[0]
             done, status = kernel.run(
@@ -281,8 +298,8 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
             acquiring = t[done - 1] >= due
             if acquiring:
                 j = done
-                u = np.where(used_m[:j] if gate > 0 else offered[:j], Z[:j], np.nan)
-                est.acquire(float(t[j - 1]), t[:j], u)
+                u = np.where(used_m[seg0:j] if gate > 0 else offered[seg0:j], Z[seg0:j], np.nan)
+                est.acquire(float(t[j - 1]), t[seg0:j], u)
             if status == 1 or acquiring:                # recorded as the frame-by-frame path does
                 states[done - 1] = est.x
                 omega[done - 1] = est.omegas[:E] / (2 * np.pi)
@@ -297,7 +314,7 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
                      ahead_mm=ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), used=used,
                      rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
-                     omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref, nis=nis)
+                     omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps))
 
 
 def _steps(step_chunk: np.ndarray, k: int, hi: int, F: int) -> np.ndarray:
@@ -328,7 +345,8 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
     with one_blas_thread():
         for h, lead in enumerate(horizons):
             j = lead_source_frames(t, lead)
-            ok = np.flatnonzero(j >= 0)
+            # no prediction across a pause longer than max_gap_s (the filter starts afresh after it)
+            ok = np.flatnonzero((j >= 0) & (t - t[np.maximum(j, 0)] <= est.config.max_gap_s))
             if not ok.size:
                 continue
             # the actual leads, to 2 ps (round-off of t_k - t_j is not a different step)

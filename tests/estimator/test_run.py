@@ -65,3 +65,33 @@ def test_measure_callback_sees_the_prior():
     for k, (prior, std) in enumerate(seen):
         np.testing.assert_array_equal(prior, run.prior_mm[k])
         np.testing.assert_array_equal(std, run.prior_std_mm[k])
+
+
+@pytest.mark.parametrize("pause_s", [30.0, 3600.0])
+def test_a_long_pause_starts_the_filter_afresh(pause_s):
+    """A closed-form single-mode motion with a pause in the timestamps: the filter re-initialises
+    (wide prior, no prediction across the pause), recovers the motion after it, and the compiled
+    and numpy paths agree."""
+    cfg = _single_mode_config(omega=2 * np.pi * 0.653, sigma_v_mm=0.05)
+    t = np.arange(0, 8, 1 / 72)
+    t[t >= 4] += pause_s
+    shape = ModalBasis(1, 0, 60.0).values(cfg.marker_r_mm, cfg.marker_phi)[:, 0]
+    u = 4 * np.sin(2 * np.pi * 0.653 * t)[:, None] * shape[None, :]
+    runs = [run_filter(cfg, t, u, horizons_s=(0.1,), backend=b) for b in ("numba", "numpy")]
+    k = int(np.searchsorted(t, 4.0 + pause_s))
+    for r in runs:
+        assert r.gaps == (pytest.approx(t[k - 1]),)
+        assert np.all(np.isfinite(r.posterior_mm)) and np.all(np.isfinite(r.prior_std_mm))
+        # the prior of the first frame after the pause is the wide one, not a prediction across it
+        assert r.prior_std_mm[k].min() > 5 * r.prior_std_mm[k - 1].max()
+        # nothing is predicted across the pause; after it the motion is recovered
+        assert np.all(np.isnan(r.ahead_mm[0, k:k + 7])) and np.all(np.isfinite(r.ahead_mm[0, k + 8:]))
+        late = slice(k + 72, None)
+        held = [6, 7]
+        assert np.abs(r.posterior_mm[late][:, held] - u[late][:, held]).mean() < 0.1
+    np.testing.assert_allclose(runs[0].posterior_mm, runs[1].posterior_mm, atol=1e-8)
+
+
+def test_max_gap_must_be_positive():
+    with pytest.raises(ValueError, match="max_gap_s"):
+        _single_mode_config(max_gap_s=0.0)
