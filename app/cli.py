@@ -160,17 +160,24 @@ def _model_from_args(args) -> ModelParams:
     return base.replace(**changes)
 
 
-def _frequencies(args, model: ModelParams, *, hint_hz=None, t=None, measured=None, rimless=False) -> ModelParams:
-    from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy, structure_policy
+def _frequencies(args, model: ModelParams, *, hint_hz=None, t=None, measured=None, rimless=False,
+                 recording=False) -> ModelParams:
+    from .pipeline import DEFAULT_ACQUIRE_S, check_against_data, frequency_policy, structure_policy
 
+    if recording and getattr(args, "radius_margin", None) is not None:
+        print("note: --radius-margin is for tracks without a membrane frame; a recording's rim gives the radius "
+              "(ignored)")
     if not args.params or args.rest_offsets is not None or args.frame_states is not None:
         model = structure_policy(model, rimless=rimless and not args.params, rest_offsets=args.rest_offsets,
                                  frame_states=args.frame_states)
     acquire = None if args.acquire_s == "off" else (args.acquire_s or DEFAULT_ACQUIRE_S)
     if model.method == "setpoint":
         acquire = None
-    return frequency_policy(model, args.omega_hz, hint_hz=hint_hz, acquire_s=acquire, t=t, measured=measured,
-                            from_file=bool(args.params))
+    model = frequency_policy(model, args.omega_hz, hint_hz=hint_hz, acquire_s=acquire, t=t, measured=measured,
+                             from_file=bool(args.params))
+    if t is not None:
+        check_against_data(model, np.asarray(t))
+    return model
 
 
 class _Progress:
@@ -237,7 +244,7 @@ def _cmd_run(args) -> int:
     model = _model_from_args(args)
     if Path(args.input).is_dir():
         rec = Recording(args.input)
-        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz)
+        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
         run = run_recording(rec, model, measurement_markers=args.measurement_markers,
                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons,
                             progress=_Progress("run"), smooth=args.smooth)
@@ -259,6 +266,10 @@ def _cmd_run(args) -> int:
     n = results.is_measurement.size
     print(f"{args.input}: {n_frames} frames, {n} markers ({int(results.is_measurement.sum())} measurement, "
           f"{int((~results.is_measurement).sum())} held out), {n_used.mean():.1f} measurements used per frame on average")
+    from .pipeline import run_warnings
+
+    for w in run_warnings(results):
+        print(f"warning: {w}", file=sys.stderr)
     if run.filter.gaps:
         print(f"{len(run.filter.gaps)} pause(s) longer than max_gap_s = {run.config.max_gap_s:g} s (after t = "
               + ", ".join(f"{g:.3f}" for g in run.filter.gaps[:5]) + (" ..." if len(run.filter.gaps) > 5 else "")
@@ -353,7 +364,7 @@ def _cmd_evaluate(args) -> int:
     model = _model_from_args(args)
     if src.is_dir():
         rec = Recording(src)
-        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz)
+        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
         results = run_recording(rec, model, measurement_markers=args.measurement_markers,
                                 n_measurement=args.n_measurement, seed=args.seed,
                                 horizons_s=(0.05, 0.1, 0.2, 0.5), progress=_Progress("run"),
@@ -413,7 +424,7 @@ def _cmd_fit(args) -> int:
     src = Path(args.input)
     if src.is_dir():
         rec = Recording(src)
-        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz)
+        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
         print(f"{src}: tracking with the starting model (the fit uses the measured deflections)")
         run = run_recording(rec, model, measurement_markers=args.measurement_markers,
                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=(),

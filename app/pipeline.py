@@ -161,6 +161,55 @@ def frequency_policy(model: ModelParams, omega_option=None, *, hint_hz: float | 
     return model
 
 
+def check_against_data(model: ModelParams, t: np.ndarray, *, log=print) -> None:
+    """Cheap checks of a model against the data's frame times, before any work: a fundamental
+    above the Nyquist frequency is an error; harmonics above it are said (they alias)."""
+    if t.size < 2:
+        return
+    nyquist = 0.5 / float(np.median(np.diff(t)))
+    for name, om, n in (("cardiac", model.omega, model.n_tp), ("respiratory", model.omega_resp, model.n_tr)):
+        if om is None or (name == "respiratory" and not model.respiratory):
+            continue
+        f = om / (2 * math.pi)
+        if f >= nyquist:
+            raise ValueError(f"the {name} frequency {f:g} Hz is at or above the Nyquist frequency {nyquist:g} Hz of "
+                             "these frames: it cannot be seen in them")
+        if n * f >= nyquist:
+            log(f"note: {name} harmonics above {int(nyquist // f)} (of {n}) are above the Nyquist frequency "
+                f"{nyquist:g} Hz and alias")
+
+
+def run_warnings(results: Results) -> list[str]:
+    """What a run's results say went wrong, in words (empty when nothing): measurements the
+    gate refused wholesale, estimates that ran away from the measurements, innovations far
+    larger than the model expects."""
+    out = []
+    meas = results.is_measurement
+    offered = np.isfinite(results.measured_mm[:, meas])
+    n_off = int(offered.sum())
+    if results.used is not None and n_off:
+        used = int(results.used[:, meas].sum())
+        if used < 0.5 * n_off:
+            out.append(f"only {used} of {n_off} offered measurements entered the filter ({100 * used / n_off:.0f} %): "
+                       "the gate (--gate) or the tracking refused the rest")
+    seen = results.measured_mm[np.isfinite(results.measured_mm)]
+    if seen.size:
+        scale = max(float(np.ptp(seen)), 1e-3)
+        worst = float(np.nanmax(np.abs(results.posterior_mm))) if np.isfinite(results.posterior_mm).any() else 0.0
+        if worst > 10 * scale + 10.0:
+            out.append(f"the estimate reaches {worst:.3g} mm against measurements spanning {scale:.3g} mm: the filter "
+                       "diverged (the setpoint method is prone to it; try --method augmented or a smaller sigma_w)")
+    if results.nis is not None and results.used is not None:
+        m = results.used[:, meas].sum(axis=1)
+        ok = (m > 0) & np.isfinite(results.nis)
+        if ok.sum() > 10:
+            r = float(np.median(results.nis[ok] / m[ok]))
+            if r > 30:
+                out.append(f"the innovations are {np.sqrt(r):.0f} times larger than the model expects (median NIS per "
+                           f"measurement {r:.3g}): sigma_v or the process noise is far too small for these data")
+    return out
+
+
 def structure_policy(model: ModelParams, *, rimless: bool, rest_offsets: bool | None = None,
                      frame_states: bool | None = None) -> ModelParams:
     """The static states a run's model has: the one place this is decided. Data without a rim

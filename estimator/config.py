@@ -206,8 +206,10 @@ class ModelParams:
         if not (_is_number(self.setpoint_warmup_periods) and self.setpoint_warmup_periods >= 0):
             raise ValueError(f"setpoint_warmup_periods must be >= 0, got {self.setpoint_warmup_periods!r}")
         if self.gate_probability is not None and not (_is_number(self.gate_probability)
-                                                       and 0 < self.gate_probability < 1):
-            raise ValueError(f"gate_probability must be in (0, 1) or None, got {self.gate_probability!r}")
+                                                       and 0.5 <= self.gate_probability < 1):
+            raise ValueError(f"gate_probability must be in [0.5, 1) or None (a gate at {self.gate_probability!r} would "
+                             "reject most measurements that agree with the model), got "
+                             f"{self.gate_probability!r}")
         if self.frequency not in FREQUENCY_MODES:
             raise ValueError(f"frequency must be one of {FREQUENCY_MODES}, got {self.frequency!r}")
         if self.omega_resp is not None:

@@ -169,6 +169,13 @@ def read_timestamps(meta: RecordingMeta) -> np.ndarray:
     if bad.size:
         k = int(bad[0])
         raise RecordingError(f"{file}: timestamps not increasing at frame {k + 1} ({t[k]} then {t[k + 1]})")
+    if t.size > 1:
+        step = float(np.median(np.diff(t)))
+        ratio = step * meta.fps
+        if not 0.1 <= ratio <= 10:
+            hint = " (milliseconds? the spec's timestamps are seconds)" if 300 <= ratio <= 3000 else ""
+            raise RecordingError(f"{file}: the median time step is {step:g} s but fps is {meta.fps:g} "
+                                 f"(a step of {1 / meta.fps:g} s){hint}")
     return t
 
 

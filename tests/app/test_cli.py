@@ -222,3 +222,48 @@ def test_calibrate_force_repairs_a_broken_calibration_file(short_recording, tmp_
     assert "--force" in capsys.readouterr().err
     assert main(["calibrate", str(rec), "--force"]) == 0
     assert main(["run", str(rec), "--out", str(tmp_path / "r.npz")]) == 0
+
+
+def test_cheap_checks_before_work_and_warnings_after(tmp_path, capsys):
+    _synthetic_tracks(tmp_path / "tracks.npz", F=300)
+    base = ["run", str(tmp_path / "tracks.npz"), "--out", str(tmp_path / "r.npz")]
+    assert main(base + ["--omega-hz", "40"]) == 2                # 72 fps: Nyquist 36 Hz
+    assert "above the Nyquist frequency 36 Hz" in capsys.readouterr().err
+    assert main(base + ["--gate", "1e-9"]) == 2
+    assert "gate_probability must be in [0.5, 1)" in capsys.readouterr().err
+
+
+def test_run_warnings_name_what_went_wrong():
+    from types import SimpleNamespace
+
+    from app.pipeline import run_warnings
+
+    F, M = 40, 3
+    measured = np.tile(np.linspace(-1, 1, F)[:, None], (1, M))
+    ok = SimpleNamespace(is_measurement=np.array([True, True, False]), measured_mm=measured,
+                         used=np.ones((F, M), bool), posterior_mm=measured.copy(), nis=np.full(F, 2.0))
+    assert run_warnings(ok) == []
+    gated = SimpleNamespace(**{**vars(ok), "used": np.zeros((F, M), bool)})
+    assert "0 of 80 offered measurements" in run_warnings(gated)[0]
+    runaway = SimpleNamespace(**{**vars(ok), "posterior_mm": 1e6 * measured})
+    assert any("diverged" in w for w in run_warnings(runaway))
+    inconsistent = SimpleNamespace(**{**vars(ok), "nis": np.full(F, 2 * 400.0)})
+    assert any("20 times larger" in w for w in run_warnings(inconsistent))
+
+
+def test_timestamps_in_milliseconds_are_named(short_recording, tmp_path):
+    import json
+    import shutil
+
+    from formats.recording import RecordingError
+    from vision.recording import Recording
+
+    rec = tmp_path / "rec"
+    shutil.copytree(short_recording, rec)
+    meta = json.loads((rec / "recording.json").read_text())
+    n, fps = meta["frame_count"], meta["fps"]
+    (rec / "t.csv").write_text("\n".join(f"{1000 * k / fps:.6f}" for k in range(n)) + "\n")
+    meta["timestamps"] = "t.csv"
+    (rec / "recording.json").write_text(json.dumps(meta))
+    with pytest.raises(RecordingError, match="milliseconds"):
+        Recording(rec)
