@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,8 @@ def read_npz(path) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
     except FormatError:
         raise
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError, RuntimeError) as e:
+    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError, RuntimeError,
+            MemoryError) as e:
         raise FormatError(f"{path}: not a readable .npz file ({type(e).__name__}: {e})") from e
 
 

@@ -1,0 +1,138 @@
+"""Fuzzing the public readers and the command line (hypothesis): whatever the file or the options,
+the outcome is a valid result or a clear error (FormatError / ValueError naming the file, or the
+CLI's exit code 2 with a message), never another exception or a hang."""
+
+import io
+import json
+import zipfile
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from formats import FormatError, load_results, load_tracks, read_recording_meta
+
+FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+_values = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**6, 10**6), st.booleans(), st.text(max_size=5))
+_shapes = st.lists(st.integers(0, 4), min_size=0, max_size=3).map(tuple)
+
+
+@st.composite
+def _arrays(draw):
+    kind = draw(st.sampled_from(["f8", "f4", "i8", "bool", "U3", "c16"]))
+    shape = draw(_shapes)
+    n = int(np.prod(shape)) if shape else 1
+    if kind in ("f8", "f4", "c16"):
+        data = draw(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), min_size=n, max_size=n))
+    elif kind == "i8":
+        data = draw(st.lists(st.integers(-100, 100), min_size=n, max_size=n))
+    elif kind == "bool":
+        data = draw(st.lists(st.booleans(), min_size=n, max_size=n))
+    else:
+        data = draw(st.lists(st.text(max_size=3), min_size=n, max_size=n))
+    return np.array(data, dtype=kind).reshape(shape)
+
+
+_KEYS = ["t", "position_mm", "radius_mm", "membrane_center_mm", "membrane_normal", "membrane_x_axis", "prior_mm",
+         "posterior_mm", "measured_mm", "is_measurement", "marker_xy_mm", "marker_rest_mm", "prior_std_mm",
+         "horizons_s", "ahead_mm", "smoothed_mm", "omega_hz", "params_json", "junk"]
+
+
+def _valid_tracks(F=5, M=3):
+    rng = np.random.default_rng(0)
+    return {"t": np.arange(F) / 10.0, "position_mm": rng.normal(0, 10, (F, M, 3))}
+
+
+@FAST
+@given(contents=st.dictionaries(st.sampled_from(_KEYS), _arrays(), max_size=6), start_valid=st.booleans())
+def test_tracks_and_results_readers_on_arbitrary_npz(tmp_path, contents, start_valid):
+    arrays = {**(_valid_tracks() if start_valid else {}), **contents}
+    path = tmp_path / "f.npz"
+    np.savez(path, **arrays)
+    for reader in (load_tracks, load_results):
+        try:
+            out = reader(path)
+        except (FormatError, ValueError) as e:
+            assert str(path) in str(e) or "f.npz" in str(e), e
+        else:
+            assert out is not None
+
+
+@FAST
+@given(cut=st.integers(0, 400), flip=st.integers(0, 399))
+def test_readers_on_damaged_files(tmp_path, cut, flip):
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **_valid_tracks())
+    data = bytearray(buf.getvalue())
+    if flip < len(data):
+        data[flip] ^= 0xFF
+    path = tmp_path / "d.npz"
+    path.write_bytes(bytes(data[: max(0, len(data) - cut)]))
+    try:
+        load_tracks(path)
+    except (FormatError, ValueError) as e:
+        assert "d.npz" in str(e)
+    except zipfile.BadZipFile as e:                      # must not escape as such
+        pytest.fail(f"BadZipFile escaped: {e}")
+
+
+_META_KEYS = ["format_version", "fps", "frame_count", "left", "right", "calibration", "timestamps", "board",
+              "membrane", "excitation_hz", "description", "image_size"]
+
+
+@FAST
+@given(meta=st.dictionaries(st.sampled_from(_META_KEYS), st.one_of(_values, st.dictionaries(
+    st.sampled_from(["cols", "rows", "square_mm", "radius_mm", "marker_diameter_mm"]), _values, max_size=3)),
+    max_size=8))
+def test_recording_json_reader_on_arbitrary_json(tmp_path, meta):
+    base = {"format_version": 1, "fps": 72, "frame_count": 3, "left": "left/{:06d}.png", "right": "right/{:06d}.png",
+            "calibration": "calibration.yaml"}
+    (tmp_path / "recording.json").write_text(json.dumps({**base, **meta}))
+    try:
+        read_recording_meta(tmp_path)
+    except (FormatError, ValueError) as e:
+        assert "recording.json" in str(e) or str(tmp_path) in str(e), e
+
+
+_OPTIONS = ["--M", "--N", "--mu", "--d", "--rho", "--omega-hz", "--n-tp", "--n-te", "--sigma-w", "--sigma-v",
+            "--sigma-theta", "--gate", "--n-measurement", "--seed", "--measurement-markers", "--horizons",
+            "--radius-margin", "--max-gap-s", "--acquire-s", "--frequency", "--method", "--excitation", "--n-tr",
+            "--omega-resp-hz", "--rest-offsets", "--smooth"]
+_OPTION_VALUES = st.one_of(st.sampled_from(["nan", "inf", "-inf", "-1", "0", "1e308", "1e-308", "abc", "", "1,2",
+                                            "auto", "off", "on", "track", "fixed", "setpoint", "modes", "3"]),
+                           st.integers(-5, 40).map(str), st.floats(-1e3, 1e3, allow_nan=False).map(str))
+
+
+@pytest.fixture(scope="module")
+def small_tracks(tmp_path_factory):
+    from .._cli_data import write_synthetic_tracks
+
+    path = tmp_path_factory.mktemp("fuzz") / "tracks.npz"
+    write_synthetic_tracks(path, F=40, n=12)
+    return path
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(opts=st.lists(st.tuples(st.sampled_from(_OPTIONS), _OPTION_VALUES), max_size=4))
+def test_cli_options_give_a_result_or_a_clear_error(small_tracks, tmp_path, opts, capsys):
+    from app.cli import main
+
+    argv = ["run", str(small_tracks), "--out", str(tmp_path / "r.npz"), "--smooth", "off"]
+    for k, v in opts:
+        argv += [k, v]
+    try:
+        code = main(argv)
+    except SystemExit as e:                              # argparse: a usage error, exit code 2
+        code = e.code
+    err = capsys.readouterr().err
+    assert code in (0, 2), (argv, err)
+    if code == 2:
+        assert "error" in err and "Traceback" not in err, (argv, err)
+    else:
+        from formats import load_results
+
+        res = load_results(tmp_path / "r.npz")
+        assert np.isfinite(res.posterior_mm).all()
