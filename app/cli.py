@@ -117,6 +117,9 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--method", choices=METHODS, help="excitation reconstruction")
     g.add_argument("--window-s", type=float, help="setpoint fit window, s (default two periods)")
     g.add_argument("--gate", type=float, dest="gate_probability", help="chi-square gate probability, e.g. 0.999")
+    g.add_argument("--on-divergence", choices=("warn", "reset", "stop"),
+                   help="when the filter diverges (innovations far beyond the model's, a runaway estimate): report it "
+                        "(default), also re-initialise the filter there, or stop with an error")
     g.add_argument("--max-gap-s", type=float, help="a pause in the timestamps longer than this re-initialises the "
                                                    "filter (default 5 s; nothing is predicted across it)")
     s = p.add_argument_group("measurement points")
@@ -136,7 +139,7 @@ def _model_from_args(args) -> ModelParams:
                    excitation=args.excitation, sigma_w=args.sigma_w, sigma_v_mm=args.sigma_v,
                    sigma_theta=args.sigma_theta, method=args.method, window_s=args.window_s,
                    gate_probability=args.gate_probability, n_tr=args.n_tr, n_sb=args.n_sb,
-                   radius_margin=args.radius_margin, max_gap_s=args.max_gap_s,
+                   radius_margin=args.radius_margin, max_gap_s=args.max_gap_s, on_divergence=args.on_divergence,
                    sigma_omega=args.sigma_omega,
                    sigma_omega_rate=args.sigma_omega_rate)
     if args.omega_resp_hz is not None:
@@ -270,6 +273,13 @@ def _cmd_run(args) -> int:
 
     for w in run_warnings(results):
         print(f"warning: {w}", file=sys.stderr)
+    for k, tk, reason in run.filter.health_events[:10]:
+        print(f"warning: the filter diverged at frame {k} (t = {tk:.3f} s): {reason}"
+              + (" (re-initialised)" if run.config.on_divergence == "reset" else
+                 "; --on-divergence reset re-initialises it, stop ends the run"), file=sys.stderr)
+    if len(run.filter.health_events) > 10:
+        print(f"warning: ... {len(run.filter.health_events) - 10} more diverged episodes (the results' 'health')",
+              file=sys.stderr)
     if run.filter.gaps:
         print(f"{len(run.filter.gaps)} pause(s) longer than max_gap_s = {run.config.max_gap_s:g} s (after t = "
               + ", ".join(f"{g:.3f}" for g in run.filter.gaps[:5]) + (" ..." if len(run.filter.gaps) > 5 else "")

@@ -268,7 +268,7 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
         prior_std_mm=run.prior_std_mm, horizons_s=run.horizons_s, ahead_mm=run.ahead_mm,
         log_likelihood=run.log_likelihood, rejected=run.rejected, params_json=cfg.to_json(),
         posterior_std_mm=run.posterior_std_mm, used=run.used, tracking_rejected=tracking_rejected,
-        omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz, nis=run.nis,
+        omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz, nis=run.nis, health=run.health,
         smoothed_mm=None if smoothed is None else smoothed.mean_mm,
         smoothed_std_mm=None if smoothed is None else smoothed.std_mm,
     )

@@ -139,6 +139,11 @@ class ModelParams:
         goes back to its prior (wide), the fundamentals found so far are kept and the static
         states (offsets, frame) keep their estimates. Predicting a membrane's motion across a
         long pause is meaningless, and the exact transition over minutes is not computable.
+    on_divergence : {'warn', 'reset', 'stop'}
+        What the health monitor (:mod:`estimator.health`) does when the filter diverges
+        (innovations far larger than the model expects over a second, a non-finite state or
+        covariance, a deflection beyond ``DIVERGED_MM``): record and report it, also
+        re-initialise the filter there (as after a long pause), or stop the run with an error.
     """
 
     M: int = 3
@@ -173,6 +178,7 @@ class ModelParams:
     sigma_static: float = 0.0
     radius_margin: float | None = None
     max_gap_s: float = 5.0
+    on_divergence: str = "warn"
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
@@ -227,6 +233,8 @@ class ModelParams:
             if not (_is_number(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
             set_(name, float(v))
+        if self.on_divergence not in ("warn", "reset", "stop"):
+            raise ValueError(f"on_divergence must be 'warn', 'reset' or 'stop', got {self.on_divergence!r}")
         if not (_is_number(self.max_gap_s) and self.max_gap_s > 0):
             raise ValueError(f"max_gap_s must be a number of seconds > 0, got {self.max_gap_s!r}")
         if not (_is_number(self.omega_bin) and 1e-5 <= self.omega_bin <= 0.1):

@@ -19,6 +19,7 @@ from threadpoolctl import ThreadpoolController
 from . import kalman
 from .config import MembraneConfig
 from .estimator import MembraneEstimator, modal_std
+from .health import RESET, Diverged, HealthMonitor
 
 __all__ = ["FilterRun", "FilterRecorder", "run_filter", "ahead_predictions", "lead_source_frames", "deflection_series",
            "one_blas_thread"]
@@ -70,6 +71,11 @@ class FilterRun:
     gaps : tuple of float
         Times of the last frame before each pause longer than ``max_gap_s``, after which the
         filter started afresh (:meth:`MembraneEstimator.reinitialise`).
+    health : ndarray of int8, shape (F,)
+        The health monitor's code per frame (:mod:`estimator.health`: 0 ok, 1 diverged, 2
+        re-initialised there).
+    health_events : tuple of (frame, t, reason)
+        The start of each diverged episode.
     """
 
     config: MembraneConfig
@@ -90,6 +96,8 @@ class FilterRun:
     omega_ref: np.ndarray | None = None
     nis: np.ndarray | None = None
     gaps: tuple = ()
+    health: np.ndarray | None = None
+    health_events: tuple = ()
 
     @property
     def total_log_likelihood(self) -> float:
@@ -133,7 +141,7 @@ class FilterRecorder:
         self.omega_std[k] = est.omegas_std[:E] / (2 * np.pi)
         self.omega_ref[k] = est.omega_ref
 
-    def finish(self, est: MembraneEstimator, t: np.ndarray, horizons_s) -> FilterRun:
+    def finish(self, est: MembraneEstimator, t: np.ndarray, horizons_s, monitor=None) -> FilterRun:
         horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
         return FilterRun(config=est.config, t=np.asarray(t, dtype=np.float64), prior_mm=self.prior,
                          prior_std_mm=self.prior_std, posterior_mm=self.post, posterior_std_mm=self.post_std,
@@ -141,7 +149,9 @@ class FilterRecorder:
                          ahead_mm=ahead_predictions(est, t, self.states, horizons, omega_ref=self.omega_ref),
                          used=self.used, rejected=self.rejected, log_likelihood=self.ll, states=self.states,
                          alpha_cov=self.cov, omega_hz=self.omega, omega_std_hz=self.omega_std,
-                         omega_ref=self.omega_ref, nis=self.nis, gaps=tuple(est.gaps))
+                         omega_ref=self.omega_ref, nis=self.nis, gaps=tuple(est.gaps),
+                         health=None if monitor is None else monitor.codes,
+                         health_events=() if monitor is None else tuple(monitor.events))
 
 
 _THREADPOOLS = ThreadpoolController()
@@ -205,6 +215,7 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
                 raise
             est = MembraneEstimator(config, backend="numpy")
     rec = FilterRecorder(est, t.size, keep_covariance=keep_covariance)
+    monitor = HealthMonitor(t.size)
     with one_blas_thread():
         for k in range(t.size):
             if k % 64 == 0:
@@ -214,9 +225,26 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
                     progress(k, t.size)
             prior, prior_std = rec.predict(k, est, t[k])
             rec.update(k, est, measure(k, prior, prior_std), t[k])
+            finite = bool(np.isfinite(est.x).all() and np.isfinite(np.diag(est.P)).all())
+            reason = monitor.check(k, float(t[k]), rec.nis[k], int(rec.used[k].sum()),
+                                   float(np.nanmax(np.abs(rec.post[k]), initial=0.0)), finite)
+            if reason is not None:
+                _act(est, monitor, k, t, reason)
         if progress is not None:
             progress(t.size, t.size)
-        return rec.finish(est, t, horizons_s)
+        return rec.finish(est, t, horizons_s, monitor)
+
+
+def _act(est: MembraneEstimator, monitor: HealthMonitor, k: int, t: np.ndarray, reason: str) -> None:
+    """The config's ``on_divergence`` at frame ``k``."""
+    action = est.config.on_divergence
+    if action == "stop":
+        raise Diverged(f"frame {k} (t = {t[k]:.4g} s): the filter diverged: {reason} (on_divergence = 'stop')")
+    if action == "reset":
+        est.reinitialise()
+        est.gaps.pop()                                   # a reset, not a pause
+        monitor.codes[k] = RESET
+        monitor.restart()
 
 
 #: Frames per call of the compiled whole-run kernel (the transitions of a chunk's distinct
@@ -255,7 +283,11 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
         est.dynamics.key(float(np.diff(t).min()))          # checks the steps (finite, not backwards)
         keys[1:] = np.round(np.diff(t) * 1e12).astype(np.int64)
     est._t_first = float(t[0])
+    monitor = HealthMonitor(F)
+    # acting on a divergence needs the run back in Python soon after it: short chunks then
+    chunk = CHUNK_FRAMES if cfg.on_divergence == "warn" else 64
     k = seg0 = 0                              # seg0: the first frame after the last long pause
+    fresh = False                             # the filter was just reset: no prediction into the next frame
     with one_blas_thread():
         while k < F:
             if should_stop is not None and should_stop():
@@ -266,14 +298,15 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
                 est.t = float(t[k - 1])
                 est.reinitialise()
                 est._t_first, seg0 = float(t[k]), k
-            hi = min(F, k + CHUNK_FRAMES)
+            hi = min(F, k + chunk)
             later = np.flatnonzero(np.diff(t[k:hi]) > cfg.max_gap_s)
             if later.size:                                 # the chunk ends before the next pause
                 hi = k + int(later[0]) + 1
             due = est.next_acquisition
             if np.isfinite(due):                       # stop after the frame at which it is due
                 hi = max(k + 1, min(hi, int(np.searchsorted(t, due, side="left")) + 1))
-            gap_start = bool(k) and t[k] - t[k - 1] > cfg.max_gap_s
+            gap_start = (bool(k) and t[k] - t[k - 1] > cfg.max_gap_s) or fresh
+            fresh = False
             chunk_keys = keys[k:hi].copy()
             if gap_start:
                 chunk_keys[0] = 0                          # the pause's step is not tabulated (not taken)
@@ -305,6 +338,21 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
                 omega[done - 1] = est.omegas[:E] / (2 * np.pi)
                 omega_std[done - 1] = est.omegas_std[:E] / (2 * np.pi)
                 omega_ref[done - 1] = est.omega_ref
+            diverged = None
+            for i in range(k, done):
+                finite = bool(np.isfinite(states[i]).all()) and (i < done - 1 or bool(np.isfinite(P.diagonal()).all()))
+                reason = monitor.check(i, float(t[i]), nis[i], int(used_m[i].sum()),
+                                       float(np.nanmax(np.abs(post[i]), initial=0.0)), finite)
+                if reason is not None and diverged is None:
+                    diverged = (i, reason)
+            if diverged is not None and cfg.on_divergence != "warn":
+                i, reason = diverged
+                if cfg.on_divergence == "stop":
+                    _act(est, monitor, i, t, reason)
+                _act(est, monitor, done - 1, t, reason)     # the reset takes effect at the chunk's end
+                fresh, seg0 = True, done
+                if done < F:
+                    est._t_first = float(t[done])
             k = done
         if progress is not None:
             progress(F, F)
@@ -314,7 +362,8 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
                      ahead_mm=ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), used=used,
                      rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
-                     omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps))
+                     omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps),
+                     health=monitor.codes, health_events=tuple(monitor.events))
 
 
 def _steps(step_chunk: np.ndarray, k: int, hi: int, F: int) -> np.ndarray:

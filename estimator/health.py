@@ -1,0 +1,78 @@
+"""The filter's health monitor: is the run still consistent with its model?
+
+Watched per frame, from what the filter computes anyway:
+
+- the normalised innovation squared per measurement (NIS / m: 1 on average for a consistent
+  filter), as a running mean over ``WINDOW_S`` seconds; above ``NIS_LIMIT`` the innovations
+  are about ``sqrt(NIS_LIMIT)`` = 5 times larger than the model expects;
+- the state and covariance being finite;
+- the deflection staying below ``DIVERGED_MM`` (a membrane does not move a metre: the setpoint
+  method's runaway reaches 10^6 mm).
+
+A frame is *diverged* when any of these fails. What then happens is the config's
+``on_divergence``: ``warn`` (record, report), ``reset`` (re-initialise the filter there, as
+after a long pause) or ``stop`` (an error naming the frame and the reason).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["NIS_LIMIT", "WINDOW_S", "DIVERGED_MM", "OK", "WARNED", "RESET", "HealthMonitor", "Diverged"]
+
+NIS_LIMIT = 25.0
+WINDOW_S = 1.0
+DIVERGED_MM = 1000.0
+#: Health codes per frame (the results' ``health``).
+OK, WARNED, RESET = 0, 1, 2
+
+
+class Diverged(ValueError):
+    """The run stopped by ``on_divergence='stop'``."""
+
+
+class HealthMonitor:
+    """Running checks over the frames of a run (see the module docstring).
+
+    ``check(k, t, nis, m, posterior_max_abs, finite)`` returns None or the reason frame ``k``
+    is diverged; :attr:`codes` (F,) and :attr:`events` (frame, time, reason) record it.
+    """
+
+    def __init__(self, n_frames: int):
+        self.codes = np.zeros(n_frames, np.int8)
+        self.events: list[tuple[int, float, str]] = []
+        self._hist: list[tuple[float, float, int]] = []     # (t, nis, m) within the window
+        self._sum = np.zeros(2)
+        self._bad = False
+
+    def restart(self) -> None:
+        """After a re-initialisation: the window starts empty."""
+        self._hist.clear()
+        self._sum[:] = 0.0
+        self._bad = False
+
+    def check(self, k: int, t: float, nis: float, m: int, posterior_max_abs: float, finite: bool) -> str | None:
+        if not finite:
+            return self._flag(k, t, "the state or its covariance is not finite")
+        if posterior_max_abs > DIVERGED_MM:
+            return self._flag(k, t, f"the estimated deflection reaches {posterior_max_abs:.3g} mm")
+        if m > 0 and np.isfinite(nis):
+            self._hist.append((t, nis, m))
+            self._sum += (nis, m)
+        while self._hist and self._hist[0][0] < t - WINDOW_S:
+            _, n0, m0 = self._hist.pop(0)
+            self._sum -= (n0, m0)
+        if self._sum[1] >= 10 and self._hist[-1][0] - self._hist[0][0] >= 0.5 * WINDOW_S:
+            r = self._sum[0] / self._sum[1]
+            if r > NIS_LIMIT:
+                return self._flag(k, t, f"the innovations are {np.sqrt(r):.0f} times larger than the model "
+                                        f"expects over {WINDOW_S:g} s (NIS per measurement {r:.3g})")
+        self._bad = False
+        return None
+
+    def _flag(self, k: int, t: float, reason: str) -> str:
+        self.codes[k] = max(self.codes[k], WARNED)
+        if not self._bad:                           # one event per episode
+            self.events.append((k, float(t), reason))
+        self._bad = True
+        return reason
