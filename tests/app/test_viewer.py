@@ -191,3 +191,17 @@ def test_refusals_name_the_control_and_the_problem():
     assert "not one of" in refuse_gui_value(h("a", options=("a", "b")), {"value": "c"})
     assert "only its value" in refuse_gui_value(h(0), {"value": 1, "disabled": True})
     assert "true or false" in refuse_gui_value(h(False), {"value": 1})
+
+
+def test_many_clients_scrubbing_and_changing_the_model(app_server):
+    """A short load: 6 websocket clients scrub at 10 Hz and change the model for 8 s; none is dropped,
+    frames are drawn, and a new client still gets the state (benchmarks/app_load.py runs 20 for 60 s)."""
+    from app.load import run_load
+
+    url, app = app_server
+    port = int(url.rsplit(":", 1)[1])
+    report = run_load(app, port, clients=6, seconds=8.0)
+    assert report.disconnected == 0, report.summary()
+    assert report.requests > 50 and report.drawn > 10 and report.model_changes >= 3, report.summary()
+    assert _ws_client_works(url.replace("http", "ws"))
+    _wait(lambda: not app.s.busy, timeout=60, what="the last model change")
