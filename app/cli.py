@@ -167,6 +167,12 @@ def _frequencies(args, model: ModelParams, *, hint_hz=None, t=None, measured=Non
                  recording=False) -> ModelParams:
     from .pipeline import DEFAULT_ACQUIRE_S, check_against_data, frequency_policy, structure_policy
 
+    if recording:       # before the vision stage: a model with more modes than points cannot be built
+        n_meas = (len(args.measurement_markers) if args.measurement_markers else
+                  (args.n_measurement or PAPER_N_MEASUREMENT))
+        if model.n_ef > n_meas:
+            raise ValueError(f"M={model.M}, N={model.N} has N_EF = {model.n_ef} eigenfunctions, more than the {n_meas} "
+                             "measurement (collocation) points: lower M or N, or measure more points")
     if recording and getattr(args, "radius_margin", None) is not None:
         print("note: --radius-margin is for tracks without a membrane frame; a recording's rim gives the radius "
               "(ignored)")

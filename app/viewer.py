@@ -139,6 +139,24 @@ def guard_gui_messages(server: viser.ViserServer) -> None:
     raise RuntimeError("viser's GUI update handler was not found: the app cannot guard its controls")
 
 
+def _reported(app, fn):
+    """A GUI callback whose exceptions become a notification to the client that caused them
+    (or to every client, for a change made by the server), never a traceback in the log."""
+    def callback(event):
+        try:
+            return fn(event)
+        except Exception as e:  # noqa: BLE001 - any failure is the sender's notification
+            client = getattr(event, "client", None)
+            targets = [client] if client is not None else list(app.server.get_clients().values())
+            for c in targets:
+                try:
+                    c.add_notification("Action failed", f"{type(e).__name__}: {e}", color="red",
+                                       auto_close_seconds=10.0)
+                except Exception:  # noqa: BLE001 - a client gone meanwhile
+                    pass
+    return callback
+
+
 class MembraneApp:
     """The scene and GUI for one session; :meth:`show` draws a frame."""
 
@@ -183,7 +201,7 @@ class MembraneApp:
                                          np.zeros((1, 3), np.uint32), color=colors[i], side="double",
                                          flat_shading=False) for i in range(_N_BANDS)]
         for h in self.bands:
-            h.on_click(self._on_membrane_click)
+            h.on_click(_reported(self, self._on_membrane_click))
         ang = np.linspace(0, 2 * np.pi, 121)
         rim = fr.to_world(np.column_stack([fr.radius_mm * np.cos(ang), fr.radius_mm * np.sin(ang)]))
         sc.add_line_segments("/rim", np.stack([rim[:-1], rim[1:]], axis=1) * _M, colors=(30, 30, 30),
@@ -222,10 +240,11 @@ class MembraneApp:
                 b1 = gui.add_button("Previous frame")
                 b2 = gui.add_button("Next frame")
             self.g_time = gui.add_markdown("")
-        b1.on_click(lambda _: self.show(self.frame - 1))
-        b2.on_click(lambda _: self.show(self.frame + 1))
-        self.g_frame.on_update(lambda _: None if self._suppress else self.show(int(self.g_frame.value)))
-        self.g_play.on_update(lambda _: self._set_playing(bool(self.g_play.value)))
+        b1.on_click(_reported(self, lambda _: self.show(self.frame - 1)))
+        b2.on_click(_reported(self, lambda _: self.show(self.frame + 1)))
+        self.g_frame.on_update(_reported(
+            self, lambda _: None if self._suppress else self.show(int(self.g_frame.value))))
+        self.g_play.on_update(_reported(self, lambda _: self._set_playing(bool(self.g_play.value))))
         p, sel = s.model, s.selection
         with gui.add_folder("Model"):
             self.g_M = gui.add_number("M (radial modes)", initial_value=p.M, min=1, max=12, step=1)
@@ -253,20 +272,20 @@ class MembraneApp:
                                                         initial_value="innovations")
                 self.g_undo = gui.add_button("Undo fit", disabled=True)
                 self.g_fit_status = gui.add_markdown("")
-        self.g_fit.on_click(self._on_fit)
-        self.g_undo.on_click(self._on_undo)
+        self.g_fit.on_click(_reported(self, self._on_fit))
+        self.g_undo.on_click(_reported(self, self._on_undo))
         for h in (self.g_M, self.g_N, self.g_mu, self.g_d, self.g_rho, self.g_omega, self.g_ntp, self.g_nte, self.g_sw,
                   self.g_sv, self.g_st, self.g_method, self.g_nmeas, self.g_seed):
-            h.on_update(self._on_model_change)
+            h.on_update(_reported(self, self._on_model_change))
         with gui.add_folder("View"):
             self.g_color = gui.add_dropdown("Colour membrane by", options=COLOR_BY, initial_value=COLOR_BY[0])
             self.g_estimate = gui.add_dropdown("Estimate", options=ESTIMATES, initial_value=ESTIMATES[0],
                                                hint="filtered: from the frames so far; smoothed (RTS): from all frames")
             self.g_marker = gui.add_slider("Plotted marker", min=0, max=s.n_markers - 1, step=1,
                                            initial_value=self.selected_marker)
-        self.g_color.on_update(lambda _: self._recolor())
-        self.g_estimate.on_update(self._on_estimate)
-        self.g_marker.on_update(lambda _: self._select_marker(int(self.g_marker.value)))
+        self.g_color.on_update(_reported(self, lambda _: self._recolor()))
+        self.g_estimate.on_update(_reported(self, self._on_estimate))
+        self.g_marker.on_update(_reported(self, lambda _: self._select_marker(int(self.g_marker.value))))
         with gui.add_folder("Images"):
             w, h = s.calibration.image_size
             blank = np.zeros((h, w, 3), np.uint8)
