@@ -510,6 +510,23 @@ def _cmd_fit(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from pathlib import Path
+
+    from .sweep import read_spec, run_sweep, write_sweep_report, write_tables
+
+    spec = read_spec(args.spec)                              # every check before any task
+    check_output(args.out, "--out", inputs=list(map(str, spec.inputs)) + [args.spec], folder=True)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rows = run_sweep(spec, args.out, scheduler=args.scheduler, n_workers=args.workers, progress=_Progress("sweep"))
+    csv_path, parquet_path = write_tables(rows, args.out)
+    report = write_sweep_report(rows, spec, args.out)
+    print(f"{len(rows)} rows in {time.perf_counter() - t0:.1f} s; wrote {csv_path}"
+          + (f", {parquet_path}" if parquet_path else " (no pyarrow: no Parquet)") + f" and {report}")
+    return 0
+
+
 def _cmd_app(args) -> int:
     import socket
 
@@ -589,6 +606,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "for vision tracks, whose markers have errors of their own; slower)")
     _add_model_options(ft)
     ft.set_defaults(func=_cmd_fit)
+
+    sw = sub.add_parser("sweep", help="many inputs x many model settings on Dask: one table, a report")
+    sw.add_argument("spec", help="the sweep's TOML spec (inputs, [grid], [random], horizons_s, [fit]; see app/sweep.py)")
+    sw.add_argument("--out", required=True, help="folder for results.parquet, results.csv, report.md and the cache")
+    sw.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a LocalCluster)")
+    sw.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
+    sw.set_defaults(func=_cmd_sweep)
 
     ap = sub.add_parser("app", help="the web app: play back a recording, inspect tracking, tune the model")
     ap.add_argument("recording", nargs="?", help="recording directory (default: the sample recording)")
