@@ -147,7 +147,7 @@ class PointSeries:
 @dataclass(frozen=True, eq=False)
 class MarkerSeries:
     """One marker over time, each (F,): measured (NaN where missing), prior, posterior, truth (or
-    None), smoothed (or None until the smoothed estimate has been computed)."""
+    None), smoothed (or None until the smoothed estimate has been computed), the prior's std."""
 
     t: np.ndarray
     measured: np.ndarray
@@ -155,6 +155,7 @@ class MarkerSeries:
     posterior: np.ndarray
     truth: np.ndarray | None
     smoothed: np.ndarray | None = None
+    prior_std: np.ndarray | None = None
 
 
 class Session:
@@ -474,7 +475,8 @@ class Session:
         run = cur.run
         truth = None if self.truth_deflection is None else self.truth_deflection[:, m]
         sm = hit[1].mean_mm[:, m] if (hit is not None and hit[0] is cur) else None
-        return MarkerSeries(self.t, self.measured[:, m], run.prior_mm[:, m], run.posterior_mm[:, m], truth, sm)
+        return MarkerSeries(self.t, self.measured[:, m], run.prior_mm[:, m], run.posterior_mm[:, m], truth, sm,
+                            run.prior_std_mm[:, m])
 
     def membrane_point(self, ray_origin, ray_direction) -> np.ndarray | None:
         """Membrane ``(x, y)`` where a ray (world, mm) meets the rim plane, or None outside."""

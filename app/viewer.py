@@ -169,6 +169,7 @@ class MembraneApp:
         self._lock = threading.RLock()
         self._seq_lock = threading.Lock()
         self._seq = 0                 # requests to draw a frame, newest last (see show)
+        self._plot_t = 0.0            # when the plot's "now" marker was last moved
         self.playing = False  # while True, the next frames are decoded ahead
         self._color_by = "deflection"
         self._suppress = False
@@ -279,12 +280,16 @@ class MembraneApp:
             h.on_update(_reported(self, self._on_model_change))
         with gui.add_folder("View"):
             self.g_color = gui.add_dropdown("Colour membrane by", options=COLOR_BY, initial_value=COLOR_BY[0])
+            self.g_exaggerate = gui.add_slider("Exaggerate deflection x", min=1.0, max=50.0, step=1.0,
+                                               initial_value=1.0, hint="scales the deflection of the membrane and "
+                                                                       "of every marker alike (display only)")
             self.g_estimate = gui.add_dropdown("Estimate", options=ESTIMATES, initial_value=ESTIMATES[0],
                                                hint="filtered: from the frames so far; smoothed (RTS): from all frames")
             self.g_marker = gui.add_slider("Plotted marker", min=0, max=s.n_markers - 1, step=1,
                                            initial_value=self.selected_marker)
         self.g_color.on_update(_reported(self, lambda _: self._recolor()))
         self.g_estimate.on_update(_reported(self, self._on_estimate))
+        self.g_exaggerate.on_update(_reported(self, lambda _: self.show(self.frame)))
         self.g_marker.on_update(_reported(self, lambda _: self._select_marker(int(self.g_marker.value))))
         with gui.add_folder("Images"):
             w, h = s.calibration.image_size
@@ -292,10 +297,15 @@ class MembraneApp:
             self.g_left = gui.add_image(blank, label="left", format="jpeg", jpeg_quality=85)
             self.g_right = gui.add_image(blank, label="right", format="jpeg", jpeg_quality=85)
         with gui.add_folder("Plots"):
-            self.g_plot = gui.add_uplot(self._plot_data(), self._plot_series(), title="deflection [mm]", aspect=1.6)
+            seconds = {"x": uplot.Scale(time=False)}          # the x axis in seconds, not clock times
+            self.g_plot = gui.add_uplot(self._plot_data(), self._plot_series(), title="deflection [mm]", aspect=1.6,
+                                        scales=seconds, bands=(uplot.Band(series=(2, 3), fill="rgba(0,0,255,0.12)"),))
             self.g_err = gui.add_uplot(self._err_data(), (uplot.Series(label="t [s]"),
                                                           uplot.Series(label="|prior - reference|", stroke="red", width=1)),
-                                       title="error [mm]", aspect=2.2)
+                                       title="error [mm]", aspect=2.2, scales=seconds)
+            self.g_freq = gui.add_uplot(self._freq_data(), self._freq_series(), title="excitation frequency [Hz]",
+                                        aspect=2.2, scales=seconds, bands=(uplot.Band(series=(2, 3),
+                                                                                        fill="rgba(128,0,128,0.15)"),))
             self.g_metrics = gui.add_markdown(self._metrics_md())
 
     # ------------------------------------------------------------- callbacks
@@ -449,6 +459,9 @@ class MembraneApp:
     def _plot_series(self):
         return (uplot.Series(label="t [s]"),
                 uplot.Series(label="measured", stroke="gray", width=0, points=uplot.Series_Points(show=True, size=3)),
+                uplot.Series(label="prior + 2 sigma", stroke="rgba(0,0,255,0.3)", width=1),
+                uplot.Series(label="prior - 2 sigma", stroke="rgba(0,0,255,0.3)", width=1),
+                uplot.Series(label="now", stroke="red", width=0, points=uplot.Series_Points(show=True, size=9)),
                 uplot.Series(label="prior", stroke="blue", width=1),
                 uplot.Series(label="posterior", stroke="green", width=1),
                 uplot.Series(label="truth", stroke="black", width=1),
@@ -457,12 +470,29 @@ class MembraneApp:
     def _plot_data(self):
         s = self.s
         nan = np.full(s.n_frames, np.nan)
+        now = nan.copy()
+        k = int(np.clip(self.frame, 0, s.n_frames - 1))
         if self.selected_point is not None:
             ps = s.point_series(self.selected_point)
-            return (ps.t, nan, nan, ps.mean, nan, nan)
+            now[k] = ps.mean[k]
+            band = (nan, nan) if ps.std is None else (ps.mean + 2 * ps.std, ps.mean - 2 * ps.std)
+            return (ps.t, nan, *band, now, nan, ps.mean, nan, nan)
         d = s.marker_series(self.selected_marker)
-        return (d.t, d.measured, d.prior, d.posterior, nan if d.truth is None else d.truth,
-                nan if d.smoothed is None else d.smoothed)
+        now[k] = d.prior[k]
+        return (d.t, d.measured, d.prior + 2 * d.prior_std, d.prior - 2 * d.prior_std, now, d.prior, d.posterior,
+                nan if d.truth is None else d.truth, nan if d.smoothed is None else d.smoothed)
+
+    def _freq_series(self):
+        return (uplot.Series(label="t [s]"), uplot.Series(label="cardiac", stroke="purple", width=1),
+                uplot.Series(label="+ 2 sigma", stroke="rgba(128,0,128,0.3)", width=1),
+                uplot.Series(label="- 2 sigma", stroke="rgba(128,0,128,0.3)", width=1),
+                uplot.Series(label="respiratory", stroke="teal", width=1))
+
+    def _freq_data(self):
+        run = self.s.current.run
+        f, sd = run.omega_hz, run.omega_std_hz
+        resp = f[:, 1] if f.shape[1] > 1 else np.full(f.shape[0], np.nan)
+        return (run.t, f[:, 0], f[:, 0] + 2 * sd[:, 0], f[:, 0] - 2 * sd[:, 0], resp)
 
     def _err_data(self):
         s = self.s
@@ -473,6 +503,8 @@ class MembraneApp:
     def _refresh_plots(self) -> None:
         self.g_plot.data = self._plot_data()
         self.g_err.data = self._err_data()
+        self.g_freq.data = self._freq_data()
+        self._plot_frame = self.frame
 
     def _metrics_md(self) -> str:
         m = self.s.current.metrics
@@ -523,7 +555,15 @@ class MembraneApp:
         lo = -lim if self._color_by == "deflection" else 0.0
         face_val = values[v.mesh_faces].mean(axis=1)
         band = np.clip(((face_val - lo) / (lim - lo) * _N_BANDS).astype(int), 0, _N_BANDS - 1)
-        verts = (v.mesh_vertices * _M).astype(np.float32)
+        g = float(self.g_exaggerate.value) if hasattr(self, "g_exaggerate") else 1.0
+        c, nrm = s.frame.center_mm, s.frame.normal
+
+        def ex(p):
+            """Points with their deflection (distance from the rim plane) scaled by g (display only)."""
+            p = np.asarray(p, float)
+            return p if g == 1.0 else p + (g - 1.0) * ((p - c) @ nrm)[..., None] * nrm
+
+        verts = (ex(v.mesh_vertices) * _M).astype(np.float32)
         left, right = self._images(k)
         ov_l, ov_r = self._overlay(left, 0, k), self._overlay(right, 1, k)
         measured_ok = np.all(np.isfinite(v.measured), axis=1)
@@ -537,20 +577,20 @@ class MembraneApp:
                 if faces.shape[0]:
                     h.vertices = verts
                     h.faces = faces
-            self.pc["measured"].points = ((v.measured[measured_ok & v.is_measurement] + lift) * _M).astype(np.float32)
-            self.pc["predicted"].points = ((v.predicted + lift) * _M).astype(np.float32)
+            self.pc["measured"].points = ((ex(v.measured[measured_ok & v.is_measurement]) + lift) * _M).astype(np.float32)
+            self.pc["predicted"].points = ((ex(v.predicted) + lift) * _M).astype(np.float32)
             ho = held & np.all(np.isfinite(ref), axis=1)
-            self.pc["held_out"].points = ((ref[ho] + lift) * _M).astype(np.float32)
+            self.pc["held_out"].points = ((ex(ref[ho]) + lift) * _M).astype(np.float32)
             missing = ~measured_ok & v.is_measurement & ~v.rejected
-            self.pc["missing"].points = ((v.predicted[missing] + lift) * _M).astype(np.float32)
-            self.pc["rejected"].points = ((v.predicted[v.rejected] + lift) * _M).astype(np.float32)
+            self.pc["missing"].points = ((ex(v.predicted[missing]) + lift) * _M).astype(np.float32)
+            self.pc["rejected"].points = ((ex(v.predicted[v.rejected]) + lift) * _M).astype(np.float32)
             if ho.any():
-                self.err_lines.points = (np.stack([ref[ho], v.predicted[ho]], axis=1) * _M).astype(np.float32)
+                self.err_lines.points = (np.stack([ex(ref[ho]), ex(v.predicted[ho])], axis=1) * _M).astype(np.float32)
             if self.selected_point is not None:
                 sp = s.frame.to_world(self.selected_point, float(s.point_series(self.selected_point).mean[k]))
-                self.selected_pc.points = (sp[None] * _M).astype(np.float32)
+                self.selected_pc.points = (ex(sp[None]) * _M).astype(np.float32)
             else:
-                self.selected_pc.points = (v.predicted[self.selected_marker][None] * _M).astype(np.float32)
+                self.selected_pc.points = (ex(v.predicted[self.selected_marker][None]) * _M).astype(np.float32)
             self.frusta[0].image = ov_l
             self.frusta[1].image = ov_r
             self.g_left.image = ov_l
@@ -576,6 +616,11 @@ class MembraneApp:
                 return                         # a newer request is waiting: it draws
             self.frame = k
             self.render_frame(k)
+            # the plot's "now" marker follows: at once when scrubbing, 4 times a second in playback
+            now = time.perf_counter()
+            if hasattr(self, "g_plot") and (not self.playing or now - self._plot_t > 0.25):
+                self._plot_t = now
+                self.g_plot.data = self._plot_data()
 
 
 def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: ModelParams | None = None,

@@ -85,7 +85,26 @@ def test_app_in_chromium(app_server):
         _wait(lambda: app.selected_point is not None, what="a membrane point selected by a click")
         xy = app.selected_point
         assert np.hypot(*xy) < app.s.frame.radius_mm
-        np.testing.assert_allclose(app.g_plot.data[3], app.s.point_series(xy).mean)
+        np.testing.assert_allclose(app.g_plot.data[6], app.s.point_series(xy).mean)
+        # the plots' x axis is in seconds (not clock times), with a 2-sigma band and the frequency plot
+        for plot in (app.g_plot, app.g_err, app.g_freq):
+            assert plot.scales["x"]["time"] is False
+        assert app.g_plot.bands and np.isfinite(app.g_freq.data[1]).all()
+        # the exaggeration control scales the membrane's deflection (the mesh's extent along the normal)
+        def extent():
+            fr = app.s.frame
+            v = np.concatenate([h.vertices for h in app.bands if h.visible]) / 1e-3   # viser units: m
+            return float(np.ptp((v - fr.center_mm) @ fr.normal))
+        before_ext = extent()
+        box = page.locator("xpath=//label[text()='Exaggerate deflection x']"
+                           "/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input[@type='text']")
+        box.fill("10")
+        box.press("Enter")
+        _wait(lambda: float(app.g_exaggerate.value) == 10.0, what="the exaggeration set from the page")
+        _wait(lambda: abs(extent() / before_ext - 10.0) < 0.5, what="the mesh ten times as deep")
+        box.fill("1")
+        box.press("Enter")
+        _wait(lambda: abs(extent() / before_ext - 1.0) < 0.05, what="the mesh back")
         # the Fit button: a background fit, the sliders follow; Undo fit puts the previous values back
         before_fit = app.s.model
         page.get_by_text("Fit mu, d, noise and omega", exact=True).first.click()
