@@ -67,6 +67,16 @@ def _on_off(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected 'on' or 'off', got {text!r}")
 
 
+def _gate(text: str):
+    if text == "off":
+        return "off"
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0.5, 1) or 'off', got {text!r}") from None
+    return v
+
+
 def _acquire_s(text: str):
     if text == "off":
         return "off"
@@ -105,7 +115,7 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rest-offsets", type=_on_off, help="a rest offset per measurement marker as a filter state "
                                                          "(default: on for tracks without a membrane frame)")
     g.add_argument("--frame-states", type=_on_off, help="a residual membrane frame (offset, two tilts) as filter "
-                                                         "states (default off)")
+                                                         "states (default: on when the input has a rim or frame)")
     g.add_argument("--sigma-omega", type=float, help="random walk of a tracked fundamental, rad/s per sqrt(s)")
     g.add_argument("--sigma-omega-rate", type=float, help="random walk of its rate, rad/s^2 per sqrt(s) (0: none)")
     g.add_argument("--n-tp", type=int, help="harmonics N_TP")
@@ -116,7 +126,8 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sigma-theta", type=float, help="drift of the excitation coefficients")
     g.add_argument("--method", choices=METHODS, help="excitation reconstruction")
     g.add_argument("--window-s", type=float, help="setpoint fit window, s (default two periods)")
-    g.add_argument("--gate", type=float, dest="gate_probability", help="chi-square gate probability, e.g. 0.999")
+    g.add_argument("--gate", type=_gate, dest="gate_probability",
+                   help="chi-square gate probability of a measurement's innovation (default 0.9999; 'off')")
     g.add_argument("--on-divergence", choices=("warn", "reset", "stop"),
                    help="when the filter diverges (innovations far beyond the model's, a runaway estimate): report it "
                         "(default), also re-initialise the filter there, or stop with an error")
@@ -152,6 +163,8 @@ def _model_from_args(args) -> ModelParams:
 
         base = read_params(args.params)
     changes = {k: v for k, v in changes.items() if v is not None}
+    if changes.get("gate_probability") == "off":
+        changes["gate_probability"] = None
     frequency = args.frequency if args.frequency is not None else ("track" if not args.params else base.frequency)
     method = changes.get("method", base.method)
     if method == "setpoint":

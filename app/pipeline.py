@@ -214,7 +214,11 @@ def structure_policy(model: ModelParams, *, rimless: bool, rest_offsets: bool | 
                      frame_states: bool | None = None) -> ModelParams:
     """The static states a run's model has: the one place this is decided. Data without a rim
     (tracks without a membrane frame: a heart) get a rest offset per measurement marker (their
-    rest positions are not on one plane); the user's choice (True/False) wins over this."""
+    rest positions are not on one plane). Data with one (a recording's rim found by vision, a
+    tracks file's frame) get the residual frame states (an offset along the normal and two
+    tilts): a rim plane found slightly off would otherwise add its offset to every deflection,
+    which the membrane's modes (zero at the rim) cannot represent. The user's choice
+    (True/False) wins over both."""
     changes = {}
     if rest_offsets is not None:
         changes["rest_offsets"] = bool(rest_offsets)
@@ -222,6 +226,8 @@ def structure_policy(model: ModelParams, *, rimless: bool, rest_offsets: bool | 
         changes["rest_offsets"] = True
     if frame_states is not None:
         changes["frame_states"] = bool(frame_states)
+    elif not rimless:
+        changes["frame_states"] = True
     return model.replace(**changes) if changes else model
 
 
@@ -329,11 +335,13 @@ def track_only(rec, *, progress=None, log=print) -> Tracks:
 
 def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
                   seed: int = 0, horizons_s=DEFAULT_HORIZONS_S, progress=None, smooth: bool = True,
-                  log=print) -> RunResult:
+                  log=print, tracker_options: dict | None = None) -> RunResult:
     """``membrane run REC``: calibration, rim and markers, model-guided tracking, estimation
     (and the RTS smoother over the tracked measurements).
 
     ``model`` is used as given (see :func:`frequency_policy` for the recording's hint).
+    ``tracker_options`` override fields of :class:`vision.tracking.TrackerParams` (for
+    benchmarks: e.g. ``{"surround_check": False}``).
     """
     import cv2
 
@@ -341,6 +349,10 @@ def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measur
 
     cal, _ = recording_calibration(rec, log=log)
     frame, markers, tparams = initialise(rec, cal)
+    if tracker_options:
+        from dataclasses import replace
+
+        tparams = replace(tparams, **tracker_options)
     n_markers = len(markers)
     meas = select_measurement(n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
     config = make_config(markers.xy_mm, frame, meas, model)

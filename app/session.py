@@ -17,14 +17,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from estimator import (FilterRun, MembraneConfig, MembraneEstimator, ModalBasis, ModelParams, deflection_series,
-                       disk_mesh, modal_std, run_filter, select_measurement)
+                       disk_mesh, modal_std, point_rows, run_filter, select_measurement)
+from estimator.estimator import readout_index
 from vision.recording import Recording
 
 from .evaluation.metrics import DEFAULT_SKIP_S, ErrorStats, error_stats
-from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy, make_config, run_recording
+from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy, make_config, run_recording, structure_policy
 
 __all__ = ["Selection", "PanelMetrics", "SessionModel", "FrameView", "PointSeries", "MarkerSeries", "Session",
-           "COLOR_BY", "ESTIMATES"]
+           "COLOR_BY", "ESTIMATES", "OCCLUSION_CODES"]
 
 #: What the membrane can be coloured by.
 COLOR_BY = ("deflection", "std")
@@ -71,8 +72,11 @@ class SessionModel:
     run : FilterRun
         The run over the cached measurements (with ``alpha_cov``).
     basis : ModalBasis
-    mesh_psi : ndarray of shape (V, N_EF)
-        Eigenfunctions at the mesh vertices.
+    mesh_psi : ndarray of shape (V, N_R)
+        The read-out rows of the mesh vertices (:func:`estimator.point_rows`: the
+        eigenfunctions, then the residual frame's ``[1, x / a, y / a]`` when the model has it).
+    readout : ndarray of int
+        The state indices those rows read (:func:`estimator.estimator.readout_index`).
     is_measurement : ndarray of bool, shape (n_markers,)
     metrics : PanelMetrics
     """
@@ -83,6 +87,7 @@ class SessionModel:
     run: FilterRun
     basis: ModalBasis
     mesh_psi: np.ndarray
+    readout: np.ndarray
     is_measurement: np.ndarray
     metrics: PanelMetrics
 
@@ -158,6 +163,10 @@ class MarkerSeries:
     prior_std: np.ndarray | None = None
 
 
+#: The occlusion timeline's codes (:meth:`Session.occlusion_states`).
+OCCLUSION_CODES = ("measured", "not measured", "rejected", "held out", "hidden but measured")
+
+
 class Session:
     """A recording, its cached tracking, and the current model's results.
 
@@ -188,8 +197,8 @@ class Session:
         self.last_fit = None
         self.previous_model: ModelParams | None = None
         if model is None:
-            model = frequency_policy(ModelParams(frequency="track"), hint_hz=rec.meta.excitation_hz,
-                                     acquire_s=DEFAULT_ACQUIRE_S, log=log)
+            model = frequency_policy(structure_policy(ModelParams(frequency="track"), rimless=False),
+                                     hint_hz=rec.meta.excitation_hz, acquire_s=DEFAULT_ACQUIRE_S, log=log)
         run = run_recording(rec, model, n_measurement=selection.n_measurement, seed=selection.seed,
                             progress=progress, log=log)
         self.calibration, self.markers = run.calibration, run.markers
@@ -201,12 +210,14 @@ class Session:
         self.tracking_rejected = run.results.tracking_rejected
         self.xy = run.results.marker_xy_mm
         self.truth_deflection = None
+        self.truth_visible = None                # (F, n_markers): wholly visible in both cameras (truth)
         if rec.truth is not None:
             from vision.accuracy import match_markers_to_truth
 
             ids = match_markers_to_truth(self.frame, self.xy, rec.truth)
             if np.all(ids >= 0) and rec.truth.t.shape == self.t.shape:
                 self.truth_deflection = self.frame.to_membrane(rec.truth.position_mm[:, ids])[1]
+                self.truth_visible = (rec.truth.visible_left & rec.truth.visible_right)[:, ids]
         self.mesh_xy, self.mesh_faces = disk_mesh(self.frame.radius_mm, *mesh)
         self.current: SessionModel = self._compute(model, selection, None)
 
@@ -254,7 +265,9 @@ class Session:
         r = np.hypot(self.mesh_xy[:, 0], self.mesh_xy[:, 1])
         is_meas = np.isin(np.arange(self.n_markers), cfg.measurement)
         return SessionModel(model=model.model(), selection=selection, config=cfg, run=run, basis=basis,
-                            mesh_psi=basis.values(r, np.arctan2(self.mesh_xy[:, 1], self.mesh_xy[:, 0])),
+                            mesh_psi=point_rows(cfg, basis.values(r, np.arctan2(self.mesh_xy[:, 1], self.mesh_xy[:, 0])),
+                                                self.mesh_xy),
+                            readout=readout_index(cfg, run.states.shape[1]),
                             is_measurement=is_meas, metrics=self._metrics(run, is_meas))
 
     def set_model(self, model: ModelParams, selection: Selection | None = None, *, wait: bool = False) -> int:
@@ -439,10 +452,10 @@ class Session:
         sm = hit[1] if (estimate == "smoothed" and hit is not None and hit[0] is cur) else None
         if sm is None:
             estimate = "filtered"
-            mean = psi @ run.states[k, : cur.config.n_ef]
+            mean = psi @ run.states[k, cur.readout]
             std = modal_std(psi, run.alpha_cov[k])
         else:
-            mean = psi @ sm.states[k, : cur.config.n_ef]
+            mean = psi @ sm.states[k, cur.readout]
             std = modal_std(psi, sm.alpha_cov[k])
         fr = self.frame
         truth = None if self.truth_deflection is None else fr.to_world(self.xy, self.truth_deflection[k])
@@ -461,9 +474,56 @@ class Session:
             cur = self.current
         x, y = float(xy_mm[0]), float(xy_mm[1])
         r = min(math.hypot(x, y), self.frame.radius_mm)
-        psi = cur.basis.values([r], [math.atan2(y, x)])[0]
-        mean, std = deflection_series(cur.run, psi)
-        return PointSeries(self.t, mean, std)
+        psi = cur.basis.values([r], [math.atan2(y, x)])
+        rows = point_rows(cur.config, psi, np.array([[x, y]]))
+        mean, std = deflection_series(cur.run, rows)
+        return PointSeries(self.t, mean[:, 0], None if std is None else std[:, 0])
+
+    def occlusion_states(self) -> np.ndarray:
+        """The occlusion timeline, (F, n_markers) int8 codes :data:`OCCLUSION_CODES`: measured and
+        used, not measured (hidden, out of view, missed), rejected (by the tracker's gates or
+        the filter's), a held-out marker measured (not used: it scores the predictions), and,
+        with truth, a marker measured although the truth says it is not wholly visible."""
+        with self._lock:
+            cur = self.current
+        measured = np.isfinite(self.measured)
+        code = np.where(measured, 0, 1).astype(np.int8)
+        code[measured & ~cur.is_measurement[None, :]] = 3
+        rejected = cur.run.rejected if self.tracking_rejected is None else cur.run.rejected | self.tracking_rejected
+        code[rejected] = 2
+        if self.truth_visible is not None:
+            code[measured & ~self.truth_visible] = 4
+        return code
+
+    def occlusion_stats(self) -> list[dict]:
+        """Per marker: the fraction of frames measured, how many occlusions (runs of frames not
+        measured), the longest in seconds, rejections, and (with truth) measurements of it
+        while hidden."""
+        code = self.occlusion_states()
+        dt = float(np.median(np.diff(self.t))) if self.t.size > 1 else 0.0
+        out = []
+        for m in range(self.n_markers):
+            gone = (code[:, m] == 1) | (code[:, m] == 2)
+            edges = np.diff(np.concatenate([[0], gone.astype(np.int8), [0]]))
+            starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+            out.append(dict(marker=m, measured=float((~gone).mean()), occlusions=int(starts.size),
+                            longest_s=float(((stops - starts).max() if starts.size else 0) * dt),
+                            rejected=int((code[:, m] == 2).sum()), hidden_measured=int((code[:, m] == 4).sum())))
+        return out
+
+    def next_occlusion(self, k: int, direction: int = 1, marker: int | None = None) -> int | None:
+        """The next (``direction`` 1) or previous (-1) frame after/before ``k`` at which a marker
+        (``marker``, or any) stops being measured; None when there is none."""
+        code = self.occlusion_states()
+        gone = (code == 1) | (code == 2)
+        if marker is not None:
+            gone = gone[:, [int(marker)]]
+        start = np.flatnonzero((gone[1:] & ~gone[:-1]).any(axis=1)) + 1
+        if direction > 0:
+            later = start[start > k]
+            return int(later[0]) if later.size else None
+        earlier = start[start < k]
+        return int(earlier[-1]) if earlier.size else None
 
     def marker_series(self, m: int) -> MarkerSeries:
         """Measured, prior, posterior and (when known) true deflection of marker ``m``."""

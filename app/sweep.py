@@ -252,7 +252,8 @@ def run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
     from formats import load_tracks, write_text_atomic
 
     from .evaluation.metrics import error_stats, reference_deflection, scored_frames
-    from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy, marker_geometry, run_recording, run_tracks
+    from .pipeline import (DEFAULT_ACQUIRE_S, frequency_policy, marker_geometry, run_recording, run_tracks,
+                           structure_policy)
 
     t0 = time.perf_counter()
     quiet = lambda *a: None  # noqa: E731
@@ -271,6 +272,8 @@ def run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
         else:
             tracks = load_tracks(src)
             hint = None
+        if "frame_states" not in setting and "rest_offsets" not in setting:
+            model = structure_policy(model, rimless=tracks is not None and tracks.frame is None)
         if "omega" not in setting and "omega_hz" not in setting:
             model = frequency_policy(model, None, hint_hz=hint, acquire_s=DEFAULT_ACQUIRE_S if
                                      model.method == "augmented" else None, log=quiet)

@@ -30,12 +30,16 @@ from estimator import METHODS
 
 from estimator import ModelParams
 
-from .session import COLOR_BY, ESTIMATES, Selection, Session
+from .session import COLOR_BY, ESTIMATES, OCCLUSION_CODES, Selection, Session
 
 __all__ = ["MembraneApp", "serve"]
 
 _M = 1e-3  # mm -> m for the scene
 _N_BANDS = 9
+#: The occlusion timeline's colours, one per :data:`app.session.OCCLUSION_CODES`.
+_OCCLUSION_RGB = np.array([(40, 170, 60), (200, 200, 200), (220, 30, 30), (245, 150, 40), (200, 0, 200)], np.uint8)
+_TIMELINE_ROW_PX = 4                          # image rows per marker
+_TIMELINE_H_MM = 40.0                         # the timeline's height in the scene (its width: the membrane's diameter)
 
 
 def _band_colors(n: int) -> list[tuple[int, int, int]]:
@@ -193,10 +197,10 @@ class MembraneApp:
         sc, s = self.server.scene, self.s
         fr = s.frame
         sc.set_up_direction("-y")
-        # behind and above the stereo pair, looking at the membrane
-        self.server.initial_camera.position = tuple(np.array([0.04, -0.16, -0.12]))
-        self.server.initial_camera.look_at = tuple(fr.center_mm * _M)
-        self.server.initial_camera.up = (0.0, -1.0, 0.0)
+        # the first view is framed on the membrane and its timeline (see frame_view_pose)
+        pos, look, up = self.membrane_view_pose()
+        self.server.initial_camera.position, self.server.initial_camera.look_at = pos, look
+        self.server.initial_camera.up = up
         colors = _band_colors(_N_BANDS)
         self.bands = [sc.add_mesh_simple(f"/membrane/band{i}", np.zeros((3, 3), np.float32),
                                          np.zeros((1, 3), np.uint32), color=colors[i], side="double",
@@ -219,6 +223,17 @@ class MembraneApp:
                                               thickness=2.0, thickness_units="screen")
         self.selected_pc = sc.add_point_cloud("/selected", empty, colors=(250, 0, 200), point_size=0.004,
                                               point_shape="diamond")
+        # the occlusion timeline: markers (rows, 0 at the top) x frames (columns), below the membrane in
+        # its plane; a click on it jumps to that frame and marker
+        a = fr.radius_mm
+        self._tl_center = np.array([0.0, -(a + 8.0 + 0.5 * _TIMELINE_H_MM)])          # membrane (x, y), mm
+        self._tl_size = (2 * a, _TIMELINE_H_MM)
+        self.timeline = sc.add_image("/timeline", self._timeline_image(), render_width=self._tl_size[0] * _M,
+                                     render_height=self._tl_size[1] * _M, format="png",
+                                     wxyz=_rot_to_wxyz(fr.rotation().T), position=tuple(fr.to_world(self._tl_center) * _M))
+        self.timeline.on_click(_reported(self, self._on_timeline_click))
+        self.tl_cursor = sc.add_line_segments("/timeline_cursor", self._cursor_points(0), colors=(0, 0, 0),
+                                              thickness=2.0, thickness_units="screen")
         cal = s.calibration
         w, h = cal.image_size
         self.frusta = []
@@ -228,6 +243,107 @@ class MembraneApp:
                                                      thickness=1.5, thickness_units="screen",
                                                      wxyz=_rot_to_wxyz(R.T), position=tuple(c * _M),
                                                      color=(60, 60, 60)))
+
+    def membrane_view_pose(self):
+        """A camera pose ``(position, look_at, up)`` (world, m) that frames the membrane and the
+        timeline below it: on the cameras' side of the membrane, 20 degrees off its normal, far
+        enough that both fill about two thirds of a 50-degree view."""
+        fr = self.s.frame
+        a = fr.radius_mm
+        target = fr.to_world(np.array([0.0, -0.5 * (8.0 + _TIMELINE_H_MM)]))
+        R = fr.rotation()
+        n = R[2] if R[2] @ (np.zeros(3) - fr.center_mm) > 0 else -R[2]     # towards the stereo pair
+        dist = 1.5 * (a + 0.5 * (8.0 + _TIMELINE_H_MM)) / math.tan(math.radians(25.0))
+        view = math.cos(math.radians(20.0)) * n - math.sin(math.radians(20.0)) * R[1]
+        return tuple((target + dist * view) * _M), tuple(target * _M), (0.0, -1.0, 0.0)
+
+    def _set_view(self, event, which: str) -> None:
+        """Move the clicking client's camera: framed on the membrane, through the left camera, or
+        squarely onto the timeline."""
+        client = getattr(event, "client", None)
+        clients = [client] if client is not None else list(self.server.get_clients().values())
+        fr, cal = self.s.frame, self.s.calibration
+        if which == "membrane":
+            pos, look, up = self.membrane_view_pose()
+            fov = math.radians(50.0)
+        elif which == "left":
+            pos, look, up = (0.0, 0.0, 0.0), tuple(fr.center_mm * _M), (0.0, -1.0, 0.0)
+            fov = float(2 * np.arctan(0.5 * cal.image_size[1] / cal.K1[1, 1]))
+        else:
+            R = fr.rotation()
+            n = R[2] if R[2] @ (np.zeros(3) - fr.center_mm) > 0 else -R[2]
+            c = fr.to_world(self._tl_center)
+            pos, look, up = tuple((c + 180.0 * n) * _M), tuple(c * _M), tuple(R[1] * (1 if n @ R[2] > 0 else -1))
+            fov = math.radians(50.0)
+        for cl in clients:
+            with cl.atomic():
+                cl.camera.fov = fov
+                cl.camera.up_direction = up
+                cl.camera.position = pos
+                cl.camera.look_at = look
+
+    def _timeline_image(self) -> np.ndarray:
+        """The occlusion timeline as an RGB image: one column per frame, ``_TIMELINE_ROW_PX`` rows
+        per marker (marker 0 at the top)."""
+        code = self.s.occlusion_states()                     # (F, M)
+        img = _OCCLUSION_RGB[code.T]                          # (M, F, 3)
+        return np.ascontiguousarray(np.repeat(img, _TIMELINE_ROW_PX, axis=0))
+
+    def _cursor_points(self, k: int) -> np.ndarray:
+        """The current frame's vertical line across the timeline (world, m), lifted off it."""
+        fr, F = self.s.frame, self.s.n_frames
+        x = self._tl_center[0] + self._tl_size[0] * ((k + 0.5) / F - 0.5)
+        y0, y1 = self._tl_center[1] - 0.5 * self._tl_size[1], self._tl_center[1] + 0.5 * self._tl_size[1]
+        ends = fr.to_world(np.array([[x, y0], [x, y1]]), 0.3)
+        return (ends[None] * _M).astype(np.float32)
+
+    def timeline_cell(self, point_mm) -> tuple[int, int] | None:
+        """``(frame, marker)`` under a world point (mm) on the timeline, or None outside it. The
+        image's top row is marker 0: image rows run along the frame's -y (viser draws an image
+        with its first row at the top, +y of its plane)."""
+        xy, _ = self.s.frame.to_membrane(np.asarray(point_mm, float))
+        u = (xy[0] - self._tl_center[0]) / self._tl_size[0] + 0.5
+        v = 0.5 - (xy[1] - self._tl_center[1]) / self._tl_size[1]
+        if not (0 <= u < 1 and 0 <= v < 1):
+            return None
+        return int(u * self.s.n_frames), int(v * self.s.n_markers)
+
+    def _on_timeline_click(self, event) -> None:
+        o = np.asarray(event.ray_origin, float) / _M
+        d = np.asarray(event.ray_direction, float)
+        fr = self.s.frame
+        denom = d @ fr.normal
+        if abs(denom) < 1e-9:
+            return
+        p = o + ((fr.center_mm - o) @ fr.normal) / denom * d
+        cell = self.timeline_cell(p)
+        if cell is None:
+            return
+        k, m = cell
+        self.g_marker.value = m                  # selects it (its callback) and plots it
+        self._select_marker(m)
+        self.show(k)
+
+    def _step_occlusion(self, direction: int) -> None:
+        marker = self.selected_marker if bool(self.g_occ_marker.value) else None
+        k = self.s.next_occlusion(self.frame, direction, marker=marker)
+        if k is None:
+            self.g_occ_status.content = "no further occlusion " + ("after" if direction > 0 else "before") + \
+                f" frame {self.frame}" + (f" for marker {marker}" if marker is not None else "")
+            return
+        self.g_occ_status.content = f"occlusion at frame {k} (t = {self.s.t[k]:.3f} s)"
+        self.show(k)
+
+    def _occlusion_md(self) -> str:
+        rows = self.s.occlusion_stats()
+        worst = sorted(rows, key=lambda r: r["measured"])[:8]
+        lines = ["| marker | measured | occlusions | longest (s) | rejected | hidden, measured |",
+                 "| ---: | ---: | ---: | ---: | ---: | ---: |"]
+        lines += [f"| {r['marker']} | {100 * r['measured']:.0f} % | {r['occlusions']} | {r['longest_s']:.2f} | "
+                  f"{r['rejected']} | {r['hidden_measured']} |" for r in worst]
+        legend = ", ".join(f"{name}: rgb{tuple(int(c) for c in rgb)}" for name, rgb in zip(OCCLUSION_CODES, _OCCLUSION_RGB))
+        return ("**Occlusions** (the 8 markers measured least; the timeline below the membrane: markers "
+                "top to bottom, time left to right, click it to jump)\n\n" + "\n".join(lines) + f"\n\n{legend}")
 
     # --------------------------------------------------------------------- GUI
     def _build_gui(self) -> None:
@@ -241,6 +357,14 @@ class MembraneApp:
                 b1 = gui.add_button("Previous frame")
                 b2 = gui.add_button("Next frame")
             self.g_time = gui.add_markdown("")
+        with gui.add_folder("Occlusions", expand_by_default=False):
+            self.g_occ_marker = gui.add_checkbox("Only the plotted marker", initial_value=False)
+            self.g_prev_occ = gui.add_button("Previous occlusion")
+            self.g_next_occ = gui.add_button("Next occlusion")
+            self.g_occ_status = gui.add_markdown("")
+            self.g_occ_stats = gui.add_markdown(self._occlusion_md())
+        self.g_prev_occ.on_click(_reported(self, lambda _: self._step_occlusion(-1)))
+        self.g_next_occ.on_click(_reported(self, lambda _: self._step_occlusion(1)))
         b1.on_click(_reported(self, lambda _: self.show(self.frame - 1)))
         b2.on_click(_reported(self, lambda _: self.show(self.frame + 1)))
         self.g_frame.on_update(_reported(
@@ -279,6 +403,10 @@ class MembraneApp:
                   self.g_sv, self.g_st, self.g_method, self.g_nmeas, self.g_seed):
             h.on_update(_reported(self, self._on_model_change))
         with gui.add_folder("View"):
+            with gui.add_folder("Camera", expand_by_default=False):
+                self.g_view_membrane = gui.add_button("Frame the membrane")
+                self.g_view_left = gui.add_button("Look through the left camera")
+                self.g_view_timeline = gui.add_button("Look at the timeline")
             self.g_color = gui.add_dropdown("Colour membrane by", options=COLOR_BY, initial_value=COLOR_BY[0])
             self.g_exaggerate = gui.add_slider("Exaggerate deflection x", min=1.0, max=50.0, step=1.0,
                                                initial_value=1.0, hint="scales the deflection of the membrane and "
@@ -287,6 +415,9 @@ class MembraneApp:
                                                hint="filtered: from the frames so far; smoothed (RTS): from all frames")
             self.g_marker = gui.add_slider("Plotted marker", min=0, max=s.n_markers - 1, step=1,
                                            initial_value=self.selected_marker)
+        self.g_view_membrane.on_click(_reported(self, lambda e: self._set_view(e, "membrane")))
+        self.g_view_left.on_click(_reported(self, lambda e: self._set_view(e, "left")))
+        self.g_view_timeline.on_click(_reported(self, lambda e: self._set_view(e, "timeline")))
         self.g_color.on_update(_reported(self, lambda _: self._recolor()))
         self.g_estimate.on_update(_reported(self, self._on_estimate))
         self.g_exaggerate.on_update(_reported(self, lambda _: self.show(self.frame)))
@@ -420,6 +551,8 @@ class MembraneApp:
         self.g_status.content = (f"model ready (run {generation}): M={p.M}, N={p.N}, method {p.method}, "
                                  f"{sel.n_measurement} measurement points")
         self.g_metrics.content = self._metrics_md()
+        self.timeline.image = self._timeline_image()          # gate rejections and held-out markers change
+        self.g_occ_stats.content = self._occlusion_md()
         self._refresh_plots()
         self.show(self.frame)
 
@@ -591,6 +724,7 @@ class MembraneApp:
                 self.selected_pc.points = (ex(sp[None]) * _M).astype(np.float32)
             else:
                 self.selected_pc.points = (ex(v.predicted[self.selected_marker][None]) * _M).astype(np.float32)
+            self.tl_cursor.points = self._cursor_points(k)
             self.frusta[0].image = ov_l
             self.frusta[1].image = ov_r
             self.g_left.image = ov_l

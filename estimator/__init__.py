@@ -21,13 +21,13 @@ from .excitation import SlidingFourierFit, coefficients_to_state, fourier_design
 from .frequency import Fundamentals, dominant_omega, find_fundamentals
 from .model import (EXCITATION_SHAPES, CollocationSystem, ModalBasis, bessel_zeros, collocation_system, disk_mesh,
                     excitation_shapes)
-from .run import FilterRecorder, FilterRun, ahead_predictions, deflection_series, lead_source_frames, run_filter
+from .run import FilterRecorder, FilterRun, ahead_predictions, deflection_series, lead_source_frames, point_rows, run_filter
 
 __all__ = [
     "EXCITATION_SHAPES", "FREQUENCY_MODES", "METHODS", "PAPER_N_MEASUREMENT", "PRESETS", "CollocationSystem", "FilterRecorder",
     "FilterRun", "MembraneConfig", "MembraneDynamics", "MembraneEstimator", "ModalBasis", "ModelParams",
     "SlidingFourierFit", "StepReport", "ahead_predictions", "bessel_zeros", "choose_measurement_markers",
-    "coefficients_to_state", "collocation_system", "deflection_series", "disk_mesh", "dominant_omega",
+    "coefficients_to_state", "collocation_system", "deflection_series", "point_rows", "disk_mesh", "dominant_omega",
     "excitation_shapes", "find_fundamentals", "Fundamentals", "fourier_design", "lead_source_frames", "modal_std", "oscillator_bank", "preset",
     "run_filter", "select_measurement", "state_to_coefficients", "van_loan",
 ]

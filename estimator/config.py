@@ -89,7 +89,9 @@ class ModelParams:
     gate_probability : float or None
         Chi-square gate: a measurement whose normalised innovation exceeds the
         ``gate_probability`` quantile of chi2(1) is rejected (and reported). ``None``
-        disables gating.
+        disables gating. The default 0.9999 (3.9 sigma) rejects a misidentified marker or a
+        grazed one pulled by an instrument; on clean simulated data it rejects 0.01-0.05 % of
+        the measurements (benchmarks/robustness.py).
     n_tr : int
         Harmonics of a second, respiratory series in each time part (0: the paper's single
         series). Both series are oscillator states of the augmented filter.
@@ -162,7 +164,7 @@ class ModelParams:
     window_s: float | None = None
     setpoint_warmup_periods: float = 1.0
     initial_std_mm: float = 20.0
-    gate_probability: float | None = None
+    gate_probability: float | None = 0.9999
     n_tr: int = 0
     n_sb: int = 0
     omega_resp: float | None = None

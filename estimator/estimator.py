@@ -49,6 +49,16 @@ from .model import disk_mesh, eigenfunctions_at
 __all__ = ["MembraneEstimator", "StepReport", "modal_std"]
 
 
+def readout_index(config, n_state: int) -> np.ndarray:
+    """The state indices that :func:`estimator.run.point_rows` reads: the modal amplitudes, then the frame
+    states (the last three of the state, :meth:`MembraneEstimator._static_rows`) when the
+    model has them."""
+    n_ef = config.n_ef
+    if not config.frame_states:
+        return np.arange(n_ef)
+    return np.concatenate([np.arange(n_ef), np.arange(n_state - 3, n_state)])
+
+
 def modal_std(psi: np.ndarray, P_alpha: np.ndarray) -> np.ndarray:
     """Standard deviation of the deflection ``psi^T alpha`` (Eq. (7)) under ``cov(alpha) = P_alpha``.
 
@@ -177,6 +187,7 @@ class MembraneEstimator:
         self.measurement_columns = np.concatenate([np.arange(self.n_ef),
                                                    self.static_start + np.arange(self.n_static)])
         self.H_markers = self._static_rows(self.psi_markers, r, phi)  # (n_markers, N_EF + n_static)
+        self.readout_index = readout_index(c, self.n_state)            # what a point's deflection reads
         self.H = self.H_markers[list(c.measurement)]                  # (n_measurement, N_EF + n_static)
         self.measurement_variance = c.sigma_v_mm**2
         self.gate_threshold = kalman.gate_threshold(c.gate_probability) if c.gate_probability is not None else None

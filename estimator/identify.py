@@ -282,8 +282,14 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
 
     A KeyboardInterrupt (Ctrl-C) stops the fit: the best parameters so far are returned,
     with ``interrupted`` set.
+
+    The likelihood is that of every measurement: the chi-square gate is off while fitting (a
+    gate that depends on the noise levels being fitted would let a smaller ``sigma_v`` reject
+    the measurements that contradict it), and the returned model has ``base``'s gate again.
     """
     t0 = time.perf_counter()
+    gate = base.gate_probability
+    base = base.replace(gate_probability=None)
     t = np.asarray(t, dtype=np.float64)
     measured = np.asarray(measured, dtype=np.float64)
     if free is None:
@@ -408,7 +414,8 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         ll_all, n_all = log_likelihood(fitted, t, measured)
         if n_all > n_obs and math.isfinite(ll_all):
             held = (ll_all - ll) / (n_all - n_obs)
-    return FitResult(params=fitted_model, free=free, values={name: float(getattr(fitted_model, name)) for name in free},
+    return FitResult(params=fitted_model.replace(gate_probability=gate), free=free,
+                     values={name: float(getattr(fitted_model, name)) for name in free},
                      std_errors=se, log_likelihood=float(ll), held_out_log_likelihood=held, n_observations=n_obs,
                      aic=float(2 * k - 2 * ll), bic=float(k * math.log(max(n_obs, 1)) - 2 * ll),
                      correlations=corr, warnings=warnings, n_evaluations=obj.n,

@@ -20,7 +20,10 @@ import numpy as np
 from scipy.linalg import blas, lapack
 from scipy.stats import chi2
 
-__all__ = ["Innovation", "predict", "update", "gate_threshold", "NOT_POSITIVE_DEFINITE"]
+__all__ = ["Innovation", "predict", "update", "gate_threshold", "NOT_POSITIVE_DEFINITE", "GATE_MIN_OFFERED"]
+
+#: The gate's majority rule applies from this many offered measurements (see :func:`update`).
+GATE_MIN_OFFERED = 4
 
 _LOG_2PI = float(np.log(2 * np.pi))
 NOT_POSITIVE_DEFINITE = ("innovation covariance S is not positive definite: a numerical breakdown, typically "
@@ -103,7 +106,11 @@ def update(
     offered : ndarray of bool, shape (m_all,), optional
         Available measurements (default: all).
     gate : float, optional
-        Reject a measurement whose ``y_i^2 / S_ii`` exceeds this (see :func:`gate_threshold`).
+        Reject a measurement whose ``y_i^2 / S_ii`` exceeds this (see :func:`gate_threshold`),
+        unless more than half of the offered ones (and at least :data:`GATE_MIN_OFFERED`)
+        would be: then the prediction, not the measurements, is what is wrong (a wrong
+        frequency, a state after a long occlusion), and rejecting them would lock the filter
+        out of the data. The frame is used whole; the health monitor sees its innovations.
 
     Returns
     -------
@@ -117,7 +124,11 @@ def update(
         Hv = H[idx]
         s_diag = np.einsum("ij,ij->i", Hv @ P[:n_lead, :n_lead], Hv) + r_var
         y = z[idx] - Hv @ x[:n_lead]
+        if not np.all(s_diag > 0):
+            raise np.linalg.LinAlgError(f"{NOT_POSITIVE_DEFINITE} (an innovation variance <= 0)")
         bad = y * y > gate * s_diag                    # normalised innovation squared, chi2(1)
+        if 2 * bad.sum() > idx.size and idx.size >= GATE_MIN_OFFERED:
+            bad[:] = False                             # the majority disagrees with the prediction
         if bad.any():
             rejected[idx[bad]] = True
             idx = idx[~bad]

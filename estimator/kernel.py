@@ -47,6 +47,8 @@ import math
 
 import numpy as np
 
+from .kalman import GATE_MIN_OFFERED
+
 try:
     from numba import njit
     from numba.extending import get_cython_function_address
@@ -295,7 +297,8 @@ if HAVE_NUMBA:
         """In place: the filter step with the offered measurements ``z[offered]``, ``y = H x[cols]``.
 
         A measurement whose normalised innovation squared exceeds ``gate`` (when > 0) is
-        rejected. Fills ``used`` and ``rejected``; returns ``(m, log_likelihood, nis)`` with
+        rejected, unless more than half of at least ``GATE_MIN_OFFERED`` would be (the
+        majority rule of :func:`estimator.kalman.update`). Fills ``used`` and ``rejected``; returns ``(m, log_likelihood, nis)`` with
         ``nis = y^T S^-1 y``: ``(0, 0, nan)`` when nothing was used, ``m = -1`` when ``S`` is
         not positive definite.
         """
@@ -325,14 +328,22 @@ if HAVE_NUMBA:
         # Wt (m x nf, row-major) = H P^T = (P H^T)^T: column-major W (nf x m) = Pc^T Hs^T
         _gemm(ch, _N, _N, nf, m, nc, 1.0, Pc, ldc, Hs, Hs.shape[1], 0.0, Wt, ldw, iw, dw)
         if gate > 0.0:  # chi-square gate on each measurement's own innovation variance
-            keep = 0
+            n_bad = 0
             for k in range(m):
                 s = r_var
                 for c in range(nc):
                     s += Hs[k, c] * Wt[k, cols[c]]
+                if not s > 0.0:
+                    return -1, 0.0, np.nan              # not positive definite
                 if y[k] * y[k] > gate * s:
                     rejected[idx[k]] = True
-                else:
+                    n_bad += 1
+            if 2 * n_bad > m and m >= GATE_MIN_OFFERED:  # the majority disagrees: the prediction is wrong
+                for k in range(m):
+                    rejected[idx[k]] = False
+            keep = 0
+            for k in range(m):
+                if not rejected[idx[k]]:
                     if keep != k:
                         idx[keep] = idx[k]
                         y[keep] = y[k]
@@ -417,7 +428,7 @@ if HAVE_NUMBA:
 
     @njit(cache=True)
     def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, half_bin, H, cols, r_var, gate,
-            Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, omega, omega_std, k0,
+            Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega, omega_std, k0,
             k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc, iw, dw, ch):  # pragma: no cover - compiled
         """Frames ``k0 .. k1 - 1`` of a run: predict with table entry ``step[k]`` (none where
         ``step[k] < 0``, the first frame), read out the prior, update, read out the posterior,
@@ -475,7 +486,7 @@ if HAVE_NUMBA:
             if keep_cov:
                 for a in range(cov.shape[1]):
                     for b in range(cov.shape[1]):
-                        cov[k, a, b] = P[a, b]
+                        cov[k, a, b] = P[cidx[a], cidx[b]]
             rebin = False
             for f in range(omega.shape[1]):
                 if f < n_freq:

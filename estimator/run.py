@@ -18,10 +18,11 @@ from threadpoolctl import ThreadpoolController
 
 from . import kalman
 from .config import MembraneConfig
-from .estimator import MembraneEstimator, modal_std
+from .estimator import MembraneEstimator, modal_std, readout_index
 from .health import RESET, Diverged, HealthMonitor
 
 __all__ = ["FilterRun", "FilterRecorder", "run_filter", "ahead_predictions", "lead_source_frames", "deflection_series",
+           "point_rows", "readout_index",
            "one_blas_thread"]
 
 
@@ -58,8 +59,10 @@ class FilterRun:
         Innovation log-likelihood of each update (0 where nothing was measured).
     states : ndarray of shape (F, n_state)
         Posterior mean of the state ``(alpha, alpha', z)`` after each update.
-    alpha_cov : ndarray of shape (F, N_EF, N_EF) or None
-        Posterior covariance of the modal amplitudes (when asked for).
+    alpha_cov : ndarray of shape (F, N_R, N_R) or None
+        Posterior covariance of the states a point's deflection reads (when asked for): the
+        modal amplitudes, then the residual frame's three states when the model has them
+        (``MembraneEstimator.readout_index``; rows from :func:`point_rows`).
     omega_hz, omega_std_hz : ndarray of shape (F, E)
         The excitation fundamentals after each update (E = 1: cardiac; 2: cardiac, respiratory)
         and their standard deviations (0 when not tracked), Hz.
@@ -115,7 +118,8 @@ class FilterRecorder:
         self.ll = np.zeros(F)
         self.nis = np.full(F, np.nan)
         self.states = np.empty((F, est.x.size))
-        self.cov = np.empty((F, est.n_ef, est.n_ef)) if keep_covariance else None
+        self._ri = np.ix_(est.readout_index, est.readout_index)
+        self.cov = np.empty((F, est.readout_index.size, est.readout_index.size)) if keep_covariance else None
         self.meas = list(est.config.measurement)
         E = 2 if est.config.respiratory else 1
         self.omega, self.omega_std = np.empty((F, E)), np.empty((F, E))
@@ -135,7 +139,7 @@ class FilterRecorder:
         self.nis[k] = report.nis
         self.states[k] = est.x
         if self.cov is not None:
-            self.cov[k] = est.P[: est.n_ef, : est.n_ef]
+            self.cov[k] = est.P[self._ri]
         E = self.omega.shape[1]
         self.omega[k] = est.omegas[:E] / (2 * np.pi)
         self.omega_std[k] = est.omegas_std[:E] / (2 * np.pi)
@@ -192,7 +196,8 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
     horizons_s : sequence of float
         Leads of ``ahead_mm``, s.
     keep_covariance : bool
-        Also keep ``alpha_cov``, the posterior covariance of the modal amplitudes per frame.
+        Also keep ``alpha_cov``, the posterior covariance of the modal amplitudes (and frame
+        states) per frame.
     should_stop : callable, optional
         Checked every 64 frames; when it returns True the run stops and None is returned.
     progress : callable(done, total), optional
@@ -271,7 +276,8 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
     used_m, rejected_m = np.zeros((F, len(meas)), bool), np.zeros((F, len(meas)), bool)
     ll, nis = np.zeros(F), np.full(F, np.nan)
     states = np.empty((F, est.n_state))
-    cov = np.empty((F if keep_covariance else 0, est.n_ef, est.n_ef))
+    ri = est.readout_index
+    cov = np.empty((F if keep_covariance else 0, ri.size, ri.size))
     omega, omega_std, omega_ref = np.empty((F, E)), np.empty((F, E)), np.empty((F, 2))
     ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.measurement_columns.size, n_markers)
     x, P = est.x, est.P                      # the kernel works on the estimator's own state
@@ -321,7 +327,7 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
             done, status = kernel.run(
                 x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref, half_bin, H,
                 cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
-                rejected_m, ll, nis, cov, omega, omega_std, k, hi, *ws.args())
+                rejected_m, ll, nis, cov, ri, omega, omega_std, k, hi, *ws.args())
             omega_ref[k:done] = est.omega_ref
             if status == 2:
                 raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
@@ -420,10 +426,27 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
     return out
 
 
-def deflection_series(run: FilterRun, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """Posterior deflection mean (F, P) at points with eigenfunction rows ``psi`` (P, N_EF), and
+def point_rows(config, psi: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """The read-out rows (P, N_R) of membrane points ``xy`` (P, 2) with eigenfunction rows ``psi``
+    (P, N_EF): ``psi``, then ``[1, x / a, y / a]`` when the model has the residual frame states
+    (a point's deflection in the frame the data were measured in). Columns as ``alpha_cov``'s."""
+    psi = np.atleast_2d(np.asarray(psi, float))
+    if not config.frame_states:
+        return psi
+    xy = np.atleast_2d(np.asarray(xy, float))
+    a = config.radius_mm
+    return np.hstack([psi, np.ones((psi.shape[0], 1)), xy / a])
+
+
+def deflection_series(run: FilterRun, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Posterior deflection mean (F, P) at points with read-out rows ``rows`` (P, N_R) from
+    :func:`point_rows` (or eigenfunction rows (P, N_EF) for a model without frame states), and
     its standard deviation when the run kept ``alpha_cov`` (else None)."""
-    n_ef = psi.shape[-1]
-    mean = run.states[:, :n_ef] @ np.asarray(psi).T
-    std = None if run.alpha_cov is None else modal_std(psi, run.alpha_cov)
+    rows = np.asarray(rows, float)
+    ri = readout_index(run.config, run.states.shape[1])
+    if rows.shape[-1] != ri.size:
+        raise ValueError(f"deflection_series: rows have {rows.shape[-1]} columns, the run reads {ri.size} states "
+                         "(use point_rows)")
+    mean = run.states[:, ri] @ rows.T
+    std = None if run.alpha_cov is None else modal_std(rows, run.alpha_cov)
     return mean, std

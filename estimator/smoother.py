@@ -49,7 +49,7 @@ class Smoothed:
         Smoothed state means.
     segments : list of (start, stop)
         Frame ranges smoothed independently (a restart of the excitation between them).
-    alpha_cov : ndarray of shape (F, N_EF, N_EF) or None
+    alpha_cov : ndarray of shape (F, N_R, N_R) or None
         Smoothed covariance of the modal amplitudes (when asked for: the deflection's
         standard deviation anywhere).
     """
@@ -158,13 +158,14 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
         mean, std = np.empty((F, config.n_markers)), np.empty((F, config.n_markers))
         xs = np.empty((F, n))
         n_ef = est.n_ef
-        acov = np.empty((F, n_ef, n_ef)) if keep_alpha_cov else None
+        ri = est.readout_index
+        acov = np.empty((F, ri.size, ri.size)) if keep_alpha_cov else None
         for a, b in segments:
             def readout(k, xk, Pk, a=a):
                 mean[a + k] = rows @ xk[cols]
                 std[a + k] = modal_std(rows, Pk[np.ix_(cols, cols)])
                 if acov is not None:
-                    acov[a + k] = Pk[:n_ef, :n_ef]
+                    acov[a + k] = Pk[np.ix_(ri, ri)]
 
             xs[a:b] = rts_backward(x[a:b], P[a:b], xp[a:b], Pp[a:b], Phi[a:b], readout=readout)[0]
     return Smoothed(t=t, mean_mm=mean, std_mm=std, states=xs, segments=segments, alpha_cov=acov)

@@ -8,8 +8,8 @@ recording format of :mod:`formats` and ``calibration.yaml`` through :mod:`vision
 """
 
 from .physics import FemMesh, MembraneFem, disk_fem_mesh
-from .scene import SIM_PRESETS, SimPreset, sim_preset
+from .scene import ROBUSTNESS_MATRIX, SIM_PRESETS, SimPreset, sim_preset
 from .simulate import RENDER_SUPERSAMPLING, build_scene, marker_visibility, run_physics, simulate_recording
 
-__all__ = ["FemMesh", "MembraneFem", "RENDER_SUPERSAMPLING", "SIM_PRESETS", "SimPreset", "build_scene",
+__all__ = ["FemMesh", "MembraneFem", "RENDER_SUPERSAMPLING", "ROBUSTNESS_MATRIX", "SIM_PRESETS", "SimPreset", "build_scene",
            "disk_fem_mesh", "marker_visibility", "run_physics", "sim_preset", "simulate_recording"]

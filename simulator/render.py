@@ -119,10 +119,25 @@ class MembraneScene:
         Light position, world frame.
     seed : int
         Seed of the static surface textures.
+    aperture : {'shadow', 'dark_ring', 'bevel', 'flat'}
+        The look of the plate at the rim: the rim's shadow on it (dark at the edge, brighter
+        over 2 mm), a dark ring ``ring_mm`` wide then a bright bevel ``bevel_mm`` wide, the
+        bevel alone, or nothing (the plate as it is up to the edge).
+    plate_height_mm : float
+        The plate's top surface lies this far above the rim plane (towards the cameras); the
+        aperture's wall between them is dark, and it hides the membrane's edge from oblique views.
+    light_gain, specular, shininess : float
+        Exposure, strength and sharpness of the membrane's highlights.
+    marker_style : {'disc', 'ring'}
+        Filled discs, or printed annuli (inner radius 0.55 of the outer one).
+    marker_contrast : float
+        How dark the markers are (1: the default near-black print).
     """
 
     def __init__(self, cam: Camera, center, rotation, radius_mm, marker_xy, marker_radius_mm, grid, *, ss=2,
-                 light_world=(60.0, -90.0, -10.0), seed=0):
+                 light_world=(60.0, -90.0, -10.0), seed=0, aperture="shadow", ring_mm=0.9, bevel_mm=1.4,
+                 plate_height_mm=0.0, light_gain=1.0, specular=0.55, shininess=120.0, marker_style="disc",
+                 marker_contrast=1.0):
         self.cam, self.ss, self.a = cam, ss, float(radius_mm)
         self.center, self.Rm = np.asarray(center, float), np.asarray(rotation, float)
         self.grid_min, self.grid_step, self.grid_n = grid
@@ -151,10 +166,13 @@ class MembraneScene:
         for cx, cy in np.asarray(marker_xy):
             d_marker = np.minimum(d_marker, np.hypot(X - cx, Y - cy))
         cover = np.clip(0.5 - (d_marker - marker_radius_mm) / ramp, 0, 1)
+        if marker_style == "ring":
+            cover = cover * np.clip(0.5 + (d_marker - 0.55 * marker_radius_mm) / ramp, 0, 1)
         tex = cv2.GaussianBlur(rng.normal(0, 1, (n, n)).astype(np.float32), (0, 0), 6)
         tex = 1 + 0.03 * tex / max(float(tex.std()), 1e-6)
         self.cover = cover.astype(np.float32)
-        self.albedo = (tex * (0.78 - 0.71 * cover)).astype(np.float32)
+        self.albedo = (tex * (0.78 - 0.71 * min(marker_contrast, 1.09) * cover)).astype(np.float32)
+        self.light_gain, self.specular, self.shininess = float(light_gain), float(specular), float(shininess)
         self.disk = np.clip(0.5 + (self.a - np.hypot(X, Y)) / ramp, 0, 1).astype(np.float32)
         L = self.Rm @ (np.asarray(light_world, float) - self.center)
         self.light = (L / np.linalg.norm(L)).astype(np.float32)
@@ -169,8 +187,24 @@ class MembraneScene:
         plate_tex = cv2.remap(brushed, ((x0 - big_min) / big_step).astype(np.float32),
                               ((y0 - big_min) / big_step).astype(np.float32), cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_REFLECT)
-        rim_shadow = np.clip((np.hypot(x0, y0) - self.a) / 2.0, 0, 1) * 0.7 + 0.3
-        self._plate = (0.33 * plate_tex * (0.25 + 0.75 * self.light[2]) * rim_shadow).astype(np.float32)
+        h_p = float(plate_height_mm)
+        xt, yt = x0 + h_p * d_m[..., 0] / d_m[..., 2], y0 + h_p * d_m[..., 1] / d_m[..., 2]   # on the plate's top
+        r_top = np.hypot(xt, yt) - self.a
+        if aperture == "shadow":
+            edge = np.clip(r_top / 2.0, 0, 1) * 0.7 + 0.3
+        elif aperture == "dark_ring":
+            edge = np.where(r_top < ring_mm, 0.25, np.where(r_top < ring_mm + bevel_mm, 2.3, 1.0))
+        elif aperture == "bevel":
+            edge = np.where(r_top < bevel_mm, 2.3, 1.0)
+        else:
+            edge = np.ones_like(r_top)
+        self._plate = (light_gain * 0.33 * plate_tex * (0.25 + 0.75 * self.light[2]) * edge).astype(np.float32)
+        # a thick plate: rays through its opening (inside the rim at the top) that meet the
+        # membrane's plane outside the rim hit the aperture's wall
+        self._thick = h_p > 0
+        if self._thick:
+            self._top_inside = np.clip(0.5 - r_top / ramp, 0, 1).astype(np.float32)
+            self._wall = np.float32(0.06 * light_gain)
 
     def _lookup(self, img: np.ndarray, mx: np.ndarray, my: np.ndarray, border: float = 0.0) -> np.ndarray:
         """Bilinear look-up of a grid image at map coordinates (grid units)."""
@@ -196,15 +230,19 @@ class MembraneScene:
         Lx, Ly, Lz = self.light
         Hx, Hy, Hz = self.half
         lambert = np.clip((Lz - ux_grid * Lx - uy_grid * Ly) * inv, 0, None)
-        spec = np.clip((Hz - ux_grid * Hx - uy_grid * Hy) * inv, 0, None) ** 120
-        return self.albedo * (0.25 + 0.75 * lambert) + 0.55 * spec * (1 - 0.6 * self.cover)
+        spec = np.clip((Hz - ux_grid * Hx - uy_grid * Hy) * inv, 0, None) ** self.shininess
+        return self.light_gain * (self.albedo * (0.25 + 0.75 * lambert) + self.specular * spec * (1 - 0.6 * self.cover))
 
     def render(self, u_grid: np.ndarray, ux_grid: np.ndarray, uy_grid: np.ndarray, rods=()) -> np.ndarray:
         """Linear intensity in [0, 1+] of shape (H ss, W ss), float32."""
         mx, my, h = self.surface_points(u_grid)
         radiance = self._lookup(self.shade(ux_grid, uy_grid), mx, my)
         inside = self._lookup(self.disk, mx, my)
-        img = self._plate + inside * (radiance - self._plate)
+        if self._thick:
+            below = self._wall + inside * (radiance - self._wall)          # the membrane, or the wall
+            img = self._plate + self._top_inside * (below - self._plate)
+        else:
+            img = self._plate + inside * (radiance - self._plate)
         if rods:
             img = self._draw_rods(img, h, rods)
         return img

@@ -14,7 +14,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-__all__ = ["SimPreset", "SIM_PRESETS", "sim_preset", "Camera", "make_cameras", "heart_pulse_coefficients", "Excitation",
+#: The looks of the aperture's edge the renderer can draw (see simulator/render.py).
+APERTURES = ("shadow", "dark_ring", "bevel", "flat")
+MARKER_STYLES = ("disc", "ring")
+
+__all__ = ["APERTURES", "MARKER_STYLES", "ROBUSTNESS_MATRIX", "SimPreset", "SIM_PRESETS", "sim_preset", "Camera", "make_cameras", "heart_pulse_coefficients", "Excitation",
            "place_markers", "Instrument", "make_instruments", "membrane_pose"]
 
 
@@ -51,6 +55,17 @@ class SimPreset:
     spin_up_s: float = 6.0
     fem_h_mm: float = 1.5
     substeps: int = 4
+    # what another lab's rig changes (the robustness matrix, benchmarks/robustness.py)
+    aperture: str = "shadow"                     # the rim's look: shadow | dark_ring | bevel | flat
+    ring_mm: float = 0.9                         # dark_ring: width of the dark ring beyond the rim
+    bevel_mm: float = 1.4                        # dark_ring, bevel: width of the bright bevel
+    plate_height_mm: float = 0.0                 # the plate's top surface above the rim plane (a thick plate)
+    light_gain: float = 1.0                      # scales all radiance (exposure, lamp power)
+    specular: float = 0.55                       # strength of the membrane's specular highlights
+    shininess: float = 120.0                     # their sharpness (Blinn-Phong exponent)
+    marker_style: str = "disc"                   # disc | ring (a printed annulus, inner radius 0.55 r)
+    marker_contrast: float = 1.0                 # 1: near-black markers; 0.5: half as dark
+    instrument_radius_scale: float = 1.0         # scales the rods' radii (8 and 6 mm)
     calibration_pairs: int = 14
     board: tuple[int, int, float] = (8, 6, 10.0)  # inner corners per row, per column, square mm
     description: str = ""
@@ -70,11 +85,40 @@ SIM_PRESETS = {
 }
 
 
+#: What a different lab's rig would change, as overrides of the ``paper`` preset: the rim's
+#: look and the plate, lighting, the markers, the instruments, the optics and the frame rate
+#: (benchmarks/robustness.py runs the whole pipeline on each).
+ROBUSTNESS_MATRIX = {
+    "paper": {},
+    "dark ring + bevel": dict(aperture="dark_ring"),
+    "bright bevel": dict(aperture="bevel"),
+    "thick plate (3 mm), flat rim": dict(aperture="flat", plate_height_mm=3.0),
+    "dim, strong highlights": dict(light_gain=0.6, specular=1.5, shininess=40.0),
+    "small low-contrast markers": dict(marker_diameter_mm=3.5, marker_contrast=0.55),
+    "ring markers": dict(marker_style="ring"),
+    "three wide instruments": dict(instruments=3, instrument_radius_scale=1.4),
+    "blur and noise": dict(blur_px=1.4, noise_gray=4.0),
+    "240 px, 30 fps": dict(image_size=(240, 240), focal_px=500.0, fps=30.0),
+    "hard": dict(instruments=3, instrument_radius_scale=1.6, marker_contrast=0.55, light_gain=0.8, noise_gray=3.0),
+}
+
+
 def sim_preset(name: str, **overrides) -> SimPreset:
     """A simulator preset by name, with fields overridden."""
     if name not in SIM_PRESETS:
         raise ValueError(f"unknown simulator preset {name!r}; known: {sorted(SIM_PRESETS)}")
-    return replace(SIM_PRESETS[name], **overrides)
+    p = replace(SIM_PRESETS[name], **overrides)
+    if p.aperture not in APERTURES:
+        raise ValueError(f"aperture must be one of {APERTURES}, got {p.aperture!r}")
+    if p.marker_style not in MARKER_STYLES:
+        raise ValueError(f"marker_style must be one of {MARKER_STYLES}, got {p.marker_style!r}")
+    for k in ("ring_mm", "bevel_mm", "plate_height_mm", "specular"):
+        if not (math.isfinite(getattr(p, k)) and getattr(p, k) >= 0):
+            raise ValueError(f"{k} must be a finite number >= 0, got {getattr(p, k)!r}")
+    for k in ("light_gain", "shininess", "marker_contrast", "instrument_radius_scale"):
+        if not (math.isfinite(getattr(p, k)) and getattr(p, k) > 0):
+            raise ValueError(f"{k} must be a finite number > 0, got {getattr(p, k)!r}")
+    return p
 
 
 # --------------------------------------------------------------------------- cameras
@@ -253,8 +297,8 @@ def make_instruments(p: SimPreset, rng: np.random.Generator) -> list[Instrument]
     # of view, the second stays over part of the membrane longer.
     for i in range(p.instruments):
         out.append(Instrument(
-            radius_mm=8.0 if i == 0 else 6.0,
-            azimuth=float(rng.uniform(-0.4, 0.4) + (0.3 if i == 0 else 2.9)),
+            radius_mm=(8.0 if i == 0 else 6.0) * p.instrument_radius_scale,
+            azimuth=float(rng.uniform(-0.4, 0.4) + (0.3, 2.9, 1.6, 4.4)[i % 4]),
             height_mm=170.0 + 20.0 * i,
             pitch=math.radians(25 + 10 * i),
             reach_min=-0.3 if i == 0 else 0.2,

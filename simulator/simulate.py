@@ -127,10 +127,11 @@ def marker_visibility(scene: SimulatedScene, field: np.ndarray, t: float, *, sam
         dirs = vec / dist[:, None]
         s, _, _ = ray_hits_rods(cam.center, dirs, rods)
         free = s >= dist - 1e-6
-        # behind the plate: the ray crosses the rim plane outside the aperture before the point
+        # behind the plate: the ray crosses the plate's top (the rim plane for a thin plate)
+        # outside the aperture before the point
         O_m = scene.frame.rotation() @ (cam.center - scene.frame.center_mm)
         d_m = dirs @ scene.frame.rotation().T
-        s_plane = -O_m[2] / d_m[:, 2]
+        s_plane = (p.plate_height_mm - O_m[2]) / d_m[:, 2]
         cross = O_m[:2] + s_plane[:, None] * d_m[:, :2]
         behind = (s_plane < dist) & (np.hypot(cross[:, 0], cross[:, 1]) > p.radius_mm)
         ok = (in_view & free & ~behind).reshape(len(scene.marker_xy), -1)
@@ -151,7 +152,10 @@ def _init_worker(scene: SimulatedScene, out_dir: str, seed: int) -> None:
     _WORKER.update(
         scene=scene, out_dir=out_dir, seed=seed,
         views=[MembraneScene(cam, scene.frame.center_mm, scene.frame.rotation(), p.radius_mm, scene.marker_xy,
-                             0.5 * p.marker_diameter_mm, scene.grid, ss=RENDER_SUPERSAMPLING, seed=seed + 11 * i)
+                             0.5 * p.marker_diameter_mm, scene.grid, ss=RENDER_SUPERSAMPLING, seed=seed + 11 * i,
+                             aperture=p.aperture, ring_mm=p.ring_mm, bevel_mm=p.bevel_mm,
+                             plate_height_mm=p.plate_height_mm, light_gain=p.light_gain, specular=p.specular,
+                             shininess=p.shininess, marker_style=p.marker_style, marker_contrast=p.marker_contrast)
                for i, cam in enumerate(scene.cameras)],
         I_grid=scene.mesh.interpolation(np.column_stack([X.ravel(), Y.ravel()])),
     )
@@ -281,7 +285,9 @@ def simulate_recording(out_dir, *, preset_name: str = "paper", seconds: float = 
         "board": {"cols": p.board[0], "rows": p.board[1], "square_mm": p.board[2]},
         "membrane": {"radius_mm": p.radius_mm, "marker_diameter_mm": p.marker_diameter_mm},
         "excitation_hz": p.heart_hz,
-        "description": f"membrane simulate --preset {p.name} --seconds {seconds:g} --seed {seed}: {p.description}",
+        "description": f"membrane simulate --preset {p.name} --seconds {seconds:g} --seed {seed}: {p.description}"
+                       + (f" (overrides: {', '.join(f'{k}={v!r}' for k, v in sorted(overrides.items()))})"
+                          if overrides else ""),
     }
     write_text_atomic(out / "recording.json", json.dumps(meta, indent=2) + "\n")
     if progress:

@@ -29,7 +29,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["MarkerParams", "Detections", "detect_markers", "measure_in_windows", "background"]
+__all__ = ["MarkerParams", "Detections", "detect_markers", "measure_in_windows", "background", "surround_arc",
+           "cut_fraction"]
+
+#: Samples on the ring around a marker that :func:`surround_arc` reads.
+_RING_SAMPLES = 32
 
 
 @dataclass(frozen=True)
@@ -240,7 +244,8 @@ def detect_markers(gray: np.ndarray, params: MarkerParams = MarkerParams(), *, r
 def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params: MarkerParams = MarkerParams(),
                        *, bg: np.ndarray | None = None, expected_diameter: np.ndarray | None = None,
                        expected_ratio: np.ndarray | None = None, radius: np.ndarray | None = None,
-                       diameter_range=(0.88, 1.06), min_ratio_fraction: float = 0.88):
+                       diameter_range=(0.88, 1.06), min_ratio_fraction: float = 0.88,
+                       surround_check: bool = False, surround_offset_px: float = 2.0):
     """Measure one marker in each square window around predicted centres (all at once).
 
     In each window ``[c - half, c + half]``, within the disc ``radius`` around the predicted
@@ -269,6 +274,12 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
         simulator images: 0.90 .. 1.05 for wholly visible markers).
     min_ratio_fraction : float
         Smallest accepted axis ratio as a fraction of the expected one.
+    surround_check : bool
+        Also refuse a marker that something may cut: on the circle ``surround_offset_px``
+        beyond its expected edge, more than :func:`cut_fraction` of the ring is foreign
+        (:func:`surround_arc`): an instrument's edge or the rim's wall crosses the marker.
+    surround_offset_px : float
+        How far beyond the marker's expected edge the ring lies (beyond the edge's blur).
 
     Returns
     -------
@@ -305,11 +316,60 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     min_ratio = params.min_axis_ratio if expected_ratio is None else min_ratio_fraction * np.asarray(expected_ratio)[idx]
     good &= ratio >= min_ratio
     good &= m[:, 6] <= 1.6 * np.pi * (dmean / 2 + 1.0) ** 2   # compact: the dark area of about one disc
+    if surround_check and good.any():
+        g = np.flatnonzero(good)
+        centre = ci[idx[g]] + np.column_stack([mu[g], mv[g]])
+        R = 0.5 * exp_d[idx[g]]
+        arc = surround_arc(gray, centre, R + surround_offset_px, c[g])
+        good[g[arc > cut_fraction(R, R + surround_offset_px)]] = False
     sel = idx[good]
     uv[sel, 0] = ci[sel, 0] + mu[good]
     uv[sel, 1] = ci[sel, 1] + mv[good]
     ok[sel] = True
     return uv, ok
+
+
+def surround_arc(gray: np.ndarray, uv: np.ndarray, radius: np.ndarray, contrast: np.ndarray, *,
+                 level: float = 0.25) -> np.ndarray:
+    """The fraction of the ring around each marker that something other than the membrane covers.
+
+    The image (lightly blurred) is read at :data:`_RING_SAMPLES` points on the circle of
+    ``radius`` (px) around each centre ``uv`` (K, 2); a sample is foreign where it differs from
+    the ring's median by more than ``level`` times the marker's ``contrast`` (darker or
+    brighter: an instrument, the rim's wall, a highlight on metal). Returns the fraction (K,)
+    of foreign samples (1 where the ring leaves the image).
+
+    Geometry makes this a test of occlusion: a straight edge at distance ``d`` from the centre
+    covers the fraction ``arccos(d / radius) / pi`` of the ring, so a marker of radius ``R`` is
+    cut (``d < R``) exactly when more than ``arccos(R / radius) / pi`` of the ring is foreign
+    (:func:`cut_fraction`); an instrument merely beside a marker covers less.
+    """
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    K = uv.shape[0]
+    out = np.ones(K)
+    if K == 0:
+        return out
+    H, W = gray.shape
+    r = np.broadcast_to(np.asarray(radius, float).reshape(-1), (K,))
+    c = np.broadcast_to(np.asarray(contrast, float).reshape(-1), (K,))
+    ang = 2 * np.pi * np.arange(_RING_SAMPLES) / _RING_SAMPLES
+    mu = (uv[:, :1] + r[:, None] * np.cos(ang)[None]).astype(np.float32)
+    mv = (uv[:, 1:] + r[:, None] * np.sin(ang)[None]).astype(np.float32)
+    inside = np.isfinite(uv).all(axis=1) & np.isfinite(r)
+    inside &= (mu.min(axis=1) >= 1) & (mv.min(axis=1) >= 1) & (mu.max(axis=1) <= W - 2) & (mv.max(axis=1) <= H - 2)
+    if not inside.any():
+        return out
+    img = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 0.8)
+    ring = cv2.remap(img, mu[inside], mv[inside], cv2.INTER_LINEAR)
+    dev = np.abs(ring - np.median(ring, axis=1, keepdims=True))
+    out[inside] = (dev > level * c[inside, None]).mean(axis=1)
+    return out
+
+
+def cut_fraction(marker_radius, ring_radius) -> np.ndarray:
+    """The fraction of a ring of ``ring_radius`` that a straight edge through the edge of a
+    concentric marker of ``marker_radius`` covers: ``arccos(R / rho) / pi``."""
+    return np.arccos(np.clip(np.asarray(marker_radius, float) / np.asarray(ring_radius, float), -1, 1)) / np.pi
 
 
 def _window_darkness(gray: np.ndarray, bg: np.ndarray, centers: np.ndarray, half: int, radius):

@@ -31,7 +31,7 @@ from scipy.stats import chi2
 from formats import MembraneFrame
 
 from .calibration import StereoCalibration
-from .markers import MarkerParams, background, detect_markers, measure_in_windows
+from .markers import MarkerParams, background, cut_fraction, detect_markers, measure_in_windows, surround_arc
 from .stereo import match_stereo, sampson_distance, triangulate, undistort
 
 __all__ = ["TrackerParams", "MarkerMap", "FrameTracks", "StereoTracker", "build_marker_map", "marker_params_for",
@@ -59,6 +59,16 @@ class TrackerParams:
         The slab around the rim plane where the membrane can be (relative-position constraint).
     coast_growth_mm_per_s : float
         Without an estimator: growth of a marker's deflection uncertainty while unseen.
+    surround_check : bool
+        Refuse a marker that something may cut, in either image: more of the ring
+        ``surround_offset_px`` beyond its expected edge is foreign (:func:`vision.markers.surround_arc`)
+        than a straight edge through the marker's edge would cover. False: no such check (the
+        previous wave).
+    surround_offset_px : float
+        Where that ring lies beyond the expected edge, px (1.5: on the paper-like recordings
+        it measured no hidden marker and missed 1.9 % of the visible ones in vision-only
+        tracking, against 2.6 % hidden measured and 0.7 % missed without the check; 2.0:
+        0.22 % and 1.4 %).
     """
 
     marker: MarkerParams = MarkerParams()
@@ -69,6 +79,8 @@ class TrackerParams:
     inplane_gate_mm: float = 3.0
     max_deflection_mm: float = 30.0
     coast_growth_mm_per_s: float = 60.0
+    surround_check: bool = True
+    surround_offset_px: float = 1.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -238,9 +250,11 @@ class StereoTracker:
         (pl, cl, dl_exp, rl_exp, disc_l), (pr, cr, dr_exp, rr_exp, disc_r) = pred
         h = int(out["window_half"][idx].max())
         ml, okl = measure_in_windows(left, pl[idx], h, p.marker, bg=bg[0], expected_diameter=dl_exp[idx],
-                                     expected_ratio=rl_exp[idx], radius=disc_l[idx])
+                                     expected_ratio=rl_exp[idx], radius=disc_l[idx],
+                                     surround_check=p.surround_check, surround_offset_px=p.surround_offset_px)
         mr, okr = measure_in_windows(right, pr[idx], h, p.marker, bg=bg[1], expected_diameter=dr_exp[idx],
-                                     expected_ratio=rr_exp[idx], radius=disc_r[idx])
+                                     expected_ratio=rr_exp[idx], radius=disc_r[idx],
+                                     surround_check=p.surround_check, surround_offset_px=p.surround_offset_px)
         both = okl & okr
         both &= _mahalanobis2(ml - pl[idx], cl[idx]) <= self._gate
         both &= _mahalanobis2(mr - pr[idx], cr[idx]) <= self._gate
@@ -261,6 +275,16 @@ class StereoTracker:
         """Step 3: markers ``rest`` from full-image detections, assigned by in-plane position."""
         p = self.params
         X, dl, dr = detect_and_triangulate(self.cal, self.frame, left, right, p, bg[0], bg[1])
+        if len(X) and p.surround_check:
+            keep = np.ones(len(X), bool)
+            R = 0.5 * p.marker.diameter_px
+            for img, b, uv in ((left, bg[0], dl), (right, bg[1], dr)):
+                ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, img.shape[1] - 1)
+                vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, img.shape[0] - 1)
+                contrast = b[vi, ui] - img[vi, ui].astype(np.float32)
+                arc = surround_arc(img, uv, R + p.surround_offset_px, contrast)
+                keep &= arc <= cut_fraction(R, R + p.surround_offset_px)
+            X, dl, dr = X[keep], dl[keep], dr[keep]
         if not len(X):
             return
         xy, uu = self.frame.to_membrane(X)

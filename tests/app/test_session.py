@@ -19,8 +19,17 @@ def test_frame_view_geometry_and_truth(session):
     # the mesh lies on the membrane: its deflection is its distance from the rim plane, 0 on the rim
     np.testing.assert_allclose((v.mesh_vertices - fr.center_mm) @ fr.normal, v.mesh_mean, atol=1e-9)
     rim = np.hypot(*session.mesh_xy.T) > fr.radius_mm - 1e-9
-    np.testing.assert_allclose(v.mesh_mean[rim], 0.0, atol=1e-9)
-    np.testing.assert_allclose(v.mesh_std[rim], 0.0, atol=1e-9)
+    # on the rim the modes vanish: what remains is the residual frame (a plane in x, y: offset and tilts)
+    xy = session.mesh_xy[rim]
+    A = np.column_stack([np.ones(len(xy)), xy])
+    plane, *_ = np.linalg.lstsq(A, v.mesh_mean[rim], rcond=None)
+    np.testing.assert_allclose(A @ plane, v.mesh_mean[rim], atol=1e-9)
+    assert session.current.config.frame_states and abs(plane[0]) < 1.0
+    # ... and so is the standard deviation there: the frame states' alone (the filter's covariance of them)
+    run = session.current.run
+    P_frame = run.alpha_cov[80][-3:, -3:]
+    B = np.column_stack([np.ones(len(xy)), xy / fr.radius_mm])
+    np.testing.assert_allclose(v.mesh_std[rim], np.sqrt(np.einsum("ij,jk,ik->i", B, P_frame, B)), rtol=1e-9)
     # the posterior at the markers is close to the true positions (independent: the simulator)
     err = np.linalg.norm(v.posterior - v.truth, axis=1)
     assert np.median(err) < 0.5

@@ -32,7 +32,7 @@ def _wait(cond, timeout=30.0, what="condition"):
         if cond():
             return
         time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
+    raise AssertionError(f"timed out waiting for {what() if callable(what) else what}")
 
 
 @pytest.fixture(scope="module")
@@ -105,6 +105,43 @@ def test_app_in_chromium(app_server):
         box.fill("1")
         box.press("Enter")
         _wait(lambda: abs(extent() / before_ext - 1.0) < 0.05, what="the mesh back")
+        ARTIFACTS.mkdir(exist_ok=True)
+        # the occlusion timeline: looked at squarely, a click at its centre jumps to the middle frame and
+        # marker; a click above the centre selects a marker nearer the top (marker 0 is the top row)
+        page.get_by_text("Camera", exact=True).first.click()
+        page.get_by_text("Look at the timeline", exact=True).first.click()
+        centre = app.s.frame.to_world(app._tl_center) * 1e-3
+        _wait(lambda: any(np.allclose(c.camera.look_at, centre, atol=1e-4) for c in app.server.get_clients().values()),
+              what="the camera looking at the timeline")
+        page.wait_for_timeout(1000)
+        box = page.locator("canvas").first.bounding_box()
+        cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        F, M = app.s.n_frames, app.s.n_markers
+        page.mouse.move(cx, cy)                              # hover first: viser picks on pointer moves
+        page.wait_for_timeout(500)
+        page.mouse.click(cx, cy)
+        page.screenshot(path=str(ARTIFACTS / "app-timeline.png"))
+        _wait(lambda: abs(app.frame - F // 2) <= 2 and abs(app.selected_marker - M // 2) <= 1,
+              what=lambda: f"the timeline click at its centre: frame {F // 2}, marker {M // 2} (got frame "
+                           f"{app.frame}, marker {app.selected_marker})")
+        page.mouse.move(cx, cy - 0.06 * box["height"])
+        page.wait_for_timeout(500)
+        page.mouse.click(cx, cy - 0.06 * box["height"])   # the timeline spans about +-12 % of the view's height
+        _wait(lambda: app.selected_marker < M // 2 - 2 and abs(app.frame - F // 2) <= 2,
+              what=lambda: f"a marker nearer the top of the timeline (selected {app.selected_marker})")
+        page.screenshot(path=str(ARTIFACTS / "app-timeline.png"))
+        # next occlusion: the frame the session says a marker stops being measured next
+        start = app.frame
+        expected = app.s.next_occlusion(start, 1)
+        page.get_by_text("Occlusions", exact=True).first.click()
+        page.get_by_text("Next occlusion", exact=True).first.click()
+        if expected is None:
+            page.get_by_text("no further occlusion", exact=False).first.wait_for(timeout=30000)
+        else:
+            _wait(lambda: app.frame == expected, what=f"the next occlusion at frame {expected}")
+        page.get_by_text("Frame the membrane", exact=True).first.click()
+        page.wait_for_timeout(1000)
+        page.screenshot(path=str(ARTIFACTS / "app-framed.png"))
         # the Fit button: a background fit, the sliders follow; Undo fit puts the previous values back
         before_fit = app.s.model
         page.get_by_text("Fit mu, d, noise and omega", exact=True).first.click()

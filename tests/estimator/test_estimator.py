@@ -264,3 +264,113 @@ def test_bad_shapes_and_times():
         est.update(np.zeros(30), None, 0.5)
     with pytest.raises(ValueError, match="must not go backwards"):
         est.estimate(0.9)
+
+
+# --------------------------------------------------------------------------- robustness
+def _fem_markers(seconds=12.0, seed=0):
+    """The simulator's finite-element membrane (an independent truth) at 40 markers: the scene,
+    times, true world positions (F, 40, 3) and deflections (F, 40)."""
+    from simulator.simulate import build_scene, run_physics
+
+    scene = build_scene("paper", seed=seed, fem_h_mm=3.0, spin_up_s=3.0)
+    t = np.arange(int(seconds * scene.preset.fps)) / scene.preset.fps
+    fields, _ = run_physics(scene, t, progress=False)
+    u = fields @ scene.mesh.interpolation(scene.marker_xy).T.toarray()
+    pos = scene.frame.to_world(np.broadcast_to(scene.marker_xy, u.shape + (2,)), u)
+    return scene, t, pos, u
+
+
+def _held_out_error(scene, t, frame, measured, truth_u, model, meas):
+    from app.pipeline import make_config
+    from estimator import run_filter
+
+    xy = frame.to_membrane(scene.frame.to_world(scene.marker_xy, 0.0))[0]
+    run = run_filter(make_config(xy, frame, meas, model), t, measured, horizons_s=(1 / 72,))
+    held = np.setdiff1d(np.arange(measured.shape[1]), meas)
+    late = t >= 4.0
+    return float(np.mean(np.abs(run.ahead_mm[0][late][:, held] - truth_u[late][:, held]))), run
+
+
+def test_frame_states_absorb_a_rim_plane_found_off_by_half_a_mm_and_half_a_degree():
+    """Tracks of the FEM membrane measured in a frame 0.5 mm behind the true rim plane and tilted
+    by 0.5 degrees: with the residual frame states the held-out markers are predicted as well as
+    in the true frame; without them the bias stays in every prediction."""
+    from scipy.spatial.transform import Rotation
+
+    from estimator import ModelParams, select_measurement
+    from formats import MembraneFrame
+
+    scene, t, pos, _ = _fem_markers()
+    fr = scene.frame
+    rng = np.random.default_rng(1)
+    noisy = pos + rng.normal(0, 0.05, pos.shape)
+    missing = rng.uniform(size=pos.shape[:2]) < 0.5
+    meas = select_measurement(40, n_measurement=30, seed=0)
+    normal = Rotation.from_rotvec(np.deg2rad(0.5) * fr.x_axis).apply(fr.normal)
+    off = MembraneFrame.from_plane(fr.center_mm - 0.5 * fr.normal, normal, fr.radius_mm)
+    model = ModelParams(omega=2 * np.pi * scene.preset.heart_hz, frequency="fixed", sigma_v_mm=0.05)
+    errors = {}
+    for name, frame in (("true", fr), ("off", off)):
+        u = frame.to_membrane(noisy)[1]
+        u[missing] = np.nan
+        truth_u = frame.to_membrane(pos)[1]           # what the markers' true positions are in that frame
+        for states in (False, True):
+            errors[name, states], run = _held_out_error(scene, t, frame, u, truth_u,
+                                                        model.replace(frame_states=states), meas)
+            if name == "off" and states:
+                o, tx, ty = run.states[-1, -3:]
+                # the frame states found the offset (0.5 mm at the centre) and the tilt (tan 0.5 deg at the rim)
+                assert o == pytest.approx(0.5, abs=0.05)
+                assert np.hypot(tx, ty) == pytest.approx(60 * np.tan(np.deg2rad(0.5)), abs=0.1)
+    assert errors["off", True] <= errors["true", False] * 1.02
+    assert errors["off", True] == pytest.approx(errors["true", True], rel=0.02)
+    assert errors["off", False] > 1.8 * errors["off", True]
+
+
+def test_the_default_gate_rejects_a_misidentified_marker_and_a_burst_of_outliers_without_dragging():
+    """On the FEM membrane: a 12 mm misidentification is rejected; a burst of 10 frames in which a
+    third of the measured markers are 4-12 mm off is rejected whole, and the prediction at the
+    held-out markers after it is as good as without the burst. On clean data the default gate
+    rejects almost nothing (< 0.1 %)."""
+    from estimator import ModelParams, select_measurement
+
+    scene, t, pos, u_true = _fem_markers()
+    rng = np.random.default_rng(2)
+    u = u_true + rng.normal(0, 0.05, u_true.shape)
+    u[rng.uniform(size=u.shape) < 0.5] = np.nan
+    meas = select_measurement(40, n_measurement=30, seed=0)
+    model = ModelParams(omega=2 * np.pi * scene.preset.heart_hz, frequency="fixed", sigma_v_mm=0.05)
+    assert model.gate_probability == 0.9999                 # on by default
+    clean_err, clean = _held_out_error(scene, t, scene.frame, u, u_true, model, meas)
+    offered = np.isfinite(u[:, meas])
+    assert clean.rejected[:, meas].sum() / offered.sum() < 1e-3
+    bad = u.copy()
+    k_mis = 500
+    m_mis = meas[np.flatnonzero(np.isfinite(u[k_mis, meas]))[0]]
+    bad[k_mis, m_mis] += 12.0
+    burst = slice(600, 610)
+    hit = np.zeros_like(bad, bool)
+    hit[burst, meas[::3]] = True
+    hit &= np.isfinite(u)                                   # a third of the markers measured then
+    bad[hit] = u_true[hit] + rng.choice([-1, 1], hit.sum()) * rng.uniform(4, 12, hit.sum())
+    err, run = _held_out_error(scene, t, scene.frame, bad, u_true, model, meas)
+    assert run.rejected[k_mis, m_mis]
+    assert run.rejected[hit].all()
+    assert err == pytest.approx(clean_err, rel=0.01)
+    ungated, _ = _held_out_error(scene, t, scene.frame, bad, u_true, model.replace(gate_probability=None), meas)
+    assert ungated > 1.05 * clean_err                       # without the gate the burst drags the state
+
+
+def test_the_gate_does_not_lock_the_filter_out_when_most_measurements_disagree():
+    """A few measurements far from the prediction are rejected; when most of a frame's are, the
+    prediction is what is wrong (a step the model did not foresee) and the frame is used whole."""
+    est = MembraneEstimator(_paper(gate_probability=0.9999))
+    rng = np.random.default_rng(0)
+    for k in range(100):
+        est.update(rng.normal(0, 0.3, 30), None, k / 72)
+    u = rng.normal(0, 0.3, 30)
+    u[[3, 9, 17]] += 6.0
+    report = est.update(u, None, 100 / 72)
+    assert report.rejected[[3, 9, 17]].all() and report.rejected.sum() == 3
+    report = est.update(rng.normal(0, 0.3, 30) + 6.0, None, 101 / 72)   # all of them moved
+    assert report.rejected.sum() == 0 and report.n_used == 30

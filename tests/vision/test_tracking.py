@@ -54,6 +54,8 @@ def test_vision_only_tracking(short_recording):
     vis = rec.truth.visible_left & rec.truth.visible_right
     assert set(np.flatnonzero(vis.mean(axis=0) >= 0.2)) <= set(ids)
     assert acc["swaps"] == 0
-    assert acc["detection_rate"] >= 0.98
+    # the targets: >= 97 % of the visible markers measured, <= 0.5 % of the measurements of
+    # hidden ones (the surround check trades the first for the second: without it, 99 % and 2-4 %)
+    assert acc["detection_rate"] >= 0.97
     assert acc["median_error_mm"] < 0.3
-    assert acc["hidden_measured_fraction"] < 0.05
+    assert acc["hidden_measured_fraction"] <= 0.005
