@@ -44,11 +44,16 @@ class Selection:
 
 @dataclass(frozen=True)
 class PanelMetrics:
-    """The app panel's numbers, after the start-up (``skip_s``), against ``reference``.
+    """The app panel's numbers: those of ``membrane evaluate`` (:func:`app.evaluation.evaluate`,
+    the same call) on this run's results, after the start-up (``skip_s``), against ``reference``.
 
-    ``held_out`` and ``measurement`` are the one-frame-ahead errors (the paper's), and
+    ``held_out`` and ``measurement`` are the one-frame-ahead deflection errors (the paper's), and
     ``held_out_100ms`` the held-out error 0.1 s ahead; ``available_per_frame`` the
-    measurements that entered the filter per frame.
+    measurements that entered the filter per frame; ``within_1sigma`` the fraction of held-out
+    errors within one predicted standard deviation. ``held_out_3d`` (with truth) is what an
+    evaluator comparing 3-D positions gets: the distance of each held-out marker's predicted
+    position (its predicted deflection placed in the vision's membrane frame) from its true
+    position, which also holds the frame's error and the marker's in-plane error.
     """
 
     reference: str
@@ -57,6 +62,8 @@ class PanelMetrics:
     measurement: ErrorStats
     held_out_100ms: ErrorStats
     available_per_frame: float
+    within_1sigma: float | None = None
+    held_out_3d: ErrorStats | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -393,16 +400,29 @@ class Session:
 
     # ------------------------------------------------------------------- reading
     def _metrics(self, run: FilterRun, is_meas: np.ndarray) -> PanelMetrics:
-        ref = self.truth_deflection if self.truth_deflection is not None else self.measured
-        # the evaluation's start-up (DEFAULT_SKIP_S), shortened on a short recording
+        """``membrane evaluate``'s numbers for this run (the same function on the same results),
+        with the start-up shortened on a short recording (``skip_s``, shown in the panel)."""
+        from .evaluation import evaluate
+        from .pipeline import assemble_results
+
         skip = min(DEFAULT_SKIP_S, 0.3 * (self.t[-1] - self.t[0]))
-        rows = self.t >= self.t[0] + skip
-        return PanelMetrics(
-            reference="truth" if self.truth_deflection is not None else "measured", skip_s=float(skip),
-            held_out=error_stats(run.prior_mm, ref, ~is_meas, rows),
-            measurement=error_stats(run.prior_mm, ref, is_meas, rows),
-            held_out_100ms=error_stats(run.ahead_mm[0], ref, ~is_meas, rows),
-            available_per_frame=float(run.used.sum(axis=1).mean()))
+        results = assemble_results(run, self.frame, self.xy, self.measured)
+        truth = self.recording.truth if self.truth_deflection is not None else None
+        ev = evaluate(results, truth, horizons=(float(run.horizons_s[0]),), skip_s=skip, baselines=False, methods=())
+        rows, held = ev.rows, ~is_meas
+        d100 = error_stats(run.ahead_mm[0], ev.reference_mm, held, rows)
+        h3d = None
+        if truth is not None:
+            from vision.accuracy import match_markers_to_truth
+
+            ids = match_markers_to_truth(self.frame, self.xy, truth)
+            pred = self.frame.to_world(np.broadcast_to(self.xy, run.prior_mm.shape + (2,)), run.prior_mm)
+            dist = np.linalg.norm(pred - truth.position_mm[:, ids], axis=2)
+            h3d = error_stats(dist, np.zeros_like(dist), held, rows)
+        cov = ev.calibration["prior_held_out"].within_1sigma
+        return PanelMetrics(reference=ev.reference, skip_s=float(skip), held_out=ev.paper_table["prior_held_out"],
+                            measurement=ev.paper_table["prior_measurement"], held_out_100ms=d100,
+                            available_per_frame=ev.available_per_frame, within_1sigma=cov, held_out_3d=h3d)
 
     def smoothed(self, *, wait: bool = True):
         """The RTS-smoothed estimate of the current model (:func:`estimator.smoother.smooth`),

@@ -642,11 +642,18 @@ class MembraneApp:
     def _metrics_md(self) -> str:
         m = self.s.current.metrics
         f = lambda x: "n/a" if x is None else f"{x:.3f}"  # noqa: E731
-        return (f"**Metrics** (against the {m.reference}, after the first {m.skip_s:.1f} s)\n\n"
+        pct = lambda x: "n/a" if x is None else f"{100 * x:.0f} %"  # noqa: E731
+        text = (f"**Metrics**: `membrane evaluate --skip {m.skip_s:.1f}`'s, against the {m.reference} "
+                f"(deflections along the membrane's normal, in the vision's frame)\n\n"
                 f"- held-out, one frame ahead: mean {f(m.held_out.mean)} mm, max {f(m.held_out.max)} mm\n"
                 f"- held-out, 100 ms ahead: mean {f(m.held_out_100ms.mean)} mm\n"
                 f"- measurement points: mean {f(m.measurement.mean)} mm, max {f(m.measurement.max)} mm\n"
+                f"- held-out errors within one predicted sigma: {pct(m.within_1sigma)} (68 % is honest)\n"
                 f"- measurements used per frame: {m.available_per_frame:.1f}")
+        if m.held_out_3d is not None:
+            text += (f"\n- held-out, one frame ahead, as 3-D distance to the true position (frame and in-plane "
+                     f"errors included): mean {f(m.held_out_3d.mean)} mm, max {f(m.held_out_3d.max)} mm")
+        return text
 
     def _overlay(self, img: np.ndarray, side: int, k: int) -> np.ndarray:
         ft = self.s.frame_tracks[k]

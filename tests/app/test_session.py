@@ -189,3 +189,23 @@ def test_smoothed_view_is_the_smoother_of_the_current_model(session):
         session.smoothed()
     assert session.frame_view(50, estimate="smoothed").estimate == "filtered"
     session.set_model(ModelParams(), Selection(n_measurement=24), wait=True)
+
+
+def test_panel_metrics_are_membrane_evaluates(session, short_recording, tmp_path):
+    """The panel's numbers are those `membrane evaluate` writes for the same recording and model
+    (the same computation, not a second one that could drift)."""
+    import json
+
+    from app.cli import main
+
+    m = session.current.metrics
+    assert main(["evaluate", str(short_recording), "--report", str(tmp_path / "ev"), "--n-measurement", "24",
+                 "--skip", f"{m.skip_s!r}", "--smooth", "off"]) == 0
+    doc = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert doc["reference"] == m.reference == "truth"
+    assert doc["paper_table"]["prior_held_out"]["mean"] == pytest.approx(m.held_out.mean, rel=1e-9)
+    assert doc["paper_table"]["prior_held_out"]["max"] == pytest.approx(m.held_out.max, rel=1e-9)
+    assert doc["paper_table"]["prior_measurement"]["mean"] == pytest.approx(m.measurement.mean, rel=1e-9)
+    assert doc["calibration"]["prior_held_out"]["within_1sigma"] == pytest.approx(m.within_1sigma, rel=1e-9)
+    # the 3-D distance holds the deflection error and more (the frame's and the in-plane errors)
+    assert m.held_out_3d.mean >= 0.9 * m.held_out.mean
