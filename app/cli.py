@@ -540,6 +540,22 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def _cmd_export(args) -> int:
+    from .export import export_playback
+    from .session import Session
+
+    check_output(args.out, "--out", inputs=[args.recording], folder=True)
+    if args.every < 1:
+        raise ValueError(f"--every must be >= 1, got {args.every}")
+    session = Session(args.recording, log=print)
+    out = export_playback(session, args.out, every=args.every, seconds=args.seconds, images=args.images,
+                          color_by=args.color_by, exaggerate=args.exaggerate, progress=_Progress("export"))
+    p = out["paths"]
+    print(f"{out['frames']} frames ({out['bytes'] / 1e6:.1f} MB): wrote {p['viser']}, {p['html']} (opens offline) "
+          f"and {p['viewer']} (viewer.html?playbackPath=membrane.viser over HTTP)")
+    return 0
+
+
 def _cmd_app(args) -> int:
     import socket
 
@@ -626,6 +642,16 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a LocalCluster)")
     sw.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
     sw.set_defaults(func=_cmd_sweep)
+
+    ex = sub.add_parser("export", help="the playback of a recording as a viser scene file and a static HTML viewer")
+    ex.add_argument("recording", help="recording directory")
+    ex.add_argument("--out", required=True, help="folder for membrane.viser, index.html and viewer.html")
+    ex.add_argument("--every", type=int, default=1, help="record every N-th frame (default 1)")
+    ex.add_argument("--seconds", type=float, help="only the first S seconds")
+    ex.add_argument("--images", type=_on_off, default=False, help="the cameras' images on their frusta (default off)")
+    ex.add_argument("--color-by", default="deflection", help="deflection or std (default deflection)")
+    ex.add_argument("--exaggerate", type=float, default=1.0, help="deflection exaggeration, 1..50 (default 1)")
+    ex.set_defaults(func=_cmd_export)
 
     ap = sub.add_parser("app", help="the web app: play back a recording, inspect tracking, tune the model")
     ap.add_argument("recording", nargs="?", help="recording directory (default: the sample recording)")

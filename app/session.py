@@ -27,8 +27,10 @@ from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy, make_config, run_reco
 __all__ = ["Selection", "PanelMetrics", "SessionModel", "FrameView", "PointSeries", "MarkerSeries", "Session",
            "COLOR_BY", "ESTIMATES", "OCCLUSION_CODES"]
 
-#: What the membrane can be coloured by.
-COLOR_BY = ("deflection", "std")
+#: What the app colours by: the membrane's deflection or its standard deviation, or (``error``)
+#: the held-out markers by their prediction's error against the truth (or, without truth, the
+#: measurement); the membrane then shows its deflection. The truth is known at the markers only.
+COLOR_BY = ("deflection", "std", "error")
 #: What the membrane shows: the filter's estimate from the frames so far, or the RTS-smoothed one from all frames.
 ESTIMATES = ("filtered", "smoothed")
 
@@ -118,7 +120,7 @@ class FrameView:
     color_by : str
         What ``mesh_values`` is (one of :data:`COLOR_BY`).
     mesh_values : ndarray of shape (V,)
-        The values to colour the mesh by.
+        The values to colour the mesh by (the deflection, also for ``error``).
     measured : ndarray of shape (n_markers, 3)
         Measured marker positions, NaN where not measured.
     predicted, posterior : ndarray of shape (n_markers, 3)
@@ -482,7 +484,7 @@ class Session:
         rejected = run.rejected[k] if self.tracking_rejected is None else self.tracking_rejected[k] | run.rejected[k]
         return FrameView(
             k=k, t=float(self.t[k]), estimate=estimate, mesh_vertices=fr.to_world(self.mesh_xy, mean), mesh_faces=self.mesh_faces,
-            mesh_mean=mean, mesh_std=std, color_by=color_by, mesh_values=mean if color_by == "deflection" else std,
+            mesh_mean=mean, mesh_std=std, color_by=color_by, mesh_values=std if color_by == "std" else mean,
             measured=self.positions[k], predicted=fr.to_world(self.xy, run.prior_mm[k]),
             posterior=fr.to_world(self.xy, run.posterior_mm[k]), truth=truth, is_measurement=cur.is_measurement,
             rejected=rejected,

@@ -1,17 +1,20 @@
 """``membrane app``: the viser web app over a :class:`app.session.Session`.
 
-The only module that imports viser. The GUI reads the session's results and never computes
-them: model changes go to :meth:`Session.set_params` (background re-run, latest wins), and
-every frame is drawn from :meth:`Session.frame_view` into handles created once and updated
-in place (``server.atomic()`` batches a frame's updates). All browser tabs share one state.
+The only modules that import viser are this one and :mod:`app.export`. The GUI reads the
+session's results and never computes them: model changes go to :meth:`Session.set_model`
+(background re-run, latest wins), and every frame is drawn from :meth:`Session.frame_view`
+into handles created once and updated in place (``server.atomic()`` batches a frame's
+updates), except the membrane, a vertex-coloured trimesh re-sent each frame (viser's simple
+meshes have one colour; about 1 ms). All browser tabs share one state.
 
-Scene (world = left camera frame, shown in metres): the reconstructed membrane in colour
-bands of its deflection or standard deviation (one mesh per band, so colours change by
-moving faces between band meshes, without re-adding nodes), measured markers (green),
+Scene (world = left camera frame, shown in metres): the reconstructed membrane in smooth
+colours of its deflection or standard deviation (the colour bar in the panel gives the scale
+in mm; ``error`` colours the held-out markers by their prediction's error), measured markers (green),
 predicted markers (blue, the prediction made before the frame's update), held-out markers
 (orange, their measured or true position with an error segment to the prediction),
 markers not measured (grey) or rejected (red), the rim circle and membrane frame, and the
-two cameras as frusta showing their current images.
+two cameras as frusta showing their current images, and the occlusion timeline (markers x
+frames) below the membrane, which a click on jumps to that frame and marker.
 """
 
 from __future__ import annotations
@@ -35,7 +38,6 @@ from .session import COLOR_BY, ESTIMATES, OCCLUSION_CODES, Selection, Session
 __all__ = ["MembraneApp", "serve"]
 
 _M = 1e-3  # mm -> m for the scene
-_N_BANDS = 9
 #: The occlusion timeline's colours, one per :data:`app.session.OCCLUSION_CODES`.
 _OCCLUSION_RGB = np.array([(40, 170, 60), (200, 200, 200), (220, 30, 30), (245, 150, 40), (200, 0, 200)], np.uint8)
 _TIMELINE_ROW_PX = 4                          # image rows per marker
@@ -55,6 +57,28 @@ def _band_colors(n: int) -> list[tuple[int, int, int]]:
             c = (240 - a * 20, 240 - a * 180, 245 - a * 200)
         out.append(tuple(int(v) for v in c))
     return out
+
+
+#: Colour maps (256 entries): diverging (blue - white - red) for the deflection, sequential
+#: (pale yellow - orange - dark red) for sigma and errors.
+_DIVERGING = np.array(_band_colors(256), np.uint8)
+_SEQUENTIAL = np.array([(255 - 40 * s, 250 - 200 * s ** 0.8, 210 - 190 * s) for s in np.linspace(0, 1, 256)],
+                       np.uint8)
+
+
+def _colorbar(cmap: np.ndarray, lo: float, hi: float, label: str, width: int = 300) -> np.ndarray:
+    """A colour bar image: the map's gradient with the ends, the middle and the unit written."""
+    img = np.full((54, width, 3), 255, np.uint8)
+    ramp = cmap[np.linspace(0, 255, width - 20).astype(int)]
+    img[4:22, 10:width - 10] = ramp[None]
+    for frac, val in ((0.0, lo), (0.5, 0.5 * (lo + hi)), (1.0, hi)):
+        text = f"{val:+.2f}" if lo < 0 else f"{val:.2f}"
+        x = int(10 + frac * (width - 20))
+        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        cv2.putText(img, text, (int(np.clip(x - tw / 2, 0, width - tw)), 36), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (20, 20, 20), 1, cv2.LINE_AA)
+    cv2.putText(img, label, (10, 50), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (60, 60, 60), 1, cv2.LINE_AA)
+    return img
 
 
 def _rot_to_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -164,8 +188,11 @@ def _reported(app, fn):
 class MembraneApp:
     """The scene and GUI for one session; :meth:`show` draws a frame."""
 
-    def __init__(self, server: viser.ViserServer, session: Session):
+    def __init__(self, server: viser.ViserServer, session: Session, *, scene_images: bool = True,
+                 headless: bool = False):
         self.server, self.s = server, session
+        self.scene_images = scene_images   # the cameras' images on their frusta
+        self.headless = headless           # no browser sees the panel (an export): its images are not drawn
         self.frame = 0
         held = np.flatnonzero(~session.current.is_measurement)
         self.selected_marker = int(held[0]) if held.size else 0
@@ -175,6 +202,8 @@ class MembraneApp:
         self._seq = 0                 # requests to draw a frame, newest last (see show)
         self._plot_t = 0.0            # when the plot's "now" marker was last moved
         self.playing = False  # while True, the next frames are decoded ahead
+        self.last_export = None   # what the Export button wrote last (app.export.export_playback)
+        self.export_root = Path("membrane-exports")          # where the Export button writes (serve sets it)
         self._color_by = "deflection"
         self._suppress = False
         self._estimate = "filtered"
@@ -201,12 +230,8 @@ class MembraneApp:
         pos, look, up = self.membrane_view_pose()
         self.server.initial_camera.position, self.server.initial_camera.look_at = pos, look
         self.server.initial_camera.up = up
-        colors = _band_colors(_N_BANDS)
-        self.bands = [sc.add_mesh_simple(f"/membrane/band{i}", np.zeros((3, 3), np.float32),
-                                         np.zeros((1, 3), np.uint32), color=colors[i], side="double",
-                                         flat_shading=False) for i in range(_N_BANDS)]
-        for h in self.bands:
-            h.on_click(_reported(self, self._on_membrane_click))
+        self.membrane = None                   # the vertex-coloured mesh, re-sent each frame (render_frame)
+        self.mesh_vertices = np.zeros((0, 3), np.float32)   # what was sent last (viser units, m)
         ang = np.linspace(0, 2 * np.pi, 121)
         rim = fr.to_world(np.column_stack([fr.radius_mm * np.cos(ang), fr.radius_mm * np.sin(ang)]))
         sc.add_line_segments("/rim", np.stack([rim[:-1], rim[1:]], axis=1) * _M, colors=(30, 30, 30),
@@ -281,6 +306,29 @@ class MembraneApp:
                 cl.camera.up_direction = up
                 cl.camera.position = pos
                 cl.camera.look_at = look
+
+    def color_scale(self):
+        """``(colour map, low, high, label)`` of the current colouring: the deflection on a fixed
+        symmetric scale (the largest measured deflection), sigma from 0 to its 99th percentile
+        at the markers over the run, the held-out markers' error from 0 to its 99th percentile."""
+        if self._color_by == "deflection":
+            return _DIVERGING, -self._scale_mm, self._scale_mm, "deflection along the normal [mm]"
+        run = self.s.current.run
+        late = self.s.t > self.s.t[0] + min(1.0, 0.3 * (self.s.t[-1] - self.s.t[0]))
+        if self._color_by == "std":
+            hi = float(np.nanpercentile(run.prior_std_mm[late], 99)) if late.any() else 1.0
+            return _SEQUENTIAL, 0.0, max(hi, 1e-3), "standard deviation of the deflection [mm]"
+        ref = self.s.truth_deflection if self.s.truth_deflection is not None else self.s.measured
+        held = ~self.s.current.is_measurement
+        e = np.abs(run.prior_mm - ref)[late][:, held]
+        hi = float(np.nanpercentile(e, 99)) if np.isfinite(e).any() else 1.0
+        what = "truth" if self.s.truth_deflection is not None else "measurement"
+        return _SEQUENTIAL, 0.0, max(hi, 0.05), f"held-out markers: |prediction - {what}| [mm]"
+
+    def _update_colorbar(self) -> None:
+        if hasattr(self, "g_colorbar"):
+            cmap, lo, hi, label = self.color_scale()
+            self.g_colorbar.image = _colorbar(cmap, lo, hi, label)
 
     def _timeline_image(self) -> np.ndarray:
         """The occlusion timeline as an RGB image: one column per frame, ``_TIMELINE_ROW_PX`` rows
@@ -407,7 +455,10 @@ class MembraneApp:
                 self.g_view_membrane = gui.add_button("Frame the membrane")
                 self.g_view_left = gui.add_button("Look through the left camera")
                 self.g_view_timeline = gui.add_button("Look at the timeline")
-            self.g_color = gui.add_dropdown("Colour membrane by", options=COLOR_BY, initial_value=COLOR_BY[0])
+            self.g_color = gui.add_dropdown("Colour by", options=COLOR_BY, initial_value=COLOR_BY[0],
+                                            hint="the membrane's deflection or sigma, or the held-out markers' error")
+            cmap, lo, hi, label = self.color_scale()
+            self.g_colorbar = gui.add_image(_colorbar(cmap, lo, hi, label), label="scale", format="png")
             self.g_exaggerate = gui.add_slider("Exaggerate deflection x", min=1.0, max=50.0, step=1.0,
                                                initial_value=1.0, hint="scales the deflection of the membrane and "
                                                                        "of every marker alike (display only)")
@@ -422,6 +473,12 @@ class MembraneApp:
         self.g_estimate.on_update(_reported(self, self._on_estimate))
         self.g_exaggerate.on_update(_reported(self, lambda _: self.show(self.frame)))
         self.g_marker.on_update(_reported(self, lambda _: self._select_marker(int(self.g_marker.value))))
+        with gui.add_folder("Export", expand_by_default=False):
+            self.g_export_every = gui.add_number("Every n-th frame", initial_value=4, min=1, max=100, step=1)
+            self.g_export = gui.add_button("Export playback", hint="a viser scene recording and a static HTML page "
+                                                                   "that opens offline (the 3-D scene only: no panel)")
+            self.g_export_status = gui.add_markdown("")
+        self.g_export.on_click(_reported(self, self._on_export))
         with gui.add_folder("Images"):
             w, h = s.calibration.image_size
             blank = np.zeros((h, w, 3), np.uint8)
@@ -463,21 +520,54 @@ class MembraneApp:
         return model, Selection(as_int(self.g_nmeas, "measurement points"), as_int(self.g_seed, "seed"))
 
     def _on_fit(self, event) -> None:
+        self._fitting = True           # before the fit starts: its results may arrive at once
         try:
             self.s.fit(objective=str(self.g_fit_objective.value))
         except ValueError as e:
+            self._fitting = False
             self.g_fit_status.content = f"**cannot fit:** {e}"
             return
-        self._fitting = True
         self.g_status.content = "fitting ..."
         threading.Thread(target=self._watch_progress, daemon=True).start()
 
     def _on_undo(self, event) -> None:
-        if self.s.undo_fit() is not None:
-            self._fitting = True        # the widgets follow the restored model when it is installed
+        self._fitting = True            # the widgets follow the restored model when it is installed (set
+        if self.s.undo_fit() is None:   # before: the re-run of a short recording may finish at once)
+            self._fitting = False
+        else:
             self.g_undo.disabled = True
             self.g_fit_status.content = "previous values restored"
             threading.Thread(target=self._watch_progress, daemon=True).start()
+
+    def _on_export(self, event) -> None:
+        """Export the playback in the background (app.export); the page is then downloaded by the
+        client that asked, and the files stay in :attr:`export_root` (``membrane-exports/`` of the
+        folder the app was started in)."""
+        every = int(self.g_export_every.value)
+        client = getattr(event, "client", None)
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        out = Path(self.export_root) / f"{Path(self.s.recording.path).name}-{stamp}"
+        self.g_export_status.content = f"exporting every {every}th frame to `{out}` ..."
+
+        def work():
+            from .export import export_playback
+
+            try:
+                res = export_playback(self.s, out, every=every, color_by=self._color_by,
+                                      exaggerate=float(self.g_exaggerate.value))
+            except Exception as e:  # noqa: BLE001 - reported in the panel, the app keeps serving
+                self.g_export_status.content = f"**export failed:** {type(e).__name__}: {e}"
+                return
+            self.last_export = res
+            self.g_export_status.content = (f"exported {res['frames']} frames ({res['bytes'] / 1e6:.1f} MB) to "
+                                            f"`{res['paths']['html']}` (opens offline) and `{res['paths']['viser']}`")
+            if client is not None:
+                try:
+                    client.send_file_download("membrane-playback.html", res["paths"]["html"].read_bytes())
+                except Exception:  # noqa: BLE001 - the client left meanwhile: the files remain
+                    pass
+
+        threading.Thread(target=work, daemon=True, name="membrane-export").start()
 
     def _on_estimate(self, event) -> None:
         self._estimate = str(self.g_estimate.value)
@@ -552,6 +642,7 @@ class MembraneApp:
                                  f"{sel.n_measurement} measurement points")
         self.g_metrics.content = self._metrics_md()
         self.timeline.image = self._timeline_image()          # gate rejections and held-out markers change
+        self._update_colorbar()
         self.g_occ_stats.content = self._occlusion_md()
         self._refresh_plots()
         self.show(self.frame)
@@ -571,6 +662,7 @@ class MembraneApp:
 
     def _recolor(self) -> None:
         self._color_by = str(self.g_color.value)
+        self._update_colorbar()
         self.show(self.frame)
 
     def _set_playing(self, on: bool) -> None:
@@ -690,11 +782,11 @@ class MembraneApp:
         """Compute and send everything of frame ``k`` (no locking; see :meth:`show`)."""
         s = self.s
         v = s.frame_view(k, color_by=self._color_by, estimate=self._estimate)
-        values = v.mesh_values
-        lim = self._scale_mm if self._color_by == "deflection" else max(float(values.max()), 1e-3)
-        lo = -lim if self._color_by == "deflection" else 0.0
-        face_val = values[v.mesh_faces].mean(axis=1)
-        band = np.clip(((face_val - lo) / (lim - lo) * _N_BANDS).astype(int), 0, _N_BANDS - 1)
+        cmap, lo, hi, _ = self.color_scale()
+        mesh_map = cmap if self._color_by != "error" else _DIVERGING
+        mlo, mhi = (lo, hi) if self._color_by != "error" else (-self._scale_mm, self._scale_mm)
+        idx = np.clip(((v.mesh_values - mlo) / (mhi - mlo) * 255).astype(int), 0, 255)
+        vertex_rgba = np.column_stack([mesh_map[idx], np.full(idx.size, 255, np.uint8)])
         g = float(self.g_exaggerate.value) if hasattr(self, "g_exaggerate") else 1.0
         c, nrm = s.frame.center_mm, s.frame.normal
 
@@ -704,23 +796,31 @@ class MembraneApp:
             return p if g == 1.0 else p + (g - 1.0) * ((p - c) @ nrm)[..., None] * nrm
 
         verts = (ex(v.mesh_vertices) * _M).astype(np.float32)
-        left, right = self._images(k)
-        ov_l, ov_r = self._overlay(left, 0, k), self._overlay(right, 1, k)
+        draw_images = self.scene_images or not self.headless
+        if draw_images:
+            left, right = self._images(k)
+            ov_l, ov_r = self._overlay(left, 0, k), self._overlay(right, 1, k)
         measured_ok = np.all(np.isfinite(v.measured), axis=1)
         held = ~v.is_measurement
         ref = v.truth if v.truth is not None else v.measured
         lift = s.frame.normal * 1.0  # draw markers 1 mm above the surface (display only: no depth fight)
+        import trimesh
+
+        mesh = trimesh.Trimesh(verts, v.mesh_faces, vertex_colors=vertex_rgba, process=False)
         with self.server.atomic():
-            for i, h in enumerate(self.bands):
-                faces = v.mesh_faces[band == i].astype(np.uint32)
-                h.visible = faces.shape[0] > 0
-                if faces.shape[0]:
-                    h.vertices = verts
-                    h.faces = faces
+            # smooth colours: one mesh with a colour per vertex (interpolated across faces), re-sent
+            self.membrane = self.server.scene.add_mesh_trimesh("/membrane", mesh)
+            self.membrane.on_click(_reported(self, self._on_membrane_click))
+            self.mesh_vertices = verts
             self.pc["measured"].points = ((ex(v.measured[measured_ok & v.is_measurement]) + lift) * _M).astype(np.float32)
             self.pc["predicted"].points = ((ex(v.predicted) + lift) * _M).astype(np.float32)
             ho = held & np.all(np.isfinite(ref), axis=1)
             self.pc["held_out"].points = ((ex(ref[ho]) + lift) * _M).astype(np.float32)
+            if self._color_by == "error":       # each held-out marker in the colour of its prediction's error
+                err = np.abs((v.predicted[ho] - ref[ho]) @ s.frame.normal)
+                self.pc["held_out"].colors = cmap[np.clip((err - lo) / (hi - lo) * 255, 0, 255).astype(int)]
+            else:
+                self.pc["held_out"].colors = np.array([(245, 140, 20)], np.uint8)
             missing = ~measured_ok & v.is_measurement & ~v.rejected
             self.pc["missing"].points = ((ex(v.predicted[missing]) + lift) * _M).astype(np.float32)
             self.pc["rejected"].points = ((ex(v.predicted[v.rejected]) + lift) * _M).astype(np.float32)
@@ -732,10 +832,12 @@ class MembraneApp:
             else:
                 self.selected_pc.points = (ex(v.predicted[self.selected_marker][None]) * _M).astype(np.float32)
             self.tl_cursor.points = self._cursor_points(k)
-            self.frusta[0].image = ov_l
-            self.frusta[1].image = ov_r
-            self.g_left.image = ov_l
-            self.g_right.image = ov_r
+            if self.scene_images:
+                self.frusta[0].image = ov_l
+                self.frusta[1].image = ov_r
+            if not self.headless:
+                self.g_left.image = ov_l
+                self.g_right.image = ov_r
             self.g_time.content = (f"frame **{k}** of {s.n_frames - 1}, t = {v.t:.3f} s, "
                                    f"{int(measured_ok.sum())} of {len(measured_ok)} markers measured")
             self._suppress = True
@@ -765,7 +867,7 @@ class MembraneApp:
 
 
 def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: ModelParams | None = None,
-          selection: Selection = Selection(), log=print, block: bool = True):
+          selection: Selection = Selection(), log=print, block: bool = True, export_root=None):
     """Start the app on ``recording`` (default: the sample recording); returns ``(server, app)``
     when ``block`` is False."""
     from .sample import ensure_sample_recording
@@ -782,6 +884,8 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: M
         log(f"membrane app: port {port} was taken; serving at port {server.get_port()} instead")
     guard_gui_messages(server)
     app = MembraneApp(server, session)
+    if export_root is not None:
+        app.export_root = Path(export_root)
     log(f"membrane app: {path} ({session.n_frames} frames, {session.n_markers} markers) at http://{host}:{server.get_port()}")
     if not block:
         return server, app

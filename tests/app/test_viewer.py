@@ -36,11 +36,12 @@ def _wait(cond, timeout=30.0, what="condition"):
 
 
 @pytest.fixture(scope="module")
-def app_server(short_recording):
+def app_server(short_recording, tmp_path_factory):
     from app.viewer import serve
 
     port = _free_port()
-    server, app = serve(short_recording, port=port, block=False, log=lambda *a: None)
+    server, app = serve(short_recording, port=port, block=False, log=lambda *a: None,
+                        export_root=tmp_path_factory.mktemp("exports"))
     yield f"http://127.0.0.1:{port}", app
     server.stop()
 
@@ -80,11 +81,22 @@ def test_app_in_chromium(app_server):
         frame_box.press("Enter")
         _wait(lambda: app.frame == 50, what="frame 50")
         page.get_by_text("of 107, t = 0.694 s", exact=False).first.wait_for(timeout=30000)
-        # clicking the membrane selects a point whose deflection is then plotted
-        page.mouse.click(505, 430)
+        # clicking the membrane selects a point whose deflection is then plotted: through the left
+        # camera (looking at the rim's centre), the canvas centre is the membrane's centre
+        page.get_by_text("Camera", exact=True).first.click()
+        page.get_by_text("Look through the left camera", exact=True).first.click()
+        centre = app.s.frame.center_mm * 1e-3
+        _wait(lambda: any(np.allclose(c.camera.look_at, centre, atol=1e-4) for c in app.server.get_clients().values()),
+              what="the camera looking through the left camera")
+        page.wait_for_timeout(1000)
+        box = page.locator("canvas").first.bounding_box()
+        cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        page.mouse.move(cx, cy)
+        page.wait_for_timeout(500)
+        page.mouse.click(cx, cy)
         _wait(lambda: app.selected_point is not None, what="a membrane point selected by a click")
         xy = app.selected_point
-        assert np.hypot(*xy) < app.s.frame.radius_mm
+        assert np.hypot(*xy) < 5.0                     # the membrane's centre, within its deflection's parallax
         np.testing.assert_allclose(app.g_plot.data[6], app.s.point_series(xy).mean)
         # the plots' x axis is in seconds (not clock times), with a 2-sigma band and the frequency plot
         for plot in (app.g_plot, app.g_err, app.g_freq):
@@ -93,7 +105,7 @@ def test_app_in_chromium(app_server):
         # the exaggeration control scales the membrane's deflection (the mesh's extent along the normal)
         def extent():
             fr = app.s.frame
-            v = np.concatenate([h.vertices for h in app.bands if h.visible]) / 1e-3   # viser units: m
+            v = app.mesh_vertices / 1e-3                                          # viser units: m
             return float(np.ptp((v - fr.center_mm) @ fr.normal))
         before_ext = extent()
         box = page.locator("xpath=//label[text()='Exaggerate deflection x']"
@@ -108,7 +120,6 @@ def test_app_in_chromium(app_server):
         ARTIFACTS.mkdir(exist_ok=True)
         # the occlusion timeline: looked at squarely, a click at its centre jumps to the middle frame and
         # marker; a click above the centre selects a marker nearer the top (marker 0 is the top row)
-        page.get_by_text("Camera", exact=True).first.click()
         page.get_by_text("Look at the timeline", exact=True).first.click()
         centre = app.s.frame.to_world(app._tl_center) * 1e-3
         _wait(lambda: any(np.allclose(c.camera.look_at, centre, atol=1e-4) for c in app.server.get_clients().values()),
@@ -142,6 +153,28 @@ def test_app_in_chromium(app_server):
         page.get_by_text("Frame the membrane", exact=True).first.click()
         page.wait_for_timeout(1000)
         page.screenshot(path=str(ARTIFACTS / "app-framed.png"))
+        # colour by the held-out markers' error: the colour bar says what and in which unit
+        app.g_color.value = "error"            # (set from the server: viser's dropdown is no <select>)
+        _wait(lambda: app._color_by == "error", what="colouring by the error")
+        assert app.color_scale()[3] == "held-out markers: |prediction - truth| [mm]"
+        page.wait_for_timeout(800)
+        page.screenshot(path=str(ARTIFACTS / "app-error-colours.png"))
+        app.g_color.value = "deflection"
+        # export: the button writes the playback; a second page opens the static HTML from disk
+        page.get_by_text("Export", exact=True).first.click()
+        page.get_by_text("Export playback", exact=True).first.click()
+        _wait(lambda: app.last_export is not None, timeout=120, what="the export written")
+        html = app.last_export["paths"]["html"]
+        assert app.last_export["frames"] == len(range(0, app.s.n_frames, 4)) and html.stat().st_size > 800_000
+        viewer = browser.new_page(viewport={"width": 1000, "height": 700})
+        logs = []
+        viewer.on("console", lambda m: logs.append(m.text))
+        viewer.goto(html.resolve().as_uri())
+        viewer.wait_for_selector("canvas", timeout=60000)
+        _wait(lambda: any("Embedded data loaded" in m for m in logs), what="the exported scene loaded offline")
+        viewer.wait_for_timeout(1500)
+        viewer.screenshot(path=str(ARTIFACTS / "app-export-offline.png"))
+        viewer.close()
         # the Fit button: a background fit, the sliders follow; Undo fit puts the previous values back
         before_fit = app.s.model
         page.get_by_text("Fit mu, d, noise and omega", exact=True).first.click()
