@@ -40,7 +40,9 @@ __all__ = ["MembraneApp", "serve"]
 _M = 1e-3  # mm -> m for the scene
 #: The occlusion timeline's colours, one per :data:`app.session.OCCLUSION_CODES`.
 _OCCLUSION_RGB = np.array([(40, 170, 60), (200, 200, 200), (220, 30, 30), (245, 150, 40), (200, 0, 200)], np.uint8)
-_TIMELINE_ROW_PX = 4                          # image rows per marker
+_TIMELINE_ROW_PX = 4
+#: In playback the camera images are sent every this many frames (all frames when scrubbing).
+IMAGE_EVERY = 2                          # image rows per marker
 _TIMELINE_H_MM = 40.0                         # the timeline's height in the scene (its width: the membrane's diameter)
 
 
@@ -203,6 +205,7 @@ class MembraneApp:
         self._plot_t = 0.0            # when the plot's "now" marker was last moved
         self.playing = False  # while True, the next frames are decoded ahead
         self.last_export = None   # what the Export button wrote last (app.export.export_playback)
+        self.b_model = None       # A/B: a pinned SessionModel shown beside the current one
         self.export_root = Path("membrane-exports")          # where the Export button writes (serve sets it)
         self._color_by = "deflection"
         self._suppress = False
@@ -243,7 +246,7 @@ class MembraneApp:
                                             point_shape="circle")
                    for name, col in (("measured", (30, 170, 60)), ("predicted", (40, 90, 230)),
                                      ("held_out", (245, 140, 20)), ("missing", (150, 150, 150)),
-                                     ("rejected", (220, 30, 30)))}
+                                     ("rejected", (220, 30, 30)), ("b_predicted", (150, 40, 200)))}
         self.err_lines = sc.add_line_segments("/markers/errors", np.zeros((1, 2, 3), np.float32), colors=(245, 140, 20),
                                               thickness=2.0, thickness_units="screen")
         self.selected_pc = sc.add_point_cloud("/selected", empty, colors=(250, 0, 200), point_size=0.004,
@@ -473,6 +476,14 @@ class MembraneApp:
         self.g_estimate.on_update(_reported(self, self._on_estimate))
         self.g_exaggerate.on_update(_reported(self, lambda _: self.show(self.frame)))
         self.g_marker.on_update(_reported(self, lambda _: self._select_marker(int(self.g_marker.value))))
+        with gui.add_folder("Compare (A/B)", expand_by_default=False):
+            self.g_pin = gui.add_button("Pin the current model as B",
+                                        hint="B's predictions stay in the scene (purple), the plot and the metrics "
+                                             "while you change the model (A)")
+            self.g_unpin = gui.add_button("Clear B", disabled=True)
+            self.g_ab = gui.add_markdown("")
+        self.g_pin.on_click(_reported(self, lambda _: self._pin_b(True)))
+        self.g_unpin.on_click(_reported(self, lambda _: self._pin_b(False)))
         with gui.add_folder("Export", expand_by_default=False):
             self.g_export_every = gui.add_number("Every n-th frame", initial_value=4, min=1, max=100, step=1)
             self.g_export = gui.add_button("Export playback", hint="a viser scene recording and a static HTML page "
@@ -494,6 +505,12 @@ class MembraneApp:
             self.g_freq = gui.add_uplot(self._freq_data(), self._freq_series(), title="excitation frequency [Hz]",
                                         aspect=2.2, scales=seconds, bands=(uplot.Band(series=(2, 3),
                                                                                         fill="rgba(128,0,128,0.15)"),))
+            self.g_nis = gui.add_uplot(self._nis_data(), (
+                uplot.Series(label="t [s]"), uplot.Series(label="NIS / m", stroke="black", width=1),
+                uplot.Series(label="chi2 2.5 %", stroke="rgba(0,128,0,0.4)", width=1),
+                uplot.Series(label="chi2 97.5 %", stroke="rgba(0,128,0,0.4)", width=1)),
+                title="innovations: NIS per measurement, and its 95 % band", aspect=2.2, scales=seconds,
+                bands=(uplot.Band(series=(3, 2), fill="rgba(0,128,0,0.12)"),))
             self.g_metrics = gui.add_markdown(self._metrics_md())
 
     # ------------------------------------------------------------- callbacks
@@ -568,6 +585,20 @@ class MembraneApp:
                     pass
 
         threading.Thread(target=work, daemon=True, name="membrane-export").start()
+
+    def _pin_b(self, on: bool) -> None:
+        """A/B: pin the current model as B (its run and metrics are kept as they are), or clear it."""
+        self.b_model = self.s.current if on else None
+        self.g_unpin.disabled = not on
+        if on:
+            p = self.b_model.model
+            self.g_ab.content = (f"B: M={p.M}, N={p.N}, mu={p.mu:g}, d={p.d:g}, sigma_v={p.sigma_v_mm:g} mm; change "
+                                 "the model to compare it (A) with B")
+        else:
+            self.g_ab.content = ""
+        self.g_metrics.content = self._metrics_md()
+        self._refresh_plots()
+        self.show(self.frame)
 
     def _on_estimate(self, event) -> None:
         self._estimate = str(self.g_estimate.value)
@@ -690,7 +721,8 @@ class MembraneApp:
                 uplot.Series(label="prior", stroke="blue", width=1),
                 uplot.Series(label="posterior", stroke="green", width=1),
                 uplot.Series(label="truth", stroke="black", width=1),
-                uplot.Series(label="smoothed", stroke="orange", width=1))
+                uplot.Series(label="smoothed", stroke="orange", width=1),
+                uplot.Series(label="B prior", stroke="rgb(150,40,200)", width=1, dash=[4, 3]))
 
     def _plot_data(self):
         s = self.s
@@ -701,11 +733,12 @@ class MembraneApp:
             ps = s.point_series(self.selected_point)
             now[k] = ps.mean[k]
             band = (nan, nan) if ps.std is None else (ps.mean + 2 * ps.std, ps.mean - 2 * ps.std)
-            return (ps.t, nan, *band, now, nan, ps.mean, nan, nan)
+            return (ps.t, nan, *band, now, nan, ps.mean, nan, nan, nan)
         d = s.marker_series(self.selected_marker)
         now[k] = d.prior[k]
+        b = nan if self.b_model is None else self.b_model.run.prior_mm[:, self.selected_marker]
         return (d.t, d.measured, d.prior + 2 * d.prior_std, d.prior - 2 * d.prior_std, now, d.prior, d.posterior,
-                nan if d.truth is None else d.truth, nan if d.smoothed is None else d.smoothed)
+                nan if d.truth is None else d.truth, nan if d.smoothed is None else d.smoothed, b)
 
     def _freq_series(self):
         return (uplot.Series(label="t [s]"), uplot.Series(label="cardiac", stroke="purple", width=1),
@@ -719,6 +752,19 @@ class MembraneApp:
         resp = f[:, 1] if f.shape[1] > 1 else np.full(f.shape[0], np.nan)
         return (run.t, f[:, 0], f[:, 0] + 2 * sd[:, 0], f[:, 0] - 2 * sd[:, 0], resp)
 
+    def _nis_data(self):
+        """NIS per measurement of each update, with the 95 % interval a consistent filter's would
+        lie in (chi2 with m degrees of freedom, over m), frame by frame."""
+        from scipy.stats import chi2
+
+        run = self.s.current.run
+        m = run.used.sum(axis=1).astype(float)
+        ok = (m > 0) & np.isfinite(run.nis)
+        ratio = np.where(ok, run.nis / np.maximum(m, 1), np.nan)
+        lo = np.where(ok, chi2.ppf(0.025, np.maximum(m, 1)) / np.maximum(m, 1), np.nan)
+        hi = np.where(ok, chi2.ppf(0.975, np.maximum(m, 1)) / np.maximum(m, 1), np.nan)
+        return (run.t, ratio, lo, hi)
+
     def _err_data(self):
         s = self.s
         d = s.marker_series(self.selected_marker)
@@ -729,6 +775,8 @@ class MembraneApp:
         self.g_plot.data = self._plot_data()
         self.g_err.data = self._err_data()
         self.g_freq.data = self._freq_data()
+        if hasattr(self, "g_nis"):
+            self.g_nis.data = self._nis_data()
         self._plot_frame = self.frame
 
     def _metrics_md(self) -> str:
@@ -745,6 +793,11 @@ class MembraneApp:
         if m.held_out_3d is not None:
             text += (f"\n- held-out, one frame ahead, as 3-D distance to the true position (frame and in-plane "
                      f"errors included): mean {f(m.held_out_3d.mean)} mm, max {f(m.held_out_3d.max)} mm")
+        if getattr(self, "b_model", None) is not None:
+            b = self.b_model.metrics
+            text += (f"\n\n**B (pinned)**: held-out one frame ahead mean {f(b.held_out.mean)} mm, max "
+                     f"{f(b.held_out.max)} mm; 100 ms ahead {f(b.held_out_100ms.mean)} mm; within one sigma "
+                     f"{pct(b.within_1sigma)}")
         return text
 
     def _overlay(self, img: np.ndarray, side: int, k: int) -> np.ndarray:
@@ -771,8 +824,8 @@ class MembraneApp:
         fut = self._decoded.pop(k, None)
         pair = fut.result() if fut is not None else self.s.recording.gray(k)
         if self.playing:
-            for j in range(k + 1, min(k + 4, self.s.n_frames)):
-                if j not in self._decoded:
+            for j in range(k + 1, min(k + 1 + 3 * IMAGE_EVERY, self.s.n_frames)):
+                if j % IMAGE_EVERY == 0 and j not in self._decoded:
                     self._decoded[j] = self._decoder.submit(self.s.recording.gray, j)
         for j in [j for j in self._decoded if j < k or j > k + 8]:
             self._decoded.pop(j)
@@ -796,7 +849,9 @@ class MembraneApp:
             return p if g == 1.0 else p + (g - 1.0) * ((p - c) @ nrm)[..., None] * nrm
 
         verts = (ex(v.mesh_vertices) * _M).astype(np.float32)
-        draw_images = self.scene_images or not self.headless
+        # the camera images: every frame when scrubbing, every IMAGE_EVERY-th in playback (their overlay
+        # and four JPEG encodings are most of a frame's work; the membrane and markers move every frame)
+        draw_images = (self.scene_images or not self.headless) and (not self.playing or k % IMAGE_EVERY == 0)
         if draw_images:
             left, right = self._images(k)
             ov_l, ov_r = self._overlay(left, 0, k), self._overlay(right, 1, k)
@@ -824,6 +879,11 @@ class MembraneApp:
             missing = ~measured_ok & v.is_measurement & ~v.rejected
             self.pc["missing"].points = ((ex(v.predicted[missing]) + lift) * _M).astype(np.float32)
             self.pc["rejected"].points = ((ex(v.predicted[v.rejected]) + lift) * _M).astype(np.float32)
+            if self.b_model is not None:
+                b_pred = s.frame.to_world(s.xy, self.b_model.run.prior_mm[k])
+                self.pc["b_predicted"].points = ((ex(b_pred) + lift) * _M).astype(np.float32)
+            elif k == 0 or self.pc["b_predicted"].points.shape[0]:
+                self.pc["b_predicted"].points = np.zeros((0, 3), np.float32)
             if ho.any():
                 self.err_lines.points = (np.stack([ex(ref[ho]), ex(v.predicted[ho])], axis=1) * _M).astype(np.float32)
             if self.selected_point is not None:
@@ -832,10 +892,10 @@ class MembraneApp:
             else:
                 self.selected_pc.points = (ex(v.predicted[self.selected_marker][None]) * _M).astype(np.float32)
             self.tl_cursor.points = self._cursor_points(k)
-            if self.scene_images:
+            if draw_images and self.scene_images:
                 self.frusta[0].image = ov_l
                 self.frusta[1].image = ov_r
-            if not self.headless:
+            if draw_images and not self.headless:
                 self.g_left.image = ov_l
                 self.g_right.image = ov_r
             self.g_time.content = (f"frame **{k}** of {s.n_frames - 1}, t = {v.t:.3f} s, "

@@ -2,7 +2,8 @@
 
     python benchmarks/app_frame.py [REC]
 
-Targets: at most 5 ms of server work per frame (playback at 72 fps), and a model change on a
+Targets (issue 13): at most 3 ms of server work per frame in playback, with the smooth colours and the
+timeline shown, and a model change on a
 20 s recording showing its new results in under 1 s. REC defaults to the sample recording.
 """
 
@@ -41,7 +42,7 @@ def main(rec=None) -> None:
     print(f"{s.n_frames} frames, {s.n_markers} markers")
     print(f"server work per frame: {total * 1e3:.2f} ms scrubbing (of which PNG decoding {decode * 1e3:.2f} ms, the "
           f"session's frame view {view * 1e3:.2f} ms); {playing * 1e3:.2f} ms in playback with decoding ahead "
-          "(target 5 ms at 72 fps)")
+          "(target 3 ms)")
     times = []
     for M, N in ((2, 2), (3, 3), (2, 3)):
         t0 = time.perf_counter()

@@ -186,13 +186,29 @@ def test_app_in_chromium(app_server):
         page.get_by_text("Undo fit", exact=True).first.click()
         _wait(lambda: app.s.model == before_fit and not app.s.busy, timeout=120, what="the previous model back")
         _wait(lambda: float(app.g_sv.value) == before_fit.sigma_v_mm, timeout=60, what="the widgets back")
+        # A/B: pin the current model (N = 2) as B, change A to N = 1: both are shown, with B's metrics
+        page.get_by_text("Compare (A/B)", exact=True).first.click()
+        page.get_by_text("Pin the current model as B", exact=True).first.click()
+        _wait(lambda: app.b_model is not None, what="B pinned")
+        b_run = app.b_model.run
+        box = page.get_by_label("N (angular order)")
+        box.fill("1")
+        box.press("Enter")
+        _wait(lambda: app.s.model.N == 1 and not app.s.busy and app.s.current is not app.b_model,
+              what="A re-run with N = 1")
+        page.get_by_text("B (pinned)", exact=False).first.wait_for(timeout=30000)
+        _wait(lambda: np.allclose(app.g_plot.data[9], b_run.prior_mm[:, app.selected_marker], equal_nan=True),
+              what="B's prediction in the plot")
+        assert app.b_model.model.N == 2 and app.pc["b_predicted"].points.shape[0] == app.s.n_markers
+        assert not np.allclose(app.s.current.run.prior_mm, b_run.prior_mm)
+        page.screenshot(path=str(ARTIFACTS / "app-ab.png"))
         # an invalid combination: more modes than the collocation points allow
         box = page.get_by_label("N (angular order)")
         box.fill("9")
         box.press("Enter")
         page.get_by_text("Invalid model", exact=True).first.wait_for(timeout=30000)
         page.get_by_text("needs at least", exact=False).first.wait_for(timeout=30000)
-        assert app.s.model.N == 2  # the last valid model is kept
+        assert app.s.model.N == 1  # the last valid model is kept
         ARTIFACTS.mkdir(exist_ok=True)
         page.wait_for_timeout(1500)
         page.screenshot(path=str(ARTIFACTS / "app.png"))
