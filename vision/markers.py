@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 __all__ = ["MarkerParams", "Detections", "detect_markers", "measure_in_windows", "background", "surround_arc",
-           "cut_fraction"]
+           "cut_fraction", "print_style"]
 
 #: Samples on the ring around a marker that :func:`surround_arc` reads.
 _RING_SAMPLES = 32
@@ -54,6 +54,10 @@ class MarkerParams:
         Canny thresholds.
     max_fit_residual_px : float
         RMS distance of the contour points from the fitted ellipse.
+    ring_inner : float
+        The print: 0 for filled discs, else printed rings whose inner radius is this fraction
+        of the outer one (:func:`print_style` estimates it from an image). A ring's centre is
+        not dark, and its dark blob's second moments are those of an annulus.
     """
 
     diameter_px: float = 11.0
@@ -63,8 +67,11 @@ class MarkerParams:
     canny_low: float = 40.0
     canny_high: float = 110.0
     max_fit_residual_px: float = 0.6
+    ring_inner: float = 0.0
 
     def __post_init__(self):
+        if not 0.0 <= self.ring_inner < 0.95:
+            raise ValueError(f"ring_inner must be in [0, 0.95), got {self.ring_inner!r}")
         if not self.diameter_px > 2:
             raise ValueError(f"diameter_px must be > 2 px, got {self.diameter_px!r}")
         if not self.size_tolerance > 1:
@@ -235,9 +242,10 @@ def detect_markers(gray: np.ndarray, params: MarkerParams = MarkerParams(), *, r
         for j in range(n_clean, len(cand)):
             if ok[j]:
                 ok[j] = _dark_fraction(gray_f, bg, uv[j], 0.5 * ref - 1.0, contrast[j]) >= 0.95
-    # a marker is dark in the middle: the centre pixel is well below the background
-    ui, vi = np.clip(np.rint(uv[:, 0]).astype(int), 0, W - 1), np.clip(np.rint(uv[:, 1]).astype(int), 0, H - 1)
-    ok &= bg[vi, ui] - gray[vi, ui] > 0.5 * contrast
+    # a filled marker is dark in the middle: the centre pixel is well below the background
+    if params.ring_inner == 0.0:
+        ui, vi = np.clip(np.rint(uv[:, 0]).astype(int), 0, W - 1), np.clip(np.rint(uv[:, 1]).astype(int), 0, H - 1)
+        ok &= bg[vi, ui] - gray[vi, ui] > 0.5 * contrast
     return Detections(uv[ok], cand[ok, 2:4], cand[ok, 4], contrast[ok])
 
 
@@ -312,7 +320,10 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     dmean = 2 * (np.sqrt(l1) + np.sqrt(l2))
     ratio = np.sqrt(l2 / l1)
     good = (c >= params.min_contrast) & (s > 0)
-    good &= (dmean >= diameter_range[0] * exp_d[idx]) & (dmean <= diameter_range[1] * exp_d[idx])
+    # an annulus of radii (rho R, R) has second moments (R^2 + rho^2 R^2) / 4: its moment diameter is
+    # sqrt(1 + rho^2) times a disc's
+    exp_m = exp_d[idx] * math.sqrt(1.0 + params.ring_inner ** 2)
+    good &= (dmean >= diameter_range[0] * exp_m) & (dmean <= diameter_range[1] * exp_m)
     min_ratio = params.min_axis_ratio if expected_ratio is None else min_ratio_fraction * np.asarray(expected_ratio)[idx]
     good &= ratio >= min_ratio
     good &= m[:, 6] <= 1.6 * np.pi * (dmean / 2 + 1.0) ** 2   # compact: the dark area of about one disc
@@ -327,6 +338,28 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     uv[sel, 1] = ci[sel, 1] + mv[good]
     ok[sel] = True
     return uv, ok
+
+
+def print_style(gray: np.ndarray, params: MarkerParams) -> float:
+    """The markers' print in an image: 0.0 for filled discs, else the inner radius of printed
+    rings as a fraction of the outer one. Markers are detected without the dark-centre test,
+    and the dark fraction ``f`` of each one's disc (within 1 px of its edge) is measured: a
+    disc gives about 1, a ring with inner radius ``rho R`` gives ``1 - (rho R / (R - 1))^2``."""
+    from dataclasses import replace
+
+    probe = replace(params, ring_inner=0.5)
+    d = detect_markers(gray, probe)
+    if len(d) < 3:
+        return 0.0
+    bg = background(gray, params.diameter_px)
+    gray_f = gray.astype(np.float32)
+    R = 0.25 * (d.axes[:, 0] + d.axes[:, 1])
+    f = np.array([_dark_fraction(gray_f, bg, uv, r - 1.0, c) for uv, r, c in zip(d.uv, R, d.contrast)])
+    f_med = float(np.median(f))
+    if f_med > 0.85:
+        return 0.0
+    r_med = float(np.median(R))
+    return float(np.clip(math.sqrt(max(1.0 - f_med, 0.0)) * (r_med - 1.0) / r_med, 0.05, 0.9))
 
 
 def surround_arc(gray: np.ndarray, uv: np.ndarray, radius: np.ndarray, contrast: np.ndarray, *,

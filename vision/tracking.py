@@ -21,7 +21,7 @@ Vision never imports the estimator: predictions arrive as plain arrays.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -31,7 +31,8 @@ from scipy.stats import chi2
 from formats import MembraneFrame
 
 from .calibration import StereoCalibration
-from .markers import MarkerParams, background, cut_fraction, detect_markers, measure_in_windows, surround_arc
+from .markers import (MarkerParams, background, cut_fraction, detect_markers, measure_in_windows, print_style,
+                      surround_arc)
 from .stereo import match_stereo, sampson_distance, triangulate, undistort
 
 __all__ = ["TrackerParams", "MarkerMap", "FrameTracks", "StereoTracker", "build_marker_map", "marker_params_for",
@@ -147,7 +148,9 @@ def build_marker_map(cal: StereoCalibration, frame: MembraneFrame, frames, param
         if len(X):
             pts.append(frame.to_membrane(X)[0])
     if not pts:
-        raise ValueError("marker initialisation: no markers were found in the initialisation frames")
+        raise ValueError("marker initialisation: no markers were found in the initialisation frames (the detector "
+                         "expects dark filled discs of about the recording's marker_diameter_mm on a brighter "
+                         "membrane; printed rings or light markers on a dark membrane are not supported)")
     allxy = np.vstack(pts)
     centres, counts = [], []
     for p in allxy:
@@ -278,10 +281,16 @@ class StereoTracker:
         if len(X) and p.surround_check:
             keep = np.ones(len(X), bool)
             R = 0.5 * p.marker.diameter_px
+            # each detection's contrast: the darkest of its centre and 8 points on the print's mid
+            # radius (a filled disc is darkest in its centre, a printed ring on its mid radius)
+            ang = 2 * np.pi * np.arange(8) / 8
+            mid = 0.5 * (1 + p.marker.ring_inner) * R
+            offs = np.vstack([[0.0, 0.0], mid * np.column_stack([np.cos(ang), np.sin(ang)])])
             for img, b, uv in ((left, bg[0], dl), (right, bg[1], dr)):
-                ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, img.shape[1] - 1)
-                vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, img.shape[0] - 1)
-                contrast = b[vi, ui] - img[vi, ui].astype(np.float32)
+                pts = np.rint(uv[:, None, :] + offs[None]).astype(int)
+                ui = np.clip(pts[..., 0], 0, img.shape[1] - 1)
+                vi = np.clip(pts[..., 1], 0, img.shape[0] - 1)
+                contrast = (b[vi, ui] - img[vi, ui].astype(np.float32)).max(axis=1)
                 arc = surround_arc(img, uv, R + p.surround_offset_px, contrast)
                 keep &= arc <= cut_fraction(R, R + p.surround_offset_px)
             X, dl, dr = X[keep], dl[keep], dr[keep]
@@ -374,7 +383,10 @@ def initialise(rec, cal: StereoCalibration, *, params: TrackerParams | None = No
     grays = [rec.gray(int(k)) for k in ks]
     frame, _ = find_rim(cal, [g[0] for g in grays], [g[1] for g in grays])
     if params is None:
-        params = TrackerParams(marker=marker_params_for(cal, frame, rec.marker_diameter_mm))
+        marker = marker_params_for(cal, frame, rec.marker_diameter_mm)
+        # filled discs or printed rings: from the first frame's left image
+        marker = replace(marker, ring_inner=print_style(grays[0][0], marker))
+        params = TrackerParams(marker=marker)
     ks = np.unique(np.linspace(0, rec.n_frames - 1, min(n_marker_frames, rec.n_frames)).astype(int))
     markers = build_marker_map(cal, frame, (rec.gray(int(k)) for k in ks), params)
     return frame, markers, params

@@ -77,3 +77,44 @@ def test_surround_check_refuses_a_grazed_marker_and_keeps_one_beside_an_instrume
     uv, ok = measure_in_windows(beside, np.array([[50.3, 49.8]]), 10, params, surround_check=True, **one)
     assert ok[0]
     np.testing.assert_allclose(uv[0], [50.0, 50.0], atol=0.1)
+
+
+def _ring_image(centres, radius, inner, size=(120, 120), ss=8):
+    """Printed rings (radii inner * radius .. radius) on a bright background, area-sampled."""
+    h, w = size
+    ys, xs = np.mgrid[0:h * ss, 0:w * ss]
+    u, v = (xs + 0.5) / ss - 0.5, (ys + 0.5) / ss - 0.5
+    img = np.full(u.shape, 200.0)
+    for cx, cy in centres:
+        r2 = (u - cx) ** 2 + (v - cy) ** 2
+        img[(r2 <= radius**2) & (r2 >= (inner * radius) ** 2)] = 20.0
+    img = cv2.resize(img.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def test_printed_rings_are_recognised_and_measured():
+    """Rings of inner radius 0.55: print_style finds them (and 0 for discs), then both detectors
+    find the centres to 0.05 px (independent: the area-sampled rings)."""
+    from dataclasses import replace
+
+    from vision.markers import print_style
+
+    centres = np.array([[30.3, 40.7], [80.55, 35.2], [60.1, 90.9]])
+    params = MarkerParams(diameter_px=13.0)
+    rings = _ring_image(centres, 6.5, 0.55)
+    assert print_style(_disc_image(centres, 6.5), params) == 0.0
+    rho = print_style(rings, params)
+    assert rho == pytest.approx(0.55, abs=0.08)
+    assert len(detect_markers(rings, params)) == 0          # as discs, rings are refused (a bright centre)
+    ring_params = replace(params, ring_inner=rho)
+    d = detect_markers(rings, ring_params)
+    nearest = np.linalg.norm(centres[:, None] - d.uv[None], axis=2).argmin(axis=1)
+    assert len(d) == 3 and sorted(nearest.tolist()) == [0, 1, 2]
+    np.testing.assert_allclose(d.uv[nearest], centres, atol=0.05)
+    uv, ok = measure_in_windows(rings, centres + [0.7, -0.5], 11, ring_params, expected_diameter=np.full(3, 13.0),
+                                expected_ratio=np.ones(3), surround_check=True)
+    assert ok.all()
+    np.testing.assert_allclose(uv, centres, atol=0.05)
+    _, ok_as_disc = measure_in_windows(rings, centres, 11, params, expected_diameter=np.full(3, 13.0),
+                                       expected_ratio=np.ones(3))
+    assert not ok_as_disc.any()                              # an annulus's moments are not a disc's
