@@ -111,8 +111,10 @@ def test_frame_view_colours_by_what_is_asked(session):
     v = session.frame_view(40, color_by="std")
     np.testing.assert_array_equal(v.mesh_values, v.mesh_std)
     np.testing.assert_array_equal(session.frame_view(40).mesh_values, v.mesh_mean)
+    # "error" colours the held-out markers (the app does): the membrane shows its deflection
+    np.testing.assert_array_equal(session.frame_view(40, color_by="error").mesh_values, v.mesh_mean)
     with pytest.raises(ValueError, match="color_by"):
-        session.frame_view(40, color_by="error")
+        session.frame_view(40, color_by="curvature")
 
 
 def test_default_measurement_count_and_too_many(short_recording):
@@ -191,13 +193,15 @@ def test_smoothed_view_is_the_smoother_of_the_current_model(session):
     session.set_model(ModelParams(), Selection(n_measurement=24), wait=True)
 
 
-def test_panel_metrics_are_membrane_evaluates(session, short_recording, tmp_path):
+def test_panel_metrics_are_membrane_evaluates(short_recording, tmp_path):
     """The panel's numbers are those `membrane evaluate` writes for the same recording and model
-    (the same computation, not a second one that could drift)."""
+    (the same computation, not a second one that could drift). A fresh session: the module's
+    shared one has had its model changed by other tests."""
     import json
 
     from app.cli import main
 
+    session = Session(short_recording, selection=Selection(n_measurement=24), log=lambda *a: None)
     m = session.current.metrics
     assert main(["evaluate", str(short_recording), "--report", str(tmp_path / "ev"), "--n-measurement", "24",
                  "--skip", f"{m.skip_s!r}", "--smooth", "off"]) == 0
