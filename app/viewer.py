@@ -40,9 +40,11 @@ __all__ = ["MembraneApp", "serve"]
 _M = 1e-3  # mm -> m for the scene
 #: The occlusion timeline's colours, one per :data:`app.session.OCCLUSION_CODES`.
 _OCCLUSION_RGB = np.array([(40, 170, 60), (200, 200, 200), (220, 30, 30), (245, 150, 40), (200, 0, 200)], np.uint8)
-_TIMELINE_ROW_PX = 4
-#: In playback the camera images are sent every this many frames (all frames when scrubbing).
-IMAGE_EVERY = 2                          # image rows per marker
+_TIMELINE_ROW_PX = 4                          # image rows per marker
+#: In playback the panel's camera images are sent every this many frames, and those on the scene's
+#: camera frusta (small in the view) every FRUSTUM_EVERY frames; all frames when scrubbing.
+IMAGE_EVERY = 2
+FRUSTUM_EVERY = 6
 _TIMELINE_H_MM = 40.0                         # the timeline's height in the scene (its width: the membrane's diameter)
 
 
@@ -805,18 +807,22 @@ class MembraneApp:
         out = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
         pred = ft.predicted_left if side == 0 else ft.predicted_right
         meas = ft.uv_left if side == 0 else ft.uv_right
+        pred_ok, meas_ok = np.isfinite(pred).all(axis=1), np.isfinite(meas).all(axis=1)   # once, not per marker
+        p_int = np.rint(np.where(pred_ok[:, None], pred, 0)).astype(int).tolist()
+        m_q = np.rint(np.where(meas_ok[:, None], meas, 0) * 4).astype(int).tolist()
         for m in range(pred.shape[0]):
             hw = int(ft.window_half[m])
-            if hw > 0 and np.all(np.isfinite(pred[m])):
-                p = np.rint(pred[m]).astype(int)
+            if hw > 0 and pred_ok[m]:
+                p = p_int[m]
                 cv2.rectangle(out, (p[0] - hw, p[1] - hw), (p[0] + hw, p[1] + hw), (70, 110, 255), 1)
-            if np.all(np.isfinite(meas[m])):
+            if meas_ok[m]:
                 c = (40, 200, 70) if ft.source[m] == 1 else (230, 200, 20)
-                cv2.circle(out, tuple(np.rint(meas[m] * 4).astype(int)), 4 * 6, c, 1, shift=2)
-                cv2.putText(out, str(m), tuple(np.rint(meas[m] + [6, -6]).astype(int)), cv2.FONT_HERSHEY_PLAIN, 0.7,
-                            (255, 255, 0), 1)
-            elif ft.rejected[m] and np.all(np.isfinite(pred[m])):
-                cv2.drawMarker(out, tuple(np.rint(pred[m]).astype(int)), (230, 30, 30), cv2.MARKER_TILTED_CROSS, 8, 1)
+                cv2.circle(out, tuple(m_q[m]), 4 * 6, c, 1, shift=2)
+                if not self.playing:             # the ids when paused or scrubbing (text is the slow part)
+                    cv2.putText(out, str(m), tuple(np.rint(meas[m] + [6, -6]).astype(int)), cv2.FONT_HERSHEY_PLAIN,
+                                0.7, (255, 255, 0), 1)
+            elif ft.rejected[m] and pred_ok[m]:
+                cv2.drawMarker(out, tuple(p_int[m]), (230, 30, 30), cv2.MARKER_TILTED_CROSS, 8, 1)
         return out
 
     def _images(self, k: int):
@@ -892,7 +898,7 @@ class MembraneApp:
             else:
                 self.selected_pc.points = (ex(v.predicted[self.selected_marker][None]) * _M).astype(np.float32)
             self.tl_cursor.points = self._cursor_points(k)
-            if draw_images and self.scene_images:
+            if draw_images and self.scene_images and (not self.playing or k % FRUSTUM_EVERY == 0):
                 self.frusta[0].image = ov_l
                 self.frusta[1].image = ov_r
             if draw_images and not self.headless:

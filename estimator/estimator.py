@@ -74,7 +74,7 @@ def modal_std(psi: np.ndarray, P_alpha: np.ndarray) -> np.ndarray:
     """
     psi = np.asarray(psi, dtype=np.float64)
     if P_alpha.ndim == 2:
-        var = np.einsum("...i,ij,...j->...", psi, P_alpha, psi)
+        var = ((psi @ P_alpha) * psi).sum(axis=-1)   # a BLAS product: several times faster than einsum here
     else:
         var = np.einsum("...i,kij,...j->k...", psi, P_alpha, psi)
     return np.sqrt(np.maximum(var, 0.0))
