@@ -253,7 +253,7 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
                        *, bg: np.ndarray | None = None, expected_diameter: np.ndarray | None = None,
                        expected_ratio: np.ndarray | None = None, radius: np.ndarray | None = None,
                        diameter_range=(0.88, 1.06), min_ratio_fraction: float = 0.88,
-                       surround_check: bool = False, surround_offset_px: float = 2.0):
+                       surround_check: bool = False, surround_offset_px: float = 2.0, surround_level: float = 0.25):
     """Measure one marker in each square window around predicted centres (all at once).
 
     In each window ``[c - half, c + half]``, within the disc ``radius`` around the predicted
@@ -288,6 +288,9 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
         (:func:`surround_arc`): an instrument's edge or the rim's wall crosses the marker.
     surround_offset_px : float
         How far beyond the marker's expected edge the ring lies (beyond the edge's blur).
+    surround_level : float
+        A ring sample is foreign when it differs from the ring's median by more than this
+        fraction of the marker's contrast.
 
     Returns
     -------
@@ -331,7 +334,7 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
         g = np.flatnonzero(good)
         centre = ci[idx[g]] + np.column_stack([mu[g], mv[g]])
         R = 0.5 * exp_d[idx[g]]
-        arc = surround_arc(gray, centre, R + surround_offset_px, c[g])
+        arc = surround_arc(gray, centre, R + surround_offset_px, c[g], level=surround_level)
         good[g[arc > cut_fraction(R, R + surround_offset_px)]] = False
     sel = idx[good]
     uv[sel, 0] = ci[sel, 0] + mu[good]

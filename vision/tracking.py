@@ -70,6 +70,10 @@ class TrackerParams:
         it measured no hidden marker and missed 1.9 % of the visible ones in vision-only
         tracking, against 2.6 % hidden measured and 0.7 % missed without the check; 2.0:
         0.22 % and 1.4 %).
+    surround_level : float
+        What counts as foreign on that ring: a difference from its median beyond this fraction
+        of the marker's contrast. :func:`initialise` raises it for a rig whose membrane around
+        the markers is textured or unevenly lit (:func:`calibrate_surround`).
     """
 
     marker: MarkerParams = MarkerParams()
@@ -82,6 +86,7 @@ class TrackerParams:
     coast_growth_mm_per_s: float = 60.0
     surround_check: bool = True
     surround_offset_px: float = 1.5
+    surround_level: float = 0.25
 
 
 @dataclass(frozen=True, eq=False)
@@ -254,10 +259,12 @@ class StereoTracker:
         h = int(out["window_half"][idx].max())
         ml, okl = measure_in_windows(left, pl[idx], h, p.marker, bg=bg[0], expected_diameter=dl_exp[idx],
                                      expected_ratio=rl_exp[idx], radius=disc_l[idx],
-                                     surround_check=p.surround_check, surround_offset_px=p.surround_offset_px)
+                                     surround_check=p.surround_check, surround_offset_px=p.surround_offset_px,
+                                     surround_level=p.surround_level)
         mr, okr = measure_in_windows(right, pr[idx], h, p.marker, bg=bg[1], expected_diameter=dr_exp[idx],
                                      expected_ratio=rr_exp[idx], radius=disc_r[idx],
-                                     surround_check=p.surround_check, surround_offset_px=p.surround_offset_px)
+                                     surround_check=p.surround_check, surround_offset_px=p.surround_offset_px,
+                                     surround_level=p.surround_level)
         both = okl & okr
         both &= _mahalanobis2(ml - pl[idx], cl[idx]) <= self._gate
         both &= _mahalanobis2(mr - pr[idx], cr[idx]) <= self._gate
@@ -291,7 +298,7 @@ class StereoTracker:
                 ui = np.clip(pts[..., 0], 0, img.shape[1] - 1)
                 vi = np.clip(pts[..., 1], 0, img.shape[0] - 1)
                 contrast = (b[vi, ui] - img[vi, ui].astype(np.float32)).max(axis=1)
-                arc = surround_arc(img, uv, R + p.surround_offset_px, contrast)
+                arc = surround_arc(img, uv, R + p.surround_offset_px, contrast, level=p.surround_level)
                 keep &= arc <= cut_fraction(R, R + p.surround_offset_px)
             X, dl, dr = X[keep], dl[keep], dr[keep]
         if not len(X):
@@ -370,6 +377,37 @@ def _mahalanobis2(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return out
 
 
+def calibrate_surround(frames, params: TrackerParams, *, max_refused: float = 0.1,
+                       levels=(0.25, 0.35, 0.5, 0.7, 1.0)) -> float:
+    """The lowest ``surround_level`` at which at most ``max_refused`` of the markers that the
+    full detector finds in ``frames`` fail the surround check: on a rig whose membrane is
+    textured or unevenly lit around the markers, the default level would refuse visible markers
+    wholesale. (Most markers found by the full detector are wholly visible: in the simulator's
+    recordings, 3-6 % of them fail at the default level.)"""
+    arcs, cuts = [], []
+    R = 0.5 * params.marker.diameter_px
+    ang = 2 * np.pi * np.arange(8) / 8
+    mid = 0.5 * (1 + params.marker.ring_inner) * R
+    offs = np.vstack([[0.0, 0.0], mid * np.column_stack([np.cos(ang), np.sin(ang)])])
+    for gray in frames:
+        d = detect_markers(gray, params.marker)
+        if not len(d):
+            continue
+        bg = background(gray, params.marker.diameter_px)
+        pts = np.rint(d.uv[:, None, :] + offs[None]).astype(int)
+        ui, vi = np.clip(pts[..., 0], 0, gray.shape[1] - 1), np.clip(pts[..., 1], 0, gray.shape[0] - 1)
+        contrast = (bg[vi, ui] - gray[vi, ui].astype(np.float32)).max(axis=1)
+        arcs.append([surround_arc(gray, d.uv, R + params.surround_offset_px, contrast, level=lv) for lv in levels])
+    if not arcs:
+        return params.surround_level
+    cut = float(cut_fraction(R, R + params.surround_offset_px))
+    for i, lv in enumerate(levels):
+        refused = np.concatenate([a[i] for a in arcs]) > cut
+        if refused.mean() <= max_refused:
+            return float(max(lv, params.surround_level))
+    return float(levels[-1])
+
+
 def initialise(rec, cal: StereoCalibration, *, params: TrackerParams | None = None, n_rim_frames: int = 30,
                n_marker_frames: int = 40):
     """Membrane frame and marker map from frames spread evenly over the recording.
@@ -387,6 +425,8 @@ def initialise(rec, cal: StereoCalibration, *, params: TrackerParams | None = No
         # filled discs or printed rings: from the first frame's left image
         marker = replace(marker, ring_inner=print_style(grays[0][0], marker))
         params = TrackerParams(marker=marker)
+        # how uneven the membrane around a visible marker is on this rig (left images of 6 frames)
+        params = replace(params, surround_level=calibrate_surround([g[0] for g in grays[::5]], params))
     ks = np.unique(np.linspace(0, rec.n_frames - 1, min(n_marker_frames, rec.n_frames)).astype(int))
     markers = build_marker_map(cal, frame, (rec.gray(int(k)) for k in ks), params)
     return frame, markers, params

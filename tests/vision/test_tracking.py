@@ -59,3 +59,47 @@ def test_vision_only_tracking(short_recording):
     assert acc["detection_rate"] >= 0.97
     assert acc["median_error_mm"] < 0.3
     assert acc["hidden_measured_fraction"] <= 0.005
+
+
+def test_surround_level_rises_on_a_textured_membrane_and_stays_on_a_plain_one():
+    """Wholly visible discs on a plain membrane keep the default level; on a strongly textured
+    one (blotches of +-60 gray levels, as a real tissue's) the default would refuse many of them,
+    and calibrate_surround raises the level until at most 10 % are refused."""
+    import cv2
+
+    from vision.markers import MarkerParams, cut_fraction, detect_markers, surround_arc
+    from vision.tracking import TrackerParams, calibrate_surround
+
+    rng = np.random.default_rng(0)
+    h = w = 160
+    centres = np.array([(x, y) for x in range(25, 150, 26) for y in range(25, 150, 26)], float)
+    centres += rng.uniform(-0.5, 0.5, centres.shape)
+    yy, xx = np.mgrid[0:h, 0:w]
+    dark = np.zeros((h, w), bool)
+    for cx, cy in centres:
+        dark |= (xx - cx) ** 2 + (yy - cy) ** 2 <= 5.5**2
+    params = TrackerParams(marker=MarkerParams(diameter_px=11.0))
+
+    def image(texture):
+        blotches = cv2.GaussianBlur(rng.normal(0, 1, (h, w)).astype(np.float32), (0, 0), 3.0)
+        base = 180 + texture * blotches / blotches.std()
+        img = np.where(dark, 15.0, base)
+        return np.clip(cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7), 0, 255).astype(np.uint8)
+
+    plain = [image(2.0) for _ in range(3)]
+    assert calibrate_surround(plain, params) == 0.25
+    textured = [image(60.0) for _ in range(3)]
+    level = calibrate_surround(textured, params)
+    assert level > 0.25
+    # at the level found, at most 10 % of the (all visible) detections are refused; at the default, more
+    R = 5.5
+    cut = cut_fraction(R, R + params.surround_offset_px)
+
+    def refused(lv):
+        out = []
+        for img in textured:
+            d = detect_markers(img, params.marker)
+            out.append(surround_arc(img, d.uv, R + params.surround_offset_px, d.contrast, level=lv) > cut)
+        return float(np.concatenate(out).mean())
+
+    assert refused(level) <= 0.1 < refused(0.25)
