@@ -544,9 +544,22 @@ def _cmd_export(args) -> int:
     from .export import export_playback
     from .session import Session
 
+    from pathlib import Path
+
     check_output(args.out, "--out", inputs=[args.recording], folder=True)
+    if Path(args.recording).resolve() in Path(args.out).resolve().parents:
+        raise ValueError(f"--out {args.out} lies inside the recording {args.recording}: choose a folder outside it "
+                         "(a recording is other people's data; nothing is written into it)")
     if args.every < 1:
         raise ValueError(f"--every must be >= 1, got {args.every}")
+    if not (math.isfinite(args.exaggerate) and 1.0 <= args.exaggerate <= 50.0):
+        raise ValueError(f"--exaggerate must be in [1, 50], got {args.exaggerate}")
+    if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise ValueError(f"--seconds must be > 0, got {args.seconds}")
+    from .session import COLOR_BY
+
+    if args.color_by not in COLOR_BY:
+        raise ValueError(f"--color-by must be one of {', '.join(COLOR_BY)}, got {args.color_by!r}")
     session = Session(args.recording, log=print)
     out = export_playback(session, args.out, every=args.every, seconds=args.seconds, images=args.images,
                           color_by=args.color_by, exaggerate=args.exaggerate, progress=_Progress("export"))

@@ -251,3 +251,26 @@ def test_timestamps_in_milliseconds_are_named(short_recording, tmp_path):
     (rec / "recording.json").write_text(json.dumps(meta))
     with pytest.raises(RecordingError, match="milliseconds"):
         Recording(rec)
+
+
+def test_export_writes_a_scene_file_and_an_offline_page_and_refuses_bad_input(short_recording, tmp_path, capsys):
+    import base64
+    import re
+
+    for argv, match in (
+        (["--out", str(short_recording / "exports")], "inside the recording"),
+        (["--out", str(tmp_path / "e"), "--every", "0"], "--every must be >= 1"),
+        (["--out", str(tmp_path / "e"), "--exaggerate", "0.5"], "--exaggerate must be in"),
+        (["--out", str(tmp_path / "e"), "--color-by", "curvature"], "--color-by must be one of"),
+    ):
+        assert main(["export", str(short_recording), *argv]) == 2
+        assert match in capsys.readouterr().err
+    assert not (short_recording / "exports").exists()
+    out = tmp_path / "export"
+    assert main(["export", str(short_recording), "--out", str(out), "--every", "10"]) == 0
+    data = (out / "membrane.viser").read_bytes()
+    html = (out / "index.html").read_text()
+    # the page embeds exactly the scene file, for viser's client to play from disk
+    embedded = re.search(r'__VISER_EMBED_DATA__="([A-Za-z0-9+/=]+)"', html).group(1)
+    assert base64.b64decode(embedded) == data and len(data) > 10_000
+    assert "frames" in capsys.readouterr().out
