@@ -252,7 +252,7 @@ def detect_markers(gray: np.ndarray, params: MarkerParams = MarkerParams(), *, r
 def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params: MarkerParams = MarkerParams(),
                        *, bg: np.ndarray | None = None, expected_diameter: np.ndarray | None = None,
                        expected_ratio: np.ndarray | None = None, radius: np.ndarray | None = None,
-                       diameter_range=(0.88, 1.06), min_ratio_fraction: float = 0.88,
+                       diameter_range=(0.85, 1.10), min_ratio_fraction: float = 0.88,
                        surround_check: bool = False, surround_offset_px: float = 2.0, surround_level: float = 0.25):
     """Measure one marker in each square window around predicted centres (all at once).
 
@@ -279,7 +279,10 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     diameter_range : (low, high)
         Accepted ratio of the moment diameter to the expected one. The clipped weight
         profile of a blurred disc gives about 0.96 of the true diameter (measured on
-        simulator images: 0.90 .. 1.05 for wholly visible markers).
+        simulator images: 0.90 .. 1.05 for wholly visible markers, wider with blur and small
+        markers). The range was (0.88, 1.06) before the surround check existed, when it was the
+        main guard against cut markers; (0.85, 1.10) keeps 1.1 % more of the visible markers in
+        the blurred variant and measures no more hidden ones (benchmarks/robustness.py).
     min_ratio_fraction : float
         Smallest accepted axis ratio as a fraction of the expected one.
     surround_check : bool
