@@ -102,10 +102,10 @@ def main(rec_path: str | None, n_frames: int) -> None:
 
     print("\n== end to end: membrane run (the estimator in the loop) ==")
     from app.pipeline import frequency_policy, run_recording
-    from estimator import ModelParams
+    from estimator import PRESETS, ModelParams
 
     t0 = time.perf_counter()
-    model = frequency_policy(ModelParams(), hint_hz=rec.meta.excitation_hz, log=lambda *a: None)
+    model = frequency_policy(ModelParams(**PRESETS["paper"]), hint_hz=rec.meta.excitation_hz, log=lambda *a: None)
     run = run_recording(rec, model, log=lambda *a: None)
     el = time.perf_counter() - t0
     dur = rec.t[-1] - rec.t[0] + 1 / rec.fps

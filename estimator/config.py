@@ -50,8 +50,14 @@ def _is_number(v) -> bool:
 class ModelParams:
     """The model of Sections III-A and III-B: everything of a config but where the markers are.
 
-    The defaults are the paper's testbed (the ``paper`` preset, module docstring). This is
-    what ``--params`` files and the results' ``params_json`` hold.
+    The defaults are the paper's testbed (module docstring) but for the highest angular order:
+    ``N = 2`` where the paper has 3 (the ``paper`` preset). With about half of the markers
+    hidden, 21 modes are poorly determined by ~15 measurements a frame: N = 2 (15 modes)
+    predicted the held-out markers 10-25 % better one frame ahead on every simulated recording
+    measured (two 20 s recordings with different material and heart rate, and the 11 variants
+    of ``simulator.ROBUSTNESS_MATRIX``: e.g. 0.080 -> 0.065 mm, 0.152 -> 0.139 mm, 0.334 ->
+    0.301 mm with 80 % hidden). This is what ``--params`` files and the results'
+    ``params_json`` hold.
 
     Parameters
     ----------
@@ -149,7 +155,7 @@ class ModelParams:
     """
 
     M: int = 3
-    N: int = 3
+    N: int = 2
     mu: float = 950.0
     d: float = 0.1
     rho: float = 0.08
@@ -446,7 +452,8 @@ class MembraneConfig(ModelParams):
 #: Named presets: overrides of the :class:`ModelParams` defaults, which are the paper's
 #: testbed (so ``paper`` overrides nothing).
 PRESETS: dict[str, dict] = {
-    "paper": {},
+    "default": {},
+    "paper": {"N": 3},            # the paper's M = N = 3 (Section IV)
 }
 
 #: The paper uses 30 measurement (= collocation) points.

@@ -67,13 +67,14 @@ def test_app_in_chromium(app_server):
         page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
         # a model change re-runs the estimator and the page shows the new model
         before = app.s.current.metrics.held_out.mean
+        assert app.s.model.N == 2                      # the default (the paper's is 3)
         box = page.get_by_label("N (angular order)")
-        box.fill("2")
+        box.fill("1")
         box.press("Enter")
-        _wait(lambda: app.s.model.N == 2 and not app.s.busy, what="the re-run with N = 2")
-        page.get_by_text("M=3, N=2", exact=False).first.wait_for(timeout=30000)
-        other.get_by_text("M=3, N=2", exact=False).first.wait_for(timeout=30000)  # the other tab sees it too
-        assert app.s.current.config.n_ef == 15
+        _wait(lambda: app.s.model.N == 1 and not app.s.busy, what="the re-run with N = 1")
+        page.get_by_text("M=3, N=1", exact=False).first.wait_for(timeout=30000)
+        other.get_by_text("M=3, N=1", exact=False).first.wait_for(timeout=30000)  # the other tab sees it too
+        assert app.s.current.config.n_ef == 9
         assert app.s.current.metrics.held_out.mean != before
         # scrubbing: type a frame number
         frame_box = page.locator("input[type=text]").first
@@ -186,20 +187,20 @@ def test_app_in_chromium(app_server):
         page.get_by_text("Undo fit", exact=True).first.click()
         _wait(lambda: app.s.model == before_fit and not app.s.busy, timeout=120, what="the previous model back")
         _wait(lambda: float(app.g_sv.value) == before_fit.sigma_v_mm, timeout=60, what="the widgets back")
-        # A/B: pin the current model (N = 2) as B, change A to N = 1: both are shown, with B's metrics
+        # A/B: pin the current model (N = 1) as B, change A to N = 2: both are shown, with B's metrics
         page.get_by_text("Compare (A/B)", exact=True).first.click()
         page.get_by_text("Pin the current model as B", exact=True).first.click()
         _wait(lambda: app.b_model is not None, what="B pinned")
         b_run = app.b_model.run
         box = page.get_by_label("N (angular order)")
-        box.fill("1")
+        box.fill("2")
         box.press("Enter")
-        _wait(lambda: app.s.model.N == 1 and not app.s.busy and app.s.current is not app.b_model,
-              what="A re-run with N = 1")
+        _wait(lambda: app.s.model.N == 2 and not app.s.busy and app.s.current is not app.b_model,
+              what="A re-run with N = 2")
         page.get_by_text("B (pinned)", exact=False).first.wait_for(timeout=30000)
         _wait(lambda: np.allclose(app.g_plot.data[9], b_run.prior_mm[:, app.selected_marker], equal_nan=True),
               what="B's prediction in the plot")
-        assert app.b_model.model.N == 2 and app.pc["b_predicted"].points.shape[0] == app.s.n_markers
+        assert app.b_model.model.N == 1 and app.pc["b_predicted"].points.shape[0] == app.s.n_markers
         assert not np.allclose(app.s.current.run.prior_mm, b_run.prior_mm)
         page.screenshot(path=str(ARTIFACTS / "app-ab.png"))
         # an invalid combination: more modes than the collocation points allow
@@ -208,7 +209,7 @@ def test_app_in_chromium(app_server):
         box.press("Enter")
         page.get_by_text("Invalid model", exact=True).first.wait_for(timeout=30000)
         page.get_by_text("needs at least", exact=False).first.wait_for(timeout=30000)
-        assert app.s.model.N == 1  # the last valid model is kept
+        assert app.s.model.N == 2  # the last valid model is kept
         ARTIFACTS.mkdir(exist_ok=True)
         page.wait_for_timeout(1500)
         page.screenshot(path=str(ARTIFACTS / "app.png"))

@@ -51,7 +51,8 @@ def test_too_few_collocation_points_is_found_before_any_matrix():
 
 
 def test_model_params_are_the_config_fields_and_the_preset():
-    """The config has every model field, the paper preset is the defaults, and the JSON round-trips."""
+    """The config has every model field, the paper preset is the defaults with the paper's N = 3,
+    and the JSON round-trips."""
     cfg = _paper(mu=1234.0, n_tp=3)
     model = cfg.model()
     assert isinstance(model, ModelParams) and not isinstance(model, MembraneConfig)
@@ -62,7 +63,7 @@ def test_model_params_are_the_config_fields_and_the_preset():
                                       measurement=cfg.measurement)
     assert again == cfg
     paper = preset("paper", marker_r_mm=[10.0] * 30, marker_phi=np.linspace(0, 6, 30))
-    assert paper.model() == ModelParams()
+    assert paper.model() == ModelParams(N=3) and ModelParams().N == 2
     assert ModelParams().omega == pytest.approx(2 * np.pi * 0.653) and ModelParams().mu == 950.0
 
 
