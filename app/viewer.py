@@ -85,6 +85,14 @@ def _colorbar(cmap: np.ndarray, lo: float, hi: float, label: str, width: int = 3
     return img
 
 
+def _set_points(handle, points: np.ndarray) -> None:
+    """A point cloud's points, not re-sent when it was empty and stays empty (most frames have no
+    rejected marker and no B: each property update costs about 0.1 ms of serialisation)."""
+    if points.shape[0] == 0 and handle.points.shape[0] == 0:
+        return
+    handle.points = points
+
+
 def _rot_to_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
     """Quaternion (w, x, y, z) of a rotation matrix."""
     from scipy.spatial.transform import Rotation
@@ -883,13 +891,13 @@ class MembraneApp:
             else:
                 self.pc["held_out"].colors = np.array([(245, 140, 20)], np.uint8)
             missing = ~measured_ok & v.is_measurement & ~v.rejected
-            self.pc["missing"].points = ((ex(v.predicted[missing]) + lift) * _M).astype(np.float32)
-            self.pc["rejected"].points = ((ex(v.predicted[v.rejected]) + lift) * _M).astype(np.float32)
+            _set_points(self.pc["missing"], ((ex(v.predicted[missing]) + lift) * _M).astype(np.float32))
+            _set_points(self.pc["rejected"], ((ex(v.predicted[v.rejected]) + lift) * _M).astype(np.float32))
             if self.b_model is not None:
                 b_pred = s.frame.to_world(s.xy, self.b_model.run.prior_mm[k])
                 self.pc["b_predicted"].points = ((ex(b_pred) + lift) * _M).astype(np.float32)
-            elif k == 0 or self.pc["b_predicted"].points.shape[0]:
-                self.pc["b_predicted"].points = np.zeros((0, 3), np.float32)
+            else:
+                _set_points(self.pc["b_predicted"], np.zeros((0, 3), np.float32))
             if ho.any():
                 self.err_lines.points = (np.stack([ex(ref[ho]), ex(v.predicted[ho])], axis=1) * _M).astype(np.float32)
             if self.selected_point is not None:
