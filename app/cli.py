@@ -39,16 +39,26 @@ def _float_list(text: str) -> list[float]:
     return vals
 
 
-def _omega_hz(text: str):
-    if text == "auto":
-        return "auto"
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a frequency in Hz or 'auto', got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"the frequency must be > 0 Hz, got {text!r}")
-    return v
+def _number_or(word: str, what: str, positive: str | None = None):
+    """An argparse type: ``word`` itself, or a number (``what`` names it in the error); with
+    ``positive`` (the error's text), the number must be finite and > 0."""
+    def parse(text: str):
+        if text == word:
+            return word
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} or '{word}', got {text!r}") from None
+        if positive is not None and not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{positive}, got {text!r}")
+        return v
+    return parse
+
+
+_omega_hz = _number_or("auto", "a frequency in Hz", "the frequency must be > 0 Hz")
+# the gate's range is ModelParams' to check (its error names it)
+_gate = _number_or("off", "a probability in [0.5, 1)")
+_acquire_s = _number_or("off", "seconds", "the acquisition needs a duration > 0 s")
 
 
 def _port(text: str) -> int:
@@ -65,28 +75,6 @@ def _on_off(text: str) -> bool:
     if text in ("on", "off"):
         return text == "on"
     raise argparse.ArgumentTypeError(f"expected 'on' or 'off', got {text!r}")
-
-
-def _gate(text: str):
-    if text == "off":
-        return "off"
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a probability in [0.5, 1) or 'off', got {text!r}") from None
-    return v
-
-
-def _acquire_s(text: str):
-    if text == "off":
-        return "off"
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds or 'off', got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"the acquisition needs a duration > 0 s, got {text!r}")
-    return v
 
 
 def _add_model_options(p: argparse.ArgumentParser) -> None:

@@ -77,10 +77,10 @@ def export_playback(session, out_dir, *, every: int = 1, seconds: float | None =
     last = t.size if seconds is None else int(np.searchsorted(t, t[0] + seconds, side="right"))
     frames = list(range(0, max(last, 1), every))
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    app = None
     try:
         app = MembraneApp(server, session, scene_images=images, headless=True)
-        app.g_color.value = color_by
-        app._color_by = color_by
+        app.g_color.value = color_by                 # the controls' callbacks set the colouring and redraw
         app.g_exaggerate.value = float(exaggerate)
         app.render_frame(frames[0])
         serializer = server.get_scene_serializer()
@@ -94,11 +94,8 @@ def export_playback(session, out_dir, *, every: int = 1, seconds: float | None =
             serializer.insert_sleep(float(np.median(np.diff(t))) * every)   # the last frame is shown too
         data = serializer.serialize()
     finally:
-        if session.listeners and "app" in locals():
-            try:
-                session.listeners.remove(app._on_results)
-            except ValueError:
-                pass
+        if app is not None and app._on_results in session.listeners:
+            session.listeners.remove(app._on_results)   # this app leaves with its server
         server.stop()
     client = _client_html()
     import base64

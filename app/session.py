@@ -301,16 +301,8 @@ class Session:
             except Exception as e:  # reported to the GUI, the last valid model kept
                 out, error = None, f"{type(e).__name__}: {e}"
                 self.last_error = error
-            if gen != self._generation:
-                return  # a newer change has taken over
-            if out is not None:
-                with self._lock:
-                    self.current = out
-            if out is not None or error is not None:
-                self.busy = False
-                self.progress = 1.0
-                for fn in list(self.listeners):
-                    fn(gen, error)
+            if out is not None or error is not None:     # (None, None): stopped for a newer change
+                self._publish(gen, out, error)
 
         th = threading.Thread(target=work, daemon=True, name=f"membrane-rerun-{gen}")
         th.start()
@@ -369,21 +361,26 @@ class Session:
                 error = f"{type(e).__name__}: {e}"
                 self.last_error = error
                 self.fit_status = f"the fit failed: {error}"
-            if gen != self._generation:
-                return
-            if out is not None:
-                with self._lock:
-                    self.current = out
-            self.busy = False
-            self.progress = 1.0
-            for fn in list(self.listeners):
-                fn(gen, error)
+            self._publish(gen, out, error)
 
         th = threading.Thread(target=work, daemon=True, name=f"membrane-fit-{gen}")
         th.start()
         if wait:
             th.join()
         return gen
+
+    def _publish(self, gen: int, out: SessionModel | None, error: str | None) -> None:
+        """The end of background work ``gen`` (a re-run or a fit): install its model, if any,
+        and tell the listeners; nothing when a newer change has taken over meanwhile."""
+        if gen != self._generation:
+            return
+        if out is not None:
+            with self._lock:
+                self.current = out
+        self.busy = False
+        self.progress = 1.0
+        for fn in list(self.listeners):
+            fn(gen, error)
 
     def undo_fit(self) -> int | None:
         """Back to the model before the last fit (None when there was none)."""

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import trimesh
 import viser
 import viser.uplot as uplot
 
@@ -323,7 +324,15 @@ class MembraneApp:
     def color_scale(self):
         """``(colour map, low, high, label)`` of the current colouring: the deflection on a fixed
         symmetric scale (the largest measured deflection), sigma from 0 to its 99th percentile
-        at the markers over the run, the held-out markers' error from 0 to its 99th percentile."""
+        at the markers over the run, the held-out markers' error from 0 to its 99th percentile.
+        Computed once per colouring and model (every frame asks for it)."""
+        current = self.s.current
+        cached = getattr(self, "_scale_cache", None)
+        if cached is None or cached[0] != self._color_by or cached[1] is not current:
+            self._scale_cache = cached = (self._color_by, current, self._color_scale())
+        return cached[2]
+
+    def _color_scale(self):
         if self._color_by == "deflection":
             return _DIVERGING, -self._scale_mm, self._scale_mm, "deflection along the normal [mm]"
         run = self.s.current.run
@@ -381,8 +390,10 @@ class MembraneApp:
         if cell is None:
             return
         k, m = cell
-        self.g_marker.value = m                  # selects it (its callback) and plots it
-        self._select_marker(m)
+        if int(self.g_marker.value) != m:
+            self.g_marker.value = m              # its callback selects the marker and plots it
+        else:
+            self._select_marker(m)               # (an unchanged value calls no callback)
         self.show(k)
 
     def _step_occlusion(self, direction: int) -> None:
@@ -873,8 +884,6 @@ class MembraneApp:
         held = ~v.is_measurement
         ref = v.truth if v.truth is not None else v.measured
         lift = s.frame.normal * 1.0  # draw markers 1 mm above the surface (display only: no depth fight)
-        import trimesh
-
         mesh = trimesh.Trimesh(verts, v.mesh_faces, vertex_colors=vertex_rgba, process=False)
         with self.server.atomic():
             # smooth colours: one mesh with a colour per vertex (interpolated across faces), re-sent

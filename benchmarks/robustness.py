@@ -94,7 +94,6 @@ def score(rec: Recording, run, seconds_skip: float = 3.0) -> dict:
     ev = evaluate(res, truth, skip_s=seconds_skip, baselines=False, methods=())
     one = ev.paper_table["prior_held_out"]
     out["held_1f_mean_mm"], out["held_1f_max_mm"] = one.mean, one.max
-    ahead = [s for h, s in zip(ev.horizons_s, ev.methods.get("estimator", [])) if abs(h - 0.1) < 1e-6]
     out["held_100ms_mean_mm"] = None
     h = np.asarray(res.horizons_s)
     if h.size and np.min(np.abs(h - 0.1)) < 1e-9:

@@ -288,16 +288,8 @@ class StereoTracker:
         if len(X) and p.surround_check:
             keep = np.ones(len(X), bool)
             R = 0.5 * p.marker.diameter_px
-            # each detection's contrast: the darkest of its centre and 8 points on the print's mid
-            # radius (a filled disc is darkest in its centre, a printed ring on its mid radius)
-            ang = 2 * np.pi * np.arange(8) / 8
-            mid = 0.5 * (1 + p.marker.ring_inner) * R
-            offs = np.vstack([[0.0, 0.0], mid * np.column_stack([np.cos(ang), np.sin(ang)])])
             for img, b, uv in ((left, bg[0], dl), (right, bg[1], dr)):
-                pts = np.rint(uv[:, None, :] + offs[None]).astype(int)
-                ui = np.clip(pts[..., 0], 0, img.shape[1] - 1)
-                vi = np.clip(pts[..., 1], 0, img.shape[0] - 1)
-                contrast = (b[vi, ui] - img[vi, ui].astype(np.float32)).max(axis=1)
+                contrast = _print_contrast(img, b, uv, p.marker)
                 arc = surround_arc(img, uv, R + p.surround_offset_px, contrast, level=p.surround_level)
                 keep &= arc <= cut_fraction(R, R + p.surround_offset_px)
             X, dl, dr = X[keep], dl[keep], dr[keep]
@@ -377,6 +369,19 @@ def _mahalanobis2(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return out
 
 
+def _print_contrast(gray: np.ndarray, bg: np.ndarray, uv: np.ndarray, marker: MarkerParams) -> np.ndarray:
+    """Each detected marker's contrast: the background minus the darkest of its centre and 8
+    points on the print's mid radius (a filled disc is darkest in its centre, a printed ring on
+    its mid radius)."""
+    ang = 2 * np.pi * np.arange(8) / 8
+    mid = 0.5 * (1 + marker.ring_inner) * 0.5 * marker.diameter_px
+    offs = np.vstack([[0.0, 0.0], mid * np.column_stack([np.cos(ang), np.sin(ang)])])
+    pts = np.rint(uv[:, None, :] + offs[None]).astype(int)
+    ui = np.clip(pts[..., 0], 0, gray.shape[1] - 1)
+    vi = np.clip(pts[..., 1], 0, gray.shape[0] - 1)
+    return (bg[vi, ui] - gray[vi, ui].astype(np.float32)).max(axis=1)
+
+
 def calibrate_surround(frames, params: TrackerParams, *, max_refused: float = 0.1,
                        levels=(0.25, 0.35, 0.5, 0.7, 1.0)) -> float:
     """The lowest ``surround_level`` at which at most ``max_refused`` of the markers that the
@@ -384,19 +389,13 @@ def calibrate_surround(frames, params: TrackerParams, *, max_refused: float = 0.
     textured or unevenly lit around the markers, the default level would refuse visible markers
     wholesale. (Most markers found by the full detector are wholly visible: in the simulator's
     recordings, 3-6 % of them fail at the default level.)"""
-    arcs, cuts = [], []
+    arcs = []
     R = 0.5 * params.marker.diameter_px
-    ang = 2 * np.pi * np.arange(8) / 8
-    mid = 0.5 * (1 + params.marker.ring_inner) * R
-    offs = np.vstack([[0.0, 0.0], mid * np.column_stack([np.cos(ang), np.sin(ang)])])
     for gray in frames:
         d = detect_markers(gray, params.marker)
         if not len(d):
             continue
-        bg = background(gray, params.marker.diameter_px)
-        pts = np.rint(d.uv[:, None, :] + offs[None]).astype(int)
-        ui, vi = np.clip(pts[..., 0], 0, gray.shape[1] - 1), np.clip(pts[..., 1], 0, gray.shape[0] - 1)
-        contrast = (bg[vi, ui] - gray[vi, ui].astype(np.float32)).max(axis=1)
+        contrast = _print_contrast(gray, background(gray, params.marker.diameter_px), d.uv, params.marker)
         arcs.append([surround_arc(gray, d.uv, R + params.surround_offset_px, contrast, level=lv) for lv in levels])
     if not arcs:
         return params.surround_level
