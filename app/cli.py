@@ -252,6 +252,9 @@ def _cmd_run(args) -> int:
         if not Path(args.input).is_dir():
             raise ValueError("--tracks-out is for recordings (the input is already tracks)")
     t0 = time.perf_counter()
+    points = _point_params(args)
+    if points is not None:
+        return _run_points(args, points, t0)
     model = _model_from_args(args)
     if Path(args.input).is_dir():
         rec = Recording(args.input)
@@ -293,6 +296,66 @@ def _cmd_run(args) -> int:
               + ", ".join(f"{g:.3f}" for g in run.filter.gaps[:5]) + (" ..." if len(run.filter.gaps) > 5 else "")
               + " s): the filter started afresh after each, and nothing is predicted across them")
     print(f"ran in {elapsed:.2f} s ({duration / max(elapsed, 1e-9):.1f}x real time); wrote {args.out}")
+    return 0
+
+
+def _point_params(args):
+    """The point model of ``--params`` (None for a membrane model or no file); the membrane
+    model's options do not apply to it and are refused beside it."""
+    if not getattr(args, "params", None):
+        return None
+    from .points import read_point_params
+
+    model = read_point_params(args.params)
+    if model is None:
+        return None
+    given = [o for o, v in (("--M", args.M), ("--N", args.N), ("--mu", args.mu), ("--n-tp", args.n_tp),
+                            ("--sigma-v", args.sigma_v), ("--omega-hz", args.omega_hz),
+                            ("--measurement-markers", args.measurement_markers), ("--n-measurement", args.n_measurement),
+                            ("--n-tr", args.n_tr), ("--sigma-theta", args.sigma_theta)) if v is not None]
+    if given:
+        raise ValueError(f"{args.params} holds a point model (fitted with its own orders, noise and measurement "
+                         f"markers): {', '.join(given)} do not apply to it; fit again to change them")
+    return model
+
+
+def _run_points(args, model, t0) -> int:
+    from pathlib import Path
+
+    from formats import load_tracks, save_results
+
+    from .points import run_point_tracks
+
+    if Path(args.input).is_dir():
+        raise ValueError(f"{args.params} holds a point model, which runs on tracks files (membrane track REC first)")
+    tracks = load_tracks(args.input)
+    results, run = run_point_tracks(tracks, model, horizons_s=args.horizons)
+    save_results(args.out, results)
+    elapsed = time.perf_counter() - t0
+    print(f"{args.input}: {tracks.n_frames} frames, {tracks.n_markers} markers ({len(model.measurement)} measured); "
+          f"point model: {model.n_components} components, {model.n_osc} oscillators, AR({model.p}); "
+          f"3-D positions written; not locked for {int((~run.locked).sum())} frames")
+    print(f"ran in {elapsed:.2f} s; wrote {args.out}")
+    return 0
+
+
+def _fit_points(args, tracks, out, meas) -> int:
+    import json
+
+    from estimator.points_fit import fit_points
+    from formats import write_text_atomic
+
+    horizons = args.fit_horizons or (round(float(np.median(np.diff(tracks.t))), 9), 0.4)
+    objective = "ahead" if args.objective in (None, "ahead") else args.objective
+    if objective not in ("ahead", "innovations"):
+        raise ValueError(f"--objective {objective}: the point model fits 'ahead' (default) or 'innovations'")
+    res = fit_points(tracks.t, tracks.position_mm, meas, train_until_s=args.train_until, objective=objective,
+                     fit_horizons_s=horizons, max_evaluations=min(args.max_evaluations, 150))
+    doc = {"input": str(args.input), "model": "points", "objective": res.objective,
+           "objective_value": res.objective_value, "report": res.report, "params": res.model.to_dict()}
+    write_text_atomic(out, json.dumps(doc, indent=1) + "\n")
+    print(f"{res.evaluations} evaluations in {res.seconds:.1f} s; the parameters were set by the {res.objective!r} "
+          f"objective; wrote {out}")
     return 0
 
 
@@ -379,8 +442,19 @@ def _cmd_evaluate(args) -> int:
         raise ValueError(f"--point {args.point}: marker indices start at 0")
     truth = None
     ran = False          # the results of a run are written with the report, once it is computed
-    model = _model_from_args(args)
-    if src.is_dir():
+    points = _point_params(args)
+    model = _model_from_args(args) if points is None else None
+    if points is not None:
+        from .points import run_point_tracks
+
+        if src.is_dir() or "prior_mm" in read_npz(src):
+            raise ValueError(f"{args.params} holds a point model, which runs on tracks files")
+        tracks = load_tracks(src)
+        dt = float(np.median(np.diff(tracks.t)))
+        results, _ = run_point_tracks(tracks, points, horizons_s=(dt, 0.4))
+        ran = True
+        title = f"Evaluation of the tracks {src.name} (point model)"
+    elif src.is_dir():
         rec = Recording(src)
         model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
         results = run_recording(rec, model, measurement_markers=args.measurement_markers,
@@ -440,7 +514,11 @@ def _cmd_fit(args) -> int:
         raise ValueError(f"--params-out {out} is the input file")
     model = _model_from_args(args)
     src = Path(args.input)
+    if src.is_dir() and args.model == "points":
+        raise ValueError("--model points runs on tracks files (membrane track REC first)")
     if src.is_dir():
+        if args.objective == "ahead":
+            raise ValueError("--objective ahead is the point model's (tracks without a rim, --model points)")
         rec = Recording(src)
         model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
         print(f"{src}: tracking with the starting model (the fit uses the measured deflections)")
@@ -453,6 +531,15 @@ def _cmd_fit(args) -> int:
     else:
         tracks = load_tracks(src)
         geo = marker_geometry(tracks)
+        kind = args.model if args.model != "auto" else ("points" if geo.rimless else "membrane")
+        if kind == "points":
+            meas = select_measurement(tracks.n_markers, markers=args.measurement_markers,
+                                      n_measurement=args.n_measurement, seed=args.seed)
+            print(f"{src}: no membrane frame (no rim): the point model (3-D positions; --model membrane for the "
+                  "membrane model)" if args.model == "auto" else f"{src}: the point model")
+            return _fit_points(args, tracks, out, meas)
+        if args.objective == "ahead":
+            raise ValueError("--objective ahead is the point model's (tracks without a rim, --model points)")
         model = _frequencies(args, model, t=tracks.t, measured=geo.measured_mm if args.omega_hz == "auto" else None,
                              rimless=geo.rimless)
         meas = select_measurement(tracks.n_markers, markers=args.measurement_markers, n_measurement=args.n_measurement,
@@ -480,13 +567,13 @@ def _cmd_fit(args) -> int:
         tty = sys.stderr.isatty()
         if now - last[0] > (0.25 if tty else 10.0):      # a line every 10 s into a log, not a flood
             last[0] = now
-            label = "log L" if args.objective == "innovations" else "score"
+            label = "log L" if (args.objective or "innovations") == "innovations" else "score"
             sys.stderr.write(f"{chr(13) if tty else ''}fit      {n:5d} evaluations, best {label} {best:12.2f}  "
                              f"{now - t0:6.1f} s (Ctrl-C: stop with the best so far){'' if tty else chr(10)}")
             sys.stderr.flush()
 
     result = fit(model, build, t, geo.measured_mm, free=free, train_until=args.train_until,
-                 max_evaluations=args.max_evaluations, objective=args.objective, progress=progress)
+                 max_evaluations=args.max_evaluations, objective=args.objective or "innovations", progress=progress)
     sys.stderr.write("\n")
     doc = {"input": str(src), **result.to_json(),
            "geometry": {"radius_mm": build(result.params).radius_mm, "rimless": geo.rimless,
@@ -631,10 +718,18 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--select-order", action="store_true", help="first choose M, N, N_TP, N_TR, N_TE and the "
                                                                 "excitation shapes by BIC")
     ft.add_argument("--max-evaluations", type=int, default=400, help="likelihood evaluations per local search")
-    ft.add_argument("--objective", choices=("innovations", "held-out-markers"), default="innovations",
-                    help="maximise the innovation log-likelihood (maximum likelihood, default), or the predictive "
-                         "density of measurement markers left out in turn (cross-validation over markers: better "
-                         "for vision tracks, whose markers have errors of their own; slower)")
+    ft.add_argument("--objective", choices=("innovations", "held-out-markers", "ahead"), default=None,
+                    help="membrane model: maximise the innovation log-likelihood (maximum likelihood, default), or "
+                         "the predictive density of measurement markers left out in turn (cross-validation over "
+                         "markers: better for vision tracks, whose markers have errors of their own; slower). Point "
+                         "model: 'ahead' (default), the 3-D error of predictions at --fit-horizons on the last 30 %% of "
+                         "the training span, or 'innovations'")
+    ft.add_argument("--model", choices=("auto", "membrane", "points"), default="auto",
+                    help="the membrane model (normal deflection; Bessel modes inside a rim), or the point model (3-D "
+                         "positions; a data-driven basis; for points without a rim); auto: points for tracks without "
+                         "a membrane frame")
+    ft.add_argument("--fit-horizons", type=_float_list, help="horizons of the 'ahead' objective, s (default: one "
+                                                             "frame and 0.4 s)")
     _add_model_options(ft)
     ft.set_defaults(func=_cmd_fit)
 

@@ -33,8 +33,11 @@ OPTIONAL_SHAPES = {
     "log_likelihood": ("F",), "nis": ("F",), "rejected": ("F", "M"),
     "posterior_std_mm": ("F", "M"), "used": ("F", "M"), "tracking_rejected": ("F", "M"), "health": ("F",),
     "frame_offset_mm": ("F", 3),
+    # the spec's "3-D positions" (optional, version 1)
+    "position_prior_mm": ("F", "M", 3), "position_posterior_mm": ("F", "M", 3),
+    "position_ahead_mm": ("H", "F", "M", 3), "position_prior_cov_mm2": ("F", "M", 3, 3), "locked": ("F",),
 }
-_BOOL = {"is_measurement", "rejected", "used", "tracking_rejected"}
+_BOOL = {"is_measurement", "rejected", "used", "tracking_rejected", "locked"}
 
 
 @dataclass(eq=False)
@@ -71,6 +74,14 @@ class Results:
         The health monitor's state per frame: 0 ok, 1 warned, 2 reset (this project).
     frame_offset_mm : ndarray of shape (F, 3), optional
         The residual-frame states (offset along the normal, two tilts as mm at the rim) (this project).
+    position_prior_mm, position_posterior_mm : ndarray of shape (F, M, 3), optional
+        Predicted and estimated 3-D positions in the world frame (spec, "3-D positions").
+    position_ahead_mm : ndarray of shape (H, F, M, 3), optional
+        3-D prediction for frame k from data up to ``t_k - horizons_s[h]`` (spec).
+    position_prior_cov_mm2 : ndarray of shape (F, M, 3, 3), optional
+        Covariance of ``position_prior_mm`` (spec).
+    locked : ndarray of bool, shape (F,), optional
+        False where the estimator has no usable prediction yet (spec).
     extra : dict of str to ndarray
         Any other array of a file that was read (kept, written back).
     """
@@ -99,6 +110,11 @@ class Results:
     tracking_rejected: np.ndarray | None = None
     health: np.ndarray | None = None
     frame_offset_mm: np.ndarray | None = None
+    position_prior_mm: np.ndarray | None = None
+    position_posterior_mm: np.ndarray | None = None
+    position_ahead_mm: np.ndarray | None = None
+    position_prior_cov_mm2: np.ndarray | None = None
+    locked: np.ndarray | None = None
     extra: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property

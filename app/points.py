@@ -1,0 +1,113 @@
+"""The point model in the headless pipeline: tracks of points without a rim (real hearts).
+
+``membrane fit TRACKS`` on tracks without a membrane frame identifies the point model
+(:mod:`estimator.points`, :func:`estimator.points_fit.fit_points`) and writes it as a
+parameters file with ``"kind": "points"``; ``membrane run`` and ``membrane evaluate`` given
+such a file run it (:func:`run_point_tracks`). The results carry the spec's 3-D positions
+and, as every results file, the deflections along the normal of the plane fitted through
+the markers' mean positions (the projections of the 3-D predictions).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from estimator.points import PointModel, is_point_params, run_points
+from formats import Results, Tracks, fit_frame_to_points
+
+__all__ = ["read_point_params", "run_point_tracks", "point_results", "membrane_positions"]
+
+
+def read_point_params(path) -> PointModel | None:
+    """The point model of a parameters file, or None when the file holds a membrane model."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such parameters file")
+    try:
+        data = json.loads(p.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise ValueError(f"{p}: not valid JSON ({type(e).__name__}: {str(e)[:200]})") from None
+    if isinstance(data, dict) and isinstance(data.get("params"), dict):
+        data = data["params"]
+    if not is_point_params(data):
+        return None
+    return PointModel.from_mapping(data, source=str(p))
+
+
+def point_results(model: PointModel, run, tracks: Tracks) -> Results:
+    """The results file of a point-model run: 3-D positions, and their deflections along the
+    normal of the plane through the markers' mean positions (the tracks' frame, if any)."""
+    pos = tracks.position_mm
+    seen = np.isfinite(pos).all(axis=-1)
+    with np.errstate(invalid="ignore"):
+        mean_pos = np.nanmean(np.where(seen[..., None], pos, np.nan), axis=0)
+    mean_pos = np.where(np.isfinite(mean_pos), mean_pos, model.mean_mm.reshape(-1, 3))
+    frame = tracks.frame if tracks.frame is not None else fit_frame_to_points(mean_pos)
+    xy, _ = frame.to_membrane(mean_pos)
+    n = frame.normal
+
+    def defl(p):
+        return frame.to_membrane(p)[1]
+
+    std = np.sqrt(np.maximum(np.einsum("i,fmij,j->fm", n, run.prior_cov_mm2, n), 0.0))
+    post_std = np.sqrt(np.maximum(np.einsum("i,fmij,j->fm", n, run.posterior_cov_mm2, n), 0.0))
+    is_meas = np.zeros(model.n_markers, bool)
+    is_meas[list(model.measurement)] = True
+    measured = np.where(seen, defl(pos), np.nan)
+    return Results(
+        t=tracks.t, frame=frame, marker_xy_mm=xy, marker_rest_mm=frame.to_world(xy), is_measurement=is_meas,
+        measured_mm=measured, prior_mm=defl(run.prior_mm), posterior_mm=defl(run.posterior_mm), prior_std_mm=std,
+        horizons_s=run.horizons_s, ahead_mm=defl(run.ahead_mm), log_likelihood=run.log_likelihood, nis=run.nis,
+        params_json=model.to_json(), posterior_std_mm=post_std, used=run.used,
+        rejected=np.zeros_like(run.used), position_prior_mm=run.prior_mm, position_posterior_mm=run.posterior_mm,
+        position_ahead_mm=run.ahead_mm, position_prior_cov_mm2=run.prior_cov_mm2, locked=run.locked,
+        omega_hz=np.tile([model.f_cardiac_hz] + ([model.f_resp_hz] if model.f_resp_hz else []), (tracks.n_frames, 1)),
+    )
+
+
+def run_point_tracks(tracks: Tracks, model: PointModel, *, horizons_s=(), log=print):
+    """``membrane run TRACKS --params points.json``: the point model's filter over the tracks."""
+    if tracks.n_markers != model.n_markers:
+        raise ValueError(f"the point model was fitted to {model.n_markers} markers, the tracks have {tracks.n_markers}")
+    run = run_points(model, tracks.t, tracks.position_mm, horizons_s=horizons_s)
+    if run.joint:
+        log("note: some frames see only part of the measured points: the joint filter ran (slower)")
+    return point_results(model, run, tracks), run
+
+
+def membrane_positions(frame, xy: np.ndarray, prior_mm, prior_std_mm, posterior_mm, ahead_mm,
+                       sigma_v_mm: float) -> dict:
+    """The spec's 3-D positions of a membrane-model run: each marker at its rest point moved
+    along the normal by its deflection (the membrane model has no in-plane motion). The
+    covariance is the deflection's variance along the normal and, in the plane, the model's
+    measurement variance (the lateral motion it does not model is at least that uncertain)."""
+    n = frame.normal
+    lateral = np.eye(3) - np.outer(n, n)
+    cov = (prior_std_mm ** 2)[..., None, None] * np.outer(n, n) + sigma_v_mm ** 2 * lateral
+    def world(u):
+        return frame.to_world(np.broadcast_to(xy, u.shape + (2,)), u)
+
+    return dict(position_prior_mm=world(prior_mm), position_posterior_mm=world(posterior_mm),
+                position_ahead_mm=world(ahead_mm), position_prior_cov_mm2=cov)
+
+
+def membrane_locked(t: np.ndarray, omega_hz: np.ndarray | None, acquire_s: float | None, gaps=()) -> np.ndarray:
+    """False where a membrane-model run has no usable prediction yet: before its fundamentals
+    are found (the first ``acquire_s`` seconds) and for one cardiac period after that, and for
+    one period after each re-initialisation at a pause (``gaps``: the last frame time before each)."""
+    t = np.asarray(t, dtype=np.float64)
+    locked = np.ones(t.size, bool)
+    if t.size == 0:
+        return locked
+    f = float(np.nanmedian(omega_hz[:, 0])) if omega_hz is not None and np.isfinite(omega_hz[:, 0]).any() else 1.0
+    period = 1.0 / max(f, 1e-3)
+    if acquire_s is not None:
+        locked &= t >= t[0] + acquire_s + period
+    for g in gaps:
+        after = t[t > g]
+        if after.size:
+            locked &= ~((t > g) & (t < after[0] + period))
+    return locked
