@@ -441,6 +441,7 @@ def _cmd_evaluate(args) -> int:
     if args.point is not None and args.point < 0:
         raise ValueError(f"--point {args.point}: marker indices start at 0")
     truth = None
+    tracks_pos = None
     ran = False          # the results of a run are written with the report, once it is computed
     points = _point_params(args)
     model = _model_from_args(args) if points is None else None
@@ -451,7 +452,8 @@ def _cmd_evaluate(args) -> int:
             raise ValueError(f"{args.params} holds a point model, which runs on tracks files")
         tracks = load_tracks(src)
         dt = float(np.median(np.diff(tracks.t)))
-        results, _ = run_point_tracks(tracks, points, horizons_s=(dt, 0.4))
+        results, _ = run_point_tracks(tracks, points, horizons_s=(dt, 0.5))
+        tracks_pos = tracks.position_mm
         ran = True
         title = f"Evaluation of the tracks {src.name} (point model)"
     elif src.is_dir():
@@ -475,11 +477,12 @@ def _cmd_evaluate(args) -> int:
         results = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
                              n_measurement=args.n_measurement, seed=args.seed, horizons_s=(dt, 0.5),
                              smooth=args.smooth).results
+        tracks_pos = tracks.position_mm
         ran = True
         title = f"Evaluation of the tracks {src.name}"
     if args.truth:
         truth = load_truth(args.truth, results.t.size)
-    ev = evaluate(results, truth, skip_s=args.skip, point=args.point)
+    ev = evaluate(results, truth, skip_s=args.skip, point=args.point, tracks_position_mm=tracks_pos)
     Path(args.report).mkdir(parents=True, exist_ok=True)
     if ran:
         save_results(Path(args.report) / "results.npz", results)

@@ -42,7 +42,7 @@ from scipy.linalg import solve_discrete_lyapunov
 
 from .run import lead_source_frames
 
-__all__ = ["PointModel", "PointRun", "run_points", "oscillator_frequencies", "component_blocks",
+__all__ = ["PointModel", "PointRun", "run_points", "initial_state", "oscillator_frequencies", "component_blocks",
            "is_point_params"]
 
 #: The ``kind`` a point model's parameters carry in a parameters file.
@@ -257,6 +257,24 @@ def component_blocks(model: PointModel) -> tuple[np.ndarray, np.ndarray, np.ndar
     return Phi, Q, h, P_ar
 
 
+def initial_state(model: PointModel, t_first: float) -> tuple[np.ndarray, np.ndarray]:
+    """The filter's start at ``t_first``: ``state0`` with its oscillators rotated from ``t0_s``,
+    known to the drift of a second (``sigma_theta``, ``sigma_level``; they were fitted on the
+    training span), and the AR block at its stationary covariance. Returns (K, s), (K, s, s)."""
+    K, s, no = model.n_components, model.block_size, 2 * model.n_osc
+    x = np.zeros((K, s))
+    x[:, :no + 1] = model.state0
+    lag = t_first - model.t0_s
+    for i, f in enumerate(model.frequencies_hz):
+        a = 2 * np.pi * f * lag
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        x[:, 2 * i:2 * i + 2] = x[:, 2 * i:2 * i + 2] @ R.T
+    P = component_blocks(model)[3]
+    P[:, np.arange(no), np.arange(no)] = model.sigma_theta ** 2
+    P[:, no, no] = model.sigma_level ** 2
+    return x, P
+
+
 @dataclass(frozen=True, eq=False)
 class PointRun:
     """What :func:`run_points` computed, F frames, M markers, H horizons (world frame, mm)."""
@@ -325,21 +343,8 @@ def run_points(model: PointModel, t, position_mm, *, horizons_s=(), joint: bool 
         joint = partial
     elif not joint and partial:
         raise ValueError("some frames see only part of the measured coordinates: the joint filter is needed")
-    Phi, Q, h, P_ar = component_blocks(model)
-    no = 2 * model.n_osc
-    # the start: state0 rotated from t0 to the first frame; oscillators and level known to the
-    # coefficient drift over a second, the AR block at its stationary covariance
-    x = np.zeros((K, s))
-    x[:, :no + 1] = model.state0
-    lag = (t[0] - model.t0_s) if F else 0.0
-    for i, f in enumerate(model.frequencies_hz):
-        a = 2 * np.pi * f * lag
-        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-        x[:, 2 * i:2 * i + 2] = x[:, 2 * i:2 * i + 2] @ R.T
-    P = P_ar.copy()
-    start_var = model.sigma_theta ** 2 + 0.01 * np.maximum(model.sigma_ar_mm, 1e-3) ** 2
-    P[:, np.arange(no + 1), np.arange(no + 1)] = start_var[:, None] if np.ndim(start_var) else start_var
-    P[:, no, no] += model.sigma_level ** 2
+    Phi, Q, h, _ = component_blocks(model)
+    x, P = initial_state(model, float(t[0]) if F else model.t0_s)
     r_v = model.sigma_v_mm ** 2
     x_prior = np.empty((F, K, s))
     x_post = np.empty((F, K, s))

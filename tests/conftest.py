@@ -1,4 +1,11 @@
-"""Shared test helpers: where shared/ is, and the format validator that checks what commands write."""
+"""Shared test helpers: where shared/ is, the data the project carries, and the format validator.
+
+The real heart trajectories are carried in ``tests/data`` (with their licence and source), so
+a fresh clone's tests need nothing outside it. Material only in ``../shared`` (the format
+validator, the foreign development recording) is looked up there: a test of it skips, with
+the reason, when it is absent, unless ``MEMBRANE_REQUIRE_SHARED=1`` (as in ``.ci/run``), when
+it fails.
+"""
 
 import os
 import subprocess
@@ -10,16 +17,30 @@ import pytest
 
 SHARED = Path(os.environ.get("MEMBRANE_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 VALIDATOR = SHARED / "checks" / "validate_format.py"
-HEART_PHANTOM = SHARED / "data" / "heart-phantom" / "tracks.npz"
+FOREIGN_DEV = SHARED / "data" / "foreign-paper-4s"
+DATA = Path(__file__).resolve().parent / "data"
+HEART_PHANTOM = DATA / "heart-phantom" / "tracks.npz"
+HEART_INVIVO_TRAIN = DATA / "heart-invivo-train" / "tracks.npz"
+REQUIRE_SHARED = os.environ.get("MEMBRANE_REQUIRE_SHARED", "") not in ("", "0")
+
+
+def need_shared(path: Path, what: str) -> None:
+    """Skip (or, with MEMBRANE_REQUIRE_SHARED=1, fail) a test whose material is only in ../shared."""
+    if path.exists():
+        return
+    msg = (f"{what} is only in the shared/ folder, absent here ({path}); set MEMBRANE_SHARED to it, or "
+           "MEMBRANE_REQUIRE_SHARED=1 to make its absence a failure")
+    if REQUIRE_SHARED:
+        pytest.fail(msg)
+    pytest.skip(msg)
 
 
 @pytest.fixture
 def validate_format():
     """Run shared/checks/validate_format.py on paths; fails the test on any problem."""
-    if not VALIDATOR.is_file():
-        pytest.fail(f"the format validator is missing: {VALIDATOR} (set MEMBRANE_SHARED to the shared/ folder)")
-
     def check(*paths):
+        # skips here, after the test's own assertions, when the validator is absent
+        need_shared(VALIDATOR, "the format validator (shared/checks/validate_format.py)")
         proc = subprocess.run([sys.executable, str(VALIDATOR), *map(str, paths)], capture_output=True, text=True)
         assert proc.returncode == 0, proc.stdout + proc.stderr
         return proc.stdout

@@ -181,6 +181,10 @@ def _model_of(results: Results) -> ModelParams | None:
     params = results.params()
     if params is None:
         return None
+    from estimator.points import is_point_params
+
+    if is_point_params(params):          # the point model: scored on what its results file holds
+        return None
     known = {f.name for f in fields(ModelParams)}
     return ModelParams.from_mapping({k: v for k, v in params.items() if k in known}, source="results params_json")
 
@@ -287,6 +291,9 @@ class Evaluation:
     predictions: dict[str, np.ndarray] = field(repr=False)
     reference_mm: np.ndarray = field(repr=False)
     rows: np.ndarray = field(repr=False)
+    positions: dict = field(default_factory=dict)
+    position_reference: str | None = None
+    frames_locked: int | None = None
 
     def scores(self, method: str, horizon_s: float) -> HorizonScores:
         """The scores of ``method`` at the horizon nearest ``horizon_s``."""
@@ -313,6 +320,8 @@ class Evaluation:
             "per_marker_mean_error": [None if not np.isfinite(v) else float(v)
                                                           for v in self.per_marker_mean_error],
             "point": self.point,
+            "positions": {name: {k: v.to_dict() for k, v in d.items()} for name, d in self.positions.items()},
+            "position_reference": self.position_reference, "frames_locked": self.frames_locked,
         }
 
 
@@ -325,10 +334,12 @@ def _default_point(results: Results) -> int:
 
 
 def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEFAULT_SKIP_S, baselines: bool = True,
-             methods=ESTIMATOR_METHODS, point: int | None = None) -> Evaluation:
+             methods=ESTIMATOR_METHODS, point: int | None = None, tracks_position_mm=None) -> Evaluation:
     """All metrics of a run (see the module docstring).
 
-    ``horizons`` default: one frame period, then 0.05 .. 0.5 s.
+    ``horizons`` default: one frame period, then 0.05 .. 0.5 s. The 3-D errors
+    (:mod:`app.evaluation.positions`) are scored against the truth, else against
+    ``tracks_position_mm`` (the measured positions of the tracks the run was made from).
     """
     n_markers = results.n_markers
     if point is not None and not 0 <= point < n_markers:
@@ -365,6 +376,10 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
         if results.smoothed_std_mm is not None:
             calib["smoothed_held_out"] = coverage(results.smoothed_mm, results.smoothed_std_mm, ref, held_i, rows,
                                                   extra_variance=noise)
+    from .positions import position_scores, reference_positions
+
+    pos_ref, pos_name = reference_positions(results, truth, tracks_position_mm)
+    positions = position_scores(results, pos_ref, rows)
     with np.errstate(invalid="ignore"):
         import warnings
 
@@ -377,5 +392,6 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
         available_per_frame=float(available[rows].mean()), horizons_s=horizons, paper_table=paper, methods=table,
         reconstruction=recon, calibration=calib, consistency=consistency(results, ref, extra_variance=noise),
         per_marker_mean_error=per_marker, point=_default_point(results) if point is None else int(point),
-        predictions=preds, reference_mm=ref, rows=rows,
+        predictions=preds, reference_mm=ref, rows=rows, positions=positions, position_reference=pos_name,
+        frames_locked=None if results.locked is None else int((rows & results.locked).sum()),
     )

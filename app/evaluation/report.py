@@ -187,6 +187,18 @@ def report_markdown(ev: Evaluation, *, title: str = "Evaluation") -> str:
             lines.append(f"| {name} | {_fmt(ho.mean)} | {_fmt(ho.max)} | {_fmt(ho.rms)} | {_fmt(me.mean)} |")
     if "smoothed_held_out" not in r:
         lines.append("| smoothed | (not in the results file) | | | |")
+    if ev.positions:
+        lines += ["", "## 3-D position error (mm)", "",
+                  f"Euclidean distance to the {ev.position_reference} 3-D positions (the spec's position_prior_mm and "
+                  f"position_ahead_mm); 'locked': only the {ev.frames_locked} scored frames where the estimator had "
+                  "its frequencies (the others' predictions are placeholders).", "",
+                  "| prediction | held-out mean | held-out max | held-out RMS | measurement mean | measurement RMS | "
+                  "held-out mean, locked | measurement mean, locked |",
+                  "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+        for name, d in ev.positions.items():
+            ho, me = d["held_out"], d["measurement"]
+            lines.append(f"| {name} | {_fmt(ho.mean)} | {_fmt(ho.max)} | {_fmt(ho.rms)} | {_fmt(me.mean)} | "
+                         f"{_fmt(me.rms)} | {_fmt(d['held_out_locked'].mean)} | {_fmt(d['measurement_locked'].mean)} |")
     cons = ev.consistency.summary(ev.rows)
     lines += ["", "## Calibration of the predicted standard deviations", "",
               "Share of errors within one and two predicted standard deviations (calibrated: 68.3 % and 95.4 %)"
