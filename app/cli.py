@@ -295,6 +295,12 @@ def _cmd_run(args) -> int:
         print(f"{len(run.filter.gaps)} pause(s) longer than max_gap_s = {run.config.max_gap_s:g} s (after t = "
               + ", ".join(f"{g:.3f}" for g in run.filter.gaps[:5]) + (" ..." if len(run.filter.gaps) > 5 else "")
               + " s): the filter started afresh after each, and nothing is predicted across them")
+    if results.locked is not None and not results.locked.all():
+        un = ~results.locked
+        dt = float(np.median(np.diff(results.t))) if results.t.size > 1 else 0.0
+        print(f"not locked for {un.sum() * dt:.1f} s of {duration:.1f} s (last at t = {results.t[un][-1]:.2f} s): the "
+              "frequencies were being found or the oscillators learnt; predictions ahead made there are the motion one "
+              "period before (the results' 'locked')")
     print(f"ran in {elapsed:.2f} s ({duration / max(elapsed, 1e-9):.1f}x real time); wrote {args.out}")
     return 0
 
@@ -346,6 +352,17 @@ def _fit_points(args, tracks, out, meas) -> int:
     from formats import write_text_atomic
 
     horizons = args.fit_horizons or (round(float(np.median(np.diff(tracks.t))), 9), 0.4)
+    ignored = [o for o, v in (("--free", args.free), ("--M", args.M), ("--N", args.N), ("--n-tp", args.n_tp),
+                              ("--n-tr", args.n_tr), ("--omega-hz", args.omega_hz), ("--params", args.params)) if v]
+    if ignored and args.model == "points":
+        raise ValueError(f"{', '.join(ignored)}: options of the membrane model; the point model chooses its orders "
+                         "and frequencies from the training span (--model membrane for the membrane model)")
+    if ignored:
+        print(f"note: {', '.join(ignored)} are options of the membrane model and are not used by the point model, "
+              "which chooses its orders and frequencies from the training span (--model membrane fits the membrane "
+              "model)")
+    if args.select_order:
+        print("note: the point model always chooses its orders by BIC (--select-order is implied)")
     objective = "ahead" if args.objective in (None, "ahead") else args.objective
     if objective not in ("ahead", "innovations"):
         raise ValueError(f"--objective {objective}: the point model fits 'ahead' (default) or 'innovations'")

@@ -265,7 +265,7 @@ def smoothed_run(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *,
 def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measured: np.ndarray, *,
                      tracking_rejected: np.ndarray | None = None, smoothed=None) -> Results:
     """The results file of a run: the one place it is assembled."""
-    from .points import membrane_locked, membrane_positions
+    from .points import membrane_positions
 
     cfg = run.config
     is_meas = np.zeros(cfg.n_markers, bool)
@@ -281,7 +281,7 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
         omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz, nis=run.nis, health=run.health,
         smoothed_mm=None if smoothed is None else smoothed.mean_mm,
         smoothed_std_mm=None if smoothed is None else smoothed.std_mm,
-        locked=membrane_locked(run.t, run.omega_hz, cfg.acquire_s, run.gaps), **positions,
+        locked=run.locked, **positions,
     )
 
 

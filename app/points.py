@@ -92,22 +92,3 @@ def membrane_positions(frame, xy: np.ndarray, prior_mm, prior_std_mm, posterior_
 
     return dict(position_prior_mm=world(prior_mm), position_posterior_mm=world(posterior_mm),
                 position_ahead_mm=world(ahead_mm), position_prior_cov_mm2=cov)
-
-
-def membrane_locked(t: np.ndarray, omega_hz: np.ndarray | None, acquire_s: float | None, gaps=()) -> np.ndarray:
-    """False where a membrane-model run has no usable prediction yet: before its fundamentals
-    are found (the first ``acquire_s`` seconds) and for one cardiac period after that, and for
-    one period after each re-initialisation at a pause (``gaps``: the last frame time before each)."""
-    t = np.asarray(t, dtype=np.float64)
-    locked = np.ones(t.size, bool)
-    if t.size == 0:
-        return locked
-    f = float(np.nanmedian(omega_hz[:, 0])) if omega_hz is not None and np.isfinite(omega_hz[:, 0]).any() else 1.0
-    period = 1.0 / max(f, 1e-3)
-    if acquire_s is not None:
-        locked &= t >= t[0] + acquire_s + period
-    for g in gaps:
-        after = t[t > g]
-        if after.size:
-            locked &= ~((t > g) & (t < after[0] + period))
-    return locked

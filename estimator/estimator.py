@@ -246,6 +246,8 @@ class MembraneEstimator:
         self.P = np.diag(std[: self._nf] ** 2)
         self.acquisitions: list = []                    # (t, Fundamentals) of each acquisition
         self.n_restarts = 0                             # restarts of the excitation's states
+        self.restart_times: list = []                   # t of each restart of the excitation's states
+        self.reinit_times: list = []                    # t of the last update before each re-initialisation
         self.gaps: list = []                            # times of the last update before each long pause
         self._acq_t: list[float] = []
         self._acq_u: list[np.ndarray] = []
@@ -520,6 +522,7 @@ class MembraneEstimator:
         self._acq_t, self._acq_u = [], []
         self._t_first = None
         self.gaps.append(self.t)
+        self.reinit_times.append(self.t)
         self.t = None
         self._cached = None
 
@@ -609,6 +612,7 @@ class MembraneEstimator:
         (the filter learns the series again at the new frequencies), the modes kept."""
         self.omega_ref = np.asarray(omega_ref, dtype=np.float64)
         self.n_restarts += 1
+        self.restart_times.append(self.t)
         nb = self._nb
         self.x[nb:] = 0.0
         if self._nf > nb:

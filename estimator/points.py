@@ -40,7 +40,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
-from .run import lead_source_frames
+from .horizon import lead_source_frames
 
 __all__ = ["PointModel", "PointRun", "run_points", "initial_state", "oscillator_frequencies", "component_blocks",
            "is_point_params"]

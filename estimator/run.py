@@ -20,21 +20,11 @@ from . import kalman
 from .config import MembraneConfig
 from .estimator import MembraneEstimator, modal_std, readout_index
 from .health import RESET, Diverged, HealthMonitor
+from .horizon import frequency_known, lead_source_frames, locked_frames, safe_ahead
 
 __all__ = ["FilterRun", "FilterRecorder", "run_filter", "ahead_predictions", "lead_source_frames", "deflection_series",
            "point_rows", "readout_index",
            "one_blas_thread"]
-
-
-def lead_source_frames(t: np.ndarray, horizon_s: float) -> np.ndarray:
-    """For each frame k, the last frame j with ``t_j <= t_k - horizon_s`` (-1 where none).
-
-    The rule of the results' ``ahead_mm`` ("a prediction for frame k made from data up to
-    ``t_k - h``", so the actual lead ``t_k - t_j`` is at least ``h``), used by the
-    estimator's predictions and by every baseline.
-    """
-    t = np.asarray(t, dtype=np.float64)
-    return np.searchsorted(t, t - horizon_s + 1e-9, side="right") - 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,6 +69,9 @@ class FilterRun:
         re-initialised there).
     health_events : tuple of (frame, t, reason)
         The start of each diverged episode.
+    locked : ndarray of bool, shape (F,)
+        Where the predictions are forecasts (:func:`locked_frames`); ``ahead_mm`` made from
+        other frames is the fallback of :func:`safe_ahead`.
     """
 
     config: MembraneConfig
@@ -101,6 +94,7 @@ class FilterRun:
     gaps: tuple = ()
     health: np.ndarray | None = None
     health_events: tuple = ()
+    locked: np.ndarray | None = None
 
     @property
     def total_log_likelihood(self) -> float:
@@ -147,10 +141,14 @@ class FilterRecorder:
 
     def finish(self, est: MembraneEstimator, t: np.ndarray, horizons_s, monitor=None) -> FilterRun:
         horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
-        return FilterRun(config=est.config, t=np.asarray(t, dtype=np.float64), prior_mm=self.prior,
+        t = np.asarray(t, dtype=np.float64)
+        locked = locked_frames(t, est, self.omega)
+        ahead = safe_ahead(t, ahead_predictions(est, t, self.states, horizons, omega_ref=self.omega_ref), self.post,
+                           locked, self.omega, horizons, est.reinit_times, frequency_known(t, est))
+        return FilterRun(config=est.config, t=t, prior_mm=self.prior,
                          prior_std_mm=self.prior_std, posterior_mm=self.post, posterior_std_mm=self.post_std,
-                         horizons_s=horizons,
-                         ahead_mm=ahead_predictions(est, t, self.states, horizons, omega_ref=self.omega_ref),
+                         horizons_s=horizons, locked=locked,
+                         ahead_mm=ahead,
                          used=self.used, rejected=self.rejected, log_likelihood=self.ll, states=self.states,
                          alpha_cov=self.cov, omega_hz=self.omega, omega_std_hz=self.omega_std,
                          omega_ref=self.omega_ref, nis=self.nis, gaps=tuple(est.gaps),
@@ -364,9 +362,12 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
             progress(F, F)
     used, rejected = np.zeros((F, n_markers), bool), np.zeros((F, n_markers), bool)
     used[:, meas], rejected[:, meas] = used_m, rejected_m
+    locked = locked_frames(t, est, omega)
+    ahead = safe_ahead(t, ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), post, locked, omega,
+                       horizons_s, est.reinit_times, frequency_known(t, est))
     return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
-                     ahead_mm=ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), used=used,
+                     ahead_mm=ahead, locked=locked, used=used,
                      rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
                      omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps),
                      health=monitor.codes, health_events=tuple(monitor.events))

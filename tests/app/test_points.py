@@ -86,7 +86,7 @@ def test_point_params_refuse_membrane_options_and_recordings(tmp_path, capsys):
 def test_membrane_runs_write_positions_along_the_normal():
     """A membrane-model run's 3-D positions: the rest point moved along the normal by the
     deflection (closed form), the covariance the deflection's variance along the normal."""
-    tracks, frame, xy, u = synthetic_tracks(F=120)
+    tracks, frame, xy, u = synthetic_tracks(F=300)
     res = run_tracks(tracks, ModelParams(M=1, N=0, n_tp=2, excitation="uniform"), n_measurement=12,
                      horizons_s=(0.1,), smooth=False).results
     rest = frame.to_world(res.marker_xy_mm)
@@ -95,4 +95,6 @@ def test_membrane_runs_write_positions_along_the_normal():
                                atol=1e-9, equal_nan=True)
     var_n = np.einsum("i,fmij,j->fm", frame.normal, res.position_prior_cov_mm2, frame.normal)
     np.testing.assert_allclose(var_n, res.prior_std_mm ** 2, rtol=1e-9, atol=1e-12)
-    assert res.locked.dtype == bool and res.locked.all()          # a fixed frequency given: locked from the start
+    # a frequency given: locked after two of its periods (the oscillators are learnt from the start)
+    f = res.omega_hz[0, 0]
+    np.testing.assert_array_equal(res.locked, res.t >= res.t[0] + 2.0 / f)

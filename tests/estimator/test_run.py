@@ -25,15 +25,16 @@ def _single_mode_config(**kw):
 
 def test_predictions_ahead_against_expm_of_the_generator():
     cfg = _single_mode_config()
-    t = np.arange(0, 3, 1 / 72)
+    t = np.arange(0, 4, 1 / 72)
     shape = ModalBasis(1, 0, 60.0).values(cfg.marker_r_mm, cfg.marker_phi)[:, 0]
     u = 4 * np.sin(2 * np.pi * 0.653 * t)[:, None] * shape[None, :]
     u[::3, 2] = np.nan
     run = run_filter(cfg, t, u, horizons_s=(0.0, 0.1), keep_covariance=True)
     np.testing.assert_allclose(run.ahead_mm[0], run.posterior_mm, atol=1e-12)   # zero lead: the posterior
     A_c = MembraneDynamics(cfg).A_c
-    k = 150
+    k = 250                                   # made from a locked frame (2 periods after the start): the model's
     j = lead_source_frames(t, 0.1)[k]
+    assert run.locked[j] and not run.locked[0]
     alpha = (expm(A_c * (t[k] - t[j])) @ run.states[j])[:1]
     np.testing.assert_allclose(run.ahead_mm[1, k], shape * alpha[0], rtol=1e-9)
     assert np.all(np.isnan(run.ahead_mm[1, :7]))                                # nothing 0.1 s before the start

@@ -1,0 +1,83 @@
+"""When a prediction is a forecast (locked) and the fallback when it is not (estimator.horizon)."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from estimator.horizon import LOCK_PERIODS, locked_frames, provisional_period, safe_ahead
+
+
+def test_provisional_period_of_a_heartbeat_with_harmonics():
+    t = np.arange(0, 3.2, 1 / 72)
+    for f in (0.653, 1.1, 2.3):
+        x = np.sin(2 * np.pi * f * t) + 0.5 * np.sin(4 * np.pi * f * t + 1) + 0.2 * np.cos(6 * np.pi * f * t)
+        x += np.random.default_rng(0).normal(scale=0.05, size=t.size)
+        T = provisional_period(t, x)
+        assert T is not None and abs(T * f - 1) < 0.01, (f, T)
+    assert provisional_period(t, np.random.default_rng(1).normal(size=t.size)) is None   # no period in noise
+    assert provisional_period(t[:40], np.sin(2 * np.pi * 0.653 * t[:40])) is None          # under 1.5 periods
+
+
+def _est(acquire_s=None, acquisitions=(), restarts=(), reinits=(), f=1.0):
+    return SimpleNamespace(config=SimpleNamespace(acquire_s=acquire_s, omega=2 * np.pi * f),
+                           acquisitions=[(a, None) for a in acquisitions], restart_times=list(restarts),
+                           reinit_times=list(reinits))
+
+
+def test_locked_windows_are_the_documented_ones():
+    t = np.arange(0, 20, 0.1)
+    f = np.full((t.size, 1), 0.5)                               # a period of 2 s
+    lock = LOCK_PERIODS * 2.0
+    np.testing.assert_array_equal(locked_frames(t, _est(f=0.5), f), t >= lock - 1e-9)
+    # acquired at 6 s, moving the fundamental: unlocked until 6 s + two periods
+    got = locked_frames(t, _est(acquire_s=6.0, acquisitions=[6.0], restarts=[6.0]), f)
+    np.testing.assert_array_equal(got, t >= 6.0 + lock - 1e-9)
+    # a pause after 12 s: unlocked from the first frame after it for two periods
+    got = locked_frames(t, _est(reinits=[12.0]), f)
+    np.testing.assert_array_equal(got, (t >= lock - 1e-9) & ~((t > 12.0) & (t < 12.1 + lock - 1e-9)))
+    # never acquired: never locked
+    assert not locked_frames(t, _est(acquire_s=6.0), f).any()
+
+
+def test_fallback_is_the_motion_one_period_before():
+    """Predictions made from unlocked frames are the posterior whole periods before the
+    predicted frame (closed form for a sampled sinusoid), locked ones are left as they are."""
+    t = np.arange(0, 10, 0.05)
+    f = 0.5
+    post = np.sin(2 * np.pi * f * t)[:, None] * np.array([1.0, 2.0])
+    ahead = np.full((1, t.size, 2), 99.0)
+    locked = t >= 6.0
+    out = safe_ahead(t, ahead, post, locked, np.full((t.size, 1), f), (0.5,))
+    j = np.searchsorted(t, t - 0.5 + 1e-9, side="right") - 1
+    k = np.flatnonzero((j >= 0) & ~locked[np.maximum(j, 0)] & (t >= 2.0))
+    np.testing.assert_allclose(out[0, k], post[k], atol=1e-9)           # one period of 2 s back: the same phase
+    kept = np.flatnonzero((j >= 0) & locked[np.maximum(j, 0)])
+    assert (out[0, kept] == 99.0).all()
+    # before a period of the motion exists: the posterior held
+    early = np.flatnonzero((j >= 0) & (t < 2.0))
+    np.testing.assert_allclose(out[0, early], post[j[early]], atol=1e-12)
+
+
+def test_no_wild_predictions_on_perfect_tracks_without_a_frequency():
+    """Perfect tracks of the simulator's FEM membrane, half hidden, no frequency given: after
+    3 s no 0.5 s-ahead prediction at a held-out marker is more than 3 mm from the truth (the
+    deflections reach 10 mm; before the fallback the transient after the acquisition reached 15-19 mm)."""
+    from app.pipeline import run_tracks
+    from estimator import PRESETS, ModelParams
+    from formats import Tracks
+    from simulator.simulate import build_scene, run_physics
+
+    scene = build_scene("paper", 1)
+    t = np.arange(int(12 * scene.preset.fps)) / scene.preset.fps
+    fields, _ = run_physics(scene, t, progress=False)
+    defl = fields @ scene.mesh.interpolation(scene.marker_xy).T.toarray()
+    pos = scene.frame.to_world(np.broadcast_to(scene.marker_xy, defl.shape + (2,)), defl)
+    pos[np.random.default_rng(0).uniform(size=defl.shape) < 0.5] = np.nan
+    model = ModelParams(**PRESETS["default"]).replace(frequency="track", acquire_s=6.0, frame_states=True,
+                                                     omega=2 * np.pi * 0.9)
+    res = run_tracks(Tracks(t, pos, scene.frame), model, n_measurement=30, horizons_s=(0.5,), smooth=False).results
+    held, rows = ~res.is_measurement, t >= 3.0
+    err = np.abs(res.ahead_mm[0][rows][:, held] - defl[rows][:, held])
+    assert np.nanmax(np.abs(defl)) > 8 and np.nanmax(err) < 3.0
+    assert not res.locked[t < 6.0].any() and res.locked[-1]
