@@ -61,6 +61,26 @@ _gate = _number_or("off", "a probability in [0.5, 1)")
 _acquire_s = _number_or("off", "seconds", "the acquisition needs a duration > 0 s")
 
 
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a seed is a whole number >= 0, got {text!r}") from None
+    if not 0 <= v < 2 ** 32:
+        raise argparse.ArgumentTypeError(f"a seed must be in 0 .. 2**32 - 1, got {v}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
 def _port(text: str) -> int:
     try:
         v = int(text)
@@ -125,7 +145,7 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     s = p.add_argument_group("measurement points")
     s.add_argument("--n-measurement", type=int, default=None,
                    help=f"random measurement/collocation markers (default {PAPER_N_MEASUREMENT}, or all if fewer)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the random choice")
+    s.add_argument("--seed", type=_seed, default=0, help="seed of the random choice")
     s.add_argument("--measurement-markers", type=_int_list, help="explicit 0-based marker indices, e.g. 1,2,3")
     s.add_argument("--horizons", type=_float_list, default=[0.05, 0.1, 0.2], help="prediction horizons, s")
     s.add_argument("--radius-margin", type=float, default=None,
@@ -147,6 +167,9 @@ def _model_from_args(args) -> ModelParams:
             raise ValueError(f"--omega-resp-hz must be > 0 Hz, got {args.omega_resp_hz}")
         changes["omega_resp"] = 2 * math.pi * args.omega_resp_hz
     base = ModelParams(**PRESETS[args.preset])
+    if args.params and args.preset != "default":
+        raise ValueError(f"--preset {args.preset} and --params {args.params} both give the whole model: give one of "
+                         "them (options given beside --params override it)")
     if args.params:
         from .pipeline import read_params
 
@@ -162,6 +185,15 @@ def _model_from_args(args) -> ModelParams:
                              "fixed frequency)")
         frequency = "fixed"
     changes["frequency"] = frequency
+    n_tr, n_sb = changes.get("n_tr", base.n_tr), changes.get("n_sb", base.n_sb)
+    if (n_tr or n_sb) and changes.get("omega_resp", base.omega_resp) is None and base.acquire_s is None:
+        acquire = getattr(args, "acquire_s", None)
+        if acquire == "off" or method == "setpoint":
+            raise ValueError(f"--n-tr {n_tr} / --n-sb {n_sb} need the respiratory fundamental: give --omega-resp-hz, or "
+                             "let it be found in the measurements (not --acquire-s off)")
+        from .pipeline import DEFAULT_ACQUIRE_S
+
+        changes["acquire_s"] = float(acquire or DEFAULT_ACQUIRE_S)   # the frequency policy decides it again
     return base.replace(**changes)
 
 
@@ -211,10 +243,15 @@ class _Progress:
         sys.stderr.flush()
 
 
-def check_output(path, option: str, *, inputs=(), folder: bool = False) -> None:
-    """Refuse, before any work, an output that cannot be written or would replace an input:
-    its folder must exist, it must not be an existing directory (a file output) and must not
-    be one of ``inputs`` (files or recording directories, also what lies inside them)."""
+def check_output(path, option: str, *, inputs=(), folder: bool = False, allow=()) -> None:
+    """Refuse, before any work, an output that cannot be written or would replace an input
+    (the one output policy of every command): its folder must exist and be writable; a file
+    output must be a regular file or not exist yet (never a directory, a device, a FIFO or a
+    link to one); it must not be one of ``inputs`` (files or recording directories) nor lie
+    inside an input directory, except the paths in ``allow`` (a recording's own calibration
+    file, which ``calibrate`` writes); a folder output must not contain an input either."""
+    import os
+    import tempfile
     from pathlib import Path
 
     out = Path(path)
@@ -225,15 +262,28 @@ def check_output(path, option: str, *, inputs=(), folder: bool = False) -> None:
         raise ValueError(f"{option} {out}: is a directory; give a file name")
     if folder and out.exists() and not out.is_dir():
         raise ValueError(f"{option} {out}: exists and is not a directory")
+    if not folder and (out.exists() or out.is_symlink()) and not out.is_file():
+        raise ValueError(f"{option} {out}: exists and is not a regular file (a device, a FIFO, or a link to one): "
+                         "choose a file name")
     target = out.resolve()
+    allowed = {Path(a).resolve() for a in allow}
     for i in inputs:
         if i is None:
             continue
         src = Path(i).resolve()
-        if target == src or (src.is_dir() and src in target.parents and not folder):
+        if target == src:
             raise ValueError(f"{option} {out} would overwrite the input {i}: choose another output")
-        if folder and (target == src or target in src.parents):
+        if src.is_dir() and src in target.parents and target not in allowed:
+            raise ValueError(f"{option} {out} lies inside the input {i}: choose an output outside it")
+        if folder and target in src.parents:
             raise ValueError(f"{option} {out} contains the input {i}: choose another folder")
+    probe_dir = target if (folder and target.is_dir()) else parent
+    try:
+        fd, probe = tempfile.mkstemp(dir=probe_dir, prefix=".membrane-write-check-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise ValueError(f"{option} {out}: the folder {probe_dir} is not writable ({e.strerror})") from None
 
 
 def _cmd_run(args) -> int:
@@ -386,7 +436,7 @@ def _cmd_calibrate(args) -> int:
     # the recording's own calibration file is not read: calibrate replaces it (even a broken one, with --force)
     rec = Recording(args.recording, read_calibration=False)
     out = Path(args.out) if args.out else rec.path / rec.meta.calibration
-    check_output(out, "--out")
+    check_output(out, "--out", inputs=[rec.path], allow=[rec.path / rec.meta.calibration])
     if out.exists() and not args.force:                    # refused before calibrating, not after
         raise ValueError(f"{out} exists; use --out FILE or --force to replace it")
     if rec.board is None:
@@ -528,10 +578,7 @@ def _cmd_fit(args) -> int:
     from .pipeline import MarkerGeometry, marker_geometry, run_recording
 
     out = Path(args.params_out)
-    if not out.parent.is_dir():
-        raise ValueError(f"--params-out {out}: the folder {out.parent} does not exist")
-    if out.resolve() == Path(args.input).resolve():
-        raise ValueError(f"--params-out {out} is the input file")
+    check_output(out, "--params-out", inputs=[args.input, args.params])
     model = _model_from_args(args)
     src = Path(args.input)
     if src.is_dir() and args.model == "points":
@@ -624,7 +671,7 @@ def _cmd_sweep(args) -> int:
 
     from .sweep import read_spec, run_sweep, write_sweep_report, write_tables
 
-    spec = read_spec(args.spec)                              # every check before any task
+    spec = read_spec(args.spec, max_tasks=args.max_tasks)    # every check before any task
     check_output(args.out, "--out", inputs=list(map(str, spec.inputs)) + [args.spec], folder=True)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -679,9 +726,22 @@ def _cmd_app(args) -> int:
         try:
             probe.bind(addr)
         except OSError as e:
-            raise ValueError(f"cannot serve at {args.host}:{args.port}: {e.strerror or e} (another app on that port? "
-                             "choose --port)") from None
+            import errno
 
+            why = ("another program serves on that port? choose --port" if e.errno == errno.EADDRINUSE else
+                   "not an address of this machine" if e.errno == errno.EADDRNOTAVAIL else "")
+            raise ValueError(f"cannot serve at {args.host}:{args.port}: {e.strerror or e}" + (f" ({why})" if why else
+                                                                                                 "")) from None
+    import ipaddress
+
+    try:
+        loopback = ipaddress.ip_address(addr[0]).is_loopback
+    except ValueError:
+        loopback = False
+    if not loopback:
+        print(f"warning: --host {args.host} listens on {addr[0]}, not only this machine: anyone who can reach it on the "
+              "network can open the app, change the shared model and write exports on this server. Use the default "
+              "127.0.0.1 (and an SSH tunnel) unless that is what you want.", file=sys.stderr)
     serve(args.recording, host=args.host, port=args.port)
     return 0
 
@@ -704,7 +764,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--preset", default="paper", choices=sorted(SIM_PRESETS))
     sim.add_argument("--out", required=True, help="recording directory to create")
     sim.add_argument("--seconds", type=float, default=20.0)
-    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--seed", type=_seed, default=0)
     sim.add_argument("--workers", type=int, default=2, help="render processes")
     sim.set_defaults(func=_cmd_simulate)
 
@@ -737,7 +797,8 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--train-until", type=float, help="fit on the frames before this time, s (the rest: held out)")
     ft.add_argument("--select-order", action="store_true", help="first choose M, N, N_TP, N_TR, N_TE and the "
                                                                 "excitation shapes by BIC")
-    ft.add_argument("--max-evaluations", type=int, default=400, help="likelihood evaluations per local search")
+    ft.add_argument("--max-evaluations", type=_positive_int, default=400,
+                    help="likelihood evaluations per local search")
     ft.add_argument("--objective", choices=("innovations", "held-out-markers", "ahead"), default=None,
                     help="membrane model: maximise the innovation log-likelihood (maximum likelihood, default), or "
                          "the predictive density of measurement markers left out in turn (cross-validation over "
@@ -757,7 +818,9 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("spec", help="the sweep's TOML spec (inputs, [grid], [random], horizons_s, [fit]; see app/sweep.py)")
     sw.add_argument("--out", required=True, help="folder for results.parquet, results.csv, report.md and the cache")
     sw.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a LocalCluster)")
-    sw.add_argument("--workers", type=int, help="LocalCluster worker processes (default: one per core)")
+    sw.add_argument("--workers", type=_positive_int, help="LocalCluster worker processes (default: one per core)")
+    sw.add_argument("--max-tasks", type=_positive_int, default=10_000,
+                    help="refuse a sweep of more tasks than this before any work (default 10,000)")
     sw.set_defaults(func=_cmd_sweep)
 
     ex = sub.add_parser("export", help="the playback of a recording as a viser scene file and a static HTML viewer")

@@ -245,8 +245,15 @@ def read_params(path) -> ModelParams:
         data = json.loads(p.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{p}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise ValueError(f"{p}: nested too deeply to be a parameters file") from None
     if isinstance(data, dict) and isinstance(data.get("params"), dict):
         data = data["params"]
+    from estimator.points import is_point_params
+
+    if is_point_params(data):
+        raise ValueError(f"{p} holds a point model (membrane fit of tracks without a rim); it runs on tracks files "
+                         "with membrane run / evaluate, not as a membrane model")
     return ModelParams.from_mapping(data, source=str(p))
 
 

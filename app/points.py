@@ -28,8 +28,10 @@ def read_point_params(path) -> PointModel | None:
         raise ValueError(f"{p}: no such parameters file")
     try:
         data = json.loads(p.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
-        raise ValueError(f"{p}: not valid JSON ({type(e).__name__}: {str(e)[:200]})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{p}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise ValueError(f"{p}: nested too deeply to be a parameters file") from None
     if isinstance(data, dict) and isinstance(data.get("params"), dict):
         data = data["params"]
     if not is_point_params(data):

@@ -81,8 +81,35 @@ def _model_fields() -> dict:
     return {f.name: f for f in fields(ModelParams)}
 
 
-def read_spec(path) -> SweepSpec:
-    """Read and check a spec; a ValueError naming the file and what is wrong (before any task)."""
+#: Tasks a sweep may have unless told otherwise (``--max-tasks``).
+MAX_TASKS = 10_000
+
+
+def _check_types(path, doc: dict) -> None:
+    """The spec's scalar keys have the types they must have (TOML's bool is not an integer)."""
+    def is_int(v):
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    def is_num(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    h = doc.get("horizons_s", [0.05])
+    if not isinstance(h, list) or not h or not all(is_num(x) and x >= 0 for x in h):
+        raise ValueError(f"{path}: horizons_s must be a non-empty list of leads >= 0 s, e.g. [0.05, 0.1], got {h!r}")
+    if "n_measurement" in doc and not (is_int(doc["n_measurement"]) and doc["n_measurement"] >= 1):
+        raise ValueError(f"{path}: n_measurement must be a positive integer, got {doc['n_measurement']!r}")
+    if "seed" in doc and not (is_int(doc["seed"]) and 0 <= doc["seed"] < 2 ** 32):
+        raise ValueError(f"{path}: seed must be an integer in 0 .. 2**32 - 1, got {doc['seed']!r}")
+    if "skip_s" in doc and not (is_num(doc["skip_s"]) and doc["skip_s"] >= 0):
+        raise ValueError(f"{path}: skip_s must be a number of seconds >= 0, got {doc['skip_s']!r}")
+    rnd = doc.get("random")
+    if rnd is not None and not (isinstance(rnd, dict) and is_int(rnd.get("n")) and rnd["n"] >= 1):
+        raise ValueError(f"{path}: [random] needs n = the number of settings (a positive integer)")
+
+
+def read_spec(path, *, max_tasks: int = MAX_TASKS) -> SweepSpec:
+    """Read and check a spec; a ValueError naming the file and what is wrong (before any task).
+    More than ``max_tasks`` tasks are refused before any setting is made."""
     from estimator import ModelParams
 
     path = Path(path)
@@ -113,6 +140,7 @@ def read_spec(path) -> SweepSpec:
     task = doc.get("task", "run")
     if task not in TASKS:
         raise ValueError(f"{path}: task must be one of {list(TASKS)}, got {task!r}")
+    _check_types(path, doc)
     known = _model_fields()
     allowed = set(known) | {"fitted"}
     settings: list[dict] = []
@@ -124,10 +152,18 @@ def read_spec(path) -> SweepSpec:
             raise ValueError(f"{path}: [grid] {k}: not a model option (known: {sorted(allowed)})")
         if not isinstance(v, list) or not v:
             raise ValueError(f"{path}: [grid] {k}: expected a non-empty list of values, got {v!r}")
+    n_settings = math.prod(len(v) for v in grid.values()) if grid else 0
+    rnd = doc.get("random")
+    if isinstance(rnd, dict) and isinstance(rnd.get("n"), int) and not isinstance(rnd.get("n"), bool):
+        n_settings += rnd["n"]
+    n_tasks = n_settings * len(inputs)
+    if n_tasks > max_tasks:                     # counted before anything is built
+        raise ValueError(f"{path}: {n_tasks:,} tasks ({len(inputs)} inputs x {n_settings:,} settings) is more than "
+                         f"--max-tasks {max_tasks:,}: at 0.1-0.25 CPU-s a tracks task (a recording's: seconds) that "
+                         f"is {n_tasks * 0.1 / 3600:,.1f}+ CPU-hours; raise --max-tasks if it is meant")
     if grid:
         keys = list(grid)
         settings += [dict(zip(keys, combo)) for combo in itertools.product(*(grid[k] for k in keys))]
-    rnd = doc.get("random")
     if rnd is not None:
         settings += _random_settings(path, rnd, allowed, int(doc.get("seed", 0)))
     if not settings:
@@ -245,11 +281,22 @@ def run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
 
     The row file is created exclusively: if another worker finished the same task first (a
     task re-run after a worker was lost), its row is kept and returned, and this run is not
-    counted (``"counted": False``)."""
+    counted (``"counted": False``). A task that fails returns a row with its ``error`` (not
+    cached: a resumed sweep tries it again)."""
+    try:
+        return _run_task(task, spec, cache_dir)
+    except Exception as e:  # noqa: BLE001 - one bad input must not end the sweep: its row says why
+        row = {"input": Path(task["input"]).name, "path": task["input"], "checksum": task["checksum"],
+               "key": task["key"], **{f"param_{k}": v for k, v in task["setting"].items()},
+               "error": f"{type(e).__name__}: {e}"[:500], "counted": False, "worker_pid": os.getpid()}
+        return row
+
+
+def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
     from estimator import select_measurement
     from estimator.identify import fit as ml_fit
     from estimator.run import one_blas_thread
-    from formats import load_tracks, write_text_atomic
+    from formats import load_tracks
 
     from .evaluation.metrics import error_stats, reference_deflection, scored_frames
     from .pipeline import (DEFAULT_ACQUIRE_S, frequency_policy, marker_geometry, run_recording, run_tracks,
@@ -366,6 +413,15 @@ def run_sweep(spec: SweepSpec, out_dir, *, scheduler: str | None = None, n_worke
     cache = out / "cache"
     cache.mkdir(parents=True, exist_ok=True)
     tasks = sweep_tasks(spec)
+    for t in tasks:                              # a damaged row is reported by file and run again
+        row_file = cache / f"{t['key']}.json"
+        if row_file.exists():
+            try:
+                json.loads(row_file.read_text())
+            except (ValueError, UnicodeDecodeError) as e:
+                log(f"sweep: cache row {row_file} is unreadable ({type(e).__name__}: {str(e)[:120]}): moved to "
+                    f"{row_file.name}.corrupt, its task runs again")
+                row_file.replace(row_file.with_name(row_file.name + ".corrupt"))
     todo = [t for t in tasks if not (cache / f"{t['key']}.json").exists()]
     for t in todo:                               # a claim left by a worker killed mid-write
         claim = cache / f"{t['key']}.json.claim"
@@ -374,6 +430,7 @@ def run_sweep(spec: SweepSpec, out_dir, *, scheduler: str | None = None, n_worke
     log(f"sweep: {len(tasks)} tasks ({len(spec.inputs)} inputs x {len(spec.settings)} settings), "
         f"{len(tasks) - len(todo)} cached, {len(todo)} to run")
     own = None
+    failed: dict = {}
     if todo:
         if client is None:
             if scheduler:
@@ -389,7 +446,10 @@ def run_sweep(spec: SweepSpec, out_dir, *, scheduler: str | None = None, n_worke
             done = 0
             for fut in as_completed(futures):
                 done += 1
-                fut.result()                             # a task's error is raised here, naming it
+                row = fut.result()
+                if "error" in row:
+                    failed[row["key"]] = row
+                    log(f"sweep: task {row['input']} {row['key'][:10]} failed: {row['error']}")
                 if progress is not None:
                     progress(done, len(futures))
         finally:
@@ -400,7 +460,12 @@ def run_sweep(spec: SweepSpec, out_dir, *, scheduler: str | None = None, n_worke
                     cluster.close()
     rows = []
     for t in tasks:                                      # the table: one row per task, from the cache
-        rows.append(json.loads((cache / f"{t['key']}.json").read_text()))
+        row_file = cache / f"{t['key']}.json"
+        rows.append(json.loads(row_file.read_text()) if row_file.exists() else failed.get(t["key"], {
+            "input": Path(t["input"]).name, "path": t["input"], "key": t["key"],
+            "error": "no result (the task did not finish)"}))
+    if failed:
+        log(f"sweep: {len(failed)} of {len(tasks)} tasks failed (their rows' 'error' says why)")
     return rows
 
 
@@ -466,7 +531,7 @@ def write_sweep_report(rows: list[dict], spec: SweepSpec, out_dir) -> Path:
             continue
         ok.sort(key=lambda r: r[metric])
         lines.append(f"| {Path(p).name} | {label(ok[0])} | {ok[0][metric]:.4f} | {ok[-1][metric]:.4f} | "
-                     f"{np.mean([r['runtime_s'] for r in rs]):.2f} |")
+                     f"{np.nanmean([r.get('runtime_s', np.nan) for r in ok]):.2f} |")
         for i, r in enumerate(ok):
             ranks.setdefault(label(r), []).append(i + 1)
     groups: dict[str, dict] = {}
@@ -486,7 +551,11 @@ def write_sweep_report(rows: list[dict], spec: SweepSpec, out_dir) -> Path:
             mean_err.setdefault(label(r), []).append(r[metric])
     for i, (lab, rk) in enumerate(sorted(ranks.items(), key=lambda kv: np.mean(kv[1]))):
         lines.append(f"| {i + 1} | {lab} | {np.mean(rk):.2f} | {np.mean(mean_err[lab]):.4f} |")
-    figures = _sensitivity_figures(rows, params, metric)
+    bad = [r for r in rows if r.get("error")]
+    if bad:
+        lines += ["", f"## Failed tasks ({len(bad)})", "", "| input | setting | error |", "| --- | --- | --- |"]
+        lines += [f"| {r['input']} | {label(r)} | {str(r['error']).replace('|', '/')} |" for r in bad]
+    figures = _sensitivity_figures([r for r in rows if not r.get("error")], params, metric)
     if figures:
         lines += ["", "## Sensitivity", ""]
         for name, png in figures.items():

@@ -46,6 +46,17 @@ def _is_number(v) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+#: Largest values of the model's numbers: beyond them squares and products in the filter
+#: (variances, ``mu k^2``, force noise ``sigma_w mu k^2``) leave float64's range or lose all
+#: precision; nothing physical is near them (mm and s units).
+MAX_VALUE = dict(mu=1e12, rho=1e12, omega=2 * math.pi * 1e4, initial_std_mm=1e6, d=1e12, sigma_w=1e9, sigma_v_mm=1e6,
+                 sigma_theta=1e9, sigma_omega=1e4, sigma_omega_rate=1e4, omega_std=1e4, sigma_static=1e6)
+#: Largest model orders.
+MAX_ORDER = dict(M=12, N=12, n_te=100, n_tp=40, n_tr=20, n_sb=8)
+#: Largest filter state (dense covariance: 800 states are 5 MB and about 1 GFLOP a frame).
+MAX_STATES = 800
+
+
 @dataclass(frozen=True, kw_only=True)
 class ModelParams:
     """The model of Sections III-A and III-B: everything of a config but where the markers are.
@@ -194,11 +205,17 @@ class ModelParams:
             v = getattr(self, name)
             if not (_is_number(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+            if v > MAX_VALUE[name]:
+                raise ValueError(f"{name} = {v!r} is beyond {MAX_VALUE[name]:g}, where the model's arithmetic (its "
+                                 "squares and products) no longer stays finite")
             set_(name, float(v))
         for name in ("d", "sigma_w", "sigma_v_mm", "sigma_theta"):
             v = getattr(self, name)
             if not (_is_number(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+            if v > MAX_VALUE[name]:
+                raise ValueError(f"{name} = {v!r} is beyond {MAX_VALUE[name]:g}, where the model's arithmetic (its "
+                                 "variances and their products) no longer stays finite")
             set_(name, float(v))
         if self.sigma_v_mm == 0:
             raise ValueError("sigma_v_mm must be > 0 (a zero measurement noise makes S singular)")
@@ -206,7 +223,15 @@ class ModelParams:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+            if v > MAX_ORDER[name]:
+                raise ValueError(f"{name} = {v} is beyond the largest supported {MAX_ORDER[name]}")
             set_(name, int(v))
+        n = 2 * self.n_ef + 2 * self.n_te * (self.n_tp + self.n_tr + 2 * self.n_tp * self.n_sb)
+        if n > MAX_STATES:
+            raise ValueError(f"M = {self.M}, N = {self.N}, n_te = {self.n_te}, n_tp = {self.n_tp}, n_tr = {self.n_tr}, "
+                             f"n_sb = {self.n_sb} make a filter of about {n} states: its covariance alone is "
+                             f"{n * n * 8 / 1e6:.0f} MB and each frame costs about {2 * n ** 3 / 1e9:.1f} GFLOP "
+                             f"(the limit is {MAX_STATES} states); lower the orders")
         if self.excitation not in EXCITATION_SHAPES:
             raise ValueError(f"excitation must be one of {EXCITATION_SHAPES}, got {self.excitation!r}")
         if self.method not in METHODS:
@@ -219,11 +244,14 @@ class ModelParams:
                 )
         if not (_is_number(self.setpoint_warmup_periods) and self.setpoint_warmup_periods >= 0):
             raise ValueError(f"setpoint_warmup_periods must be >= 0, got {self.setpoint_warmup_periods!r}")
-        if self.gate_probability is not None and not (_is_number(self.gate_probability)
-                                                       and 0.5 <= self.gate_probability < 1):
-            raise ValueError(f"gate_probability must be in [0.5, 1) or None (a gate at {self.gate_probability!r} would "
-                             "reject most measurements that agree with the model), got "
-                             f"{self.gate_probability!r}")
+        g = self.gate_probability
+        if g is not None and not (_is_number(g) and 0.5 <= g < 1):
+            if _is_number(g) and g >= 1:
+                raise ValueError(f"gate_probability must be below 1, got {g!r}: a gate at probability 1 would accept "
+                                 "every measurement; to have no gate, give 'off' (None)")
+            raise ValueError(f"gate_probability must be in [0.5, 1) or None, got {g!r}"
+                             + (" (a gate below 0.5 would reject most measurements that agree with the model)"
+                                if _is_number(g) else ""))
         if self.frequency not in FREQUENCY_MODES:
             raise ValueError(f"frequency must be one of {FREQUENCY_MODES}, got {self.frequency!r}")
         if self.omega_resp is not None:
@@ -240,6 +268,9 @@ class ModelParams:
             v = getattr(self, name)
             if not (_is_number(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+            if v > MAX_VALUE[name]:
+                raise ValueError(f"{name} = {v!r} is beyond {MAX_VALUE[name]:g}, where the model's arithmetic no "
+                                 "longer stays finite")
             set_(name, float(v))
         if self.on_divergence not in ("warn", "reset", "stop"):
             raise ValueError(f"on_divergence must be 'warn', 'reset' or 'stop', got {self.on_divergence!r}")

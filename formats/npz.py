@@ -31,6 +31,13 @@ def read_npz(path) -> dict[str, np.ndarray]:
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FormatError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        head = f.read(6)
+    if head.startswith(b"\x93NUMPY"):
+        raise FormatError(f"{path}: a single .npy array, not an .npz archive of named arrays")
+    if not head.startswith(b"PK"):
+        raise FormatError(f"{path}: not an .npz file (an .npz is a zip archive of arrays; this file does not start "
+                          f"like one: {head!r})")
     try:
         z = np.load(path, allow_pickle=False)
         if not isinstance(z, np.lib.npyio.NpzFile):  # a .npy file holds one unnamed array

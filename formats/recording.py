@@ -25,6 +25,8 @@ from .npz import FormatError, read_npz
 __all__ = ["RecordingError", "RecordingMeta", "read_recording_meta", "read_timestamps", "Truth", "load_truth",
            "REQUIRED_KEYS", "DEFAULT_MARKER_DIAMETER_MM"]
 
+#: The most frames a recording may declare.
+MAX_FRAMES = 10_000_000
 REQUIRED_KEYS = ("format", "version", "fps", "frame_count", "left", "right")
 #: Marker diameter when ``recording.json`` gives none (the paper's markers).
 DEFAULT_MARKER_DIAMETER_MM = 5.0
@@ -90,6 +92,8 @@ def read_recording_meta(root) -> RecordingMeta:
         meta = json.loads(meta_path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise RecordingError(f"{meta_path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise RecordingError(f"{meta_path}: nested too deeply to be a recording.json") from None
     if not isinstance(meta, dict):
         raise RecordingError(f"{meta_path}: must hold a JSON object")
     for k in REQUIRED_KEYS:
@@ -104,6 +108,9 @@ def read_recording_meta(root) -> RecordingMeta:
     n = meta["frame_count"]
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise RecordingError(f"{meta_path}: 'frame_count' must be a positive integer, got {n!r}")
+    if n > MAX_FRAMES:
+        raise RecordingError(f"{meta_path}: 'frame_count' {n} is beyond {MAX_FRAMES} frames (about 38 h at 72 fps); "
+                             "a frame's arrays alone would exhaust memory")
     for side in ("left", "right"):
         if not isinstance(meta[side], str) or not meta[side]:
             raise RecordingError(f"{meta_path}: '{side}' must be a file pattern or video name, got {meta[side]!r}")

@@ -31,6 +31,8 @@ __all__ = ["ErrorStats", "HorizonScores", "Evaluation", "Coverage", "Consistency
            "DEFAULT_SKIP_S", "ESTIMATOR_METHODS"]
 
 DEFAULT_HORIZONS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5)  # and one frame period first
+#: The fewest frames an evaluation is made of.
+MIN_FRAMES = 10
 #: The filter's start-up that is not scored, s.
 DEFAULT_SKIP_S = 3.0
 ESTIMATOR_METHODS = ("augmented", "setpoint")
@@ -342,6 +344,9 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
     ``tracks_position_mm`` (the measured positions of the tracks the run was made from).
     """
     n_markers = results.n_markers
+    if results.n_frames < MIN_FRAMES:
+        raise ValueError(f"the results have {results.n_frames} frames; an evaluation needs at least {MIN_FRAMES} "
+                         "(its errors over time, the NIS and the figures)")
     if point is not None and not 0 <= point < n_markers:
         raise ValueError(f"--point {point}: the results have markers 0..{n_markers - 1}")
     if horizons is None:

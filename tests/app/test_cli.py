@@ -136,7 +136,7 @@ def test_outputs_are_checked_before_any_work_and_never_replace_an_input(tmp_path
         (["evaluate", "tracks.npz", "--report", "tracks.npz"], "is not a directory"),
         (["evaluate", "tracks.npz", "--report", "rep", "--point", "-1"], "start at 0"),
         (["evaluate", "tracks.npz", "--report", "rep", "--point", "999"], "--point 999"),
-        (["fit", "tracks.npz", "--params-out", "tracks.npz"], "is the input file"),
+        (["fit", "tracks.npz", "--params-out", "tracks.npz"], "would overwrite the input"),
     ]
     import os
 
@@ -174,7 +174,11 @@ def test_app_refuses_a_bad_host_or_a_busy_port_before_tracking(capsys):
         s.listen()
         port = s.getsockname()[1]
         assert main(["app", "--port", str(port)]) == 2
-        assert "another app on that port" in capsys.readouterr().err
+        assert "another program serves on that port" in capsys.readouterr().err
+    # an address that is not this machine's: said so, not blamed on a port
+    assert main(["app", "--host", "8.8.8.8"]) == 2
+    err = capsys.readouterr().err
+    assert "not an address of this machine" in err and "port" not in err.split(":")[-1]
 
 
 def test_written_files_get_ordinary_permissions(tmp_path):
@@ -258,7 +262,7 @@ def test_export_writes_a_scene_file_and_an_offline_page_and_refuses_bad_input(sh
     import re
 
     for argv, match in (
-        (["--out", str(short_recording / "exports")], "inside the recording"),
+        (["--out", str(short_recording / "exports")], "lies inside the input"),
         (["--out", str(tmp_path / "e"), "--every", "0"], "--every must be >= 1"),
         (["--out", str(tmp_path / "e"), "--exaggerate", "0.5"], "--exaggerate must be in"),
         (["--out", str(tmp_path / "e"), "--color-by", "curvature"], "--color-by must be one of"),
@@ -274,3 +278,91 @@ def test_export_writes_a_scene_file_and_an_offline_page_and_refuses_bad_input(sh
     embedded = re.search(r'__VISER_EMBED_DATA__="([A-Za-z0-9+/=]+)"', html).group(1)
     assert base64.b64decode(embedded) == data and len(data) > 10_000
     assert "frames" in capsys.readouterr().out
+
+
+def _digests(folder):
+    import hashlib
+
+    return {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_no_command_replaces_or_writes_into_an_input(short_recording, tmp_path, capsys):
+    """Issue 25's cases: each refused before any work, naming the option, every input byte-identical."""
+    import os
+    import shutil
+
+    rec = tmp_path / "V"
+    shutil.copytree(short_recording, rec)
+    _synthetic_tracks(tmp_path / "T.npz", F=60)
+    params = tmp_path / "P.json"
+    params.write_text(json.dumps({"M": 1, "N": 0}))
+    os.mkfifo(tmp_path / "fifo")
+    os.symlink(tmp_path / "fifo", tmp_path / "link")
+    before = _digests(tmp_path)
+    cases = [
+        (["calibrate", str(rec), "--out", str(rec / "recording.json"), "--force"], "lies inside the input"),
+        (["calibrate", str(rec), "--out", str(rec / "left" / "000000.png"), "--force"], "lies inside the input"),
+        (["calibrate", str(rec), "--out", str(rec / "truth.npz"), "--force"], "lies inside the input"),
+        (["fit", str(tmp_path / "T.npz"), "--params", str(params), "--params-out", str(params)],
+         "would overwrite the input"),
+        (["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "fifo")], "not a regular file"),
+        (["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "link")], "not a regular file"),
+        (["evaluate", str(rec), "--report", str(rec / "report")], "lies inside the input"),
+        (["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--sigma-w", "1e300"], "sigma_w"),
+        (["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--sigma-v", "1e300"], "sigma_v_mm"),
+        (["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--sigma-theta", "1e300"], "sigma_theta"),
+        (["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--sigma-omega", "1e300"], "sigma_omega"),
+        (["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--n-tp", "100000"], "n_tp = 100000"),
+        (["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--preset", "paper", "--params",
+          str(params)], "both give the whole model"),
+        (["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--gate", "1"], "accept every"),
+    ]
+    for argv, match in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert match in err, (argv, err)
+        assert "Traceback" not in err
+    assert _digests(tmp_path) == before
+    assert not (tmp_path / "r.npz").exists() and not (rec / "report").exists()
+    with pytest.raises(SystemExit):
+        main(["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--seed", "-1"])
+    assert "--seed" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["fit", str(tmp_path / "T.npz"), "--params-out", str(tmp_path / "f.json"), "--max-evaluations", "0"])
+    assert "--max-evaluations" in capsys.readouterr().err
+
+
+def test_damaged_inputs_get_clear_errors(short_recording, tmp_path, capsys):
+    import shutil
+
+    rec = tmp_path / "V"
+    shutil.copytree(short_recording, rec)
+    meta = json.loads((rec / "recording.json").read_text())
+    (rec / "recording.json").write_text(json.dumps({**meta, "frame_count": 10 ** 12}))
+    assert main(["track", str(rec), "--out", str(tmp_path / "t.npz")]) == 2
+    assert "frame_count" in capsys.readouterr().err
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    _synthetic_tracks(tmp_path / "T.npz", F=60)
+    assert main(["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--params", str(deep)]) == 2
+    assert "nested too deeply" in capsys.readouterr().err
+    (tmp_path / "truth.npz").write_text("not an archive\n")
+    assert main(["evaluate", str(tmp_path / "T.npz"), "--report", str(tmp_path / "rep"), "--truth",
+                 str(tmp_path / "truth.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "not an .npz file" in err and "pickled" not in err
+    from .._cli_data import write_synthetic_tracks
+
+    write_synthetic_tracks(tmp_path / "short.npz", F=3, missing=0.0)
+    assert main(["evaluate", str(tmp_path / "short.npz"), "--report", str(tmp_path / "rep2"), "--M", "1", "--N",
+                 "0", "--n-measurement", "20", "--skip", "0"]) == 2
+    assert "at least 10" in capsys.readouterr().err
+
+
+def test_a_respiratory_series_with_an_acquisition_runs(tmp_path, capsys):
+    _synthetic_tracks(tmp_path / "T.npz", F=120)
+    assert main(["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--n-tr", "2", "--acquire-s", "1",
+                 "--M", "1", "--N", "0", "--smooth", "off"]) == 0
+    assert main(["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--n-tr", "2", "--acquire-s",
+                 "off"]) == 2
+    assert "--omega-resp-hz" in capsys.readouterr().err

@@ -22,6 +22,7 @@ VARIANTS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_fitted_parameters_predict_held_out_markers_no_worse_than_the_defaults(variant):
     """FEM deflections at 40 markers, 50 % missing, 0.05 mm noise; fit on 0-8 s, score the held-out

@@ -49,6 +49,7 @@ def _completions(out):
     return log.read_text().split() if log.exists() else []
 
 
+@pytest.mark.slow
 def test_each_row_is_what_run_and_evaluate_give(tmp_path, client, capsys):
     spec = _inputs(tmp_path)
     rows = run_sweep(spec, tmp_path / "out", client=client, log=lambda *a: None)
@@ -121,3 +122,48 @@ def test_a_bad_spec_is_refused_before_any_task(tmp_path, capsys, spec, match):
     err = capsys.readouterr().err
     assert "spec.toml" in err and match in err, err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("body, match", [
+    ("horizons_s = 5", "horizons_s must be a non-empty list"),
+    ("n_measurement = true", "n_measurement must be a positive integer"),
+    ("seed = -1", "seed must be"),
+])
+def test_spec_types_are_checked(tmp_path, capsys, body, match):
+    write_synthetic_tracks(tmp_path / "a.npz", F=50, n=20)
+    (tmp_path / "spec.toml").write_text(f'inputs = ["a.npz"]\n{body}\n[grid]\nM = [1]\n')
+    assert main(["sweep", str(tmp_path / "spec.toml"), "--out", str(tmp_path / "out")]) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_an_accidental_huge_sweep_is_refused_at_once(tmp_path, capsys):
+    write_synthetic_tracks(tmp_path / "a.npz", F=50, n=20)
+    grid = "\n".join(f"{k} = [{', '.join(str(v) for v in vals)}]" for k, vals in (
+        ("mu", [100 + i for i in range(100)]), ("d", [0.1 * (i + 1) for i in range(100)]),
+        ("sigma_w", [0.1 * (i + 1) for i in range(100)])))
+    (tmp_path / "spec.toml").write_text(f'inputs = ["a.npz"]\n[grid]\n{grid}\n[random]\nn = 1000000000\n')
+    t0 = time.perf_counter()
+    assert main(["sweep", str(tmp_path / "spec.toml"), "--out", str(tmp_path / "out")]) == 2
+    assert time.perf_counter() - t0 < 2.0
+    assert "--max-tasks" in capsys.readouterr().err
+
+
+def test_a_bad_input_fails_alone_and_a_damaged_cache_row_runs_again(tmp_path, client):
+    import numpy as np
+
+    write_synthetic_tracks(tmp_path / "a.npz", F=300, n=20)
+    np.savez(tmp_path / "b.npz")                                     # an empty archive among the inputs
+    (tmp_path / "spec.toml").write_text('inputs = ["*.npz"]\nn_measurement = 12\nskip_s = 1.0\n[grid]\nM = [1]\nN = [0]\n')
+    spec = read_spec(tmp_path / "spec.toml")
+    logs = []
+    rows = run_sweep(spec, tmp_path / "out", client=client, log=logs.append)
+    by = {r["input"]: r for r in rows}
+    assert "'t' missing" in by["b.npz"]["error"]
+    assert "error" not in by["a.npz"] and by["a.npz"]["measurement_mean_0.05"] is not None
+    assert any("failed" in m for m in logs)
+    row_file = tmp_path / "out" / "cache" / f"{by['a.npz']['key']}.json"
+    row_file.write_text("{not json")
+    logs.clear()
+    rows = run_sweep(spec, tmp_path / "out", client=client, log=logs.append)
+    assert any("unreadable" in m and str(row_file) in m for m in logs)
+    assert json.loads(row_file.read_text())["measurement_mean_0.05"] == by["a.npz"]["measurement_mean_0.05"]

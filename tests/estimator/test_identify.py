@@ -42,6 +42,7 @@ def test_sample_model_noise_and_missing_fraction():
     assert abs(resid.mean()) < 4 * truth.sigma_v_mm / np.sqrt(resid.size)
 
 
+@pytest.mark.slow
 def test_fit_recovers_drawn_parameters_within_standard_errors():
     """20 seeds x 5 parameters: the truth lies within 2 reported standard errors (a 95 % interval)
     in >= 90 % of the cases, and within 1 in about 68 % (the errors are neither too small nor too large)."""
