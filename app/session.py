@@ -205,6 +205,9 @@ class Session:
         self._smoothed: dict = {}                      # id(SessionModel) -> (that SessionModel, Smoothed)
         self.last_fit = None
         self.previous_model: ModelParams | None = None
+        self.pending_fit = None                        # a fit that predicted worse: shown, not applied
+        self.pending_previous: ModelParams | None = None
+        self.fit_comparison: tuple | None = None       # held-out error one frame ahead before / after the last fit
         if model is None:
             model = frequency_policy(structure_policy(ModelParams(frequency="track"), rimless=False),
                                      hint_hz=rec.meta.excitation_hz, acquire_s=DEFAULT_ACQUIRE_S, log=log)
@@ -354,9 +357,28 @@ class Session:
                 out = self._compute(fitted, selection, gen)
                 if out is not None:
                     self.last_fit = res
+                    before, after = _held_out_mean(self.current), _held_out_mean(out)
+                    self.fit_comparison = (before, after)
+                    values = ", ".join(f"{k} = {v:.4g}" for k, v in res.values.items())
+                    compare = (f"held-out markers one frame ahead: {_mm(before)} before, {_mm(after)} after"
+                               if before is not None and after is not None else "no held-out markers to compare on")
+                    if before is not None and after is not None and after > before:
+                        # a fit that predicts worse than its start is shown, not applied
+                        self.pending_fit, self.pending_previous = out, model
+                        self.fit_status = (f"**not applied:** the fit ({objective}) predicts worse than the model "
+                                           f"it started from ({compare}); 'Apply the fit anyway' applies it. "
+                                           f"Fitted: {values}")
+                        out = None
+                        error = None
+                        self.busy = False
+                        self.progress = 1.0
+                        for fn in list(self.listeners):
+                            fn(gen, None)
+                        return
                     self.previous_model = model
-                    self.fit_status = (f"fitted in {res.seconds:.1f} s ({res.n_evaluations} evaluations): "
-                                       + ", ".join(f"{k} = {v:.4g}" for k, v in res.values.items()))
+                    self.pending_fit = None
+                    self.fit_status = (f"fitted in {res.seconds:.1f} s ({res.n_evaluations} evaluations, objective "
+                                       f"{objective}): {values}; {compare}")
             except Exception as e:  # reported to the GUI, the last valid model kept
                 error = f"{type(e).__name__}: {e}"
                 self.last_error = error
@@ -381,6 +403,20 @@ class Session:
         self.progress = 1.0
         for fn in list(self.listeners):
             fn(gen, error)
+
+    def apply_pending_fit(self) -> bool:
+        """Install the last fit that was not applied because it predicted worse (False when none)."""
+        out, prev = getattr(self, "pending_fit", None), getattr(self, "pending_previous", None)
+        if out is None:
+            return False
+        with self._lock:
+            self._generation += 1
+            gen = self._generation
+        self.pending_fit = None
+        self.previous_model = prev
+        self.fit_status = "the fit was applied (it predicts held-out markers worse than the model before it)"
+        self._publish(gen, out, None)
+        return True
 
     def undo_fit(self) -> int | None:
         """Back to the model before the last fit (None when there was none)."""
@@ -568,3 +604,16 @@ class Session:
         s = ((self.frame.center_mm - o) @ n) / denom
         xy, _ = self.frame.to_membrane(o + s * dvec)
         return xy if np.hypot(*xy) <= self.frame.radius_mm else None
+
+
+def _held_out_mean(model) -> float | None:
+    """Mean error one frame ahead at the held-out markers of a session model (None without any)."""
+    try:
+        v = model.metrics.held_out.mean
+    except AttributeError:
+        return None
+    return None if v is None else float(v)
+
+
+def _mm(v) -> str:
+    return "n/a" if v is None else f"{v:.3f} mm"

@@ -465,12 +465,19 @@ class MembraneApp:
             with gui.add_folder("Fit to the data"):
                 self.g_fit = gui.add_button("Fit mu, d, noise and omega",
                                             hint="maximum-likelihood fit on the cached measurements, in the background")
-                self.g_fit_objective = gui.add_dropdown("Objective", options=("innovations", "held-out-markers"),
-                                                        initial_value="innovations")
+                # held-out markers by default: a recording's tracks have errors correlated in time, and the
+                # innovation likelihood then prefers a soft membrane that follows them (README, "Which fit
+                # objective")
+                self.g_fit_objective = gui.add_dropdown("Objective", options=("held-out-markers", "innovations"),
+                                                        initial_value="held-out-markers")
                 self.g_undo = gui.add_button("Undo fit", disabled=True)
+                self.g_apply_fit = gui.add_button("Apply the fit anyway", disabled=True,
+                                                  hint="a fit that predicts held-out markers worse than its start is "
+                                                       "not applied unless you apply it")
                 self.g_fit_status = gui.add_markdown("")
         self.g_fit.on_click(_reported(self, self._on_fit))
         self.g_undo.on_click(_reported(self, self._on_undo))
+        self.g_apply_fit.on_click(_reported(self, self._on_apply_fit))
         for h in (self.g_M, self.g_N, self.g_mu, self.g_d, self.g_rho, self.g_omega, self.g_ntp, self.g_nte, self.g_sw,
                   self.g_sv, self.g_st, self.g_method, self.g_nmeas, self.g_seed):
             h.on_update(_reported(self, self._on_model_change))
@@ -517,20 +524,27 @@ class MembraneApp:
             self.g_left = gui.add_image(blank, label="left", format="jpeg", jpeg_quality=85)
             self.g_right = gui.add_image(blank, label="right", format="jpeg", jpeg_quality=85)
         with gui.add_folder("Plots"):
-            seconds = {"x": uplot.Scale(time=False)}          # the x axis in seconds, not clock times
-            self.g_plot = gui.add_uplot(self._plot_data(), self._plot_series(), title="deflection [mm]", aspect=1.6,
-                                        scales=seconds, bands=(uplot.Band(series=(2, 3), fill="rgba(0,0,255,0.12)"),))
-            self.g_err = gui.add_uplot(self._err_data(), (uplot.Series(label="t [s]"),
-                                                          uplot.Series(label="|prior - reference|", stroke="red", width=1)),
-                                       title="error [mm]", aspect=2.2, scales=seconds)
-            self.g_freq = gui.add_uplot(self._freq_data(), self._freq_series(), title="excitation frequency [Hz]",
-                                        aspect=2.2, scales=seconds, bands=(uplot.Band(series=(2, 3),
-                                                                                        fill="rgba(128,0,128,0.15)"),))
-            self.g_nis = gui.add_uplot(self._nis_data(), (
+            # the x axis in seconds (not clock times) and the y range from the data that exist: uPlot
+            # cannot range a series that is NaN throughout (no B pinned, no respiratory series), and
+            # then draws no line at all
+            data = self._plot_data()
+            self.g_plot = gui.add_uplot(data, self._plot_series(), title="deflection [mm]", aspect=1.6,
+                                        scales=_scales(data), bands=(uplot.Band(series=(2, 3),
+                                                                                fill="rgba(0,0,255,0.12)"),))
+            data = self._err_data()
+            self.g_err = gui.add_uplot(data, (uplot.Series(label="t [s]"),
+                                              uplot.Series(label="|prior - reference|", stroke="red", width=1)),
+                                       title="error [mm]", aspect=2.2, scales=_scales(data))
+            data = self._freq_data()
+            self.g_freq = gui.add_uplot(data, self._freq_series(), title="excitation frequency [Hz]",
+                                        aspect=2.2, scales=_scales(data), bands=(uplot.Band(series=(2, 3),
+                                                                                            fill="rgba(128,0,128,0.15)"),))
+            data = self._nis_data()
+            self.g_nis = gui.add_uplot(data, (
                 uplot.Series(label="t [s]"), uplot.Series(label="NIS / m", stroke="black", width=1),
                 uplot.Series(label="chi2 2.5 %", stroke="rgba(0,128,0,0.4)", width=1),
                 uplot.Series(label="chi2 97.5 %", stroke="rgba(0,128,0,0.4)", width=1)),
-                title="innovations: NIS per measurement, and its 95 % band", aspect=2.2, scales=seconds,
+                title="innovations: NIS per measurement, and its 95 % band", aspect=2.2, scales=_scales(data),
                 bands=(uplot.Band(series=(3, 2), fill="rgba(0,128,0,0.12)"),))
             self.g_metrics = gui.add_markdown(self._metrics_md())
 
@@ -567,6 +581,13 @@ class MembraneApp:
             return
         self.g_status.content = "fitting ..."
         threading.Thread(target=self._watch_progress, daemon=True).start()
+
+    def _on_apply_fit(self, event) -> None:
+        self._fitting = True
+        if not self.s.apply_pending_fit():
+            self._fitting = False
+        self.g_apply_fit.disabled = True
+        self.g_undo.disabled = self.s.previous_model is None
 
     def _on_undo(self, event) -> None:
         self._fitting = True            # the widgets follow the restored model when it is installed (set
@@ -687,8 +708,11 @@ class MembraneApp:
         if getattr(self, "_fitting", False):
             self._fitting = False
             self._sync_widgets()
-            self.g_fit_status.content = self.s.fit_status if self.s.previous_model is not None else "previous values restored"
+            pending = self.s.pending_fit is not None
+            self.g_fit_status.content = (self.s.fit_status if (self.s.previous_model is not None or pending)
+                                         else "previous values restored")
             self.g_undo.disabled = self.s.previous_model is None
+            self.g_apply_fit.disabled = not pending
         p, sel = self.s.model, self.s.selection
         self.g_status.content = (f"model ready (run {generation}): M={p.M}, N={p.N}, method {p.method}, "
                                  f"{sel.n_measurement} measurement points")
@@ -793,11 +817,11 @@ class MembraneApp:
         return (d.t, np.abs(d.prior - ref))
 
     def _refresh_plots(self) -> None:
-        self.g_plot.data = self._plot_data()
-        self.g_err.data = self._err_data()
-        self.g_freq.data = self._freq_data()
+        _set_plot(self.g_plot, self._plot_data())
+        _set_plot(self.g_err, self._err_data())
+        _set_plot(self.g_freq, self._freq_data())
         if hasattr(self, "g_nis"):
-            self.g_nis.data = self._nis_data()
+            _set_plot(self.g_nis, self._nis_data())
         self._plot_frame = self.frame
 
     def _metrics_md(self) -> str:
@@ -977,3 +1001,29 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: M
     except KeyboardInterrupt:
         server.stop()
     return server, app
+
+
+def _y_range(data) -> tuple[float, float]:
+    """The y range of a plot's series (data[1:]) from their finite values, padded by 5 %."""
+    ys = [np.asarray(d, dtype=np.float64) for d in data[1:]]
+    finite = [y[np.isfinite(y)] for y in ys]
+    finite = [f for f in finite if f.size]
+    if not finite:
+        return -1.0, 1.0
+    lo, hi = min(float(f.min()) for f in finite), max(float(f.max()) for f in finite)
+    pad = 0.05 * (hi - lo) if hi > lo else max(abs(hi), 1.0) * 0.05
+    return lo - pad, hi + pad
+
+
+def _scales(data) -> dict:
+    """x in seconds; y fixed to the range of the data that exist (see :func:`_y_range`)."""
+    return {"x": uplot.Scale(time=False), "y": uplot.Scale(auto=False, range=_y_range(data))}
+
+
+def _set_plot(handle, data) -> None:
+    """New data for a plot, and its y range when that moved (a new message only then)."""
+    rng = _y_range(data)
+    old = handle.scales["y"].get("range") if handle.scales and "y" in handle.scales else None
+    if old is None or not np.allclose(old, rng, rtol=1e-6, atol=1e-9):
+        handle.scales = _scales(data)
+    handle.data = data

@@ -131,18 +131,29 @@ def test_fit_installs_the_fitted_model_and_undo_restores_the_previous(session):
 
     session.set_model(ModelParams(), Selection(n_measurement=24), wait=True)
     before = session.model
+    err0 = session.current.metrics.held_out.mean
     heard = []
     session.listeners.append(lambda gen, err: heard.append(err))
     try:
-        session.fit(free=("sigma_w", "sigma_v_mm"), max_evaluations=40, wait=True)
+        session.fit(free=("sigma_w", "sigma_v_mm"), objective="innovations", max_evaluations=40, wait=True)
     finally:
         session.listeners.pop()
     assert heard == [None]
     res = session.last_fit
+    before_err, after_err = session.fit_comparison
+    assert before_err == pytest.approx(err0)
+    if after_err > before_err:
+        # a fit that predicts held-out markers worse than its start is shown, not applied ...
+        assert session.model == before and session.pending_fit is not None and "not applied" in session.fit_status
+        assert session.pending_fit.metrics.held_out.mean == pytest.approx(after_err)
+        assert session.apply_pending_fit() and session.pending_fit is None     # ... unless the user applies it
+        assert not session.apply_pending_fit()
+    else:
+        assert session.pending_fit is None and "fitted in" in session.fit_status
+    assert session.current.metrics.held_out.mean == pytest.approx(after_err)
     assert session.model.sigma_v_mm == pytest.approx(res.values["sigma_v_mm"])
     assert session.model.sigma_w == pytest.approx(res.values["sigma_w"])
     assert session.model.frequency == before.frequency and session.previous_model == before
-    assert "fitted in" in session.fit_status
     # the fit is at least as likely as where it started (both computed afresh here)
     cfg = session.current.config
     start = cfg.replace(frequency="fixed", acquire_s=None, sigma_w=before.sigma_w, sigma_v_mm=before.sigma_v_mm,

@@ -37,6 +37,35 @@ def _wait(cond, timeout=30.0, what="condition"):
     raise AssertionError(f"timed out waiting for {what() if callable(what) else what}")
 
 
+#: Per uPlot canvas: its title and its count of pixels by colour class (the lines' strokes).
+_PLOT_PIXELS_JS = """() => Array.from(document.querySelectorAll('.uplot')).map(u => {
+  const title = (u.querySelector('.u-title') || {}).textContent || '';
+  const c = u.querySelector('canvas'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  const n = {blue: 0, red: 0, purple: 0, black: 0};
+  for (let i = 0; i < d.length; i += 4) { const r = d[i], g = d[i + 1], b = d[i + 2]; if (d[i + 3] < 50) continue;
+    if (b > 150 && r < 100 && g < 100) n.blue++; else if (r > 150 && g < 100 && b < 100) n.red++;
+    else if (r > 100 && b > 100 && g < 80) n.purple++; else if (r < 60 && g < 60 && b < 60) n.black++; }
+  return [title, n]; })"""
+
+
+def _plots_draw_their_lines(page, what: str) -> None:
+    """Each plot's canvas holds pixels of a line that must be there: the prior (blue) in the
+    deflection plot, the error (red), the cardiac frequency (purple), the NIS (black)."""
+    need = {"deflection [mm]": "blue", "error [mm]": "red", "excitation frequency [Hz]": "purple",
+            "innovations": "black"}
+
+    def missing():
+        got = dict(page.evaluate(_PLOT_PIXELS_JS))
+        out = []
+        for title, colour in need.items():
+            counts = next((v for k, v in got.items() if k.startswith(title)), None)
+            if counts is None or counts[colour] < 50:
+                out.append(f"{title}: {counts}")
+        return out
+
+    _wait(lambda: not missing(), timeout=30, what=lambda: f"the plots' lines ({what}): {missing()}")
+
+
 @pytest.fixture(scope="module")
 def app_server(short_recording, tmp_path_factory):
     from app.viewer import serve
@@ -67,6 +96,7 @@ def test_app_in_chromium(app_server):
         for label in ("Playback", "Model", "M (radial modes)", "Excitation method", "Plots"):
             page.get_by_text(label, exact=True).first.wait_for(timeout=30000)
         page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
+        _plots_draw_their_lines(page, "on opening")
         # a model change re-runs the estimator and the page shows the new model
         before = app.s.current.metrics.held_out.mean
         assert app.s.model.N == 2                      # the default (the paper's is 3)
@@ -76,6 +106,8 @@ def test_app_in_chromium(app_server):
         _wait(lambda: app.s.model.N == 1 and not app.s.busy, what="the re-run with N = 1")
         page.get_by_text("M=3, N=1", exact=False).first.wait_for(timeout=30000)
         other.get_by_text("M=3, N=1", exact=False).first.wait_for(timeout=30000)  # the other tab sees it too
+        _plots_draw_their_lines(page, "after a model change")
+        _plots_draw_their_lines(other, "in the other tab")
         assert app.s.current.config.n_ef == 9
         assert app.s.current.metrics.held_out.mean != before
         # scrubbing: type a frame number
@@ -185,6 +217,9 @@ def test_app_in_chromium(app_server):
         _wait(lambda: not app.s.busy and app.s.last_fit is not None, timeout=120, what="the fit installed")
         fitted = app.s.last_fit.values
         assert app.s.model.sigma_v_mm == fitted["sigma_v_mm"] and app.s.model != before_fit
+        err_before, err_after = app.s.fit_comparison     # the default objective (held-out markers) helped
+        assert err_after <= err_before and app.s.current.metrics.held_out.mean == err_after
+        page.get_by_text("before,", exact=False).first.wait_for(timeout=30000)   # both shown in the panel
         assert float(app.g_sv.value) == fitted["sigma_v_mm"]
         page.get_by_text("Undo fit", exact=True).first.click()
         _wait(lambda: app.s.model == before_fit and not app.s.busy, timeout=120, what="the previous model back")
@@ -204,6 +239,7 @@ def test_app_in_chromium(app_server):
               what="B's prediction in the plot")
         assert app.b_model.model.N == 1 and app.pc["b_predicted"].points.shape[0] == app.s.n_markers
         assert not np.allclose(app.s.current.run.prior_mm, b_run.prior_mm)
+        _plots_draw_their_lines(page, "with B pinned")
         page.screenshot(path=str(ARTIFACTS / "app-ab.png"))
         # an invalid combination: more modes than the collocation points allow
         box = page.get_by_label("N (angular order)")

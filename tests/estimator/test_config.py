@@ -43,11 +43,32 @@ def test_bad_markers_name_themselves():
 
 
 def test_too_few_collocation_points_is_found_before_any_matrix():
-    """M = N = 300 has 180,300 eigenfunctions: the count is checked in the config, at once."""
+    """Too few collocation points, and orders no filter could hold (M = N = 300 has 180,300
+    eigenfunctions), are refused in the config, at once."""
     with pytest.raises(ValueError, match="at least 21 collocation points"):
         _paper(n=40, n_meas=12)
-    with pytest.raises(ValueError, match="needs at least 180300 collocation points"):
+    with pytest.raises(ValueError, match="M = 300 is beyond the largest supported 12"):
         _paper(M=300, N=300)
+    with pytest.raises(ValueError, match="needs at least 200 collocation points"):
+        _paper(M=8, N=12)
+
+
+def test_numbers_and_orders_outside_the_finite_range_are_refused():
+    """Where the squares and products of the filter would overflow float64, or the state would
+    not fit: a clear error naming the parameter (no OverflowError, no MemoryError)."""
+    from estimator import ModelParams
+
+    for name in ("sigma_w", "sigma_v_mm", "sigma_theta", "sigma_omega", "sigma_omega_rate", "mu", "d", "rho"):
+        with pytest.raises(ValueError, match=name):
+            ModelParams(**{name: 1e300})
+    with pytest.raises(ValueError, match="n_tp = 100000 is beyond"):
+        ModelParams(n_tp=100000)
+    with pytest.raises(ValueError, match=r"about \d+ states: its covariance alone is"):
+        ModelParams(M=12, N=12, n_tp=40, n_te=3)
+    import numpy as np
+
+    big = ModelParams(sigma_w=1e9, sigma_v_mm=1e6, sigma_theta=1e9, mu=1e12, rho=1e12)   # the limits themselves
+    assert np.isfinite(big.sigma_w ** 2 * big.mu ** 2)
 
 
 def test_model_params_are_the_config_fields_and_the_preset():
