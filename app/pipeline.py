@@ -231,9 +231,9 @@ def structure_policy(model: ModelParams, *, rimless: bool, rest_offsets: bool | 
     return model.replace(**changes) if changes else model
 
 
-def read_params(path) -> ModelParams:
-    """Model parameters from a JSON file (what ``membrane fit --params-out`` writes: the model
-    under ``"params"``, or the parameters at the top level); a clear error for anything else."""
+def params_mapping(path):
+    """The parameters mapping of a JSON file (what ``membrane fit --params-out`` writes: the model
+    under ``"params"``, or the parameters at the top level); a clear error when it is not JSON."""
     import json
 
     from pathlib import Path
@@ -249,12 +249,19 @@ def read_params(path) -> ModelParams:
         raise ValueError(f"{p}: nested too deeply to be a parameters file") from None
     if isinstance(data, dict) and isinstance(data.get("params"), dict):
         data = data["params"]
+    return data
+
+
+def read_params(path) -> ModelParams:
+    """Membrane-model parameters from a JSON file (:func:`params_mapping`); a clear error for
+    anything else, a point model included."""
     from estimator.points import is_point_params
 
+    data = params_mapping(path)
     if is_point_params(data):
-        raise ValueError(f"{p} holds a point model (membrane fit of tracks without a rim); it runs on tracks files "
+        raise ValueError(f"{path} holds a point model (membrane fit of tracks without a rim); it runs on tracks files "
                          "with membrane run / evaluate, not as a membrane model")
-    return ModelParams.from_mapping(data, source=str(p))
+    return ModelParams.from_mapping(data, source=str(path))
 
 
 def smoothed_run(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, log=print):

@@ -10,9 +10,6 @@ the markers' mean positions (the projections of the 3-D predictions).
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 
 from estimator.points import PointModel, is_point_params, run_points
@@ -23,20 +20,12 @@ __all__ = ["read_point_params", "run_point_tracks", "point_results", "membrane_p
 
 def read_point_params(path) -> PointModel | None:
     """The point model of a parameters file, or None when the file holds a membrane model."""
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"{p}: no such parameters file")
-    try:
-        data = json.loads(p.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{p}: not valid JSON ({e})") from None
-    except RecursionError:
-        raise ValueError(f"{p}: nested too deeply to be a parameters file") from None
-    if isinstance(data, dict) and isinstance(data.get("params"), dict):
-        data = data["params"]
+    from .pipeline import params_mapping
+
+    data = params_mapping(path)
     if not is_point_params(data):
         return None
-    return PointModel.from_mapping(data, source=str(p))
+    return PointModel.from_mapping(data, source=str(path))
 
 
 def point_results(model: PointModel, run, tracks: Tracks) -> Results:
