@@ -1,14 +1,39 @@
 """The headless pipeline, the evaluation, the app session, the viewer and the ``membrane`` command.
 
 - :mod:`app.pipeline`: runs over tracks and recordings (one frame loop), results files;
-- :mod:`app.evaluation`: metrics, baselines and the report of ``membrane evaluate``;
+- :mod:`app.points`: the point model (tracks without a rim) in the pipeline;
+- :mod:`app.evaluation`: metrics, 3-D errors, baselines and the report of ``membrane evaluate``;
 - :mod:`app.session`: the app's headless state (cached tracking, background re-runs);
-- :mod:`app.viewer`: the viser app (the only module that imports viser);
+- :mod:`app.viewer`, :mod:`app.export`, :mod:`app.load`: the viser app, its playback export and a
+  websocket load generator (the modules that import viser);
+- :mod:`app.sweep`: sweeps on Dask;
 - :mod:`app.cli`: the ``membrane`` command; :mod:`app.sample`: the sample recording.
+
+The package's names are imported on first use (the command starts without them).
 """
 
-from .pipeline import MarkerGeometry, RunResult, run_recording, run_tracks, track_only
-from .session import FrameView, Selection, Session
+from __future__ import annotations
 
-__all__ = ["FrameView", "MarkerGeometry", "RunResult", "Selection", "Session", "run_recording", "run_tracks",
-           "track_only"]
+import importlib
+
+#: Where each public name lives; imported on first use, so that ``import app`` (and the
+#: ``membrane`` command's start) does not load every submodule and its dependencies.
+_WHERE = {
+    "FrameView": "session", "MarkerGeometry": "pipeline", "RunResult": "pipeline", "Selection": "session",
+    "Session": "session", "run_recording": "pipeline", "run_tracks": "pipeline", "track_only": "pipeline",
+}
+
+__all__ = ["FrameView", "MarkerGeometry", "RunResult", "Selection", "Session", "run_recording", "run_tracks", "track_only"]
+
+
+def __getattr__(name: str):
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))

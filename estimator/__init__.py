@@ -1,33 +1,59 @@
 """Model-based motion estimation of a circular elastic membrane (Bader et al., Sections III-IV).
 
-numpy and scipy only; knows nothing of images or browsers. The modules, in the order the
-model is built:
+numpy and scipy (and numba for the compiled kernel); knows nothing of images or browsers. The
+modules, in the order the model is built:
 
-- :mod:`estimator.config`: the model's parameters and a run's configuration;
+- :mod:`estimator.config`: the model's parameters, their bounds, and a run's configuration;
 - :mod:`estimator.model`: Bessel eigenmodes, excitation shapes, collocation (Eqs. (5)-(14));
 - :mod:`estimator.excitation`: the Fourier series of the excitation and its setpoint fit;
 - :mod:`estimator.frequency`: excitation frequencies from measurements;
 - :mod:`estimator.dynamics`: the exact discretisation of the joined linear system;
 - :mod:`estimator.kalman`: the Kalman filter's steps;
+- :mod:`estimator.kernel`: the compiled (numba) structured filter kernel and whole-run loop;
 - :mod:`estimator.estimator`: the paper's ``update`` / ``estimate`` estimator;
-- :mod:`estimator.run`: a whole run over the frames of a recording or tracks.
+- :mod:`estimator.health`: the health monitor of a run (NIS, finiteness, runaway estimates);
+- :mod:`estimator.horizon`: the horizon rule, ``locked`` and the fallback while not locked;
+- :mod:`estimator.run`: a whole run over the frames of a recording or tracks;
+- :mod:`estimator.smoother`: the RTS smoother over a run;
+- :mod:`estimator.identify`: maximum-likelihood fits, standard errors, order selection;
+- :mod:`estimator.simulate`: exact samples of the filter's own model (identification tests);
+- :mod:`estimator.points`, :mod:`estimator.points_fit`: the point model of tracks without a rim
+  (3-D positions) and its identification.
+
+The package's names are imported on first use.
 """
 
-from .config import (FREQUENCY_MODES, METHODS, PAPER_N_MEASUREMENT, PRESETS, MembraneConfig, ModelParams, choose_measurement_markers,
-                     preset, select_measurement)
-from .dynamics import MembraneDynamics, van_loan
-from .estimator import MembraneEstimator, StepReport, modal_std
-from .excitation import SlidingFourierFit, coefficients_to_state, fourier_design, oscillator_bank, state_to_coefficients
-from .frequency import Fundamentals, dominant_omega, find_fundamentals
-from .model import (EXCITATION_SHAPES, CollocationSystem, ModalBasis, bessel_zeros, collocation_system, disk_mesh,
-                    excitation_shapes)
-from .run import FilterRecorder, FilterRun, ahead_predictions, deflection_series, lead_source_frames, point_rows, run_filter
+from __future__ import annotations
 
-__all__ = [
-    "EXCITATION_SHAPES", "FREQUENCY_MODES", "METHODS", "PAPER_N_MEASUREMENT", "PRESETS", "CollocationSystem", "FilterRecorder",
-    "FilterRun", "MembraneConfig", "MembraneDynamics", "MembraneEstimator", "ModalBasis", "ModelParams",
-    "SlidingFourierFit", "StepReport", "ahead_predictions", "bessel_zeros", "choose_measurement_markers",
-    "coefficients_to_state", "collocation_system", "deflection_series", "point_rows", "disk_mesh", "dominant_omega",
-    "excitation_shapes", "find_fundamentals", "Fundamentals", "fourier_design", "lead_source_frames", "modal_std", "oscillator_bank", "preset",
-    "run_filter", "select_measurement", "state_to_coefficients", "van_loan",
-]
+import importlib
+
+#: Where each public name lives; imported on first use, so that ``import estimator`` (and the
+#: ``membrane`` command's start) does not load every submodule and its dependencies.
+_WHERE = {
+    "CollocationSystem": "model", "EXCITATION_SHAPES": "config", "FREQUENCY_MODES": "config", "FilterRecorder": "run",
+    "FilterRun": "run", "Fundamentals": "frequency", "METHODS": "config", "MembraneConfig": "config",
+    "MembraneDynamics": "dynamics", "MembraneEstimator": "estimator", "ModalBasis": "model", "ModelParams": "config",
+    "PAPER_N_MEASUREMENT": "config", "PRESETS": "config", "SlidingFourierFit": "excitation",
+    "StepReport": "estimator", "ahead_predictions": "run", "bessel_zeros": "model",
+    "choose_measurement_markers": "config", "coefficients_to_state": "excitation", "collocation_system": "model",
+    "deflection_series": "run", "disk_mesh": "model", "dominant_omega": "frequency", "excitation_shapes": "model",
+    "find_fundamentals": "frequency", "fourier_design": "excitation", "lead_source_frames": "run",
+    "modal_std": "estimator", "oscillator_bank": "excitation", "point_rows": "run", "preset": "config",
+    "run_filter": "run", "select_measurement": "config", "state_to_coefficients": "excitation",
+    "van_loan": "dynamics",
+}
+
+__all__ = ["CollocationSystem", "EXCITATION_SHAPES", "FREQUENCY_MODES", "FilterRecorder", "FilterRun", "Fundamentals", "METHODS", "MembraneConfig", "MembraneDynamics", "MembraneEstimator", "ModalBasis", "ModelParams", "PAPER_N_MEASUREMENT", "PRESETS", "SlidingFourierFit", "StepReport", "ahead_predictions", "bessel_zeros", "choose_measurement_markers", "coefficients_to_state", "collocation_system", "deflection_series", "disk_mesh", "dominant_omega", "excitation_shapes", "find_fundamentals", "fourier_design", "lead_source_frames", "modal_std", "oscillator_bank", "point_rows", "preset", "run_filter", "select_measurement", "state_to_coefficients", "van_loan"]
+
+
+def __getattr__(name: str):
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))

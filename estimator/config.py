@@ -24,7 +24,6 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .model import EXCITATION_SHAPES
 
 __all__ = ["ModelParams", "MembraneConfig", "METHODS", "FREQUENCY_MODES", "PRESETS", "PAPER_N_MEASUREMENT", "preset",
            "choose_measurement_markers", "select_measurement"]
@@ -46,6 +45,8 @@ def _is_number(v) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+#: The spatial excitation functions (:func:`estimator.model.excitation_shapes`).
+EXCITATION_SHAPES = ("uniform", "modes")
 #: Largest values of the model's numbers: beyond them squares and products in the filter
 #: (variances, ``mu k^2``, force noise ``sigma_w mu k^2``) leave float64's range or lose all
 #: precision; nothing physical is near them (mm and s units).

@@ -51,7 +51,7 @@ __all__ = [
     "EXCITATION_SHAPES",
 ]
 
-EXCITATION_SHAPES = ("uniform", "modes")
+from .config import EXCITATION_SHAPES  # noqa: E402 (the one definition; config needs no scipy)
 
 
 def bessel_zeros(N: int, M: int) -> np.ndarray:

@@ -5,11 +5,32 @@ A package beside :mod:`vision`, not part of it: P1 finite-element physics
 :mod:`simulator.scene`), ray-cast rendering through OpenCV's camera model
 (:mod:`simulator.render`) and the recording writer (:mod:`simulator.simulate`). It writes the
 recording format of :mod:`formats` and ``calibration.yaml`` through :mod:`vision.calibration`.
+The package's names are imported on first use.
 """
 
-from .physics import FemMesh, MembraneFem, disk_fem_mesh
-from .scene import ROBUSTNESS_MATRIX, SIM_PRESETS, SimPreset, sim_preset
-from .simulate import RENDER_SUPERSAMPLING, build_scene, marker_visibility, run_physics, simulate_recording
+from __future__ import annotations
 
-__all__ = ["FemMesh", "MembraneFem", "RENDER_SUPERSAMPLING", "ROBUSTNESS_MATRIX", "SIM_PRESETS", "SimPreset", "build_scene",
-           "disk_fem_mesh", "marker_visibility", "run_physics", "sim_preset", "simulate_recording"]
+import importlib
+
+#: Where each public name lives (imported on first use: the command starts without scipy).
+_WHERE = {
+    "FemMesh": "physics", "MembraneFem": "physics", "RENDER_SUPERSAMPLING": "simulate", "ROBUSTNESS_MATRIX": "scene",
+    "SIM_PRESETS": "scene", "SimPreset": "scene", "build_scene": "simulate", "disk_fem_mesh": "physics",
+    "marker_visibility": "simulate", "run_physics": "simulate", "sim_preset": "scene",
+    "simulate_recording": "simulate",
+}
+
+__all__ = ["FemMesh", "MembraneFem", "RENDER_SUPERSAMPLING", "ROBUSTNESS_MATRIX", "SIM_PRESETS", "SimPreset", "build_scene", "disk_fem_mesh", "marker_visibility", "run_physics", "sim_preset", "simulate_recording"]
+
+
+def __getattr__(name: str):
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))
