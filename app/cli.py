@@ -490,8 +490,17 @@ def _cmd_track(args) -> int:
 def _cmd_simulate(args) -> int:
     from simulator import simulate_recording
 
+    if not (math.isfinite(args.seconds) and 0 < args.seconds <= MAX_SIMULATE_S):
+        raise ValueError(f"--seconds {args.seconds:g}: a simulated recording lasts more than 0 and at most "
+                         f"{MAX_SIMULATE_S:g} s (an hour of 72 fps stereo PNGs is about 13 GB and hours of rendering)")
+    check_output(args.out, "--out", folder=True)
+
     simulate_recording(args.out, preset_name=args.preset, seconds=args.seconds, seed=args.seed, workers=args.workers)
     return 0
+
+
+#: The longest recording ``membrane simulate`` makes, s.
+MAX_SIMULATE_S = 3600.0
 
 
 def _cmd_evaluate(args) -> int:
@@ -841,17 +850,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C: every atomic write under way removes its
+    partial file (the previous file stays), and the command ends with 143."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def main(argv=None) -> int:
+    import signal
+    import threading
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return args.func(args)
     except (ValueError, OSError) as e:
         print(f"membrane {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except Terminated:
+        print(f"membrane {args.command}: terminated (SIGTERM); partial files removed", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"membrane {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -604,8 +604,15 @@ class MembraneApp:
         folder the app was started in)."""
         every = int(self.g_export_every.value)
         client = getattr(event, "client", None)
+        lock = self.__dict__.setdefault("_export_lock", threading.Lock())
+        if not lock.acquire(blocking=False):             # one export at a time per server
+            raise ValueError("an export is already running on this server; wait for it to finish")
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = Path(self.export_root) / f"{Path(self.s.recording.path).name}-{stamp}"
+        n = 1
+        while out.exists():
+            n += 1
+            out = Path(self.export_root) / f"{Path(self.s.recording.path).name}-{stamp}-{n}"
         self.g_export_status.content = f"exporting every {every}th frame to `{out}` ..."
 
         def work():
@@ -617,6 +624,12 @@ class MembraneApp:
             except Exception as e:  # noqa: BLE001 - reported in the panel, the app keeps serving
                 self.g_export_status.content = f"**export failed:** {type(e).__name__}: {e}"
                 return
+            finally:
+                lock.release()
+            removed = _prune_exports(Path(self.export_root), Path(self.s.recording.path).name, keep=MAX_EXPORTS)
+            if removed:
+                self.s.log(f"removed {removed} older export(s) from {self.export_root} (the newest {MAX_EXPORTS} are "
+                           "kept)")
             self.last_export = res
             self.g_export_status.content = (f"exported {res['frames']} frames ({res['bytes'] / 1e6:.1f} MB) to "
                                             f"`{res['paths']['html']}` (opens offline) and `{res['paths']['viser']}`")
@@ -1027,3 +1040,22 @@ def _set_plot(handle, data) -> None:
     if old is None or not np.allclose(old, rng, rtol=1e-6, atol=1e-9):
         handle.scales = _scales(data)
     handle.data = data
+
+
+#: Exports of a recording the app keeps in its export folder (older ones are removed).
+MAX_EXPORTS = 5
+
+
+def _prune_exports(root: Path, name: str, *, keep: int) -> int:
+    """Remove all but the ``keep`` newest export folders of recording ``name`` under ``root``
+    (only folders the app made: ``NAME-YYYYmmdd-HHMMSS[-n]`` holding an ``index.html``)."""
+    import re
+    import shutil
+
+    pattern = re.compile(re.escape(name) + r"-\d{8}-\d{6}(-\d+)?$")
+    mine = sorted((p for p in root.glob(f"{name}-*") if p.is_dir() and pattern.match(p.name)
+                   and (p / "index.html").is_file()), key=lambda p: p.stat().st_mtime)
+    old = mine[:-keep] if keep > 0 else mine
+    for p in old:
+        shutil.rmtree(p, ignore_errors=True)
+    return len(old)

@@ -366,3 +366,35 @@ def test_a_respiratory_series_with_an_acquisition_runs(tmp_path, capsys):
     assert main(["run", str(tmp_path / "T.npz"), "--out", str(tmp_path / "r.npz"), "--n-tr", "2", "--acquire-s",
                  "off"]) == 2
     assert "--omega-resp-hz" in capsys.readouterr().err
+
+
+def test_sigterm_during_a_write_removes_the_partial_file(tmp_path):
+    """SIGTERM while a command writes: the temporary file goes, the previous file stays, exit 143."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    target = tmp_path / "out.bin"
+    target.write_bytes(b"previous")
+    code = f"""
+import sys, time
+from app import cli
+def slow(args):
+    from formats.npz import _atomic
+    _atomic({str(target)!r}, lambda f: (f.write(b"x" * 1_000_000), f.flush(), time.sleep(60)))
+    return 0
+cli._cmd_simulate = slow
+sys.exit(cli.main(["simulate", "--out", {str(tmp_path / "rec")!r}, "--seconds", "1"]))
+"""
+    proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not list(tmp_path.glob(".out.bin.*.partial")):
+        assert time.time() - t0 < 30 and proc.poll() is None, "the write never started"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 143, err
+    assert "terminated" in err and "Traceback" not in err
+    assert not list(tmp_path.glob("*.partial")) and not list(tmp_path.glob(".*.partial"))
+    assert target.read_bytes() == b"previous"

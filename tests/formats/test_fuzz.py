@@ -136,3 +136,30 @@ def test_cli_options_give_a_result_or_a_clear_error(small_tracks, tmp_path, opts
 
         res = load_results(tmp_path / "r.npz")
         assert np.isfinite(res.posterior_mm).all()
+
+
+_FIT_OPTIONS = _OPTIONS[:-1] + ["--train-until", "--objective", "--model", "--fit-horizons", "--free"]
+_FIT_VALUES = st.one_of(_OPTION_VALUES, st.sampled_from(["innovations", "held-out-markers", "ahead", "points",
+                                                         "membrane", "mu,d", "sigma_v_mm", "bogus"]))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(command=st.sampled_from(["evaluate", "fit"]),
+       opts=st.lists(st.tuples(st.sampled_from(_FIT_OPTIONS), _FIT_VALUES), max_size=3))
+def test_evaluate_and_fit_options_give_a_result_or_a_clear_error(small_tracks, tmp_path, command, opts, capsys):
+    """Issue 25: options drawn across their declared range and outside it, on evaluate and fit:
+    a result or a clear error, never a traceback."""
+    from app.cli import main
+
+    argv = ([command, str(small_tracks), "--report", str(tmp_path / "rep"), "--skip", "0"] if command == "evaluate"
+            else [command, str(small_tracks), "--params-out", str(tmp_path / "p.json"), "--max-evaluations", "2"])
+    for k, v in opts:
+        argv += [k, v]
+    try:
+        code = main(argv)
+    except SystemExit as e:
+        code = e.code
+    err = capsys.readouterr().err
+    assert code in (0, 2), (argv, err)
+    if code == 2:
+        assert "error" in err and "Traceback" not in err, (argv, err)
