@@ -4,7 +4,7 @@
 
 The simulator's FEM membrane at the marker centres (the truth), half the markers hidden at
 random, run with the defaults but no frequency (the cardiac fundamental is found in the first
-6 s, starting from 0.9 Hz). Scored 0.5 s ahead at held-out markers after 3 s: the filter's own
+6 s, starting from 0.9 Hz). Scored 0.5 s and 0.1 s ahead at held-out markers after 3 s: the filter's own
 predictions ("before": the fallback of estimator.horizon.safe_ahead switched off) and the
 results' ahead_mm ("after").
 """
@@ -39,7 +39,7 @@ def case(preset: str, seconds: float, seed: int) -> str:
                                                      omega=2 * np.pi * 0.9)
 
     def go():
-        return run_tracks(tracks, model, n_measurement=30, seed=0, horizons_s=(0.5,), smooth=False).results
+        return run_tracks(tracks, model, n_measurement=30, seed=0, horizons_s=(0.1, 0.5), smooth=False).results
 
     after = go()
     keep = run_module.safe_ahead
@@ -50,12 +50,13 @@ def case(preset: str, seconds: float, seed: int) -> str:
         run_module.safe_ahead = keep
     held, rows = ~after.is_measurement, t >= 3.0
 
-    def err(res):
-        e = np.abs(res.ahead_mm[0][rows][:, held] - defl[rows][:, held])
+    def err(res, h):
+        e = np.abs(res.ahead_mm[h][rows][:, held] - defl[rows][:, held])
         return f"{np.nanmax(e):.2f} / {np.nanmean(e):.3f}"
 
     unlocked = t[~after.locked]
-    return (f"| {preset}, {seconds:g} s, seed {seed} | {err(before)} | {err(after)} | "
+    return (f"| {preset}, {seconds:g} s, seed {seed} | {err(before, 1)} | {err(after, 1)} | {err(before, 0)} | "
+            f"{err(after, 0)} | "
             f"{'0-' + format(unlocked.max(), '.1f') + ' s' if unlocked.size else 'never'} | {np.abs(defl).max():.1f} |")
 
 
@@ -63,8 +64,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="paper:14:0,paper:20:1,drift:20:0,drift:20:2")
     args = ap.parse_args(argv)
-    print("| recording | before: max / mean (mm) | after: max / mean (mm) | not locked | largest deflection (mm) |")
-    print("| --- | ---: | ---: | ---: | ---: |")
+    print("| recording | 0.5 s before: max / mean (mm) | 0.5 s after | 0.1 s before | 0.1 s after | not locked | "
+          "largest deflection (mm) |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for c in args.cases.split(","):
         preset, seconds, seed = c.split(":")
         print(case(preset, float(seconds), int(seed)), flush=True)

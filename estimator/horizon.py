@@ -26,6 +26,10 @@ def lead_source_frames(t: np.ndarray, horizon_s: float) -> np.ndarray:
     return np.searchsorted(t, t - horizon_s + 1e-9, side="right") - 1
 
 
+#: Leads (in cardiac periods) below which a prediction from an unlocked frame is kept: the
+#: modes' motion extrapolated over a quarter of a period is better than the fallback (measured:
+#: benchmarks/locked_fallback.py, 0.1 s and 0.5 s ahead).
+SHORT_LEAD_PERIODS = 0.25
 #: Cardiac periods after a start, an excitation restart (an acquisition) or a re-initialisation
 #: during which the filter is not ``locked``: its oscillators are being learnt again.
 LOCK_PERIODS = 2.0
@@ -93,12 +97,15 @@ def provisional_period(t: np.ndarray, x: np.ndarray, band_hz=(0.6, 3.5)) -> floa
 
 
 def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: np.ndarray,
-               omega_hz: np.ndarray | None, horizons_s, reinit_times=(), known: np.ndarray | None = None) -> np.ndarray:
+               omega_hz: np.ndarray | None, horizons_s, reinit_times=(), known: np.ndarray | None = None,
+               guess_period: float = 1.0) -> np.ndarray:
     """The predictions ahead with a fallback where they were made from a frame that was not
     ``locked``: where the fundamental is ``known``, the posterior one whole number of cardiac
     periods before the predicted frame (the motion as it was, at the period found: never an
     excitation extrapolated before it is learnt); before it is known, or with less than a
-    period of the segment behind, the posterior held."""
+    period of the segment behind, the posterior held. Leads shorter than ``SHORT_LEAD_PERIODS``
+    of a period (``guess_period`` while none is known) keep the filter's prediction: over them it
+    extrapolates the modes' motion, which it has, more than the excitation, which it may not."""
     out = ahead.copy()
     horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
     starts = np.sort(np.asarray([r for r in reinit_times if r is not None], dtype=np.float64))
@@ -124,6 +131,8 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
             jk = j[k]
             src = jk
             T = period_at(jk)
+            if (t[k] - t[jk]) < SHORT_LEAD_PERIODS * (T if T is not None else guess_period):
+                continue        # a short lead: the filter's own extrapolation of the motion, not of the excitation
             if T is not None:
                 m = np.ceil((t[k] - t[jk]) / T - 1e-9)
                 tp = t[k] - m * T

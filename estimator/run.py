@@ -144,7 +144,8 @@ class FilterRecorder:
         t = np.asarray(t, dtype=np.float64)
         locked = locked_frames(t, est, self.omega)
         ahead = safe_ahead(t, ahead_predictions(est, t, self.states, horizons, omega_ref=self.omega_ref), self.post,
-                           locked, self.omega, horizons, est.reinit_times, frequency_known(t, est))
+                           locked, self.omega, horizons, est.reinit_times, frequency_known(t, est),
+                           2 * np.pi / est.config.omega)
         return FilterRun(config=est.config, t=t, prior_mm=self.prior,
                          prior_std_mm=self.prior_std, posterior_mm=self.post, posterior_std_mm=self.post_std,
                          horizons_s=horizons, locked=locked,
@@ -364,7 +365,7 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
     used[:, meas], rejected[:, meas] = used_m, rejected_m
     locked = locked_frames(t, est, omega)
     ahead = safe_ahead(t, ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), post, locked, omega,
-                       horizons_s, est.reinit_times, frequency_known(t, est))
+                       horizons_s, est.reinit_times, frequency_known(t, est), 2 * np.pi / cfg.omega)
     return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
                      ahead_mm=ahead, locked=locked, used=used,

@@ -42,21 +42,23 @@ def test_locked_windows_are_the_documented_ones():
 
 def test_fallback_is_the_motion_one_period_before():
     """Predictions made from unlocked frames are the posterior whole periods before the
-    predicted frame (closed form for a sampled sinusoid), locked ones are left as they are."""
+    predicted frame (closed form for a sampled sinusoid), locked ones are left as they are, and
+    so are leads under a quarter of a period (the filter's own extrapolation of the motion)."""
     t = np.arange(0, 10, 0.05)
-    f = 0.5
+    f = 1.0
     post = np.sin(2 * np.pi * f * t)[:, None] * np.array([1.0, 2.0])
-    ahead = np.full((1, t.size, 2), 99.0)
+    ahead = np.full((2, t.size, 2), 99.0)
     locked = t >= 6.0
-    out = safe_ahead(t, ahead, post, locked, np.full((t.size, 1), f), (0.5,))
+    out = safe_ahead(t, ahead, post, locked, np.full((t.size, 1), f), (0.5, 0.2))
     j = np.searchsorted(t, t - 0.5 + 1e-9, side="right") - 1
-    k = np.flatnonzero((j >= 0) & ~locked[np.maximum(j, 0)] & (t >= 2.0))
-    np.testing.assert_allclose(out[0, k], post[k], atol=1e-9)           # one period of 2 s back: the same phase
+    k = np.flatnonzero((j >= 0) & ~locked[np.maximum(j, 0)] & (t >= 1.0))
+    np.testing.assert_allclose(out[0, k], post[k], atol=1e-9)           # one period of 1 s back: the same phase
     kept = np.flatnonzero((j >= 0) & locked[np.maximum(j, 0)])
     assert (out[0, kept] == 99.0).all()
     # before a period of the motion exists: the posterior held
-    early = np.flatnonzero((j >= 0) & (t < 2.0))
+    early = np.flatnonzero((j >= 0) & (t < 1.0))
     np.testing.assert_allclose(out[0, early], post[j[early]], atol=1e-12)
+    assert (out[1] == 99.0).all()                                        # 0.2 s < a quarter period: kept
 
 
 def test_no_wild_predictions_on_perfect_tracks_without_a_frequency():
