@@ -14,7 +14,7 @@ The package's names are imported on first use (the command starts without them).
 
 from __future__ import annotations
 
-import importlib
+from formats.lazy import lazy_names
 
 #: Where each public name lives; imported on first use, so that ``import app`` (and the
 #: ``membrane`` command's start) does not load every submodule and its dependencies.
@@ -23,17 +23,9 @@ _WHERE = {
     "Session": "session", "run_recording": "pipeline", "run_tracks": "pipeline", "track_only": "pipeline",
 }
 
-__all__ = ["FrameView", "MarkerGeometry", "RunResult", "Selection", "Session", "run_recording", "run_tracks", "track_only"]
+__all__ = [
+    "FrameView", "MarkerGeometry", "RunResult", "Selection", "Session", "run_recording", "run_tracks",
+    "track_only"
+]
 
-
-def __getattr__(name: str):
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_WHERE))
+__getattr__, __dir__ = lazy_names(__name__, _WHERE)

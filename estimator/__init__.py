@@ -25,7 +25,7 @@ The package's names are imported on first use.
 
 from __future__ import annotations
 
-import importlib
+from formats.lazy import lazy_names
 
 #: Where each public name lives; imported on first use, so that ``import estimator`` (and the
 #: ``membrane`` command's start) does not load every submodule and its dependencies.
@@ -43,17 +43,14 @@ _WHERE = {
     "van_loan": "dynamics",
 }
 
-__all__ = ["CollocationSystem", "EXCITATION_SHAPES", "FREQUENCY_MODES", "FilterRecorder", "FilterRun", "Fundamentals", "METHODS", "MembraneConfig", "MembraneDynamics", "MembraneEstimator", "ModalBasis", "ModelParams", "PAPER_N_MEASUREMENT", "PRESETS", "SlidingFourierFit", "StepReport", "ahead_predictions", "bessel_zeros", "choose_measurement_markers", "coefficients_to_state", "collocation_system", "deflection_series", "disk_mesh", "dominant_omega", "excitation_shapes", "find_fundamentals", "fourier_design", "lead_source_frames", "modal_std", "oscillator_bank", "point_rows", "preset", "run_filter", "select_measurement", "state_to_coefficients", "van_loan"]
+__all__ = [
+    "CollocationSystem", "EXCITATION_SHAPES", "FREQUENCY_MODES", "FilterRecorder", "FilterRun",
+    "Fundamentals", "METHODS", "MembraneConfig", "MembraneDynamics", "MembraneEstimator", "ModalBasis",
+    "ModelParams", "PAPER_N_MEASUREMENT", "PRESETS", "SlidingFourierFit", "StepReport", "ahead_predictions",
+    "bessel_zeros", "choose_measurement_markers", "coefficients_to_state", "collocation_system",
+    "deflection_series", "disk_mesh", "dominant_omega", "excitation_shapes", "find_fundamentals",
+    "fourier_design", "lead_source_frames", "modal_std", "oscillator_bank", "point_rows", "preset",
+    "run_filter", "select_measurement", "state_to_coefficients", "van_loan"
+]
 
-
-def __getattr__(name: str):
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_WHERE))
+__getattr__, __dir__ = lazy_names(__name__, _WHERE)

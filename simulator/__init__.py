@@ -10,7 +10,7 @@ The package's names are imported on first use.
 
 from __future__ import annotations
 
-import importlib
+from formats.lazy import lazy_names
 
 #: Where each public name lives (imported on first use: the command starts without scipy).
 _WHERE = {
@@ -20,17 +20,9 @@ _WHERE = {
     "simulate_recording": "simulate",
 }
 
-__all__ = ["FemMesh", "MembraneFem", "RENDER_SUPERSAMPLING", "ROBUSTNESS_MATRIX", "SIM_PRESETS", "SimPreset", "build_scene", "disk_fem_mesh", "marker_visibility", "run_physics", "sim_preset", "simulate_recording"]
+__all__ = [
+    "FemMesh", "MembraneFem", "RENDER_SUPERSAMPLING", "ROBUSTNESS_MATRIX", "SIM_PRESETS", "SimPreset",
+    "build_scene", "disk_fem_mesh", "marker_visibility", "run_physics", "sim_preset", "simulate_recording"
+]
 
-
-def __getattr__(name: str):
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_WHERE))
+__getattr__, __dir__ = lazy_names(__name__, _WHERE)
