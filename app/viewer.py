@@ -19,6 +19,7 @@ frames) below the membrane, which a click on jumps to that frame and marker.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -178,6 +179,44 @@ def guard_gui_messages(server: viser.ViserServer) -> None:
             handlers[i] = guarded
             return
     raise RuntimeError("viser's GUI update handler was not found: the app cannot guard its controls")
+
+
+class _OneLineHandlerErrors(logging.Filter):
+    """websockets logs "connection handler failed" with a full traceback when viser cannot read a
+    client's frame (the client is dropped, correctly): one line instead, and at most one per
+    ``every_s`` with a count of those left out, so a client cannot flood the server's log."""
+
+    def __init__(self, every_s: float = 1.0):
+        super().__init__()
+        self.every_s, self.last, self.suppressed = every_s, -np.inf, 0
+        self._lock = threading.Lock()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not (record.exc_info and record.exc_info[1] is not None and "connection handler failed" in record.msg):
+            return True
+        with self._lock:
+            now = time.monotonic()
+            if now - self.last < self.every_s:
+                self.suppressed += 1
+                return False
+            e = record.exc_info[1]
+            more = f" ({self.suppressed} more since the last such line)" if self.suppressed else ""
+            self.last, self.suppressed = now, 0
+        record.msg = (f"a client's message could not be read ({type(e).__name__}: {str(e)[:160]}); that client was "
+                      f"dropped{more}")
+        record.args, record.exc_info, record.exc_text = (), None, None
+        return True
+
+
+def quiet_malformed_frames(every_s: float = 1.0) -> _OneLineHandlerErrors:
+    """Put :class:`_OneLineHandlerErrors` on the websockets server's logger (once)."""
+    logger = logging.getLogger("websockets.server")
+    for f in logger.filters:
+        if isinstance(f, _OneLineHandlerErrors):
+            return f
+    f = _OneLineHandlerErrors(every_s)
+    logger.addFilter(f)
+    return f
 
 
 def _reported(app, fn):
@@ -958,8 +997,12 @@ class MembraneApp:
             if draw_images and not self.headless:
                 self.g_left.image = ov_l
                 self.g_right.image = ov_r
+            locked = getattr(s.current.run, "locked", None)
+            lock_word = ("" if locked is None else "; **locked**" if locked[k] else
+                         "; **not locked** (frequencies being found or oscillators learnt: predictions a quarter "
+                         "period or more ahead are the motion one period before)")
             self.g_time.content = (f"frame **{k}** of {s.n_frames - 1}, t = {v.t:.3f} s, "
-                                   f"{int(measured_ok.sum())} of {len(measured_ok)} markers measured")
+                                   f"{int(measured_ok.sum())} of {len(measured_ok)} markers measured{lock_word}")
             self._suppress = True
             try:
                 self.g_frame.value = k
@@ -1003,6 +1046,7 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: M
     if port and server.get_port() != port:       # viser moves to the next free port: say so
         log(f"membrane app: port {port} was taken; serving at port {server.get_port()} instead")
     guard_gui_messages(server)
+    quiet_malformed_frames()
     app = MembraneApp(server, session)
     if export_root is not None:
         app.export_root = Path(export_root)

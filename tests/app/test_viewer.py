@@ -116,6 +116,9 @@ def test_app_in_chromium(app_server):
         frame_box.press("Enter")
         _wait(lambda: app.frame == 50, what="frame 50")
         page.get_by_text("of 107, t = 0.694 s", exact=False).first.wait_for(timeout=30000)
+        # 1.5 s is less than two periods: the panel says the estimator is not locked there
+        assert not app.s.current.run.locked[50]
+        page.get_by_text("not locked", exact=False).first.wait_for(timeout=30000)
         # clicking the membrane selects a point whose deflection is then plotted: through the left
         # camera (looking at the rim's centre), the canvas centre is the membrane's centre
         page.get_by_text("Camera", exact=True).first.click()
@@ -370,3 +373,40 @@ def test_old_exports_are_pruned_to_the_newest(tmp_path):
     assert _prune_exports(tmp_path, "rec", keep=5) == 3
     assert [p.exists() for p in made] == [False] * 3 + [True] * 5
     assert (tmp_path / "rec-mine").exists() and (tmp_path / "rec-20260101-000009").exists()
+
+
+def test_malformed_frames_are_one_line_each_and_rate_limited(caplog):
+    """A client sending frames viser cannot read: the server logs one line (no traceback), at
+    most one a second, and counts the rest; the server keeps serving."""
+    import logging
+
+    import viser
+    from websockets.sync.client import connect
+
+    from app.viewer import quiet_malformed_frames
+
+    port = _free_port()
+    server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    quiet_malformed_frames()
+    try:
+        time.sleep(0.3)
+        for _ in range(6):
+            try:
+                with connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
+                             open_timeout=5) as ws:
+                    ws.send(b"\xc1 not msgpack")
+                    time.sleep(0.1)
+            except Exception:  # noqa: BLE001 - the server drops the client, as it should
+                pass
+        time.sleep(1.2)
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], open_timeout=5) as ws:
+            ws.send(b"\xc1 again")                             # after a second: reported, with the count
+            time.sleep(0.3)
+        assert _ws_client_works(f"ws://127.0.0.1:{port}")
+    finally:
+        server.stop()
+    records = [r for r in caplog.records if r.name == "websockets.server"]
+    lines = [r.getMessage() for r in records if "could not be read" in r.getMessage()]
+    assert not any(r.exc_info for r in records) and 1 <= len(lines) <= 3, lines
+    assert len(lines) < 7 and "more since the last such line" in lines[-1]
+    assert logging.getLogger("websockets.server").filters.count(quiet_malformed_frames()) == 1
