@@ -189,8 +189,8 @@ def _model_from_args(args) -> ModelParams:
     if (n_tr or n_sb) and changes.get("omega_resp", base.omega_resp) is None and base.acquire_s is None:
         acquire = getattr(args, "acquire_s", None)
         if acquire == "off" or method == "setpoint":
-            raise ValueError(f"--n-tr {n_tr} / --n-sb {n_sb} need the respiratory fundamental: give --omega-resp-hz, or "
-                             "let it be found in the measurements (not --acquire-s off)")
+            raise ValueError(f"--n-tr {n_tr} / --n-sb {n_sb} need the respiratory fundamental: give "
+                             "--omega-resp-hz, or let it be found in the measurements (not --acquire-s off)")
         from .pipeline import DEFAULT_ACQUIRE_S
 
         changes["acquire_s"] = float(acquire or DEFAULT_ACQUIRE_S)   # the frequency policy decides it again
@@ -367,11 +367,15 @@ def _point_params(args):
         return None
     given = [o for o, v in (("--M", args.M), ("--N", args.N), ("--mu", args.mu), ("--n-tp", args.n_tp),
                             ("--sigma-v", args.sigma_v), ("--omega-hz", args.omega_hz),
-                            ("--measurement-markers", args.measurement_markers), ("--n-measurement", args.n_measurement),
-                            ("--n-tr", args.n_tr), ("--sigma-theta", args.sigma_theta)) if v is not None]
+                            ("--n-measurement", args.n_measurement), ("--n-tr", args.n_tr),
+                            ("--sigma-theta", args.sigma_theta)) if v is not None]
+    if args.measurement_markers is not None and sorted(args.measurement_markers) != sorted(model.measurement):
+        raise ValueError(f"{args.params} holds a point model fitted with measurement markers "
+                         f"{list(model.measurement)}; --measurement-markers {','.join(map(str, args.measurement_markers))} cannot change them "
+                         "(fit again)")
     if given:
-        raise ValueError(f"{args.params} holds a point model (fitted with its own orders, noise and measurement "
-                         f"markers): {', '.join(given)} do not apply to it; fit again to change them")
+        print(f"note: {', '.join(given)}: options of the membrane model, not used by the point model in {args.params} "
+              "(it has its own orders, noise and measurement markers; fit again to change them)", file=sys.stderr)
     return model
 
 
@@ -748,8 +752,8 @@ def _cmd_app(args) -> int:
     except ValueError:
         loopback = False
     if not loopback:
-        print(f"warning: --host {args.host} listens on {addr[0]}, not only this machine: anyone who can reach it on the "
-              "network can open the app, change the shared model and write exports on this server. Use the default "
+        print(f"warning: --host {args.host} listens on {addr[0]}, not only this machine: anyone who can reach "
+              "it on the network can open the app, change the shared model and write exports on this server. Use the default "
               "127.0.0.1 (and an SSH tunnel) unless that is what you want.", file=sys.stderr)
     serve(args.recording, host=args.host, port=args.port)
     return 0
@@ -812,8 +816,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="membrane model: maximise the innovation log-likelihood (maximum likelihood, default), or "
                          "the predictive density of measurement markers left out in turn (cross-validation over "
                          "markers: better for vision tracks, whose markers have errors of their own; slower). Point "
-                         "model: 'ahead' (default), the 3-D error of predictions at --fit-horizons on the last 30 %% of "
-                         "the training span, or 'innovations'")
+                         "model: 'ahead' (default), the 3-D error of predictions at --fit-horizons on the last 30 %% "
+                         "of the training span, or 'innovations'")
     ft.add_argument("--model", choices=("auto", "membrane", "points"), default="auto",
                     help="the membrane model (normal deflection; Bessel modes inside a rim), or the point model (3-D "
                          "positions; a data-driven basis; for points without a rim); auto: points for tracks without "

@@ -115,7 +115,8 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
     periods: dict[int, float | None] = {}
 
     def period_at(jk: int) -> float | None:
-        if omega_hz is not None and (known is None or known[jk]) and np.isfinite(omega_hz[jk, 0]) and omega_hz[jk, 0] > 0:
+        if (omega_hz is not None and (known is None or known[jk]) and np.isfinite(omega_hz[jk, 0])
+                and omega_hz[jk, 0] > 0):
             return 1.0 / omega_hz[jk, 0]
         block = jk // 16                                   # not known yet: from the motion so far, per block
         if block not in periods:

@@ -337,7 +337,8 @@ def fit_points(t, position_mm, measurement, *, train_until_s: float | None = Non
         with_r = [r for r in periodic if r[3] > 0]
         if with_r:
             d = min(r[1] for r in with_r) - best_bic
-            say(f"respiration rejected: the best model with a respiratory series at {f_r:.4f} Hz has a periodic BIC {d:.1f} "
+            say(f"respiration rejected: the best model with a respiratory series at {f_r:.4f} Hz has a periodic "
+                f"BIC {d:.1f} "
                 "higher (its coefficients do not pay for themselves on this span)")
     elif f_r is None:
         say("no respiratory candidate: the training span holds fewer than two periods of the respiratory band")
@@ -378,13 +379,14 @@ def fit_points(t, position_mm, measurement, *, train_until_s: float | None = Non
     x0 = grid[int(np.argmin(costs))]
     simplex = np.array([x0] + [x0 + 1.5 * np.eye(3)[i] for i in range(3)])
     res = minimize(cost, x0, method="Nelder-Mead",
-                   options=dict(maxfev=max(1, max_evaluations - n_grid), initial_simplex=simplex, xatol=0.05, fatol=1e-9 if objective == "ahead" else 1e-3))
+                   options=dict(maxfev=max(1, max_evaluations - n_grid), initial_simplex=simplex, xatol=0.05,
+                                fatol=1e-9 if objective == "ahead" else 1e-3))
     x = np.clip(res.x, lo, hi)
     model = model_on(train, x)
     val = float(min(res.fun, min(costs)))
     say(f"noise by the {objective!r} objective ({evaluations} evaluations): sigma_theta = {model.sigma_theta:.4g}, "
         f"sigma_level = {model.sigma_level:.4g} mm/sqrt(s), sigma_v = {model.sigma_v_mm:.4g} mm; "
-        + (f"held-back RMS 3-D error at {[round(h, 4) for h in horizons]} s: {math.sqrt(val):.4f} mm" if objective == "ahead"
-           else f"log-likelihood {-val:.2f}"))
+        + (f"held-back RMS 3-D error at {[round(h, 4) for h in horizons]} s: {math.sqrt(val):.4f} mm"
+           if objective == "ahead" else f"log-likelihood {-val:.2f}"))
     info["objective_value"] = val
     return PointFit(model, objective, val, evaluations, time.perf_counter() - t0c, report)

@@ -64,8 +64,11 @@ def test_point_params_refuse_membrane_options_and_recordings(tmp_path, capsys):
     params = tmp_path / "p.json"
     params.write_text(json.dumps({"params": m.to_dict()}))
     assert main(["run", str(HEART_PHANTOM), "--params", str(params), "--out", str(tmp_path / "r.npz"),
-                 "--M", "2"]) == 2
-    assert "--M do not apply" in capsys.readouterr().err
+                 "--M", "2", "--measurement-markers", "2,1,0"]) == 0
+    assert "--M: options of the membrane model, not used" in capsys.readouterr().err
+    assert main(["run", str(HEART_PHANTOM), "--params", str(params), "--out", str(tmp_path / "r.npz"),
+                 "--measurement-markers", "1,2,3"]) == 2
+    assert "cannot change them" in capsys.readouterr().err
     rec = tmp_path / "rec"
     rec.mkdir()
     assert main(["run", str(rec), "--params", str(params), "--out", str(tmp_path / "r.npz")]) == 2
