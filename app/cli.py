@@ -355,6 +355,17 @@ def _cmd_run(args) -> int:
     return 0
 
 
+#: Options of the membrane model that the point model does not use (option, attribute).
+_MEMBRANE_ONLY = dict((("--M", "M"), ("--N", "N"), ("--mu", "mu"), ("--n-tp", "n_tp"), ("--n-tr", "n_tr"),
+                       ("--sigma-v", "sigma_v"), ("--sigma-theta", "sigma_theta"), ("--omega-hz", "omega_hz"),
+                       ("--n-measurement", "n_measurement"), ("--free", "free"), ("--params", "params")))
+
+
+def _membrane_only(args, *flags) -> list[str]:
+    """Those of ``flags`` (options of :data:`_MEMBRANE_ONLY`) that were given."""
+    return [f for f in flags if getattr(args, _MEMBRANE_ONLY[f], None) is not None]
+
+
 def _point_params(args):
     """The point model of ``--params`` (None for a membrane model or no file); the membrane
     model's options do not apply to it and are refused beside it."""
@@ -365,10 +376,8 @@ def _point_params(args):
     model = read_point_params(args.params)
     if model is None:
         return None
-    given = [o for o, v in (("--M", args.M), ("--N", args.N), ("--mu", args.mu), ("--n-tp", args.n_tp),
-                            ("--sigma-v", args.sigma_v), ("--omega-hz", args.omega_hz),
-                            ("--n-measurement", args.n_measurement), ("--n-tr", args.n_tr),
-                            ("--sigma-theta", args.sigma_theta)) if v is not None]
+    given = _membrane_only(args, "--M", "--N", "--mu", "--n-tp", "--sigma-v", "--omega-hz", "--n-measurement",
+                           "--n-tr", "--sigma-theta")
     if args.measurement_markers is not None and sorted(args.measurement_markers) != sorted(model.measurement):
         raise ValueError(f"{args.params} holds a point model fitted with measurement markers "
                          f"{list(model.measurement)}; --measurement-markers {','.join(map(str, args.measurement_markers))} cannot change them "
@@ -406,8 +415,7 @@ def _fit_points(args, tracks, out, meas) -> int:
     from formats import write_text_atomic
 
     horizons = args.fit_horizons or (round(float(np.median(np.diff(tracks.t))), 9), 0.4)
-    ignored = [o for o, v in (("--free", args.free), ("--M", args.M), ("--N", args.N), ("--n-tp", args.n_tp),
-                              ("--n-tr", args.n_tr), ("--omega-hz", args.omega_hz), ("--params", args.params)) if v]
+    ignored = _membrane_only(args, "--free", "--M", "--N", "--n-tp", "--n-tr", "--omega-hz", "--params")
     if ignored and args.model == "points":
         raise ValueError(f"{', '.join(ignored)}: options of the membrane model; the point model chooses its orders "
                          "and frequencies from the training span (--model membrane for the membrane model)")

@@ -368,17 +368,12 @@ class Session:
                         self.fit_status = (f"**not applied:** the fit ({objective}) predicts worse than the model "
                                            f"it started from ({compare}); 'Apply the fit anyway' applies it. "
                                            f"Fitted: {values}")
-                        out = None
-                        error = None
-                        self.busy = False
-                        self.progress = 1.0
-                        for fn in list(self.listeners):
-                            fn(gen, None)
-                        return
-                    self.previous_model = model
-                    self.pending_fit = None
-                    self.fit_status = (f"fitted in {res.seconds:.1f} s ({res.n_evaluations} evaluations, objective "
-                                       f"{objective}): {values}; {compare}")
+                        out = None                     # published below as no new model
+                    else:
+                        self.previous_model = model
+                        self.pending_fit = None
+                        self.fit_status = (f"fitted in {res.seconds:.1f} s ({res.n_evaluations} evaluations, "
+                                           f"objective {objective}): {values}; {compare}")
             except Exception as e:  # reported to the GUI, the last valid model kept
                 error = f"{type(e).__name__}: {e}"
                 self.last_error = error

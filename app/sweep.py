@@ -182,20 +182,15 @@ def read_spec(path, *, max_tasks: int = MAX_TASKS) -> SweepSpec:
             raise ValueError(f"{path}: setting {s}: {e}") from None
         if s.get("fitted") not in (None, True, False):
             raise ValueError(f"{path}: fitted must be true or false, got {s['fitted']!r}")
-    horizons = tuple(float(h) for h in doc.get("horizons_s", (0.05, 0.1)))
-    if not horizons or any(not math.isfinite(h) or h < 0 for h in horizons):
-        raise ValueError(f"{path}: horizons_s must be a non-empty list of leads >= 0 s")
+    horizons = tuple(float(h) for h in doc.get("horizons_s", (0.05, 0.1)))    # types: _check_types
     n_meas = doc.get("n_measurement")
-    if n_meas is not None and (not isinstance(n_meas, int) or n_meas < 1):
-        raise ValueError(f"{path}: n_measurement must be a positive integer")
     return SweepSpec(path=path, inputs=tuple(inputs), settings=tuple(settings), horizons_s=horizons,
                      skip_s=float(doc.get("skip_s", 3.0)), n_measurement=n_meas, seed=int(doc.get("seed", 0)),
                      task=task, fit=dict(fit))
 
 
 def _random_settings(path, rnd, allowed, seed) -> list[dict]:
-    if not isinstance(rnd, dict) or not isinstance(rnd.get("n"), int) or rnd["n"] < 1:
-        raise ValueError(f"{path}: [random] needs n = the number of settings (a positive integer)")
+    """``rnd["n"]`` settings drawn from ``[random]`` (its n checked by :func:`_check_types`)."""
     rng = np.random.default_rng(seed)
     draws = {}
     for k, v in rnd.items():

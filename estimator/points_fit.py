@@ -200,10 +200,10 @@ def _assemble(tt, Ytr, measurement, M, t0, dt, f_c, f_r, n_tp, n_tr, n_sb, p, K,
     rows = np.concatenate([3 * m + np.arange(3) for m in measurement])
     mean = np.nanmean(Ytr, axis=0)
     complete = np.isfinite(Ytr[:, rows]).all(axis=1)
-    Yc = (Ytr - mean)
-    V, pc_var = _components(Yc[complete][:, rows])
+    Yc = (Ytr - mean)[complete]                        # centred, the frames that see every measured point
+    V, pc_var = _components(Yc[:, rows])
     Bm = V[:, :K]
-    scores = Yc[complete][:, rows] @ Bm
+    scores = Yc[:, rows] @ Bm
     tt = tt[complete] - t0
     freqs = oscillator_frequencies(f_c, n_tp, f_r, n_tr, n_sb)
     st = _structure(tt, scores, freqs, p)
@@ -211,19 +211,18 @@ def _assemble(tt, Ytr, measurement, M, t0, dt, f_c, f_r, n_tp, n_tr, n_sb, p, K,
     basis[rows] = Bm
     resid_var = np.zeros(3 * M)
     recon = scores @ Bm.T
-    resid_var[rows] = np.mean((Yc[complete][:, rows] - recon) ** 2, axis=0)
+    resid_var[rows] = np.mean((Yc[:, rows] - recon) ** 2, axis=0)
     for m in range(M):
         if m in measurement:
             continue
         r3 = 3 * m + np.arange(3)
-        ok = np.isfinite(Ytr[complete][:, r3]).all(axis=1)
+        ok = np.isfinite(Yc[:, r3]).all(axis=1)
         if ok.sum() < max(2 * K, 10):
             raise ValueError(f"marker {m} is not measured and has {int(ok.sum())} training frames: too few to learn "
                              "how it follows the measured ones")
-        coef, *_ = np.linalg.lstsq(scores[ok], Yc[complete][ok][:, r3], rcond=None)
+        coef, *_ = np.linalg.lstsq(scores[ok], Yc[ok][:, r3], rcond=None)
         basis[r3] = coef.T
-        resid_var[r3] = np.mean((Yc[complete][ok][:, r3] - scores[ok] @ coef) ** 2, axis=0)
-        mean[r3] = np.nanmean(Ytr[:, r3], axis=0)
+        resid_var[r3] = np.mean((Yc[ok][:, r3] - scores[ok] @ coef) ** 2, axis=0)
     state0 = np.zeros((K, 2 * freqs.size + 1))
     ar = np.zeros((K, p))
     sig = np.zeros(K)

@@ -142,10 +142,7 @@ class FilterRecorder:
     def finish(self, est: MembraneEstimator, t: np.ndarray, horizons_s, monitor=None) -> FilterRun:
         horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
         t = np.asarray(t, dtype=np.float64)
-        locked = locked_frames(t, est, self.omega)
-        ahead = safe_ahead(t, ahead_predictions(est, t, self.states, horizons, omega_ref=self.omega_ref), self.post,
-                           locked, self.omega, horizons, est.reinit_times, frequency_known(t, est),
-                           2 * np.pi / est.config.omega)
+        ahead, locked = _ahead_and_lock(est, t, self.states, self.post, self.omega, self.omega_ref, horizons)
         return FilterRun(config=est.config, t=t, prior_mm=self.prior,
                          prior_std_mm=self.prior_std, posterior_mm=self.post, posterior_std_mm=self.post_std,
                          horizons_s=horizons, locked=locked,
@@ -155,6 +152,16 @@ class FilterRecorder:
                          omega_ref=self.omega_ref, nis=self.nis, gaps=tuple(est.gaps),
                          health=None if monitor is None else monitor.codes,
                          health_events=() if monitor is None else tuple(monitor.events))
+
+
+def _ahead_and_lock(est, t, states, posterior, omega_hz, omega_ref, horizons_s):
+    """The predictions ahead and ``locked`` of a finished run (both frame loops end here): the
+    model's predictions, with the fallback of :func:`estimator.horizon.safe_ahead` where they were
+    made from an unlocked frame."""
+    locked = locked_frames(t, est, omega_hz)
+    ahead = safe_ahead(t, ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), posterior, locked,
+                       omega_hz, horizons_s, est.reinit_times, frequency_known(t, est), 2 * np.pi / est.config.omega)
+    return ahead, locked
 
 
 _THREADPOOLS = ThreadpoolController()
@@ -363,9 +370,7 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
             progress(F, F)
     used, rejected = np.zeros((F, n_markers), bool), np.zeros((F, n_markers), bool)
     used[:, meas], rejected[:, meas] = used_m, rejected_m
-    locked = locked_frames(t, est, omega)
-    ahead = safe_ahead(t, ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), post, locked, omega,
-                       horizons_s, est.reinit_times, frequency_known(t, est), 2 * np.pi / cfg.omega)
+    ahead, locked = _ahead_and_lock(est, t, states, post, omega, omega_ref, horizons_s)
     return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
                      ahead_mm=ahead, locked=locked, used=used,
