@@ -1061,13 +1061,16 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: M
 
 
 def _y_range(data) -> tuple[float, float]:
-    """The y range of a plot's series (data[1:]) from their finite values, padded by 5 %."""
+    """The y range of a plot's series (data[1:]) from their finite values, padded by 5 %: each
+    series' 0.5-99.5 % range, so that the filter's start (a prior band of tens of mm in its first
+    frames) does not flatten the rest of the plot."""
     ys = [np.asarray(d, dtype=np.float64) for d in data[1:]]
     finite = [y[np.isfinite(y)] for y in ys]
     finite = [f for f in finite if f.size]
     if not finite:
         return -1.0, 1.0
-    lo, hi = min(float(f.min()) for f in finite), max(float(f.max()) for f in finite)
+    lo = min(float(np.percentile(f, 0.5)) for f in finite)
+    hi = max(float(np.percentile(f, 99.5)) for f in finite)
     pad = 0.05 * (hi - lo) if hi > lo else max(abs(hi), 1.0) * 0.05
     return lo - pad, hi + pad
 
