@@ -735,6 +735,7 @@ def _cmd_export(args) -> int:
 
 def _cmd_app(args) -> int:
     import socket
+    from pathlib import Path
 
     from .viewer import serve
 
@@ -763,8 +764,55 @@ def _cmd_app(args) -> int:
         print(f"warning: --host {args.host} listens on {addr[0]}, not only this machine: anyone who can reach "
               "it on the network can open the app, change the shared model and write exports on this server. Use the default "
               "127.0.0.1 (and an SSH tunnel) unless that is what you want.", file=sys.stderr)
-    serve(args.recording, host=args.host, port=args.port)
+    path, model, n_meas = _app_model(args)
+    save_dir = None
+    if args.save_dir:
+        check_output(Path(args.save_dir) / "fitted.json", "--save-dir", inputs=[path, args.params])
+        save_dir = Path(args.save_dir)
+    from .session import Selection
+
+    serve(path, host=args.host, port=args.port, model=model, save_dir=save_dir,
+          selection=Selection(n_measurement=n_meas, seed=args.seed))
     return 0
+
+
+def _app_model(args):
+    """The app's input and model: the same model options, ``--params`` and policies as ``membrane run``."""
+    from pathlib import Path
+
+    from formats import load_tracks
+    from vision.recording import Recording
+
+    from .pipeline import marker_geometry
+    from .sample import ensure_sample_recording
+
+    if args.measurement_markers:
+        raise ValueError("--measurement-markers: the app chooses measurement markers at random (--n-measurement, "
+                         "--seed; the panel changes them)")
+    if _point_params(args) is not None:
+        raise ValueError(f"--params {args.params} is a point model (membrane fit --model points): the app runs the "
+                         "membrane model; open the point model's results with membrane run / evaluate")
+    path = Path(args.recording) if args.recording is not None else ensure_sample_recording()
+    if not path.exists():
+        raise ValueError(f"{path}: no such recording directory or tracks file")
+    model = _model_from_args(args)
+    if path.is_dir():
+        rec = Recording(path)
+        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
+        return path, model, args.n_measurement
+    tracks = load_tracks(path)
+    n_meas = args.n_measurement
+    if n_meas is None and tracks.n_markers <= PAPER_N_MEASUREMENT:
+        n_meas = max(tracks.n_markers - 1, 1)     # one marker held out, so that the panel can score predictions
+        print(f"note: {tracks.n_markers} markers: {n_meas} measurement markers and one held out (--n-measurement)")
+    if args.params is None and args.M is None and args.N is None and model.n_ef > n_meas:
+        # the preset's modes need more collocation points than these tracks have (a heart's few points)
+        model = model.replace(M=1, N=1 if n_meas >= 3 else 0)
+        print(f"note: {n_meas} measurement markers are too few for the preset's modes: M = {model.M}, N = {model.N} "
+              "(--M, --N or --params choose others)")
+    measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
+    model = _frequencies(args, model, t=tracks.t, measured=measured, rimless=tracks.frame is None)
+    return path, model, n_meas
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -854,10 +902,13 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--exaggerate", type=float, default=1.0, help="deflection exaggeration, 1..50 (default 1)")
     ex.set_defaults(func=_cmd_export)
 
-    ap = sub.add_parser("app", help="the web app: play back a recording, inspect tracking, tune the model")
-    ap.add_argument("recording", nargs="?", help="recording directory (default: the sample recording)")
+    ap = sub.add_parser("app", help="the web app: play back a recording or tracks, inspect tracking, tune the model")
+    ap.add_argument("recording", nargs="?", help="recording directory or tracks .npz (default: the sample recording)")
     ap.add_argument("--port", type=_port, default=8080, help="TCP port, 1..65535 (default 8080)")
     ap.add_argument("--host", default="127.0.0.1", help="address to listen on (default: this machine only)")
+    ap.add_argument("--save-dir", help="folder where the panel's 'Save model' writes fitted.json (the parameters "
+                                       "file that run --params reads); default: no saving")
+    _add_model_options(ap)
     ap.set_defaults(func=_cmd_app)
     return parser
 

@@ -284,19 +284,51 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
     cfg = run.config
     is_meas = np.zeros(cfg.n_markers, bool)
     is_meas[list(cfg.measurement)] = True
-    positions = membrane_positions(frame, np.asarray(xy, float), run.prior_mm, run.prior_std_mm, run.posterior_mm,
+    xy = np.asarray(xy, float)
+    # the 3-D positions from the frame the deflections were measured in (they do not depend on it)
+    positions = membrane_positions(frame, xy, run.prior_mm, run.prior_std_mm, run.posterior_mm,
                                    run.ahead_mm, cfg.sigma_v_mm)
+    out_frame, out_xy, shift = reported_frame(run, frame, xy)
+
+    def moved(u):
+        return None if u is None else u - shift
+
     return Results(
-        t=run.t, frame=frame, marker_xy_mm=np.asarray(xy, float), marker_rest_mm=frame.to_world(xy),
-        is_measurement=is_meas, measured_mm=measured, prior_mm=run.prior_mm, posterior_mm=run.posterior_mm,
-        prior_std_mm=run.prior_std_mm, horizons_s=run.horizons_s, ahead_mm=run.ahead_mm,
-        log_likelihood=run.log_likelihood, rejected=run.rejected, params_json=cfg.to_json(),
-        posterior_std_mm=run.posterior_std_mm, used=run.used, tracking_rejected=tracking_rejected,
-        omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz, nis=run.nis, health=run.health,
-        smoothed_mm=None if smoothed is None else smoothed.mean_mm,
+        t=run.t, frame=out_frame, marker_xy_mm=out_xy, marker_rest_mm=out_frame.to_world(out_xy),
+        is_measurement=is_meas, measured_mm=moved(measured), prior_mm=moved(run.prior_mm),
+        posterior_mm=moved(run.posterior_mm), prior_std_mm=run.prior_std_mm, horizons_s=run.horizons_s,
+        ahead_mm=moved(run.ahead_mm), log_likelihood=run.log_likelihood, rejected=run.rejected,
+        params_json=cfg.to_json(), posterior_std_mm=run.posterior_std_mm, used=run.used,
+        tracking_rejected=tracking_rejected, omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz, nis=run.nis,
+        health=run.health, smoothed_mm=None if smoothed is None else moved(smoothed.mean_mm),
         smoothed_std_mm=None if smoothed is None else smoothed.std_mm,
         locked=run.locked, **positions,
     )
+
+
+def reported_frame(run: FilterRun, frame: MembraneFrame, xy: np.ndarray):
+    """The membrane frame a results file reports, the markers' coordinates in it, and the shift (n_markers,)
+    of every deflection from ``frame`` to it.
+
+    The rim plane that vision finds from the aperture's edge is known only to about 0.2 mm along
+    its normal on renders that are not the simulator's (the disparity of an edge profile is biased
+    by a few hundredths of a pixel, 2.2 mm of depth per pixel at this rig's baseline), while the
+    markers triangulate to about 0.02 mm. With the residual frame states the filter estimates the
+    plane the markers' motion rests on (the modes are zero at the rim): ``offset + tilt_x x / a +
+    tilt_y y / a`` is what every deflection measured from ``frame`` carries. Those states do not
+    move, so their estimate after the last frame is also the smoothed one; the results report the
+    plane moved by it, and deflections from that plane. Without frame states (or with a
+    non-finite estimate) ``frame`` as it is."""
+    n = xy.shape[0]
+    if not run.config.frame_states or run.states.shape[0] == 0:
+        return frame, xy, np.zeros(n)
+    o, tx, ty = run.states[-1, -3:]
+    if not np.all(np.isfinite([o, tx, ty])):
+        return frame, xy, np.zeros(n)
+    a = frame.radius_mm
+    new = frame.moved(o, tx, ty)
+    new_xy, _ = new.to_membrane(frame.to_world(xy))
+    return new, new_xy, o + tx * xy[:, 0] / a + ty * xy[:, 1] / a
 
 
 def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -177,13 +178,16 @@ OCCLUSION_CODES = ("measured", "not measured", "rejected", "held out", "hidden b
 
 
 class Session:
-    """A recording, its cached tracking, and the current model's results.
+    """A recording and its cached tracking, or a tracks file; and the current model's results.
 
     Parameters
     ----------
     recording : path
+        A recording directory (its images are tracked once, with the estimator in the loop) or a
+        tracks file (the spec's: 3-D positions only, no images).
     model : ModelParams, optional
-        Default: the preset, with the frequency of the recording's ``excitation_hz`` hint.
+        Default: the preset, with the frequency of the recording's ``excitation_hz`` hint (of a
+        tracks file: found in its measurements).
     selection : Selection
     log : callable
     progress : callable(done, total), optional
@@ -193,7 +197,6 @@ class Session:
 
     def __init__(self, recording, model: ModelParams | None = None, selection: Selection = Selection(), *,
                  log=print, progress=None, mesh=(12, 48)):
-        self.recording = rec = Recording(recording)
         self._lock = threading.RLock()
         self._generation = 0
         self.log = log
@@ -208,21 +211,52 @@ class Session:
         self.pending_fit = None                        # a fit that predicted worse: shown, not applied
         self.pending_previous: ModelParams | None = None
         self.fit_comparison: tuple | None = None       # held-out error one frame ahead before / after the last fit
+        self.source = Path(recording)
+        self.truth_deflection = None
+        self.truth_visible = None                # (F, n_markers): wholly visible in both cameras (truth)
+        if self.source.is_dir():
+            model = self._open_recording(model, selection, progress)
+        else:
+            model = self._open_tracks(model)
+        self.mesh_xy, self.mesh_faces = disk_mesh(self.frame.radius_mm, *mesh)
+        self.current: SessionModel = self._compute(model, selection, None)
+
+    @property
+    def name(self) -> str:
+        """The input's name: a recording folder's, or a tracks file's without its extension."""
+        return self.source.name if self.source.is_dir() else self.source.stem
+
+    @property
+    def has_images(self) -> bool:
+        """True for a recording (images, calibration, tracking), False for a tracks file."""
+        return self.recording is not None
+
+    @property
+    def fps(self) -> float:
+        """The recording's frame rate, or a tracks file's median rate."""
+        if self.recording is not None:
+            return float(self.recording.fps)
+        dt = np.diff(self.t)
+        return float(1.0 / np.median(dt)) if dt.size and np.median(dt) > 0 else 1.0
+
+    def _open_recording(self, model, selection, progress):
+        self.recording = rec = Recording(self.source)
+        log = self.log
         if model is None:
             model = frequency_policy(structure_policy(ModelParams(frequency="track"), rimless=False),
                                      hint_hz=rec.meta.excitation_hz, acquire_s=DEFAULT_ACQUIRE_S, log=log)
         run = run_recording(rec, model, n_measurement=selection.n_measurement, seed=selection.seed,
                             progress=progress, log=log)
         self.calibration, self.markers = run.calibration, run.markers
-        self.frame = run.results.frame
+        # the measurements in the rim frame they were measured in (the results report a moved one,
+        # app.pipeline.reported_frame, which the session's own results move to in the same way)
+        self.frame = run.tracks.frame
         self.t = run.results.t
-        self.measured = run.results.measured_mm                       # (F, n_markers) the cached measurements
         self.positions = run.tracks.position_mm                        # (F, n_markers, 3)
+        self.measured = self.frame.to_membrane(self.positions)[1]     # (F, n_markers) the cached measurements
         self.frame_tracks = run.frame_tracks
         self.tracking_rejected = run.results.tracking_rejected
-        self.xy = run.results.marker_xy_mm
-        self.truth_deflection = None
-        self.truth_visible = None                # (F, n_markers): wholly visible in both cameras (truth)
+        self.xy = run.markers.xy_mm
         if rec.truth is not None:
             from vision.accuracy import match_markers_to_truth
 
@@ -230,6 +264,31 @@ class Session:
             if np.all(ids >= 0) and rec.truth.t.shape == self.t.shape:
                 self.truth_deflection = self.frame.to_membrane(rec.truth.position_mm[:, ids])[1]
                 self.truth_visible = (rec.truth.visible_left & rec.truth.visible_right)[:, ids]
+        return model
+
+    def _open_tracks(self, model):
+        """A tracks file (the spec's): its markers' 3-D positions are the measurements, in its membrane
+        frame, or, without one, in a plane fitted through the markers (``membrane run``'s rule)."""
+        from formats import load_tracks
+
+        from .pipeline import marker_geometry
+
+        tracks = load_tracks(self.source)
+        geo = marker_geometry(tracks)
+        if model is None:
+            model = frequency_policy(structure_policy(ModelParams(frequency="track"), rimless=geo.rimless),
+                                     acquire_s=DEFAULT_ACQUIRE_S, t=tracks.t, measured=geo.measured_mm, log=self.log)
+        self.recording = None
+        self.calibration = self.markers = None
+        self.frame = geo.frame_for(model)
+        self.t = np.asarray(tracks.t, float)
+        self.measured = geo.measured_mm
+        self.positions = tracks.position_mm
+        self.frame_tracks = None
+        self.tracking_rejected = None
+        self.xy = geo.xy_mm
+        return model
+
         self.mesh_xy, self.mesh_faces = disk_mesh(self.frame.radius_mm, *mesh)
         self.current: SessionModel = self._compute(model, selection, None)
 
@@ -428,6 +487,24 @@ class Session:
             model = model.with_method(changes.pop("method"))
         return self.set_model(model.replace(**changes))
 
+    def save_model(self, path) -> Path:
+        """Write the current model as a parameters file (what ``membrane fit --params-out`` writes
+        under ``"params"``, which ``membrane run --params`` reads), atomically; returns the path."""
+        import json
+        from dataclasses import fields
+
+        from formats import write_text_atomic
+
+        with self._lock:
+            cur = self.current
+        m = cur.model
+        held = cur.metrics.held_out
+        doc = {"params": {f.name: getattr(m, f.name) for f in fields(ModelParams)},
+               "source": "membrane app", "input": str(self.source),
+               "geometry": {"radius_mm": cur.config.radius_mm, "measurement_markers": list(cur.config.measurement)},
+               "held_out_one_frame_mm": {"mean": _finite_or_none(held.mean), "max": _finite_or_none(held.max)}}
+        return write_text_atomic(Path(path), json.dumps(doc, indent=2) + "\n")
+
     # ------------------------------------------------------------------- reading
     def _metrics(self, run: FilterRun, is_meas: np.ndarray) -> PanelMetrics:
         """``membrane evaluate``'s numbers for this run (the same function on the same results),
@@ -599,6 +676,10 @@ class Session:
         s = ((self.frame.center_mm - o) @ n) / denom
         xy, _ = self.frame.to_membrane(o + s * dvec)
         return xy if np.hypot(*xy) <= self.frame.radius_mm else None
+
+
+def _finite_or_none(v) -> float | None:
+    return float(v) if v is not None and math.isfinite(v) else None
 
 
 def _held_out_mean(model) -> float | None:

@@ -241,8 +241,9 @@ class MembraneApp:
     """The scene and GUI for one session; :meth:`show` draws a frame."""
 
     def __init__(self, server: viser.ViserServer, session: Session, *, scene_images: bool = True,
-                 headless: bool = False):
+                 headless: bool = False, save_dir=None):
         self.server, self.s = server, session
+        self.save_dir = None if save_dir is None else Path(save_dir)   # where "Save model" writes fitted.json
         self.scene_images = scene_images   # the cameras' images on their frusta
         self.headless = headless           # no browser sees the panel (an export): its images are not drawn
         self.frame = 0
@@ -312,10 +313,10 @@ class MembraneApp:
         self.timeline.on_click(_reported(self, self._on_timeline_click))
         self.tl_cursor = sc.add_line_segments("/timeline_cursor", self._cursor_points(0), colors=(0, 0, 0),
                                               thickness=2.0, thickness_units="screen")
-        cal = s.calibration
-        w, h = cal.image_size
         self.frusta = []
-        for name, K, R, c in (("left", cal.K1, np.eye(3), np.zeros(3)), ("right", cal.K2, cal.R, cal.right_center)):
+        cal = s.calibration
+        w, h = cal.image_size if cal is not None else (1, 1)
+        for name, K, R, c in () if cal is None else (("left", cal.K1, np.eye(3), np.zeros(3)), ("right", cal.K2, cal.R, cal.right_center)):
             fov = 2 * np.arctan(0.5 * h / K[1, 1])
             self.frusta.append(sc.add_camera_frustum(f"/cameras/{name}", fov=float(fov), aspect=w / h, scale=0.03,
                                                      thickness=1.5, thickness_units="screen",
@@ -346,7 +347,9 @@ class MembraneApp:
             fov = math.radians(50.0)
         elif which == "left":
             pos, look, up = (0.0, 0.0, 0.0), tuple(fr.center_mm * _M), (0.0, -1.0, 0.0)
-            fov = float(2 * np.arctan(0.5 * cal.image_size[1] / cal.K1[1, 1]))
+            # a tracks file has no calibration: the world origin (its left camera), a 50-degree view
+            fov = (float(2 * np.arctan(0.5 * cal.image_size[1] / cal.K1[1, 1])) if cal is not None
+                   else math.radians(50.0))
         else:
             R = fr.rotation()
             n = R[2] if R[2] @ (np.zeros(3) - fr.center_mm) > 0 else -R[2]
@@ -514,6 +517,12 @@ class MembraneApp:
                                                   hint="a fit that predicts held-out markers worse than its start is "
                                                        "not applied unless you apply it")
                 self.g_fit_status = gui.add_markdown("")
+                self.g_save = gui.add_button("Save model", disabled=self.save_dir is None,
+                                             hint="write the current model as fitted.json (what run --params reads) "
+                                                  "into the folder given by membrane app --save-dir")
+                self.g_save_status = gui.add_markdown("" if self.save_dir is not None else
+                                                      "saving is off: start the app with --save-dir FOLDER")
+        self.g_save.on_click(_reported(self, self._on_save))
         self.g_fit.on_click(_reported(self, self._on_fit))
         self.g_undo.on_click(_reported(self, self._on_undo))
         self.g_apply_fit.on_click(_reported(self, self._on_apply_fit))
@@ -558,10 +567,15 @@ class MembraneApp:
             self.g_export_status = gui.add_markdown("")
         self.g_export.on_click(_reported(self, self._on_export))
         with gui.add_folder("Images"):
-            w, h = s.calibration.image_size
-            blank = np.zeros((h, w, 3), np.uint8)
-            self.g_left = gui.add_image(blank, label="left", format="jpeg", jpeg_quality=85)
-            self.g_right = gui.add_image(blank, label="right", format="jpeg", jpeg_quality=85)
+            if s.has_images:
+                w, h = s.calibration.image_size
+                blank = np.zeros((h, w, 3), np.uint8)
+                self.g_left = gui.add_image(blank, label="left", format="jpeg", jpeg_quality=85)
+                self.g_right = gui.add_image(blank, label="right", format="jpeg", jpeg_quality=85)
+            else:          # a tracks file: 3-D positions only
+                self.g_left = self.g_right = None
+                gui.add_markdown(f"No images: `{s.source.name}` is a tracks file (the markers' 3-D positions "
+                                 "only). The membrane, the markers, the plots and the timeline come from them.")
         with gui.add_folder("Plots"):
             # the x axis in seconds (not clock times) and the y range from the data that exist: uPlot
             # cannot range a series that is NaN throughout (no B pinned, no respiratory series), and
@@ -621,6 +635,14 @@ class MembraneApp:
         self.g_status.content = "fitting ..."
         threading.Thread(target=self._watch_progress, daemon=True).start()
 
+    def _on_save(self, event) -> None:
+        """The current model into ``save_dir/fitted.json``, atomically (a client cannot choose the path)."""
+        if self.save_dir is None:
+            self.g_save_status.content = "saving is off: start the app with --save-dir FOLDER"
+            return
+        out = self.s.save_model(Path(self.save_dir) / "fitted.json")
+        self.g_save_status.content = f"wrote `{out}` (membrane run ... --params {out.name} reads it)"
+
     def _on_apply_fit(self, event) -> None:
         self._fitting = True
         if not self.s.apply_pending_fit():
@@ -647,11 +669,11 @@ class MembraneApp:
         if not lock.acquire(blocking=False):             # one export at a time per server
             raise ValueError("an export is already running on this server; wait for it to finish")
         stamp = time.strftime("%Y%m%d-%H%M%S")
-        out = Path(self.export_root) / f"{Path(self.s.recording.path).name}-{stamp}"
+        out = Path(self.export_root) / f"{self.s.name}-{stamp}"
         n = 1
         while out.exists():
             n += 1
-            out = Path(self.export_root) / f"{Path(self.s.recording.path).name}-{stamp}-{n}"
+            out = Path(self.export_root) / f"{self.s.name}-{stamp}-{n}"
         self.g_export_status.content = f"exporting every {every}th frame to `{out}` ..."
 
         def work():
@@ -665,7 +687,7 @@ class MembraneApp:
                 return
             finally:
                 lock.release()
-            removed = _prune_exports(Path(self.export_root), Path(self.s.recording.path).name, keep=MAX_EXPORTS)
+            removed = _prune_exports(Path(self.export_root), self.s.name, keep=MAX_EXPORTS)
             if removed:
                 self.s.log(f"removed {removed} older export(s) from {self.export_root} (the newest {MAX_EXPORTS} are "
                            "kept)")
@@ -801,7 +823,7 @@ class MembraneApp:
             self.playing = False
 
     def _play_loop(self) -> None:
-        fps = self.s.recording.fps
+        fps = self.s.fps
         next_t = time.perf_counter()
         while self.playing:
             self.show((self.frame + 1) % self.s.n_frames)
@@ -952,7 +974,8 @@ class MembraneApp:
         verts = (ex(v.mesh_vertices) * _M).astype(np.float32)
         # the camera images: every frame when scrubbing, every IMAGE_EVERY-th in playback (their overlay
         # and four JPEG encodings are most of a frame's work; the membrane and markers move every frame)
-        draw_images = (self.scene_images or not self.headless) and (not self.playing or k % IMAGE_EVERY == 0)
+        draw_images = (s.has_images and (self.scene_images or not self.headless)
+                       and (not self.playing or k % IMAGE_EVERY == 0))
         if draw_images:
             left, right = self._images(k)
             ov_l, ov_r = self._overlay(left, 0, k), self._overlay(right, 1, k)
@@ -1030,9 +1053,10 @@ class MembraneApp:
 
 
 def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: ModelParams | None = None,
-          selection: Selection = Selection(), log=print, block: bool = True, export_root=None):
-    """Start the app on ``recording`` (default: the sample recording); returns ``(server, app)``
-    when ``block`` is False."""
+          selection: Selection = Selection(), log=print, block: bool = True, export_root=None, save_dir=None):
+    """Start the app on ``recording`` (a recording directory or a tracks file; default: the sample
+    recording); returns ``(server, app)`` when ``block`` is False. ``save_dir``: where the panel's
+    "Save model" writes ``fitted.json`` (none: saving is off)."""
     from .sample import ensure_sample_recording
 
     path = Path(recording) if recording is not None else ensure_sample_recording()
@@ -1047,7 +1071,7 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: M
         log(f"membrane app: port {port} was taken; serving at port {server.get_port()} instead")
     guard_gui_messages(server)
     quiet_malformed_frames()
-    app = MembraneApp(server, session)
+    app = MembraneApp(server, session, save_dir=save_dir)
     if export_root is not None:
         app.export_root = Path(export_root)
     log(f"membrane app: {path} ({session.n_frames} frames, {session.n_markers} markers) at http://{host}:{server.get_port()}")

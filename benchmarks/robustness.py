@@ -10,7 +10,8 @@ tracking, the estimator with the recording's frequency hint as a starting guess,
 Scored against the simulator's truth:
 
 - rim plane: offset of the vision's plane from the true one along the normal, its tilt, and
-  the same after the filter's residual frame states (their estimate at the end) correct it;
+  the same for the plane the results report (the rim moved by the filter's residual frame
+  states, :func:`app.pipeline.reported_frame`);
 - hidden markers measured: measurements of a marker that the truth says is not wholly visible
   in both cameras, as a fraction of all measurements; visible markers missed;
 - 3-D error of the measurements: median, 99th percentile, maximum, and the count beyond 2 mm;
@@ -53,25 +54,13 @@ def plane_errors(center, normal, truth) -> tuple[float, float]:
     return off, float(np.degrees(np.arccos(np.clip(n @ nt, -1, 1))))
 
 
-def corrected_plane(frame, frame_states: np.ndarray):
-    """The rim plane moved by the filter's residual frame ``(offset, tilt x, tilt y)`` (mm, the
-    tilts at the rim): deflections measured from ``frame`` are ``o + t_x x / a + t_y y / a``
-    too large, so the true plane is that far along the normal."""
-    o, tx, ty = frame_states
-    a = frame.radius_mm
-    R = frame.rotation()                      # rows: x axis, y axis, normal
-    n = R[2] - (tx / a) * R[0] - (ty / a) * R[1]
-    return frame.center_mm + o * R[2], n / np.linalg.norm(n)
-
-
 def score(rec: Recording, run, seconds_skip: float = 3.0) -> dict:
     truth = rec.truth
-    res, fr = run.results, run.results.frame
+    res, fr, rim = run.results, run.results.frame, run.tracks.frame
     out: dict = {}
-    out["rim_offset_mm"], out["rim_tilt_deg"] = plane_errors(fr.center_mm, fr.normal, truth)
-    if run.config.frame_states:
-        c, n = corrected_plane(fr, run.filter.states[-1, -3:])
-        out["rim_offset_corrected_mm"], out["rim_tilt_corrected_deg"] = plane_errors(c, n, truth)
+    out["rim_offset_mm"], out["rim_tilt_deg"] = plane_errors(rim.center_mm, rim.normal, truth)
+    if run.config.frame_states:    # the plane the results report: the rim moved by the residual frame states
+        out["rim_offset_corrected_mm"], out["rim_tilt_corrected_deg"] = plane_errors(fr.center_mm, fr.normal, truth)
     out["radius_error_mm"] = float(fr.radius_mm - truth.radius_mm)
     acc = tracking_accuracy(fr, res.marker_xy_mm, run.tracks.position_mm, truth)
     out["hidden_measured_pct"] = 100 * acc["hidden_measured_fraction"]

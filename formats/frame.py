@@ -71,6 +71,20 @@ class MembraneFrame:
             raise ValueError("the rim plane is perpendicular to the left camera's x axis: the frame's x is undefined")
         return cls(c, n, x / np.linalg.norm(x), radius_mm)
 
+    def moved(self, offset_mm: float, tilt_x_mm: float, tilt_y_mm: float) -> "MembraneFrame":
+        """The plane on which deflections measured from this one read ``offset_mm + tilt_x_mm x / a
+        + tilt_y_mm y / a`` (``a`` the radius): the estimator's residual frame states, applied.
+
+        Its centre is this centre moved ``offset_mm`` along the normal, its normal this normal
+        tilted by the two slopes, its ``x`` axis the spec's (the left camera's x projected)."""
+        vals = np.array([offset_mm, tilt_x_mm, tilt_y_mm], dtype=np.float64)
+        if not np.all(np.isfinite(vals)):
+            raise ValueError(f"moving a membrane frame needs a finite offset and tilts, got {vals.tolist()}")
+        a = self.radius_mm
+        R = self._R
+        n = R[2] - (vals[1] / a) * R[0] - (vals[2] / a) * R[1]
+        return MembraneFrame.from_plane(self.center_mm + vals[0] * R[2], n, a)
+
     @property
     def y_axis(self) -> np.ndarray:
         return self._R[1].copy()

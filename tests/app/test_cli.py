@@ -21,9 +21,14 @@ def test_run_writes_valid_results(tmp_path, validate_format, capsys):
     validate_format(out)
     res = load_results(out)
     assert res.is_measurement.sum() == 30 and res.ahead_mm.shape == (2, 300, 40)
-    # measured deflections are the truth where present (exact geometry, no noise)
+    # measured deflections are the truth where present (exact geometry, no noise), in the frame the
+    # results report: the tracks' frame moved by the residual frame states (here about 1e-6 mm)
     seen = np.isfinite(res.measured_mm)
-    np.testing.assert_allclose(res.measured_mm[seen], u[seen], atol=1e-9)
+    assert np.abs(res.frame.center_mm - frame.center_mm).max() < 1e-4
+    xy = frame.to_membrane(res.marker_rest_mm)[0]
+    truth_in_reported = res.frame.to_membrane(frame.to_world(np.broadcast_to(xy, u.shape + (2,)), u))[1]
+    np.testing.assert_allclose(res.measured_mm[seen], truth_in_reported[seen], atol=1e-9)
+    np.testing.assert_allclose(res.measured_mm[seen], u[seen], atol=1e-4)
     held = ~res.is_measurement
     err = np.abs(res.prior_mm[150:, held] - u[150:, held])
     assert err.mean() < 0.1

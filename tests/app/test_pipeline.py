@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from app.pipeline import frequency_policy, marker_geometry, read_params, run_tracks
+from app.pipeline import frequency_policy, marker_geometry, read_params, run_tracks, structure_policy
 from estimator import ModelParams
 from formats import Tracks, save_results
 
@@ -83,3 +83,43 @@ def test_run_over_tracks_assembles_the_results(tmp_path, validate_format):
     late = tracks.t > 1.5
     assert np.abs(res.prior_mm[late, 8:] - u[late, 8:]).mean() < 0.05       # held-out markers, the closed form
     assert res.used[:, 8:].sum() == 0 and res.used.sum() == np.isfinite(res.measured_mm[:, :8]).sum()
+
+
+def test_results_report_the_plane_the_markers_rest_on_when_the_rim_is_found_off():
+    """Tracks of the FEM membrane (the simulator's independent solver) whose frame is 0.3 mm behind
+    the true rim plane and tilted 0.3 degrees, as an edge-profile rim can be on a foreign render:
+    the results report the plane moved by the residual frame states, within 0.05 mm and 0.05
+    degrees of the truth, and their deflections are the truth's (what an evaluator that compares
+    deflections directly sees), while the 3-D positions do not depend on the frame."""
+    from scipy.spatial.transform import Rotation
+
+    from formats import MembraneFrame
+
+    from ..estimator.test_estimator import _fem_markers
+
+    scene, t, pos, u_true = _fem_markers()
+    fr = scene.frame
+    rng = np.random.default_rng(3)
+    noisy = pos + rng.normal(0, 0.05, pos.shape)
+    noisy[rng.uniform(size=pos.shape[:2]) < 0.5] = np.nan
+    normal = Rotation.from_rotvec(np.deg2rad(0.3) * fr.y_axis).apply(fr.normal)
+    off = MembraneFrame.from_plane(fr.center_mm - 0.3 * fr.normal, normal, fr.radius_mm)
+    model = ModelParams(omega=2 * np.pi * scene.preset.heart_hz, frequency="fixed", sigma_v_mm=0.05)
+    model = structure_policy(model, rimless=False)               # what `membrane run` gives tracks with a frame
+    assert model.frame_states
+    out = run_tracks(Tracks(t, noisy, off), model, n_measurement=30, smooth=False, horizons_s=(1 / 72,))
+    res = out.results
+    n = res.frame.normal
+    offset = (res.frame.center_mm - fr.center_mm) @ fr.normal
+    assert abs(offset) < 0.05, offset
+    assert np.degrees(np.arccos(min(1.0, n @ fr.normal))) < 0.05
+    held = ~res.is_measurement
+    late = t >= 4.0
+    # the marker coordinates the results give are the truth's, in the reported frame
+    assert np.abs(res.marker_xy_mm - fr.to_membrane(fr.to_world(scene.marker_xy))[0]).max() < 0.1
+    direct = np.abs(res.prior_mm[late][:, held] - u_true[late][:, held]).mean()
+    in_off = np.abs(off.to_membrane(pos)[1] - u_true)[late][:, held].mean()   # what the off frame alone adds
+    assert in_off > 0.25 and direct < 0.12, (direct, in_off)
+    # the 3-D positions are the same as those of the frame the deflections were measured in
+    p3 = np.linalg.norm(res.position_prior_mm[late][:, held] - pos[late][:, held], axis=-1).mean()
+    assert p3 < 0.12

@@ -64,8 +64,10 @@ def test_each_row_is_what_run_and_evaluate_give(tmp_path, client, capsys):
         m = json.loads((rep / "metrics.json").read_text())
         for h in (0.05, 0.1):
             want = m["methods"]["estimator (augmented)"][f"{h:.4f}"]
-            assert r[f"held_out_mean_{h:g}"] == pytest.approx(want["held_out"]["mean"], rel=1e-9, abs=1e-12)
-            assert r[f"measurement_mean_{h:g}"] == pytest.approx(want["measurement"]["mean"], rel=1e-9, abs=1e-12)
+            # the reference (the measurements, in the frame the results report) carries the filter's round-off
+            # in another process: equal to 1e-9 relative or a picometre
+            assert r[f"held_out_mean_{h:g}"] == pytest.approx(want["held_out"]["mean"], rel=1e-9, abs=1e-9)
+            assert r[f"measurement_mean_{h:g}"] == pytest.approx(want["measurement"]["mean"], rel=1e-9, abs=1e-9)
     capsys.readouterr()
 
 

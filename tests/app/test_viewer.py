@@ -122,10 +122,24 @@ def test_app_in_chromium(app_server):
         # clicking the membrane selects a point whose deflection is then plotted: through the left
         # camera (looking at the rim's centre), the canvas centre is the membrane's centre
         page.get_by_text("Camera", exact=True).first.click()
-        page.get_by_text("Look through the left camera", exact=True).first.click()
         centre = app.s.frame.center_mm * 1e-3
-        _wait(lambda: any(np.allclose(c.camera.look_at, centre, atol=1e-4) for c in app.server.get_clients().values()),
-              what="the camera looking through the left camera")
+
+        def looking():
+            return any(np.allclose(c.camera.look_at, centre, atol=1e-4) for c in app.server.get_clients().values())
+
+        # a client that reports its own camera just after the server moved it can undo the move:
+        # click again (up to three times), the assertion below still needs the camera moved
+        for _ in range(3):
+            page.get_by_text("Look through the left camera", exact=True).first.click()
+            try:
+                _wait(looking, timeout=10, what="")
+                break
+            except AssertionError:
+                pass
+        _wait(looking, timeout=5,
+              what=lambda: "the camera looking through the left camera: looks at "
+              f"{[np.round(c.camera.look_at, 5).tolist() for c in app.server.get_clients().values()]}, the rim centre "
+              f"is {np.round(centre, 5).tolist()}")
         page.wait_for_timeout(1000)
         box = page.locator("canvas").first.bounding_box()
         cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
@@ -410,3 +424,56 @@ def test_malformed_frames_are_one_line_each_and_rate_limited(caplog):
     assert not any(r.exc_info for r in records) and 1 <= len(lines) <= 3, lines
     assert len(lines) < 7 and "more since the last such line" in lines[-1]
     assert logging.getLogger("websockets.server").filters.count(quiet_malformed_frames()) == 1
+
+
+def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path):
+    """`membrane app TRACKS.npz` (the real heart phantom carried in tests/data, 4 points, no images):
+    the page says there are no images, the membrane mesh and the markers are drawn, every plot
+    draws its lines, and "Save model" writes a parameters file that `membrane run --params` reads
+    back to the same model."""
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (.ci/run does)")
+    import json
+
+    from playwright.sync_api import sync_playwright
+
+    from app.cli import _app_model, build_parser, main
+    from app.session import Selection
+    from app.viewer import serve
+
+    tracks = Path(__file__).resolve().parents[1] / "data" / "heart-phantom" / "tracks.npz"
+    args = build_parser().parse_args(["app", str(tracks)])
+    path, model, n_meas = _app_model(args)
+    assert (model.M, model.N, n_meas) == (1, 1, 3)          # 4 points: 3 measured, one held out
+    port = _free_port()
+    server, app = serve(path, port=port, block=False, log=lambda *a: None, model=model,
+                        selection=Selection(n_measurement=n_meas), save_dir=tmp_path, export_root=tmp_path / "ex")
+    try:
+        assert not app.s.has_images and app.frusta == [] and app.g_left is None
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+                "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run"])
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.goto(f"http://127.0.0.1:{port}")
+            page.wait_for_selector("canvas", timeout=60000)
+            page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
+            page.get_by_text("Images", exact=True).first.click()
+            page.get_by_text("No images", exact=False).first.wait_for(timeout=30000)
+            _plots_draw_their_lines(page, "a tracks file")
+            # the membrane and the markers of the frame shown are in the scene
+            app.show(100)
+            assert app.membrane is not None and len(app.mesh_vertices) > 100
+            assert len(app.pc["predicted"].points) == 4
+            page.get_by_text("Save model", exact=True).first.click()
+            _wait(lambda: (tmp_path / "fitted.json").exists(), what="fitted.json written")
+            browser.close()
+    finally:
+        server.stop()
+    from app.pipeline import read_params
+
+    assert read_params(tmp_path / "fitted.json") == app.s.model
+    out = tmp_path / "res.npz"
+    assert main(["run", str(tracks), "--params", str(tmp_path / "fitted.json"), "--n-measurement", "3",
+                 "--out", str(out), "--smooth", "off"]) == 0
+    res = np.load(out)
+    assert json.loads(str(res["params_json"]))["M"] == 1 and res["prior_mm"].shape == (750, 4)

@@ -43,3 +43,24 @@ def test_bad_frames_are_refused():
         fit_frame_to_points([[0, 0, 0], [1, 1, 1], [2, 2, 2.0]])
     with pytest.raises(ValueError, match="at least 3 points"):
         fit_frame_to_points([[0, 0, 0], [1, 1, 1.0]])
+
+
+def test_a_moved_frame_is_the_plane_that_deflections_offset_and_tilted_by_the_shift_lie_on():
+    """Closed form: points whose deflection from a frame is ``o + t_x x / a + t_y y / a`` lie on the
+    moved frame (deflection 0 there); its centre is ``o`` along the normal, its normal tilted by
+    ``atan(t / a)``, its x axis the spec's."""
+    frame = MembraneFrame.from_plane([3.0, -2.0, 300.0], [0.1, 0.17, -0.98], 60.0)
+    o, tx, ty = 0.3, -0.2, 0.15
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-40, 40, (50, 2))
+    u = o + tx * xy[:, 0] / 60.0 + ty * xy[:, 1] / 60.0
+    moved = frame.moved(o, tx, ty)
+    assert np.abs(moved.to_membrane(frame.to_world(xy, u))[1]).max() < 1e-12
+    assert moved.center_mm == pytest.approx(frame.center_mm + o * frame.normal, abs=1e-12)
+    tilt = np.degrees(np.arccos(moved.normal @ frame.normal))
+    assert tilt == pytest.approx(np.degrees(np.arctan(np.hypot(tx, ty) / 60.0)), rel=1e-9)
+    n = moved.normal
+    x = np.array([1.0, 0, 0]) - n[0] * n                   # spec: the camera's x projected into the plane
+    assert n @ (-moved.center_mm) > 0 and moved.x_axis == pytest.approx(x / np.linalg.norm(x), abs=1e-12)
+    with pytest.raises(ValueError, match="finite offset"):
+        frame.moved(np.nan, 0.0, 0.0)
