@@ -64,10 +64,11 @@ def test_each_row_is_what_run_and_evaluate_give(tmp_path, client, capsys):
         m = json.loads((rep / "metrics.json").read_text())
         for h in (0.05, 0.1):
             want = m["methods"]["estimator (augmented)"][f"{h:.4f}"]
-            # the reference (the measurements, in the frame the results report) carries the filter's round-off
-            # in another process: equal to 1e-9 relative or a picometre
-            assert r[f"held_out_mean_{h:g}"] == pytest.approx(want["held_out"]["mean"], rel=1e-9, abs=1e-9)
-            assert r[f"measurement_mean_{h:g}"] == pytest.approx(want["measurement"]["mean"], rel=1e-9, abs=1e-9)
+            # evaluate re-runs the filter on the results' measurements, which are in the frame the results
+            # report (the rim moved by the frame states, app.pipeline.reported_frame); the re-run's frame
+            # states start again from zero, so it differs from the sweep's own run by about 1e-6 relative
+            assert r[f"held_out_mean_{h:g}"] == pytest.approx(want["held_out"]["mean"], rel=1e-5)
+            assert r[f"measurement_mean_{h:g}"] == pytest.approx(want["measurement"]["mean"], rel=1e-5)
     capsys.readouterr()
 
 
