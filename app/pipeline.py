@@ -339,9 +339,13 @@ def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, 
     geo = marker_geometry(tracks)
     meas = select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
     config = geo.config(meas, model)
-    run = run_filter(config, tracks.t, geo.measured_mm, horizons_s=horizons_s)
+    if smooth:          # one forward pass for both where the compiled kernel applies
+        from estimator.smoother import filter_and_smooth
+
+        run, sm = filter_and_smooth(config, tracks.t, geo.measured_mm, horizons_s=horizons_s, log=log)
+    else:
+        run, sm = run_filter(config, tracks.t, geo.measured_mm, horizons_s=horizons_s), None
     frame = geo.frame_for(model)
-    sm = smoothed_run(config, tracks.t, geo.measured_mm, log=log) if smooth else None
     return RunResult(assemble_results(run, frame, geo.xy_mm, geo.measured_mm, smoothed=sm), run, config, tracks)
 
 

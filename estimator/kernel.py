@@ -57,7 +57,8 @@ try:
 except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
 
-__all__ = ["HAVE_NUMBA", "Workspace", "structure", "kernel_blocks", "predict", "update", "readout", "run", "LOG_2PI"]
+__all__ = ["HAVE_NUMBA", "Workspace", "structure", "kernel_blocks", "predict", "update", "readout", "run", "rts_segment",
+           "LOG_2PI"]
 
 LOG_2PI = math.log(2 * math.pi)
 _FM = {"contract", "reassoc"}  # fused multiply-adds and vectorised sums; NaN and inf keep their meaning
@@ -427,12 +428,39 @@ if HAVE_NUMBA:
         return 0
 
     @njit(cache=True)
+    def _store_phi(Phi, Bd, C, D):  # pragma: no cover - compiled
+        """The dense transition ``[[B, C], [0, D]]`` of the blocks, into ``Phi`` (n x n)."""
+        ne = Bd.shape[1]
+        nb = 2 * ne
+        n = Phi.shape[0]
+        for i in range(n):
+            for j in range(n):
+                Phi[i, j] = 0.0
+        for i in range(ne):
+            Phi[i, i] = Bd[0, i]
+            Phi[i, ne + i] = Bd[1, i]
+            Phi[ne + i, i] = Bd[2, i]
+            Phi[ne + i, ne + i] = Bd[3, i]
+        for i in range(nb):
+            for j in range(n - nb):
+                Phi[i, nb + j] = C[i, j]
+        for i in range(n - nb):
+            for j in range(n - nb):
+                Phi[nb + i, nb + j] = D[i, j]
+        return 0
+
+    @njit(cache=True)
     def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, half_bin, H, cols, r_var, gate,
-            Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega, omega_std, k0,
-            k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc, iw, dw, ch):  # pragma: no cover - compiled
+            Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega, omega_std,
+            x_pri, P_pri, P_post, Phis, k0, k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc, iw, dw,
+            ch):  # pragma: no cover - compiled
         """Frames ``k0 .. k1 - 1`` of a run: predict with table entry ``step[k]`` (none where
         ``step[k] < 0``, the first frame), read out the prior, update, read out the posterior,
         record.
+
+        With ``x_pri``, ``P_pri``, ``P_post`` and ``Phis`` of F rows (else 0 rows) it also keeps
+        what the RTS smoother's backward pass needs: each frame's prior mean and covariance, its
+        posterior covariance and the transition into it (:func:`rts_segment`).
 
         With tracked fundamentals (``Gf`` of shape (n_freq, nz, nz), ``d Omega / d omega_i``),
         the frequency columns of ``D`` are filled from the posterior before each prediction
@@ -444,6 +472,7 @@ if HAVE_NUMBA:
         reached, 1 for a rebin after frame ``k - 1``, 2 when the innovation covariance lost
         positive definiteness at frame ``k``."""
         keep_cov = cov.shape[0] == Z.shape[0]
+        keep_smoother = P_post.shape[0] == Z.shape[0]
         n_freq = Gf.shape[0]
         nz = Gf.shape[1]
         nb = 2 * Bds.shape[2]
@@ -470,9 +499,18 @@ if HAVE_NUMBA:
                             Dk[i, nz + f] = dt * acc
                             if n_rate > 0:
                                 Dk[i, nz + n_freq + f] = 0.5 * dt * dt * acc
+                    if keep_smoother:
+                        _store_phi(Phis[k], Bds[s], Cs[s], Dk)
                     predict(x, P, nf, Bds[s], Cs[s], Dk, Qs[s], U, V, T, Pg, xg, iw, dw, ch)
                 else:
+                    if keep_smoother:
+                        _store_phi(Phis[k], Bds[s], Cs[s], Ds[s])
                     predict(x, P, nf, Bds[s], Cs[s], Ds[s], Qs[s], U, V, T, Pg, xg, iw, dw, ch)
+            if keep_smoother:
+                for i in range(x.shape[0]):
+                    x_pri[k, i] = x[i]
+                    for j in range(x.shape[0]):
+                        P_pri[k, i, j] = P[i, j]
             readout(x, P, Hm, rcols, prior[k], prior_std[k], G, Pcc, iw, dw, ch)
             m, lk, nk = update(x, P, nf, Z[k], offered[k], H, cols, r_var, gate, used[k], rejected[k], Wt, Hs, Pc,
                                S, y, idx, iw, dw, ch)
@@ -483,6 +521,10 @@ if HAVE_NUMBA:
             readout(x, P, Hm, rcols, post[k], post_std[k], G, Pcc, iw, dw, ch)
             for i in range(x.shape[0]):
                 states[k, i] = x[i]
+            if keep_smoother:
+                for i in range(x.shape[0]):
+                    for j in range(x.shape[0]):
+                        P_post[k, i, j] = P[i, j]
             if keep_cov:
                 for a in range(cov.shape[1]):
                     for b in range(cov.shape[1]):
@@ -501,3 +543,56 @@ if HAVE_NUMBA:
             if rebin:
                 return k + 1, 1
         return k1, 0
+
+    @njit(cache=True)
+    def rts_segment(states, P_post, x_pri, P_pri, Phis, a, b, rows, cols, ri, xs, mean, std,
+                    acov):  # pragma: no cover - compiled
+        """The RTS backward pass over frames ``a .. b - 1`` (one segment: no restart inside), in
+        place: smoothed means into ``xs[a:b]``, the smoothed deflection and its standard deviation
+        at the points ``rows`` (read on state columns ``cols``) into ``mean``, ``std``, and, when
+        ``acov`` has rows, the smoothed covariance of the states ``ri``. The same recursion as
+        :func:`estimator.smoother.rts_backward`, with ``C_k`` from a solve (not an inverse).
+        Returns 0, or the frame at which ``P^-_{k+1}`` was not positive definite (then nothing
+        before it is written)."""
+        n = states.shape[1]
+        K, nc = rows.shape
+        keep_acov = acov.shape[0] > 0
+        Ps = P_post[b - 1].copy()
+        for i in range(n):
+            xs[b - 1, i] = states[b - 1, i]
+        k = b - 1
+        while True:
+            # read-out of frame k
+            for p in range(K):
+                s = 0.0
+                for c in range(nc):
+                    s += rows[p, c] * xs[k, cols[c]]
+                mean[k, p] = s
+                v = 0.0
+                for c in range(nc):
+                    acc = 0.0
+                    for e in range(nc):
+                        acc += Ps[cols[c], cols[e]] * rows[p, e]
+                    v += rows[p, c] * acc
+                std[k, p] = math.sqrt(v) if v > 0.0 else 0.0
+            if keep_acov:
+                for i in range(ri.size):
+                    for j in range(ri.size):
+                        acov[k, i, j] = Ps[ri[i], ri[j]]
+            if k == a:
+                break
+            k -= 1
+            A = Phis[k + 1] @ P_post[k]                 # Phi P_k = (P_k Phi^T)^T
+            Pp = 0.5 * (P_pri[k + 1] + P_pri[k + 1].T)
+            for i in range(n):                          # a positive diagonal, or not positive definite
+                if not Pp[i, i] > 0.0:
+                    return k + 1
+            Ct = np.linalg.solve(Pp, A)                 # C^T = Pp^-1 Phi P_k
+            d = xs[k + 1] - x_pri[k + 1]
+            xk = states[k] + Ct.T @ d
+            for i in range(n):
+                xs[k, i] = xk[i]
+            Ps = P_post[k] + Ct.T @ (Ps - Pp) @ Ct
+            Ps = 0.5 * (Ps + Ps.T)
+        return 0
+

@@ -263,10 +263,16 @@ def _act(est: MembraneEstimator, monitor: HealthMonitor, k: int, t: np.ndarray, 
 CHUNK_FRAMES = 2048
 
 
-def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covariance, should_stop, progress):
+def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covariance, should_stop, progress,
+                  store: dict | None = None):
     """The whole run in the compiled kernel (see :func:`run_filter`): chunk by chunk, back to
     Python when a tracked frequency leaves its bin (new transition tables) or when the
-    fundamentals are due to be acquired."""
+    fundamentals are due to be acquired.
+
+    ``store`` (a dict) is filled with what the RTS smoother's backward pass needs
+    (:func:`estimator.smoother.smooth`): ``x_pri`` (F, n), ``P_pri``, ``P_post``, ``Phi`` (F, n, n)
+    and ``starts``, the first frame of each segment (the run's start, after a pause or a reset,
+    and the frame whose posterior an acquisition replaced: a new model from there on)."""
     from . import kernel
 
     cfg = est.config
@@ -286,6 +292,10 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
     cov = np.empty((F if keep_covariance else 0, ri.size, ri.size))
     omega, omega_std, omega_ref = np.empty((F, E)), np.empty((F, E)), np.empty((F, 2))
     ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.measurement_columns.size, n_markers)
+    n_keep = F if store is not None else 0
+    x_pri, P_pri = np.empty((n_keep, est.n_state)), np.empty((n_keep, est.n_state, est.n_state))
+    P_post, Phis = np.empty((n_keep, est.n_state, est.n_state)), np.empty((n_keep, est.n_state, est.n_state))
+    starts = {0}
     x, P = est.x, est.P                      # the kernel works on the estimator's own state
     gate = 0.0 if est.gate_threshold is None else est.gate_threshold
     H, Hm, cols = np.ascontiguousarray(est.H), np.ascontiguousarray(est.H_markers), est.measurement_columns
@@ -328,12 +338,13 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
             step = _steps(step, k, hi, F)
             if gap_start:
                 step[k] = -1                               # no prediction across the pause
+                starts.add(k)
             dts = uniq * 1e-12
             half_bin = 0.5 * cfg.omega_bin * est.omega_ref[0]
             done, status = kernel.run(
                 x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref, half_bin, H,
                 cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
-                rejected_m, ll, nis, cov, ri, omega, omega_std, k, hi, *ws.args())
+                rejected_m, ll, nis, cov, ri, omega, omega_std, x_pri, P_pri, P_post, Phis, k, hi, *ws.args())
             omega_ref[k:done] = est.omega_ref
             if status == 2:
                 raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
@@ -345,7 +356,11 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
                 j = done
                 u = np.where(used_m[seg0:j] if gate > 0 else offered[seg0:j], Z[seg0:j], np.nan)
                 est.acquire(float(t[j - 1]), t[seg0:j], u)
+            if acquiring:
+                starts.add(done - 1)                    # a new model from this frame's posterior on
             if status == 1 or acquiring:                # recorded as the frame-by-frame path does
+                if n_keep:
+                    P_post[done - 1] = est.P
                 states[done - 1] = est.x
                 omega[done - 1] = est.omegas[:E] / (2 * np.pi)
                 omega_std[done - 1] = est.omegas_std[:E] / (2 * np.pi)
@@ -370,6 +385,8 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
             progress(F, F)
     used, rejected = np.zeros((F, n_markers), bool), np.zeros((F, n_markers), bool)
     used[:, meas], rejected[:, meas] = used_m, rejected_m
+    if store is not None:
+        store.update(x_pri=x_pri, P_pri=P_pri, P_post=P_post, Phi=Phis, starts=sorted(starts))
     ahead, locked = _ahead_and_lock(est, t, states, post, omega, omega_ref, horizons_s)
     return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),

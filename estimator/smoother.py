@@ -11,8 +11,9 @@ pass is the RTS recursion
 
 with ``C_k`` from a Cholesky solve (not an inverse). Missing and gated measurements need
 nothing special: they are absent from the forward pass. Where the filter restarted its
-excitation states (an acquisition of the fundamentals: a new model from that frame on) the
-run is smoothed in segments, each from its own frames.
+excitation states (an acquisition of the fundamentals: a new model from that frame on) or
+started afresh after a pause longer than ``max_gap_s``, the run is smoothed in segments, each
+from its own frames.
 
 Memory: three (F, n, n) float64 arrays, ``24 F n^2`` bytes (about 100 MB for a 20 s run at
 72 fps with the paper's 53 states).
@@ -29,7 +30,7 @@ from .config import MembraneConfig
 from .estimator import MembraneEstimator, modal_std
 from .run import one_blas_thread
 
-__all__ = ["Smoothed", "smooth", "smoother_bytes", "rts_backward"]
+__all__ = ["Smoothed", "smooth", "filter_and_smooth", "smoother_bytes", "rts_backward"]
 
 #: The default bound on the smoother's memory, bytes.
 MAX_BYTES = 2 * 1024**3
@@ -114,11 +115,16 @@ def rts_backward(x: np.ndarray, P: np.ndarray, x_prior: np.ndarray, P_prior: np.
 
 
 def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_bytes: int = MAX_BYTES,
-           keep_alpha_cov: bool = False, should_stop=None) -> Smoothed | None:
+           keep_alpha_cov: bool = False, should_stop=None, backend: str | None = None) -> Smoothed | None:
     """Smooth a run over the measured deflections of every marker (NaN where missing).
 
     ``keep_alpha_cov`` also keeps the smoothed covariance of the modal amplitudes;
-    ``should_stop`` (checked every 64 frames) returning True abandons it (None is returned).
+    ``should_stop`` (checked every 64 frames, or between the compiled run's chunks) returning
+    True abandons it (None is returned). ``backend`` as :class:`MembraneEstimator`'s: with numba
+    (the default where it is installed) the forward pass is the compiled whole-run kernel, which
+    keeps each frame's prior, posterior covariance and transition, and the backward pass is
+    compiled too (:func:`estimator.kernel.rts_segment`); the numpy path runs the filter frame by
+    frame. Both give the same numbers (to round-off; the tests hold them equal to 1e-9).
 
     A ValueError when the method is ``setpoint`` (its excitation is not a state of the
     filter) or the smoother would need more than ``max_bytes`` of memory.
@@ -130,12 +136,19 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
     F = t.size
     if measured.shape != (F, config.n_markers):
         raise ValueError(f"measured has shape {measured.shape}, expected (F={F}, n_markers={config.n_markers})")
-    est = MembraneEstimator(config, backend="numpy")
+    est = MembraneEstimator(config, backend=backend)
     n = est.n_state
     need = 24 * F * n * n
     if need > max_bytes:
         raise ValueError(f"smoothing {F} frames of {n} states needs {need / 1e9:.1f} GB (more than "
                          f"{max_bytes / 1e9:.1f} GB): smooth shorter spans, or run without smoothing")
+    if est.backend == "numba":
+        try:
+            return _smooth_compiled(est, t, measured, keep_alpha_cov, should_stop)[1]
+        except ValueError as e:  # a transition without the block structure: the numpy path
+            if "block-structured" not in str(e):
+                raise
+        est = MembraneEstimator(config, backend="numpy")
     meas = list(config.measurement)
     x, xp = np.empty((F, n)), np.empty((F, n))
     P, Pp, Phi = np.empty((F, n, n)), np.empty((F, n, n)), np.empty((F, n, n))
@@ -148,9 +161,11 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
                 Phi[k] = est.transition(t[k] - t[k - 1])[0]
             xp[k], Pp[k] = est.prior(t[k])
             restarts = est.n_restarts
+            paused = bool(k) and t[k] - t[k - 1] > config.max_gap_s
             est.update(measured[k, meas], None, t[k])
-            if est.n_restarts != restarts and k:
-                starts.append(k)                    # a new model from this frame's posterior on
+            if (est.n_restarts != restarts or paused) and k:
+                starts.append(k)                    # a new model from this frame's posterior on, or a
+                #                                     fresh start after a pause (nothing links the two)
             x[k], P[k] = est.x, est.P
         segments = list(zip(starts, [*starts[1:], F]))
         rows = est.H_markers
@@ -169,3 +184,77 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
 
             xs[a:b] = rts_backward(x[a:b], P[a:b], xp[a:b], Pp[a:b], Phi[a:b], readout=readout)[0]
     return Smoothed(t=t, mean_mm=mean, std_mm=std, states=xs, segments=segments, alpha_cov=acov)
+
+
+def filter_and_smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, horizons_s=(0.05, 0.1, 0.2),
+                      max_bytes: int = MAX_BYTES, log=print):
+    """The filtered run (:func:`estimator.run.run_filter`) and its smoothed run (:func:`smooth`)
+    from one forward pass where the compiled kernel applies (the run keeps what the backward
+    pass needs); else the two one after the other. Returns ``(run, smoothed)``, ``smoothed``
+    None with the reason logged where smoothing does not apply (the setpoint method, too long a
+    run for memory)."""
+    from .run import run_filter
+
+    t = np.asarray(t, dtype=np.float64)
+    measured = np.asarray(measured, dtype=np.float64)
+    reason = None
+    if config.method != "augmented":
+        reason = "smoothing needs the augmented method (the setpoint method's excitation is not a state)"
+    else:
+        try:
+            need = smoother_bytes(t.size, config)
+            if need > max_bytes:
+                reason = (f"smoothing {t.size} frames needs {need / 1e9:.1f} GB (more than {max_bytes / 1e9:.1f} GB): "
+                          "smooth shorter spans, or run without smoothing")
+        except ValueError as e:
+            reason = str(e)
+    if reason is None and measured.shape == (t.size, config.n_markers):
+        est = MembraneEstimator(config)
+        if est.backend == "numba":
+            try:
+                return _smooth_compiled(est, t, measured, False, None, horizons_s=horizons_s)
+            except ValueError as e:
+                if "block-structured" not in str(e):
+                    raise
+    run = run_filter(config, t, measured, horizons_s=horizons_s)
+    if reason is not None:
+        log(f"not smoothed: {reason}")
+        return run, None
+    return run, smooth(config, t, measured, max_bytes=max_bytes)
+
+
+def _smooth_compiled(est: MembraneEstimator, t, measured, keep_alpha_cov: bool, should_stop, *, horizons_s=()):
+    """:func:`smooth` on the compiled kernel: one forward run that keeps the smoother's
+    quantities, then the compiled backward pass per segment. Returns ``(run, smoothed)``, or
+    ``(None, None)`` when ``should_stop`` stopped it."""
+    from . import kernel
+    from .run import _run_compiled
+
+    store: dict = {}
+    run = _run_compiled(est, t, measured, horizons_s, False, should_stop, None, store=store)
+    if run is None:
+        return None, None
+    F, n = run.states.shape
+    starts = store["starts"]
+    segments = list(zip(starts, [*starts[1:], F]))
+    rows = np.ascontiguousarray(est.H_markers)
+    cols = np.ascontiguousarray(est.measurement_columns, dtype=np.int64)
+    ri = np.ascontiguousarray(est.readout_index, dtype=np.int64)
+    mean, std = np.empty((F, rows.shape[0])), np.empty((F, rows.shape[0]))
+    xs = np.empty((F, n))
+    acov = np.empty((F if keep_alpha_cov else 0, ri.size, ri.size))
+    x, P, xp, Pp, Phi = run.states, store["P_post"], store["x_pri"], store["P_pri"], store["Phi"]
+    with one_blas_thread():
+        for a, b in segments:
+            bad = kernel.rts_segment(x, P, xp, Pp, Phi, a, b, rows, cols, ri, xs, mean, std, acov)
+            if bad:      # a prior covariance that lost positive definiteness: the numpy pass, with its fallback
+                def readout(k, xk, Pk, a=a):
+                    mean[a + k] = rows @ xk[cols]
+                    std[a + k] = modal_std(rows, Pk[np.ix_(cols, cols)])
+                    if acov.shape[0]:
+                        acov[a + k] = Pk[np.ix_(ri, ri)]
+
+                xs[a:b] = rts_backward(x[a:b], P[a:b], xp[a:b], Pp[a:b], Phi[a:b], readout=readout)[0]
+    return run, Smoothed(t=np.asarray(t, float), mean_mm=mean, std_mm=std, states=xs, segments=segments,
+                         alpha_cov=acov if keep_alpha_cov else None)
+

@@ -149,7 +149,11 @@ def test_app_in_chromium(app_server):
         _wait(lambda: app.selected_point is not None, what="a membrane point selected by a click")
         xy = app.selected_point
         assert np.hypot(*xy) < 5.0                     # the membrane's centre, within its deflection's parallax
-        np.testing.assert_allclose(app.g_plot.data[6], app.s.point_series(xy).mean)
+        # the click handler sets the point, then sends its series to the plot: wait for the plot
+        _wait(lambda: app.selected_point is not None and np.allclose(
+            app.g_plot.data[6], app.s.point_series(app.selected_point).mean, rtol=1e-7, atol=0),
+            what="the selected point's deflection in the plot")
+        np.testing.assert_allclose(app.g_plot.data[6], app.s.point_series(app.selected_point).mean)
         # the plots' x axis is in seconds (not clock times), with a 2-sigma band and the frequency plot
         for plot in (app.g_plot, app.g_err, app.g_freq):
             assert plot.scales["x"]["time"] is False
