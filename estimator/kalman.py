@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import blas, lapack
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 __all__ = ["Innovation", "predict", "update", "gate_threshold", "NOT_POSITIVE_DEFINITE", "GATE_MIN_OFFERED"]
 
@@ -60,7 +60,7 @@ class Innovation:
 
 def gate_threshold(probability: float) -> float:
     """The ``probability`` quantile of chi2 with one degree of freedom."""
-    return float(chi2.ppf(probability, df=1))
+    return float(chdtri(1, 1.0 - probability))   # scipy.special: no scipy.stats import (1 s)
 
 
 def predict(x: np.ndarray, P: np.ndarray, Phi: np.ndarray, Q: np.ndarray, *, out: np.ndarray | None = None):

@@ -2,16 +2,26 @@
 
 numpy, scipy and OpenCV only, plus the file formats of :mod:`formats`; never imports the
 estimator (predictions come in as plain arrays). The simulator that makes synthetic
-recordings is the separate package :mod:`simulator`.
+recordings is the separate package :mod:`simulator`. The package's names are imported on
+first use.
 """
 
-from .calibrate import CalibrationReport, calibrate_stereo
-from .calibration import CalibrationError, StereoCalibration, load_calibration, save_calibration
-from .markers import Detections, MarkerParams, detect_markers, measure_in_windows
-from .recording import Recording
-from .rim import find_rim
-from .stereo import match_stereo, sampson_distance, triangulate, undistort
-from .tracking import FrameTracks, MarkerMap, StereoTracker, TrackerParams, initialise, track_recording
+from __future__ import annotations
+
+from formats.lazy import lazy_names
+
+#: Where each public name lives; imported on first use, so that ``import vision.recording`` (a
+#: tracks run, the app's start) does not load the tracker, the rim's optimiser and scipy.optimize.
+_WHERE = {
+    "CalibrationReport": "calibrate", "calibrate_stereo": "calibrate", "CalibrationError": "calibration",
+    "StereoCalibration": "calibration", "load_calibration": "calibration", "save_calibration": "calibration",
+    "Detections": "markers", "MarkerParams": "markers", "detect_markers": "markers",
+    "measure_in_windows": "markers", "Recording": "recording", "find_rim": "rim", "match_stereo": "stereo",
+    "sampson_distance": "stereo", "triangulate": "stereo", "undistort": "stereo", "FrameTracks": "tracking",
+    "MarkerMap": "tracking", "StereoTracker": "tracking", "TrackerParams": "tracking", "initialise": "tracking",
+    "track_recording": "tracking",
+}
+__getattr__, __dir__ = lazy_names(__name__, _WHERE)
 
 __all__ = [
     "CalibrationError", "CalibrationReport", "Detections", "FrameTracks", "MarkerMap", "MarkerParams", "Recording",

@@ -26,7 +26,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from formats import MembraneFrame
 
@@ -204,7 +204,7 @@ class StereoTracker:
         self.cal, self.frame, self.markers, self.params = cal, frame, markers, params
         self.marker_diameter_mm = float(marker_diameter_mm)
         self._rvec2 = cv2.Rodrigues(cal.R)[0]
-        self._gate = float(chi2.ppf(params.gate_probability, 2))
+        self._gate = float(chdtri(2, 1.0 - params.gate_probability))   # chi2(2) quantile
         n_markers = len(markers)
         self._last_u = np.full(n_markers, np.nan)
         self._last_t = np.full(n_markers, -np.inf)
