@@ -841,7 +841,8 @@ class MembraneApp:
                 uplot.Series(label="posterior", stroke="green", width=1),
                 uplot.Series(label="truth", stroke="black", width=1),
                 uplot.Series(label="smoothed", stroke="orange", width=1),
-                uplot.Series(label="B prior", stroke="rgb(150,40,200)", width=1, dash=[4, 3]))
+                uplot.Series(label="B prior", stroke="rgb(150,40,200)", width=1, dash=[4, 3]),
+                uplot.Series(label="not locked", stroke="rgb(235,195,30)", width=6))
 
     def _plot_data(self):
         s = self.s
@@ -852,12 +853,25 @@ class MembraneApp:
             ps = s.point_series(self.selected_point)
             now[k] = ps.mean[k]
             band = (nan, nan) if ps.std is None else (ps.mean + 2 * ps.std, ps.mean - 2 * ps.std)
-            return (ps.t, nan, *band, now, nan, ps.mean, nan, nan, nan)
-        d = s.marker_series(self.selected_marker)
-        now[k] = d.prior[k]
-        b = nan if self.b_model is None else self.b_model.run.prior_mm[:, self.selected_marker]
-        return (d.t, d.measured, d.prior + 2 * d.prior_std, d.prior - 2 * d.prior_std, now, d.prior, d.posterior,
-                nan if d.truth is None else d.truth, nan if d.smoothed is None else d.smoothed, b)
+            data = (ps.t, nan, *band, now, nan, ps.mean, nan, nan, nan)
+        else:
+            d = s.marker_series(self.selected_marker)
+            now[k] = d.prior[k]
+            b = nan if self.b_model is None else self.b_model.run.prior_mm[:, self.selected_marker]
+            data = (d.t, d.measured, d.prior + 2 * d.prior_std, d.prior - 2 * d.prior_std, now, d.prior, d.posterior,
+                    nan if d.truth is None else d.truth, nan if d.smoothed is None else d.smoothed, b)
+        return (*data, self._unlocked_band(data))
+
+    def _unlocked_band(self, data) -> np.ndarray:
+        """The frames where the estimator is not locked (:func:`estimator.horizon.locked_frames`: its
+        predictions ahead there are the fallback), as a thick yellow line along the bottom of the plot;
+        NaN (no line) where it is locked."""
+        locked = getattr(self.s.current.run, "locked", None)
+        n = np.asarray(data[0]).size
+        if locked is None or locked.shape != (n,):
+            return np.full(n, np.nan)
+        lo, _ = _y_range(data)
+        return np.where(locked, np.nan, lo)
 
     def _freq_series(self):
         return (uplot.Series(label="t [s]"), uplot.Series(label="cardiac", stroke="purple", width=1),
@@ -874,14 +888,14 @@ class MembraneApp:
     def _nis_data(self):
         """NIS per measurement of each update, with the 95 % interval a consistent filter's would
         lie in (chi2 with m degrees of freedom, over m), frame by frame."""
-        from scipy.stats import chi2
+        from scipy.special import chdtri       # chi2's quantiles (scipy.stats takes a second to import)
 
         run = self.s.current.run
         m = run.used.sum(axis=1).astype(float)
         ok = (m > 0) & np.isfinite(run.nis)
         ratio = np.where(ok, run.nis / np.maximum(m, 1), np.nan)
-        lo = np.where(ok, chi2.ppf(0.025, np.maximum(m, 1)) / np.maximum(m, 1), np.nan)
-        hi = np.where(ok, chi2.ppf(0.975, np.maximum(m, 1)) / np.maximum(m, 1), np.nan)
+        lo = np.where(ok, chdtri(np.maximum(m, 1), 0.975) / np.maximum(m, 1), np.nan)
+        hi = np.where(ok, chdtri(np.maximum(m, 1), 0.025) / np.maximum(m, 1), np.nan)
         return (run.t, ratio, lo, hi)
 
     def _err_data(self):

@@ -119,6 +119,54 @@ def run_filterpy(cfg, t, y, mask, est_ref):
     return elapsed / t.size, posts
 
 
+def run_smoothers(cfg, t, y, mask, repeat: int):
+    """The RTS smoother over the whole run, per frame: filterpy's ``batch_filter`` +
+    ``rts_smoother`` (dense, every frame's covariance kept), this project's numpy smoother (frame
+    by frame filter, scipy solves) and the compiled one (the whole-run kernel keeps what the
+    backward pass needs; :func:`estimator.smoother.filter_and_smooth` returns the filtered run
+    too). Returns per-frame seconds and the largest difference of the smoothed means."""
+    from estimator.smoother import filter_and_smooth, smooth
+
+    est = MembraneEstimator(cfg, backend="numpy")
+    meas = list(cfg.measurement)
+    measured = np.full((t.size, cfg.n_markers), np.nan)
+    measured[:, meas] = np.where(mask, y, np.nan)
+    nf = est.n_state
+    Phi, Q = est.dynamics.discretize(t[1] - t[0])
+    H = np.zeros((len(meas), nf))
+    H[:, est.measurement_columns] = est.H
+    kf = KalmanFilter(dim_x=nf, dim_z=len(meas))
+    R = cfg.sigma_v_mm**2 * np.eye(len(meas))
+
+    def filterpy_rts():
+        kf.x, kf.P = est.x.reshape(-1, 1).copy(), est.P.copy()
+        mus, covs = np.empty((t.size, nf)), np.empty((t.size, nf, nf))
+        for k in range(t.size):          # batch_filter has no per-frame mask: the same loop, kept
+            if k:
+                kf.predict(F=Phi, Q=Q)
+            m = mask[k]
+            if m.any():
+                kf.update(y[k, m].reshape(-1, 1), R=R[np.ix_(m, m)], H=H[m])
+            mus[k], covs[k] = kf.x.ravel(), kf.P
+        Fs, Qs = [np.eye(nf)] + [Phi] * (t.size - 1), [np.zeros((nf, nf))] + [Q] * (t.size - 1)
+        return kf.rts_smoother(mus, covs, Fs, Qs)[0]
+
+    out = {}
+    with one_blas_thread():
+        for name, fn in (("filterpy", filterpy_rts),
+                         ("numpy", lambda: smooth(cfg, t, measured, backend="numpy").states),
+                         ("compiled", lambda: smooth(cfg, t, measured, backend="numba").states),
+                         ("filter and smoother, one pass", lambda: filter_and_smooth(
+                             cfg, t, measured, horizons_s=(0.05, 0.1, 0.2), log=lambda *a: None)[1].states)):
+            best, xs = np.inf, None
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                xs = fn()
+                best = min(best, time.perf_counter() - t0)
+            out[name] = (best / t.size, xs)
+    return out
+
+
 def one_core_peak_gflops() -> float:
     """One core's attainable rate: a 1000 x 1000 dgemm with BLAS pinned to one thread."""
     a = np.random.default_rng(0).normal(size=(1000, 1000))
@@ -180,6 +228,13 @@ def main(seconds: float = 20.0, repeat: int = 5) -> None:
     rate = flops / whole[0] / 1e9
     print(f"  kernel work: {flops / 1e3:.0f} kflop per frame; {rate:.1f} GFLOP/s over the whole run, "
           f"{100 * rate / peak:.0f}% of one core's {peak:.0f} GFLOP/s (a 1000 x 1000 dgemm)")
+    print(f"\n== RTS smoother over the whole run, per frame (the best of {min(repeat, 3)} runs) ==")
+    sm = run_smoothers(c, t, y, mask, min(repeat, 3))
+    ref = sm["filterpy"][1]
+    for name, (sec, xs) in sm.items():
+        d = np.abs(xs - ref).max() / np.abs(ref).max()
+        print(f"  {name:30s} {sec * 1e6:7.1f} us  ({sm['filterpy'][0] / sec:4.1f}x filterpy; smoothed means {d:.1e} "
+              "from filterpy's)")
     print("\n== one-frame-ahead error at the 10 held-out markers (after 5 s), mm ==")
     print(f"  {'method':9s} {'sigma_w':>7s} {'sigma_th':>8s}  {'mean':>6s} {'max':>6s} {'rms':>6s}")
     for method in ("augmented", "setpoint"):

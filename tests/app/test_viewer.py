@@ -41,9 +41,10 @@ def _wait(cond, timeout=30.0, what="condition"):
 _PLOT_PIXELS_JS = """() => Array.from(document.querySelectorAll('.uplot')).map(u => {
   const title = (u.querySelector('.u-title') || {}).textContent || '';
   const c = u.querySelector('canvas'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-  const n = {blue: 0, red: 0, purple: 0, black: 0};
+  const n = {blue: 0, red: 0, purple: 0, black: 0, yellow: 0};
   for (let i = 0; i < d.length; i += 4) { const r = d[i], g = d[i + 1], b = d[i + 2]; if (d[i + 3] < 50) continue;
-    if (b > 150 && r < 100 && g < 100) n.blue++; else if (r > 150 && g < 100 && b < 100) n.red++;
+    if (r > 200 && g > 160 && b < 90) n.yellow++;
+    else if (b > 150 && r < 100 && g < 100) n.blue++; else if (r > 150 && g < 100 && b < 100) n.red++;
     else if (r > 100 && b > 100 && g < 80) n.purple++; else if (r < 60 && g < 60 && b < 60) n.black++; }
   return [title, n]; })"""
 
@@ -97,6 +98,10 @@ def test_app_in_chromium(app_server):
             page.get_by_text(label, exact=True).first.wait_for(timeout=30000)
         page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
         _plots_draw_their_lines(page, "on opening")
+        # 1.5 s is less than two periods: never locked, and the deflection plot says so along its bottom
+        assert not app.s.current.run.locked.any()
+        _wait(lambda: dict(page.evaluate(_PLOT_PIXELS_JS)).get("deflection [mm]", {}).get("yellow", 0) > 50,
+              what=lambda: f"the not-locked band: {dict(page.evaluate(_PLOT_PIXELS_JS))}")
         # a model change re-runs the estimator and the page shows the new model
         before = app.s.current.metrics.held_out.mean
         assert app.s.model.N == 2                      # the default (the paper's is 3)
