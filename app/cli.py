@@ -223,24 +223,12 @@ def _frequencies(args, model: ModelParams, *, hint_hz=None, t=None, measured=Non
     return model
 
 
-class _Progress:
-    """A one-line progress bar on stderr."""
+def _Progress(label: str):
+    """The commands' progress report (:class:`formats.progress.Progress`: a tqdm bar on a terminal,
+    a line every 10 s into a log)."""
+    from formats.progress import Progress
 
-    def __init__(self, label: str):
-        self.label, self.t0, self.last = label, time.perf_counter(), -1.0
-
-    def __call__(self, done: int, total: int) -> None:
-        now = time.perf_counter()
-        tty = sys.stderr.isatty()
-        if done < total and now - self.last < (0.2 if tty else 10.0):   # into a log: a line every 10 s
-            return
-        self.last = now
-        frac = done / max(total, 1)
-        sys.stderr.write(f"{chr(13) if tty else ''}{self.label:8s} [{'#' * int(30 * frac):30s}] {100 * frac:5.1f}% "
-                         f"({done}/{total}) {now - self.t0:6.1f} s")
-        if done >= total or not tty:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+    return Progress(label)
 
 
 def check_output(path, option: str, *, inputs=(), folder: bool = False, allow=()) -> None:

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from formats import MembraneFrame, write_npz_atomic, write_text_atomic
+from formats.progress import Progress
 from vision.calibration import StereoCalibration, save_calibration
 
 from .physics import MembraneFem, disk_fem_mesh
@@ -66,15 +67,6 @@ def build_scene(preset_name: str, seed: int = 0, **overrides) -> SimulatedScene:
     return SimulatedScene(sim_preset(preset_name, **overrides), seed)
 
 
-def _progress(label: str, done: int, total: int, t0: float, stream=sys.stderr) -> None:
-    frac = done / max(total, 1)
-    bar = "#" * int(30 * frac)
-    stream.write(f"\r{label:10s} [{bar:30s}] {100 * frac:5.1f}% ({done}/{total}) {time.perf_counter() - t0:6.1f} s")
-    if done >= total:
-        stream.write("\n")
-    stream.flush()
-
-
 def run_physics(scene: SimulatedScene, t: np.ndarray, *, progress: bool = True) -> tuple[np.ndarray, Excitation]:
     """Nodal deflections (F, V) at the frame times, after a spin-up from the periodic steady state."""
     p = scene.preset
@@ -90,13 +82,13 @@ def run_physics(scene: SimulatedScene, t: np.ndarray, *, progress: bool = True) 
     for i in range(n_spin):
         fem.step(float(exc(fem.t + dt)))
     fields = np.empty((t.size, scene.mesh.nodes.shape[0]))
-    t0 = time.perf_counter()
+    report = Progress("physics") if progress else None
     for k, tk in enumerate(t):
         while fem.t < tk - 0.5 * dt:
             fem.step(float(exc(fem.t + dt)))
         fields[k] = fem.field()
-        if progress and (k % 50 == 0 or k == t.size - 1):
-            _progress("physics", k + 1, t.size, t0)
+        if report is not None and (k % 50 == 0 or k == t.size - 1):
+            report(k + 1, t.size)
     return fields, exc
 
 
@@ -246,7 +238,7 @@ def simulate_recording(out_dir, *, preset_name: str = "paper", seconds: float = 
     for k in range(n_frames):
         vis_l[k], vis_r[k] = marker_visibility(scene, fields[k], float(t[k]), samples=samples, interp=interp_s)
     # rendering, in parallel chunks
-    t0 = time.perf_counter()
+    report = Progress("render") if progress else None
     chunks = np.array_split(np.arange(n_frames), max(1, min(n_frames // 8, 400)))
     jobs = [(fields[c], t[c], c) for c in chunks]
     done = 0
@@ -259,14 +251,14 @@ def simulate_recording(out_dir, *, preset_name: str = "paper", seconds: float = 
                                  initargs=(scene, str(out), seed)) as pool:
             for n in pool.map(_render_chunk, jobs):
                 done += n
-                if progress:
-                    _progress("render", done, n_frames, t0)
+                if report is not None:
+                    report(done, n_frames)
     else:
         _init_worker(scene, str(out), seed)
         for job in jobs:
             done += _render_chunk(job)
-            if progress:
-                _progress("render", done, n_frames, t0)
+            if report is not None:
+                report(done, n_frames)
     n_cal = _render_calibration(scene, out / "calibration", seed)
     left, right = scene.cameras
     R = right.R @ left.R.T
