@@ -23,7 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.sweep import read_spec, run_sweep  # noqa: E402
-from tests._cli_data import write_synthetic_tracks  # noqa: E402
+from simulator.tracks import write_fundamental_mode_tracks as write_synthetic_tracks  # noqa: E402
 
 
 def main() -> None:
