@@ -163,3 +163,74 @@ def test_evaluate_and_fit_options_give_a_result_or_a_clear_error(small_tracks, t
     assert code in (0, 2), (argv, err)
     if code == 2:
         assert "error" in err and "Traceback" not in err, (argv, err)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(opts=st.lists(st.tuples(st.sampled_from(_OPTIONS[:-1] + ["--save-dir"]), _OPTION_VALUES), max_size=4))
+def test_app_options_give_a_model_or_a_clear_error(small_tracks, opts, capsys):
+    """Issue 25 on `membrane app`'s model options (issue 24 gave it run's): the app's input and
+    model are resolved before anything is served, into a model the session accepts, or a clear
+    error naming the problem, never a traceback."""
+    from app.cli import _app_model, build_parser
+    from app.session import Selection, Session
+
+    argv = ["app", str(small_tracks)]
+    for k, v in opts:
+        argv += [k, v]
+    try:
+        args = build_parser().parse_args(argv)
+        path, model, n_meas = _app_model(args)
+    except SystemExit as e:                              # argparse: a usage error
+        assert e.code == 2
+        assert "error" in capsys.readouterr().err
+        return
+    except ValueError as e:
+        assert str(e) and "Traceback" not in str(e)
+        return
+    try:
+        session = Session(path, model, Selection(n_measurement=n_meas, seed=args.seed), log=lambda *a: None)
+    except ValueError as e:                              # the model refused on these markers: named
+        assert str(e)
+        return
+    assert np.isfinite(session.current.run.posterior_mm).all()
+
+
+_SIM_OPTIONS = ["--seconds", "--seed", "--workers", "--preset"]
+_SIM_VALUES = st.one_of(st.sampled_from(["nan", "inf", "-inf", "-1", "0", "1e308", "abc", "", "1,2", "paper", "drift",
+                                         "3.5", "0.05", "4000", "2"]), st.integers(-5, 5).map(str))
+
+
+@pytest.mark.slow
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(opts=st.lists(st.tuples(st.sampled_from(_SIM_OPTIONS), _SIM_VALUES), max_size=3))
+def test_simulate_options_give_a_recording_or_a_clear_error(tmp_path_factory, opts, capsys):
+    """Issue 25 on `membrane simulate`: a recording (kept to at most 0.1 s of frames: longer
+    runs are refused here before any work by a cap on what the test lets through) or a clear error."""
+    from app.cli import main
+
+    given = dict(opts)
+    try:
+        seconds = float(given.get("--seconds", "20"))
+    except ValueError:
+        seconds = None
+    if seconds is not None and np.isfinite(seconds) and 0.1 < seconds <= 3600:
+        given["--seconds"] = "0.05"                      # a valid length: keep the render short
+    if "--seconds" not in given:
+        given["--seconds"] = "0.05"
+    out = tmp_path_factory.mktemp("sim") / "rec"
+    argv = ["simulate", "--out", str(out)]
+    for k, v in given.items():
+        argv += [k, v]
+    try:
+        code = main(argv)
+    except SystemExit as e:
+        code = e.code
+    err = capsys.readouterr().err
+    assert code in (0, 2), (argv, err)
+    if code == 2:
+        assert "error" in err and "Traceback" not in err, (argv, err)
+    else:
+        from vision.recording import Recording
+
+        rec = Recording(out)
+        assert rec.n_frames >= 2 and rec.truth is not None
