@@ -173,6 +173,9 @@ class MarkerSeries:
     prior_std: np.ndarray | None = None
 
 
+#: What the deflection plot can show of a marker (:meth:`Session.marker_coordinate_series`).
+COORDINATES = ("deflection", "x", "y", "z")
+
 #: The occlusion timeline's codes (:meth:`Session.occlusion_states`).
 OCCLUSION_CODES = ("measured", "not measured", "rejected", "held out", "hidden but measured")
 
@@ -213,6 +216,7 @@ class Session:
         self.fit_comparison: tuple | None = None       # held-out error one frame ahead before / after the last fit
         self.source = Path(recording)
         self.truth_deflection = None
+        self.truth_positions = None
         self.truth_visible = None                # (F, n_markers): wholly visible in both cameras (truth)
         if self.source.is_dir():
             model = self._open_recording(model, selection, progress)
@@ -262,7 +266,8 @@ class Session:
 
             ids = match_markers_to_truth(self.frame, self.xy, rec.truth)
             if np.all(ids >= 0) and rec.truth.t.shape == self.t.shape:
-                self.truth_deflection = self.frame.to_membrane(rec.truth.position_mm[:, ids])[1]
+                self.truth_positions = rec.truth.position_mm[:, ids]               # (F, n_markers, 3)
+                self.truth_deflection = self.frame.to_membrane(self.truth_positions)[1]
                 self.truth_visible = (rec.truth.visible_left & rec.truth.visible_right)[:, ids]
         return model
 
@@ -664,6 +669,32 @@ class Session:
         sm = hit[1].mean_mm[:, m] if (hit is not None and hit[0] is cur) else None
         return MarkerSeries(self.t, self.measured[:, m], run.prior_mm[:, m], run.posterior_mm[:, m], truth, sm,
                             run.prior_std_mm[:, m])
+
+    def marker_coordinate_series(self, m: int, coordinate: str = "deflection") -> MarkerSeries:
+        """:meth:`marker_series` in one coordinate: ``deflection`` (along the normal, from the rim
+        plane), or ``x``, ``y``, ``z`` of the world (left camera) frame, mm. In world coordinates
+        the measured and true values are the 3-D positions (their lateral motion included); the
+        model's are its predicted positions, the rest point moved along the normal (the membrane
+        model has no in-plane motion), whose standard deviation is the normal's share of the
+        deflection's."""
+        if coordinate not in COORDINATES:
+            raise ValueError(f"coordinate must be one of {COORDINATES}, got {coordinate!r}")
+        d = self.marker_series(m)
+        if coordinate == "deflection":
+            return d
+        c = "xyz".index(coordinate)
+        fr = self.frame
+        rest = fr.to_world(self.xy[m])
+        n = fr.normal[c]
+
+        def world(u):
+            return None if u is None else rest[c] + n * u
+
+        truth = None
+        if self.truth_positions is not None:
+            truth = self.truth_positions[:, m, c]
+        return MarkerSeries(d.t, self.positions[:, m, c], world(d.prior), world(d.posterior), truth,
+                            world(d.smoothed), None if d.prior_std is None else abs(n) * d.prior_std)
 
     def membrane_point(self, ray_origin, ray_direction) -> np.ndarray | None:
         """Membrane ``(x, y)`` where a ray (world, mm) meets the rim plane, or None outside."""

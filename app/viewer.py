@@ -35,7 +35,7 @@ from estimator import METHODS
 
 from estimator import ModelParams
 
-from .session import COLOR_BY, ESTIMATES, OCCLUSION_CODES, Selection, Session
+from .session import COLOR_BY, COORDINATES, ESTIMATES, OCCLUSION_CODES, Selection, Session
 
 __all__ = ["MembraneApp", "serve"]
 
@@ -259,6 +259,7 @@ class MembraneApp:
         self.b_model = None       # A/B: a pinned SessionModel shown beside the current one
         self.export_root = Path("membrane-exports")          # where the Export button writes (serve sets it)
         self._color_by = "deflection"
+        self._coordinate = "deflection"        # what the deflection plot shows of the marker (COORDINATES)
         self._suppress = False
         self._estimate = "filtered"
         self._syncing = False     # True while the model's widgets are set from the session (not a user change)
@@ -580,6 +581,12 @@ class MembraneApp:
             # the x axis in seconds (not clock times) and the y range from the data that exist: uPlot
             # cannot range a series that is NaN throughout (no B pinned, no respiratory series), and
             # then draws no line at all
+            self._coordinate = "deflection"
+            self.g_coordinate = gui.add_dropdown("Plotted coordinate", options=COORDINATES, initial_value="deflection",
+                                                 hint="a marker's deflection along the normal, or its world (left "
+                                                      "camera) x, y or z: measured and true positions move "
+                                                      "sideways too, the membrane model's only along the normal")
+            self.g_coordinate.on_update(_reported(self, self._on_coordinate))
             data = self._plot_data()
             self.g_plot = gui.add_uplot(data, self._plot_series(), title="deflection [mm]", aspect=1.6,
                                         scales=_scales(data), bands=(uplot.Band(series=(2, 3),
@@ -855,12 +862,24 @@ class MembraneApp:
             band = (nan, nan) if ps.std is None else (ps.mean + 2 * ps.std, ps.mean - 2 * ps.std)
             data = (ps.t, nan, *band, now, nan, ps.mean, nan, nan, nan)
         else:
-            d = s.marker_series(self.selected_marker)
+            d = s.marker_coordinate_series(self.selected_marker, self._coordinate)
             now[k] = d.prior[k]
             b = nan if self.b_model is None else self.b_model.run.prior_mm[:, self.selected_marker]
+            if self.b_model is not None and self._coordinate != "deflection":
+                c = "xyz".index(self._coordinate)
+                b = s.frame.to_world(s.xy[self.selected_marker])[c] + s.frame.normal[c] * b
             data = (d.t, d.measured, d.prior + 2 * d.prior_std, d.prior - 2 * d.prior_std, now, d.prior, d.posterior,
                     nan if d.truth is None else d.truth, nan if d.smoothed is None else d.smoothed, b)
         return (*data, self._unlocked_band(data))
+
+    def _on_coordinate(self, event) -> None:
+        value = str(self.g_coordinate.value)
+        if value not in COORDINATES:
+            raise ValueError(f"coordinate must be one of {COORDINATES}, got {value!r}")
+        self._coordinate = value
+        self.g_plot.title = ("deflection [mm]" if value == "deflection" else
+                             f"{value} [mm] (world; selected marker)")
+        self._refresh_plots()
 
     def _unlocked_band(self, data) -> np.ndarray:
         """The frames where the estimator is not locked (:func:`estimator.horizon.locked_frames`: its

@@ -52,6 +52,32 @@ def test_marker_and_point_series(session):
     assert session.membrane_point(session.frame.to_world([80.0, 0.0], 50.0), -session.frame.normal) is None
 
 
+def test_a_marker_in_world_coordinates_is_its_positions(session):
+    """The plot's x, y, z of a marker: measured and true values are the 3-D positions (tracks and
+    the simulator's truth, lateral motion included), the model's the 3-D positions the results
+    write (position_prior_mm, app.points.membrane_positions); its band the normal's share."""
+    from app.pipeline import assemble_results
+
+    cur = session.current
+    res = assemble_results(cur.run, session.frame, session.xy, session.measured)
+    m = int(np.flatnonzero(~cur.is_measurement)[0])
+    for c, axis in enumerate("xyz"):
+        d = session.marker_coordinate_series(m, axis)
+        np.testing.assert_array_equal(d.measured, session.positions[:, m, c])
+        np.testing.assert_allclose(d.truth, session.recording.truth.position_mm[
+            :, int(np.argmin(np.linalg.norm(session.recording.truth.position_mm[0] - d_truth0(session, m), axis=1))), c])
+        np.testing.assert_allclose(d.prior, res.position_prior_mm[:, m, c], atol=1e-9)
+        np.testing.assert_allclose(d.prior_std, abs(session.frame.normal[c]) * cur.run.prior_std_mm[:, m])
+    assert session.marker_coordinate_series(m, "deflection").prior is not None
+    with pytest.raises(ValueError, match="coordinate must be one of"):
+        session.marker_coordinate_series(m, "w")
+
+
+def d_truth0(session, m):
+    """The true position of marker ``m`` at frame 0 (to find its truth row independently)."""
+    return session.frame.to_world(session.xy[m], session.truth_deflection[0, m])
+
+
 def test_invalid_model_is_refused_and_the_last_kept(session):
     before = session.model
     with pytest.raises(ValueError, match="collocation points"):

@@ -113,6 +113,17 @@ def test_app_in_chromium(app_server):
         other.get_by_text("M=3, N=1", exact=False).first.wait_for(timeout=30000)  # the other tab sees it too
         _plots_draw_their_lines(page, "after a model change")
         _plots_draw_their_lines(other, "in the other tab")
+        # the plotted coordinate: the selected marker's world z (measured positions, the model's
+        # predicted positions), drawn, then back to the deflection
+        app.g_coordinate.value = "z"
+        m = app.selected_marker
+        _wait(lambda: np.allclose(app.g_plot.data[1], app.s.positions[:, m, 2], equal_nan=True),
+              what="the plot in z")
+        _plots_draw_their_lines(page, "in z")
+        page.get_by_text("z [mm] (world", exact=False).first.wait_for(timeout=30000)
+        app.g_coordinate.value = "deflection"
+        _wait(lambda: np.allclose(app.g_plot.data[1], app.s.measured[:, m], equal_nan=True),
+              what="the plot back in deflection")
         assert app.s.current.config.n_ef == 9
         assert app.s.current.metrics.held_out.mean != before
         # scrubbing: type a frame number
