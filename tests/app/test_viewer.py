@@ -119,8 +119,12 @@ def test_app_in_chromium(app_server):
         m = app.selected_marker
         _wait(lambda: np.allclose(app.g_plot.data[1], app.s.positions[:, m, 2], equal_nan=True),
               what="the plot in z")
-        _plots_draw_their_lines(page, "in z")
         page.get_by_text("z [mm] (world", exact=False).first.wait_for(timeout=30000)
+
+        def z_prior_drawn():
+            return any(title.startswith("z [mm]") and n["blue"] >= 50 for title, n in page.evaluate(_PLOT_PIXELS_JS))
+
+        _wait(z_prior_drawn, what=lambda: f"the prior's line in z: {page.evaluate(_PLOT_PIXELS_JS)}")
         app.g_coordinate.value = "deflection"
         _wait(lambda: np.allclose(app.g_plot.data[1], app.s.measured[:, m], equal_nan=True),
               what="the plot back in deflection")

@@ -115,14 +115,10 @@ def small_tracks(tmp_path_factory):
     return path
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(opts=st.lists(st.tuples(st.sampled_from(_OPTIONS), _OPTION_VALUES), max_size=4))
-def test_cli_options_give_a_result_or_a_clear_error(small_tracks, tmp_path, opts, capsys):
+def _main_clearly(argv, capsys) -> int:
+    """``membrane ARGV``'s exit code, checked: 0, or 2 with an error message and no traceback."""
     from app.cli import main
 
-    argv = ["run", str(small_tracks), "--out", str(tmp_path / "r.npz"), "--smooth", "off"]
-    for k, v in opts:
-        argv += [k, v]
     try:
         code = main(argv)
     except SystemExit as e:                              # argparse: a usage error, exit code 2
@@ -131,7 +127,16 @@ def test_cli_options_give_a_result_or_a_clear_error(small_tracks, tmp_path, opts
     assert code in (0, 2), (argv, err)
     if code == 2:
         assert "error" in err and "Traceback" not in err, (argv, err)
-    else:
+    return code
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(opts=st.lists(st.tuples(st.sampled_from(_OPTIONS), _OPTION_VALUES), max_size=4))
+def test_cli_options_give_a_result_or_a_clear_error(small_tracks, tmp_path, opts, capsys):
+    argv = ["run", str(small_tracks), "--out", str(tmp_path / "r.npz"), "--smooth", "off"]
+    for k, v in opts:
+        argv += [k, v]
+    if _main_clearly(argv, capsys) == 0:
         from formats import load_results
 
         res = load_results(tmp_path / "r.npz")
@@ -149,20 +154,11 @@ _FIT_VALUES = st.one_of(_OPTION_VALUES, st.sampled_from(["innovations", "held-ou
 def test_evaluate_and_fit_options_give_a_result_or_a_clear_error(small_tracks, tmp_path, command, opts, capsys):
     """Issue 25: options drawn across their declared range and outside it, on evaluate and fit:
     a result or a clear error, never a traceback."""
-    from app.cli import main
-
     argv = ([command, str(small_tracks), "--report", str(tmp_path / "rep"), "--skip", "0"] if command == "evaluate"
             else [command, str(small_tracks), "--params-out", str(tmp_path / "p.json"), "--max-evaluations", "2"])
     for k, v in opts:
         argv += [k, v]
-    try:
-        code = main(argv)
-    except SystemExit as e:
-        code = e.code
-    err = capsys.readouterr().err
-    assert code in (0, 2), (argv, err)
-    if code == 2:
-        assert "error" in err and "Traceback" not in err, (argv, err)
+    _main_clearly(argv, capsys)
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -204,10 +200,8 @@ _SIM_VALUES = st.one_of(st.sampled_from(["nan", "inf", "-inf", "-1", "0", "1e308
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(opts=st.lists(st.tuples(st.sampled_from(_SIM_OPTIONS), _SIM_VALUES), max_size=3))
 def test_simulate_options_give_a_recording_or_a_clear_error(tmp_path_factory, opts, capsys):
-    """Issue 25 on `membrane simulate`: a recording (kept to at most 0.1 s of frames: longer
-    runs are refused here before any work by a cap on what the test lets through) or a clear error."""
-    from app.cli import main
-
+    """Issue 25 on `membrane simulate`: a recording or a clear error. A valid length the draw gives
+    (0.1 to 3600 s) is replaced by 0.05 s, to keep the renders short; invalid ones are kept."""
     given = dict(opts)
     try:
         seconds = float(given.get("--seconds", "20"))
@@ -221,15 +215,7 @@ def test_simulate_options_give_a_recording_or_a_clear_error(tmp_path_factory, op
     argv = ["simulate", "--out", str(out)]
     for k, v in given.items():
         argv += [k, v]
-    try:
-        code = main(argv)
-    except SystemExit as e:
-        code = e.code
-    err = capsys.readouterr().err
-    assert code in (0, 2), (argv, err)
-    if code == 2:
-        assert "error" in err and "Traceback" not in err, (argv, err)
-    else:
+    if _main_clearly(argv, capsys) == 0:
         from vision.recording import Recording
 
         rec = Recording(out)
