@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from estimator import EXCITATION_SHAPES, FREQUENCY_MODES, METHODS, PAPER_N_MEASUREMENT, PRESETS, ModelParams
+from formats.progress import Progress   # the commands' progress report (a tqdm bar, or a line every 10 s)
 
 __all__ = ["main", "build_parser"]
 
@@ -223,14 +224,6 @@ def _frequencies(args, model: ModelParams, *, hint_hz=None, t=None, measured=Non
     return model
 
 
-def _Progress(label: str):
-    """The commands' progress report (:class:`formats.progress.Progress`: a tqdm bar on a terminal,
-    a line every 10 s into a log)."""
-    from formats.progress import Progress
-
-    return Progress(label)
-
-
 def check_output(path, option: str, *, inputs=(), folder: bool = False, allow=()) -> None:
     """Refuse, before any work, an output that cannot be written or would replace an input
     (the one output policy of every command): its folder must exist and be writable; a file
@@ -299,7 +292,7 @@ def _cmd_run(args) -> int:
         model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
         run = run_recording(rec, model, measurement_markers=args.measurement_markers,
                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons,
-                            progress=_Progress("run"), smooth=args.smooth)
+                            progress=Progress("run"), smooth=args.smooth)
         n_frames, duration = rec.n_frames, rec.t[-1] - rec.t[0]
     else:
         tracks = load_tracks(args.input)
@@ -479,7 +472,7 @@ def _cmd_track(args) -> int:
 
     check_output(args.out, "--out", inputs=[args.recording])
     rec = Recording(args.recording)
-    tracks = track_only(rec, progress=_Progress("track"))
+    tracks = track_only(rec, progress=Progress("track"))
     save_tracks(args.out, tracks)
     seen = tracks.available()
     print(f"{rec.n_frames} frames, {tracks.n_markers} markers, {seen.sum(axis=1).mean():.1f} measured per frame; "
@@ -537,7 +530,7 @@ def _cmd_evaluate(args) -> int:
         model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
         results = run_recording(rec, model, measurement_markers=args.measurement_markers,
                                 n_measurement=args.n_measurement, seed=args.seed,
-                                horizons_s=(0.05, 0.1, 0.2, 0.5), progress=_Progress("run"),
+                                horizons_s=(0.05, 0.1, 0.2, 0.5), progress=Progress("run"),
                                 smooth=args.smooth).results
         ran = True
         truth = rec.truth
@@ -600,7 +593,7 @@ def _cmd_fit(args) -> int:
         print(f"{src}: tracking with the starting model (the fit uses the measured deflections)")
         run = run_recording(rec, model, measurement_markers=args.measurement_markers,
                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=(),
-                            progress=_Progress("track"))
+                            progress=Progress("track"))
         res = run.results
         geo = MarkerGeometry(res.frame, res.marker_xy_mm, res.measured_mm, rimless=False)
         t, meas = res.t, tuple(run.config.measurement)
@@ -632,7 +625,7 @@ def _cmd_fit(args) -> int:
     if args.select_order:
         print("comparing model orders by BIC on the training span ...")
         selection = select_order(model, build, t, geo.measured_mm, train_until=args.train_until,
-                                 progress=_Progress("orders"))
+                                 progress=Progress("orders"))
         model = model.replace(**selection.chosen.changes)
         print(f"chosen order: {selection.chosen.changes}")
     t0 = time.perf_counter()
@@ -684,7 +677,7 @@ def _cmd_sweep(args) -> int:
     check_output(args.out, "--out", inputs=list(map(str, spec.inputs)) + [args.spec], folder=True)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    rows = run_sweep(spec, args.out, scheduler=args.scheduler, n_workers=args.workers, progress=_Progress("sweep"))
+    rows = run_sweep(spec, args.out, scheduler=args.scheduler, n_workers=args.workers, progress=Progress("sweep"))
     csv_path, parquet_path = write_tables(rows, args.out)
     report = write_sweep_report(rows, spec, args.out)
     print(f"{len(rows)} rows in {time.perf_counter() - t0:.1f} s; wrote {csv_path}"
@@ -714,7 +707,7 @@ def _cmd_export(args) -> int:
         raise ValueError(f"--color-by must be one of {', '.join(COLOR_BY)}, got {args.color_by!r}")
     session = Session(args.recording, log=print)
     out = export_playback(session, args.out, every=args.every, seconds=args.seconds, images=args.images,
-                          color_by=args.color_by, exaggerate=args.exaggerate, progress=_Progress("export"))
+                          color_by=args.color_by, exaggerate=args.exaggerate, progress=Progress("export"))
     p = out["paths"]
     print(f"{out['frames']} frames ({out['bytes'] / 1e6:.1f} MB): wrote {p['viser']}, {p['html']} (opens offline) "
           f"and {p['viewer']} (viewer.html?playbackPath=membrane.viser over HTTP)")

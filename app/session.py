@@ -496,7 +496,6 @@ class Session:
         """Write the current model as a parameters file (what ``membrane fit --params-out`` writes
         under ``"params"``, which ``membrane run --params`` reads), atomically; returns the path."""
         import json
-        from dataclasses import fields
 
         from formats import write_text_atomic
 
@@ -504,7 +503,7 @@ class Session:
             cur = self.current
         m = cur.model
         held = cur.metrics.held_out
-        doc = {"params": {f.name: getattr(m, f.name) for f in fields(ModelParams)},
+        doc = {"params": m.to_dict(),
                "source": "membrane app", "input": str(self.source),
                "geometry": {"radius_mm": cur.config.radius_mm, "measurement_markers": list(cur.config.measurement)},
                "held_out_one_frame_mm": {"mean": _finite_or_none(held.mean), "max": _finite_or_none(held.max)}}
@@ -677,24 +676,32 @@ class Session:
         model's are its predicted positions, the rest point moved along the normal (the membrane
         model has no in-plane motion), whose standard deviation is the normal's share of the
         deflection's."""
-        if coordinate not in COORDINATES:
-            raise ValueError(f"coordinate must be one of {COORDINATES}, got {coordinate!r}")
         d = self.marker_series(m)
-        if coordinate == "deflection":
+        if self._axis(coordinate) is None:
             return d
-        c = "xyz".index(coordinate)
-        fr = self.frame
-        rest = fr.to_world(self.xy[m])
-        n = fr.normal[c]
+        c = self._axis(coordinate)
 
         def world(u):
-            return None if u is None else rest[c] + n * u
+            return None if u is None else self.model_coordinate(m, u, coordinate)
 
-        truth = None
-        if self.truth_positions is not None:
-            truth = self.truth_positions[:, m, c]
+        truth = None if self.truth_positions is None else self.truth_positions[:, m, c]
         return MarkerSeries(d.t, self.positions[:, m, c], world(d.prior), world(d.posterior), truth,
-                            world(d.smoothed), None if d.prior_std is None else abs(n) * d.prior_std)
+                            world(d.smoothed), None if d.prior_std is None else abs(self.frame.normal[c]) * d.prior_std)
+
+    def model_coordinate(self, m: int, u, coordinate: str):
+        """A deflection ``u`` of marker ``m`` (a model's: along the normal from the rest point) in
+        ``coordinate`` (:data:`COORDINATES`): itself, or the world x, y or z of that point."""
+        c = self._axis(coordinate)
+        if c is None:
+            return u
+        return self.frame.to_world(self.xy[m])[c] + self.frame.normal[c] * np.asarray(u, float)
+
+    @staticmethod
+    def _axis(coordinate: str) -> int | None:
+        """The world axis of ``coordinate`` (None for the deflection); a ValueError for others."""
+        if coordinate not in COORDINATES:
+            raise ValueError(f"coordinate must be one of {COORDINATES}, got {coordinate!r}")
+        return None if coordinate == "deflection" else "xyz".index(coordinate)
 
     def membrane_point(self, ray_origin, ray_direction) -> np.ndarray | None:
         """Membrane ``(x, y)`` where a ray (world, mm) meets the rim plane, or None outside."""

@@ -353,11 +353,15 @@ class ModelParams:
 
     def model(self) -> "ModelParams":
         """The model parameters alone (a :class:`ModelParams`, also of a :class:`MembraneConfig`)."""
-        return ModelParams(**{f.name: getattr(self, f.name) for f in fields(ModelParams)})
+        return ModelParams(**self.to_dict())
+
+    def to_dict(self) -> dict:
+        """The model parameters by field name (what :meth:`from_mapping` reads back)."""
+        return {f.name: getattr(self, f.name) for f in fields(ModelParams)}
 
     def to_json(self) -> str:
         """The model parameters as a JSON object (what ``params_json`` and ``--params`` hold)."""
-        return json.dumps({f.name: getattr(self, f.name) for f in fields(ModelParams)})
+        return json.dumps(self.to_dict())
 
     @classmethod
     def from_mapping(cls, values: dict, *, source: str = "parameters") -> "ModelParams":
@@ -456,7 +460,7 @@ class MembraneConfig(ModelParams):
     @classmethod
     def from_model(cls, model: ModelParams, **geometry) -> "MembraneConfig":
         """A config of ``model`` for the markers (and radius) given as keywords."""
-        return cls(**{f.name: getattr(model, f.name) for f in fields(ModelParams)}, **geometry)
+        return cls(**model.to_dict(), **geometry)
 
     @property
     def n_markers(self) -> int:

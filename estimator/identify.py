@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -97,7 +97,7 @@ class FitResult:
     def to_json(self) -> dict:
         """What ``--params-out`` writes (``"params"`` is what ``--params`` reads)."""
         return {
-            "params": {f.name: getattr(self.params, f.name) for f in fields(ModelParams)},
+            "params": self.params.to_dict(),
             "fitted": {k: {"value": self.values[k], "std_error": _finite(self.std_errors[k])} for k in self.free},
             "log_likelihood": self.log_likelihood, "held_out_log_likelihood_per_measurement":
                 self.held_out_log_likelihood, "n_observations": self.n_observations, "aic": self.aic,

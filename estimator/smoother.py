@@ -129,19 +129,18 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
     A ValueError when the method is ``setpoint`` (its excitation is not a state of the
     filter) or the smoother would need more than ``max_bytes`` of memory.
     """
-    if config.method != "augmented":
-        raise ValueError("smoothing needs the augmented method (the setpoint method's excitation is not a state)")
     t = np.asarray(t, dtype=np.float64)
     measured = np.asarray(measured, dtype=np.float64)
     F = t.size
+    if config.method != "augmented":
+        raise ValueError(_refusal(config, F, 0, max_bytes))
     if measured.shape != (F, config.n_markers):
         raise ValueError(f"measured has shape {measured.shape}, expected (F={F}, n_markers={config.n_markers})")
     est = MembraneEstimator(config, backend=backend)
     n = est.n_state
-    need = 24 * F * n * n
-    if need > max_bytes:
-        raise ValueError(f"smoothing {F} frames of {n} states needs {need / 1e9:.1f} GB (more than "
-                         f"{max_bytes / 1e9:.1f} GB): smooth shorter spans, or run without smoothing")
+    reason = _refusal(config, F, n, max_bytes)
+    if reason is not None:
+        raise ValueError(reason)
     if est.backend == "numba":
         try:
             return _smooth_compiled(est, t, measured, keep_alpha_cov, should_stop)[1]
@@ -167,23 +166,51 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
                 starts.append(k)                    # a new model from this frame's posterior on, or a
                 #                                     fresh start after a pause (nothing links the two)
             x[k], P[k] = est.x, est.P
-        segments = list(zip(starts, [*starts[1:], F]))
-        rows = est.H_markers
-        cols = est.measurement_columns
-        mean, std = np.empty((F, config.n_markers)), np.empty((F, config.n_markers))
-        xs = np.empty((F, n))
-        n_ef = est.n_ef
-        ri = est.readout_index
-        acov = np.empty((F, ri.size, ri.size)) if keep_alpha_cov else None
+        return _backward(est, t, starts, x, P, xp, Pp, Phi, keep_alpha_cov, compiled=False)
+
+
+def _refusal(config: MembraneConfig, n_frames: int, n_state: int, max_bytes: int) -> str | None:
+    """Why a run cannot be smoothed (the setpoint method; more memory than ``max_bytes``), or None."""
+    if config.method != "augmented":
+        return "smoothing needs the augmented method (the setpoint method's excitation is not a state)"
+    need = 24 * n_frames * n_state * n_state
+    if need > max_bytes:
+        return (f"smoothing {n_frames} frames of {n_state} states needs {need / 1e9:.1f} GB (more than "
+                f"{max_bytes / 1e9:.1f} GB): smooth shorter spans, or run without smoothing")
+    return None
+
+
+def _backward(est: MembraneEstimator, t, starts, x, P, xp, Pp, Phi, keep_alpha_cov: bool, *, compiled: bool
+              ) -> Smoothed:
+    """The backward pass over each segment (from each of ``starts`` to the next) of a forward pass
+    that kept the filtered ``x``, ``P``, the priors ``xp``, ``Pp`` and the transitions ``Phi``,
+    with the read-out at the markers: compiled (:func:`estimator.kernel.rts_segment`), falling
+    back to :func:`rts_backward` on a segment whose prior covariance lost positive definiteness,
+    or :func:`rts_backward` throughout."""
+    F, n = x.shape
+    segments = list(zip(starts, [*starts[1:], F]))
+    rows = np.ascontiguousarray(est.H_markers)
+    cols = np.ascontiguousarray(est.measurement_columns, dtype=np.int64)
+    ri = np.ascontiguousarray(est.readout_index, dtype=np.int64)
+    mean, std = np.empty((F, rows.shape[0])), np.empty((F, rows.shape[0]))
+    xs = np.empty((F, n))
+    acov = np.empty((F if keep_alpha_cov else 0, ri.size, ri.size))
+    if compiled:
+        from . import kernel
+    with one_blas_thread():
         for a, b in segments:
+            if compiled and not kernel.rts_segment(x, P, xp, Pp, Phi, a, b, rows, cols, ri, xs, mean, std, acov):
+                continue
+
             def readout(k, xk, Pk, a=a):
                 mean[a + k] = rows @ xk[cols]
                 std[a + k] = modal_std(rows, Pk[np.ix_(cols, cols)])
-                if acov is not None:
+                if keep_alpha_cov:
                     acov[a + k] = Pk[np.ix_(ri, ri)]
 
             xs[a:b] = rts_backward(x[a:b], P[a:b], xp[a:b], Pp[a:b], Phi[a:b], readout=readout)[0]
-    return Smoothed(t=t, mean_mm=mean, std_mm=std, states=xs, segments=segments, alpha_cov=acov)
+    return Smoothed(t=np.asarray(t, float), mean_mm=mean, std_mm=std, states=xs, segments=segments,
+                    alpha_cov=acov if keep_alpha_cov else None)
 
 
 def filter_and_smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, horizons_s=(0.05, 0.1, 0.2),
@@ -197,64 +224,30 @@ def filter_and_smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarra
 
     t = np.asarray(t, dtype=np.float64)
     measured = np.asarray(measured, dtype=np.float64)
-    reason = None
-    if config.method != "augmented":
-        reason = "smoothing needs the augmented method (the setpoint method's excitation is not a state)"
-    else:
+    est = MembraneEstimator(config)
+    reason = _refusal(config, t.size, est.n_state, max_bytes)
+    if reason is None and est.backend == "numba" and measured.shape == (t.size, config.n_markers):
         try:
-            need = smoother_bytes(t.size, config)
-            if need > max_bytes:
-                reason = (f"smoothing {t.size} frames needs {need / 1e9:.1f} GB (more than {max_bytes / 1e9:.1f} GB): "
-                          "smooth shorter spans, or run without smoothing")
-        except ValueError as e:
-            reason = str(e)
-    if reason is None and measured.shape == (t.size, config.n_markers):
-        est = MembraneEstimator(config)
-        if est.backend == "numba":
-            try:
-                return _smooth_compiled(est, t, measured, False, None, horizons_s=horizons_s)
-            except ValueError as e:
-                if "block-structured" not in str(e):
-                    raise
+            return _smooth_compiled(est, t, measured, False, None, horizons_s=horizons_s)
+        except ValueError as e:  # a transition without the block structure: the numpy path
+            if "block-structured" not in str(e):
+                raise
     run = run_filter(config, t, measured, horizons_s=horizons_s)
     if reason is not None:
         log(f"not smoothed: {reason}")
         return run, None
-    return run, smooth(config, t, measured, max_bytes=max_bytes)
+    return run, smooth(config, t, measured, max_bytes=max_bytes, backend="numpy")
 
 
 def _smooth_compiled(est: MembraneEstimator, t, measured, keep_alpha_cov: bool, should_stop, *, horizons_s=()):
     """:func:`smooth` on the compiled kernel: one forward run that keeps the smoother's
     quantities, then the compiled backward pass per segment. Returns ``(run, smoothed)``, or
     ``(None, None)`` when ``should_stop`` stopped it."""
-    from . import kernel
     from .run import _run_compiled
 
     store: dict = {}
     run = _run_compiled(est, t, measured, horizons_s, False, should_stop, None, store=store)
     if run is None:
         return None, None
-    F, n = run.states.shape
-    starts = store["starts"]
-    segments = list(zip(starts, [*starts[1:], F]))
-    rows = np.ascontiguousarray(est.H_markers)
-    cols = np.ascontiguousarray(est.measurement_columns, dtype=np.int64)
-    ri = np.ascontiguousarray(est.readout_index, dtype=np.int64)
-    mean, std = np.empty((F, rows.shape[0])), np.empty((F, rows.shape[0]))
-    xs = np.empty((F, n))
-    acov = np.empty((F if keep_alpha_cov else 0, ri.size, ri.size))
-    x, P, xp, Pp, Phi = run.states, store["P_post"], store["x_pri"], store["P_pri"], store["Phi"]
-    with one_blas_thread():
-        for a, b in segments:
-            bad = kernel.rts_segment(x, P, xp, Pp, Phi, a, b, rows, cols, ri, xs, mean, std, acov)
-            if bad:      # a prior covariance that lost positive definiteness: the numpy pass, with its fallback
-                def readout(k, xk, Pk, a=a):
-                    mean[a + k] = rows @ xk[cols]
-                    std[a + k] = modal_std(rows, Pk[np.ix_(cols, cols)])
-                    if acov.shape[0]:
-                        acov[a + k] = Pk[np.ix_(ri, ri)]
-
-                xs[a:b] = rts_backward(x[a:b], P[a:b], xp[a:b], Pp[a:b], Phi[a:b], readout=readout)[0]
-    return run, Smoothed(t=np.asarray(t, float), mean_mm=mean, std_mm=std, states=xs, segments=segments,
-                         alpha_cov=acov if keep_alpha_cov else None)
-
+    return run, _backward(est, t, store["starts"], run.states, store["P_post"], store["x_pri"], store["P_pri"],
+                          store["Phi"], keep_alpha_cov, compiled=True)
