@@ -43,6 +43,7 @@ _M = 1e-3  # mm -> m for the scene
 #: The occlusion timeline's colours, one per :data:`app.session.OCCLUSION_CODES`.
 _OCCLUSION_RGB = np.array([(40, 170, 60), (200, 200, 200), (220, 30, 30), (245, 150, 40), (200, 0, 200)], np.uint8)
 _TIMELINE_ROW_PX = 4                          # image rows per marker
+_BAND = (2, 3)                                 # the deflection and frequency plots' +-2 sigma band series
 #: In playback the panel's camera images are sent every this many frames, and those on the scene's
 #: camera frusta (small in the view) every FRUSTUM_EVERY frames; all frames when scrubbing.
 IMAGE_EVERY = 2
@@ -315,9 +316,11 @@ class MembraneApp:
         self.tl_cursor = sc.add_line_segments("/timeline_cursor", self._cursor_points(0), colors=(0, 0, 0),
                                               thickness=2.0, thickness_units="screen")
         self.frusta = []
-        cal = s.calibration
-        w, h = cal.image_size if cal is not None else (1, 1)
-        for name, K, R, c in () if cal is None else (("left", cal.K1, np.eye(3), np.zeros(3)), ("right", cal.K2, cal.R, cal.right_center)):
+        cal = s.calibration                  # None for a tracks file: no cameras to draw
+        cameras = () if cal is None else (("left", cal.K1, np.eye(3), np.zeros(3)),
+                                           ("right", cal.K2, cal.R, cal.right_center))
+        for name, K, R, c in cameras:
+            w, h = cal.image_size
             fov = 2 * np.arctan(0.5 * h / K[1, 1])
             self.frusta.append(sc.add_camera_frustum(f"/cameras/{name}", fov=float(fov), aspect=w / h, scale=0.03,
                                                      thickness=1.5, thickness_units="screen",
@@ -581,7 +584,6 @@ class MembraneApp:
             # the x axis in seconds (not clock times) and the y range from the data that exist: uPlot
             # cannot range a series that is NaN throughout (no B pinned, no respiratory series), and
             # then draws no line at all
-            self._coordinate = "deflection"
             self.g_coordinate = gui.add_dropdown("Plotted coordinate", options=COORDINATES, initial_value="deflection",
                                                  hint="a marker's deflection along the normal, or its world (left "
                                                       "camera) x, y or z: measured and true positions move "
@@ -589,7 +591,7 @@ class MembraneApp:
             self.g_coordinate.on_update(_reported(self, self._on_coordinate))
             data = self._plot_data()
             self.g_plot = gui.add_uplot(data, self._plot_series(), title="deflection [mm]", aspect=1.6,
-                                        scales=_scales(data), bands=(uplot.Band(series=(2, 3),
+                                        scales=_scales(data, _BAND), bands=(uplot.Band(series=_BAND,
                                                                                 fill="rgba(0,0,255,0.12)"),))
             data = self._err_data()
             self.g_err = gui.add_uplot(data, (uplot.Series(label="t [s]"),
@@ -597,7 +599,7 @@ class MembraneApp:
                                        title="error [mm]", aspect=2.2, scales=_scales(data))
             data = self._freq_data()
             self.g_freq = gui.add_uplot(data, self._freq_series(), title="excitation frequency [Hz]",
-                                        aspect=2.2, scales=_scales(data), bands=(uplot.Band(series=(2, 3),
+                                        aspect=2.2, scales=_scales(data, _BAND), bands=(uplot.Band(series=_BAND,
                                                                                             fill="rgba(128,0,128,0.15)"),))
             data = self._nis_data()
             self.g_nis = gui.add_uplot(data, (
@@ -864,10 +866,8 @@ class MembraneApp:
         else:
             d = s.marker_coordinate_series(self.selected_marker, self._coordinate)
             now[k] = d.prior[k]
-            b = nan if self.b_model is None else self.b_model.run.prior_mm[:, self.selected_marker]
-            if self.b_model is not None and self._coordinate != "deflection":
-                c = "xyz".index(self._coordinate)
-                b = s.frame.to_world(s.xy[self.selected_marker])[c] + s.frame.normal[c] * b
+            b = nan if self.b_model is None else s.model_coordinate(
+                self.selected_marker, self.b_model.run.prior_mm[:, self.selected_marker], self._coordinate)
             data = (d.t, d.measured, d.prior + 2 * d.prior_std, d.prior - 2 * d.prior_std, now, d.prior, d.posterior,
                     nan if d.truth is None else d.truth, nan if d.smoothed is None else d.smoothed, b)
         return (*data, self._unlocked_band(data))
@@ -885,11 +885,11 @@ class MembraneApp:
         """The frames where the estimator is not locked (:func:`estimator.horizon.locked_frames`: its
         predictions ahead there are the fallback), as a thick yellow line along the bottom of the plot;
         NaN (no line) where it is locked."""
-        locked = getattr(self.s.current.run, "locked", None)
+        locked = self.s.current.run.locked
         n = np.asarray(data[0]).size
         if locked is None or locked.shape != (n,):
             return np.full(n, np.nan)
-        lo, _ = _y_range(data)
+        lo, _ = _y_range(data, _BAND)
         return np.where(locked, np.nan, lo)
 
     def _freq_series(self):
@@ -924,9 +924,9 @@ class MembraneApp:
         return (d.t, np.abs(d.prior - ref))
 
     def _refresh_plots(self) -> None:
-        _set_plot(self.g_plot, self._plot_data())
+        _set_plot(self.g_plot, self._plot_data(), _BAND)
         _set_plot(self.g_err, self._err_data())
-        _set_plot(self.g_freq, self._freq_data())
+        _set_plot(self.g_freq, self._freq_data(), _BAND)
         if hasattr(self, "g_nis"):
             _set_plot(self.g_nis, self._nis_data())
         self._plot_frame = self.frame
@@ -1117,13 +1117,16 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: M
     return server, app
 
 
-def _y_range(data) -> tuple[float, float]:
+def _y_range(data, bands=()) -> tuple[float, float]:
     """The y range of a plot's series (data[1:]) from their finite values, padded by 5 %: each
-    series' 0.5-99.5 % range, so that the filter's start (a prior band of tens of mm in its first
-    frames) does not flatten the rest of the plot."""
-    ys = [np.asarray(d, dtype=np.float64) for d in data[1:]]
-    finite = [y[np.isfinite(y)] for y in ys]
-    finite = [f for f in finite if f.size]
+    series' 0.5-99.5 % range, so that the filter's start does not flatten the rest of the plot.
+    The series at indices ``bands`` (a +-2 sigma envelope) are left out when others have data: an
+    acquisition's or a restart's prior band of tens of mm for a second would otherwise squash a
+    real heart's few millimetres into a line (seen on the heart phantom)."""
+    ys = [np.asarray(d, dtype=np.float64) for i, d in enumerate(data) if i and i not in bands]
+    finite = [f for f in (y[np.isfinite(y)] for y in ys) if f.size]
+    if not finite and bands:
+        return _y_range(data)
     if not finite:
         return -1.0, 1.0
     lo = min(float(np.percentile(f, 0.5)) for f in finite)
@@ -1132,17 +1135,17 @@ def _y_range(data) -> tuple[float, float]:
     return lo - pad, hi + pad
 
 
-def _scales(data) -> dict:
+def _scales(data, bands=()) -> dict:
     """x in seconds; y fixed to the range of the data that exist (see :func:`_y_range`)."""
-    return {"x": uplot.Scale(time=False), "y": uplot.Scale(auto=False, range=_y_range(data))}
+    return {"x": uplot.Scale(time=False), "y": uplot.Scale(auto=False, range=_y_range(data, bands))}
 
 
-def _set_plot(handle, data) -> None:
+def _set_plot(handle, data, bands=()) -> None:
     """New data for a plot, and its y range when that moved (a new message only then)."""
-    rng = _y_range(data)
+    rng = _y_range(data, bands)
     old = handle.scales["y"].get("range") if handle.scales and "y" in handle.scales else None
     if old is None or not np.allclose(old, rng, rtol=1e-6, atol=1e-9):
-        handle.scales = _scales(data)
+        handle.scales = _scales(data, bands)
     handle.data = data
 
 
