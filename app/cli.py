@@ -17,8 +17,9 @@ import time
 
 import numpy as np
 
-from estimator import EXCITATION_SHAPES, FREQUENCY_MODES, METHODS, PAPER_N_MEASUREMENT, PRESETS, ModelParams
+from estimator import EXCITATION_SHAPES, FREQUENCY_MODES, METHODS, PAPER_N_MEASUREMENT, PRESETS
 from formats.progress import Progress   # the commands' progress report (a tqdm bar, or a line every 10 s)
+from .pipeline.plan import DEFAULT_HORIZONS_S, DEFAULT_SKIP_S
 
 __all__ = ["main", "build_parser"]
 
@@ -148,80 +149,41 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
                    help=f"random measurement/collocation markers (default {PAPER_N_MEASUREMENT}, or all if fewer)")
     s.add_argument("--seed", type=_seed, default=0, help="seed of the random choice")
     s.add_argument("--measurement-markers", type=_int_list, help="explicit 0-based marker indices, e.g. 1,2,3")
-    s.add_argument("--horizons", type=_float_list, default=[0.05, 0.1, 0.2], help="prediction horizons, s")
+    s.add_argument("--horizons", type=_float_list, default=None,
+                   help="prediction horizons, s (default 0.05,0.1,0.2; evaluate: one frame period, 0.05 .. 0.5)")
     s.add_argument("--radius-margin", type=float, default=None,
                    help="without a membrane frame in the tracks: radius = margin x largest marker radius (1.25)")
 
 
-def _model_from_args(args) -> ModelParams:
-    """The model: the preset, then a ``--params`` file, then the options given; the frequency
-    policy (:func:`app.pipeline.frequency_policy`) comes after, with the input at hand."""
-    changes = dict(M=args.M, N=args.N, mu=args.mu, d=args.d, rho=args.rho, n_tp=args.n_tp, n_te=args.n_te,
-                   excitation=args.excitation, sigma_w=args.sigma_w, sigma_v_mm=args.sigma_v,
-                   sigma_theta=args.sigma_theta, method=args.method, window_s=args.window_s,
-                   gate_probability=args.gate_probability, n_tr=args.n_tr, n_sb=args.n_sb,
-                   radius_margin=args.radius_margin, max_gap_s=args.max_gap_s, on_divergence=args.on_divergence,
-                   sigma_omega=args.sigma_omega,
-                   sigma_omega_rate=args.sigma_omega_rate)
-    if args.omega_resp_hz is not None:
-        if not (math.isfinite(args.omega_resp_hz) and args.omega_resp_hz > 0):
-            raise ValueError(f"--omega-resp-hz must be > 0 Hz, got {args.omega_resp_hz}")
-        changes["omega_resp"] = 2 * math.pi * args.omega_resp_hz
-    base = ModelParams(**PRESETS[args.preset])
-    if args.params and args.preset != "default":
-        raise ValueError(f"--preset {args.preset} and --params {args.params} both give the whole model: give one of "
-                         "them (options given beside --params override it)")
-    if args.params:
-        from .pipeline import read_params
-
-        base = read_params(args.params)
-    changes = {k: v for k, v in changes.items() if v is not None}
-    if changes.get("gate_probability") == "off":
-        changes["gate_probability"] = None
-    frequency = args.frequency if args.frequency is not None else ("track" if not args.params else base.frequency)
-    method = changes.get("method", base.method)
-    if method == "setpoint":
-        if args.frequency == "track":
-            raise ValueError("--frequency track needs --method augmented (the setpoint method fits one series at a "
-                             "fixed frequency)")
-        frequency = "fixed"
-    changes["frequency"] = frequency
-    n_tr, n_sb = changes.get("n_tr", base.n_tr), changes.get("n_sb", base.n_sb)
-    if (n_tr or n_sb) and changes.get("omega_resp", base.omega_resp) is None and base.acquire_s is None:
-        acquire = getattr(args, "acquire_s", None)
-        if acquire == "off" or method == "setpoint":
-            raise ValueError(f"--n-tr {n_tr} / --n-sb {n_sb} need the respiratory fundamental: give "
-                             "--omega-resp-hz, or let it be found in the measurements (not --acquire-s off)")
-        from .pipeline import DEFAULT_ACQUIRE_S
-
-        changes["acquire_s"] = float(acquire or DEFAULT_ACQUIRE_S)   # the frequency policy decides it again
-    return base.replace(**changes)
+#: ModelParams fields that the model options set (attribute of the parsed options -> field).
+_MODEL_FIELDS = dict(M="M", N="N", mu="mu", d="d", rho="rho", n_tp="n_tp", n_te="n_te", excitation="excitation",
+                     sigma_w="sigma_w", sigma_v="sigma_v_mm", sigma_theta="sigma_theta", method="method",
+                     window_s="window_s", gate_probability="gate_probability", n_tr="n_tr", n_sb="n_sb",
+                     radius_margin="radius_margin", max_gap_s="max_gap_s", on_divergence="on_divergence",
+                     sigma_omega="sigma_omega", sigma_omega_rate="sigma_omega_rate")
 
 
-def _frequencies(args, model: ModelParams, *, hint_hz=None, t=None, measured=None, rimless=False,
-                 recording=False) -> ModelParams:
-    from .pipeline import DEFAULT_ACQUIRE_S, check_against_data, frequency_policy, structure_policy
+def _options(args, **extra):
+    """The model and measurement options as the plan's :class:`app.pipeline.RunOptions` (parsing only:
+    :func:`app.pipeline.resolve_plan` decides everything)."""
+    from .pipeline import RunOptions
 
-    if recording:       # before the vision stage: a model with more modes than points cannot be built
-        n_meas = (len(args.measurement_markers) if args.measurement_markers else
-                  (args.n_measurement or PAPER_N_MEASUREMENT))
-        if model.n_ef > n_meas:
-            raise ValueError(f"M={model.M}, N={model.N} has N_EF = {model.n_ef} eigenfunctions, more than the {n_meas} "
-                             "measurement (collocation) points: lower M or N, or measure more points")
-    if recording and getattr(args, "radius_margin", None) is not None:
-        print("note: --radius-margin is for tracks without a membrane frame; a recording's rim gives the radius "
-              "(ignored)")
-    if not args.params or args.rest_offsets is not None or args.frame_states is not None:
-        model = structure_policy(model, rimless=rimless and not args.params, rest_offsets=args.rest_offsets,
-                                 frame_states=args.frame_states)
-    acquire = None if args.acquire_s == "off" else (args.acquire_s or DEFAULT_ACQUIRE_S)
-    if model.method == "setpoint":
-        acquire = None
-    model = frequency_policy(model, args.omega_hz, hint_hz=hint_hz, acquire_s=acquire, t=t, measured=measured,
-                             from_file=bool(args.params))
-    if t is not None:
-        check_against_data(model, np.asarray(t))
-    return model
+    changes = {f: getattr(args, a) for a, f in _MODEL_FIELDS.items() if getattr(args, a, None) is not None}
+    return RunOptions(preset=args.preset, params_path=args.params, changes=changes, frequency=args.frequency,
+                      omega_hz=args.omega_hz, omega_resp_hz=args.omega_resp_hz, acquire_s=args.acquire_s,
+                      rest_offsets=args.rest_offsets, frame_states=args.frame_states,
+                      measurement_markers=None if args.measurement_markers is None else tuple(args.measurement_markers),
+                      n_measurement=args.n_measurement, seed=args.seed,
+                      horizons_s=None if getattr(args, "horizons", None) is None else tuple(args.horizons),
+                      smooth=getattr(args, "smooth", True), **extra)
+
+
+def _plan(args, source, **extra):
+    """The run plan of the options on ``source`` (a Recording, or Tracks with their geometry)."""
+    from .pipeline import InputFacts, resolve_plan
+
+    facts = InputFacts.of_recording(source) if hasattr(source, "iter_gray") else InputFacts.of_tracks(source)
+    return resolve_plan(_options(args, **extra), facts)
 
 
 def check_output(path, option: str, *, inputs=(), folder: bool = False, allow=()) -> None:
@@ -273,8 +235,6 @@ def _cmd_run(args) -> int:
     from formats import load_tracks, save_results, save_tracks
     from vision.recording import Recording
 
-    from .pipeline import marker_geometry, run_recording, run_tracks
-
     check_output(args.out, "--out", inputs=[args.input, args.params])
     if args.tracks_out:
         check_output(args.tracks_out, "--tracks-out", inputs=[args.input, args.params])
@@ -286,22 +246,9 @@ def _cmd_run(args) -> int:
     points = _point_params(args)
     if points is not None:
         return _run_points(args, points, t0)
-    model = _model_from_args(args)
-    if Path(args.input).is_dir():
-        rec = Recording(args.input)
-        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
-        run = run_recording(rec, model, measurement_markers=args.measurement_markers,
-                            n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons,
-                            progress=Progress("run"), smooth=args.smooth)
-        n_frames, duration = rec.n_frames, rec.t[-1] - rec.t[0]
-    else:
-        tracks = load_tracks(args.input)
-        measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
-        model = _frequencies(args, model, t=tracks.t, measured=measured, rimless=tracks.frame is None)
-        run = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
-                         n_measurement=args.n_measurement, seed=args.seed, horizons_s=args.horizons,
-                         smooth=args.smooth)
-        n_frames, duration = tracks.n_frames, tracks.t[-1] - tracks.t[0]
+    source = Recording(args.input) if Path(args.input).is_dir() else load_tracks(args.input)
+    run = _plan(args, source).run(source, progress=Progress("run"))
+    n_frames, duration = source.n_frames, source.t[-1] - source.t[0]
     elapsed = time.perf_counter() - t0
     results = run.results
     save_results(args.out, results)
@@ -379,7 +326,7 @@ def _run_points(args, model, t0) -> int:
     if Path(args.input).is_dir():
         raise ValueError(f"{args.params} holds a point model, which runs on tracks files (membrane track REC first)")
     tracks = load_tracks(args.input)
-    results, run = run_point_tracks(tracks, model, horizons_s=args.horizons)
+    results, run = run_point_tracks(tracks, model, horizons_s=args.horizons or DEFAULT_HORIZONS_S)
     save_results(args.out, results)
     elapsed = time.perf_counter() - t0
     print(f"{args.input}: {tracks.n_frames} frames, {tracks.n_markers} markers ({len(model.measurement)} measured); "
@@ -503,7 +450,7 @@ def _cmd_evaluate(args) -> int:
     from vision.recording import Recording
 
     from .evaluation import evaluate, print_table, write_report
-    from .pipeline import marker_geometry, run_recording, run_tracks
+    from .pipeline import scored_horizons_s
 
     src = Path(args.input)
     check_output(args.report, "--report", inputs=[args.input, args.truth, args.params], folder=True)
@@ -513,25 +460,24 @@ def _cmd_evaluate(args) -> int:
     tracks_pos = None
     ran = False          # the results of a run are written with the report, once it is computed
     points = _point_params(args)
-    model = _model_from_args(args) if points is None else None
+    given = None if args.horizons is None else tuple(args.horizons)
+
+    def leads(t):           # the leads scored: those asked for, else one frame period and 0.05 .. 0.5 s
+        return given or scored_horizons_s(float(np.median(np.diff(t))) if len(t) > 1 else 0.0)
+
     if points is not None:
         from .points import run_point_tracks
 
         if src.is_dir() or "prior_mm" in read_npz(src):
             raise ValueError(f"{args.params} holds a point model, which runs on tracks files")
         tracks = load_tracks(src)
-        dt = float(np.median(np.diff(tracks.t)))
-        results, _ = run_point_tracks(tracks, points, horizons_s=(dt, 0.5))
+        results, _ = run_point_tracks(tracks, points, horizons_s=leads(tracks.t))
         tracks_pos = tracks.position_mm
         ran = True
         title = f"Evaluation of the tracks {src.name} (point model)"
     elif src.is_dir():
         rec = Recording(src)
-        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
-        results = run_recording(rec, model, measurement_markers=args.measurement_markers,
-                                n_measurement=args.n_measurement, seed=args.seed,
-                                horizons_s=(0.05, 0.1, 0.2, 0.5), progress=Progress("run"),
-                                smooth=args.smooth).results
+        results = _plan(args, rec).run(rec, progress=Progress("run"), horizons_s=leads(rec.t)).results
         ran = True
         truth = rec.truth
         title = f"Evaluation of {src}"
@@ -540,18 +486,13 @@ def _cmd_evaluate(args) -> int:
         title = f"Evaluation of {src.name}"
     else:  # a tracks file: run the estimator over it first, then score against the measurements
         tracks = load_tracks(src)
-        measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
-        model = _frequencies(args, model, t=tracks.t, measured=measured, rimless=tracks.frame is None)
-        dt = float(np.median(np.diff(tracks.t)))
-        results = run_tracks(tracks, model, measurement_markers=args.measurement_markers,
-                             n_measurement=args.n_measurement, seed=args.seed, horizons_s=(dt, 0.5),
-                             smooth=args.smooth).results
+        results = _plan(args, tracks).run(tracks, horizons_s=leads(tracks.t)).results
         tracks_pos = tracks.position_mm
         ran = True
         title = f"Evaluation of the tracks {src.name}"
     if args.truth:
         truth = load_truth(args.truth, results.t.size)
-    ev = evaluate(results, truth, skip_s=args.skip, point=args.point, tracks_position_mm=tracks_pos)
+    ev = evaluate(results, truth, horizons=given, skip_s=args.skip, point=args.point, tracks_position_mm=tracks_pos)
     Path(args.report).mkdir(parents=True, exist_ok=True)
     if ran:
         save_results(Path(args.report) / "results.npz", results)
@@ -577,11 +518,10 @@ def _cmd_fit(args) -> int:
     from formats import load_tracks, write_text_atomic
     from vision.recording import Recording
 
-    from .pipeline import MarkerGeometry, marker_geometry, run_recording
+    from .pipeline import MarkerGeometry, marker_geometry
 
     out = Path(args.params_out)
     check_output(out, "--params-out", inputs=[args.input, args.params])
-    model = _model_from_args(args)
     src = Path(args.input)
     if src.is_dir() and args.model == "points":
         raise ValueError("--model points runs on tracks files (membrane track REC first)")
@@ -589,11 +529,10 @@ def _cmd_fit(args) -> int:
         if args.objective == "ahead":
             raise ValueError("--objective ahead is the point model's (tracks without a rim, --model points)")
         rec = Recording(src)
-        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
+        plan = _plan(args, rec)
+        model = plan.model
         print(f"{src}: tracking with the starting model (the fit uses the measured deflections)")
-        run = run_recording(rec, model, measurement_markers=args.measurement_markers,
-                            n_measurement=args.n_measurement, seed=args.seed, horizons_s=(),
-                            progress=Progress("track"))
+        run = plan.run(rec, horizons_s=(), smooth=False, progress=Progress("track"))
         res = run.results
         geo = MarkerGeometry(res.frame, res.marker_xy_mm, res.measured_mm, rimless=False)
         t, meas = res.t, tuple(run.config.measurement)
@@ -609,17 +548,13 @@ def _cmd_fit(args) -> int:
             return _fit_points(args, tracks, out, meas)
         if args.objective == "ahead":
             raise ValueError("--objective ahead is the point model's (tracks without a rim, --model points)")
-        model = _frequencies(args, model, t=tracks.t, measured=geo.measured_mm if args.omega_hz == "auto" else None,
-                             rimless=geo.rimless)
+        model = _plan(args, tracks).model
         meas = select_measurement(tracks.n_markers, markers=args.measurement_markers, n_measurement=args.n_measurement,
                                   seed=args.seed)
         t = tracks.t
-    free = args.free
-    if free is None and geo.rimless:
-        from estimator.identify import DEFAULT_FREE
+    from estimator.identify import default_free
 
-        free = list(DEFAULT_FREE) + (["omega_resp"] if model.respiratory else []) + (
-            ["sigma_omega"] if model.frequency == "track" else []) + ["radius_margin"]
+    free = args.free if args.free is not None else default_free(model, rimless=geo.rimless)
     build = lambda m: geo.config(meas, m)  # noqa: E731
     selection = None
     if args.select_order:
@@ -764,7 +699,6 @@ def _app_model(args):
     from formats import load_tracks
     from vision.recording import Recording
 
-    from .pipeline import marker_geometry
     from .sample import ensure_sample_recording
 
     if args.measurement_markers:
@@ -776,24 +710,9 @@ def _app_model(args):
     path = Path(args.recording) if args.recording is not None else ensure_sample_recording()
     if not path.exists():
         raise ValueError(f"{path}: no such recording directory or tracks file")
-    model = _model_from_args(args)
-    if path.is_dir():
-        rec = Recording(path)
-        model = _frequencies(args, model, hint_hz=rec.meta.excitation_hz, t=rec.t, recording=True)
-        return path, model, args.n_measurement
-    tracks = load_tracks(path)
-    n_meas = args.n_measurement
-    if n_meas is None and tracks.n_markers <= PAPER_N_MEASUREMENT:
-        n_meas = max(tracks.n_markers - 1, 1)     # one marker held out, so that the panel can score predictions
-        print(f"note: {tracks.n_markers} markers: {n_meas} measurement markers and one held out (--n-measurement)")
-    if args.params is None and args.M is None and args.N is None and model.n_ef > n_meas:
-        # the preset's modes need more collocation points than these tracks have (a heart's few points)
-        model = model.replace(M=1, N=1 if n_meas >= 3 else 0)
-        print(f"note: {n_meas} measurement markers are too few for the preset's modes: M = {model.M}, N = {model.N} "
-              "(--M, --N or --params choose others)")
-    measured = marker_geometry(tracks).measured_mm if args.omega_hz == "auto" else None
-    model = _frequencies(args, model, t=tracks.t, measured=measured, rimless=tracks.frame is None)
-    return path, model, n_meas
+    source = Recording(path) if path.is_dir() else load_tracks(path)
+    plan = _plan(args, source, few_markers=True)
+    return path, plan.model, plan.n_measurement
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -833,7 +752,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("input", help="results .npz, or tracks .npz or a recording directory (run, then evaluate)")
     ev.add_argument("--truth", help="truth.npz of the recording the results come from")
     ev.add_argument("--report", required=True, help="directory for report.md, metrics.json and figures")
-    ev.add_argument("--skip", type=float, default=3.0, help="start-up not scored, s")
+    ev.add_argument("--skip", type=float, default=DEFAULT_SKIP_S, help="start-up not scored, s")
     ev.add_argument("--point", type=int, help="marker shown in the deflection figure (default: a held-out one)")
     ev.add_argument("--smooth", type=_on_off, default=True, help="smooth the run too (the 'smoothed' row; on|off)")
     _add_model_options(ev)

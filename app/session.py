@@ -22,8 +22,8 @@ from estimator import (FilterRun, MembraneConfig, MembraneEstimator, ModalBasis,
 from estimator.estimator import readout_index
 from vision.recording import Recording
 
-from .evaluation.metrics import DEFAULT_SKIP_S, ErrorStats, error_stats
-from .pipeline import DEFAULT_ACQUIRE_S, frequency_policy, make_config, run_recording, structure_policy
+from .evaluation.metrics import ErrorStats, error_stats
+from .pipeline import DEFAULT_SKIP_S, InputFacts, RunOptions, make_config, resolve_plan, run_recording
 
 __all__ = ["Selection", "PanelMetrics", "SessionModel", "FrameView", "PointSeries", "MarkerSeries", "Session",
            "COLOR_BY", "ESTIMATES", "OCCLUSION_CODES"]
@@ -247,8 +247,7 @@ class Session:
         self.recording = rec = Recording(self.source)
         log = self.log
         if model is None:
-            model = frequency_policy(structure_policy(ModelParams(frequency="track"), rimless=False),
-                                     hint_hz=rec.meta.excitation_hz, acquire_s=DEFAULT_ACQUIRE_S, log=log)
+            model = resolve_plan(RunOptions(), InputFacts.of_recording(rec), log=log).model
         run = run_recording(rec, model, n_measurement=selection.n_measurement, seed=selection.seed,
                             progress=progress, log=log)
         self.calibration, self.markers = run.calibration, run.markers
@@ -281,8 +280,7 @@ class Session:
         tracks = load_tracks(self.source)
         geo = marker_geometry(tracks)
         if model is None:
-            model = frequency_policy(structure_policy(ModelParams(frequency="track"), rimless=geo.rimless),
-                                     acquire_s=DEFAULT_ACQUIRE_S, t=tracks.t, measured=geo.measured_mm, log=self.log)
+            model = resolve_plan(RunOptions(), InputFacts.of_tracks(tracks, geo), log=self.log).model
         self.recording = None
         self.calibration = self.markers = None
         self.frame = geo.frame_for(model)
@@ -293,9 +291,6 @@ class Session:
         self.tracking_rejected = None
         self.xy = geo.xy_mm
         return model
-
-        self.mesh_xy, self.mesh_faces = disk_mesh(self.frame.radius_mm, *mesh)
-        self.current: SessionModel = self._compute(model, selection, None)
 
     # --------------------------------------------------------------------- model
     @property

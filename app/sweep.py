@@ -3,7 +3,7 @@
 ``membrane sweep SPEC --out DIR`` reads a TOML spec::
 
     inputs = ["data/*.npz", "recordings/rig1"]      # tracks files or recording folders, globs
-    horizons_s = [0.05, 0.1]                         # errors scored at these leads
+    horizons_s = [0.05, 0.1, 0.2]                    # errors scored at these leads (the default)
     skip_s = 3.0                                     # start-up not scored
     n_measurement = 30                               # measurement markers (optional), seed
     task = "run"                                     # or "fit": one fit per input and setting
@@ -52,6 +52,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .pipeline.plan import DEFAULT_HORIZONS_S, DEFAULT_SKIP_S, InputFacts, RunOptions, model_from_options, resolve_plan
+
 __all__ = ["SweepSpec", "read_spec", "sweep_tasks", "run_task", "run_sweep", "code_version", "input_checksum",
            "write_tables", "write_sweep_report", "TASKS"]
 
@@ -67,8 +69,8 @@ class SweepSpec:
     path: Path
     inputs: tuple[Path, ...]
     settings: tuple[dict, ...]
-    horizons_s: tuple[float, ...] = (0.05, 0.1)
-    skip_s: float = 3.0
+    horizons_s: tuple[float, ...] = DEFAULT_HORIZONS_S
+    skip_s: float = DEFAULT_SKIP_S
     n_measurement: int | None = None
     seed: int = 0
     task: str = "run"
@@ -110,7 +112,6 @@ def _check_types(path, doc: dict) -> None:
 def read_spec(path, *, max_tasks: int = MAX_TASKS) -> SweepSpec:
     """Read and check a spec; a ValueError naming the file and what is wrong (before any task).
     More than ``max_tasks`` tasks are refused before any setting is made."""
-    from estimator import ModelParams
 
     path = Path(path)
     if not path.is_file():
@@ -173,19 +174,16 @@ def read_spec(path, *, max_tasks: int = MAX_TASKS) -> SweepSpec:
         raise ValueError(f"{path}: [fit] takes {sorted(_FIT_KEYS)}")
     # every setting must make a valid model now, not in a worker an hour from now
     for s in settings:
-        changes = {k: v for k, v in s.items() if k != "fitted"}
-        if "omega_hz" in changes:
-            changes["omega"] = 2 * math.pi * changes.pop("omega_hz")
         try:
-            ModelParams().replace(**changes)
+            model_from_options(setting_options(s))
         except (ValueError, TypeError) as e:
             raise ValueError(f"{path}: setting {s}: {e}") from None
         if s.get("fitted") not in (None, True, False):
             raise ValueError(f"{path}: fitted must be true or false, got {s['fitted']!r}")
-    horizons = tuple(float(h) for h in doc.get("horizons_s", (0.05, 0.1)))    # types: _check_types
+    horizons = tuple(float(h) for h in doc.get("horizons_s", DEFAULT_HORIZONS_S))    # types: _check_types
     n_meas = doc.get("n_measurement")
     return SweepSpec(path=path, inputs=tuple(inputs), settings=tuple(settings), horizons_s=horizons,
-                     skip_s=float(doc.get("skip_s", 3.0)), n_measurement=n_meas, seed=int(doc.get("seed", 0)),
+                     skip_s=float(doc.get("skip_s", DEFAULT_SKIP_S)), n_measurement=n_meas, seed=int(doc.get("seed", 0)),
                      task=task, fit=dict(fit))
 
 
@@ -262,13 +260,19 @@ def sweep_tasks(spec: SweepSpec) -> list[dict]:
 
 
 # --------------------------------------------------------------------------------- a task
-def _model(setting: dict):
-    from estimator import ModelParams
-
+def setting_options(setting: dict, spec: "SweepSpec | None" = None):
+    """A setting of the sweep as the run plan's options (:class:`app.pipeline.RunOptions`): the
+    model fields it sets, its frequency (``omega_hz``, or ``omega`` in rad/s) and structure."""
     changes = {k: v for k, v in setting.items() if k != "fitted"}
-    if "omega_hz" in changes:
-        changes["omega"] = 2 * math.pi * changes.pop("omega_hz")
-    return ModelParams(frequency="track").replace(**changes)
+    omega_hz = changes.pop("omega_hz", None)
+    if "omega" in changes:
+        om = changes.pop("omega")
+        omega_hz = om / (2 * math.pi) if isinstance(om, (int, float)) and not isinstance(om, bool) else om
+    extra = {} if spec is None else dict(n_measurement=spec.n_measurement, seed=spec.seed,
+                                         horizons_s=spec.horizons_s, skip_s=spec.skip_s)
+    return RunOptions(changes=changes, frequency=changes.pop("frequency", None), omega_hz=omega_hz,
+                      rest_offsets=changes.pop("rest_offsets", None), frame_states=changes.pop("frame_states", None),
+                      smooth=False, **extra)
 
 
 def run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
@@ -294,31 +298,25 @@ def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
     from formats import load_tracks
 
     from .evaluation.metrics import error_stats, reference_deflection, scored_frames
-    from .pipeline import (DEFAULT_ACQUIRE_S, frequency_policy, marker_geometry, run_recording, run_tracks,
-                           structure_policy)
+    from .pipeline import marker_geometry
 
     t0 = time.perf_counter()
     quiet = lambda *a: None  # noqa: E731
     src = Path(task["input"])
     setting = task["setting"]
-    model = _model(setting)
     truth = None
     with one_blas_thread():
         if src.is_dir():
             from vision.recording import Recording
 
             rec = Recording(src)
-            hint = rec.meta.excitation_hz
             truth = rec.truth
             tracks = None
         else:
             tracks = load_tracks(src)
-            hint = None
-        if "frame_states" not in setting and "rest_offsets" not in setting:
-            model = structure_policy(model, rimless=tracks is not None and tracks.frame is None)
-        if "omega" not in setting and "omega_hz" not in setting:
-            model = frequency_policy(model, None, hint_hz=hint, acquire_s=DEFAULT_ACQUIRE_S if
-                                     model.method == "augmented" else None, log=quiet)
+        facts = InputFacts.of_recording(rec) if tracks is None else InputFacts.of_tracks(tracks)
+        plan = resolve_plan(setting_options(setting, spec), facts, log=quiet)
+        model = plan.model
         row: dict = {"input": src.name, "path": str(src), "checksum": task["checksum"], "key": task["key"],
                      **{f"param_{k}": v for k, v in setting.items()}}
         fitted = None
@@ -339,12 +337,9 @@ def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
                        fit_evaluations=fitted.n_evaluations)
             model = fitted.params.replace(frequency=model.frequency, acquire_s=None)
         if spec.task == "run":
-            if tracks is not None and not src.is_dir():
-                run = run_tracks(tracks, model, n_measurement=spec.n_measurement, seed=spec.seed,
-                                 horizons_s=spec.horizons_s, smooth=False, log=quiet)
-            else:
-                run = run_recording(rec, model, n_measurement=spec.n_measurement, seed=spec.seed,
-                                    horizons_s=spec.horizons_s, smooth=False, log=quiet)
+            from dataclasses import replace
+
+            run = replace(plan, model=model).run(tracks if not src.is_dir() else rec, log=quiet)
             res = run.results
             ref, ref_name = reference_deflection(res, truth)
             rows = scored_frames(res.t, spec.skip_s)

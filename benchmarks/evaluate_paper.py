@@ -21,8 +21,7 @@ from pathlib import Path
 from heart_phantom import HEART, evaluate_heart_phantom, format_heart_report
 
 from app.evaluation import evaluate, print_table, write_report
-from app.pipeline import frequency_policy, run_recording
-from estimator import PRESETS, ModelParams
+from app.pipeline import InputFacts, RunOptions, resolve_plan, run_recording
 from vision.recording import Recording
 
 
@@ -35,7 +34,8 @@ def main(recording: str | None, seed: int, report: str) -> None:
     rec = Recording(recording)
     t0 = time.perf_counter()
     quiet = lambda *a: None  # noqa: E731
-    model = frequency_policy(ModelParams(**PRESETS["paper"]), hint_hz=rec.meta.excitation_hz, log=quiet)
+    paper = RunOptions(preset="paper", frequency="fixed", acquire_s="off", frame_states=False)   # the paper's system
+    model = resolve_plan(paper, InputFacts.of_recording(rec), log=quiet).model
     run = run_recording(rec, model, n_measurement=30, seed=seed, horizons_s=(0.05, 0.1, 0.2, 0.5), log=quiet)
     print(f"membrane run: {rec.n_frames} frames in {time.perf_counter() - t0:.1f} s")
     ev = evaluate(run.results, rec.truth)

@@ -72,7 +72,7 @@ def main(path: str | None, params: str | None) -> None:
             ferr = f"{100 * np.max(np.abs(f[late] / truth_hz[late] - 1)):.2f} %"
         print(f"| {label} | {e[0]:.3f} | {e[1]:.3f} | {at[0]:.3f} / {at[1]:.3f} / {at[2]:.3f} | {ferr} | {sec:.0f} |")
     if truth_hz is not None:
-        print(f"\ntrue cardiac frequency at 5 / 10 / 19.9 s: "
+        print("\ntrue cardiac frequency at 5 / 10 / 19.9 s: "
               + " / ".join(f"{truth_hz[int(np.searchsorted(rec.t, s))]:.3f}" for s in (5.0, 10.0, 19.9)))
 
 

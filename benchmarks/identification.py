@@ -25,8 +25,8 @@ import time
 import numpy as np
 
 from app.evaluation import evaluate
-from app.pipeline import DEFAULT_ACQUIRE_S, frequency_policy, marker_geometry, run_tracks, track_only
-from estimator import ModelParams, select_measurement
+from app.pipeline import InputFacts, RunOptions, marker_geometry, resolve_plan, run_tracks, track_only
+from estimator import select_measurement
 from estimator.identify import fit
 from vision.recording import Recording
 
@@ -39,8 +39,7 @@ def one(path: str, train_until: float) -> dict:
     t_track = time.perf_counter() - t0
     geo = marker_geometry(tracks)
     meas = select_measurement(tracks.n_markers, n_measurement=30, seed=0)
-    defaults = frequency_policy(ModelParams(frequency="track"), None, hint_hz=rec.meta.excitation_hz,
-                                acquire_s=DEFAULT_ACQUIRE_S, log=quiet)
+    defaults = resolve_plan(RunOptions(frame_states=False), InputFacts.of_recording(rec), log=quiet).model
     out = {"recording": path, "frames": int(tracks.n_frames), "track_s": t_track, "fits": {}}
     models = {"defaults": defaults}
     for objective in ("innovations", "held-out-markers"):

@@ -23,8 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from robustness import plane_errors  # noqa: E402
 
-from app.pipeline import frequency_policy, run_recording, structure_policy  # noqa: E402
-from estimator import ModelParams  # noqa: E402
+from app.pipeline import InputFacts, RunOptions, resolve_plan, run_recording  # noqa: E402
 from vision.accuracy import match_markers_to_truth  # noqa: E402
 from vision.recording import Recording  # noqa: E402
 
@@ -48,8 +47,7 @@ def main(paths) -> None:
     for p in paths:
         rec = Recording(p)
         quiet = lambda *a: None  # noqa: E731
-        model = frequency_policy(structure_policy(ModelParams(frequency="track"), rimless=False),
-                                 hint_hz=rec.meta.excitation_hz, acquire_s=6.0, log=quiet)
+        model = resolve_plan(RunOptions(), InputFacts.of_recording(rec), log=quiet).model     # the defaults
         run = run_recording(rec, model, horizons_s=(0.1,), smooth=False, log=quiet)
         rim, fr = run.tracks.frame, run.results.frame
         o0, t0 = plane_errors(rim.center_mm, rim.normal, rec.truth)

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from app.evaluation import evaluate
-from app.pipeline import frequency_policy, run_recording, structure_policy
+from app.pipeline import InputFacts, RunOptions, frequency_policy, resolve_plan, run_recording
 from estimator import ModelParams
 from simulator import ROBUSTNESS_MATRIX, simulate_recording
 from vision.accuracy import match_markers_to_truth, tracking_accuracy
@@ -115,8 +115,7 @@ def run_variant(name: str, overrides: dict, cache: Path, seconds: float, before:
         model = frequency_policy(ModelParams(frequency="track", gate_probability=None), hint_hz=rec.meta.excitation_hz,
                                  acquire_s=6.0, log=quiet)
     else:
-        model = frequency_policy(structure_policy(ModelParams(frequency="track"), rimless=False),
-                                 hint_hz=rec.meta.excitation_hz, acquire_s=6.0, log=quiet)
+        model = resolve_plan(RunOptions(), InputFacts.of_recording(rec), log=quiet).model     # the defaults
     t0 = time.perf_counter()
     run = run_recording(rec, model, horizons_s=(0.1,), smooth=False, log=quiet,
                         tracker_options={"surround_check": False} if before else None)

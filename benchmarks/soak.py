@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.pipeline import frequency_policy, run_tracks
-from estimator import ModalBasis, ModelParams
+from app.pipeline import InputFacts, RunOptions, resolve_plan, run_tracks
+from estimator import ModalBasis
 from formats import MembraneFrame, Tracks, save_results
 
 
@@ -62,8 +62,8 @@ def main() -> None:
     t0 = time.perf_counter()
     tracks, truth = make_tracks(a.minutes)
     print(f"{tracks.n_frames} frames ({a.minutes:g} min) made in {time.perf_counter() - t0:.1f} s")
-    model = frequency_policy(ModelParams(frequency="track", gate_probability=0.999), None, acquire_s=6.0,
-                             log=lambda *x: None)
+    model = resolve_plan(RunOptions(changes={"gate_probability": 0.999}, frame_states=False),
+                         InputFacts("tracks", tracks.t), log=lambda *x: None).model
     notes = []
     t0 = time.perf_counter()
     run = run_tracks(tracks, model, n_measurement=30, seed=0, horizons_s=(1 / 72, 0.1), log=notes.append,

@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from formats import MembraneFrame
 from vision.accuracy import match_markers_to_truth, tracking_accuracy
 from vision.calibrate import calibrate_stereo
-from formats import MembraneFrame
 from vision.recording import Recording
 from vision.rim import find_rim
 from vision.tracking import StereoTracker, detect_and_triangulate, initialise
@@ -101,11 +101,11 @@ def main(rec_path: str | None, n_frames: int) -> None:
           f"  [{(src == 1).mean() * 100:.1f}% window, {(src == 2).mean() * 100:.2f}% full]")
 
     print("\n== end to end: membrane run (the estimator in the loop) ==")
-    from app.pipeline import frequency_policy, run_recording
-    from estimator import PRESETS, ModelParams
+    from app.pipeline import InputFacts, RunOptions, resolve_plan, run_recording
 
     t0 = time.perf_counter()
-    model = frequency_policy(ModelParams(**PRESETS["paper"]), hint_hz=rec.meta.excitation_hz, log=lambda *a: None)
+    paper = RunOptions(preset="paper", frequency="fixed", acquire_s="off", frame_states=False)   # the paper's system
+    model = resolve_plan(paper, InputFacts.of_recording(rec), log=lambda *a: None).model
     run = run_recording(rec, model, log=lambda *a: None)
     el = time.perf_counter() - t0
     dur = rec.t[-1] - rec.t[0] + 1 / rec.fps

@@ -36,7 +36,7 @@ from .frequency import find_fundamentals
 from .run import run_filter
 
 __all__ = ["FitResult", "OrderCandidate", "fit", "log_likelihood", "held_out_log_score", "marker_folds",
-           "select_order", "FITTABLE", "DEFAULT_FREE", "OBJECTIVES", "OrderSelection"]
+           "select_order", "FITTABLE", "DEFAULT_FREE", "default_free", "OBJECTIVES", "OrderSelection"]
 
 #: Parameters that can be fitted (all positive: optimised as logarithms).
 FITTABLE = ("mu", "d", "rho", "sigma_w", "sigma_v_mm", "sigma_theta", "omega", "omega_resp", "sigma_omega",
@@ -244,6 +244,20 @@ def _hessian(f: Callable, x: np.ndarray, h: float = 1e-3) -> np.ndarray:
     return H
 
 
+def default_free(model: ModelParams, *, rimless: bool = False) -> list[str]:
+    """The parameters a fit frees when none are named: :data:`DEFAULT_FREE`, with ``omega_resp``
+    when the model breathes, ``sigma_omega`` when its fundamentals are tracked, and
+    ``radius_margin`` for data without a rim (a heart's: the radius is a modelling choice)."""
+    free = list(DEFAULT_FREE)
+    if model.respiratory:
+        free.append("omega_resp")
+    if model.frequency == "track":
+        free.append("sigma_omega")
+    if rimless:
+        free.append("radius_margin")
+    return free
+
+
 def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np.ndarray, measured: np.ndarray, *,
         free=None, train_until: float | None = None, n_design: int = 16, n_local: int = 2,
         max_evaluations: int = 600, seed: int = 0, objective: str = "innovations", n_folds: int = 3,
@@ -292,13 +306,7 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
     base = base.replace(gate_probability=None)
     t = np.asarray(t, dtype=np.float64)
     measured = np.asarray(measured, dtype=np.float64)
-    if free is None:
-        free = list(DEFAULT_FREE)
-        if base.respiratory:
-            free.append("omega_resp")
-        if base.frequency == "track":
-            free.append("sigma_omega")
-    free = tuple(free)
+    free = tuple(default_free(base) if free is None else free)
     if objective not in OBJECTIVES:
         raise ValueError(f"objective {objective!r}: expected one of {list(OBJECTIVES)}")
     unknown = [name for name in free if name not in FITTABLE]

@@ -24,17 +24,16 @@ from estimator import ModelParams, dominant_omega, run_filter
 from formats import Results
 
 from ..pipeline import make_config
+from ..pipeline.plan import DEFAULT_SKIP_S, SCORED_HORIZONS_S, scored_horizons_s
 from .baselines import BASELINE_NAMES, baseline_predictions
 
 __all__ = ["ErrorStats", "HorizonScores", "Evaluation", "Coverage", "Consistency", "error_stats", "coverage",
            "consistency", "scored_frames", "reference_deflection", "method_predictions", "evaluate", "DEFAULT_HORIZONS",
            "DEFAULT_SKIP_S", "ESTIMATOR_METHODS"]
 
-DEFAULT_HORIZONS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5)  # and one frame period first
+DEFAULT_HORIZONS = SCORED_HORIZONS_S  # and one frame period first (app.pipeline.scored_horizons_s)
 #: The fewest frames an evaluation is made of.
 MIN_FRAMES = 10
-#: The filter's start-up that is not scored, s.
-DEFAULT_SKIP_S = 3.0
 ESTIMATOR_METHODS = ("augmented", "setpoint")
 
 
@@ -351,7 +350,7 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
         raise ValueError(f"--point {point}: the results have markers 0..{n_markers - 1}")
     if horizons is None:
         dt = float(np.median(np.diff(results.t))) if results.t.size > 1 else 0.0
-        horizons = (dt,) + tuple(h for h in DEFAULT_HORIZONS if h > dt + 1e-9)
+        horizons = scored_horizons_s(dt)
     horizons = tuple(float(h) for h in horizons)
     rows = scored_frames(results.t, skip_s)
     ref, ref_name = reference_deflection(results, truth)

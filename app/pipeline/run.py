@@ -1,33 +1,25 @@
-"""The headless pipeline: measurements in, the estimator over every frame, results out.
+"""Running a plan: measurements in, the estimator over every frame, results out.
 
-This is what ``membrane run``, ``membrane evaluate``, the app and the benchmarks drive; it
-imports no GUI code, so tests run it directly. Both kinds of input go through the one frame
-loop :func:`estimator.run_filter`: a tracks file supplies the measured deflections as an
-array, a recording supplies them frame by frame from the model-guided tracker (Fig. 4 of
-the paper). The policies a run needs are decided here, once: the excitation frequencies it
-starts with (:func:`frequency_policy`), the membrane geometry of tracks
-(:func:`marker_geometry`) and how a results file is assembled (:func:`assemble_results`).
+Both kinds of input go through the one frame loop :func:`estimator.run_filter`: a tracks file
+supplies the measured deflections as an array, a recording supplies them frame by frame from
+the model-guided tracker (Fig. 4 of the paper). What runs is decided in :mod:`app.pipeline.plan`;
+this module places the markers (:func:`marker_geometry`), runs, and assembles the results file
+(:func:`assemble_results`, in the reported rim frame :func:`reported_frame`).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from estimator import FilterRun, MembraneConfig, ModelParams, dominant_omega, run_filter, select_measurement
+from estimator import FilterRun, MembraneConfig, ModelParams, run_filter, select_measurement
 from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Results, Tracks, fit_frame_to_points
 
-__all__ = ["MarkerGeometry", "RunResult", "marker_geometry", "make_config", "frequency_policy", "structure_policy", "read_params",
-           "assemble_results",
-           "run_tracks", "run_recording", "recording_calibration", "track_only", "DEFAULT_HORIZONS_S",
-           "DEFAULT_ACQUIRE_S"]
+from .plan import DEFAULT_HORIZONS_S
 
-#: Leads of ``ahead_mm`` when none are asked for, s.
-DEFAULT_HORIZONS_S = (0.05, 0.1, 0.2)
-#: Seconds of measurements in which the fundamentals are found when none is given.
-DEFAULT_ACQUIRE_S = 6.0
+__all__ = ["MarkerGeometry", "RunResult", "marker_geometry", "make_config", "assemble_results", "reported_frame",
+           "run_warnings", "smoothed_run", "run_tracks", "run_recording", "recording_calibration", "track_only"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,58 +119,6 @@ def make_config(xy: np.ndarray, frame: MembraneFrame, measurement, model: ModelP
                                      measurement=tuple(measurement), radius_mm=frame.radius_mm)
 
 
-def frequency_policy(model: ModelParams, omega_option=None, *, hint_hz: float | None = None,
-                     acquire_s: float | None = None, t: np.ndarray | None = None, measured: np.ndarray | None = None,
-                     from_file: bool = False, log=print) -> ModelParams:
-    """The fundamentals a run starts with: the one place this is decided.
-
-    ``omega_option`` is the user's choice: a frequency in Hz, ``'auto'`` or None.
-
-    - a frequency: the cardiac fundamental starts there (and is tracked from there when
-      ``model.frequency`` is ``'track'``); no acquisition;
-    - ``'auto'``: the spectral peak of the whole measured deflections ``measured`` at times
-      ``t`` (:func:`estimator.dominant_omega`); no acquisition;
-    - None: with a parameters file (``from_file``), its fundamentals as they are; else they are
-      found in the first ``acquire_s`` seconds of measurements (causally; None: not at all),
-      the filter starting from the recording's ``excitation_hz`` hint, else the model's.
-    """
-    if omega_option is not None and omega_option != "auto":
-        return model.replace(omega=2 * math.pi * float(omega_option), acquire_s=None)
-    if omega_option == "auto":
-        if measured is None:
-            raise ValueError("--omega-hz auto needs measurements (a tracks file); a recording's fundamentals are "
-                             "found in its first seconds by default")
-        omega = dominant_omega(t, measured)
-        log(f"--omega-hz auto: {omega / (2 * math.pi):.4f} Hz (the measurements' spectral peak)")
-        return model.replace(omega=omega, acquire_s=None)
-    if from_file:
-        return model
-    if hint_hz is not None:
-        log(f"excitation frequency {hint_hz:g} Hz from recording.json (a starting guess)")
-        model = model.replace(omega=2 * math.pi * float(hint_hz))
-    if acquire_s is not None and model.method == "augmented":
-        model = model.replace(acquire_s=float(acquire_s))
-    return model
-
-
-def check_against_data(model: ModelParams, t: np.ndarray, *, log=print) -> None:
-    """Cheap checks of a model against the data's frame times, before any work: a fundamental
-    above the Nyquist frequency is an error; harmonics above it are said (they alias)."""
-    if t.size < 2:
-        return
-    nyquist = 0.5 / float(np.median(np.diff(t)))
-    for name, om, n in (("cardiac", model.omega, model.n_tp), ("respiratory", model.omega_resp, model.n_tr)):
-        if om is None or (name == "respiratory" and not model.respiratory):
-            continue
-        f = om / (2 * math.pi)
-        if f >= nyquist:
-            raise ValueError(f"the {name} frequency {f:g} Hz is at or above the Nyquist frequency {nyquist:g} Hz of "
-                             "these frames: it cannot be seen in them")
-        if n * f >= nyquist:
-            log(f"note: {name} harmonics above {int(nyquist // f)} (of {n}) are above the Nyquist frequency "
-                f"{nyquist:g} Hz and alias")
-
-
 def run_warnings(results: Results) -> list[str]:
     """What a run's results say went wrong, in words (empty when nothing): measurements the
     gate refused wholesale, estimates that ran away from the measurements, innovations far
@@ -210,60 +150,6 @@ def run_warnings(results: Results) -> list[str]:
     return out
 
 
-def structure_policy(model: ModelParams, *, rimless: bool, rest_offsets: bool | None = None,
-                     frame_states: bool | None = None) -> ModelParams:
-    """The static states a run's model has: the one place this is decided. Data without a rim
-    (tracks without a membrane frame: a heart) get a rest offset per measurement marker (their
-    rest positions are not on one plane). Data with one (a recording's rim found by vision, a
-    tracks file's frame) get the residual frame states (an offset along the normal and two
-    tilts): a rim plane found slightly off would otherwise add its offset to every deflection,
-    which the membrane's modes (zero at the rim) cannot represent. The user's choice
-    (True/False) wins over both."""
-    changes = {}
-    if rest_offsets is not None:
-        changes["rest_offsets"] = bool(rest_offsets)
-    elif rimless:
-        changes["rest_offsets"] = True
-    if frame_states is not None:
-        changes["frame_states"] = bool(frame_states)
-    elif not rimless:
-        changes["frame_states"] = True
-    return model.replace(**changes) if changes else model
-
-
-def params_mapping(path):
-    """The parameters mapping of a JSON file (what ``membrane fit --params-out`` writes: the model
-    under ``"params"``, or the parameters at the top level); a clear error when it is not JSON."""
-    import json
-
-    from pathlib import Path
-
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"{p}: no such parameters file")
-    try:
-        data = json.loads(p.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{p}: not valid JSON ({e})") from None
-    except RecursionError:
-        raise ValueError(f"{p}: nested too deeply to be a parameters file") from None
-    if isinstance(data, dict) and isinstance(data.get("params"), dict):
-        data = data["params"]
-    return data
-
-
-def read_params(path) -> ModelParams:
-    """Membrane-model parameters from a JSON file (:func:`params_mapping`); a clear error for
-    anything else, a point model included."""
-    from estimator.points import is_point_params
-
-    data = params_mapping(path)
-    if is_point_params(data):
-        raise ValueError(f"{path} holds a point model (membrane fit of tracks without a rim); it runs on tracks files "
-                         "with membrane run / evaluate, not as a membrane model")
-    return ModelParams.from_mapping(data, source=str(path))
-
-
 def smoothed_run(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, log=print):
     """The RTS-smoothed run (:func:`estimator.smoother.smooth`), or None with the reason logged
     where it does not apply (the setpoint method, too long a run for memory)."""
@@ -279,7 +165,7 @@ def smoothed_run(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *,
 def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measured: np.ndarray, *,
                      tracking_rejected: np.ndarray | None = None, smoothed=None) -> Results:
     """The results file of a run: the one place it is assembled."""
-    from .points import membrane_positions
+    from ..points import membrane_positions
 
     cfg = run.config
     is_meas = np.zeros(cfg.n_markers, bool)

@@ -1,0 +1,117 @@
+"""The run plan (app.pipeline.plan): each policy, stated as a rule, checked on inputs built from
+known facts, and the callers (the command, sweeps) resolving the same options to the same plan."""
+
+import argparse
+import json
+import math
+
+import numpy as np
+import pytest
+
+from app.cli import _options, build_parser
+from app.pipeline import (DEFAULT_ACQUIRE_S, DEFAULT_HORIZONS_S, DEFAULT_SKIP_S, InputFacts, RunOptions,
+                          model_from_options, resolve_plan, scored_horizons_s)
+from app.sweep import setting_options
+from estimator import PAPER_N_MEASUREMENT, PRESETS, ModelParams
+
+QUIET = lambda *a: None  # noqa: E731
+T = np.arange(0, 10, 1 / 72)
+
+
+def recording(hint_hz=0.8):
+    return InputFacts("recording", T, rimless=False, hint_hz=hint_hz)
+
+
+def heart(n_markers=4):
+    return InputFacts("tracks", T, rimless=True, n_markers=n_markers)
+
+
+def test_a_recording_with_nothing_said_tracks_acquires_and_has_frame_states():
+    plan = resolve_plan(RunOptions(), recording(0.8), log=QUIET)
+    m = plan.model
+    assert m.frequency == "track" and m.acquire_s == DEFAULT_ACQUIRE_S
+    assert m.omega == pytest.approx(2 * math.pi * 0.8)           # the recording's hint is the start
+    assert m.frame_states and not m.rest_offsets
+    assert plan.horizons_s == DEFAULT_HORIZONS_S and plan.skip_s == DEFAULT_SKIP_S and plan.smooth
+    # everything else is the estimator's own default
+    assert m.replace(frequency="fixed", acquire_s=None, omega=ModelParams().omega, frame_states=False) == ModelParams()
+
+
+def test_tracks_without_a_rim_get_rest_offsets_and_no_frame_states():
+    m = resolve_plan(RunOptions(), heart(40), log=QUIET).model
+    assert m.rest_offsets and not m.frame_states and m.acquire_s == DEFAULT_ACQUIRE_S
+
+
+def test_a_given_frequency_means_no_acquisition_and_the_user_structure_wins():
+    m = resolve_plan(RunOptions(omega_hz=1.25, frame_states=False, acquire_s="off"), recording(), log=QUIET).model
+    assert m.omega == pytest.approx(2 * math.pi * 1.25) and m.acquire_s is None and not m.frame_states
+
+
+def test_the_setpoint_method_runs_at_a_fixed_frequency_and_acquires_nothing():
+    m = resolve_plan(RunOptions(changes={"method": "setpoint"}, frame_states=False), recording(), log=QUIET).model
+    assert m.method == "setpoint" and m.frequency == "fixed" and m.acquire_s is None
+    with pytest.raises(ValueError, match="--frequency track needs --method augmented"):
+        model_from_options(RunOptions(changes={"method": "setpoint"}, frequency="track"))
+
+
+def test_a_breathing_model_without_its_frequency_acquires_it_or_is_refused():
+    m = model_from_options(RunOptions(changes={"n_tr": 2}))
+    assert m.acquire_s == DEFAULT_ACQUIRE_S and m.respiratory
+    with pytest.raises(ValueError, match="need the respiratory fundamental"):
+        model_from_options(RunOptions(changes={"n_tr": 2}, acquire_s="off"))
+    m = model_from_options(RunOptions(changes={"n_tr": 2}, omega_resp_hz=0.25))
+    assert m.omega_resp == pytest.approx(2 * math.pi * 0.25)
+
+
+def test_a_parameters_file_is_the_whole_model(tmp_path):
+    p = tmp_path / "fitted.json"
+    p.write_text(json.dumps({"params": {"M": 1, "N": 1, "mu": 300.0, "frequency": "fixed"}}))
+    m = resolve_plan(RunOptions(params_path=str(p)), recording(), log=QUIET).model
+    assert m == ModelParams(M=1, N=1, mu=300.0)                   # no frequency, acquisition or structure added
+    m = resolve_plan(RunOptions(params_path=str(p), changes={"mu": 500.0}), recording(), log=QUIET).model
+    assert m.mu == 500.0 and m.M == 1
+    with pytest.raises(ValueError, match="both give the whole model"):
+        model_from_options(RunOptions(params_path=str(p), preset="paper"))
+
+
+def test_a_recording_refuses_more_modes_than_planned_measurement_points():
+    with pytest.raises(ValueError, match="more than the 5 measurement"):
+        resolve_plan(RunOptions(changes={"M": 3, "N": 3}, n_measurement=5), recording(), log=QUIET)
+
+
+def test_the_apps_rule_for_a_few_markers():
+    plan = resolve_plan(RunOptions(few_markers=True), heart(4), log=QUIET)
+    assert plan.n_measurement == 3 and (plan.model.M, plan.model.N) == (1, 1)
+    plan = resolve_plan(RunOptions(few_markers=True), heart(3), log=QUIET)
+    assert plan.n_measurement == 2 and (plan.model.M, plan.model.N) == (1, 0)
+    plan = resolve_plan(RunOptions(few_markers=True), heart(PAPER_N_MEASUREMENT + 10), log=QUIET)
+    assert plan.n_measurement is None and (plan.model.M, plan.model.N) == (ModelParams().M, ModelParams().N)
+    plan = resolve_plan(RunOptions(few_markers=True, changes={"M": 2}), heart(4), log=QUIET)
+    assert plan.model.M == 2                                       # the user's order is kept
+
+
+def test_scored_horizons_start_at_one_frame_period():
+    assert scored_horizons_s(1 / 72) == (1 / 72, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5)
+    assert scored_horizons_s(0.1) == (0.1, 0.2, 0.3, 0.4, 0.5)
+
+
+def _cli_options(*argv):
+    args = build_parser().parse_args(["run", "in.npz", "--out", "out.npz", *argv])
+    return _options(args)
+
+
+def test_the_command_and_a_sweep_resolve_the_same_options_to_the_same_plan():
+    for argv, setting in (((), {}), (("--mu", "800", "--sigma-v", "0.2"), {"mu": 800.0, "sigma_v_mm": 0.2}),
+                          (("--omega-hz", "1.1"), {"omega_hz": 1.1}),
+                          (("--frequency", "fixed", "--frame-states", "off"), {"frequency": "fixed",
+                                                                               "frame_states": False})):
+        for facts in (recording(), heart(40)):
+            a = resolve_plan(_cli_options(*argv), facts, log=QUIET)
+            b = resolve_plan(setting_options(setting), facts, log=QUIET)
+            assert a.model == b.model, (argv, setting)
+
+
+def test_the_presets_are_the_estimators():
+    for name in PRESETS:
+        args = argparse.Namespace(**vars(build_parser().parse_args(["run", "x", "--out", "y", "--preset", name])))
+        assert model_from_options(_options(args)).replace(frequency="fixed") == ModelParams(**PRESETS[name])
