@@ -61,7 +61,7 @@ def export_playback(session, out_dir, *, every: int = 1, seconds: float | None =
     from formats import write_bytes_atomic, write_text_atomic
 
     from .session import COLOR_BY
-    from .viewer import MembraneApp
+    from .viewer.app import MembraneApp
 
     if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
         raise ValueError(f"--every must be a whole number >= 1, got {every!r}")
@@ -94,8 +94,8 @@ def export_playback(session, out_dir, *, every: int = 1, seconds: float | None =
             serializer.insert_sleep(float(np.median(np.diff(t))) * every)   # the last frame is shown too
         data = serializer.serialize()
     finally:
-        if app is not None and app._on_results in session.listeners:
-            session.listeners.remove(app._on_results)   # this app leaves with its server
+        if app is not None:
+            app.close()                                  # this app leaves with its server
         server.stop()
     client = _client_html()
     import base64

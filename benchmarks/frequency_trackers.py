@@ -63,8 +63,7 @@ def run(config, t, measured, *, tracker=None, every_s=1.0, window_s=6.0):
                 w = t > t[k] - window_s
                 try:
                     found = find_fundamentals(t[w], measured[w][:, meas])
-                    est.omega_ref[0] = 2 * np.pi * found.cardiac_hz
-                    est._cached = None
+                    est.move_reference([2 * np.pi * found.cardiac_hz, est.omega_ref[1]])
                     rec.omega_ref[k] = est.omega_ref
                     rec.omega[k, 0] = found.cardiac_hz
                 except ValueError:

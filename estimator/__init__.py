@@ -10,7 +10,10 @@ modules, in the order the model is built:
 - :mod:`estimator.dynamics`: the exact discretisation of the joined linear system;
 - :mod:`estimator.kalman`: the Kalman filter's steps;
 - :mod:`estimator.kernel`: the compiled (numba) structured filter kernel and whole-run loop;
-- :mod:`estimator.estimator`: the paper's ``update`` / ``estimate`` estimator;
+- :mod:`estimator.estimator`: the paper's ``update`` / ``estimate`` estimator, assembled from
+  :mod:`estimator.transition` (the whole state's transition), :mod:`estimator.acquisition`
+  (tracked and acquired fundamentals), :mod:`estimator.setpoint` (the paper's excitation
+  reconstruction) and :mod:`estimator.readout` (deflections and the excitation read out);
 - :mod:`estimator.health`: the health monitor of a run (NIS, finiteness, runaway estimates);
 - :mod:`estimator.horizon`: the horizon rule, ``locked`` and the fallback while not locked;
 - :mod:`estimator.run`: a whole run over the frames of a recording or tracks;

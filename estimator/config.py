@@ -312,6 +312,12 @@ class ModelParams:
             return self.omega, 0.0
         return self.omega, self.omega_resp if self.omega_resp is not None else RESPIRATION_GUESS
 
+    def is_pause(self, dt_s):
+        """Whether a step of ``dt_s`` seconds (a number or an array) is a pause: longer than
+        ``max_gap_s``. The filter starts afresh after a pause and nothing is predicted across
+        one; this is the one place the rule is written."""
+        return np.asarray(dt_s) > self.max_gap_s
+
     @property
     def n_freq(self) -> int:
         """Tracked fundamentals (frequency states of the filter): 0, 1 or 2."""

@@ -123,7 +123,8 @@ class MembraneDynamics:
         d0, d1 = omegas[0] - self.omegas[0], omegas[1] - self.omegas[1]
         return self.A_c + d0 * self.G_omega[0] + d1 * self.G_omega[1]
 
-    def _okey(self, omegas) -> tuple[int, int]:
+    def omega_key(self, omegas) -> tuple[int, int]:
+        """The cache key of fundamentals ``omegas`` (None: the config's), to 1e-9 rad/s."""
         om = self.omegas if omegas is None else omegas
         return int(round(om[0] * 1e9)), int(round(om[1] * 1e9))
 
@@ -135,7 +136,7 @@ class MembraneDynamics:
         ``omegas`` (default: the config's, exactly). At other fundamentals (tracking) ``Phi`` is
         exact and ``Q`` is that of the nearest point of a 2 % grid of the fundamentals (the
         excitation's noise reaches the modes through the oscillators; it changes little)."""
-        key = (self.key(dt), *self._okey(omegas))
+        key = (self.key(dt), *self.omega_key(omegas))
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
@@ -155,7 +156,7 @@ class MembraneDynamics:
     def _q_near(self, dt: float, omegas) -> np.ndarray:
         g = np.log1p(self.Q_GRID)
         near = tuple(float(np.exp(np.round(np.log(w) / g) * g)) if w > 0 else 0.0 for w in omegas)
-        key = (self.key(dt), *self._okey(near))
+        key = (self.key(dt), *self.omega_key(near))
         Q = self._q_cache.get(key)
         if Q is None:
             _, Q = van_loan(self.generator(near), self.Qc, dt)
@@ -177,7 +178,7 @@ class MembraneDynamics:
         fundamentals) is ``Phi(dt / k) ** k`` (repeated squaring: the predictions ahead of a
         run at a fixed frame rate cost a few products instead of an ``expm`` each).
         """
-        okey = self._okey(omegas)
+        okey = self.omega_key(omegas)
         key = (self.key(dt), *okey)
         hit = self._cache.get(key)
         if hit is not None:

@@ -304,7 +304,7 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
     if F > 1:
         est.dynamics.key(float(np.diff(t).min()))          # checks the steps (finite, not backwards)
         keys[1:] = np.round(np.diff(t) * 1e12).astype(np.int64)
-    est._t_first = float(t[0])
+    est.start_segment(float(t[0]))
     monitor = HealthMonitor(F)
     # acting on a divergence needs the run back in Python soon after it: short chunks then
     chunk = CHUNK_FRAMES if cfg.on_divergence == "warn" else 64
@@ -316,18 +316,19 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
                 return None
             if progress is not None:
                 progress(k, F)
-            if k and t[k] - t[k - 1] > cfg.max_gap_s:      # a long pause before frame k: start afresh
+            if k and cfg.is_pause(t[k] - t[k - 1]):      # a long pause before frame k: start afresh
                 est.t = float(t[k - 1])
                 est.reinitialise()
-                est._t_first, seg0 = float(t[k]), k
+                est.start_segment(float(t[k]))
+                seg0 = k
             hi = min(F, k + chunk)
-            later = np.flatnonzero(np.diff(t[k:hi]) > cfg.max_gap_s)
+            later = np.flatnonzero(cfg.is_pause(np.diff(t[k:hi])))
             if later.size:                                 # the chunk ends before the next pause
                 hi = k + int(later[0]) + 1
             due = est.next_acquisition
             if np.isfinite(due):                       # stop after the frame at which it is due
                 hi = max(k + 1, min(hi, int(np.searchsorted(t, due, side="left")) + 1))
-            gap_start = (bool(k) and t[k] - t[k - 1] > cfg.max_gap_s) or fresh
+            gap_start = (bool(k) and bool(cfg.is_pause(t[k] - t[k - 1]))) or fresh
             fresh = False
             chunk_keys = keys[k:hi].copy()
             if gap_start:
@@ -350,7 +351,7 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
                 raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
             est.t = float(t[done - 1])
             if status == 1:
-                est._rebin()
+                est.rebin()
             acquiring = t[done - 1] >= due
             if acquiring:
                 j = done
@@ -379,7 +380,7 @@ def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarian
                 _act(est, monitor, done - 1, t, reason)     # the reset takes effect at the chunk's end
                 fresh, seg0 = True, done
                 if done < F:
-                    est._t_first = float(t[done])
+                    est.start_segment(float(t[done]))
             k = done
         if progress is not None:
             progress(F, F)
@@ -425,7 +426,7 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
         for h, lead in enumerate(horizons):
             j = lead_source_frames(t, lead)
             # no prediction across a pause longer than max_gap_s (the filter starts afresh after it)
-            ok = np.flatnonzero((j >= 0) & (t - t[np.maximum(j, 0)] <= est.config.max_gap_s))
+            ok = np.flatnonzero((j >= 0) & ~est.config.is_pause(t - t[np.maximum(j, 0)]))
             if not ok.size:
                 continue
             # the actual leads, to 2 ps (round-off of t_k - t_j is not a different step)

@@ -160,7 +160,7 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
                 Phi[k] = est.transition(t[k] - t[k - 1])[0]
             xp[k], Pp[k] = est.prior(t[k])
             restarts = est.n_restarts
-            paused = bool(k) and t[k] - t[k - 1] > config.max_gap_s
+            paused = bool(k) and bool(config.is_pause(t[k] - t[k - 1]))
             est.update(measured[k, meas], None, t[k])
             if (est.n_restarts != restarts or paused) and k:
                 starts.append(k)                    # a new model from this frame's posterior on, or a

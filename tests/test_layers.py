@@ -93,3 +93,39 @@ def test_no_circular_imports_at_module_level():
         if n not in state:
             visit(n)
     assert not cycles, "circular imports at module level:\n" + "\n".join(cycles)
+
+
+#: Modules still over the 450-line limit (issue 20's open part). A module leaves this list when it
+#: is split; the test fails if a listed module is no longer over the limit, so the list stays true.
+OVER_450 = {"app/session.py", "app/sweep.py", "estimator/kernel.py", "estimator/config.py", "estimator/identify.py",
+            "estimator/run.py", "vision/markers.py"}
+MAX_LINES = 450
+
+
+def test_no_module_over_450_lines_but_the_listed():
+    lengths = {str(path.relative_to(ROOT)): len(path.read_text().splitlines()) for _, path in _modules()}
+    over = {p for p, n in lengths.items() if n > MAX_LINES}
+    assert over <= OVER_450, "modules over 450 lines: " + ", ".join(f"{p} ({lengths[p]})" for p in sorted(over - OVER_450))
+    assert OVER_450 <= over, "no longer over the limit (remove from OVER_450): " + ", ".join(sorted(OVER_450 - over))
+
+
+#: The one module that reaches into a library's internals (viser's GUI handler and websocket
+#: log), documented there.
+INTERNALS = {"app/viewer/patches.py"}
+
+
+def test_no_private_attribute_of_another_object():
+    """``obj._name`` only on ``self``/``cls`` itself, never on another object (``self.x._y``
+    included), outside :data:`INTERNALS`."""
+    bad = []
+    for _, path in _modules():
+        rel = str(path.relative_to(ROOT))
+        if rel in INTERNALS:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not (isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__")):
+                continue
+            if isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"):
+                continue
+            bad.append(f"{rel}:{node.lineno} {ast.unparse(node)}")
+    assert not bad, "private attributes of other objects:\n" + "\n".join(bad)

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from estimator import PAPER_N_MEASUREMENT, PRESETS, ModelParams, dominant_omega
+from estimator import PAPER_N_MEASUREMENT, PRESETS, ModelParams
 
 __all__ = ["RunOptions", "InputFacts", "RunPlan", "resolve_plan", "model_from_options", "frequency_policy",
            "structure_policy", "check_against_data", "planned_measurement_count", "scored_horizons_s",
@@ -297,6 +297,8 @@ def frequency_policy(model: ModelParams, omega_option=None, *, hint_hz: float | 
         if measured is None:
             raise ValueError("--omega-hz auto needs measurements (a tracks file); a recording's fundamentals are "
                              "found in its first seconds by default")
+        from estimator import dominant_omega
+
         omega = dominant_omega(t, measured)
         log(f"--omega-hz auto: {omega / (2 * math.pi):.4f} Hz (the measurements' spectral peak)")
         return model.replace(omega=omega, acquire_s=None)

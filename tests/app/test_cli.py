@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from estimator import ModalBasis
-from formats import MembraneFrame, Tracks, load_results, save_tracks
+from formats import load_results
 
 from .._cli_data import write_synthetic_tracks as _synthetic_tracks
 from ..conftest import HEART_PHANTOM
@@ -385,11 +384,12 @@ def test_sigterm_during_a_write_removes_the_partial_file(tmp_path):
     code = f"""
 import sys, time
 from app import cli
+from app.cli import parser
 def slow(args):
     from formats.npz import _atomic
     _atomic({str(target)!r}, lambda f: (f.write(b"x" * 1_000_000), f.flush(), time.sleep(60)))
     return 0
-cli._cmd_simulate = slow
+parser.cmd_simulate = slow   # build_parser reads the name when main builds it
 sys.exit(cli.main(["simulate", "--out", {str(tmp_path / "rec")!r}, "--seconds", "1"]))
 """
     proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from app.cli import _options, build_parser
+from app.cli import build_parser, run_options
 from app.pipeline import (DEFAULT_ACQUIRE_S, DEFAULT_HORIZONS_S, DEFAULT_SKIP_S, InputFacts, RunOptions,
                           model_from_options, resolve_plan, scored_horizons_s)
 from app.sweep import setting_options
@@ -97,7 +97,7 @@ def test_scored_horizons_start_at_one_frame_period():
 
 def _cli_options(*argv):
     args = build_parser().parse_args(["run", "in.npz", "--out", "out.npz", *argv])
-    return _options(args)
+    return run_options(args)
 
 
 def test_the_command_and_a_sweep_resolve_the_same_options_to_the_same_plan():
@@ -114,4 +114,4 @@ def test_the_command_and_a_sweep_resolve_the_same_options_to_the_same_plan():
 def test_the_presets_are_the_estimators():
     for name in PRESETS:
         args = argparse.Namespace(**vars(build_parser().parse_args(["run", "x", "--out", "y", "--preset", name])))
-        assert model_from_options(_options(args)).replace(frequency="fixed") == ModelParams(**PRESETS[name])
+        assert model_from_options(run_options(args)).replace(frequency="fixed") == ModelParams(**PRESETS[name])

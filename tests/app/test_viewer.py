@@ -397,7 +397,7 @@ def test_old_exports_are_pruned_to_the_newest(tmp_path):
     folders it did not make are never touched."""
     import os
 
-    from app.viewer import _prune_exports
+    from app.viewer.panel import prune_exports
 
     made = []
     for i in range(8):
@@ -408,7 +408,7 @@ def test_old_exports_are_pruned_to_the_newest(tmp_path):
         made.append(p)
     (tmp_path / "rec-mine").mkdir()                         # not an export's name
     (tmp_path / "rec-20260101-000009").mkdir()               # no index.html: not an export
-    assert _prune_exports(tmp_path, "rec", keep=5) == 3
+    assert prune_exports(tmp_path, "rec", keep=5) == 3
     assert [p.exists() for p in made] == [False] * 3 + [True] * 5
     assert (tmp_path / "rec-mine").exists() and (tmp_path / "rec-20260101-000009").exists()
 
@@ -461,13 +461,13 @@ def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path
 
     from playwright.sync_api import sync_playwright
 
-    from app.cli import _app_model, build_parser, main
+    from app.cli import app_model, build_parser, main
     from app.session import Selection
     from app.viewer import serve
 
     tracks = Path(__file__).resolve().parents[1] / "data" / "heart-phantom" / "tracks.npz"
     args = build_parser().parse_args(["app", str(tracks)])
-    path, model, n_meas = _app_model(args)
+    path, model, n_meas = app_model(args)
     assert (model.M, model.N, n_meas) == (1, 1, 3)          # 4 points: 3 measured, one held out
     port = _free_port()
     server, app = serve(path, port=port, block=False, log=lambda *a: None, model=model,

@@ -3,7 +3,6 @@
 from types import SimpleNamespace
 
 import numpy as np
-import pytest
 
 from estimator.horizon import LOCK_PERIODS, locked_frames, provisional_period, safe_ahead
 

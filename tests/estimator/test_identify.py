@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from estimator import MembraneConfig, ModelParams
-from estimator.identify import fit, select_order
+from estimator.identify import fit
 from estimator.simulate import sample_model
 
 FREE = ("mu", "d", "sigma_w", "sigma_v_mm", "omega")

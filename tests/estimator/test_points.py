@@ -131,7 +131,7 @@ def test_a_fixed_fourier_series_is_reachable():
 def test_a_per_point_ar_predictor_is_reachable():
     """No oscillators' motion, a full orthonormal basis and a tiny measurement noise: the
     prediction h frames ahead is the AR recursion iterated on each coordinate (closed form)."""
-    M, p = 2, 2
+    M = 2
     S = 3 * M
     phi = np.array([1.2, -0.5])
     model = PointModel(dt_s=0.04, t0_s=0.0, f_cardiac_hz=1.0, f_resp_hz=None, n_tp=0, n_tr=0, n_sb=0,

@@ -167,7 +167,7 @@ def test_app_options_give_a_model_or_a_clear_error(small_tracks, opts, capsys):
     """Issue 25 on `membrane app`'s model options (issue 24 gave it run's): the app's input and
     model are resolved before anything is served, into a model the session accepts, or a clear
     error naming the problem, never a traceback."""
-    from app.cli import _app_model, build_parser
+    from app.cli import app_model, build_parser
     from app.session import Selection, Session
 
     argv = ["app", str(small_tracks)]
@@ -175,7 +175,7 @@ def test_app_options_give_a_model_or_a_clear_error(small_tracks, opts, capsys):
         argv += [k, v]
     try:
         args = build_parser().parse_args(argv)
-        path, model, n_meas = _app_model(args)
+        path, model, n_meas = app_model(args)
     except SystemExit as e:                              # argparse: a usage error
         assert e.code == 2
         assert "error" in capsys.readouterr().err

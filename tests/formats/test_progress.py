@@ -2,7 +2,6 @@
 
 import io
 
-import pytest
 
 from formats import progress as progress_mod
 from formats.progress import Progress

@@ -1,0 +1,128 @@
+"""The excitation's fundamentals in the filter: tracked (their deviations are states; the
+reference moves when one leaves its bin, :meth:`FrequencyMixin.rebin`) and acquired (found in
+the first seconds of measurements, :func:`estimator.frequency.find_fundamentals`, then the
+oscillators restart there). :class:`FrequencyMixin` is a part of :class:`estimator.MembraneEstimator`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .frequency import CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ, find_fundamentals
+
+
+#: Breathing needs more periods than a heartbeat to be found, s.
+RESPIRATION_ACQUIRE_S = 15.0
+
+
+
+class FrequencyMixin:
+    """Tracked and acquired fundamentals of :class:`estimator.MembraneEstimator`."""
+
+    @property
+    def omegas(self) -> np.ndarray:
+        """The fundamentals (cardiac, respiratory) now, rad/s: the reference plus the tracked
+        deviations (the respiratory one is 0 without a respiratory series)."""
+        om = self.omega_ref.copy()
+        om[: self.n_freq] += self.x[self.n_base : self.n_base + self.n_freq]
+        if not self.config.respiratory:
+            om[1] = 0.0
+        return om
+
+    @property
+    def omegas_std(self) -> np.ndarray:
+        """Their standard deviations, rad/s (0 when not tracked)."""
+        out = np.zeros(2)
+        if self.n_freq:
+            idx = np.arange(self.n_base, self.n_base + self.n_freq)
+            out[: self.n_freq] = np.sqrt(np.maximum(self.P[idx, idx], 0.0))
+        return out
+
+    def move_reference(self, omega_ref) -> None:
+        """Move the transition tables' reference fundamentals (cardiac, respiratory; rad/s), the
+        oscillators' phases and the frequency states kept (an external frequency tracker's step)."""
+        self.omega_ref = np.array(omega_ref, dtype=np.float64)
+        self._cached = None
+
+    def rebin(self) -> None:
+        """Move the reference fundamentals to the estimate when a tracked deviation leaves its
+        bin (``omega_bin``, relative to the cardiac fundamental): the transition tables follow,
+        the oscillators' phases are untouched. The fundamentals are kept in their
+        physiological bands (a filter that lost lock cannot run away)."""
+        half = 0.5 * self.config.omega_bin * self.omega_ref[0]
+        bands = (CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ)
+        for i in range(self.n_freq):
+            j = self.n_base + i
+            if abs(self.x[j]) > half:
+                lo, hi = 2 * np.pi * 0.8 * bands[i][0], 2 * np.pi * 1.2 * bands[i][1]
+                self.omega_ref[i] = float(np.clip(self.omega_ref[i] + self.x[j], lo, hi))
+                self.x[j] = 0.0
+
+    def _acquire(self, t: float, u: np.ndarray) -> None:
+        """Buffer the measurements until the fundamentals can be found, then find them
+        (:meth:`acquire`)."""
+        self._acq_t.append(t)
+        self._acq_u.append(np.array(u, dtype=np.float64))
+        if t >= self.next_acquisition:
+            self.acquire(t, np.array(self._acq_t), np.array(self._acq_u))
+
+    @property
+    def next_acquisition(self) -> float:
+        """When the fundamentals are next looked for, s (inf when they are found or given):
+        ``acquire_s`` after the first update for the cardiac one, ``RESPIRATION_ACQUIRE_S`` for
+        the respiratory one (breathing needs more periods), then every second until found."""
+        if all(self._acquired.values()):
+            return np.inf
+        if self._t_first is None:
+            return np.inf
+        c = self.config
+        due = []
+        if not self._acquired["cardiac"]:
+            due.append(c.acquire_s)
+        if not self._acquired["respiratory"]:
+            due.append(max(c.acquire_s, RESPIRATION_ACQUIRE_S))
+        return max(self._t_first + min(due), self._last_try + 1.0)
+
+    def acquire(self, t: float, ts: np.ndarray, us: np.ndarray) -> None:
+        """Find the fundamentals in the measurements ``us`` (F, n_measurement) at times ``ts``
+        (all so far) and restart the oscillators there (:meth:`_restart_excitation`)."""
+        c = self.config
+        self._last_try = t
+        span = t - self._t_first
+        need_c = not self._acquired["cardiac"] and span >= c.acquire_s
+        need_r = not self._acquired["respiratory"] and span >= max(c.acquire_s, RESPIRATION_ACQUIRE_S)
+        if not (need_c or need_r):
+            return
+        try:
+            found = find_fundamentals(ts, us)
+        except ValueError:
+            return                                      # too little data yet: later
+        self.acquisitions.append((t, found))
+        new = self.omega_ref.copy()
+        if need_c:
+            new[0] = 2 * np.pi * found.cardiac_hz
+            self._acquired["cardiac"] = True
+        if need_r and (found.respiratory_hz is not None or span >= 2 * RESPIRATION_ACQUIRE_S):
+            if found.respiratory_hz is not None:
+                new[1] = 2 * np.pi * found.respiratory_hz
+            self._acquired["respiratory"] = True
+        if all(self._acquired.values()):
+            self._acq_t, self._acq_u = [], []
+        if not np.array_equal(new, self.omega_ref):
+            self._restart_excitation(new)
+
+    def _restart_excitation(self, omega_ref: np.ndarray) -> None:
+        """New reference fundamentals: the oscillator and frequency states back to their prior
+        (the filter learns the series again at the new frequencies), the modes kept."""
+        self.omega_ref = np.asarray(omega_ref, dtype=np.float64)
+        self.n_restarts += 1
+        self.restart_times.append(self.t)
+        nb = self._nb
+        self.x[nb:] = 0.0
+        if self._nf > nb:
+            self.P[nb:, :] = 0.0
+            self.P[:, nb:] = 0.0
+            std = self._prior_std.copy()
+            std[self.n_base : self.static_start] = self._frequency_prior_std()
+            idx = np.arange(nb, self._nf)
+            self.P[idx, idx] = std[nb : self._nf] ** 2
+        self._cached = None

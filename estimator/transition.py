@@ -1,0 +1,132 @@
+"""The transition of the filter's whole state over a step: the membrane model's (Eq. (14),
+:class:`estimator.dynamics.MembraneDynamics`), extended by the tracked frequencies (the
+extended filter's Jacobian columns) and the static states; in the compiled kernel's block
+layout (cached per step and reference frequencies) or dense for the numpy path.
+:class:`TransitionMixin` is a part of :class:`estimator.MembraneEstimator`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import kernel
+
+
+
+class TransitionMixin:
+    """The transitions of :class:`estimator.MembraneEstimator` (see the module docstring)."""
+
+    def _omegas(self):
+        """The fundamentals of the transition tables: the config's (exactly) until tracking or
+        an acquisition moves them."""
+        om = (float(self.omega_ref[0]), float(self.omega_ref[1]))
+        return None if om == self.dynamics.omegas else om
+
+    def _blocks_for(self, dt: float):
+        """The kernel's blocks, or None after switching to the numpy path for good (a transition
+        without the block structure: collocation points so ill-placed that the modes couple)."""
+        try:
+            return self.kernel_blocks(dt)
+        except ValueError as e:
+            if "block-structured" not in str(e):
+                raise
+            self.backend = "numpy"
+            return None
+
+    def kernel_blocks(self, dt: float):
+        """The transition's blocks in the kernel's layout and ``Q``, for a step ``dt`` at the
+        current reference fundamentals (cached); a ValueError when the transition lacks the
+        block structure. With tracked frequencies, ``C`` and ``D`` cover ``g = (z, d_omega)``
+        (the frequency states are random walks; their columns of ``D`` are left zero here and
+        filled per step by :meth:`fill_frequency_columns`) and ``Q`` adds their noise."""
+        key = (self.dynamics.key(dt), *self.dynamics.omega_key(self._omegas()))
+        hit = self._blocks.get(key)
+        if hit is None:
+            Phi, Q = self.dynamics.discretize(dt, self._omegas())
+            Bd, C, D = kernel.kernel_blocks(Phi, self._nb)
+            if self.n_state > self.n_base:
+                nf, nz = self.n_state - self.n_base, self.n_z
+                F_f, Q_f = self._extra_dynamics(dt)
+                C = np.ascontiguousarray(np.hstack([C, np.zeros((self._nb, nf))]))
+                D = np.block([[D, np.zeros((nz, nf))], [np.zeros((nf, nz)), F_f]])
+                Q = np.block([[Q, np.zeros((self.n_base, nf))], [np.zeros((nf, self.n_base)), Q_f]])
+            hit = (Bd, C, D, np.ascontiguousarray(Q[: self._nf, : self._nf]))
+            if len(self._blocks) >= 256:
+                self._blocks.pop(next(iter(self._blocks)))
+            self._blocks[key] = hit
+        return hit
+
+    def fill_frequency_columns(self, D: np.ndarray, dt: float, x: np.ndarray) -> None:
+        """The extended Kalman filter's Jacobian: ``z+ = D(omega) z`` moves with each tracked
+        fundamental by ``dt G_i D z`` (``G_i = d Omega / d omega_i``), evaluated at the
+        posterior ``x``; written into the frequency columns of ``D`` (in place)."""
+        nb, nz = self._nb, self.n_z
+        Dz = D[:nz, :nz] @ x[nb : nb + nz]
+        for i in range(self.n_freq):
+            g = self._Gf[i] @ Dz
+            D[:nz, nz + i] = dt * g
+            if self.n_rate:                              # the rate's effect within the step
+                D[:nz, nz + self.n_freq + i] = 0.5 * dt * dt * g
+
+    def _frequency_prior_std(self) -> np.ndarray:
+        c = self.config
+        std = c.omega_std * self.omega_ref[: self.n_freq]
+        if self.n_rate:                                   # a rate of 2 % of the frequency per second
+            std = np.concatenate([std, 0.02 * self.omega_ref[: self.n_freq]])
+        return std
+
+    def _frequency_dynamics(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Transition and noise of the frequency states: random walks, or with rates
+        ``[[1, dt], [0, 1]]`` and the integrated random walk's noise."""
+        c, nf = self.config, self.n_freq
+        qw = c.sigma_omega**2 * dt
+        if not self.n_rate:
+            return np.eye(nf), qw * np.eye(nf)
+        qa = c.sigma_omega_rate**2
+        F = np.block([[np.eye(nf), dt * np.eye(nf)], [np.zeros((nf, nf)), np.eye(nf)]])
+        Q = np.block([[(qw + qa * dt**3 / 3) * np.eye(nf), qa * dt**2 / 2 * np.eye(nf)],
+                      [qa * dt**2 / 2 * np.eye(nf), qa * dt * np.eye(nf)]])
+        return F, Q
+
+    def _extra_dynamics(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Transition and noise of the states after the model's: the frequency states, then the
+        static states (constants, or random walks of ``sigma_static``)."""
+        n_s = self.n_static
+        F, Q = self._frequency_dynamics(dt) if self.n_freq else (np.zeros((0, 0)), np.zeros((0, 0)))
+        if not n_s:
+            return F, Q
+        qs = self.config.sigma_static**2 * dt
+        k = F.shape[0]
+        F2, Q2 = np.eye(k + n_s), np.zeros((k + n_s, k + n_s))
+        F2[:k, :k], Q2[:k, :k] = F, Q
+        Q2[k:, k:] = qs * np.eye(n_s)
+        return F2, Q2
+
+    def _dense_transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi, Q)`` of the whole state (the numpy path): the model's, extended by the
+        frequency states (and their Jacobian columns) and the static states."""
+        Phi, Q = self.dynamics.discretize(dt, self._omegas())
+        if self.n_state == self.n_base:
+            return Phi, Q
+        n, nb, nz = self.n_state, self._nb, self.n_z
+        nf = n - self.n_base
+        F_f, Q_f = self._extra_dynamics(dt)
+        Phi_x = np.zeros((n, n))
+        Phi_x[: self.n_base, : self.n_base] = Phi
+        Phi_x[self.n_base :, self.n_base :] = F_f
+        if self.n_freq:
+            D = np.zeros((nz + nf, nz + nf))
+            D[:nz, :nz] = Phi[nb:, nb:]
+            self.fill_frequency_columns(D, dt, self.x)
+            Phi_x[nb : self.n_base, self.n_base :] = D[:nz, nz:]
+        Q_x = np.zeros((n, n))
+        Q_x[: self.n_base, : self.n_base] = Q
+        Q_x[self.n_base :, self.n_base :] = Q_f
+        return Phi_x, Q_x
+
+    def transition(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi, Q)`` of the whole state over a step ``dt`` from the current posterior: the
+        transition the next prediction uses (with tracked frequencies, the extended filter's
+        Jacobian at the current deviations). The ``augmented`` method only."""
+        if self.config.method != "augmented":
+            raise ValueError("the transition of the whole state exists for the augmented method only")
+        return self._dense_transition(float(dt))
