@@ -40,7 +40,8 @@ from app.evaluation.baselines import at_horizons, baseline_predictions
 from app.evaluation.metrics import coverage
 from app.pipeline import marker_geometry
 from estimator import ModelParams, dominant_omega, run_filter
-from estimator.identify import fit, select_order
+from estimator.identify import fit
+from estimator.orders import select_order
 from formats import load_tracks
 
 __all__ = ["evaluate_heart_phantom", "format_heart_report", "STEPS", "SCORE_FROM", "HEART"]

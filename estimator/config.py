@@ -24,14 +24,13 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from .bounds import EXCITATION_SHAPES, FREQUENCY_MODES, METHODS, check_params, is_number
 
-__all__ = ["ModelParams", "MembraneConfig", "METHODS", "FREQUENCY_MODES", "PRESETS", "PAPER_N_MEASUREMENT", "preset",
-           "choose_measurement_markers", "select_measurement"]
+__all__ = ["ModelParams", "MembraneConfig", "METHODS", "FREQUENCY_MODES", "EXCITATION_SHAPES", "PRESETS",
+           "PAPER_N_MEASUREMENT", "preset", "choose_measurement_markers", "select_measurement"]
 
-METHODS = ("setpoint", "augmented")
 #: The respiratory fundamental a filter starts with when none is given (until acquired), rad/s.
 RESPIRATION_GUESS = 2 * math.pi * 0.25
-FREQUENCY_MODES = ("fixed", "track")
 
 
 def _as_tuple(values, name: str) -> tuple[float, ...]:
@@ -39,23 +38,6 @@ def _as_tuple(values, name: str) -> tuple[float, ...]:
     if arr.ndim != 1:
         raise ValueError(f"{name} must be a 1-D sequence, got shape {arr.shape}")
     return tuple(float(v) for v in arr)
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-#: The spatial excitation functions (:func:`estimator.model.excitation_shapes`).
-EXCITATION_SHAPES = ("uniform", "modes")
-#: Largest values of the model's numbers: beyond them squares and products in the filter
-#: (variances, ``mu k^2``, force noise ``sigma_w mu k^2``) leave float64's range or lose all
-#: precision; nothing physical is near them (mm and s units).
-MAX_VALUE = dict(mu=1e12, rho=1e12, omega=2 * math.pi * 1e4, initial_std_mm=1e6, d=1e12, sigma_w=1e9, sigma_v_mm=1e6,
-                 sigma_theta=1e9, sigma_omega=1e4, sigma_omega_rate=1e4, omega_std=1e4, sigma_static=1e6)
-#: Largest model orders.
-MAX_ORDER = dict(M=12, N=12, n_te=100, n_tp=40, n_tr=20, n_sb=8)
-#: Largest filter state (dense covariance: 800 states are 5 MB and about 1 GFLOP a frame).
-MAX_STATES = 800
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -201,101 +183,7 @@ class ModelParams:
     on_divergence: str = "warn"
 
     def __post_init__(self):
-        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
-        for name in ("mu", "rho", "omega", "initial_std_mm"):
-            v = getattr(self, name)
-            if not (_is_number(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-            if v > MAX_VALUE[name]:
-                raise ValueError(f"{name} = {v!r} is beyond {MAX_VALUE[name]:g}, where the model's arithmetic (its "
-                                 "squares and products) no longer stays finite")
-            set_(name, float(v))
-        for name in ("d", "sigma_w", "sigma_v_mm", "sigma_theta"):
-            v = getattr(self, name)
-            if not (_is_number(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-            if v > MAX_VALUE[name]:
-                raise ValueError(f"{name} = {v!r} is beyond {MAX_VALUE[name]:g}, where the model's arithmetic (its "
-                                 "variances and their products) no longer stays finite")
-            set_(name, float(v))
-        if self.sigma_v_mm == 0:
-            raise ValueError("sigma_v_mm must be > 0 (a zero measurement noise makes S singular)")
-        for name, low in (("M", 1), ("N", 0), ("n_te", 1), ("n_tp", 0), ("n_tr", 0), ("n_sb", 0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
-            if v > MAX_ORDER[name]:
-                raise ValueError(f"{name} = {v} is beyond the largest supported {MAX_ORDER[name]}")
-            set_(name, int(v))
-        n = 2 * self.n_ef + 2 * self.n_te * (self.n_tp + self.n_tr + 2 * self.n_tp * self.n_sb)
-        if n > MAX_STATES:
-            raise ValueError(f"M = {self.M}, N = {self.N}, n_te = {self.n_te}, n_tp = {self.n_tp}, n_tr = {self.n_tr}, "
-                             f"n_sb = {self.n_sb} make a filter of about {n} states: its covariance alone is "
-                             f"{n * n * 8 / 1e6:.0f} MB and each frame costs about {2 * n ** 3 / 1e9:.1f} GFLOP "
-                             f"(the limit is {MAX_STATES} states); lower the orders")
-        if self.excitation not in EXCITATION_SHAPES:
-            raise ValueError(f"excitation must be one of {EXCITATION_SHAPES}, got {self.excitation!r}")
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        if self.window_s is not None:
-            period = 2 * math.pi / self.omega
-            if not (_is_number(self.window_s) and self.window_s >= period * (1 - 1e-9)):
-                raise ValueError(
-                    f"window_s={self.window_s!r} must be at least one period 2 pi / omega = {period:.4g} s"
-                )
-        if not (_is_number(self.setpoint_warmup_periods) and self.setpoint_warmup_periods >= 0):
-            raise ValueError(f"setpoint_warmup_periods must be >= 0, got {self.setpoint_warmup_periods!r}")
-        g = self.gate_probability
-        if g is not None and not (_is_number(g) and 0.5 <= g < 1):
-            if _is_number(g) and g >= 1:
-                raise ValueError(f"gate_probability must be below 1, got {g!r}: a gate at probability 1 would accept "
-                                 "every measurement; to have no gate, give 'off' (None)")
-            raise ValueError(f"gate_probability must be in [0.5, 1) or None, got {g!r}"
-                             + (" (a gate below 0.5 would reject most measurements that agree with the model)"
-                                if _is_number(g) else ""))
-        if self.frequency not in FREQUENCY_MODES:
-            raise ValueError(f"frequency must be one of {FREQUENCY_MODES}, got {self.frequency!r}")
-        if self.omega_resp is not None:
-            if not (_is_number(self.omega_resp) and self.omega_resp > 0):
-                raise ValueError(f"omega_resp must be a finite number > 0 or None, got {self.omega_resp!r}")
-            set_("omega_resp", float(self.omega_resp))
-        for name in ("rest_offsets", "frame_states"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
-            set_(name, bool(getattr(self, name)))
-        if not (_is_number(self.static_std_mm) and self.static_std_mm > 0):
-            raise ValueError(f"static_std_mm must be a finite number > 0, got {self.static_std_mm!r}")
-        for name in ("sigma_omega", "sigma_omega_rate", "omega_std", "sigma_static"):
-            v = getattr(self, name)
-            if not (_is_number(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-            if v > MAX_VALUE[name]:
-                raise ValueError(f"{name} = {v!r} is beyond {MAX_VALUE[name]:g}, where the model's arithmetic no "
-                                 "longer stays finite")
-            set_(name, float(v))
-        if self.on_divergence not in ("warn", "reset", "stop"):
-            raise ValueError(f"on_divergence must be 'warn', 'reset' or 'stop', got {self.on_divergence!r}")
-        if not (_is_number(self.max_gap_s) and self.max_gap_s > 0):
-            raise ValueError(f"max_gap_s must be a number of seconds > 0, got {self.max_gap_s!r}")
-        if not (_is_number(self.omega_bin) and 1e-5 <= self.omega_bin <= 0.1):
-            raise ValueError(f"omega_bin must be a relative width in [1e-5, 0.1], got {self.omega_bin!r}")
-        if self.radius_margin is not None:
-            if not (_is_number(self.radius_margin) and self.radius_margin > 1):
-                raise ValueError(f"radius_margin must be a number > 1 (markers inside the rim) or None, got "
-                                 f"{self.radius_margin!r}")
-            set_("radius_margin", float(self.radius_margin))
-        if self.acquire_s is not None:
-            if not (_is_number(self.acquire_s) and self.acquire_s > 0):
-                raise ValueError(f"acquire_s must be a number of seconds > 0 or None, got {self.acquire_s!r}")
-            set_("acquire_s", float(self.acquire_s))
-        if self.respiratory and self.omega_resp is None and self.acquire_s is None:
-            raise ValueError("n_tr > 0 or n_sb > 0 needs the respiratory fundamental: give omega_resp "
-                             "(--omega-resp-hz) or acquire it from the measurements (acquire_s)")
-        if self.method == "setpoint" and (self.respiratory or self.frequency != "fixed" or self.acquire_s is not None
-                                          or self.rest_offsets or self.frame_states):
-            raise ValueError("the setpoint method supports one Fourier series at a fixed, given frequency and no "
-                             "static states: use method='augmented' for a respiratory series, tracked frequencies, "
-                             "rest offsets or a residual frame")
+        check_params(self, lambda k, v: object.__setattr__(self, k, v))   # frozen: normalised in place
 
     # derived quantities ---------------------------------------------------------------
     @property
@@ -416,7 +304,7 @@ class MembraneConfig(ModelParams):
     def __post_init__(self):
         super().__post_init__()
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
-        if not (_is_number(self.radius_mm) and self.radius_mm > 0):
+        if not (is_number(self.radius_mm) and self.radius_mm > 0):
             raise ValueError(f"radius_mm must be a finite number > 0, got {self.radius_mm!r}")
         set_("radius_mm", float(self.radius_mm))
         set_("marker_r_mm", _as_tuple(self.marker_r_mm, "marker_r_mm"))

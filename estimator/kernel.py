@@ -16,10 +16,11 @@ arrays allocated once (:class:`Workspace`) and uses the symmetric form ``P+ = P-
 (the tests keep both equal to 1e-9, and equal to filterpy's ``KalmanFilter``). Every
 symmetric result is computed on one triangle and mirrored, so ``P`` stays exactly symmetric.
 
-The 2 x 2 mode blocks are applied by compiled loops; the dense products go to BLAS and
-LAPACK (scipy's, through ``scipy.linalg.cython_blas``: ``dgemm``, ``dsyrk``, ``dsyr2k``,
-``dtrsm``, ``dtrsv``, ``dgemv``, ``dpotrf``), called from the compiled code without the
-interpreter and without allocation.
+The 2 x 2 mode blocks and the triangular solve by ``L`` are compiled loops; the dense products
+go to BLAS and LAPACK (scipy's ``dgemm``, ``dsyrk``, ``dgemv``, ``dpotrf``, bound in
+:mod:`estimator.blas`), called from the compiled code without the interpreter and without
+allocation. The block layout of the transition is :mod:`estimator.blocks`; the RTS backward
+pass over what :func:`run` stores is :mod:`estimator.kernel_rts`.
 
 Floating-point work per frame, paper configuration (``N_EF = 21``, ``nb = 42``, ``ng = 11``,
 ``n = 53``, ``m`` measurements used, about 15; a multiply-add counts as 2 flops):
@@ -29,9 +30,9 @@ step                                    operation                        flops
 ======================================  ===============================  ==========
 predict: ``B P_bb B^T``                 2 x 2 blocks, rows then columns  14 k
 predict: ``C P_gg``, ``B P_bg``, D      dgemm and loops                  14 k
-predict: ``V C^T + C V^T``              dsyr2k, lower triangle           39 k
+predict: ``V C^T + C V^T``              dgemm, then mirrored             39 k
 update: ``P H^T``                       dgemm ``n x m x N_EF``           33 k
-update: ``S``, ``L``, ``L^-1``          dgemm, dpotrf, dtrsm             17 k
+update: ``S``, ``L``, ``L^-1``          loops, dpotrf, loops             17 k
 update: ``P - W W^T``                   dsyrk, lower triangle            43 k
 read-out: prior mean and std at 40      dgemm and dots                   36 k
 ======================================  ===============================  ==========
@@ -51,50 +52,18 @@ from .kalman import GATE_MIN_OFFERED
 
 try:
     from numba import njit
-    from numba.extending import get_cython_function_address
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
 
-__all__ = ["HAVE_NUMBA", "Workspace", "structure", "kernel_blocks", "predict", "update", "readout", "run", "rts_segment",
-           "LOG_2PI"]
+if HAVE_NUMBA:
+    from .blas import CH_L, CH_N, CH_T, gemm, gemv, potrf, syrk
+
+__all__ = ["HAVE_NUMBA", "Workspace", "predict", "update", "readout", "run", "LOG_2PI"]
 
 LOG_2PI = math.log(2 * math.pi)
 _FM = {"contract", "reassoc"}  # fused multiply-adds and vectorised sums; NaN and inf keep their meaning
-
-
-def structure(Phi: np.ndarray, nb: int, *, tol: float = 1e-12):
-    """The blocks ``(B2, C, D)`` of a transition ``Phi`` of the form above.
-
-    ``B2`` is of shape (nb // 2, 2, 2), ``B2[i] = Phi[[i, i + ne]][:, [i, i + ne]]``.
-    Raises ValueError when ``Phi`` does not have that form (entries outside the blocks
-    larger than ``tol`` times its largest entry).
-    """
-    ne = nb // 2
-    n = Phi.shape[0]
-    idx = np.arange(ne)
-    B2 = np.empty((ne, 2, 2))
-    B2[:, 0, 0] = Phi[idx, idx]
-    B2[:, 0, 1] = Phi[idx, idx + ne]
-    B2[:, 1, 0] = Phi[idx + ne, idx]
-    B2[:, 1, 1] = Phi[idx + ne, idx + ne]
-    rest = Phi[:nb, :nb].copy()
-    rest[idx, idx] = rest[idx, idx + ne] = rest[idx + ne, idx] = rest[idx + ne, idx + ne] = 0.0
-    scale = max(float(np.abs(Phi).max()), 1e-300)
-    off = max(float(np.abs(rest).max()), float(np.abs(Phi[nb:, :nb]).max()) if n > nb else 0.0)
-    if off > tol * scale:
-        raise ValueError(f"the transition is not block-structured (largest entry outside the blocks "
-                         f"{off:.3g}, relative {off / scale:.3g})")
-    return B2, np.ascontiguousarray(Phi[:nb, nb:]), np.ascontiguousarray(Phi[nb:, nb:])
-
-
-def kernel_blocks(Phi: np.ndarray, nb: int):
-    """``(Bd, C, D)`` in the kernel's layout: the mode blocks as four rows ``b00, b01, b10, b11``
-    of shape (4, nb // 2), then ``C`` (nb, ng) and ``D`` (ng, ng), C-contiguous."""
-    B2, C, D = structure(Phi, nb)
-    Bd = np.ascontiguousarray(np.stack([B2[:, 0, 0], B2[:, 0, 1], B2[:, 1, 0], B2[:, 1, 1]]))
-    return Bd, C, D
 
 
 class Workspace:
@@ -130,77 +99,7 @@ class Workspace:
                 self.idx, self.G, self.Pcc, self.iw, self.dw, self.ch)
 
 
-_N, _T, _L, _U, _R = 0, 1, 2, 3, 4   # indices into Workspace.ch
-
 if HAVE_NUMBA:
-    import llvmlite.binding as _llvm
-    from numba import types as _types
-
-    def _fn(lib: str, name: str, n_args: int):
-        """A BLAS/LAPACK routine of scipy as an external symbol of the compiled code (so that
-        the compiled functions can be cached on disk: the symbol is registered at import)."""
-        symbol = f"membrane_motion_{name}"
-        _llvm.add_symbol(symbol, get_cython_function_address(lib, name))
-        return _types.ExternalFunction(symbol, _types.void(*([_types.voidptr] * n_args)))
-
-    _dgemm = _fn("scipy.linalg.cython_blas", "dgemm", 13)
-    _dsyrk = _fn("scipy.linalg.cython_blas", "dsyrk", 10)
-    _dsyr2k = _fn("scipy.linalg.cython_blas", "dsyr2k", 12)
-    _dtrsm = _fn("scipy.linalg.cython_blas", "dtrsm", 11)
-    _dtrsv = _fn("scipy.linalg.cython_blas", "dtrsv", 8)
-    _dgemv = _fn("scipy.linalg.cython_blas", "dgemv", 11)
-    _dpotrf = _fn("scipy.linalg.cython_lapack", "dpotrf", 5)
-
-    # Column-major BLAS on row-major arrays: a row-major (r x c) array is the column-major
-    # (c x r) matrix, its transpose. Each wrapper takes the characters (ch), ints (iw) and
-    # scalars (dw) through small work arrays, since BLAS takes every argument by pointer.
-    @njit(cache=True)
-    def _gemm(ch, ta, tb, M, N, K, alpha, A, lda, B, ldb, beta, C, ldc, iw, dw):  # pragma: no cover
-        iw[0], iw[1], iw[2], iw[3], iw[4], iw[5] = M, N, K, lda, ldb, ldc
-        dw[0], dw[1] = alpha, beta
-        _dgemm(ch[ta:].ctypes, ch[tb:].ctypes, iw[0:].ctypes, iw[1:].ctypes, iw[2:].ctypes, dw[0:].ctypes, A.ctypes,
-               iw[3:].ctypes, B.ctypes, iw[4:].ctypes, dw[1:].ctypes, C.ctypes, iw[5:].ctypes)
-
-    @njit(cache=True)
-    def _syrk(ch, uplo, trans, N, K, alpha, A, lda, beta, C, ldc, iw, dw):  # pragma: no cover
-        iw[0], iw[1], iw[2], iw[3] = N, K, lda, ldc
-        dw[0], dw[1] = alpha, beta
-        _dsyrk(ch[uplo:].ctypes, ch[trans:].ctypes, iw[0:].ctypes, iw[1:].ctypes, dw[0:].ctypes, A.ctypes,
-               iw[2:].ctypes, dw[1:].ctypes, C.ctypes, iw[3:].ctypes)
-
-    @njit(cache=True)
-    def _syr2k(ch, uplo, trans, N, K, alpha, A, lda, B, ldb, beta, C, ldc, iw, dw):  # pragma: no cover
-        iw[0], iw[1], iw[2], iw[3], iw[4] = N, K, lda, ldb, ldc
-        dw[0], dw[1] = alpha, beta
-        _dsyr2k(ch[uplo:].ctypes, ch[trans:].ctypes, iw[0:].ctypes, iw[1:].ctypes, dw[0:].ctypes, A.ctypes,
-                iw[2:].ctypes, B.ctypes, iw[3:].ctypes, dw[1:].ctypes, C.ctypes, iw[4:].ctypes)
-
-    @njit(cache=True)
-    def _trsm(ch, side, uplo, transa, M, N, alpha, A, lda, B, ldb, iw, dw):  # pragma: no cover
-        iw[0], iw[1], iw[2], iw[3] = M, N, lda, ldb
-        dw[0] = alpha
-        _dtrsm(ch[side:].ctypes, ch[uplo:].ctypes, ch[transa:].ctypes, ch[_N:].ctypes, iw[0:].ctypes, iw[1:].ctypes,
-               dw[0:].ctypes, A.ctypes, iw[2:].ctypes, B.ctypes, iw[3:].ctypes)
-
-    @njit(cache=True)
-    def _trsv(ch, uplo, trans, N, A, lda, x, iw):  # pragma: no cover
-        iw[0], iw[1], iw[2] = N, lda, 1
-        _dtrsv(ch[uplo:].ctypes, ch[trans:].ctypes, ch[_N:].ctypes, iw[0:].ctypes, A.ctypes, iw[1:].ctypes, x.ctypes,
-               iw[2:].ctypes)
-
-    @njit(cache=True)
-    def _gemv(ch, trans, M, N, alpha, A, lda, x, beta, y, iw, dw):  # pragma: no cover
-        iw[0], iw[1], iw[2], iw[3] = M, N, lda, 1
-        dw[0], dw[1] = alpha, beta
-        _dgemv(ch[trans:].ctypes, iw[0:].ctypes, iw[1:].ctypes, dw[0:].ctypes, A.ctypes, iw[2:].ctypes, x.ctypes,
-               iw[3:].ctypes, dw[1:].ctypes, y.ctypes, iw[3:].ctypes)
-
-    @njit(cache=True)
-    def _potrf(ch, uplo, N, A, lda, iw):  # pragma: no cover
-        iw[0], iw[1], iw[2] = N, lda, 0
-        _dpotrf(ch[uplo:].ctypes, iw[0:].ctypes, A.ctypes, iw[1:].ctypes, iw[2:].ctypes)
-        return iw[2]
-
     @njit(cache=True, fastmath=_FM)
     def predict(x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch):  # pragma: no cover - compiled
         """In place: ``x = Phi x`` and ``P = Phi P Phi^T + Q`` on the leading ``nf`` states
@@ -252,7 +151,7 @@ if HAVE_NUMBA:
                     a, v = pa[j], pv[j]
                     ua[j] = c00 * a + c01 * v
                     uv[j] = c10 * a + c11 * v
-            _gemm(ch, _N, _N, ng, nb, ng, 1.0, P[nb:, nb:], ldp, C, ng, 0.0, V, ng, iw, dw)
+            gemm(ch, CH_N, CH_N, ng, nb, ng, 1.0, P[nb:, nb:], ldp, C, ng, 0.0, V, ng, iw, dw)
             for i in range(nb):
                 ui, vi = U[i], V[i]
                 for j in range(ng):
@@ -260,12 +159,12 @@ if HAVE_NUMBA:
                     vi[j] = ui[j] + 0.5 * cp            # V = U + C P_gg / 2, for P_bb
                     ui[j] += cp                         # U + C P_gg, for P_bg
             # P_bg = (U + C P_gg) D^T: column-major P_bg^T (ng x nb) = D (U + C P_gg)^T
-            _gemm(ch, _T, _N, ng, nb, ng, 1.0, D, ng, U, ng, 0.0, P[:, nb:], ldp, iw, dw)
+            gemm(ch, CH_T, CH_N, ng, nb, ng, 1.0, D, ng, U, ng, 0.0, P[:, nb:], ldp, iw, dw)
             # P_gg <- D P_gg D^T: Pg = D P_gg, then P_gg = Pg D^T
-            _gemm(ch, _N, _N, ng, ng, ng, 1.0, P[nb:, nb:], ldp, D, ng, 0.0, Pg, ng, iw, dw)
-            _gemm(ch, _T, _N, ng, ng, ng, 1.0, D, ng, Pg, ng, 0.0, P[nb:, nb:], ldp, iw, dw)
+            gemm(ch, CH_N, CH_N, ng, ng, ng, 1.0, P[nb:, nb:], ldp, D, ng, 0.0, Pg, ng, iw, dw)
+            gemm(ch, CH_T, CH_N, ng, ng, ng, 1.0, D, ng, Pg, ng, 0.0, P[nb:, nb:], ldp, iw, dw)
             # T = C V^T by dgemm (column-major T^T = V C^T)
-            _gemm(ch, _T, _N, nb, nb, ng, 1.0, V, ng, C, ng, 0.0, T, nb, iw, dw)
+            gemm(ch, CH_T, CH_N, nb, nb, ng, 1.0, V, ng, C, ng, 0.0, T, nb, iw, dw)
             # P_bb += T + T^T + Q (= V C^T + C V^T + Q), lower, mirrored; P_gb = P_bg^T + Q; P_gg + Q
             for i in range(nb):
                 pi, ti, qi = P[i], T[i], Q[i]
@@ -327,7 +226,7 @@ if HAVE_NUMBA:
             for i in range(nf):
                 pc[i] = pr[i]
         # Wt (m x nf, row-major) = H P^T = (P H^T)^T: column-major W (nf x m) = Pc^T Hs^T
-        _gemm(ch, _N, _N, nf, m, nc, 1.0, Pc, ldc, Hs, Hs.shape[1], 0.0, Wt, ldw, iw, dw)
+        gemm(ch, CH_N, CH_N, nf, m, nc, 1.0, Pc, ldc, Hs, Hs.shape[1], 0.0, Wt, ldw, iw, dw)
         if gate > 0.0:  # chi-square gate on each measurement's own innovation variance
             n_bad = 0
             for k in range(m):
@@ -371,7 +270,7 @@ if HAVE_NUMBA:
                 S[b, a] = s                             # ... column-major lower (row-major [b, a], b <= a)
             S[a, a] += r_var
         ms = S.shape[1]
-        if _potrf(ch, _L, m, S, ms, iw) != 0:
+        if potrf(ch, CH_L, m, S, ms, iw) != 0:
             return -1, 0.0, np.nan
         # W^T := L^-1 W^T (rows of Wt, forward substitution; L[a, k] is row-major S[k, a]) and y := L^-1 y
         logdet = 0.0
@@ -393,8 +292,8 @@ if HAVE_NUMBA:
         for a in range(m):
             nis += y[a] * y[a]
         # x += W y; P -= W W^T (column-major lower = row-major upper, mirrored)
-        _gemv(ch, _N, nf, m, 1.0, Wt, ldw, y, 1.0, x, iw, dw)
-        _syrk(ch, _L, _N, nf, m, -1.0, Wt, ldw, 1.0, P, ldp, iw, dw)
+        gemv(ch, CH_N, nf, m, 1.0, Wt, ldw, y, 1.0, x, iw, dw)
+        syrk(ch, CH_L, CH_N, nf, m, -1.0, Wt, ldw, 1.0, P, ldp, iw, dw)
         for i in range(nf):
             for j in range(i + 1, nf):
                 P[j, i] = P[i, j]
@@ -413,13 +312,13 @@ if HAVE_NUMBA:
             mean[k] = s
         c0 = cols[0]
         if cols[nc - 1] - c0 == nc - 1:                 # contiguous columns: P's block in place
-            _gemm(ch, _N, _N, nc, K, nc, 1.0, P[c0:, c0:], P.shape[1], Hm, nc, 0.0, G, nc, iw, dw)
+            gemm(ch, CH_N, CH_N, nc, K, nc, 1.0, P[c0:, c0:], P.shape[1], Hm, nc, 0.0, G, nc, iw, dw)
         else:
             for a in range(nc):
                 pa = P[cols[a]]
                 for b in range(nc):
                     Pcc[a, b] = pa[cols[b]]
-            _gemm(ch, _N, _N, nc, K, nc, 1.0, Pcc, nc, Hm, nc, 0.0, G, nc, iw, dw)
+            gemm(ch, CH_N, CH_N, nc, K, nc, 1.0, Pcc, nc, Hm, nc, 0.0, G, nc, iw, dw)
         for k in range(K):
             v = 0.0
             for c in range(nc):
@@ -543,56 +442,3 @@ if HAVE_NUMBA:
             if rebin:
                 return k + 1, 1
         return k1, 0
-
-    @njit(cache=True)
-    def rts_segment(states, P_post, x_pri, P_pri, Phis, a, b, rows, cols, ri, xs, mean, std,
-                    acov):  # pragma: no cover - compiled
-        """The RTS backward pass over frames ``a .. b - 1`` (one segment: no restart inside), in
-        place: smoothed means into ``xs[a:b]``, the smoothed deflection and its standard deviation
-        at the points ``rows`` (read on state columns ``cols``) into ``mean``, ``std``, and, when
-        ``acov`` has rows, the smoothed covariance of the states ``ri``. The same recursion as
-        :func:`estimator.smoother.rts_backward`, with ``C_k`` from a solve (not an inverse).
-        Returns 0, or the frame at which ``P^-_{k+1}`` was not positive definite (then nothing
-        before it is written)."""
-        n = states.shape[1]
-        K, nc = rows.shape
-        keep_acov = acov.shape[0] > 0
-        Ps = P_post[b - 1].copy()
-        for i in range(n):
-            xs[b - 1, i] = states[b - 1, i]
-        k = b - 1
-        while True:
-            # read-out of frame k
-            for p in range(K):
-                s = 0.0
-                for c in range(nc):
-                    s += rows[p, c] * xs[k, cols[c]]
-                mean[k, p] = s
-                v = 0.0
-                for c in range(nc):
-                    acc = 0.0
-                    for e in range(nc):
-                        acc += Ps[cols[c], cols[e]] * rows[p, e]
-                    v += rows[p, c] * acc
-                std[k, p] = math.sqrt(v) if v > 0.0 else 0.0
-            if keep_acov:
-                for i in range(ri.size):
-                    for j in range(ri.size):
-                        acov[k, i, j] = Ps[ri[i], ri[j]]
-            if k == a:
-                break
-            k -= 1
-            A = Phis[k + 1] @ P_post[k]                 # Phi P_k = (P_k Phi^T)^T
-            Pp = 0.5 * (P_pri[k + 1] + P_pri[k + 1].T)
-            for i in range(n):                          # a positive diagonal, or not positive definite
-                if not Pp[i, i] > 0.0:
-                    return k + 1
-            Ct = np.linalg.solve(Pp, A)                 # C^T = Pp^-1 Phi P_k
-            d = xs[k + 1] - x_pri[k + 1]
-            xk = states[k] + Ct.T @ d
-            for i in range(n):
-                xs[k, i] = xk[i]
-            Ps = P_post[k] + Ct.T @ (Ps - Pp) @ Ct
-            Ps = 0.5 * (Ps + Ps.T)
-        return 0
-

@@ -3,9 +3,13 @@
 :func:`run_filter` is the one frame loop: each frame it predicts (the prior at every
 marker), obtains the frame's measured deflections (from an array, or from a callback that
 tracks the frame's images with that prior, Fig. 4 of the paper), updates, and records
-everything in a :class:`FilterRun`. The predictions ``horizons_s`` ahead are then made from
-the recorded posterior states (:func:`ahead_predictions`), by the rule of the results
-format, :func:`lead_source_frames`.
+everything in a :class:`FilterRun`. It has two backends with the same rules: frame by frame
+here, and the whole run in the compiled kernel (:mod:`estimator.compiled_run`) when the
+measurements are an array and the method is ``augmented``. The rules they share are written
+once: pauses (:meth:`estimator.ModelParams.is_pause`), the health monitor's action
+(:func:`act_on_divergence`), and the predictions ahead with ``locked`` (:func:`ahead_and_lock`:
+made from the recorded posterior states, :func:`ahead_predictions`, by the rule of the results
+format, :func:`lead_source_frames`).
 """
 
 from __future__ import annotations
@@ -16,7 +20,6 @@ from typing import Callable
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from . import kalman
 from .config import MembraneConfig
 from .estimator import MembraneEstimator, modal_std, readout_index
 from .health import RESET, Diverged, HealthMonitor
@@ -142,7 +145,7 @@ class FilterRecorder:
     def finish(self, est: MembraneEstimator, t: np.ndarray, horizons_s, monitor=None) -> FilterRun:
         horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
         t = np.asarray(t, dtype=np.float64)
-        ahead, locked = _ahead_and_lock(est, t, self.states, self.post, self.omega, self.omega_ref, horizons)
+        ahead, locked = ahead_and_lock(est, t, self.states, self.post, self.omega, self.omega_ref, horizons)
         return FilterRun(config=est.config, t=t, prior_mm=self.prior,
                          prior_std_mm=self.prior_std, posterior_mm=self.post, posterior_std_mm=self.post_std,
                          horizons_s=horizons, locked=locked,
@@ -154,7 +157,7 @@ class FilterRecorder:
                          health_events=() if monitor is None else tuple(monitor.events))
 
 
-def _ahead_and_lock(est, t, states, posterior, omega_hz, omega_ref, horizons_s):
+def ahead_and_lock(est, t, states, posterior, omega_hz, omega_ref, horizons_s):
     """The predictions ahead and ``locked`` of a finished run (both frame loops end here): the
     model's predictions, with the fallback of :func:`estimator.horizon.safe_ahead` where they were
     made from an unlocked frame."""
@@ -220,7 +223,9 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
     est = MembraneEstimator(config, backend=backend)
     if measured is not None and est.backend == "numba" and config.method == "augmented":
         try:
-            return _run_compiled(est, t, measured, horizons_s, keep_covariance, should_stop, progress)
+            from .compiled_run import run_compiled
+
+            return run_compiled(est, t, measured, horizons_s, keep_covariance, should_stop, progress)
         except ValueError as e:  # a transition without the block structure: the numpy path, frame by frame
             if "block-structured" not in str(e):
                 raise
@@ -240,13 +245,13 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
             reason = monitor.check(k, float(t[k]), rec.nis[k], int(rec.used[k].sum()),
                                    float(np.nanmax(np.abs(rec.post[k]), initial=0.0)), finite)
             if reason is not None:
-                _act(est, monitor, k, t, reason)
+                act_on_divergence(est, monitor, k, t, reason)
         if progress is not None:
             progress(t.size, t.size)
         return rec.finish(est, t, horizons_s, monitor)
 
 
-def _act(est: MembraneEstimator, monitor: HealthMonitor, k: int, t: np.ndarray, reason: str) -> None:
+def act_on_divergence(est: MembraneEstimator, monitor: HealthMonitor, k: int, t: np.ndarray, reason: str) -> None:
     """The config's ``on_divergence`` at frame ``k``."""
     action = est.config.on_divergence
     if action == "stop":
@@ -256,154 +261,6 @@ def _act(est: MembraneEstimator, monitor: HealthMonitor, k: int, t: np.ndarray, 
         est.gaps.pop()                                   # a reset, not a pause
         monitor.codes[k] = RESET
         monitor.restart()
-
-
-#: Frames per call of the compiled whole-run kernel (the transitions of a chunk's distinct
-#: time steps are tabulated for it).
-CHUNK_FRAMES = 2048
-
-
-def _run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covariance, should_stop, progress,
-                  store: dict | None = None):
-    """The whole run in the compiled kernel (see :func:`run_filter`): chunk by chunk, back to
-    Python when a tracked frequency leaves its bin (new transition tables) or when the
-    fundamentals are due to be acquired.
-
-    ``store`` (a dict) is filled with what the RTS smoother's backward pass needs
-    (:func:`estimator.smoother.smooth`): ``x_pri`` (F, n), ``P_pri``, ``P_post``, ``Phi`` (F, n, n)
-    and ``starts``, the first frame of each segment (the run's start, after a pause or a reset,
-    and the frame whose posterior an acquisition replaced: a new model from there on)."""
-    from . import kernel
-
-    cfg = est.config
-    F, n_markers = t.size, cfg.n_markers
-    meas = list(cfg.measurement)
-    Z = np.ascontiguousarray(measured[:, meas])
-    offered = np.isfinite(Z)
-    if np.isinf(Z).any():
-        raise ValueError("the measured deflections contain infinite values")
-    E = 2 if cfg.respiratory else 1
-    prior, prior_std = np.empty((F, n_markers)), np.empty((F, n_markers))
-    post, post_std = np.empty((F, n_markers)), np.empty((F, n_markers))
-    used_m, rejected_m = np.zeros((F, len(meas)), bool), np.zeros((F, len(meas)), bool)
-    ll, nis = np.zeros(F), np.full(F, np.nan)
-    states = np.empty((F, est.n_state))
-    ri = est.readout_index
-    cov = np.empty((F if keep_covariance else 0, ri.size, ri.size))
-    omega, omega_std, omega_ref = np.empty((F, E)), np.empty((F, E)), np.empty((F, 2))
-    ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.measurement_columns.size, n_markers)
-    n_keep = F if store is not None else 0
-    x_pri, P_pri = np.empty((n_keep, est.n_state)), np.empty((n_keep, est.n_state, est.n_state))
-    P_post, Phis = np.empty((n_keep, est.n_state, est.n_state)), np.empty((n_keep, est.n_state, est.n_state))
-    starts = {0}
-    x, P = est.x, est.P                      # the kernel works on the estimator's own state
-    gate = 0.0 if est.gate_threshold is None else est.gate_threshold
-    H, Hm, cols = np.ascontiguousarray(est.H), np.ascontiguousarray(est.H_markers), est.measurement_columns
-    Gf = np.ascontiguousarray(est.frequency_generators)
-    keys = np.zeros(F, np.int64)
-    if F > 1:
-        est.dynamics.key(float(np.diff(t).min()))          # checks the steps (finite, not backwards)
-        keys[1:] = np.round(np.diff(t) * 1e12).astype(np.int64)
-    est.start_segment(float(t[0]))
-    monitor = HealthMonitor(F)
-    # acting on a divergence needs the run back in Python soon after it: short chunks then
-    chunk = CHUNK_FRAMES if cfg.on_divergence == "warn" else 64
-    k = seg0 = 0                              # seg0: the first frame after the last long pause
-    fresh = False                             # the filter was just reset: no prediction into the next frame
-    with one_blas_thread():
-        while k < F:
-            if should_stop is not None and should_stop():
-                return None
-            if progress is not None:
-                progress(k, F)
-            if k and cfg.is_pause(t[k] - t[k - 1]):      # a long pause before frame k: start afresh
-                est.t = float(t[k - 1])
-                est.reinitialise()
-                est.start_segment(float(t[k]))
-                seg0 = k
-            hi = min(F, k + chunk)
-            later = np.flatnonzero(cfg.is_pause(np.diff(t[k:hi])))
-            if later.size:                                 # the chunk ends before the next pause
-                hi = k + int(later[0]) + 1
-            due = est.next_acquisition
-            if np.isfinite(due):                       # stop after the frame at which it is due
-                hi = max(k + 1, min(hi, int(np.searchsorted(t, due, side="left")) + 1))
-            gap_start = (bool(k) and bool(cfg.is_pause(t[k] - t[k - 1]))) or fresh
-            fresh = False
-            chunk_keys = keys[k:hi].copy()
-            if gap_start:
-                chunk_keys[0] = 0                          # the pause's step is not tabulated (not taken)
-            uniq, step = np.unique(chunk_keys, return_inverse=True)
-            blocks = [est.kernel_blocks(key * 1e-12) for key in uniq]
-            Bds, Cs, Ds, Qs = (np.ascontiguousarray(np.stack([b[i] for b in blocks])) for i in range(4))
-            step = _steps(step, k, hi, F)
-            if gap_start:
-                step[k] = -1                               # no prediction across the pause
-                starts.add(k)
-            dts = uniq * 1e-12
-            half_bin = 0.5 * cfg.omega_bin * est.omega_ref[0]
-            done, status = kernel.run(
-                x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref, half_bin, H,
-                cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
-                rejected_m, ll, nis, cov, ri, omega, omega_std, x_pri, P_pri, P_post, Phis, k, hi, *ws.args())
-            omega_ref[k:done] = est.omega_ref
-            if status == 2:
-                raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
-            est.t = float(t[done - 1])
-            if status == 1:
-                est.rebin()
-            acquiring = t[done - 1] >= due
-            if acquiring:
-                j = done
-                u = np.where(used_m[seg0:j] if gate > 0 else offered[seg0:j], Z[seg0:j], np.nan)
-                est.acquire(float(t[j - 1]), t[seg0:j], u)
-            if acquiring:
-                starts.add(done - 1)                    # a new model from this frame's posterior on
-            if status == 1 or acquiring:                # recorded as the frame-by-frame path does
-                if n_keep:
-                    P_post[done - 1] = est.P
-                states[done - 1] = est.x
-                omega[done - 1] = est.omegas[:E] / (2 * np.pi)
-                omega_std[done - 1] = est.omegas_std[:E] / (2 * np.pi)
-                omega_ref[done - 1] = est.omega_ref
-            diverged = None
-            for i in range(k, done):
-                finite = bool(np.isfinite(states[i]).all()) and (i < done - 1 or bool(np.isfinite(P.diagonal()).all()))
-                reason = monitor.check(i, float(t[i]), nis[i], int(used_m[i].sum()),
-                                       float(np.nanmax(np.abs(post[i]), initial=0.0)), finite)
-                if reason is not None and diverged is None:
-                    diverged = (i, reason)
-            if diverged is not None and cfg.on_divergence != "warn":
-                i, reason = diverged
-                if cfg.on_divergence == "stop":
-                    _act(est, monitor, i, t, reason)
-                _act(est, monitor, done - 1, t, reason)     # the reset takes effect at the chunk's end
-                fresh, seg0 = True, done
-                if done < F:
-                    est.start_segment(float(t[done]))
-            k = done
-        if progress is not None:
-            progress(F, F)
-    used, rejected = np.zeros((F, n_markers), bool), np.zeros((F, n_markers), bool)
-    used[:, meas], rejected[:, meas] = used_m, rejected_m
-    if store is not None:
-        store.update(x_pri=x_pri, P_pri=P_pri, P_post=P_post, Phi=Phis, starts=sorted(starts))
-    ahead, locked = _ahead_and_lock(est, t, states, post, omega, omega_ref, horizons_s)
-    return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
-                     posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
-                     ahead_mm=ahead, locked=locked, used=used,
-                     rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
-                     omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps),
-                     health=monitor.codes, health_events=tuple(monitor.events))
-
-
-def _steps(step_chunk: np.ndarray, k: int, hi: int, F: int) -> np.ndarray:
-    """The table index of every frame (the kernel reads frames k .. hi - 1; frame 0 has none)."""
-    step = np.full(F, -1, np.int64)
-    step[k:hi] = step_chunk.astype(np.int64)
-    if k == 0:
-        step[0] = -1
-    return step
 
 
 def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray, horizons_s, *,

@@ -123,7 +123,7 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
     True abandons it (None is returned). ``backend`` as :class:`MembraneEstimator`'s: with numba
     (the default where it is installed) the forward pass is the compiled whole-run kernel, which
     keeps each frame's prior, posterior covariance and transition, and the backward pass is
-    compiled too (:func:`estimator.kernel.rts_segment`); the numpy path runs the filter frame by
+    compiled too (:func:`estimator.kernel_rts.rts_segment`); the numpy path runs the filter frame by
     frame. Both give the same numbers (to round-off; the tests hold them equal to 1e-9).
 
     A ValueError when the method is ``setpoint`` (its excitation is not a state of the
@@ -184,7 +184,7 @@ def _backward(est: MembraneEstimator, t, starts, x, P, xp, Pp, Phi, keep_alpha_c
               ) -> Smoothed:
     """The backward pass over each segment (from each of ``starts`` to the next) of a forward pass
     that kept the filtered ``x``, ``P``, the priors ``xp``, ``Pp`` and the transitions ``Phi``,
-    with the read-out at the markers: compiled (:func:`estimator.kernel.rts_segment`), falling
+    with the read-out at the markers: compiled (:func:`estimator.kernel_rts.rts_segment`), falling
     back to :func:`rts_backward` on a segment whose prior covariance lost positive definiteness,
     or :func:`rts_backward` throughout."""
     F, n = x.shape
@@ -196,10 +196,10 @@ def _backward(est: MembraneEstimator, t, starts, x, P, xp, Pp, Phi, keep_alpha_c
     xs = np.empty((F, n))
     acov = np.empty((F if keep_alpha_cov else 0, ri.size, ri.size))
     if compiled:
-        from . import kernel
+        from .kernel_rts import rts_segment
     with one_blas_thread():
         for a, b in segments:
-            if compiled and not kernel.rts_segment(x, P, xp, Pp, Phi, a, b, rows, cols, ri, xs, mean, std, acov):
+            if compiled and not rts_segment(x, P, xp, Pp, Phi, a, b, rows, cols, ri, xs, mean, std, acov):
                 continue
 
             def readout(k, xk, Pk, a=a):
@@ -243,10 +243,10 @@ def _smooth_compiled(est: MembraneEstimator, t, measured, keep_alpha_cov: bool, 
     """:func:`smooth` on the compiled kernel: one forward run that keeps the smoother's
     quantities, then the compiled backward pass per segment. Returns ``(run, smoothed)``, or
     ``(None, None)`` when ``should_stop`` stopped it."""
-    from .run import _run_compiled
+    from .compiled_run import run_compiled
 
     store: dict = {}
-    run = _run_compiled(est, t, measured, horizons_s, False, should_stop, None, store=store)
+    run = run_compiled(est, t, measured, horizons_s, False, should_stop, None, store=store)
     if run is None:
         return None, None
     return run, _backward(est, t, store["starts"], run.states, store["P_post"], store["x_pri"], store["P_pri"],

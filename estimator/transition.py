@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import kernel
+from . import blocks
 
 
 
@@ -42,7 +42,7 @@ class TransitionMixin:
         hit = self._blocks.get(key)
         if hit is None:
             Phi, Q = self.dynamics.discretize(dt, self._omegas())
-            Bd, C, D = kernel.kernel_blocks(Phi, self._nb)
+            Bd, C, D = blocks.kernel_blocks(Phi, self._nb)
             if self.n_state > self.n_base:
                 nf, nz = self.n_state - self.n_base, self.n_z
                 F_f, Q_f = self._extra_dynamics(dt)

@@ -97,8 +97,7 @@ def test_no_circular_imports_at_module_level():
 
 #: Modules still over the 450-line limit (issue 20's open part). A module leaves this list when it
 #: is split; the test fails if a listed module is no longer over the limit, so the list stays true.
-OVER_450 = {"app/session.py", "app/sweep.py", "estimator/kernel.py", "estimator/config.py", "estimator/identify.py",
-            "estimator/run.py", "vision/markers.py"}
+OVER_450 = {"app/session.py", "app/sweep.py"}
 MAX_LINES = 450
 
 

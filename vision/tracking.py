@@ -31,8 +31,8 @@ from scipy.special import chdtri
 from formats import MembraneFrame
 
 from .calibration import StereoCalibration
-from .markers import (MarkerParams, background, cut_fraction, detect_markers, measure_in_windows, print_style,
-                      surround_arc)
+from .markers import MarkerParams, background, detect_markers, measure_in_windows, print_style
+from .surround import cut_fraction, surround_arc
 from .stereo import match_stereo, sampson_distance, triangulate, undistort
 
 __all__ = ["TrackerParams", "MarkerMap", "FrameTracks", "StereoTracker", "build_marker_map", "marker_params_for",
@@ -62,7 +62,7 @@ class TrackerParams:
         Without an estimator: growth of a marker's deflection uncertainty while unseen.
     surround_check : bool
         Refuse a marker that something may cut, in either image: more of the ring
-        ``surround_offset_px`` beyond its expected edge is foreign (:func:`vision.markers.surround_arc`)
+        ``surround_offset_px`` beyond its expected edge is foreign (:func:`vision.surround.surround_arc`)
         than a straight edge through the marker's edge would cover. False: no such check (the
         previous wave).
     surround_offset_px : float

@@ -19,7 +19,8 @@ def cmd_fit(args) -> int:
     from pathlib import Path
 
     from estimator import select_measurement
-    from estimator.identify import fit, select_order
+    from estimator.identify import fit
+    from estimator.orders import select_order
     from formats import load_tracks, write_text_atomic
     from vision.recording import Recording
 

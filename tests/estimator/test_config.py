@@ -20,19 +20,6 @@ def _paper(n=40, n_meas=30, **kw):
     return preset("paper", marker_r_mm=r, marker_phi=phi, measurement=choose_measurement_markers(n, n_meas, 0), **kw)
 
 
-@pytest.mark.parametrize(
-    "field, value, match",
-    [("M", 0, "M must be"), ("N", -1, "N must be"), ("mu", 0.0, "mu must be"), ("rho", -1.0, "rho must be"),
-     ("d", -0.1, "d must be"), ("omega", 0.0, "omega must be"), ("sigma_v_mm", 0.0, "sigma_v_mm"),
-     ("method", "ekf", "method must be"), ("n_tp", -1, "n_tp"), ("mu", float("nan"), "mu must be"),
-     ("window_s", 0.5, "window_s"), ("gate_probability", 1.0, "gate_probability"),
-     ("setpoint_warmup_periods", -1.0, "setpoint_warmup_periods")],
-)
-def test_bad_parameters_name_themselves(field, value, match):
-    with pytest.raises(ValueError, match=match):
-        _paper(**{field: value})
-
-
 def test_bad_markers_name_themselves():
     with pytest.raises(ValueError, match=r"markers \[1\].*outside"):
         MembraneConfig(marker_r_mm=[10.0, 60.0], marker_phi=[0.0, 1.0], M=1, N=0)
@@ -51,24 +38,6 @@ def test_too_few_collocation_points_is_found_before_any_matrix():
         _paper(M=300, N=300)
     with pytest.raises(ValueError, match="needs at least 200 collocation points"):
         _paper(M=8, N=12)
-
-
-def test_numbers_and_orders_outside_the_finite_range_are_refused():
-    """Where the squares and products of the filter would overflow float64, or the state would
-    not fit: a clear error naming the parameter (no OverflowError, no MemoryError)."""
-    from estimator import ModelParams
-
-    for name in ("sigma_w", "sigma_v_mm", "sigma_theta", "sigma_omega", "sigma_omega_rate", "mu", "d", "rho"):
-        with pytest.raises(ValueError, match=name):
-            ModelParams(**{name: 1e300})
-    with pytest.raises(ValueError, match="n_tp = 100000 is beyond"):
-        ModelParams(n_tp=100000)
-    with pytest.raises(ValueError, match=r"about \d+ states: its covariance alone is"):
-        ModelParams(M=12, N=12, n_tp=40, n_te=3)
-    import numpy as np
-
-    big = ModelParams(sigma_w=1e9, sigma_v_mm=1e6, sigma_theta=1e9, mu=1e12, rho=1e12)   # the limits themselves
-    assert np.isfinite(big.sigma_w ** 2 * big.mu ** 2)
 
 
 def test_model_params_are_the_config_fields_and_the_preset():

@@ -72,18 +72,6 @@ def test_kernel_steps_against_filterpy():
         assert np.array_equal(est.P, est.P.T)                 # exactly symmetric
 
 
-def test_block_structure_is_checked():
-    cfg, _, _ = _scenario()
-    est = MembraneEstimator(cfg)
-    Phi, _ = est.dynamics.discretize(1 / 72)
-    Bd, C, D = kernel.kernel_blocks(Phi, 2 * est.n_ef)
-    assert Bd.shape == (4, est.n_ef) and C.shape == (2 * est.n_ef, est.n_z) and D.shape == (est.n_z, est.n_z)
-    broken = Phi.copy()
-    broken[0, 5] = 0.1                                        # a coupling between two modes
-    with pytest.raises(ValueError, match="not block-structured"):
-        kernel.structure(broken, 2 * est.n_ef)
-
-
 def test_positive_definiteness_lost_is_a_clear_error():
     """A covariance that is not positive (a numerical breakdown) makes S indefinite: the kernel
     says so (m = -1) and the estimator raises a clear LinAlgError, for both paths."""
@@ -106,4 +94,6 @@ def test_huge_noise_levels_keep_an_accurate_transition():
     Phi, _ = est.dynamics.discretize(1 / 72)
     dt = est.dynamics.key(1 / 72) * 1e-12                    # the step as cached, to 1 ps
     np.testing.assert_allclose(Phi, expm(est.dynamics.A_c * dt), rtol=1e-12, atol=1e-14)
-    kernel.structure(Phi, 2 * est.n_ef)
+    from estimator.blocks import structure
+
+    structure(Phi, 2 * est.n_ef)

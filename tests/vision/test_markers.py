@@ -46,22 +46,6 @@ def test_window_rejects_a_half_hidden_marker():
     assert not ok[0]
 
 
-def test_surround_arc_of_a_straight_edge_is_its_closed_form_angle():
-    """A dark half-plane u > u0 covers arccos(d / rho) / pi of a ring of radius rho whose centre
-    lies d = u0 - u_c from its edge (closed form), whatever the shading beside it."""
-    from vision.markers import cut_fraction, surround_arc
-
-    rho = 8.0
-    for d in (3.0, 5.5, 7.0):
-        img = np.full((100, 120), 200.0, np.float32) + 0.4 * np.arange(120)[None, :]   # shading
-        img[:, int(50 + d):] = 90.0                            # an instrument, its edge at u = 50 + d - 0.5
-        arc = surround_arc(img, np.array([[50.0, 50.0]]), rho, 150.0)[0]
-        expected = np.arccos((int(50 + d) - 0.5 - 50) / rho) / np.pi
-        assert arc == pytest.approx(expected, abs=1.5 / 32)   # the ring's 32 samples
-    assert cut_fraction(5.5, 7.5) == pytest.approx(np.arccos(5.5 / 7.5) / np.pi)
-    assert surround_arc(np.full((50, 50), 200, np.uint8), np.array([[2.0, 25.0]]), 8.0, 150.0)[0] == 1.0
-
-
 def test_surround_check_refuses_a_grazed_marker_and_keeps_one_beside_an_instrument():
     """An instrument's edge 4.5 px from a 5.5 px marker's centre hides a sliver of it: the blob
     tests still pass (the sliver barely changes its size), the surround check does not. The same

@@ -67,7 +67,8 @@ def test_surround_level_rises_on_a_textured_membrane_and_stays_on_a_plain_one():
     and calibrate_surround raises the level until at most 10 % are refused."""
     import cv2
 
-    from vision.markers import MarkerParams, cut_fraction, detect_markers, surround_arc
+    from vision.markers import MarkerParams, detect_markers
+    from vision.surround import cut_fraction, surround_arc
     from vision.tracking import TrackerParams, calibrate_surround
 
     rng = np.random.default_rng(0)

@@ -1,0 +1,168 @@
+"""The compiled backend of the one frame loop (:func:`estimator.run.run_filter`): a whole run of
+the ``augmented`` method over measured deflections in the kernel (:func:`estimator.kernel.run`),
+chunk by chunk. The rules are the loop's, shared with the frame-by-frame backend: pauses
+(:meth:`estimator.ModelParams.is_pause`: the filter starts afresh after one), the health monitor
+and its action (:func:`estimator.run.act_on_divergence`), the predictions ahead and ``locked``
+(:func:`estimator.run.ahead_and_lock`). It returns to Python only where the estimator's own
+methods must act: a tracked frequency leaving its bin (:meth:`MembraneEstimator.rebin`), an
+acquisition due (:meth:`MembraneEstimator.acquire`), a reset.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import kalman
+from .estimator import MembraneEstimator
+from .health import HealthMonitor
+from .run import FilterRun, act_on_divergence, ahead_and_lock, one_blas_thread
+
+__all__ = ["run_compiled", "CHUNK_FRAMES"]
+
+
+#: Frames per call of the compiled whole-run kernel (the transitions of a chunk's distinct
+#: time steps are tabulated for it).
+CHUNK_FRAMES = 2048
+
+
+def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covariance, should_stop, progress,
+                  store: dict | None = None):
+    """The whole run in the compiled kernel (see :func:`run_filter`): chunk by chunk, back to
+    Python when a tracked frequency leaves its bin (new transition tables) or when the
+    fundamentals are due to be acquired.
+
+    ``store`` (a dict) is filled with what the RTS smoother's backward pass needs
+    (:func:`estimator.smoother.smooth`): ``x_pri`` (F, n), ``P_pri``, ``P_post``, ``Phi`` (F, n, n)
+    and ``starts``, the first frame of each segment (the run's start, after a pause or a reset,
+    and the frame whose posterior an acquisition replaced: a new model from there on)."""
+    from . import kernel
+
+    cfg = est.config
+    F, n_markers = t.size, cfg.n_markers
+    meas = list(cfg.measurement)
+    Z = np.ascontiguousarray(measured[:, meas])
+    offered = np.isfinite(Z)
+    if np.isinf(Z).any():
+        raise ValueError("the measured deflections contain infinite values")
+    E = 2 if cfg.respiratory else 1
+    prior, prior_std = np.empty((F, n_markers)), np.empty((F, n_markers))
+    post, post_std = np.empty((F, n_markers)), np.empty((F, n_markers))
+    used_m, rejected_m = np.zeros((F, len(meas)), bool), np.zeros((F, len(meas)), bool)
+    ll, nis = np.zeros(F), np.full(F, np.nan)
+    states = np.empty((F, est.n_state))
+    ri = est.readout_index
+    cov = np.empty((F if keep_covariance else 0, ri.size, ri.size))
+    omega, omega_std, omega_ref = np.empty((F, E)), np.empty((F, E)), np.empty((F, 2))
+    ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.measurement_columns.size, n_markers)
+    n_keep = F if store is not None else 0
+    x_pri, P_pri = np.empty((n_keep, est.n_state)), np.empty((n_keep, est.n_state, est.n_state))
+    P_post, Phis = np.empty((n_keep, est.n_state, est.n_state)), np.empty((n_keep, est.n_state, est.n_state))
+    starts = {0}
+    x, P = est.x, est.P                      # the kernel works on the estimator's own state
+    gate = 0.0 if est.gate_threshold is None else est.gate_threshold
+    H, Hm, cols = np.ascontiguousarray(est.H), np.ascontiguousarray(est.H_markers), est.measurement_columns
+    Gf = np.ascontiguousarray(est.frequency_generators)
+    keys = np.zeros(F, np.int64)
+    if F > 1:
+        est.dynamics.key(float(np.diff(t).min()))          # checks the steps (finite, not backwards)
+        keys[1:] = np.round(np.diff(t) * 1e12).astype(np.int64)
+    est.start_segment(float(t[0]))
+    monitor = HealthMonitor(F)
+    # acting on a divergence needs the run back in Python soon after it: short chunks then
+    chunk = CHUNK_FRAMES if cfg.on_divergence == "warn" else 64
+    k = seg0 = 0                              # seg0: the first frame after the last long pause
+    fresh = False                             # the filter was just reset: no prediction into the next frame
+    with one_blas_thread():
+        while k < F:
+            if should_stop is not None and should_stop():
+                return None
+            if progress is not None:
+                progress(k, F)
+            if k and cfg.is_pause(t[k] - t[k - 1]):      # a long pause before frame k: start afresh
+                est.t = float(t[k - 1])
+                est.reinitialise()
+                est.start_segment(float(t[k]))
+                seg0 = k
+            hi = min(F, k + chunk)
+            later = np.flatnonzero(cfg.is_pause(np.diff(t[k:hi])))
+            if later.size:                                 # the chunk ends before the next pause
+                hi = k + int(later[0]) + 1
+            due = est.next_acquisition
+            if np.isfinite(due):                       # stop after the frame at which it is due
+                hi = max(k + 1, min(hi, int(np.searchsorted(t, due, side="left")) + 1))
+            gap_start = (bool(k) and bool(cfg.is_pause(t[k] - t[k - 1]))) or fresh
+            fresh = False
+            chunk_keys = keys[k:hi].copy()
+            if gap_start:
+                chunk_keys[0] = 0                          # the pause's step is not tabulated (not taken)
+            uniq, step = np.unique(chunk_keys, return_inverse=True)
+            blocks = [est.kernel_blocks(key * 1e-12) for key in uniq]
+            Bds, Cs, Ds, Qs = (np.ascontiguousarray(np.stack([b[i] for b in blocks])) for i in range(4))
+            step = _steps(step, k, hi, F)
+            if gap_start:
+                step[k] = -1                               # no prediction across the pause
+                starts.add(k)
+            dts = uniq * 1e-12
+            half_bin = 0.5 * cfg.omega_bin * est.omega_ref[0]
+            done, status = kernel.run(
+                x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref, half_bin, H,
+                cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
+                rejected_m, ll, nis, cov, ri, omega, omega_std, x_pri, P_pri, P_post, Phis, k, hi, *ws.args())
+            omega_ref[k:done] = est.omega_ref
+            if status == 2:
+                raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
+            est.t = float(t[done - 1])
+            if status == 1:
+                est.rebin()
+            acquiring = t[done - 1] >= due
+            if acquiring:
+                j = done
+                u = np.where(used_m[seg0:j] if gate > 0 else offered[seg0:j], Z[seg0:j], np.nan)
+                est.acquire(float(t[j - 1]), t[seg0:j], u)
+            if acquiring:
+                starts.add(done - 1)                    # a new model from this frame's posterior on
+            if status == 1 or acquiring:                # recorded as the frame-by-frame path does
+                if n_keep:
+                    P_post[done - 1] = est.P
+                states[done - 1] = est.x
+                omega[done - 1] = est.omegas[:E] / (2 * np.pi)
+                omega_std[done - 1] = est.omegas_std[:E] / (2 * np.pi)
+                omega_ref[done - 1] = est.omega_ref
+            diverged = None
+            for i in range(k, done):
+                finite = bool(np.isfinite(states[i]).all()) and (i < done - 1 or bool(np.isfinite(P.diagonal()).all()))
+                reason = monitor.check(i, float(t[i]), nis[i], int(used_m[i].sum()),
+                                       float(np.nanmax(np.abs(post[i]), initial=0.0)), finite)
+                if reason is not None and diverged is None:
+                    diverged = (i, reason)
+            if diverged is not None and cfg.on_divergence != "warn":
+                i, reason = diverged
+                if cfg.on_divergence == "stop":
+                    act_on_divergence(est, monitor, i, t, reason)
+                act_on_divergence(est, monitor, done - 1, t, reason)     # the reset takes effect at the chunk's end
+                fresh, seg0 = True, done
+                if done < F:
+                    est.start_segment(float(t[done]))
+            k = done
+        if progress is not None:
+            progress(F, F)
+    used, rejected = np.zeros((F, n_markers), bool), np.zeros((F, n_markers), bool)
+    used[:, meas], rejected[:, meas] = used_m, rejected_m
+    if store is not None:
+        store.update(x_pri=x_pri, P_pri=P_pri, P_post=P_post, Phi=Phis, starts=sorted(starts))
+    ahead, locked = ahead_and_lock(est, t, states, post, omega, omega_ref, horizons_s)
+    return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
+                     posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
+                     ahead_mm=ahead, locked=locked, used=used,
+                     rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
+                     omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps),
+                     health=monitor.codes, health_events=tuple(monitor.events))
+
+
+def _steps(step_chunk: np.ndarray, k: int, hi: int, F: int) -> np.ndarray:
+    """The table index of every frame (the kernel reads frames k .. hi - 1; frame 0 has none)."""
+    step = np.full(F, -1, np.int64)
+    step[k:hi] = step_chunk.astype(np.int64)
+    if k == 0:
+        step[0] = -1
+    return step
