@@ -65,7 +65,7 @@ def run(config, t, measured, *, tracker=None, every_s=1.0, window_s=6.0):
                     found = find_fundamentals(t[w], measured[w][:, meas])
                     est.move_reference([2 * np.pi * found.cardiac_hz, est.omega_ref[1]])
                     rec.omega_ref[k] = est.omega_ref
-                    rec.omega[k, 0] = found.cardiac_hz
+                    rec.omega_hz[k, 0] = found.cardiac_hz
                 except ValueError:
                     pass
     return rec.finish(est, t, (1 / 72, 0.5))

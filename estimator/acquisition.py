@@ -14,7 +14,6 @@ from .frequency import CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ, find_fundamentals
 RESPIRATION_ACQUIRE_S = 15.0
 
 
-
 class FrequencyMixin:
     """Tracked and acquired fundamentals of :class:`estimator.MembraneEstimator`."""
 

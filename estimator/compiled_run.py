@@ -44,7 +44,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     offered = np.isfinite(Z)
     if np.isinf(Z).any():
         raise ValueError("the measured deflections contain infinite values")
-    E = 2 if cfg.respiratory else 1
+    n_fund = 2 if cfg.respiratory else 1
     prior, prior_std = np.empty((F, n_markers)), np.empty((F, n_markers))
     post, post_std = np.empty((F, n_markers)), np.empty((F, n_markers))
     used_m, rejected_m = np.zeros((F, len(meas)), bool), np.zeros((F, len(meas)), bool)
@@ -52,7 +52,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     states = np.empty((F, est.n_state))
     ri = est.readout_index
     cov = np.empty((F if keep_covariance else 0, ri.size, ri.size))
-    omega, omega_std, omega_ref = np.empty((F, E)), np.empty((F, E)), np.empty((F, 2))
+    omega_hz, omega_std_hz, omega_ref = np.empty((F, n_fund)), np.empty((F, n_fund)), np.empty((F, 2))
     ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.measurement_columns.size, n_markers)
     n_keep = F if store is not None else 0
     x_pri, P_pri = np.empty((n_keep, est.n_state)), np.empty((n_keep, est.n_state, est.n_state))
@@ -107,7 +107,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
             done, status = kernel.run(
                 x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref, half_bin, H,
                 cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
-                rejected_m, ll, nis, cov, ri, omega, omega_std, x_pri, P_pri, P_post, Phis, k, hi, *ws.args())
+                rejected_m, ll, nis, cov, ri, omega_hz, omega_std_hz, x_pri, P_pri, P_post, Phis, k, hi, *ws.args())
             omega_ref[k:done] = est.omega_ref
             if status == 2:
                 raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
@@ -125,8 +125,8 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 if n_keep:
                     P_post[done - 1] = est.P
                 states[done - 1] = est.x
-                omega[done - 1] = est.omegas[:E] / (2 * np.pi)
-                omega_std[done - 1] = est.omegas_std[:E] / (2 * np.pi)
+                omega_hz[done - 1] = est.omegas[:n_fund] / (2 * np.pi)
+                omega_std_hz[done - 1] = est.omegas_std[:n_fund] / (2 * np.pi)
                 omega_ref[done - 1] = est.omega_ref
             diverged = None
             for i in range(k, done):
@@ -150,12 +150,12 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     used[:, meas], rejected[:, meas] = used_m, rejected_m
     if store is not None:
         store.update(x_pri=x_pri, P_pri=P_pri, P_post=P_post, Phi=Phis, starts=sorted(starts))
-    ahead, locked = ahead_and_lock(est, t, states, post, omega, omega_ref, horizons_s)
+    ahead, locked = ahead_and_lock(est, t, states, post, omega_hz, omega_ref, horizons_s)
     return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
                      ahead_mm=ahead, locked=locked, used=used,
                      rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
-                     omega_hz=omega, omega_std_hz=omega_std, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps),
+                     omega_hz=omega_hz, omega_std_hz=omega_std_hz, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps),
                      health=monitor.codes, health_events=tuple(monitor.events))
 
 

@@ -39,10 +39,6 @@ from .transition import TransitionMixin
 __all__ = ["MembraneEstimator", "StepReport", "modal_std", "readout_index", "RESPIRATION_ACQUIRE_S"]
 
 
-
-
-
-
 @dataclass(frozen=True, eq=False)
 class StepReport:
     """What one ``update`` did.
@@ -258,14 +254,6 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
         self._cached = (t, x, P)
         return x, P
 
-
-
-
-
-
-
-
-
     # -------------------------------------------------------------- interface
     def update(self, u, mask, t: float) -> StepReport:
         """Filter step with the measured deflections ``u`` at time ``t``.
@@ -334,9 +322,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
         self.n_updates += 1
         return StepReport(t, used, rejected, n_nan, ll, nis)
 
-    # ---------------------------------------------------------- frequencies
-
-
+    # ---------------------------------------------------------------- pauses
     def _gap_prior(self) -> tuple[np.ndarray, np.ndarray]:
         """The state after a long pause: the dynamic states' prior, the static states' estimates."""
         keep = slice(self.static_start, self._nf)

@@ -350,7 +350,8 @@ if HAVE_NUMBA:
 
     @njit(cache=True)
     def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, half_bin, H, cols, r_var, gate,
-            Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega, omega_std,
+            Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega_hz,
+            omega_std_hz,
             x_pri, P_pri, P_post, Phis, k0, k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc, iw, dw,
             ch):  # pragma: no cover - compiled
         """Frames ``k0 .. k1 - 1`` of a run: predict with table entry ``step[k]`` (none where
@@ -429,16 +430,16 @@ if HAVE_NUMBA:
                     for b in range(cov.shape[1]):
                         cov[k, a, b] = P[cidx[a], cidx[b]]
             rebin = False
-            for f in range(omega.shape[1]):
+            for f in range(omega_hz.shape[1]):
                 if f < n_freq:
-                    d = x[n_base + f]
-                    omega[k, f] = (omega_ref[f] + d) / (2 * math.pi)
-                    omega_std[k, f] = math.sqrt(max(P[n_base + f, n_base + f], 0.0)) / (2 * math.pi)
-                    if abs(d) > half_bin:
+                    dev = x[n_base + f]                 # the tracked deviation, rad/s
+                    omega_hz[k, f] = (omega_ref[f] + dev) / (2 * math.pi)
+                    omega_std_hz[k, f] = math.sqrt(max(P[n_base + f, n_base + f], 0.0)) / (2 * math.pi)
+                    if abs(dev) > half_bin:
                         rebin = True
                 else:
-                    omega[k, f] = omega_ref[f] / (2 * math.pi)
-                    omega_std[k, f] = 0.0
+                    omega_hz[k, f] = omega_ref[f] / (2 * math.pi)
+                    omega_std_hz[k, f] = 0.0
             if rebin:
                 return k + 1, 1
         return k1, 0

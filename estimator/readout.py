@@ -42,7 +42,6 @@ def modal_std(psi: np.ndarray, P_alpha: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(var, 0.0))
 
 
-
 class ReadoutMixin:
     """The read-out of :class:`estimator.MembraneEstimator` (see the module docstring)."""
 

@@ -56,8 +56,8 @@ class FilterRun:
         Posterior covariance of the states a point's deflection reads (when asked for): the
         modal amplitudes, then the residual frame's three states when the model has them
         (``MembraneEstimator.readout_index``; rows from :func:`point_rows`).
-    omega_hz, omega_std_hz : ndarray of shape (F, E)
-        The excitation fundamentals after each update (E = 1: cardiac; 2: cardiac, respiratory)
+    omega_hz, omega_std_hz : ndarray of shape (F, n_fund)
+        The excitation fundamentals after each update (n_fund = 1: cardiac; 2: cardiac, respiratory)
         and their standard deviations (0 when not tracked), Hz.
     omega_ref : ndarray of shape (F, 2)
         The reference fundamentals of the transition at each frame, rad/s (the predictions
@@ -118,8 +118,8 @@ class FilterRecorder:
         self._ri = np.ix_(est.readout_index, est.readout_index)
         self.cov = np.empty((F, est.readout_index.size, est.readout_index.size)) if keep_covariance else None
         self.meas = list(est.config.measurement)
-        E = 2 if est.config.respiratory else 1
-        self.omega, self.omega_std = np.empty((F, E)), np.empty((F, E))
+        n_fund = 2 if est.config.respiratory else 1
+        self.omega_hz, self.omega_std_hz = np.empty((F, n_fund)), np.empty((F, n_fund))
         self.omega_ref = np.empty((F, 2))
 
     def predict(self, k: int, est: MembraneEstimator, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -137,21 +137,21 @@ class FilterRecorder:
         self.states[k] = est.x
         if self.cov is not None:
             self.cov[k] = est.P[self._ri]
-        E = self.omega.shape[1]
-        self.omega[k] = est.omegas[:E] / (2 * np.pi)
-        self.omega_std[k] = est.omegas_std[:E] / (2 * np.pi)
+        n_fund = self.omega_hz.shape[1]
+        self.omega_hz[k] = est.omegas[:n_fund] / (2 * np.pi)
+        self.omega_std_hz[k] = est.omegas_std[:n_fund] / (2 * np.pi)
         self.omega_ref[k] = est.omega_ref
 
     def finish(self, est: MembraneEstimator, t: np.ndarray, horizons_s, monitor=None) -> FilterRun:
         horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
         t = np.asarray(t, dtype=np.float64)
-        ahead, locked = ahead_and_lock(est, t, self.states, self.post, self.omega, self.omega_ref, horizons)
+        ahead, locked = ahead_and_lock(est, t, self.states, self.post, self.omega_hz, self.omega_ref, horizons)
         return FilterRun(config=est.config, t=t, prior_mm=self.prior,
                          prior_std_mm=self.prior_std, posterior_mm=self.post, posterior_std_mm=self.post_std,
                          horizons_s=horizons, locked=locked,
                          ahead_mm=ahead,
                          used=self.used, rejected=self.rejected, log_likelihood=self.ll, states=self.states,
-                         alpha_cov=self.cov, omega_hz=self.omega, omega_std_hz=self.omega_std,
+                         alpha_cov=self.cov, omega_hz=self.omega_hz, omega_std_hz=self.omega_std_hz,
                          omega_ref=self.omega_ref, nis=self.nis, gaps=tuple(est.gaps),
                          health=None if monitor is None else monitor.codes,
                          health_events=() if monitor is None else tuple(monitor.events))

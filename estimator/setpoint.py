@@ -31,7 +31,6 @@ import numpy as np
 from .excitation import coefficients_to_state
 
 
-
 class SetpointMixin:
     """The setpoint method of :class:`estimator.MembraneEstimator` (see the module docstring)."""
 

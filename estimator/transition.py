@@ -11,7 +11,6 @@ import numpy as np
 from . import blocks
 
 
-
 class TransitionMixin:
     """The transitions of :class:`estimator.MembraneEstimator` (see the module docstring)."""
 

@@ -95,17 +95,13 @@ def test_no_circular_imports_at_module_level():
     assert not cycles, "circular imports at module level:\n" + "\n".join(cycles)
 
 
-#: Modules still over the 450-line limit (issue 20's open part). A module leaves this list when it
-#: is split; the test fails if a listed module is no longer over the limit, so the list stays true.
-OVER_450 = {"app/session.py", "app/sweep.py"}
 MAX_LINES = 450
 
 
-def test_no_module_over_450_lines_but_the_listed():
+def test_no_module_over_450_lines():
     lengths = {str(path.relative_to(ROOT)): len(path.read_text().splitlines()) for _, path in _modules()}
-    over = {p for p, n in lengths.items() if n > MAX_LINES}
-    assert over <= OVER_450, "modules over 450 lines: " + ", ".join(f"{p} ({lengths[p]})" for p in sorted(over - OVER_450))
-    assert OVER_450 <= over, "no longer over the limit (remove from OVER_450): " + ", ".join(sorted(OVER_450 - over))
+    over = sorted(p for p, n in lengths.items() if n > MAX_LINES)
+    assert not over, "modules over 450 lines: " + ", ".join(f"{p} ({lengths[p]})" for p in over)
 
 
 #: The one module that reaches into a library's internals (viser's GUI handler and websocket

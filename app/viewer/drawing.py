@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import cv2
 import numpy as np
 
@@ -21,6 +20,7 @@ IMAGE_EVERY = 2
 FRUSTUM_EVERY = 6
 
 TIMELINE_H_MM = 40.0                         # the timeline's height in the scene (its width: the membrane's diameter)
+
 
 def band_colors(n: int) -> list[tuple[int, int, int]]:
     """A perceptually ordered blue - white - red ramp (deflection) sampled at n bands."""
@@ -43,6 +43,7 @@ DIVERGING = np.array(band_colors(256), np.uint8)
 
 SEQUENTIAL = np.array([(255 - 40 * s, 250 - 200 * s ** 0.8, 210 - 190 * s) for s in np.linspace(0, 1, 256)],
                        np.uint8)
+
 
 def colorbar(cmap: np.ndarray, lo: float, hi: float, label: str, width: int = 300) -> np.ndarray:
     """A colour bar image: the map's gradient with the ends, the middle and the unit written."""

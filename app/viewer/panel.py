@@ -21,6 +21,7 @@ from .plots import BAND, plot_scales
 #: Exports of a recording the app keeps in its export folder (older ones are removed).
 MAX_EXPORTS = 5
 
+
 def prune_exports(root: Path, name: str, *, keep: int) -> int:
     """Remove all but the ``keep`` newest export folders of recording ``name`` under ``root``
     (only folders the app made: ``NAME-YYYYmmdd-HHMMSS[-n]`` holding an ``index.html``)."""

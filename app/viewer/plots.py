@@ -3,7 +3,6 @@ session, ranged on the lines drawn (:class:`PlotsMixin`, a part of :class:`app.v
 
 from __future__ import annotations
 
-
 import numpy as np
 import viser.uplot as uplot
 
@@ -11,6 +10,7 @@ from ..session import COORDINATES
 
 
 BAND = (2, 3)                                 # the deflection and frequency plots' +-2 sigma band series
+
 
 def y_range(data, bands=()) -> tuple[float, float]:
     """The y range of a plot's series (data[1:]) from their finite values, padded by 5 %: each

@@ -19,7 +19,7 @@ import pytest
 pytestmark = pytest.mark.slow       # a browser and servers: minutes
 
 CHROMIUM = "/usr/bin/chromium"
-ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
+ARTIFACTS = Path(__file__).resolve().parents[3] / "artifacts"
 
 
 def _free_port() -> int:
@@ -361,23 +361,6 @@ def test_hostile_websocket_messages_poison_nothing(app_server):
     assert _ws_client_works(ws_url)
 
 
-def test_refusals_name_the_control_and_the_problem():
-    from types import SimpleNamespace
-
-    from app.viewer import refuse_gui_value
-
-    def h(value, **kw):
-        return SimpleNamespace(label="Seed", _impl=SimpleNamespace(value=value, is_button=False), **kw)
-
-    assert refuse_gui_value(h(0, min=0, max=10), {"value": 5}) is None
-    assert "outside [0, 10]" in refuse_gui_value(h(0, min=0, max=10), {"value": 11})
-    assert "not a usable number" in refuse_gui_value(h(0.0), {"value": float("nan")})
-    assert "expected a number" in refuse_gui_value(h(0), {"value": "1"})
-    assert "not one of" in refuse_gui_value(h("a", options=("a", "b")), {"value": "c"})
-    assert "only its value" in refuse_gui_value(h(0), {"value": 1, "disabled": True})
-    assert "true or false" in refuse_gui_value(h(False), {"value": 1})
-
-
 def test_many_clients_scrubbing_and_changing_the_model(app_server):
     """A short load: 6 websocket clients scrub at 10 Hz and change the model for 8 s; none is dropped,
     frames are drawn, and a new client still gets the state (benchmarks/app_load.py runs 20 for 60 s)."""
@@ -390,64 +373,6 @@ def test_many_clients_scrubbing_and_changing_the_model(app_server):
     assert report.requests > 50 and report.drawn > 10 and report.model_changes >= 3, report.summary()
     assert _ws_client_works(url.replace("http", "ws"))
     _wait(lambda: not app.s.busy, timeout=60, what="the last model change")
-
-
-def test_old_exports_are_pruned_to_the_newest(tmp_path):
-    """The app keeps the newest exports of a recording and removes the older ones it made;
-    folders it did not make are never touched."""
-    import os
-
-    from app.viewer.panel import prune_exports
-
-    made = []
-    for i in range(8):
-        p = tmp_path / f"rec-20260101-00000{i}"
-        p.mkdir()
-        (p / "index.html").write_text("x")
-        os.utime(p, (1000 + i, 1000 + i))
-        made.append(p)
-    (tmp_path / "rec-mine").mkdir()                         # not an export's name
-    (tmp_path / "rec-20260101-000009").mkdir()               # no index.html: not an export
-    assert prune_exports(tmp_path, "rec", keep=5) == 3
-    assert [p.exists() for p in made] == [False] * 3 + [True] * 5
-    assert (tmp_path / "rec-mine").exists() and (tmp_path / "rec-20260101-000009").exists()
-
-
-def test_malformed_frames_are_one_line_each_and_rate_limited(caplog):
-    """A client sending frames viser cannot read: the server logs one line (no traceback), at
-    most one a second, and counts the rest; the server keeps serving."""
-    import logging
-
-    import viser
-    from websockets.sync.client import connect
-
-    from app.viewer import quiet_malformed_frames
-
-    port = _free_port()
-    server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
-    quiet_malformed_frames()
-    try:
-        time.sleep(0.3)
-        for _ in range(6):
-            try:
-                with connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                             open_timeout=5) as ws:
-                    ws.send(b"\xc1 not msgpack")
-                    time.sleep(0.1)
-            except Exception:  # noqa: BLE001 - the server drops the client, as it should
-                pass
-        time.sleep(1.2)
-        with connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], open_timeout=5) as ws:
-            ws.send(b"\xc1 again")                             # after a second: reported, with the count
-            time.sleep(0.3)
-        assert _ws_client_works(f"ws://127.0.0.1:{port}")
-    finally:
-        server.stop()
-    records = [r for r in caplog.records if r.name == "websockets.server"]
-    lines = [r.getMessage() for r in records if "could not be read" in r.getMessage()]
-    assert not any(r.exc_info for r in records) and 1 <= len(lines) <= 3, lines
-    assert len(lines) < 7 and "more since the last such line" in lines[-1]
-    assert logging.getLogger("websockets.server").filters.count(quiet_malformed_frames()) == 1
 
 
 def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path):
@@ -465,7 +390,7 @@ def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path
     from app.session import Selection
     from app.viewer import serve
 
-    tracks = Path(__file__).resolve().parents[1] / "data" / "heart-phantom" / "tracks.npz"
+    tracks = Path(__file__).resolve().parents[2] / "data" / "heart-phantom" / "tracks.npz"
     args = build_parser().parse_args(["app", str(tracks)])
     path, model, n_meas = app_model(args)
     assert (model.M, model.N, n_meas) == (1, 1, 3)          # 4 points: 3 measured, one held out

@@ -1,0 +1,180 @@
+"""A sweep's tasks: their identity (the input's checksum, the setting, the scoring options, the
+code version: :func:`task_key`), one task run on a worker (:func:`run_task`) and its cached row."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..pipeline.plan import InputFacts, resolve_plan
+from .spec import SweepSpec, setting_options
+
+
+def code_version() -> str:
+    """A hash of the source of every package a task runs (a changed estimator is a new key)."""
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha256()
+    for pkg in ("estimator", "formats", "vision", "app"):
+        for f in sorted((root / pkg).rglob("*.py")):
+            h.update(f.relative_to(root).as_posix().encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def input_checksum(path) -> str:
+    """SHA-256 of a tracks file; of a recording's recording.json, calibration and frame listing
+    (names and sizes: the frames themselves are not read on the client)."""
+    p = Path(path)
+    h = hashlib.sha256()
+    if p.is_file():
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    else:
+        for f in sorted(x for x in p.rglob("*") if x.is_file()):
+            rel = f.relative_to(p).as_posix()
+            h.update(rel.encode())
+            if f.suffix in (".json", ".yaml", ".csv"):
+                h.update(f.read_bytes())
+            else:
+                h.update(str(f.stat().st_size).encode())
+    return h.hexdigest()[:16]
+
+
+def task_key(checksum: str, setting: dict, spec: SweepSpec, version: str) -> str:
+    blob = json.dumps({"input": checksum, "setting": setting, "horizons_s": spec.horizons_s, "skip_s": spec.skip_s,
+                       "n_measurement": spec.n_measurement, "seed": spec.seed, "task": spec.task, "fit": spec.fit,
+                       "code": version}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:24]
+
+
+def sweep_tasks(spec: SweepSpec) -> list[dict]:
+    """Every (input, setting) task with its cache key."""
+    version = code_version()
+    out = []
+    for p in spec.inputs:
+        cs = input_checksum(p)
+        for s in spec.settings:
+            out.append({"input": str(p), "checksum": cs, "setting": dict(s), "key": task_key(cs, s, spec, version)})
+    return out
+
+
+def run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
+    """One task on a worker: read the input from its path, run (or fit), score, cache the row.
+
+    The row file is created exclusively: if another worker finished the same task first (a
+    task re-run after a worker was lost), its row is kept and returned, and this run is not
+    counted (``"counted": False``). A task that fails returns a row with its ``error`` (not
+    cached: a resumed sweep tries it again)."""
+    try:
+        return _run_task(task, spec, cache_dir)
+    except Exception as e:  # noqa: BLE001 - one bad input must not end the sweep: its row says why
+        row = {"input": Path(task["input"]).name, "path": task["input"], "checksum": task["checksum"],
+               "key": task["key"], **{f"param_{k}": v for k, v in task["setting"].items()},
+               "error": f"{type(e).__name__}: {e}"[:500], "counted": False, "worker_pid": os.getpid()}
+        return row
+
+
+def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
+    from estimator import select_measurement
+    from estimator.identify import fit as ml_fit
+    from estimator.run import one_blas_thread
+    from formats import load_tracks
+
+    from ..evaluation.metrics import error_stats, reference_deflection, scored_frames
+    from ..pipeline import marker_geometry
+
+    t0 = time.perf_counter()
+    quiet = lambda *a: None  # noqa: E731
+    src = Path(task["input"])
+    setting = task["setting"]
+    truth = None
+    with one_blas_thread():
+        if src.is_dir():
+            from vision.recording import Recording
+
+            rec = Recording(src)
+            truth = rec.truth
+            tracks = None
+        else:
+            tracks = load_tracks(src)
+        facts = InputFacts.of_recording(rec) if tracks is None else InputFacts.of_tracks(tracks)
+        plan = resolve_plan(setting_options(setting, spec), facts, log=quiet)
+        model = plan.model
+        row: dict = {"input": src.name, "path": str(src), "checksum": task["checksum"], "key": task["key"],
+                     **{f"param_{k}": v for k, v in setting.items()}}
+        fitted = None
+        if spec.task == "fit" or setting.get("fitted"):
+            if tracks is None:
+                from ..pipeline import track_only
+
+                tracks = track_only(rec, log=quiet)
+            geo = marker_geometry(tracks)
+            meas = select_measurement(tracks.n_markers, n_measurement=spec.n_measurement, seed=spec.seed)
+            fopts = {k: v for k, v in spec.fit.items() if k in ("free", "train_until", "objective",
+                                                                "max_evaluations")}
+            fitted = ml_fit(model.replace(frequency="fixed"), lambda m: geo.config(meas, m), tracks.t,
+                            geo.measured_mm, **fopts)
+            row.update({f"fit_{k}": v for k, v in fitted.values.items()})
+            row.update({f"fit_se_{k}": (v if math.isfinite(v) else None) for k, v in fitted.std_errors.items()})
+            row.update(fit_log_likelihood=fitted.log_likelihood, fit_bic=fitted.bic,
+                       fit_evaluations=fitted.n_evaluations)
+            model = fitted.params.replace(frequency=model.frequency, acquire_s=None)
+        if spec.task == "run":
+            from dataclasses import replace
+
+            run = replace(plan, model=model).run(tracks if not src.is_dir() else rec, log=quiet)
+            res = run.results
+            ref, ref_name = reference_deflection(res, truth)
+            rows = scored_frames(res.t, spec.skip_s)
+            held, meas_m = ~res.is_measurement, res.is_measurement
+            row["reference"] = ref_name
+            for h, lead in enumerate(spec.horizons_s):
+                ho, me = error_stats(res.ahead_mm[h], ref, held, rows), error_stats(res.ahead_mm[h], ref, meas_m, rows)
+                row[f"held_out_mean_{lead:g}"] = ho.mean
+                row[f"held_out_rms_{lead:g}"] = ho.rms
+                row[f"measurement_mean_{lead:g}"] = me.mean
+            row["log_likelihood"] = float(run.filter.total_log_likelihood)
+            row["health_events"] = len(run.filter.health_events)
+    row["runtime_s"] = time.perf_counter() - t0
+    row["worker_pid"] = os.getpid()
+    return _cache_row(Path(cache_dir), row)
+
+
+def _cache_row(cache: Path, row: dict) -> dict:
+    """Write the row to ``cache/KEY.json`` unless a row for the key exists (first finisher wins)."""
+    from formats import write_text_atomic
+
+    target = cache / f"{row['key']}.json"
+    text = json.dumps(row, default=_json_default)
+    try:
+        fd = os.open(str(target) + ".claim", os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        for _ in range(100):                     # the other finisher is writing it
+            if target.exists():
+                break
+            time.sleep(0.05)
+        out = json.loads(target.read_text()) if target.exists() else dict(row)
+        out["counted"] = False
+        return out
+    os.close(fd)
+    write_text_atomic(target, text)
+    row["counted"] = True
+    with open(cache / "completions.log", "a") as log:          # one line per counted completion
+        log.write(row["key"] + "\n")
+    return row
+
+
+def _json_default(v):
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return str(v)
+
