@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from formats.units import hz_to_rad_s
+
 from .frequency import CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ, find_fundamentals
 
 
@@ -52,7 +54,7 @@ class FrequencyMixin:
         for i in range(self.n_freq):
             j = self.n_base + i
             if abs(self.x[j]) > half:
-                lo, hi = 2 * np.pi * 0.8 * bands[i][0], 2 * np.pi * 1.2 * bands[i][1]
+                lo, hi = hz_to_rad_s(0.8 * bands[i][0]), hz_to_rad_s(1.2 * bands[i][1])
                 self.omega_ref[i] = float(np.clip(self.omega_ref[i] + self.x[j], lo, hi))
                 self.x[j] = 0.0
 
@@ -98,11 +100,11 @@ class FrequencyMixin:
         self.acquisitions.append((t, found))
         new = self.omega_ref.copy()
         if need_c:
-            new[0] = 2 * np.pi * found.cardiac_hz
+            new[0] = hz_to_rad_s(found.cardiac_hz)
             self._acquired["cardiac"] = True
         if need_r and (found.respiratory_hz is not None or span >= 2 * RESPIRATION_ACQUIRE_S):
             if found.respiratory_hz is not None:
-                new[1] = 2 * np.pi * found.respiratory_hz
+                new[1] = hz_to_rad_s(found.respiratory_hz)
             self._acquired["respiratory"] = True
         if all(self._acquired.values()):
             self._acq_t, self._acq_u = [], []

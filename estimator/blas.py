@@ -33,8 +33,6 @@ _dpotrf = _fn("scipy.linalg.cython_lapack", "dpotrf", 5)
 # (c x r) matrix, its transpose. Each wrapper takes the characters (ch), ints (iw) and
 # scalars (dw) through small work arrays, since BLAS takes every argument by pointer.
 @njit(cache=True)
-
-
 def gemm(ch, ta, tb, M, N, K, alpha, A, lda, B, ldb, beta, C, ldc, iw, dw):  # pragma: no cover
     iw[0], iw[1], iw[2], iw[3], iw[4], iw[5] = M, N, K, lda, ldb, ldc
     dw[0], dw[1] = alpha, beta
@@ -43,8 +41,6 @@ def gemm(ch, ta, tb, M, N, K, alpha, A, lda, B, ldb, beta, C, ldc, iw, dw):  # p
 
 
 @njit(cache=True)
-
-
 def syrk(ch, uplo, trans, N, K, alpha, A, lda, beta, C, ldc, iw, dw):  # pragma: no cover
     iw[0], iw[1], iw[2], iw[3] = N, K, lda, ldc
     dw[0], dw[1] = alpha, beta
@@ -53,8 +49,6 @@ def syrk(ch, uplo, trans, N, K, alpha, A, lda, beta, C, ldc, iw, dw):  # pragma:
 
 
 @njit(cache=True)
-
-
 def gemv(ch, trans, M, N, alpha, A, lda, x, beta, y, iw, dw):  # pragma: no cover
     iw[0], iw[1], iw[2], iw[3] = M, N, lda, 1
     dw[0], dw[1] = alpha, beta
@@ -63,8 +57,6 @@ def gemv(ch, trans, M, N, alpha, A, lda, x, beta, y, iw, dw):  # pragma: no cove
 
 
 @njit(cache=True)
-
-
 def potrf(ch, uplo, N, A, lda, iw):  # pragma: no cover
     iw[0], iw[1], iw[2] = N, lda, 0
     _dpotrf(ch[uplo:].ctypes, iw[0:].ctypes, A.ctypes, iw[1:].ctypes, iw[2:].ctypes)

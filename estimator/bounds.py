@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 
+from formats.units import hz_to_rad_s, period_s
+
 __all__ = ["METHODS", "FREQUENCY_MODES", "EXCITATION_SHAPES", "MAX_VALUE", "MAX_ORDER", "MAX_STATES", "is_number",
            "check_params"]
 
@@ -24,7 +26,7 @@ EXCITATION_SHAPES = ("uniform", "modes")
 #: Largest values of the model's numbers: beyond them squares and products in the filter
 #: (variances, ``mu k^2``, force noise ``sigma_w mu k^2``) leave float64's range or lose all
 #: precision; nothing physical is near them (mm and s units).
-MAX_VALUE = dict(mu=1e12, rho=1e12, omega=2 * math.pi * 1e4, initial_std_mm=1e6, d=1e12, sigma_w=1e9, sigma_v_mm=1e6,
+MAX_VALUE = dict(mu=1e12, rho=1e12, omega=hz_to_rad_s(1e4), initial_std_mm=1e6, d=1e12, sigma_w=1e9, sigma_v_mm=1e6,
                  sigma_theta=1e9, sigma_omega=1e4, sigma_omega_rate=1e4, omega_std=1e4, sigma_static=1e6)
 #: Largest model orders.
 MAX_ORDER = dict(M=12, N=12, n_te=100, n_tp=40, n_tr=20, n_sb=8)
@@ -71,7 +73,7 @@ def check_params(p, set_) -> None:
     if p.method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {p.method!r}")
     if p.window_s is not None:
-        period = 2 * math.pi / p.omega
+        period = period_s(p.omega)
         if not (is_number(p.window_s) and p.window_s >= period * (1 - 1e-9)):
             raise ValueError(
                 f"window_s={p.window_s!r} must be at least one period 2 pi / omega = {period:.4g} s"

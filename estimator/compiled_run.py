@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from formats.units import rad_s_to_hz
+
 from . import kalman
 from .estimator import MembraneEstimator
 from .health import HealthMonitor
@@ -125,8 +127,8 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 if n_keep:
                     P_post[done - 1] = est.P
                 states[done - 1] = est.x
-                omega_hz[done - 1] = est.omegas[:n_fund] / (2 * np.pi)
-                omega_std_hz[done - 1] = est.omegas_std[:n_fund] / (2 * np.pi)
+                omega_hz[done - 1] = rad_s_to_hz(est.omegas[:n_fund])
+                omega_std_hz[done - 1] = rad_s_to_hz(est.omegas_std[:n_fund])
                 omega_ref[done - 1] = est.omega_ref
             diverged = None
             for i in range(k, done):

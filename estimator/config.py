@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, fields
 
 import numpy as np
+
+from formats.units import hz_to_rad_s, period_s
 
 from .bounds import EXCITATION_SHAPES, FREQUENCY_MODES, METHODS, check_params, is_number
 
@@ -30,7 +31,7 @@ __all__ = ["ModelParams", "MembraneConfig", "METHODS", "FREQUENCY_MODES", "EXCIT
            "PAPER_N_MEASUREMENT", "preset", "choose_measurement_markers", "select_measurement"]
 
 #: The respiratory fundamental a filter starts with when none is given (until acquired), rad/s.
-RESPIRATION_GUESS = 2 * math.pi * 0.25
+RESPIRATION_GUESS = hz_to_rad_s(0.25)
 
 
 def _as_tuple(values, name: str) -> tuple[float, ...]:
@@ -153,7 +154,7 @@ class ModelParams:
     mu: float = 950.0
     d: float = 0.1
     rho: float = 0.08
-    omega: float = 2 * math.pi * 0.653
+    omega: float = hz_to_rad_s(0.653)
     n_te: int = 1
     n_tp: int = 5
     excitation: str = "uniform"
@@ -229,7 +230,7 @@ class ModelParams:
 
     @property
     def setpoint_window_s(self) -> float:
-        return self.window_s if self.window_s is not None else 2 * (2 * math.pi / self.omega)
+        return self.window_s if self.window_s is not None else 2 * period_s(self.omega)
 
     def replace(self, **changes):
         """A copy with some fields changed (validated again)."""

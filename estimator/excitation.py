@@ -22,6 +22,8 @@ from collections import deque
 import numpy as np
 from scipy.linalg import lapack
 
+from formats.units import period_s
+
 __all__ = [
     "oscillator_bank",
     "frequency_generators",
@@ -152,7 +154,7 @@ class SlidingFourierFit:
     """
 
     def __init__(self, n_te: int, n_tp: int, omega: float, window_s: float, *, ridge: float = 1e-6):
-        period = 2 * np.pi / omega
+        period = period_s(omega)
         if not window_s >= period * (1 - 1e-9):
             raise ValueError(
                 f"setpoint window_s={window_s!r} must cover at least one period 2 pi / omega = {period:.4g} s"

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from formats.units import hz_to_rad_s
+
 __all__ = ["dominant_omega", "find_fundamentals", "Fundamentals", "CARDIAC_BAND_HZ", "RESPIRATORY_BAND_HZ"]
 
 #: Where a heartbeat's fundamental can lie (36 to 210 beats per minute), Hz.
@@ -57,7 +59,7 @@ def dominant_omega(t: np.ndarray, measured: np.ndarray, *, min_hz: float = 0.2) 
     f = np.fft.rfftfreq(n, dt)
     spec = np.abs(np.fft.rfft(x, n))
     spec[f < min_hz] = 0
-    return 2 * np.pi * float(f[np.argmax(spec)])
+    return hz_to_rad_s(float(f[np.argmax(spec)]))
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,8 @@ import warnings
 
 import numpy as np
 
+from formats.units import rad_s_to_hz
+
 __all__ = ["lead_source_frames", "locked_frames", "safe_ahead", "frequency_known", "LOCK_PERIODS"]
 
 
@@ -48,8 +50,8 @@ def locked_frames(t: np.ndarray, est, omega_hz: np.ndarray) -> np.ndarray:
     locked = np.ones(t.size, bool)
     if t.size == 0:
         return locked
-    f = omega_hz[:, 0] if omega_hz is not None else np.full(t.size, est.config.omega / (2 * np.pi))
-    period = 1.0 / np.maximum(np.where(np.isfinite(f), f, est.config.omega / (2 * np.pi)), 1e-3)
+    f = omega_hz[:, 0] if omega_hz is not None else np.full(t.size, rad_s_to_hz(est.config.omega))
+    period = 1.0 / np.maximum(np.where(np.isfinite(f), f, rad_s_to_hz(est.config.omega)), 1e-3)
     locked &= frequency_known(t, est)
     window = LOCK_PERIODS * period
     for r in [x for x in est.restart_times if x is not None]:         # from the restart's own frame on

@@ -29,6 +29,8 @@ import numpy as np
 from scipy import optimize
 from scipy.stats import qmc
 
+from formats.units import hz_to_rad_s
+
 from .config import MembraneConfig, ModelParams
 from .frequency import find_fundamentals
 from .run import run_filter
@@ -323,9 +325,9 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         # (find_fundamentals), and, being fitted, are not searched for again during the runs
         meas = list(build(base).measurement)
         found = find_fundamentals(t[train], measured[train][:, meas])
-        start = {"omega": 2 * np.pi * found.cardiac_hz, "acquire_s": None}
+        start = {"omega": hz_to_rad_s(found.cardiac_hz), "acquire_s": None}
         if base.respiratory and found.respiratory_hz is not None:
-            start["omega_resp"] = 2 * np.pi * found.respiratory_hz
+            start["omega_resp"] = hz_to_rad_s(found.respiratory_hz)
         base = base.replace(**start)
     if "radius_margin" in free and base.radius_margin is None:
         base = base.replace(radius_margin=1.25)

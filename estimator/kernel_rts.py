@@ -12,8 +12,6 @@ __all__ = ["rts_segment"]
 
 
 @njit(cache=True)
-
-
 def rts_segment(states, P_post, x_pri, P_pri, Phis, a, b, rows, cols, ri, xs, mean, std,
                 acov):  # pragma: no cover - compiled
     """The RTS backward pass over frames ``a .. b - 1`` (one segment: no restart inside), in

@@ -18,8 +18,6 @@ __all__ = ["OrderCandidate", "OrderSelection", "default_orders", "select_order"]
 
 
 @dataclass(frozen=True)
-
-
 class OrderCandidate:
     """One model order of :func:`select_order` and its fit."""
 
@@ -34,8 +32,6 @@ class OrderCandidate:
 
 
 @dataclass(frozen=True)
-
-
 class OrderSelection:
     """The candidates of :func:`select_order`, best (lowest BIC) first, and the chosen one."""
 

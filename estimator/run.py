@@ -20,6 +20,8 @@ from typing import Callable
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
+from formats.units import period_s, rad_s_to_hz
+
 from .config import MembraneConfig
 from .estimator import MembraneEstimator, modal_std, readout_index
 from .health import RESET, Diverged, HealthMonitor
@@ -138,8 +140,8 @@ class FilterRecorder:
         if self.cov is not None:
             self.cov[k] = est.P[self._ri]
         n_fund = self.omega_hz.shape[1]
-        self.omega_hz[k] = est.omegas[:n_fund] / (2 * np.pi)
-        self.omega_std_hz[k] = est.omegas_std[:n_fund] / (2 * np.pi)
+        self.omega_hz[k] = rad_s_to_hz(est.omegas[:n_fund])
+        self.omega_std_hz[k] = rad_s_to_hz(est.omegas_std[:n_fund])
         self.omega_ref[k] = est.omega_ref
 
     def finish(self, est: MembraneEstimator, t: np.ndarray, horizons_s, monitor=None) -> FilterRun:
@@ -163,7 +165,7 @@ def ahead_and_lock(est, t, states, posterior, omega_hz, omega_ref, horizons_s):
     made from an unlocked frame."""
     locked = locked_frames(t, est, omega_hz)
     ahead = safe_ahead(t, ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), posterior, locked,
-                       omega_hz, horizons_s, est.reinit_times, frequency_known(t, est), 2 * np.pi / est.config.omega)
+                       omega_hz, horizons_s, est.reinit_times, frequency_known(t, est), period_s(est.config.omega))
     return ahead, locked
 
 

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from formats.units import period_s
+
 from .excitation import coefficients_to_state
 
 
@@ -52,7 +54,7 @@ class SetpointMixin:
     def _reconstruct_excitation(self, x: np.ndarray, t: float) -> None:
         """The setpoint method: fit Eq. (13) and write the fitted series into ``x[z]``."""
         n, nb = self.n_ef, self._nb
-        period = 2 * np.pi / self.config.omega
+        period = period_s(self.config.omega)
         if self._t_first is None:
             self._t_first = t
         warm = t - self._t_first >= self.config.setpoint_warmup_periods * period

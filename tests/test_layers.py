@@ -124,3 +124,17 @@ def test_no_private_attribute_of_another_object():
                 continue
             bad.append(f"{rel}:{node.lineno} {ast.unparse(node)}")
     assert not bad, "private attributes of other objects:\n" + "\n".join(bad)
+
+
+def test_every_module_has_its_own_test_file():
+    """``pkg/sub/name.py`` is tested in ``tests/pkg/sub/test_name.py`` (the tests mirror the modules)."""
+    missing = []
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            if path.name == "__init__.py":
+                continue
+            rel = path.relative_to(ROOT)
+            test = ROOT / "tests" / rel.parent / f"test_{path.name}"
+            if not test.is_file():
+                missing.append(f"{rel} (no {test.relative_to(ROOT)})")
+    assert not missing, "modules without their own test file:\n" + "\n".join(missing)

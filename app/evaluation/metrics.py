@@ -22,6 +22,7 @@ import numpy as np
 
 from estimator import ModelParams, dominant_omega, run_filter
 from formats import Results
+from formats.units import hz_to_rad_s
 
 from ..pipeline import make_config
 from ..pipeline.plan import DEFAULT_SKIP_S, SCORED_HORIZONS_S, scored_horizons_s
@@ -221,7 +222,7 @@ def _setpoint_variant(model: ModelParams, results: Results) -> ModelParams:
     median cardiac fundamental when it tracked or found one (the setpoint fit has no tracking)."""
     omega = model.omega
     if results.omega_hz is not None and np.isfinite(results.omega_hz[:, 0]).any():
-        omega = 2 * np.pi * float(np.nanmedian(results.omega_hz[:, 0]))
+        omega = hz_to_rad_s(float(np.nanmedian(results.omega_hz[:, 0])))
     return model.with_method("setpoint", omega=omega)
 
 

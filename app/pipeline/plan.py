@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import PAPER_N_MEASUREMENT, PRESETS, ModelParams
+from formats.units import hz_to_rad_s, rad_s_to_hz
 
 __all__ = ["RunOptions", "InputFacts", "RunPlan", "resolve_plan", "model_from_options", "frequency_policy",
            "structure_policy", "check_against_data", "planned_measurement_count", "scored_horizons_s",
@@ -205,7 +206,7 @@ def model_from_options(opts: RunOptions) -> ModelParams:
         if not (isinstance(opts.omega_resp_hz, (int, float)) and math.isfinite(opts.omega_resp_hz)
                 and opts.omega_resp_hz > 0):
             raise ValueError(f"--omega-resp-hz must be > 0 Hz, got {opts.omega_resp_hz}")
-        changes["omega_resp"] = 2 * math.pi * opts.omega_resp_hz
+        changes["omega_resp"] = hz_to_rad_s(opts.omega_resp_hz)
     frequency = opts.frequency if opts.frequency is not None else (
         changes.pop("frequency", None) or (DEFAULT_FREQUENCY if not opts.params_path else base.frequency))
     method = changes.get("method", base.method)
@@ -292,7 +293,7 @@ def frequency_policy(model: ModelParams, omega_option=None, *, hint_hz: float | 
       the filter starting from the recording's ``excitation_hz`` hint, else the model's.
     """
     if omega_option is not None and omega_option != "auto":
-        return model.replace(omega=2 * math.pi * float(omega_option), acquire_s=None)
+        return model.replace(omega=hz_to_rad_s(float(omega_option)), acquire_s=None)
     if omega_option == "auto":
         if measured is None:
             raise ValueError("--omega-hz auto needs measurements (a tracks file); a recording's fundamentals are "
@@ -300,13 +301,13 @@ def frequency_policy(model: ModelParams, omega_option=None, *, hint_hz: float | 
         from estimator import dominant_omega
 
         omega = dominant_omega(t, measured)
-        log(f"--omega-hz auto: {omega / (2 * math.pi):.4f} Hz (the measurements' spectral peak)")
+        log(f"--omega-hz auto: {rad_s_to_hz(omega):.4f} Hz (the measurements' spectral peak)")
         return model.replace(omega=omega, acquire_s=None)
     if from_file:
         return model
     if hint_hz is not None:
         log(f"excitation frequency {hint_hz:g} Hz from recording.json (a starting guess)")
-        model = model.replace(omega=2 * math.pi * float(hint_hz))
+        model = model.replace(omega=hz_to_rad_s(float(hint_hz)))
     if acquire_s is not None and model.method == "augmented":
         model = model.replace(acquire_s=float(acquire_s))
     return model
@@ -321,7 +322,7 @@ def check_against_data(model: ModelParams, t: np.ndarray, *, log=print) -> None:
     for name, om, n in (("cardiac", model.omega, model.n_tp), ("respiratory", model.omega_resp, model.n_tr)):
         if om is None or (name == "respiratory" and not model.respiratory):
             continue
-        f = om / (2 * math.pi)
+        f = rad_s_to_hz(om)
         if f >= nyquist:
             raise ValueError(f"the {name} frequency {f:g} Hz is at or above the Nyquist frequency {nyquist:g} Hz of "
                              "these frames: it cannot be seen in them")

@@ -19,6 +19,7 @@ import numpy as np
 from estimator import (MembraneConfig, MembraneEstimator, ModalBasis, ModelParams, disk_mesh, point_rows, run_filter,
                        select_measurement)
 from estimator.estimator import readout_index
+from formats.units import hz_to_rad_s
 from vision.recording import Recording
 
 from ..pipeline import InputFacts, RunOptions, make_config, resolve_plan, run_recording
@@ -239,7 +240,7 @@ class Session(ReadingMixin):
         omega_hz = self.current.run.omega_hz
         start = model.replace(frequency="fixed", acquire_s=None)
         if omega_hz is not None and np.isfinite(omega_hz[:, 0]).any():
-            start = start.replace(omega=2 * np.pi * float(np.nanmedian(omega_hz[:, 0])))
+            start = start.replace(omega=hz_to_rad_s(float(np.nanmedian(omega_hz[:, 0]))))
         meas = cfg.measurement
         budget = 16 + 2 * max_evaluations
 

@@ -25,8 +25,6 @@ ESTIMATES = ("filtered", "smoothed")
 
 
 @dataclass(frozen=True)
-
-
 class Selection:
     """Which markers are measurement (collocation) points: ``n_measurement`` chosen at random
     with ``seed`` (None: the default, :func:`estimator.select_measurement`)."""
@@ -36,8 +34,6 @@ class Selection:
 
 
 @dataclass(frozen=True)
-
-
 class PanelMetrics:
     """The app panel's numbers: those of ``membrane evaluate`` (:func:`app.evaluation.evaluate`,
     the same call) on this run's results, after the start-up (``skip_s``), against ``reference``.
@@ -62,8 +58,6 @@ class PanelMetrics:
 
 
 @dataclass(frozen=True, eq=False)
-
-
 class SessionModel:
     """A model installed in the session and everything computed from it.
 
@@ -97,8 +91,6 @@ class SessionModel:
 
 
 @dataclass(frozen=True, eq=False)
-
-
 class FrameView:
     """What the GUI shows for one frame (world frame, mm; n_markers markers, V mesh vertices).
 
@@ -147,8 +139,6 @@ class FrameView:
 
 
 @dataclass(frozen=True, eq=False)
-
-
 class PointSeries:
     """Posterior deflection over time at a membrane point: ``t``, ``mean``, ``std``, each (F,)."""
 
@@ -158,8 +148,6 @@ class PointSeries:
 
 
 @dataclass(frozen=True, eq=False)
-
-
 class MarkerSeries:
     """One marker over time, each (F,): measured (NaN where missing), prior, posterior, truth (or
     None), smoothed (or None until the smoothed estimate has been computed), the prior's std."""

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from formats.units import rad_s_to_hz
+
 from ..pipeline.plan import DEFAULT_HORIZONS_S, DEFAULT_SKIP_S, RunOptions, model_from_options
 
 
@@ -26,8 +28,6 @@ _FIT_KEYS = {"free", "train_until", "objective", "max_evaluations"}
 
 
 @dataclass(frozen=True)
-
-
 class SweepSpec:
     """A parsed, checked sweep spec (see the module docstring)."""
 
@@ -181,7 +181,7 @@ def setting_options(setting: dict, spec: "SweepSpec | None" = None):
     omega_hz = changes.pop("omega_hz", None)
     if "omega" in changes:
         om = changes.pop("omega")
-        omega_hz = om / (2 * math.pi) if isinstance(om, (int, float)) and not isinstance(om, bool) else om
+        omega_hz = rad_s_to_hz(om) if isinstance(om, (int, float)) and not isinstance(om, bool) else om
     extra = {} if spec is None else dict(n_measurement=spec.n_measurement, seed=spec.seed,
                                          horizons_s=spec.horizons_s, skip_s=spec.skip_s)
     return RunOptions(changes=changes, frequency=changes.pop("frequency", None), omega_hz=omega_hz,

@@ -16,9 +16,7 @@ TIMELINE_ROW_PX = 4                          # image rows per marker
 #: In playback the panel's camera images are sent every this many frames, and those on the scene's
 #: camera frusta (small in the view) every FRUSTUM_EVERY frames; all frames when scrubbing.
 IMAGE_EVERY = 2
-
 FRUSTUM_EVERY = 6
-
 TIMELINE_H_MM = 40.0                         # the timeline's height in the scene (its width: the membrane's diameter)
 
 
@@ -40,7 +38,6 @@ def band_colors(n: int) -> list[tuple[int, int, int]]:
 #: Colour maps (256 entries): diverging (blue - white - red) for the deflection, sequential
 #: (pale yellow - orange - dark red) for sigma and errors.
 DIVERGING = np.array(band_colors(256), np.uint8)
-
 SEQUENTIAL = np.array([(255 - 40 * s, 250 - 200 * s ** 0.8, 210 - 190 * s) for s in np.linspace(0, 1, 256)],
                        np.uint8)
 

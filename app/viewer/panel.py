@@ -11,6 +11,7 @@ import numpy as np
 import viser.uplot as uplot
 
 from estimator import METHODS, ModelParams
+from formats.units import hz_to_rad_s, rad_s_to_hz
 
 from ..session import COLOR_BY, COORDINATES, ESTIMATES, Selection
 from .drawing import colorbar
@@ -72,7 +73,7 @@ class PanelMixin:
             self.g_d = gui.add_slider("d", min=0.0, max=2.0, step=0.01, initial_value=p.d)
             self.g_rho = gui.add_slider("rho", min=0.01, max=0.5, step=0.01, initial_value=p.rho)
             self.g_omega = gui.add_slider("omega (Hz)", min=0.2, max=3.0, step=0.001,
-                                          initial_value=float(np.clip(p.omega / (2 * np.pi), 0.2, 3.0)))
+                                          initial_value=float(np.clip(rad_s_to_hz(p.omega), 0.2, 3.0)))
             self.g_ntp = gui.add_number("N_TP (harmonics)", initial_value=p.n_tp, min=0, max=15, step=1)
             self.g_nte = gui.add_number("N_TE (excitation shapes)", initial_value=p.n_te, min=1, max=10, step=1)
             self.g_sw = gui.add_number("sigma_w", initial_value=p.sigma_w, min=0.0, max=1e6, step=0.1)
@@ -201,7 +202,7 @@ class PanelMixin:
 
         model = self.s.model.with_method(str(self.g_method.value)).replace(
             M=as_int(self.g_M, "M"), N=as_int(self.g_N, "N"), mu=as_float(self.g_mu, "mu"), d=as_float(self.g_d, "d"),
-            rho=as_float(self.g_rho, "rho"), omega=2 * np.pi * as_float(self.g_omega, "omega"),
+            rho=as_float(self.g_rho, "rho"), omega=hz_to_rad_s(as_float(self.g_omega, "omega")),
             n_tp=as_int(self.g_ntp, "N_TP"), n_te=as_int(self.g_nte, "N_TE"), sigma_w=as_float(self.g_sw, "sigma_w"),
             sigma_v_mm=as_float(self.g_sv, "sigma_v"), sigma_theta=as_float(self.g_st, "sigma_theta"))
         if abs(model.omega - self.s.model.omega) > 1e-9 * model.omega:
@@ -326,7 +327,7 @@ class PanelMixin:
                          (self.g_sw, p.sigma_w), (self.g_sv, p.sigma_v_mm), (self.g_st, p.sigma_theta),
                          (self.g_method, p.method), (self.g_nmeas, sel.n_measurement), (self.g_seed, sel.seed)):
                 h.value = v
-            for h, v in ((self.g_mu, p.mu), (self.g_d, p.d), (self.g_rho, p.rho), (self.g_omega, p.omega / (2 * np.pi))):
+            for h, v in ((self.g_mu, p.mu), (self.g_d, p.d), (self.g_rho, p.rho), (self.g_omega, rad_s_to_hz(p.omega))):
                 h.value = float(np.clip(v, h.min, h.max))    # a slider shows its end when the value is beyond it
         finally:
             self._syncing = False

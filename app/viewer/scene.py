@@ -35,15 +35,17 @@ class SceneMixin:
         sc.add_frame("/membrane_frame", wxyz=rot_to_wxyz(fr.rotation().T), position=tuple(fr.center_mm * M_PER_MM),
                      axes_length=0.02, axes_radius=0.0008)
         empty = np.zeros((0, 3), np.float32)
+        # float32 (viser's default is float16: 0.24 mm steps at 0.3 m from the camera, more than the
+        # errors the markers show)
         self.pc = {name: sc.add_point_cloud(f"/markers/{name}", empty, colors=col, point_size=0.0025,
-                                            point_shape="circle")
+                                            point_shape="circle", precision="float32")
                    for name, col in (("measured", (30, 170, 60)), ("predicted", (40, 90, 230)),
                                      ("held_out", (245, 140, 20)), ("missing", (150, 150, 150)),
                                      ("rejected", (220, 30, 30)), ("b_predicted", (150, 40, 200)))}
         self.err_lines = sc.add_line_segments("/markers/errors", np.zeros((1, 2, 3), np.float32), colors=(245, 140, 20),
                                               thickness=2.0, thickness_units="screen")
         self.selected_pc = sc.add_point_cloud("/selected", empty, colors=(250, 0, 200), point_size=0.004,
-                                              point_shape="diamond")
+                                              point_shape="diamond", precision="float32")
         # the occlusion timeline: markers (rows, 0 at the top) x frames (columns), below the membrane in
         # its plane; a click on it jumps to that frame and marker
         a = fr.radius_mm

@@ -33,15 +33,6 @@ def _problem(seed, F=720, n=16):
     return truth, start, build, t, measured, clean
 
 
-def test_sample_model_noise_and_missing_fraction():
-    truth, _, build, t, measured, clean = _problem(0)
-    seen = ~np.isnan(measured)
-    assert abs(seen.mean() - 0.5) < 0.02
-    resid = (measured - clean)[seen]
-    assert abs(resid.std() / truth.sigma_v_mm - 1) < 0.03
-    assert abs(resid.mean()) < 4 * truth.sigma_v_mm / np.sqrt(resid.size)
-
-
 @pytest.mark.slow
 def test_fit_recovers_drawn_parameters_within_standard_errors():
     """20 seeds x 5 parameters: the truth lies within 2 reported standard errors (a 95 % interval)

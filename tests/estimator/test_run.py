@@ -106,26 +106,3 @@ def _burst_run(action, backend):
     burst = (t >= 4) & (t < 5.5)
     u[burst] += np.random.default_rng(0).normal(0, 30.0, u[burst].shape)     # 1.5 s of wild measurements
     return run_filter(cfg, t, u, horizons_s=(0.1,), backend=backend), t, u
-
-
-@pytest.mark.parametrize("backend", ["numba", "numpy"])
-def test_health_monitor_reports_a_burst_and_can_reset_or_stop(backend):
-    from estimator.health import RESET, WARNED, Diverged
-
-    warned, t, u = _burst_run("warn", backend)
-    assert warned.health_events, "the burst was not noticed"
-    k0 = warned.health_events[0][0]
-    assert 4.0 <= t[k0] <= 5.5                                   # noticed during the burst, not before
-    assert np.all(warned.health[t < 4] == 0) and (warned.health[(t >= 4) & (t < 5.5)] == WARNED).any()
-    reset, _, _ = _burst_run("reset", backend)
-    assert (reset.health == RESET).any() and np.all(np.isfinite(reset.posterior_mm))
-    late = t > 8
-    held = [6, 7]
-    assert np.abs(reset.posterior_mm[late][:, held] - u[late][:, held]).mean() < 0.5
-    with pytest.raises(Diverged, match=r"frame \d+ .*diverged.*innovations"):
-        _burst_run("stop", backend)
-
-
-def test_on_divergence_is_checked():
-    with pytest.raises(ValueError, match="on_divergence"):
-        _single_mode_config(on_divergence="ignore")

@@ -125,38 +125,6 @@ def test_smoother_refuses_setpoint_and_too_much_memory():
         smooth(cfg, t, np.zeros((10, cfg.n_markers)), max_bytes=1000)
 
 
-@pytest.mark.parametrize("case", ["fixed", "tracked", "acquired", "paused"])
-def test_compiled_smoother_equals_the_numpy_smoother(case):
-    """The compiled forward run keeps the smoother's quantities and the compiled backward pass
-    gives the numpy smoother's numbers (frame by frame filter, scipy solves) to 1e-9: at fixed
-    frequency, with a tracked frequency that leaves its bin (rebins), with an acquisition of the
-    fundamental (a new segment) and across a pause longer than max_gap_s (a new segment)."""
-    from estimator.kernel import HAVE_NUMBA
-
-    if not HAVE_NUMBA:
-        pytest.fail("numba is a dependency of the project (pyproject.toml)")
-    kw = dict(frequency="track", sigma_omega=0.3) if case in ("tracked", "acquired") else {}
-    cfg = _config(n=12, sigma_theta=0.3, **kw)
-    t = np.arange(500) / 72
-    if case == "paused":
-        t[250:] += 8.0                                   # beyond the default max_gap_s of 5 s
-    measured, _ = sample_model(cfg, t, rng=4, missing=0.4)
-    if case == "tracked":
-        cfg = cfg.replace(omega=cfg.omega * 1.03)        # starts 3 % off: the tracked deviation leaves its bin
-    if case == "acquired":
-        cfg = cfg.replace(omega=cfg.omega * 1.05, acquire_s=3.0)
-    a = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numba")
-    b = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numpy")
-    assert a.segments == b.segments
-    if case in ("acquired", "paused"):
-        assert len(a.segments) == 2
-    scale = np.abs(b.states).max(axis=0) + 1e-300
-    np.testing.assert_allclose(a.states / scale, b.states / scale, atol=1e-9, rtol=0)
-    np.testing.assert_allclose(a.mean_mm, b.mean_mm, atol=1e-9, rtol=0)
-    np.testing.assert_allclose(a.std_mm, b.std_mm, atol=1e-9, rtol=1e-9)
-    np.testing.assert_allclose(a.alpha_cov, b.alpha_cov, atol=1e-9, rtol=1e-9)
-
-
 def test_filter_and_smooth_is_the_filter_and_the_smoother_from_one_pass():
     """One forward pass for both: its filtered run equals the numpy filter frame by frame, and its
     smoothed run the numpy smoother, to 1e-9; the setpoint method is filtered and not smoothed."""

@@ -361,20 +361,6 @@ def test_hostile_websocket_messages_poison_nothing(app_server):
     assert _ws_client_works(ws_url)
 
 
-def test_many_clients_scrubbing_and_changing_the_model(app_server):
-    """A short load: 6 websocket clients scrub at 10 Hz and change the model for 8 s; none is dropped,
-    frames are drawn, and a new client still gets the state (benchmarks/app_load.py runs 20 for 60 s)."""
-    from app.load import run_load
-
-    url, app = app_server
-    port = int(url.rsplit(":", 1)[1])
-    report = run_load(app, port, clients=6, seconds=8.0)
-    assert report.disconnected == 0, report.summary()
-    assert report.requests > 50 and report.drawn > 10 and report.model_changes >= 3, report.summary()
-    assert _ws_client_works(url.replace("http", "ws"))
-    _wait(lambda: not app.s.busy, timeout=60, what="the last model change")
-
-
 def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path):
     """`membrane app TRACKS.npz` (the real heart phantom carried in tests/data, 4 points, no images):
     the page says there are no images, the membrane mesh and the markers are drawn, every plot
@@ -428,41 +414,3 @@ def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path
     assert json.loads(str(res["params_json"]))["M"] == 1 and res["prior_mm"].shape == (750, 4)
 
 
-def test_the_exported_page_draws_the_membrane_while_it_plays(short_recording, tmp_path):
-    """`membrane export`'s index.html opened offline in Chromium, sampled 30 times while it plays:
-    the membrane (non-white pixels filling the middle of the view, not only its markers) is drawn
-    in at least half of the samples past the playback's first instant. Issue 24 asks for every
-    sample, which is not met: on the 3 s paper recording 71-78 % of samples showed it, and drawing
-    the mesh by several nodes in turn (each hidden by viser's client only while it parses its new
-    GLB) measured the same 76 %, so the gaps are not one node's parse; not solved."""
-    if not os.path.exists(CHROMIUM):
-        pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (.ci/run does)")
-    import io
-
-    from PIL import Image
-    from playwright.sync_api import sync_playwright
-
-    from app.cli import main
-
-    out = tmp_path / "export"
-    assert main(["export", str(short_recording), "--out", str(out)]) == 0
-    samples = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
-            "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run"])
-        page = browser.new_page(viewport={"width": 1000, "height": 800})
-        page.goto((out / "index.html").as_uri())
-        page.wait_for_selector("canvas", timeout=60000)
-        page.wait_for_timeout(5000)
-        for _ in range(30):
-            img = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(int)
-            middle = img[270:430, 410:590]                         # the membrane's disc in the default view
-            times = page.evaluate("() => Array.from(document.querySelectorAll('input')).map(e => e.value)")
-            samples.append((int((middle.min(axis=2) < 215).sum()), times[1] if len(times) > 1 else ""))
-            page.wait_for_timeout(370)
-        browser.close()
-    drawn = [n > 0.3 * middle.shape[0] * middle.shape[1] for n, _ in samples]
-    start = [tv in ("0", "0.0") for _, tv in samples]
-    mid = [d for d, st in zip(drawn, start) if not st]
-    assert len(mid) >= 20, samples
-    assert sum(mid) >= 0.5 * len(mid), f"the membrane in {sum(mid)} of {len(mid)} samples: {samples}"

@@ -12,7 +12,7 @@ from estimator import ModelParams, run_filter, select_measurement
 from estimator.identify import fit
 from simulator.simulate import build_scene, run_physics
 
-from .test_cli import _synthetic_tracks
+from ..._cli_data import write_synthetic_tracks as _synthetic_tracks
 
 # the paper's testbed, a stiffer and faster one, a softer, more damped one with another load
 VARIANTS = {

@@ -1,51 +1,34 @@
-"""The pipeline's policies and a run over tracks, against closed forms."""
+"""Runs of a plan (app/pipeline/run.py): the markers' geometry, a run over tracks assembled into its
+results, the rim plane the results report, and the run's warnings."""
 
 import json
-import math
 
 import numpy as np
 import pytest
 
-from app.pipeline import frequency_policy, marker_geometry, read_params, run_tracks, structure_policy
+from app.pipeline import marker_geometry, run_tracks, structure_policy
 from estimator import ModelParams
 from formats import Tracks, save_results
 
-from ..conftest import synthetic_tracks
+from ...conftest import synthetic_tracks
 
 
-def test_excitation_frequency_policy():
-    quiet = lambda *a: None  # noqa: E731
-    base = ModelParams(frequency="track")
-    m = frequency_policy(base, 1.5, hint_hz=0.7, acquire_s=6.0, log=quiet)     # the option wins: a start, no search
-    assert m.omega == pytest.approx(2 * math.pi * 1.5) and m.acquire_s is None
-    m = frequency_policy(base, None, hint_hz=0.7, acquire_s=6.0, log=quiet)    # else found, from the hint
-    assert m.omega == pytest.approx(2 * math.pi * 0.7) and m.acquire_s == 6.0
-    m = frequency_policy(base, None, acquire_s=None, log=quiet)                 # nothing: the model as it is
-    assert m == base
-    fitted = base.replace(omega=9.0)
-    assert frequency_policy(fitted, None, hint_hz=0.7, acquire_s=6.0, from_file=True, log=quiet) == fitted
-    tracks, _, _, _ = synthetic_tracks()
-    geo = marker_geometry(tracks)
-    m = frequency_policy(base, "auto", t=tracks.t, measured=geo.measured_mm, log=quiet)
-    assert m.omega / (2 * math.pi) == pytest.approx(0.9, rel=0.02) and m.acquire_s is None
-    with pytest.raises(ValueError, match="needs measurements"):
-        frequency_policy(base, "auto", log=quiet)
+def test_run_warnings_name_what_went_wrong():
+    from types import SimpleNamespace
 
+    from app.pipeline import run_warnings
 
-def test_params_file_is_read_and_checked(tmp_path):
-    (tmp_path / "p.json").write_text('{"params": {"M": 1, "N": 1, "mu": 300.0}, "log_likelihood": -5.0}')
-    assert read_params(tmp_path / "p.json") == ModelParams(M=1, N=1, mu=300.0)
-    (tmp_path / "q.json").write_text('{"M": 2, "tension": 1}')
-    with pytest.raises(ValueError, match=r"q.json: unknown model parameters \['tension'\]"):
-        read_params(tmp_path / "q.json")
-    (tmp_path / "r.json").write_text('{"mu": NaN}')
-    with pytest.raises(ValueError, match="r.json: mu must be"):
-        read_params(tmp_path / "r.json")
-    (tmp_path / "s.json").write_text('{not json')
-    with pytest.raises(ValueError, match="s.json: not valid JSON"):
-        read_params(tmp_path / "s.json")
-    with pytest.raises(ValueError, match="no such parameters file"):
-        read_params(tmp_path / "absent.json")
+    F, M = 40, 3
+    measured = np.tile(np.linspace(-1, 1, F)[:, None], (1, M))
+    ok = SimpleNamespace(is_measurement=np.array([True, True, False]), measured_mm=measured,
+                         used=np.ones((F, M), bool), posterior_mm=measured.copy(), nis=np.full(F, 2.0))
+    assert run_warnings(ok) == []
+    gated = SimpleNamespace(**{**vars(ok), "used": np.zeros((F, M), bool)})
+    assert "0 of 80 offered measurements" in run_warnings(gated)[0]
+    runaway = SimpleNamespace(**{**vars(ok), "posterior_mm": 1e6 * measured})
+    assert any("diverged" in w for w in run_warnings(runaway))
+    inconsistent = SimpleNamespace(**{**vars(ok), "nis": np.full(F, 2 * 400.0)})
+    assert any("20 times larger" in w for w in run_warnings(inconsistent))
 
 
 def test_geometry_with_and_without_a_frame_in_the_file():
@@ -95,7 +78,7 @@ def test_results_report_the_plane_the_markers_rest_on_when_the_rim_is_found_off(
 
     from formats import MembraneFrame
 
-    from ..estimator.test_estimator import _fem_markers
+    from ...estimator.test_estimator import _fem_markers
 
     scene, t, pos, u_true = _fem_markers()
     fr = scene.frame

@@ -9,10 +9,23 @@ import numpy as np
 import pytest
 
 from app.cli import build_parser, run_options
-from app.pipeline import (DEFAULT_ACQUIRE_S, DEFAULT_HORIZONS_S, DEFAULT_SKIP_S, InputFacts, RunOptions,
-                          model_from_options, resolve_plan, scored_horizons_s)
+from app.pipeline import (
+    DEFAULT_ACQUIRE_S,
+    DEFAULT_HORIZONS_S,
+    DEFAULT_SKIP_S,
+    InputFacts,
+    RunOptions,
+    frequency_policy,
+    marker_geometry,
+    model_from_options,
+    read_params,
+    resolve_plan,
+    scored_horizons_s,
+)
 from app.sweep import setting_options
 from estimator import PAPER_N_MEASUREMENT, PRESETS, ModelParams
+
+from ...conftest import synthetic_tracks
 
 QUIET = lambda *a: None  # noqa: E731
 T = np.arange(0, 10, 1 / 72)
@@ -115,3 +128,38 @@ def test_the_presets_are_the_estimators():
     for name in PRESETS:
         args = argparse.Namespace(**vars(build_parser().parse_args(["run", "x", "--out", "y", "--preset", name])))
         assert model_from_options(run_options(args)).replace(frequency="fixed") == ModelParams(**PRESETS[name])
+
+
+def test_excitation_frequency_policy():
+    quiet = lambda *a: None  # noqa: E731
+    base = ModelParams(frequency="track")
+    m = frequency_policy(base, 1.5, hint_hz=0.7, acquire_s=6.0, log=quiet)     # the option wins: a start, no search
+    assert m.omega == pytest.approx(2 * math.pi * 1.5) and m.acquire_s is None
+    m = frequency_policy(base, None, hint_hz=0.7, acquire_s=6.0, log=quiet)    # else found, from the hint
+    assert m.omega == pytest.approx(2 * math.pi * 0.7) and m.acquire_s == 6.0
+    m = frequency_policy(base, None, acquire_s=None, log=quiet)                 # nothing: the model as it is
+    assert m == base
+    fitted = base.replace(omega=9.0)
+    assert frequency_policy(fitted, None, hint_hz=0.7, acquire_s=6.0, from_file=True, log=quiet) == fitted
+    tracks, _, _, _ = synthetic_tracks()
+    geo = marker_geometry(tracks)
+    m = frequency_policy(base, "auto", t=tracks.t, measured=geo.measured_mm, log=quiet)
+    assert m.omega / (2 * math.pi) == pytest.approx(0.9, rel=0.02) and m.acquire_s is None
+    with pytest.raises(ValueError, match="needs measurements"):
+        frequency_policy(base, "auto", log=quiet)
+
+
+def test_params_file_is_read_and_checked(tmp_path):
+    (tmp_path / "p.json").write_text('{"params": {"M": 1, "N": 1, "mu": 300.0}, "log_likelihood": -5.0}')
+    assert read_params(tmp_path / "p.json") == ModelParams(M=1, N=1, mu=300.0)
+    (tmp_path / "q.json").write_text('{"M": 2, "tension": 1}')
+    with pytest.raises(ValueError, match=r"q.json: unknown model parameters \['tension'\]"):
+        read_params(tmp_path / "q.json")
+    (tmp_path / "r.json").write_text('{"mu": NaN}')
+    with pytest.raises(ValueError, match="r.json: mu must be"):
+        read_params(tmp_path / "r.json")
+    (tmp_path / "s.json").write_text('{not json')
+    with pytest.raises(ValueError, match="s.json: not valid JSON"):
+        read_params(tmp_path / "s.json")
+    with pytest.raises(ValueError, match="no such parameters file"):
+        read_params(tmp_path / "absent.json")

@@ -1,0 +1,75 @@
+"""``membrane app`` and ``membrane export`` (app/cli/serve.py): a bad port, host or busy port refused at
+once, a session without truth, the export's files and its refusals."""
+
+import numpy as np
+import pytest
+
+from app.cli import main
+
+
+def _copy_without(src, dst, *names):
+    import shutil
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(*names))
+    return dst
+
+
+def test_app_session_without_truth(short_recording, tmp_path):
+    from app.session import Selection, Session
+
+    rec = _copy_without(short_recording, tmp_path / "notruth", "truth.npz")
+    s = Session(rec, selection=Selection(n_measurement=24), log=lambda *a: None)
+    assert s.truth_deflection is None and s.current.metrics.reference == "measured"
+    v = s.frame_view(10)
+    assert v.truth is None and np.isfinite(v.mesh_mean).all()
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["app", "--port", "70000"], "a port is 1..65535"),
+    (["app", "--port", "-1"], "a port is 1..65535"),
+    (["app", "--port", "http"], "expected a port number"),
+])
+def test_app_refuses_a_bad_port_at_once(argv, match, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2 and match in capsys.readouterr().err
+
+
+def test_app_refuses_a_bad_host_or_a_busy_port_before_tracking(capsys):
+    import socket
+
+    assert main(["app", "--host", "999.1.1.1"]) == 2
+    assert "not an address of this machine" in capsys.readouterr().err
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert main(["app", "--port", str(port)]) == 2
+        assert "another program serves on that port" in capsys.readouterr().err
+    # an address that is not this machine's: said so, not blamed on a port
+    assert main(["app", "--host", "8.8.8.8"]) == 2
+    err = capsys.readouterr().err
+    assert "not an address of this machine" in err and "port" not in err.split(":")[-1]
+
+
+def test_export_writes_a_scene_file_and_an_offline_page_and_refuses_bad_input(short_recording, tmp_path, capsys):
+    import base64
+    import re
+
+    for argv, match in (
+        (["--out", str(short_recording / "exports")], "lies inside the input"),
+        (["--out", str(tmp_path / "e"), "--every", "0"], "--every must be >= 1"),
+        (["--out", str(tmp_path / "e"), "--exaggerate", "0.5"], "--exaggerate must be in"),
+        (["--out", str(tmp_path / "e"), "--color-by", "curvature"], "--color-by must be one of"),
+    ):
+        assert main(["export", str(short_recording), *argv]) == 2
+        assert match in capsys.readouterr().err
+    assert not (short_recording / "exports").exists()
+    out = tmp_path / "export"
+    assert main(["export", str(short_recording), "--out", str(out), "--every", "10"]) == 0
+    data = (out / "membrane.viser").read_bytes()
+    html = (out / "index.html").read_text()
+    # the page embeds exactly the scene file, for viser's client to play from disk
+    embedded = re.search(r'__VISER_EMBED_DATA__="([A-Za-z0-9+/=]+)"', html).group(1)
+    assert base64.b64decode(embedded) == data and len(data) > 10_000
+    assert "frames" in capsys.readouterr().out

@@ -1,0 +1,71 @@
+"""A sweep's tasks and cached rows (app/sweep/tasks.py): a killed worker costs nothing twice, a resume
+recomputes only what is missing, a bad input fails alone and a damaged cached row runs again."""
+
+import json
+import os
+import signal
+import threading
+import time
+
+from app.sweep import read_spec, run_sweep, sweep_tasks
+
+from ..._cli_data import write_synthetic_tracks
+from .sweep_data import _completions, _inputs
+
+
+def test_a_killed_worker_costs_nothing_twice(tmp_path, client):
+    spec = _inputs(tmp_path, F=1500)
+    out = tmp_path / "out"
+    result = {}
+    th = threading.Thread(target=lambda: result.update(rows=run_sweep(spec, out, client=client, log=lambda *a: None)))
+    th.start()
+    t0 = time.time()
+    while len(_completions(out)) < 2 and time.time() - t0 < 120:
+        time.sleep(0.05)
+    pids = client.run(os.getpid)
+    victim = next(iter(pids.values()))
+    os.kill(victim, signal.SIGKILL)                                   # a worker dies mid-sweep
+    th.join(timeout=600)
+    rows = result["rows"]
+    keys = [t["key"] for t in sweep_tasks(spec)]
+    assert sorted(r["key"] for r in rows) == sorted(keys)             # every task, no duplicates
+    done = _completions(out)
+    assert sorted(done) == sorted(keys)                               # each completed exactly once
+    client.wait_for_workers(2, timeout=60)
+
+
+def test_resume_recomputes_only_what_is_missing(tmp_path, client):
+    spec = _inputs(tmp_path)
+    out = tmp_path / "out"
+    run_sweep(spec, out, client=client, log=lambda *a: None)
+    assert len(_completions(out)) == 12
+    cached = sorted((out / "cache").glob("*.json"))
+    gone = cached[::2]
+    for f in gone:
+        f.unlink()
+    rows = run_sweep(spec, out, client=client, log=lambda *a: None)
+    done = _completions(out)
+    assert len(done) == 12 + len(gone)                                 # only the deleted half ran again
+    assert sorted(done[12:]) == sorted(f.stem for f in gone)
+    assert len(rows) == 12 and len({r["key"] for r in rows}) == 12
+
+
+def test_a_bad_input_fails_alone_and_a_damaged_cache_row_runs_again(tmp_path, client):
+    import numpy as np
+
+    write_synthetic_tracks(tmp_path / "a.npz", F=300, n=20)
+    np.savez(tmp_path / "b.npz")                                     # an empty archive among the inputs
+    (tmp_path / "spec.toml").write_text('inputs = ["*.npz"]\nn_measurement = 12\nskip_s = 1.0\n[grid]\nM = [1]\nN = [0]\n')
+    spec = read_spec(tmp_path / "spec.toml")
+    logs = []
+    rows = run_sweep(spec, tmp_path / "out", client=client, log=logs.append)
+    by = {r["input"]: r for r in rows}
+    assert "'t' missing" in by["b.npz"]["error"]
+    assert "error" not in by["a.npz"] and by["a.npz"]["measurement_mean_0.05"] is not None
+    assert any("failed" in m for m in logs)
+    row_file = tmp_path / "out" / "cache" / f"{by['a.npz']['key']}.json"
+    row_file.write_text("{not json")
+    logs.clear()
+    rows = run_sweep(spec, tmp_path / "out", client=client, log=logs.append)
+    assert any("unreadable" in m and str(row_file) in m for m in logs)
+    assert json.loads(row_file.read_text())["measurement_mean_0.05"] == by["a.npz"]["measurement_mean_0.05"]

@@ -1,0 +1,41 @@
+"""The compiled RTS backward pass (estimator/kernel_rts.py) equals the numpy smoother."""
+
+import numpy as np
+import pytest
+
+from estimator.simulate import sample_model
+from estimator.smoother import smooth
+
+from .test_smoother import _config
+
+
+@pytest.mark.parametrize("case", ["fixed", "tracked", "acquired", "paused"])
+def test_compiled_smoother_equals_the_numpy_smoother(case):
+    """The compiled forward run keeps the smoother's quantities and the compiled backward pass
+    gives the numpy smoother's numbers (frame by frame filter, scipy solves) to 1e-9: at fixed
+    frequency, with a tracked frequency that leaves its bin (rebins), with an acquisition of the
+    fundamental (a new segment) and across a pause longer than max_gap_s (a new segment)."""
+    from estimator.kernel import HAVE_NUMBA
+
+    if not HAVE_NUMBA:
+        pytest.fail("numba is a dependency of the project (pyproject.toml)")
+    kw = dict(frequency="track", sigma_omega=0.3) if case in ("tracked", "acquired") else {}
+    cfg = _config(n=12, sigma_theta=0.3, **kw)
+    t = np.arange(500) / 72
+    if case == "paused":
+        t[250:] += 8.0                                   # beyond the default max_gap_s of 5 s
+    measured, _ = sample_model(cfg, t, rng=4, missing=0.4)
+    if case == "tracked":
+        cfg = cfg.replace(omega=cfg.omega * 1.03)        # starts 3 % off: the tracked deviation leaves its bin
+    if case == "acquired":
+        cfg = cfg.replace(omega=cfg.omega * 1.05, acquire_s=3.0)
+    a = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numba")
+    b = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numpy")
+    assert a.segments == b.segments
+    if case in ("acquired", "paused"):
+        assert len(a.segments) == 2
+    scale = np.abs(b.states).max(axis=0) + 1e-300
+    np.testing.assert_allclose(a.states / scale, b.states / scale, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(a.mean_mm, b.mean_mm, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(a.std_mm, b.std_mm, atol=1e-9, rtol=1e-9)
+    np.testing.assert_allclose(a.alpha_cov, b.alpha_cov, atol=1e-9, rtol=1e-9)
