@@ -91,7 +91,7 @@ def run_load(app, port: int, *, clients: int = 20, seconds: float = 60.0, rate_h
     proto = [f"viser-v{viser.__version__}"]
     from .viewer.patches import widget_id
 
-    frame_id, n_id, sv_id = widget_id(app.g_frame), widget_id(app.g_N), widget_id(app.g_sv)
+    frame_id, n_id, sv_id = widget_id(app.g_frame), widget_id(app.g_N), widget_id(app.g_sigma_v_mm)
     n_frames = app.s.n_frames
     camera = {"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 0.5], "fov": 1.0,
               "near": 0.01, "far": 100.0, "image_height": 800, "image_width": 1200, "look_at": [0.0, 0.0, 0.0],

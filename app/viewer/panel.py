@@ -53,13 +53,13 @@ class PanelMixin:
                 b2 = gui.add_button("Next frame")
             self.g_time = gui.add_markdown("")
         with gui.add_folder("Occlusions", expand_by_default=False):
-            self.g_occ_marker = gui.add_checkbox("Only the plotted marker", initial_value=False)
-            self.g_prev_occ = gui.add_button("Previous occlusion")
-            self.g_next_occ = gui.add_button("Next occlusion")
-            self.g_occ_status = gui.add_markdown("")
-            self.g_occ_stats = gui.add_markdown(self._occlusion_md())
-        self.g_prev_occ.on_click(reported(self, lambda _: self._step_occlusion(-1)))
-        self.g_next_occ.on_click(reported(self, lambda _: self._step_occlusion(1)))
+            self.g_occlusion_marker = gui.add_checkbox("Only the plotted marker", initial_value=False)
+            self.g_previous_occlusion = gui.add_button("Previous occlusion")
+            self.g_next_occlusion = gui.add_button("Next occlusion")
+            self.g_occlusion_status = gui.add_markdown("")
+            self.g_occlusion_stats = gui.add_markdown(self._occlusion_md())
+        self.g_previous_occlusion.on_click(reported(self, lambda _: self._step_occlusion(-1)))
+        self.g_next_occlusion.on_click(reported(self, lambda _: self._step_occlusion(1)))
         b1.on_click(reported(self, lambda _: self.show(self.frame - 1)))
         b2.on_click(reported(self, lambda _: self.show(self.frame + 1)))
         self.g_frame.on_update(reported(
@@ -70,17 +70,18 @@ class PanelMixin:
             self.g_M = gui.add_number("M (radial modes)", initial_value=p.M, min=1, max=12, step=1)
             self.g_N = gui.add_number("N (angular order)", initial_value=p.N, min=0, max=12, step=1)
             self.g_mu = gui.add_slider("mu", min=50.0, max=5000.0, step=10.0, initial_value=p.mu)
-            self.g_d = gui.add_slider("d", min=0.0, max=2.0, step=0.01, initial_value=p.d)
+            self.g_damping = gui.add_slider("d", min=0.0, max=2.0, step=0.01, initial_value=p.d)
             self.g_rho = gui.add_slider("rho", min=0.01, max=0.5, step=0.01, initial_value=p.rho)
-            self.g_omega = gui.add_slider("omega (Hz)", min=0.2, max=3.0, step=0.001,
+            self.g_omega_hz = gui.add_slider("omega (Hz)", min=0.2, max=3.0, step=0.001,
                                           initial_value=float(np.clip(rad_s_to_hz(p.omega), 0.2, 3.0)))
-            self.g_ntp = gui.add_number("N_TP (harmonics)", initial_value=p.n_tp, min=0, max=15, step=1)
-            self.g_nte = gui.add_number("N_TE (excitation shapes)", initial_value=p.n_te, min=1, max=10, step=1)
-            self.g_sw = gui.add_number("sigma_w", initial_value=p.sigma_w, min=0.0, max=1e6, step=0.1)
-            self.g_sv = gui.add_number("sigma_v (mm)", initial_value=p.sigma_v_mm, min=0.001, max=100.0, step=0.05)
-            self.g_st = gui.add_number("sigma_theta", initial_value=p.sigma_theta, min=0.0, max=1e6, step=0.1)
+            self.g_n_tp = gui.add_number("N_TP (harmonics)", initial_value=p.n_tp, min=0, max=15, step=1)
+            self.g_n_te = gui.add_number("N_TE (excitation shapes)", initial_value=p.n_te, min=1, max=10, step=1)
+            self.g_sigma_w = gui.add_number("sigma_w", initial_value=p.sigma_w, min=0.0, max=1e6, step=0.1)
+            self.g_sigma_v_mm = gui.add_number("sigma_v (mm)", initial_value=p.sigma_v_mm, min=0.001, max=100.0,
+                                               step=0.05)
+            self.g_sigma_theta = gui.add_number("sigma_theta", initial_value=p.sigma_theta, min=0.0, max=1e6, step=0.1)
             self.g_method = gui.add_dropdown("Excitation method", options=METHODS, initial_value=p.method)
-            self.g_nmeas = gui.add_number("Measurement points", initial_value=sel.n_measurement, min=1,
+            self.g_n_measurement = gui.add_number("Measurement points", initial_value=sel.n_measurement, min=1,
                                           max=s.n_markers, step=1)
             self.g_seed = gui.add_number("Selection seed", initial_value=sel.seed, min=0, max=2**31 - 1, step=1)
             self.g_progress = gui.add_progress_bar(100.0, animated=False)
@@ -107,8 +108,9 @@ class PanelMixin:
         self.g_fit.on_click(reported(self, self._on_fit))
         self.g_undo.on_click(reported(self, self._on_undo))
         self.g_apply_fit.on_click(reported(self, self._on_apply_fit))
-        for h in (self.g_M, self.g_N, self.g_mu, self.g_d, self.g_rho, self.g_omega, self.g_ntp, self.g_nte, self.g_sw,
-                  self.g_sv, self.g_st, self.g_method, self.g_nmeas, self.g_seed):
+        for h in (self.g_M, self.g_N, self.g_mu, self.g_damping, self.g_rho, self.g_omega_hz, self.g_n_tp, self.g_n_te,
+                  self.g_sigma_w, self.g_sigma_v_mm, self.g_sigma_theta, self.g_method, self.g_n_measurement,
+                  self.g_seed):
             h.on_update(reported(self, self._on_model_change))
         with gui.add_folder("View"):
             with gui.add_folder("Camera", expand_by_default=False):
@@ -138,7 +140,7 @@ class PanelMixin:
                                         hint="B's predictions stay in the scene (purple), the plot and the metrics "
                                              "while you change the model (A)")
             self.g_unpin = gui.add_button("Clear B", disabled=True)
-            self.g_ab = gui.add_markdown("")
+            self.g_ab_status = gui.add_markdown("")
         self.g_pin.on_click(reported(self, lambda _: self._pin_b(True)))
         self.g_unpin.on_click(reported(self, lambda _: self._pin_b(False)))
         with gui.add_folder("Export", expand_by_default=False):
@@ -167,19 +169,19 @@ class PanelMixin:
                                                       "sideways too, the membrane model's only along the normal")
             self.g_coordinate.on_update(reported(self, self._on_coordinate))
             data = self._plot_data()
-            self.g_plot = gui.add_uplot(data, self._plot_series(), title="deflection [mm]", aspect=1.6,
+            self.g_deflection_plot = gui.add_uplot(data, self._plot_series(), title="deflection [mm]", aspect=1.6,
                                         scales=plot_scales(data, BAND), bands=(uplot.Band(series=BAND,
                                                                                 fill="rgba(0,0,255,0.12)"),))
             data = self._err_data()
-            self.g_err = gui.add_uplot(data, (uplot.Series(label="t [s]"),
+            self.g_error_plot = gui.add_uplot(data, (uplot.Series(label="t [s]"),
                                               uplot.Series(label="|prior - reference|", stroke="red", width=1)),
                                        title="error [mm]", aspect=2.2, scales=plot_scales(data))
             data = self._freq_data()
-            self.g_freq = gui.add_uplot(data, self._freq_series(), title="excitation frequency [Hz]",
+            self.g_frequency_plot = gui.add_uplot(data, self._freq_series(), title="excitation frequency [Hz]",
                                         aspect=2.2, scales=plot_scales(data, BAND), bands=(uplot.Band(series=BAND,
                                                                                             fill="rgba(128,0,128,0.15)"),))
             data = self._nis_data()
-            self.g_nis = gui.add_uplot(data, (
+            self.g_nis_plot = gui.add_uplot(data, (
                 uplot.Series(label="t [s]"), uplot.Series(label="NIS / m", stroke="black", width=1),
                 uplot.Series(label="chi2 2.5 %", stroke="rgba(0,128,0,0.4)", width=1),
                 uplot.Series(label="chi2 97.5 %", stroke="rgba(0,128,0,0.4)", width=1)),
@@ -201,13 +203,14 @@ class PanelMixin:
             return float(v)
 
         model = self.s.model.with_method(str(self.g_method.value)).replace(
-            M=as_int(self.g_M, "M"), N=as_int(self.g_N, "N"), mu=as_float(self.g_mu, "mu"), d=as_float(self.g_d, "d"),
-            rho=as_float(self.g_rho, "rho"), omega=hz_to_rad_s(as_float(self.g_omega, "omega")),
-            n_tp=as_int(self.g_ntp, "N_TP"), n_te=as_int(self.g_nte, "N_TE"), sigma_w=as_float(self.g_sw, "sigma_w"),
-            sigma_v_mm=as_float(self.g_sv, "sigma_v"), sigma_theta=as_float(self.g_st, "sigma_theta"))
+            M=as_int(self.g_M, "M"), N=as_int(self.g_N, "N"), mu=as_float(self.g_mu, "mu"),
+            d=as_float(self.g_damping, "d"), rho=as_float(self.g_rho, "rho"),
+            omega=hz_to_rad_s(as_float(self.g_omega_hz, "omega")), n_tp=as_int(self.g_n_tp, "N_TP"),
+            n_te=as_int(self.g_n_te, "N_TE"), sigma_w=as_float(self.g_sigma_w, "sigma_w"),
+            sigma_v_mm=as_float(self.g_sigma_v_mm, "sigma_v"), sigma_theta=as_float(self.g_sigma_theta, "sigma_theta"))
         if abs(model.omega - self.s.model.omega) > 1e-9 * model.omega:
             model = model.replace(acquire_s=None)          # a frequency set by hand is not searched for again
-        return model, Selection(as_int(self.g_nmeas, "measurement points"), as_int(self.g_seed, "seed"))
+        return model, Selection(as_int(self.g_n_measurement, "measurement points"), as_int(self.g_seed, "seed"))
 
     def _on_fit(self, event) -> None:
         self._fitting = True           # before the fit starts: its results may arrive at once
@@ -293,10 +296,10 @@ class PanelMixin:
         self.g_unpin.disabled = not on
         if on:
             p = self.b_model.model
-            self.g_ab.content = (f"B: M={p.M}, N={p.N}, mu={p.mu:g}, d={p.d:g}, sigma_v={p.sigma_v_mm:g} mm; change "
-                                 "the model to compare it (A) with B")
+            self.g_ab_status.content = (f"B: M={p.M}, N={p.N}, mu={p.mu:g}, d={p.d:g}, sigma_v={p.sigma_v_mm:g} mm; "
+                                        "change the model to compare it (A) with B")
         else:
-            self.g_ab.content = ""
+            self.g_ab_status.content = ""
         self.g_metrics.content = self._metrics_md()
         self._refresh_plots()
         self.show(self.frame)
@@ -323,11 +326,13 @@ class PanelMixin:
         p, sel = self.s.model, self.s.selection
         self._syncing = True
         try:
-            for h, v in ((self.g_M, p.M), (self.g_N, p.N), (self.g_ntp, p.n_tp), (self.g_nte, p.n_te),
-                         (self.g_sw, p.sigma_w), (self.g_sv, p.sigma_v_mm), (self.g_st, p.sigma_theta),
-                         (self.g_method, p.method), (self.g_nmeas, sel.n_measurement), (self.g_seed, sel.seed)):
+            for h, v in ((self.g_M, p.M), (self.g_N, p.N), (self.g_n_tp, p.n_tp), (self.g_n_te, p.n_te),
+                         (self.g_sigma_w, p.sigma_w), (self.g_sigma_v_mm, p.sigma_v_mm),
+                         (self.g_sigma_theta, p.sigma_theta),
+                         (self.g_method, p.method), (self.g_n_measurement, sel.n_measurement), (self.g_seed, sel.seed)):
                 h.value = v
-            for h, v in ((self.g_mu, p.mu), (self.g_d, p.d), (self.g_rho, p.rho), (self.g_omega, rad_s_to_hz(p.omega))):
+            for h, v in ((self.g_mu, p.mu), (self.g_damping, p.d), (self.g_rho, p.rho),
+                         (self.g_omega_hz, rad_s_to_hz(p.omega))):
                 h.value = float(np.clip(v, h.min, h.max))    # a slider shows its end when the value is beyond it
         finally:
             self._syncing = False
@@ -378,6 +383,6 @@ class PanelMixin:
         self.g_metrics.content = self._metrics_md()
         self.timeline.image = self._timeline_image()          # gate rejections and held-out markers change
         self._update_colorbar()
-        self.g_occ_stats.content = self._occlusion_md()
+        self.g_occlusion_stats.content = self._occlusion_md()
         self._refresh_plots()
         self.show(self.frame)

@@ -84,7 +84,7 @@ class PlotsMixin:
         if value not in COORDINATES:
             raise ValueError(f"coordinate must be one of {COORDINATES}, got {value!r}")
         self._coordinate = value
-        self.g_plot.title = ("deflection [mm]" if value == "deflection" else
+        self.g_deflection_plot.title = ("deflection [mm]" if value == "deflection" else
                              f"{value} [mm] (world; selected marker)")
         self._refresh_plots()
 
@@ -131,11 +131,11 @@ class PlotsMixin:
         return (d.t, np.abs(d.prior - ref))
 
     def _refresh_plots(self) -> None:
-        set_plot(self.g_plot, self._plot_data(), BAND)
-        set_plot(self.g_err, self._err_data())
-        set_plot(self.g_freq, self._freq_data(), BAND)
-        if hasattr(self, "g_nis"):
-            set_plot(self.g_nis, self._nis_data())
+        set_plot(self.g_deflection_plot, self._plot_data(), BAND)
+        set_plot(self.g_error_plot, self._err_data())
+        set_plot(self.g_frequency_plot, self._freq_data(), BAND)
+        if hasattr(self, "g_nis_plot"):
+            set_plot(self.g_nis_plot, self._nis_data())
         self._plot_frame = self.frame
 
     def _metrics_md(self) -> str:

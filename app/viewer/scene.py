@@ -286,6 +286,6 @@ class SceneMixin:
             self.render_frame(k)
             # the plot's "now" marker follows: at once when scrubbing, 4 times a second in playback
             now = time.perf_counter()
-            if hasattr(self, "g_plot") and (not self.playing or now - self._plot_t > 0.25):
+            if hasattr(self, "g_deflection_plot") and (not self.playing or now - self._plot_t > 0.25):
                 self._plot_t = now
-                self.g_plot.data = self._plot_data()
+                self.g_deflection_plot.data = self._plot_data()

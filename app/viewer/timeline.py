@@ -60,13 +60,13 @@ class TimelineMixin:
         self.show(k)
 
     def _step_occlusion(self, direction: int) -> None:
-        marker = self.selected_marker if bool(self.g_occ_marker.value) else None
+        marker = self.selected_marker if bool(self.g_occlusion_marker.value) else None
         k = self.s.next_occlusion(self.frame, direction, marker=marker)
         if k is None:
-            self.g_occ_status.content = "no further occlusion " + ("after" if direction > 0 else "before") + \
+            self.g_occlusion_status.content = "no further occlusion " + ("after" if direction > 0 else "before") + \
                 f" frame {self.frame}" + (f" for marker {marker}" if marker is not None else "")
             return
-        self.g_occ_status.content = f"occlusion at frame {k} (t = {self.s.t[k]:.3f} s)"
+        self.g_occlusion_status.content = f"occlusion at frame {k} (t = {self.s.t[k]:.3f} s)"
         self.show(k)
 
     def _occlusion_md(self) -> str:

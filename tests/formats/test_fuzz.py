@@ -220,3 +220,110 @@ def test_simulate_options_give_a_recording_or_a_clear_error(tmp_path_factory, op
 
         rec = Recording(out)
         assert rec.n_frames >= 2 and rec.truth is not None
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return "nan" if v != v else ("inf" if v == float("inf") else "-inf" if v == -float("inf") else repr(v))
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(v)
+
+
+_SPEC_KEYS = ["inputs", "horizons_s", "skip_s", "n_measurement", "seed", "task", "junk"]
+_SETTING_KEYS = ["M", "N", "mu", "sigma_w", "sigma_v_mm", "omega_hz", "method", "frequency", "fitted", "n", "n_tp",
+                 "frame_states", "bogus"]
+_scalars = st.one_of(st.integers(-3, 12), st.floats(allow_nan=True, allow_infinity=True, width=32),
+                     st.sampled_from(["*.npz", "augmented", "setpoint", "track", "run", "fit", "", "x"]), st.booleans())
+_tvalues = st.one_of(_scalars, st.lists(_scalars, max_size=3),
+                     st.dictionaries(st.sampled_from(["uniform", "log_uniform", "choice"]),
+                                     st.lists(_scalars, max_size=3), max_size=1))
+
+
+@FAST
+@given(top=st.dictionaries(st.sampled_from(_SPEC_KEYS), _tvalues, max_size=5),
+       grid=st.dictionaries(st.sampled_from(_SETTING_KEYS), _tvalues, max_size=3),
+       rnd=st.dictionaries(st.sampled_from(_SETTING_KEYS), _tvalues, max_size=3),
+       fit=st.dictionaries(st.sampled_from(["free", "train_until", "objective", "max_evaluations", "junk"]), _tvalues,
+                           max_size=2))
+def test_sweep_specs_are_read_or_refused_naming_the_file(tmp_path, top, grid, rnd, fit):
+    """Issue 25 on `membrane sweep`'s spec: any TOML document of its keys (values of any type, in
+    and out of range) is a checked SweepSpec or a ValueError naming the spec, before any task."""
+    from app.sweep import SweepSpec, read_spec
+
+    from .._cli_data import write_synthetic_tracks
+
+    write_synthetic_tracks(tmp_path / "a.npz", F=20, n=12) if not (tmp_path / "a.npz").exists() else None
+    text = "".join(f"{k} = {_toml_value(v)}\n" for k, v in top.items())
+    for name, table in (("grid", grid), ("random", rnd), ("fit", fit)):
+        if table:
+            text += f"[{name}]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in table.items())
+    path = tmp_path / "spec.toml"
+    path.write_text(text)
+    try:
+        spec = read_spec(path, max_tasks=200)
+    except ValueError as e:
+        assert "spec.toml" in str(e), e
+    else:
+        assert isinstance(spec, SweepSpec) and spec.inputs and spec.settings
+
+
+_DAMAGE = st.one_of(st.none(), _values, st.lists(_values, max_size=3), st.dictionaries(st.text(max_size=3), _values,
+                                                                                       max_size=2))
+
+
+@pytest.mark.slow
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(command=st.sampled_from(["track", "calibrate"]),
+       damage=st.dictionaries(st.sampled_from(_META_KEYS), _DAMAGE, min_size=1, max_size=2))
+def test_track_and_calibrate_on_a_damaged_recording_json(short_recording, tmp_path_factory, command, damage, capsys):
+    """Issue 25 on `membrane track` / `calibrate`: a copy of a recording whose recording.json has
+    keys replaced by values of any type: tracks (or a calibration), or a clear error (exit 2), never
+    a traceback; the copy's files are never changed by the command's failure."""
+    import shutil
+
+    rec = tmp_path_factory.mktemp("damaged") / "rec"
+    shutil.copytree(short_recording, rec)
+    meta = json.loads((rec / "recording.json").read_text())
+    meta.update(damage)
+    (rec / "recording.json").write_text(json.dumps(meta))
+    before = (rec / "recording.json").read_bytes()
+    out = tmp_path_factory.mktemp("out")
+    argv = (["track", str(rec), "--out", str(out / "t.npz")] if command == "track"
+            else ["calibrate", str(rec), "--out", str(out / "cal.yaml")])
+    _main_clearly(argv, capsys)
+    assert (rec / "recording.json").read_bytes() == before
+
+
+_EXPORT_OPTIONS = ["--every", "--seconds", "--images", "--color-by", "--exaggerate"]
+_EXPORT_VALUES = st.one_of(st.sampled_from(["nan", "inf", "-1", "0", "1", "3", "0.2", "1e308", "abc", "", "on", "off",
+                                            "std", "error", "deflection", "51", "50"]), st.integers(-2, 60).map(str))
+
+
+@pytest.mark.slow
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(opts=st.lists(st.tuples(st.sampled_from(_EXPORT_OPTIONS), _EXPORT_VALUES), max_size=3))
+def test_export_options_give_an_export_or_a_clear_error(short_recording, tmp_path_factory, opts, capsys):
+    """Issue 25 on `membrane export`: its options in and out of range give a playback (0.3 s of it)
+    or a clear error before the recording is tracked."""
+    given = dict(opts)
+    given.setdefault("--seconds", "0.3")
+    try:
+        if float(given["--seconds"]) > 0.3:
+            given["--seconds"] = "0.3"                  # a valid length: keep the export short
+    except ValueError:
+        pass
+    out = tmp_path_factory.mktemp("export") / "out"
+    argv = ["export", str(short_recording), "--out", str(out)]
+    for k, v in given.items():
+        argv += [k, v]
+    if _main_clearly(argv, capsys) == 0:
+        assert (out / "index.html").is_file() and (out / "membrane.viser").stat().st_size > 0

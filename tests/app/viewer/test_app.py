@@ -117,7 +117,7 @@ def test_app_in_chromium(app_server):
         # predicted positions), drawn, then back to the deflection
         app.g_coordinate.value = "z"
         m = app.selected_marker
-        _wait(lambda: np.allclose(app.g_plot.data[1], app.s.positions[:, m, 2], equal_nan=True),
+        _wait(lambda: np.allclose(app.g_deflection_plot.data[1], app.s.positions[:, m, 2], equal_nan=True),
               what="the plot in z")
         page.get_by_text("z [mm] (world", exact=False).first.wait_for(timeout=30000)
 
@@ -126,7 +126,7 @@ def test_app_in_chromium(app_server):
 
         _wait(z_prior_drawn, what=lambda: f"the prior's line in z: {page.evaluate(_PLOT_PIXELS_JS)}")
         app.g_coordinate.value = "deflection"
-        _wait(lambda: np.allclose(app.g_plot.data[1], app.s.measured[:, m], equal_nan=True),
+        _wait(lambda: np.allclose(app.g_deflection_plot.data[1], app.s.measured[:, m], equal_nan=True),
               what="the plot back in deflection")
         assert app.s.current.config.n_ef == 9
         assert app.s.current.metrics.held_out.mean != before
@@ -171,13 +171,13 @@ def test_app_in_chromium(app_server):
         assert np.hypot(*xy) < 5.0                     # the membrane's centre, within its deflection's parallax
         # the click handler sets the point, then sends its series to the plot: wait for the plot
         _wait(lambda: app.selected_point is not None and np.allclose(
-            app.g_plot.data[6], app.s.point_series(app.selected_point).mean, rtol=1e-7, atol=0),
+            app.g_deflection_plot.data[6], app.s.point_series(app.selected_point).mean, rtol=1e-7, atol=0),
             what="the selected point's deflection in the plot")
-        np.testing.assert_allclose(app.g_plot.data[6], app.s.point_series(app.selected_point).mean)
+        np.testing.assert_allclose(app.g_deflection_plot.data[6], app.s.point_series(app.selected_point).mean)
         # the plots' x axis is in seconds (not clock times), with a 2-sigma band and the frequency plot
-        for plot in (app.g_plot, app.g_err, app.g_freq):
+        for plot in (app.g_deflection_plot, app.g_error_plot, app.g_frequency_plot):
             assert plot.scales["x"]["time"] is False
-        assert app.g_plot.bands and np.isfinite(app.g_freq.data[1]).all()
+        assert app.g_deflection_plot.bands and np.isfinite(app.g_frequency_plot.data[1]).all()
         # the exaggeration control scales the membrane's deflection (the mesh's extent along the normal)
         def extent():
             fr = app.s.frame
@@ -261,10 +261,10 @@ def test_app_in_chromium(app_server):
         err_before, err_after = app.s.fit_comparison     # the default objective (held-out markers) helped
         assert err_after <= err_before and app.s.current.metrics.held_out.mean == err_after
         page.get_by_text("before,", exact=False).first.wait_for(timeout=30000)   # both shown in the panel
-        assert float(app.g_sv.value) == fitted["sigma_v_mm"]
+        assert float(app.g_sigma_v_mm.value) == fitted["sigma_v_mm"]
         page.get_by_text("Undo fit", exact=True).first.click()
         _wait(lambda: app.s.model == before_fit and not app.s.busy, timeout=120, what="the previous model back")
-        _wait(lambda: float(app.g_sv.value) == before_fit.sigma_v_mm, timeout=60, what="the widgets back")
+        _wait(lambda: float(app.g_sigma_v_mm.value) == before_fit.sigma_v_mm, timeout=60, what="the widgets back")
         # A/B: pin the current model (N = 1) as B, change A to N = 2: both are shown, with B's metrics
         page.get_by_text("Compare (A/B)", exact=True).first.click()
         page.get_by_text("Pin the current model as B", exact=True).first.click()
@@ -276,7 +276,8 @@ def test_app_in_chromium(app_server):
         _wait(lambda: app.s.model.N == 2 and not app.s.busy and app.s.current is not app.b_model,
               what="A re-run with N = 2")
         page.get_by_text("B (pinned)", exact=False).first.wait_for(timeout=30000)
-        _wait(lambda: np.allclose(app.g_plot.data[9], b_run.prior_mm[:, app.selected_marker], equal_nan=True),
+        _wait(lambda: np.allclose(app.g_deflection_plot.data[9], b_run.prior_mm[:, app.selected_marker],
+                                  equal_nan=True),
               what="B's prediction in the plot")
         assert app.b_model.model.N == 1 and app.pc["b_predicted"].points.shape[0] == app.s.n_markers
         assert not np.allclose(app.s.current.run.prior_mm, b_run.prior_mm)
