@@ -5,7 +5,8 @@ One home for what every layer reads and writes: the membrane frame and its conve
 and a recording directory's own files (:mod:`formats.recording`: ``recording.json``,
 timestamps, ``truth.npz``). Readers refuse what breaks the spec with a
 :class:`FormatError` naming the file and the key; writers are atomic (:mod:`formats.npz`).
-numpy only: the frames and ``calibration.yaml`` need OpenCV and are read by :mod:`vision`.
+numpy only, except :mod:`formats.calibration` (the stereo calibration and ``calibration.yaml``,
+read and written by OpenCV's ``cv2.FileStorage``), which is imported by name, not with the package.
 """
 
 from .frame import DEFAULT_RADIUS_MARGIN, MembraneFrame, fit_frame_to_points

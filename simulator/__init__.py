@@ -5,7 +5,7 @@ A package beside :mod:`vision`, not part of it: P1 finite-element physics
 :mod:`simulator.scene`), ray-cast rendering through OpenCV's camera model
 (:mod:`simulator.render`) and the recording writer (:mod:`simulator.simulate`); closed-form
 tracks files (:mod:`simulator.tracks`). It writes the
-recording format of :mod:`formats` and ``calibration.yaml`` through :mod:`vision.calibration`.
+recording format of :mod:`formats` and ``calibration.yaml`` through :mod:`formats.calibration`.
 The package's names are imported on first use.
 """
 

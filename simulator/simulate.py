@@ -22,7 +22,7 @@ import numpy as np
 
 from formats import MembraneFrame, write_npz_atomic, write_text_atomic
 from formats.progress import Progress
-from vision.calibration import StereoCalibration, save_calibration
+from formats.calibration import StereoCalibration, save_calibration
 
 from .physics import MembraneFem, disk_fem_mesh
 from .render import MembraneScene, board_pose, finish_image, pixel_rays, ray_hits_rods, render_chessboard

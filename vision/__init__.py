@@ -13,8 +13,7 @@ from formats.lazy import lazy_names
 #: Where each public name lives; imported on first use, so that ``import vision.recording`` (a
 #: tracks run, the app's start) does not load the tracker, the rim's optimiser and scipy.optimize.
 _WHERE = {
-    "CalibrationReport": "calibrate", "calibrate_stereo": "calibrate", "CalibrationError": "calibration",
-    "StereoCalibration": "calibration", "load_calibration": "calibration", "save_calibration": "calibration",
+    "CalibrationReport": "calibrate", "calibrate_stereo": "calibrate",
     "Detections": "markers", "MarkerParams": "markers", "detect_markers": "markers",
     "measure_in_windows": "markers", "Recording": "recording", "find_rim": "rim", "match_stereo": "stereo",
     "sampson_distance": "stereo", "triangulate": "stereo", "undistort": "stereo", "FrameTracks": "tracking",
@@ -24,8 +23,7 @@ _WHERE = {
 __getattr__, __dir__ = lazy_names(__name__, _WHERE)
 
 __all__ = [
-    "CalibrationError", "CalibrationReport", "Detections", "FrameTracks", "MarkerMap", "MarkerParams", "Recording",
-    "StereoCalibration", "StereoTracker", "TrackerParams", "calibrate_stereo", "detect_markers", "find_rim",
-    "initialise", "load_calibration", "match_stereo", "measure_in_windows", "sampson_distance", "save_calibration",
-    "track_recording", "triangulate", "undistort",
+    "CalibrationReport", "Detections", "FrameTracks", "MarkerMap", "MarkerParams", "Recording",
+    "StereoTracker", "TrackerParams", "calibrate_stereo", "detect_markers", "find_rim",
+    "initialise", "match_stereo", "measure_in_windows", "sampson_distance", "track_recording", "triangulate", "undistort",
 ]

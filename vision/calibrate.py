@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .calibration import StereoCalibration
+from formats.calibration import StereoCalibration
 
 __all__ = ["find_board", "board_points", "calibrate_stereo", "CalibrationReport"]
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from formats import RecordingError, RecordingMeta, Truth, load_truth, read_recording_meta, read_timestamps
 
-from .calibration import CalibrationError, StereoCalibration, load_calibration
+from formats.calibration import CalibrationError, StereoCalibration, load_calibration
 
 __all__ = ["Recording"]
 

@@ -16,7 +16,7 @@ from scipy.optimize import linear_sum_assignment
 
 from formats import MembraneFrame
 
-from .calibration import StereoCalibration
+from formats.calibration import StereoCalibration
 
 __all__ = ["undistort", "sampson_distance", "triangulate", "match_stereo"]
 

@@ -30,7 +30,7 @@ from scipy.special import chdtri
 
 from formats import MembraneFrame
 
-from .calibration import StereoCalibration
+from formats.calibration import StereoCalibration
 from .markers import MarkerParams, background, detect_markers, measure_in_windows, print_style
 from .surround import cut_fraction, surround_arc
 from .stereo import match_stereo, sampson_distance, triangulate, undistort

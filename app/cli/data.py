@@ -30,7 +30,7 @@ def cmd_calibrate(args) -> int:
     from pathlib import Path
 
     from vision.calibrate import calibrate_stereo
-    from vision.calibration import save_calibration
+    from formats.calibration import save_calibration
     from vision.recording import Recording
 
     # the recording's own calibration file is not read: calibrate replaces it (even a broken one, with --force)
@@ -55,7 +55,7 @@ def cmd_calibrate(args) -> int:
     ref = None
     if (rec.path / rec.meta.calibration).is_file():
         try:
-            from vision.calibration import load_calibration
+            from formats.calibration import load_calibration
 
             ref = load_calibration(rec.path / rec.meta.calibration)
         except ValueError as e:

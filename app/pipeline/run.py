@@ -72,7 +72,7 @@ class RunResult:
         ``extra``, as ``membrane track`` writes them).
     frame_tracks : list of vision.FrameTracks or None
         Recordings only: per frame, the measured and predicted image positions and windows.
-    calibration : vision.StereoCalibration or None
+    calibration : formats.calibration.StereoCalibration or None
         Recordings only.
     markers : vision.MarkerMap or None
         Recordings only: the tracked markers' rest positions.

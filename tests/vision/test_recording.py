@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.calibration import StereoCalibration, save_calibration
+from formats.calibration import StereoCalibration, save_calibration
 from formats import RecordingError
 from vision.recording import Recording
 

@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 
-from vision.calibration import StereoCalibration
+from formats.calibration import StereoCalibration
 from vision.stereo import sampson_distance, triangulate, undistort
 
 

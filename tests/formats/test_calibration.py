@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.calibration import CalibrationError, StereoCalibration, load_calibration, save_calibration
+from formats.calibration import CalibrationError, StereoCalibration, load_calibration, save_calibration
 
 
 def _calibration(size=(64, 48)):
