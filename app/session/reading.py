@@ -31,14 +31,8 @@ class ReadingMixin:
         ev = evaluate(results, truth, horizons=(float(run.horizons_s[0]),), skip_s=skip, baselines=False, methods=())
         rows, held = ev.rows, ~is_meas
         d100 = error_stats(run.ahead_mm[0], ev.reference_mm, held, rows)
-        h3d = None
-        if truth is not None:
-            from vision.accuracy import match_markers_to_truth
-
-            ids = match_markers_to_truth(self.frame, self.xy, truth)
-            pred = self.frame.to_world(np.broadcast_to(self.xy, run.prior_mm.shape + (2,)), run.prior_mm)
-            dist = np.linalg.norm(pred - truth.position_mm[:, ids], axis=2)
-            h3d = error_stats(dist, np.zeros_like(dist), held, rows)
+        # the 3-D error is evaluate's too (app.evaluation.positions: the results' 3-D positions against the truth)
+        h3d = ev.positions["prior"]["held_out"] if truth is not None and ev.positions else None
         cov = ev.calibration["prior_held_out"].within_1sigma
         return PanelMetrics(reference=ev.reference, skip_s=float(skip), held_out=ev.paper_table["prior_held_out"],
                             measurement=ev.paper_table["prior_measurement"], held_out_100ms=d100,
