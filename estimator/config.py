@@ -205,6 +205,8 @@ class ModelParams:
         """Whether a step of ``dt_s`` seconds (a number or an array) is a pause: longer than
         ``max_gap_s``. The filter starts afresh after a pause and nothing is predicted across
         one; this is the one place the rule is written."""
+        if isinstance(dt_s, float):                      # the per-frame path: no array for a number
+            return dt_s > self.max_gap_s
         return np.asarray(dt_s) > self.max_gap_s
 
     @property

@@ -157,6 +157,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             self._Hc = np.ascontiguousarray(self.H)
             self._Hm = np.ascontiguousarray(self.H_markers)
             self._blocks: dict[int, tuple] = {}
+            self._last_blocks = None               # (dt, reference fundamentals, blocks) of the last call
             self._used = np.zeros(self.H.shape[0], bool)
             self._rejected = np.zeros(self.H.shape[0], bool)
             self._read = (np.empty(c.n_markers), np.empty(c.n_markers), kernel.Workspace(
@@ -280,11 +281,12 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             mask = np.asarray(mask)
             if mask.shape != (m,):
                 raise ValueError(f"mask must have shape ({m},), got {mask.shape}")
-            mask = mask.astype(bool)
+            if mask.dtype != bool:
+                mask = mask.astype(bool)
         nan = np.isnan(u)
         n_nan = int((nan & mask).sum())
         offered = mask & ~nan
-        if np.isinf(u[offered]).any():
+        if np.isinf(u).any() and np.isinf(u[offered]).any():     # the usual case costs one pass
             raise ValueError("u contains infinite values")
         x_prior, P_prior = self._prior(t)
         if self.backend == "numba":

@@ -37,6 +37,9 @@ class TransitionMixin:
         block structure. With tracked frequencies, ``C`` and ``D`` cover ``g = (z, d_omega)``
         (the frequency states are random walks; their columns of ``D`` are left zero here and
         filled per step by :meth:`fill_frequency_columns`) and ``Q`` adds their noise."""
+        last = self._last_blocks                        # the per-frame path: mostly the same step again
+        if last is not None and last[0] == dt and last[1] == (self.omega_ref[0], self.omega_ref[1]):
+            return last[2]
         key = (self.dynamics.key(dt), *self.dynamics.omega_key(self._omegas()))
         hit = self._blocks.get(key)
         if hit is None:
@@ -52,6 +55,7 @@ class TransitionMixin:
             if len(self._blocks) >= 256:
                 self._blocks.pop(next(iter(self._blocks)))
             self._blocks[key] = hit
+        self._last_blocks = (dt, (self.omega_ref[0], self.omega_ref[1]), hit)
         return hit
 
     def fill_frequency_columns(self, D: np.ndarray, dt: float, x: np.ndarray) -> None:
