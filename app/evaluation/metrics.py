@@ -29,7 +29,7 @@ from ..pipeline.plan import DEFAULT_SKIP_S, SCORED_HORIZONS_S, scored_horizons_s
 from .baselines import BASELINE_NAMES, baseline_predictions
 
 __all__ = ["ErrorStats", "HorizonScores", "Evaluation", "Coverage", "Consistency", "error_stats", "coverage",
-           "consistency", "scored_frames", "reference_deflection", "method_predictions", "evaluate", "DEFAULT_HORIZONS",
+           "consistency", "scored_frames", "reference_deflection", "marker_truth", "method_predictions", "evaluate", "DEFAULT_HORIZONS",
            "DEFAULT_SKIP_S", "ESTIMATOR_METHODS"]
 
 DEFAULT_HORIZONS = SCORED_HORIZONS_S  # and one frame period first (app.pipeline.scored_horizons_s)
@@ -163,19 +163,29 @@ def scored_frames(t: np.ndarray, skip_s: float = DEFAULT_SKIP_S) -> np.ndarray:
     return rows
 
 
+def marker_truth(frame, xy: np.ndarray, truth, *, tol_mm: float = 3.0):
+    """The truth at markers at membrane coordinates ``xy`` (n, 2) of ``frame``: each marker's truth
+    index (-1 where none lies within ``tol_mm``), true positions (F, n, 3) and true deflections
+    along ``frame``'s normal (F, n), NaN for the unmatched. The one place a truth is put beside
+    markers (the evaluation's deflections and 3-D positions, the app's session)."""
+    from vision.accuracy import match_markers_to_truth
+
+    ids = match_markers_to_truth(frame, xy, truth, tol_mm=tol_mm)
+    ok = ids >= 0
+    pos = np.full((truth.position_mm.shape[0], ids.size, 3), np.nan)
+    pos[:, ok] = truth.position_mm[:, ids[ok]]
+    u = np.full(pos.shape[:2], np.nan)
+    u[:, ok] = frame.to_membrane(pos[:, ok])[1]
+    return ids, pos, u
+
+
 def reference_deflection(results: Results, truth=None, *, tol_mm: float = 3.0) -> tuple[np.ndarray, str]:
     """The deflection to score against, (F, n_markers), and its name ('truth' or 'measured')."""
     if truth is None:
         return results.measured_mm, "measured"
-    from vision.accuracy import match_markers_to_truth
-
     if truth.t.shape != results.t.shape or not np.allclose(truth.t, results.t):
         raise ValueError("the truth's frame times differ from the results' (is it the same recording?)")
-    ids = match_markers_to_truth(results.frame, results.marker_xy_mm, truth, tol_mm=tol_mm)
-    ref = np.full(results.measured_mm.shape, np.nan)
-    ok = ids >= 0
-    ref[:, ok] = results.frame.to_membrane(truth.position_mm[:, ids[ok]])[1]
-    return ref, "truth"
+    return marker_truth(results.frame, results.marker_xy_mm, truth, tol_mm=tol_mm)[2], "truth"
 
 
 def _model_of(results: Results) -> ModelParams | None:

@@ -13,7 +13,7 @@ import numpy as np
 
 from formats import Results
 
-from .metrics import ErrorStats
+from .metrics import ErrorStats, marker_truth
 
 __all__ = ["reference_positions", "position_scores", "distance_stats"]
 
@@ -34,13 +34,7 @@ def distance_stats(pred: np.ndarray, ref: np.ndarray, columns: np.ndarray, rows:
 def reference_positions(results: Results, truth=None, tracks_position_mm=None, *, tol_mm: float = 3.0):
     """(F, M, 3) positions to score 3-D predictions against, and their name, or (None, None)."""
     if truth is not None:
-        from vision.accuracy import match_markers_to_truth
-
-        ids = match_markers_to_truth(results.frame, results.marker_xy_mm, truth, tol_mm=tol_mm)
-        ref = np.full((results.n_frames, results.n_markers, 3), np.nan)
-        ok = ids >= 0
-        ref[:, ok] = truth.position_mm[:, ids[ok]]
-        return ref, "truth"
+        return marker_truth(results.frame, results.marker_xy_mm, truth, tol_mm=tol_mm)[1], "truth"
     if tracks_position_mm is not None:
         ref = np.asarray(tracks_position_mm, dtype=np.float64)
         if ref.shape != (results.n_frames, results.n_markers, 3):

@@ -107,13 +107,12 @@ class Session(ReadingMixin):
         self.frame_tracks = run.frame_tracks
         self.tracking_rejected = run.results.tracking_rejected
         self.xy = run.markers.xy_mm
-        if rec.truth is not None:
-            from vision.accuracy import match_markers_to_truth
+        if rec.truth is not None and rec.truth.t.shape == self.t.shape:
+            from ..evaluation.metrics import marker_truth
 
-            ids = match_markers_to_truth(self.frame, self.xy, rec.truth)
-            if np.all(ids >= 0) and rec.truth.t.shape == self.t.shape:
-                self.truth_positions = rec.truth.position_mm[:, ids]               # (F, n_markers, 3)
-                self.truth_deflection = self.frame.to_membrane(self.truth_positions)[1]
+            ids, pos, u = marker_truth(self.frame, self.xy, rec.truth)
+            if np.all(ids >= 0):
+                self.truth_positions, self.truth_deflection = pos, u                # (F, n_markers, 3), (F, n_markers)
                 self.truth_visible = (rec.truth.visible_left & rec.truth.visible_right)[:, ids]
         return model
 

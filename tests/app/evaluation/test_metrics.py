@@ -99,3 +99,28 @@ def test_evaluate_a_tracks_file(tmp_path):
     rows = res.t >= res.t[0] + 2
     ref = np.nanmean(np.abs(res.prior_mm[rows, 0] - res.measured_mm[rows, 0]))
     assert m["paper_table"]["prior_held_out"]["mean"] == pytest.approx(ref, rel=1e-9)
+
+
+def test_marker_truth_finds_each_markers_truth_and_its_deflection():
+    """Truth markers in a shuffled order, one tracked marker without a truth within 3 mm: the truth
+    index of each (the shuffle's inverse, -1 for the stray), its positions and its deflection
+    along the frame's normal are the ones the truth was built from."""
+    from types import SimpleNamespace
+
+    from app.evaluation.metrics import marker_truth
+    from formats import MembraneFrame
+
+    frame = MembraneFrame.from_plane([1.0, 2.0, 300.0], [0.1, 0.0, -1.0], 60.0)
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-30, 30, (6, 2))
+    u = rng.normal(0, 2, (25, 6))
+    order = rng.permutation(6)                                   # truth marker j is our marker order[j]
+    truth = SimpleNamespace(membrane_center_mm=frame.center_mm, membrane_normal=frame.normal,
+                            membrane_x_axis=frame.x_axis, radius_mm=frame.radius_mm, marker_xy_mm=xy[order],
+                            position_mm=frame.to_world(np.broadcast_to(xy[order], (25, 6, 2)), u[:, order]))
+    ours = np.vstack([xy, [[45.0, 45.0]]])                       # a seventh marker: no truth near it
+    ids, pos, defl = marker_truth(frame, ours, truth)
+    np.testing.assert_array_equal(ids[:6], np.argsort(order))
+    assert ids[6] == -1 and np.isnan(pos[:, 6]).all() and np.isnan(defl[:, 6]).all()
+    np.testing.assert_allclose(defl[:, :6], u, atol=1e-9)
+    np.testing.assert_allclose(pos[:, :6], frame.to_world(np.broadcast_to(xy, (25, 6, 2)), u), atol=1e-9)
