@@ -53,14 +53,14 @@ class StereoCalibration:
     image_size: tuple[int, int]
 
     @cached_property
-    def E(self) -> np.ndarray:
-        """Essential matrix ``[T]_x R`` (x_right^T E x_left = 0 for normalised points)."""
+    def essential_matrix(self) -> np.ndarray:
+        """Essential matrix ``E = [T]_x R`` (x_right^T E x_left = 0 for normalised points)."""
         return skew(self.T) @ self.R
 
     @cached_property
-    def F(self) -> np.ndarray:
-        """Fundamental matrix (pixels; for undistorted points): ``K2^-T E K1^-1``."""
-        F = np.linalg.inv(self.K2).T @ self.E @ np.linalg.inv(self.K1)
+    def fundamental_matrix(self) -> np.ndarray:
+        """Fundamental matrix ``F`` (pixels; for undistorted points): ``K2^-T E K1^-1``."""
+        F = np.linalg.inv(self.K2).T @ self.essential_matrix @ np.linalg.inv(self.K1)
         return F / np.linalg.norm(F)
 
     @property
@@ -172,8 +172,8 @@ def save_calibration(path, cal: StereoCalibration, *, rms_px: float | None = Non
         fs.write("D2", cal.D2.reshape(1, -1))
         fs.write("R", cal.R)
         fs.write("T", cal.T.reshape(3, 1))
-        fs.write("E", cal.E)
-        fs.write("F", cal.F)
+        fs.write("E", cal.essential_matrix)
+        fs.write("F", cal.fundamental_matrix)
         if rms_px is not None:
             fs.write("rms_px", float(rms_px))
         fs.release()

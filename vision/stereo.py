@@ -72,7 +72,7 @@ def match_stereo(cal: StereoCalibration, uv_left: np.ndarray, uv_right: np.ndarr
         return np.zeros((0, 2), int), np.zeros((0, 3)), np.zeros(0)
     xl = undistort(uv_left, cal.K1, cal.D1)
     xr = undistort(uv_right, cal.K2, cal.D2)
-    cost = sampson_distance(cal.F, xl, xr)
+    cost = sampson_distance(cal.fundamental_matrix, xl, xr)
     ok = cost <= max_sampson_px
     # relative position: triangulate the epipolar candidates and keep those on the membrane
     ii, jj = np.nonzero(ok)

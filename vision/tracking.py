@@ -274,7 +274,7 @@ class StereoTracker:
             return
         xl = undistort(ml[both], self.cal.K1, self.cal.D1)
         xr = undistort(mr[both], self.cal.K2, self.cal.D2)
-        ok = sampson_distance(self.cal.F, xl, xr, pairwise=True) <= p.max_sampson_px
+        ok = sampson_distance(self.cal.fundamental_matrix, xl, xr, pairwise=True) <= p.max_sampson_px
         out["rejected"][sel[~ok]] = True
         sel, xl, xr = sel[ok], xl[ok], xr[ok]
         out["position"][sel] = triangulate(self.cal, xl, xr)

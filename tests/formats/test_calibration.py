@@ -24,7 +24,7 @@ def test_calibration_round_trip(tmp_path):
     X = np.array([3.0, 4.0, 250.0])
     xl = X / X[2]
     Xr = cal.R @ X + cal.T
-    assert abs((Xr / Xr[2]) @ back.E @ xl) < 1e-9
+    assert abs((Xr / Xr[2]) @ back.essential_matrix @ xl) < 1e-9
 
 
 def test_fundamental_matrix_on_exact_projections():
@@ -37,9 +37,9 @@ def test_fundamental_matrix_on_exact_projections():
     pr = (X @ cal.R.T + cal.T) @ cal.K2.T
     pr = pr[:, :2] / pr[:, 2:]
     hl, hr = np.column_stack([pl, np.ones(30)]), np.column_stack([pr, np.ones(30)])
-    assert np.abs(np.einsum("ij,jk,ik->i", hr, cal.F, hl)).max() < 1e-12
-    assert np.linalg.svd(cal.F, compute_uv=False)[2] < 1e-12
-    lines = cv2.computeCorrespondEpilines(pl.reshape(-1, 1, 2), 1, cal.F).reshape(-1, 3)
+    assert np.abs(np.einsum("ij,jk,ik->i", hr, cal.fundamental_matrix, hl)).max() < 1e-12
+    assert np.linalg.svd(cal.fundamental_matrix, compute_uv=False)[2] < 1e-12
+    lines = cv2.computeCorrespondEpilines(pl.reshape(-1, 1, 2), 1, cal.fundamental_matrix).reshape(-1, 3)
     assert np.abs(np.einsum("ij,ij->i", lines, hr)).max() < 1e-6   # distances in px
 
 
