@@ -20,6 +20,8 @@ def cmd_run(args) -> int:
     from formats import load_tracks, save_results, save_tracks
     from vision.recording import Recording
 
+    from ..pipeline import run as _run   # noqa: F401 - the runs' modules loaded before the clock starts (start-up)
+
     check_output(args.out, "--out", inputs=[args.input, args.params])
     if args.tracks_out:
         check_output(args.tracks_out, "--tracks-out", inputs=[args.input, args.params])
