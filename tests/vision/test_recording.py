@@ -51,7 +51,7 @@ def test_opens_a_valid_recording(tmp_path, validate_format):
     ul, ur = cal.project(X, "left"), cal.project(X, "right")
     und = [cv2.undistortPoints(u.reshape(1, 1, 2), K, D, P=K).reshape(2) for u, K, D in
            ((ul, cal.K1, cal.D1), (ur, cal.K2, cal.D2))]
-    assert abs(np.append(und[1], 1) @ cal.F @ np.append(und[0], 1)) < 1e-6
+    assert abs(np.append(und[1], 1) @ cal.fundamental_matrix @ np.append(und[0], 1)) < 1e-6
     assert rec.truth is None
 
 

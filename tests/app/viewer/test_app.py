@@ -40,8 +40,9 @@ def _wait(cond, timeout=30.0, what="condition"):
 #: Per uPlot canvas: its title and its count of pixels by colour class (the lines' strokes).
 _PLOT_PIXELS_JS = """() => Array.from(document.querySelectorAll('.uplot')).map(u => {
   const title = (u.querySelector('.u-title') || {}).textContent || '';
-  const c = u.querySelector('canvas'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-  const n = {blue: 0, red: 0, purple: 0, black: 0, yellow: 0};
+  const c = u.querySelector('canvas'); const n = {blue: 0, red: 0, purple: 0, black: 0, yellow: 0};
+  if (!c || !c.width || !c.height) return [title, n];   // being laid out again: nothing drawn yet
+  const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
   for (let i = 0; i < d.length; i += 4) { const r = d[i], g = d[i + 1], b = d[i + 2]; if (d[i + 3] < 50) continue;
     if (r > 200 && g > 160 && b < 90) n.yellow++;
     else if (b > 150 && r < 100 && g < 100) n.blue++; else if (r > 150 && g < 100 && b < 100) n.red++;
