@@ -108,11 +108,24 @@ def cmd_export(args) -> int:
     return 0
 
 
+#: The most LocalCluster workers a sweep starts per core.
+MAX_WORKERS_PER_CORE = 4
+
+
 def cmd_sweep(args) -> int:
     from pathlib import Path
 
     from ..sweep import read_spec, run_sweep, write_sweep_report, write_tables
 
+    import os
+
+    cores = os.cpu_count() or 1
+    if args.workers is not None and args.workers > MAX_WORKERS_PER_CORE * cores:
+        raise ValueError(f"--workers {args.workers}: at most {MAX_WORKERS_PER_CORE} x the {cores} cores of this machine "
+                         f"({MAX_WORKERS_PER_CORE * cores}); each worker is a process of about 150 MB and the tasks "
+                         "are CPU-bound (give --scheduler for a larger cluster)")
+    if args.workers is not None and args.scheduler:
+        raise ValueError("--workers sizes the local cluster; with --scheduler the cluster is the scheduler's")
     spec = read_spec(args.spec, max_tasks=args.max_tasks)    # every check before any task
     check_output(args.out, "--out", inputs=list(map(str, spec.inputs)) + [args.spec], folder=True)
     Path(args.out).mkdir(parents=True, exist_ok=True)

@@ -11,6 +11,10 @@ from .spec import SweepSpec
 from .tasks import run_task, sweep_tasks
 
 
+#: How long a sweep waits for the scheduler it is given, s.
+SCHEDULER_TIMEOUT_S = 10.0
+
+
 def run_sweep(spec: SweepSpec, out_dir, *, scheduler: str | None = None, n_workers: int | None = None,
               progress=None, log=print, client=None) -> list[dict]:
     """Run every task not yet cached, on Dask; returns all the sweep's rows (cached and new).
@@ -45,7 +49,14 @@ def run_sweep(spec: SweepSpec, out_dir, *, scheduler: str | None = None, n_worke
     if todo:
         if client is None:
             if scheduler:
-                own = client = Client(scheduler)
+                try:
+                    own = client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+                except (ValueError, TypeError) as e:
+                    raise ValueError(f"--scheduler {scheduler}: not a Dask scheduler's address ({e}); e.g. "
+                                     "tcp://host:8786") from None
+                except (OSError, TimeoutError) as e:
+                    raise ValueError(f"--scheduler {scheduler}: no Dask scheduler answered within "
+                                     f"{SCHEDULER_TIMEOUT_S:g} s ({e})") from None
             else:
                 cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
                                        processes=True, dashboard_address=":0")

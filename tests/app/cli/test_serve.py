@@ -73,3 +73,17 @@ def test_export_writes_a_scene_file_and_an_offline_page_and_refuses_bad_input(sh
     embedded = re.search(r'__VISER_EMBED_DATA__="([A-Za-z0-9+/=]+)"', html).group(1)
     assert base64.b64decode(embedded) == data and len(data) > 10_000
     assert "frames" in capsys.readouterr().out
+
+
+def test_sweep_refuses_an_unbounded_local_cluster_and_a_bad_scheduler_address(tmp_path, capsys):
+    """Issue 25: --workers is bounded by the cores (each worker a process), and a scheduler address
+    that is not one is named at once (an unreachable one after SCHEDULER_TIMEOUT_S)."""
+    from ..._cli_data import write_synthetic_tracks
+
+    write_synthetic_tracks(tmp_path / "a.npz", F=30, n=12)
+    (tmp_path / "spec.toml").write_text('inputs = ["a.npz"]\nn_measurement = 8\n[grid]\nM = [1]\nN = [0]\n')
+    assert main(["sweep", str(tmp_path / "spec.toml"), "--out", str(tmp_path / "o1"), "--workers", "1000"]) == 2
+    err = capsys.readouterr().err
+    assert "--workers 1000: at most 4 x the" in err and not (tmp_path / "o1").exists()
+    assert main(["sweep", str(tmp_path / "spec.toml"), "--out", str(tmp_path / "o2"), "--scheduler", "bogus"]) == 2
+    assert "--scheduler bogus: not a Dask scheduler's address" in capsys.readouterr().err
