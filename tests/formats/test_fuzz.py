@@ -327,3 +327,26 @@ def test_export_options_give_an_export_or_a_clear_error(short_recording, tmp_pat
         argv += [k, v]
     if _main_clearly(argv, capsys) == 0:
         assert (out / "index.html").is_file() and (out / "membrane.viser").stat().st_size > 0
+
+
+_SWEEP_OPTIONS = ["--workers", "--max-tasks", "--scheduler"]
+_SWEEP_VALUES = st.one_of(st.sampled_from(["0", "-1", "1", "2", "1000", "abc", "", "1e9", "bogus", "host:", "3.5"]),
+                          st.integers(-2, 12).map(str))
+
+
+@pytest.mark.slow
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(opts=st.lists(st.tuples(st.sampled_from(_SWEEP_OPTIONS), _SWEEP_VALUES), max_size=2))
+def test_sweep_options_give_a_table_or_a_clear_error(tmp_path_factory, opts, capsys):
+    """Issue 25 on `membrane sweep`'s own options: a table or a clear error (a malformed scheduler
+    address at once; none that needs the 10 s connect timeout is drawn)."""
+    from .._cli_data import write_synthetic_tracks
+
+    d = tmp_path_factory.mktemp("sweepfuzz")
+    write_synthetic_tracks(d / "a.npz", F=30, n=12)
+    (d / "spec.toml").write_text('inputs = ["a.npz"]\nn_measurement = 8\n[grid]\nM = [1]\nN = [0]\n')
+    argv = ["sweep", str(d / "spec.toml"), "--out", str(d / "out")]
+    for k, v in opts:
+        argv += [k, v]
+    if _main_clearly(argv, capsys) == 0:
+        assert (d / "out" / "results.csv").is_file()
