@@ -82,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     ft.set_defaults(func=cmd_fit)
 
     sw = sub.add_parser("sweep", help="many inputs x many model settings on Dask: one table, a report")
-    sw.add_argument("spec", help="the sweep's TOML spec (inputs, [grid], [random], horizons_s, [fit]; see app/sweep.py)")
+    sw.add_argument("spec", help="the sweep's TOML spec (inputs, [grid], [random], horizons_s, [fit]; see "
+                                 "app/sweep/__init__.py)")
     sw.add_argument("--out", required=True, help="folder for results.parquet, results.csv, report.md and the cache")
     sw.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a LocalCluster)")
     sw.add_argument("--workers", type=positive_int, help="LocalCluster worker processes (default: one per core)")
