@@ -193,6 +193,22 @@ class SceneMixin:
             self._decoded.pop(j)
         return pair
 
+    def _draw_membrane_in_place(self, verts, faces, vertex_rgba) -> None:
+        """The membrane of an export (a recorded playback): a surface whose vertices are updated in
+        place and the deflection's colours as points on it. A re-sent coloured mesh is removed by
+        viser's client while its replacement is parsed, so a playback showed no membrane in about a
+        quarter of its moments; updated properties are drawn at once."""
+        sc = self.server.scene
+        if self.membrane is None:
+            self.membrane = sc.add_mesh_simple("/membrane", verts, faces, color=(190, 190, 196), side="double",
+                                               flat_shading=False)
+            self._membrane_colors = sc.add_point_cloud("/membrane_colours", verts, colors=vertex_rgba[:, :3],
+                                                       point_size=0.0035, point_shape="circle", precision="float32")
+        else:
+            self.membrane.vertices = verts
+            self._membrane_colors.points = verts
+            self._membrane_colors.colors = vertex_rgba[:, :3]
+
     def render_frame(self, k: int) -> None:
         """Compute and send everything of frame ``k`` (no locking; see :meth:`show`)."""
         s = self.s
@@ -222,11 +238,14 @@ class SceneMixin:
         held = ~v.is_measurement
         ref = v.truth if v.truth is not None else v.measured
         lift = s.frame.normal * 1.0  # draw markers 1 mm above the surface (display only: no depth fight)
-        mesh = trimesh.Trimesh(verts, v.mesh_faces, vertex_colors=vertex_rgba, process=False)
         with self.server.atomic():
-            # smooth colours: one mesh with a colour per vertex (interpolated across faces), re-sent
-            self.membrane = self.server.scene.add_mesh_trimesh("/membrane", mesh)
-            self.membrane.on_click(reported(self, self._on_membrane_click))
+            if self.headless:
+                self._draw_membrane_in_place(verts, v.mesh_faces, vertex_rgba)
+            else:
+                # smooth colours: one mesh with a colour per vertex (interpolated across faces), re-sent
+                mesh = trimesh.Trimesh(verts, v.mesh_faces, vertex_colors=vertex_rgba, process=False)
+                self.membrane = self.server.scene.add_mesh_trimesh("/membrane", mesh)
+                self.membrane.on_click(reported(self, self._on_membrane_click))
             self.mesh_vertices = verts
             self.pc["measured"].points = ((ex(v.measured[measured_ok & v.is_measurement]) + lift) * M_PER_MM).astype(np.float32)
             self.pc["predicted"].points = ((ex(v.predicted) + lift) * M_PER_MM).astype(np.float32)

@@ -32,10 +32,8 @@ def test_an_export_of_tracks_writes_the_scene_the_page_and_every_nth_frame(tmp_p
 def test_the_exported_page_draws_the_membrane_while_it_plays(short_recording, tmp_path):
     """`membrane export`'s index.html opened offline in Chromium, sampled 30 times while it plays:
     the membrane (non-white pixels filling the middle of the view, not only its markers) is drawn
-    in at least half of the samples past the playback's first instant. Issue 24 asks for every
-    sample, which is not met: on the 3 s paper recording 71-78 % of samples showed it, and drawing
-    the mesh by several nodes in turn (each hidden by viser's client only while it parses its new
-    GLB) measured the same 76 %, so the gaps are not one node's parse; not solved."""
+    in every sample past the playback's first instant (issue 24). The export updates the membrane's
+    surface in place (a re-sent coloured mesh was missing in about a quarter of the samples)."""
     if not os.path.exists(CHROMIUM):
         pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (.ci/run does)")
     import io
@@ -66,4 +64,4 @@ def test_the_exported_page_draws_the_membrane_while_it_plays(short_recording, tm
     start = [tv in ("0", "0.0") for _, tv in samples]
     mid = [d for d, st in zip(drawn, start) if not st]
     assert len(mid) >= 20, samples
-    assert sum(mid) >= 0.5 * len(mid), f"the membrane in {sum(mid)} of {len(mid)} samples: {samples}"
+    assert all(mid), f"the membrane in {sum(mid)} of {len(mid)} samples: {samples}"

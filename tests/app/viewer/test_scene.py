@@ -35,3 +35,15 @@ def test_error_segments_join_the_held_out_markers_to_their_predictions(headless_
     seg = np.asarray(app.err_lines.points, float) / M_PER_MM               # (n, 2, 3) mm
     np.testing.assert_allclose(seg[:, 0], v.measured[held], atol=1e-3)   # the measurement (no truth here)
     np.testing.assert_allclose(seg[:, 1], v.predicted[held], atol=1e-3)
+
+
+def test_an_exports_membrane_is_updated_in_place(headless_app):
+    """A headless app (an export's) keeps one membrane node and moves its vertices: nothing for the
+    client to remove and parse again (issue 24: the export's membrane in every moment)."""
+    app, s = headless_app, headless_app.s
+    app.render_frame(10)
+    node = app.membrane
+    app.render_frame(11)
+    assert app.membrane is node
+    np.testing.assert_allclose(np.asarray(node.vertices, float), s.frame_view(11).mesh_vertices * M_PER_MM,
+                               rtol=1e-6, atol=1e-9)
