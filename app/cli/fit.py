@@ -54,7 +54,7 @@ def cmd_fit(args) -> int:
             return _fit_points(args, tracks, out, meas)
         if args.objective == "ahead":
             raise ValueError("--objective ahead is the point model's (tracks without a rim, --model points)")
-        model = plan_for(args, tracks).model
+        model = plan_for(args, tracks, geo).model
         meas = select_measurement(tracks.n_markers, markers=args.measurement_markers, n_measurement=args.n_measurement,
                                   seed=args.seed)
         t = tracks.t

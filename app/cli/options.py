@@ -175,12 +175,12 @@ def run_options(args, **extra):
                       smooth=getattr(args, "smooth", True), **extra)
 
 
-def plan_for(args, source, **extra):
-    """The run plan of the options on ``source`` (a Recording, or Tracks with their geometry)."""
+def plan_for(args, source, geometry=None, **extra):
+    """The run plan of the options on ``source`` (a Recording, or Tracks with their ``geometry``
+    when it is known already)."""
     from ..pipeline import InputFacts, resolve_plan
 
-    facts = InputFacts.of_recording(source) if hasattr(source, "iter_gray") else InputFacts.of_tracks(source)
-    return resolve_plan(run_options(args, **extra), facts)
+    return resolve_plan(run_options(args, **extra), InputFacts.of(source, geometry))
 
 
 #: Options of the membrane model that the point model does not use (option, attribute).

@@ -142,6 +142,16 @@ class InputFacts:
         return cls("tracks", np.asarray(tracks.t, float), rimless=geometry.rimless, n_markers=tracks.n_markers,
                    measured_mm=geometry.measured_mm)
 
+    @classmethod
+    def of(cls, source, geometry=None) -> "InputFacts":
+        """The facts of a recording or of tracks (:meth:`of_recording`, :meth:`of_tracks`)."""
+        return cls.of_recording(source) if is_recording(source) else cls.of_tracks(source, geometry)
+
+
+def is_recording(source) -> bool:
+    """Whether ``source`` is a :class:`vision.recording.Recording` (images), not :class:`formats.Tracks`."""
+    return hasattr(source, "iter_gray")
+
 
 @dataclass(frozen=True)
 class RunPlan:
@@ -183,7 +193,7 @@ class RunPlan:
 
         h = self.horizons_s if horizons_s is None else tuple(horizons_s)
         sm = self.smooth if smooth is None else bool(smooth)
-        if hasattr(source, "iter_gray"):
+        if is_recording(source):
             return run_recording(source, self.model, horizons_s=h, smooth=sm, progress=progress, log=log,
                                  **self.selection)
         return run_tracks(source, self.model, horizons_s=h, smooth=sm, log=log, **self.selection)
@@ -208,7 +218,7 @@ def model_from_options(opts: RunOptions) -> ModelParams:
             raise ValueError(f"--omega-resp-hz must be > 0 Hz, got {opts.omega_resp_hz}")
         changes["omega_resp"] = hz_to_rad_s(opts.omega_resp_hz)
     frequency = opts.frequency if opts.frequency is not None else (
-        changes.pop("frequency", None) or (DEFAULT_FREQUENCY if not opts.params_path else base.frequency))
+        DEFAULT_FREQUENCY if not opts.params_path else base.frequency)
     method = changes.get("method", base.method)
     if method == "setpoint":
         if opts.frequency == "track":
@@ -225,12 +235,13 @@ def model_from_options(opts: RunOptions) -> ModelParams:
     return base.replace(**changes)
 
 
-def planned_measurement_count(opts: RunOptions, n_markers: int | None = None) -> int:
+def planned_measurement_count(measurement_markers=None, n_measurement: int | None = None,
+                              n_markers: int | None = None) -> int:
     """How many measurement markers a run will have: the explicit ones, ``n_measurement``, or
     the paper's :data:`estimator.PAPER_N_MEASUREMENT` (all of ``n_markers`` if fewer)."""
-    if opts.measurement_markers:
-        return len(opts.measurement_markers)
-    n = opts.n_measurement or PAPER_N_MEASUREMENT
+    if measurement_markers:
+        return len(measurement_markers)
+    n = n_measurement or PAPER_N_MEASUREMENT
     return n if n_markers is None else min(n, n_markers)
 
 
@@ -241,7 +252,7 @@ def resolve_plan(opts: RunOptions, facts: InputFacts, *, log=print) -> RunPlan:
     n_measurement = opts.n_measurement
     if facts.kind == "recording":
         # before the vision stage: a model with more modes than points cannot be built
-        n_meas = planned_measurement_count(opts)
+        n_meas = planned_measurement_count(opts.measurement_markers, opts.n_measurement)
         if model.n_ef > n_meas:
             raise ValueError(f"M={model.M}, N={model.N} has N_EF = {model.n_ef} eigenfunctions, more than the {n_meas} "
                              "measurement (collocation) points: lower M or N, or measure more points")
@@ -253,8 +264,7 @@ def resolve_plan(opts: RunOptions, facts: InputFacts, *, log=print) -> RunPlan:
             n_measurement = max(facts.n_markers - 1, 1)  # one marker held out, so that predictions can be scored
             log(f"note: {facts.n_markers} markers: {n_measurement} measurement markers and one held out "
                 "(--n-measurement)")
-        n_meas = planned_measurement_count(RunOptions(measurement_markers=opts.measurement_markers,
-                                                      n_measurement=n_measurement), facts.n_markers)
+        n_meas = planned_measurement_count(opts.measurement_markers, n_measurement, facts.n_markers)
         given = {k for k, v in opts.changes.items() if v is not None}
         if opts.params_path is None and not given & {"M", "N"} and model.n_ef > n_meas:
             # the preset's modes need more collocation points than these tracks have (a heart's few points)

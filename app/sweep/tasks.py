@@ -104,8 +104,8 @@ def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
             tracks = None
         else:
             tracks = load_tracks(src)
-        facts = InputFacts.of_recording(rec) if tracks is None else InputFacts.of_tracks(tracks)
-        plan = resolve_plan(setting_options(setting, spec), facts, log=quiet)
+        source = rec if tracks is None else tracks
+        plan = resolve_plan(setting_options(setting, spec), InputFacts.of(source), log=quiet)
         model = plan.model
         row: dict = {"input": src.name, "path": str(src), "checksum": task["checksum"], "key": task["key"],
                      **{f"param_{k}": v for k, v in setting.items()}}

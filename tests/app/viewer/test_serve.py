@@ -1,16 +1,10 @@
 """``serve`` (app/viewer/serve.py): the app on a server at the port asked for, its Export wired to
 app.export.export_playback, the port moved (and said) when taken."""
 
-import socket
-
 from app.export import export_playback
 from app.viewer import serve
 
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from .test_app import _free_port
 
 
 def test_serve_starts_the_app_with_its_export_and_says_where(tracks_file, tmp_path):
