@@ -30,17 +30,33 @@ def y_range(data, bands=()) -> tuple[float, float]:
     return lo - pad, hi + pad
 
 
+def x_range(data) -> tuple[float, float]:
+    """The x range of a plot: its time axis' first and last finite value (s), widened to 1 s
+    around a single time."""
+    t = np.asarray(data[0], dtype=np.float64)
+    t = t[np.isfinite(t)]
+    if not t.size:
+        return 0.0, 1.0
+    lo, hi = float(t.min()), float(t.max())
+    return (lo, hi) if hi > lo else (lo - 0.5, lo + 0.5)
+
+
 def plot_scales(data, bands=()) -> dict:
-    """x in seconds; y fixed to the range of the data that exist (see :func:`y_range`)."""
-    return {"x": uplot.Scale(time=False), "y": uplot.Scale(auto=False, range=y_range(data, bands))}
+    """x in seconds over the recording's span, y fixed to the range of the data that exist (see
+    :func:`y_range`). Both are given as fixed ranges: a chart that viser's client re-creates when
+    the scales change could otherwise come up with an x scale of null bounds and draw nothing at
+    all (seen in Chromium, once in about 10 model changes, until the next redraw set the scale)."""
+    return {"x": uplot.Scale(time=False, range=x_range(data)),
+            "y": uplot.Scale(auto=False, range=y_range(data, bands))}
 
 
 def set_plot(handle, data, bands=()) -> None:
-    """New data for a plot, and its y range when that moved (a new message only then)."""
-    rng = y_range(data, bands)
-    old = handle.scales["y"].get("range") if handle.scales and "y" in handle.scales else None
-    if old is None or not np.allclose(old, rng, rtol=1e-6, atol=1e-9):
-        handle.scales = plot_scales(data, bands)
+    """New data for a plot, and its ranges when they moved (a new message only then)."""
+    new = plot_scales(data, bands)
+    old = handle.scales or {}
+    if any(key not in old or old[key].get("range") is None
+           or not np.allclose(old[key]["range"], new[key]["range"], rtol=1e-6, atol=1e-9) for key in ("x", "y")):
+        handle.scales = new
     handle.data = data
 
 

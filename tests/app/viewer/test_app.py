@@ -65,7 +65,13 @@ def _plots_draw_their_lines(page, what: str) -> None:
                 out.append(f"{title}: {counts}")
         return out
 
-    _wait(lambda: not missing(), timeout=30, what=lambda: f"the plots' lines ({what}): {missing()}")
+    _wait(lambda: not missing(), timeout=30,
+          what=lambda: f"the plots' lines ({what}): {missing()}; x scales {page.evaluate(_X_SCALES_JS)}")
+
+
+#: Per uPlot chart viser's client registered: its title and its x scale's bounds (null bounds draw nothing).
+_X_SCALES_JS = """() => Object.values((window.__viserTestpoints || {}).uplots || {}).map(v => [
+  (v.chart.root.querySelector('.u-title') || {}).textContent || '', v.chart.scales.x.min, v.chart.scales.x.max])"""
 
 
 @pytest.fixture(scope="module")
@@ -114,6 +120,9 @@ def test_app_in_chromium(app_server):
         other.get_by_text("M=3, N=1", exact=False).first.wait_for(timeout=30000)  # the other tab sees it too
         _plots_draw_their_lines(page, "after a model change")
         _plots_draw_their_lines(other, "in the other tab")
+        span = (float(app.s.current.run.t[0]), float(app.s.current.run.t[-1]))   # every plot spans the recording
+        for title, lo, hi in page.evaluate(_X_SCALES_JS):
+            assert (lo, hi) == pytest.approx(span), f"{title}: x from {lo} to {hi}, the recording spans {span}"
         # the plotted coordinate: the selected marker's world z (measured positions, the model's
         # predicted positions), drawn, then back to the deflection
         app.g_coordinate.value = "z"

@@ -1,4 +1,4 @@
-"""The plots' y range (app/viewer/plots.py) against closed forms: from the finite values of the lines,
+"""The plots' x range (the time axis' span) and y range (app/viewer/plots.py) against closed forms: from the finite values of the lines,
 0.5-99.5 % of each, padded by 5 %, the +-2 sigma band left out while a line has data."""
 
 from types import SimpleNamespace
@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from app.viewer.plots import BAND, set_plot, y_range
+from app.viewer.plots import BAND, set_plot, x_range, y_range
 
 X = np.arange(1001) / 100.0
 LINE = np.linspace(-2.0, 2.0, 1001)          # 0.5 % and 99.5 % of 1001 even steps of 0.004: -1.98 and 1.98
@@ -48,3 +48,21 @@ def test_set_plot_sends_the_scales_only_when_the_range_moved():
     assert handle.scales is first and handle.data[1][0] == pytest.approx(-2.0)
     set_plot(handle, [X, 2 * LINE])
     assert handle.scales is not first and handle.scales["y"]["range"] == pytest.approx(y_range([X, 2 * LINE]))
+
+
+def test_the_x_range_is_the_time_axis_span():
+    assert x_range([X, LINE]) == (0.0, 10.0)
+    t = X.copy()
+    t[:5] = np.nan                                            # unknown times are left out
+    assert x_range([t, LINE]) == (0.05, 10.0)
+    assert x_range([np.array([2.0]), np.array([1.0])]) == (1.5, 2.5)   # one frame: a second around it
+    assert x_range([np.array([np.nan]), np.array([1.0])]) == (0.0, 1.0)
+
+
+def test_set_plot_sends_the_scales_when_the_time_span_moved():
+    handle = SimpleNamespace(scales=None, data=None)
+    set_plot(handle, [X, LINE])
+    first = handle.scales
+    assert first["x"]["range"] == (0.0, 10.0) and first["x"]["time"] is False
+    set_plot(handle, [X[:501], LINE[:501]])                   # another recording, 5 s long
+    assert handle.scales is not first and handle.scales["x"]["range"] == (0.0, 5.0)
