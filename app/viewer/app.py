@@ -4,8 +4,8 @@ The modules that import viser are this package's and :mod:`app.export`. The GUI 
 session's results and never computes them: model changes go to :meth:`Session.set_model`
 (background re-run, latest wins), and every frame is drawn from :meth:`Session.frame_view`
 into handles created once and updated in place (``server.atomic()`` batches a frame's
-updates), except the membrane, a vertex-coloured trimesh re-sent each frame (viser's simple
-meshes have one colour; about 1 ms). All browser tabs share one state.
+updates), except the membrane, a vertex-coloured GLB re-sent each frame (viser's simple
+meshes have one colour; :func:`app.viewer.drawing.glb_mesh`). All browser tabs share one state.
 
 Scene (world = left camera frame, shown in metres): the reconstructed membrane in smooth
 colours of its deflection or standard deviation (the colour bar in the panel gives the scale

@@ -71,3 +71,40 @@ def rot_to_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
 
     x, y, z, w = Rotation.from_matrix(R).as_quat()
     return (float(w), float(x), float(y), float(z))
+
+
+def glb_mesh(vertices: np.ndarray, faces: np.ndarray, rgba: np.ndarray) -> bytes:
+    """A binary glTF 2.0 (GLB) of one triangle mesh with a colour per vertex: what
+    ``trimesh.Trimesh(vertices, faces, vertex_colors=rgba).export(file_type="glb")`` writes
+    (indices, positions, normalised 8-bit RGBA), assembled directly. The live app re-sends its
+    membrane every frame, and trimesh's exporter took 0.5 ms of the 3 ms a frame may cost."""
+    import json
+    import struct
+
+    v = np.ascontiguousarray(vertices, dtype="<f4")
+    f = np.ascontiguousarray(faces, dtype="<u4")
+    c = np.ascontiguousarray(rgba, dtype=np.uint8)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or c.shape != (v.shape[0], 4):
+        raise ValueError(f"glb_mesh: vertices (V, 3), faces (T, 3), rgba (V, 4); got {v.shape}, {f.shape}, {c.shape}")
+    if f.size and (f.max() >= v.shape[0]):
+        raise ValueError(f"glb_mesh: a face refers to vertex {int(f.max())} of {v.shape[0]}")
+    parts = (f.tobytes(), v.tobytes(), c.tobytes())    # each a multiple of 4 bytes long
+    offsets = np.cumsum([0] + [len(p) for p in parts])
+    doc = {
+        "asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 1, "COLOR_0": 2}, "indices": 0, "mode": 4}]}],
+        "buffers": [{"byteLength": int(offsets[-1])}],
+        "bufferViews": [{"buffer": 0, "byteOffset": int(offsets[i]), "byteLength": len(p)} for i, p in enumerate(parts)],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5125, "type": "SCALAR", "count": int(f.size)},
+            {"bufferView": 1, "componentType": 5126, "type": "VEC3", "count": int(v.shape[0]),
+             # glTF requires a position accessor's bounds
+             "min": v.min(axis=0).tolist() if v.size else [0.0] * 3, "max": v.max(axis=0).tolist() if v.size else [0.0] * 3},
+            {"bufferView": 2, "componentType": 5121, "normalized": True, "type": "VEC4", "count": int(v.shape[0])}],
+    }
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    binary = b"".join(parts)
+    total = 12 + 8 + len(js) + 8 + len(binary)
+    return b"".join((struct.pack("<4sII", b"glTF", 2, total), struct.pack("<I4s", len(js), b"JSON"), js,
+                     struct.pack("<I4s", len(binary), b"BIN\x00"), binary))

@@ -8,10 +8,9 @@ import time
 
 import cv2
 import numpy as np
-import trimesh
 
-from .drawing import (DIVERGING, FRUSTUM_EVERY, IMAGE_EVERY, M_PER_MM, SEQUENTIAL, TIMELINE_H_MM, colorbar, rot_to_wxyz,
-                      set_points)
+from .drawing import (DIVERGING, FRUSTUM_EVERY, IMAGE_EVERY, M_PER_MM, SEQUENTIAL, TIMELINE_H_MM, colorbar, glb_mesh,
+                      rot_to_wxyz, set_points)
 from .patches import reported
 
 
@@ -242,10 +241,14 @@ class SceneMixin:
             if self.headless:
                 self._draw_membrane_in_place(verts, v.mesh_faces, vertex_rgba)
             else:
-                # smooth colours: one mesh with a colour per vertex (interpolated across faces), re-sent
-                mesh = trimesh.Trimesh(verts, v.mesh_faces, vertex_colors=vertex_rgba, process=False)
-                self.membrane = self.server.scene.add_mesh_trimesh("/membrane", mesh)
-                self.membrane.on_click(reported(self, self._on_membrane_click))
+                # smooth colours: one mesh with a colour per vertex (interpolated across faces), its
+                # GLB re-sent as a property of the one node (a new node each frame cost 0.7 ms more)
+                glb = glb_mesh(verts, v.mesh_faces, vertex_rgba)
+                if self.membrane is None:
+                    self.membrane = self.server.scene.add_glb("/membrane", glb)
+                    self.membrane.on_click(reported(self, self._on_membrane_click))
+                else:
+                    self.membrane.glb_data = glb
             self.mesh_vertices = verts
             self.pc["measured"].points = ((ex(v.measured[measured_ok & v.is_measurement]) + lift) * M_PER_MM).astype(np.float32)
             self.pc["predicted"].points = ((ex(v.predicted) + lift) * M_PER_MM).astype(np.float32)
@@ -254,8 +257,9 @@ class SceneMixin:
             if self._color_by == "error":       # each held-out marker in the colour of its prediction's error
                 err = np.abs((v.predicted[ho] - ref[ho]) @ s.frame.normal)
                 self.pc["held_out"].colors = cmap[np.clip((err - lo) / (hi - lo) * 255, 0, 255).astype(int)]
-            else:
+            elif getattr(self, "_held_out_coloured", True):      # back to one colour: sent once, not per frame
                 self.pc["held_out"].colors = np.array([(245, 140, 20)], np.uint8)
+            self._held_out_coloured = self._color_by == "error"
             missing = ~measured_ok & v.is_measurement & ~v.rejected
             set_points(self.pc["missing"], ((ex(v.predicted[missing]) + lift) * M_PER_MM).astype(np.float32))
             set_points(self.pc["rejected"], ((ex(v.predicted[v.rejected]) + lift) * M_PER_MM).astype(np.float32))

@@ -425,3 +425,64 @@ def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path
     assert json.loads(str(res["params_json"]))["M"] == 1 and res["prior_mm"].shape == (750, 4)
 
 
+
+
+def test_a_foreign_recording_draws_its_plots_and_fits_in_chromium(tmp_path):
+    """The shared development recording from a renderer that shares no code with ours (4 s, paper
+    look), opened as `membrane app REC` opens it: every plot draws its lines paused, while playing
+    and after a model change, and Fit with the app's default objective leaves the held-out markers
+    one frame ahead no worse than before (a fit that predicts worse is shown, not applied), the
+    truth scoring both."""
+    from ...conftest import FOREIGN_DEV, need_shared
+
+    need_shared(FOREIGN_DEV, "the foreign development recording (shared/data/foreign-paper-4s)")
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (.ci/run does)")
+    from playwright.sync_api import sync_playwright
+
+    from app.cli import app_model, build_parser
+    from app.session import Selection
+    from app.viewer import serve
+
+    path, model, n_meas = app_model(build_parser().parse_args(["app", str(FOREIGN_DEV)]))
+    port = _free_port()
+    server, app = serve(path, port=port, block=False, log=lambda *a: None, model=model,
+                        selection=Selection(n_measurement=n_meas), export_root=tmp_path / "ex")
+    try:
+        assert app.s.has_images and app.s.truth_deflection is not None    # scored against the truth
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+                "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run"])
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.goto(f"http://127.0.0.1:{port}")
+            page.wait_for_selector("canvas", timeout=60000)
+            page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
+            _plots_draw_their_lines(page, "a foreign recording, paused")
+            page.get_by_text("Play", exact=True).first.click()
+            _wait(lambda: app.playing, what="playback started from the page")
+            start = app.frame
+            _wait(lambda: app.frame != start, what="frames advancing")
+            _plots_draw_their_lines(page, "a foreign recording, playing")
+            page.get_by_text("Play", exact=True).first.click()
+            _wait(lambda: not app.playing, what="playback stopped")
+            box = page.get_by_label("M (radial modes)")
+            new_m = 2 if app.s.model.M != 2 else 3
+            box.fill(str(new_m))
+            box.press("Enter")
+            _wait(lambda: app.s.model.M == new_m and not app.s.busy, timeout=120, what=f"the re-run with M = {new_m}")
+            _plots_draw_their_lines(page, "a foreign recording, after a model change")
+            before = app.s.current.metrics.held_out.mean
+            assert app.s.current.metrics.reference == "truth"
+            page.get_by_text("Fit mu, d, noise and omega", exact=True).first.click()
+            page.get_by_text("fitted in", exact=False).or_(page.get_by_text("not applied", exact=False)).first.wait_for(
+                timeout=300000)
+            _wait(lambda: not app.s.busy, timeout=60, what="the fit finished")
+            err_before, err_after = app.s.fit_comparison
+            assert err_before == pytest.approx(before)
+            assert app.s.current.metrics.held_out.mean <= before         # applied only when it helped
+            if err_after > err_before:
+                assert app.s.pending_fit is not None and "not applied" in app.s.fit_status
+            _plots_draw_their_lines(page, "a foreign recording, after the fit")
+            browser.close()
+    finally:
+        server.stop()

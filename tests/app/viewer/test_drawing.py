@@ -43,3 +43,30 @@ def test_the_colour_bar_is_the_map_and_set_points_skips_empty_to_empty():
     assert handle.points is empty                            # empty stays empty: nothing sent
     set_points(handle, np.ones((2, 3)))
     assert handle.points.shape == (2, 3)
+
+
+def test_the_glb_mesh_reads_back_in_trimesh_as_the_mesh_it_was_made_of():
+    import io
+
+    import trimesh
+
+    from app.viewer.drawing import glb_mesh
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(37, 3)).astype(np.float32)
+    f = rng.integers(0, 37, size=(50, 3))
+    c = rng.integers(0, 256, size=(37, 4)).astype(np.uint8)
+    scene = trimesh.load(io.BytesIO(glb_mesh(v, f, c)), file_type="glb", process=False)
+    (mesh,) = scene.geometry.values()
+    np.testing.assert_array_equal(mesh.vertices, v.astype(np.float64))
+    np.testing.assert_array_equal(mesh.faces, f)
+    np.testing.assert_array_equal(mesh.visual.vertex_colors, c)
+    ours = trimesh.Trimesh(v, f, vertex_colors=c, process=False).export(file_type="glb")
+    theirs = trimesh.load(io.BytesIO(ours), file_type="glb", process=False)
+    (ref,) = theirs.geometry.values()                  # trimesh's own export reads back the same
+    np.testing.assert_array_equal(ref.vertices, mesh.vertices)
+    np.testing.assert_array_equal(ref.visual.vertex_colors, mesh.visual.vertex_colors)
+    with pytest.raises(ValueError, match="face refers to vertex 37"):
+        glb_mesh(v, np.array([[0, 1, 37]]), c)
+    with pytest.raises(ValueError, match="rgba"):
+        glb_mesh(v, f, c[:, :3])
