@@ -52,12 +52,15 @@ def cmd_app(args) -> int:
     from ..session import Selection
 
     serve(path, host=args.host, port=args.port, model=model, save_dir=save_dir,
-          selection=Selection(n_measurement=n_meas, seed=args.seed))
+          selection=Selection(n_measurement=n_meas, seed=args.seed), b_points=point_params(args), b_source=args.params)
     return 0
 
 
 def app_model(args):
-    """The app's input and model: the same model options, ``--params`` and policies as ``membrane run``."""
+    """The app's input and model: the same model options, ``--params`` and policies as ``membrane run``.
+    A point model's ``--params`` (``membrane fit --model points``) is B (:func:`cmd_app`); the
+    membrane model to tune beside it is then the input's default."""
+    import argparse
     from pathlib import Path
 
     from formats import load_tracks
@@ -68,9 +71,8 @@ def app_model(args):
     if args.measurement_markers:
         raise ValueError("--measurement-markers: the app chooses measurement markers at random (--n-measurement, "
                          "--seed; the panel changes them)")
-    if point_params(args) is not None:
-        raise ValueError(f"--params {args.params} is a point model (membrane fit --model points): the app runs the "
-                         "membrane model; open the point model's results with membrane run / evaluate")
+    if point_params(args) is not None:     # refuses the membrane model's options beside it
+        args = argparse.Namespace(**{**vars(args), "params": None})
     path = Path(args.recording) if args.recording is not None else ensure_sample_recording()
     if not path.exists():
         raise ValueError(f"{path}: no such recording directory or tracks file")

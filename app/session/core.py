@@ -226,7 +226,8 @@ class Session(ReadingMixin):
         model. The model before it is kept for :meth:`undo_fit`; :attr:`fit_status` says how
         far it is, :attr:`last_fit` holds the result. The fit runs at fixed fundamentals
         (started at the run's median cardiac frequency) and the model keeps its frequency mode.
-        Returns the generation."""
+        The held-out-markers objective needs more than N_EF measurement markers; with fewer the
+        innovations are fitted, and :attr:`fit_status` says so. Returns the generation."""
         from estimator.identify import fit as ml_fit
 
         model, selection = self.model, self.selection
@@ -242,6 +243,12 @@ class Session(ReadingMixin):
             start = start.replace(omega=hz_to_rad_s(float(np.nanmedian(omega_hz[:, 0]))))
         meas = cfg.measurement
         budget = 16 + 2 * max_evaluations
+        note = ""
+        if objective == "held-out-markers" and len(meas) - 1 < cfg.n_ef:
+            # (estimator.identify.marker_folds): the markers left in cannot carry the model
+            objective = "innovations"
+            note = (f"held-out markers needs more than N_EF = {cfg.n_ef} measurement markers (there are {len(meas)}): "
+                    "the innovations were fitted instead. ")
 
         def build(m):
             return make_config(self.xy, self.frame, meas, m.model())
@@ -270,14 +277,14 @@ class Session(ReadingMixin):
                     if before is not None and after is not None and after > before:
                         # a fit that predicts worse than its start is shown, not applied
                         self.pending_fit, self.pending_previous = out, model
-                        self.fit_status = (f"**not applied:** the fit ({objective}) predicts worse than the model "
+                        self.fit_status = note + (f"**not applied:** the fit ({objective}) predicts worse than the model "
                                            f"it started from ({compare}); 'Apply the fit anyway' applies it. "
                                            f"Fitted: {values}")
                         out = None                     # published below as no new model
                     else:
                         self.previous_model = model
                         self.pending_fit = None
-                        self.fit_status = (f"fitted in {res.seconds:.1f} s ({res.n_evaluations} evaluations, "
+                        self.fit_status = note + (f"fitted in {res.seconds:.1f} s ({res.n_evaluations} evaluations, "
                                            f"objective {objective}): {values}; {compare}")
             except Exception as e:  # reported to the GUI, the last valid model kept
                 error = f"{type(e).__name__}: {e}"

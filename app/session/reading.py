@@ -22,15 +22,23 @@ class ReadingMixin:
     def _metrics(self, run: FilterRun, is_meas: np.ndarray) -> PanelMetrics:
         """``membrane evaluate``'s numbers for this run (the same function on the same results),
         with the start-up shortened on a short recording (``skip_s``, shown in the panel)."""
-        from ..evaluation import evaluate
         from ..pipeline import assemble_results
 
-        skip = min(DEFAULT_SKIP_S, 0.3 * (self.t[-1] - self.t[0]))
         results = assemble_results(run, self.frame, self.xy, self.measured)
+        return self.results_metrics(results, is_meas)
+
+    def results_metrics(self, results, is_meas: np.ndarray) -> PanelMetrics:
+        """The panel's numbers of a results file over this session's input (:meth:`_metrics`;
+        also a point model's, :mod:`app.session.points`): held-out one frame ahead and at the
+        results' first horizon."""
+        from ..evaluation import evaluate
+
+        skip = min(DEFAULT_SKIP_S, 0.3 * (self.t[-1] - self.t[0]))
         truth = self.recording.truth if self.truth_deflection is not None else None
-        ev = evaluate(results, truth, horizons=(float(run.horizons_s[0]),), skip_s=skip, baselines=False, methods=())
+        ev = evaluate(results, truth, horizons=(float(results.horizons_s[0]),), skip_s=skip, baselines=False,
+                      methods=())
         rows, held = ev.rows, ~is_meas
-        d100 = error_stats(run.ahead_mm[0], ev.reference_mm, held, rows)
+        d100 = error_stats(results.ahead_mm[0], ev.reference_mm, held, rows)
         # the 3-D error is evaluate's too (app.evaluation.positions: the results' 3-D positions against the truth)
         h3d = ev.positions["prior"]["held_out"] if truth is not None and ev.positions else None
         cov = ev.calibration["prior_held_out"].within_1sigma

@@ -43,10 +43,11 @@ class MembraneApp(PanelMixin, SceneMixin, TimelineMixin, PlotsMixin):
     """The scene and GUI for one session; :meth:`show` draws a frame, :meth:`close` detaches it.
 
     ``exporter``: what the panel's Export button calls (:func:`app.export.export_playback`;
-    None: no Export button works, e.g. in an export itself)."""
+    None: no Export button works, e.g. in an export itself). ``b``: a point model's
+    :class:`app.session.points.PointComparison`, shown as B from the start."""
 
     def __init__(self, server: viser.ViserServer, session: Session, *, scene_images: bool = True,
-                 headless: bool = False, save_dir=None, exporter=None):
+                 headless: bool = False, save_dir=None, exporter=None, b=None):
         self.server, self.s = server, session
         self.exporter = exporter
         self.save_dir = None if save_dir is None else Path(save_dir)   # where "Save model" writes fitted.json
@@ -80,6 +81,8 @@ class MembraneApp(PanelMixin, SceneMixin, TimelineMixin, PlotsMixin):
         self._build_scene()
         self._build_gui()
         session.listeners.append(self._on_results)
+        if b is not None:                  # a point model to compare with (app.session.points)
+            self._pin_b(True, b)
         self.show(0)
 
     def close(self) -> None:

@@ -290,11 +290,14 @@ class PanelMixin:
 
         threading.Thread(target=work, daemon=True, name="membrane-export").start()
 
-    def _pin_b(self, on: bool) -> None:
-        """A/B: pin the current model as B (its run and metrics are kept as they are), or clear it."""
-        self.b_model = self.s.current if on else None
+    def _pin_b(self, on: bool, b=None) -> None:
+        """A/B: pin the current model as B (its run and metrics are kept as they are), or ``b`` (a
+        point model's :class:`app.session.points.PointComparison`), or clear it."""
+        self.b_model = (b if b is not None else self.s.current) if on else None
         self.g_unpin.disabled = not on
-        if on:
+        if on and hasattr(self.b_model, "describe"):
+            self.g_ab_status.content = self.b_model.describe()
+        elif on:
             p = self.b_model.model
             self.g_ab_status.content = (f"B: M={p.M}, N={p.N}, mu={p.mu:g}, d={p.d:g}, sigma_v={p.sigma_v_mm:g} mm; "
                                         "change the model to compare it (A) with B")

@@ -89,11 +89,18 @@ class PlotsMixin:
         else:
             d = s.marker_coordinate_series(self.selected_marker, self._coordinate)
             now[k] = d.prior[k]
-            b = nan if self.b_model is None else s.model_coordinate(
-                self.selected_marker, self.b_model.run.prior_mm[:, self.selected_marker], self._coordinate)
+            b = nan if self.b_model is None else self._b_series(self.selected_marker)
             data = (d.t, d.measured, d.prior + 2 * d.prior_std, d.prior - 2 * d.prior_std, now, d.prior, d.posterior,
                     nan if d.truth is None else d.truth, nan if d.smoothed is None else d.smoothed, b)
         return (*data, self._unlocked_band(data))
+
+    def _b_series(self, m: int) -> np.ndarray:
+        """B's prediction of marker ``m`` in the plotted coordinate: a point model's predicted 3-D
+        position's world coordinate, or a deflection (and a membrane model's rest point moved by it)."""
+        run = self.b_model.run
+        if self._coordinate != "deflection" and hasattr(run, "position_prior_mm"):
+            return run.position_prior_mm[:, m, "xyz".index(self._coordinate)]
+        return self.s.model_coordinate(m, run.prior_mm[:, m], self._coordinate)
 
     def _on_coordinate(self, event) -> None:
         value = str(self.g_coordinate.value)

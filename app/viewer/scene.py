@@ -264,7 +264,9 @@ class SceneMixin:
             set_points(self.pc["missing"], ((ex(v.predicted[missing]) + lift) * M_PER_MM).astype(np.float32))
             set_points(self.pc["rejected"], ((ex(v.predicted[v.rejected]) + lift) * M_PER_MM).astype(np.float32))
             if self.b_model is not None:
-                b_pred = s.frame.to_world(s.xy, self.b_model.run.prior_mm[k])
+                b_run = self.b_model.run       # a point model predicts 3-D positions; a membrane model deflections
+                b_pred = (b_run.position_prior_mm[k] if hasattr(b_run, "position_prior_mm")
+                          else s.frame.to_world(s.xy, b_run.prior_mm[k]))
                 self.pc["b_predicted"].points = ((ex(b_pred) + lift) * M_PER_MM).astype(np.float32)
             else:
                 set_points(self.pc["b_predicted"], np.zeros((0, 3), np.float32))

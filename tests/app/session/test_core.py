@@ -128,3 +128,20 @@ def test_a_model_change_during_a_fit_wins(session):
         if t.name.startswith("membrane-fit"):
             t.join(timeout=60)
     assert session.model == wanted and session.last_fit is None
+
+
+def test_with_too_few_markers_for_held_out_markers_the_fit_says_it_fitted_the_innovations(tmp_path):
+    """The heart phantom (carried in tests/data): 4 points, 3 measured, M = N = 1 (N_EF = 3). Cross-
+    validation over markers would leave 2 markers in for 3 modes: the innovations are fitted, the
+    status says so, and the fit is applied only if it predicts the held-out point no worse."""
+    from ...conftest import HEART_PHANTOM
+
+    s = Session(HEART_PHANTOM, ModelParams(M=1, N=1, n_tp=2), Selection(n_measurement=3), log=lambda *a: None)
+    assert s.current.config.n_ef == 3 and len(s.current.config.measurement) == 3
+    before = s.current.metrics.held_out.mean
+    s.fit(objective="held-out-markers", max_evaluations=20, wait=True)
+    assert s.fit_status.startswith("held-out markers needs more than N_EF = 3 measurement markers (there are 3): "
+                                   "the innovations were fitted instead")
+    assert s.last_fit.objective == "innovations"
+    assert s.fit_comparison[0] == pytest.approx(before)
+    assert s.current.metrics.held_out.mean <= before

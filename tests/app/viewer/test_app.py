@@ -372,11 +372,13 @@ def test_hostile_websocket_messages_poison_nothing(app_server):
     assert _ws_client_works(ws_url)
 
 
-def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path):
-    """`membrane app TRACKS.npz` (the real heart phantom carried in tests/data, 4 points, no images):
-    the page says there are no images, the membrane mesh and the markers are drawn, every plot
-    draws its lines, and "Save model" writes a parameters file that `membrane run --params` reads
-    back to the same model."""
+def test_a_tracks_file_opens_in_chromium_with_its_point_model_and_its_model_is_saved_for_run(tmp_path):
+    """`membrane app TRACKS.npz --params hp.json` (the real heart phantom carried in tests/data, 4
+    points, no images; hp.json the point model `membrane fit` writes for it): the page says there
+    are no images, the membrane mesh and the markers are drawn, the point model is B (its predicted
+    3-D positions in the scene, its line in the deflection plot, its metrics in the panel), every
+    plot draws its lines; Fit, Undo and Export work, and "Save model" writes a parameters file
+    that `membrane run --params` reads back to the same model."""
     if not os.path.exists(CHROMIUM):
         pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (.ci/run does)")
     import json
@@ -384,18 +386,25 @@ def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path
     from playwright.sync_api import sync_playwright
 
     from app.cli import app_model, build_parser, main
+    from app.cli.options import point_params
     from app.session import Selection
     from app.viewer import serve
 
     tracks = Path(__file__).resolve().parents[2] / "data" / "heart-phantom" / "tracks.npz"
-    args = build_parser().parse_args(["app", str(tracks)])
+    hp = tmp_path / "hp.json"
+    assert main(["fit", str(tracks), "--params-out", str(hp)]) == 0
+    args = build_parser().parse_args(["app", str(tracks), "--params", str(hp)])
     path, model, n_meas = app_model(args)
     assert (model.M, model.N, n_meas) == (1, 1, 3)          # 4 points: 3 measured, one held out
+    points = point_params(args)
+    assert points is not None and points.n_markers == 4     # the point model, shown as B
     port = _free_port()
     server, app = serve(path, port=port, block=False, log=lambda *a: None, model=model,
-                        selection=Selection(n_measurement=n_meas), save_dir=tmp_path, export_root=tmp_path / "ex")
+                        selection=Selection(n_measurement=n_meas), save_dir=tmp_path, export_root=tmp_path / "ex",
+                        b_points=points, b_source=str(hp))
     try:
         assert not app.s.has_images and app.frusta == [] and app.g_left is None
+        assert app.b_model is not None and app.b_model.model is points
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=[
                 "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run"])
@@ -406,10 +415,35 @@ def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path
             page.get_by_text("Images", exact=True).first.click()
             page.get_by_text("No images", exact=False).first.wait_for(timeout=30000)
             _plots_draw_their_lines(page, "a tracks file")
-            # the membrane and the markers of the frame shown are in the scene
+            # B: the point model's line (purple, dashed) in the deflection plot, its numbers in the panel
+            _wait(lambda: dict(page.evaluate(_PLOT_PIXELS_JS)).get("deflection [mm]", {}).get("purple", 0) > 50,
+                  what=lambda: f"B's line in the deflection plot: {dict(page.evaluate(_PLOT_PIXELS_JS))}")
+            page.get_by_text("B (pinned)", exact=False).first.wait_for(timeout=30000)
+            page.get_by_text("Compare (A/B)", exact=True).first.click()
+            page.get_by_text("the point model of", exact=False).first.wait_for(timeout=30000)
+            # the membrane, the markers and B's predicted 3-D positions of the frame shown are in the scene
             app.show(100)
             assert app.membrane is not None and len(app.mesh_vertices) > 100
             assert len(app.pc["predicted"].points) == 4
+            np.testing.assert_allclose(app.pc["b_predicted"].points,
+                                       (app.b_model.run.position_prior_mm[100] + app.s.frame.normal) * 1e-3, atol=1e-6)
+            # Fit (the app's default objective), then Undo when it was applied
+            before_fit = app.s.model
+            page.get_by_text("Fit mu, d, noise and omega", exact=True).first.click()
+            page.get_by_text("fitted in", exact=False).or_(page.get_by_text("not applied", exact=False)).first.wait_for(
+                timeout=300000)
+            _wait(lambda: not app.s.busy, timeout=60, what="the fit finished")
+            err_before, err_after = app.s.fit_comparison
+            assert app.s.current.metrics.held_out.mean <= err_before
+            if app.s.model != before_fit:
+                page.get_by_text("Undo fit", exact=True).first.click()
+                _wait(lambda: app.s.model == before_fit and not app.s.busy, timeout=120, what="the previous model back")
+            _plots_draw_their_lines(page, "a tracks file, after the fit")
+            # Export: the playback of a tracks file (no images)
+            page.get_by_text("Export", exact=True).first.click()
+            page.get_by_text("Export playback", exact=True).first.click()
+            _wait(lambda: app.last_export is not None, timeout=180, what="the export written")
+            assert app.last_export["paths"]["html"].stat().st_size > 100_000
             page.get_by_text("Save model", exact=True).first.click()
             _wait(lambda: (tmp_path / "fitted.json").exists(), what="fitted.json written")
             browser.close()
@@ -423,8 +457,6 @@ def test_a_tracks_file_opens_in_chromium_and_its_model_is_saved_for_run(tmp_path
                  "--out", str(out), "--smooth", "off"]) == 0
     res = np.load(out)
     assert json.loads(str(res["params_json"]))["M"] == 1 and res["prior_mm"].shape == (750, 4)
-
-
 
 
 def test_a_foreign_recording_draws_its_plots_and_fits_in_chromium(tmp_path):
