@@ -105,6 +105,11 @@ def test_app_in_chromium(app_server):
             page.get_by_text(label, exact=True).first.wait_for(timeout=30000)
         page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
         _plots_draw_their_lines(page, "on opening")
+        page.get_by_text("Play", exact=True).first.click()             # playing: the plots still draw
+        _wait(lambda: app.playing, what="playback started from the page")
+        _plots_draw_their_lines(page, "playing")
+        page.get_by_text("Play", exact=True).first.click()
+        _wait(lambda: not app.playing, what="playback stopped")
         # 1.5 s is less than two periods: never locked, and the deflection plot says so along its bottom
         assert not app.s.current.run.locked.any()
         _wait(lambda: dict(page.evaluate(_PLOT_PIXELS_JS)).get("deflection [mm]", {}).get("yellow", 0) > 50,
@@ -503,6 +508,12 @@ def test_a_foreign_recording_draws_its_plots_and_fits_in_chromium(tmp_path):
             box.press("Enter")
             _wait(lambda: app.s.model.M == new_m and not app.s.busy, timeout=120, what=f"the re-run with M = {new_m}")
             _plots_draw_their_lines(page, "a foreign recording, after a model change")
+            page.get_by_text("Compare (A/B)", exact=True).first.click()
+            page.get_by_text("Pin the current model as B", exact=True).first.click()
+            _wait(lambda: app.b_model is not None, what="B pinned")
+            _plots_draw_their_lines(page, "a foreign recording, with B pinned")
+            page.get_by_text("Clear B", exact=True).first.click()
+            _wait(lambda: app.b_model is None, what="B cleared")
             before = app.s.current.metrics.held_out.mean
             assert app.s.current.metrics.reference == "truth"
             page.get_by_text("Fit mu, d, noise and omega", exact=True).first.click()
