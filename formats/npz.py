@@ -109,10 +109,32 @@ def _atomic(path, write) -> Path:
     return path
 
 
+#: Float arrays from this size on are stored, not deflated, by :func:`write_npz_atomic`: a filter's
+#: float64 results deflate by 10-20 % at about 40 ms a megabyte (a 160 s run's results: 101 MB
+#: instead of 119 MB, in 4.5 s, four times the run itself).
+STORE_FLOATS_FROM_BYTES = 1 << 20
+
+
+def _savez_mixed(f, arrays: dict[str, np.ndarray], compress: bool) -> None:
+    """``np.savez_compressed`` with each member's compression chosen: deflated (when ``compress``)
+    unless a float or complex array of :data:`STORE_FLOATS_FROM_BYTES` or more, which is stored.
+    The file is a standard ``.npz`` (``np.load`` reads either kind of member)."""
+    import zipfile
+
+    with zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for key, val in arrays.items():
+            val = np.asanyarray(val)
+            info = zipfile.ZipInfo(key + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            deflate = compress and not (val.dtype.kind in "fc" and val.nbytes >= STORE_FLOATS_FROM_BYTES)
+            info.compress_type = zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED
+            with zf.open(info, "w", force_zip64=True) as member:   # numpy forces zip64 too (gh-10776)
+                np.lib.format.write_array(member, val, allow_pickle=False)
+
+
 def write_npz_atomic(path, arrays: dict[str, np.ndarray], *, compress: bool = True) -> Path:
-    """Write ``arrays`` to exactly ``path`` (no ``.npz`` appended), atomically; returns the path."""
-    save = np.savez_compressed if compress else np.savez
-    return _atomic(path, lambda f: save(f, **arrays))
+    """Write ``arrays`` to exactly ``path`` (no ``.npz`` appended), atomically; returns the path.
+    ``compress``: deflate the members that are worth it (:func:`_savez_mixed`)."""
+    return _atomic(path, lambda f: _savez_mixed(f, arrays, compress))
 
 
 def write_text_atomic(path, text: str) -> Path:
