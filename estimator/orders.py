@@ -63,28 +63,65 @@ def default_orders(base: ModelParams) -> list[dict]:
     return cands
 
 
+#: What :func:`_fit_candidate` fits: set by :func:`select_order` before its worker processes are
+#: forked (they inherit it: the ``build`` closure need not be pickled).
+_JOB: tuple | None = None
+
+
+def _fit_candidate(i: int) -> OrderCandidate:
+    base, build, t, measured, train_until, fit_options, candidates = _JOB
+    changes = candidates[i]
+    try:
+        model = base.replace(**changes)
+        build(model)                                  # a candidate that cannot be built fails here
+        n_states = 2 * model.n_ef + model.n_z + model.n_freq_states
+        res = fit(model, build, t, measured, train_until=train_until, **fit_options)
+        return OrderCandidate(dict(changes), n_states, res)
+    except ValueError as e:
+        return OrderCandidate(dict(changes), 0, None, str(e))
+
+
 def select_order(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np.ndarray,
                  measured: np.ndarray, *, candidates=None, train_until: float | None = None,
-                 progress: Callable[[int, int], None] | None = None, **fit_options) -> OrderSelection:
+                 progress: Callable[[int, int], None] | None = None, workers: int = 1,
+                 **fit_options) -> OrderSelection:
     """Fit each candidate order (changes of ``base``) and choose the lowest BIC on the
     training span; candidates that cannot be built (too few collocation points) are listed
-    with their error. ``fit_options`` go to :func:`fit` (fewer design points by default)."""
-    candidates = default_orders(base) if candidates is None else candidates
+    with their error. ``fit_options`` go to :func:`fit` (fewer design points by default).
+
+    ``workers`` > 1 fits the candidates in that many forked processes (each fit is the same
+    computation as in one process: the same design, the same start, BLAS on one thread)."""
+    import multiprocessing
+
+    global _JOB
+    candidates = default_orders(base) if candidates is None else list(candidates)
     fit_options = {"n_design": 8, "n_local": 1, "max_evaluations": 200, **fit_options}
+    workers = max(1, min(int(workers), len(candidates)))
+    if workers > 1 and "fork" not in multiprocessing.get_all_start_methods():
+        workers = 1                                   # the job is inherited, not pickled: fork only
+    _JOB = (base, build, t, measured, train_until, fit_options, candidates)
     out = []
-    for i, changes in enumerate(candidates):
+    try:
         if progress is not None:
-            progress(i, len(candidates))
+            progress(0, len(candidates))
+        if workers == 1:
+            results = map(_fit_candidate, range(len(candidates)))
+            pool = None
+        else:
+            from concurrent.futures import ProcessPoolExecutor
+
+            pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+            results = pool.map(_fit_candidate, range(len(candidates)))
         try:
-            model = base.replace(**changes)
-            build(model)                                  # a candidate that cannot be built fails here
-            n_states = 2 * model.n_ef + model.n_z + model.n_freq_states
-            res = fit(model, build, t, measured, train_until=train_until, **fit_options)
-            out.append(OrderCandidate(dict(changes), n_states, res))
-        except ValueError as e:
-            out.append(OrderCandidate(dict(changes), 0, None, str(e)))
-    if progress is not None:
-        progress(len(candidates), len(candidates))
+            for c in results:
+                out.append(c)
+                if progress is not None:
+                    progress(len(out), len(candidates))
+        finally:
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)
+    finally:
+        _JOB = None
     out.sort(key=lambda c: c.bic)
     if not math.isfinite(out[0].bic):
         raise ValueError("no candidate order could be fitted: " + "; ".join(f"{c.changes}: {c.error}" for c in out))

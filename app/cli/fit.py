@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 
@@ -63,12 +64,16 @@ def cmd_fit(args) -> int:
     free = args.free if args.free is not None else default_free(model, rimless=geo.rimless)
     build = lambda m: geo.config(meas, m)  # noqa: E731
     selection = None
+    design = {}
     if args.select_order:
         print("comparing model orders by BIC on the training span ...")
         selection = select_order(model, build, t, geo.measured_mm, train_until=args.train_until,
-                                 progress=Progress("orders"))
-        model = model.replace(**selection.chosen.changes)
-        print(f"chosen order: {selection.chosen.changes}")
+                                 progress=Progress("orders"), workers=os.cpu_count() or 1)
+        # the chosen candidate's fitted values start the final fit, which then needs only the
+        # candidates' short design (8 points, one local search) instead of a search from scratch
+        model = selection.chosen.fit.params
+        design = {"n_design": 8, "n_local": 1}
+        print(f"chosen order: {selection.chosen.changes}; its fitted values start the final fit")
     t0 = time.perf_counter()
     last = [0.0]
 
@@ -83,7 +88,8 @@ def cmd_fit(args) -> int:
             sys.stderr.flush()
 
     result = fit(model, build, t, geo.measured_mm, free=free, train_until=args.train_until,
-                 max_evaluations=args.max_evaluations, objective=args.objective or "innovations", progress=progress)
+                 max_evaluations=args.max_evaluations, objective=args.objective or "innovations", progress=progress,
+                 **design)
     sys.stderr.write("\n")
     doc = {"input": str(src), **result.to_json(),
            "geometry": {"radius_mm": build(result.params).radius_mm, "rimless": geo.rimless,

@@ -2,6 +2,7 @@
 order (estimator/simulate.py): the reference is the order the data were drawn with."""
 
 import numpy as np
+import pytest
 
 from estimator import MembraneConfig, ModelParams
 from estimator.orders import default_orders, select_order
@@ -23,11 +24,20 @@ def _drawn(M, N, n_tp, seed=0, F=1440, n=24):
     return truth, build, t, measured
 
 
-def test_bic_chooses_the_order_the_data_were_drawn_with_and_lists_what_cannot_be_built():
+@pytest.mark.parametrize("workers", [1, 2])
+def test_bic_chooses_the_order_the_data_were_drawn_with_and_lists_what_cannot_be_built(workers):
+    """Also with the candidates fitted in two processes: the same fits (each candidate's)."""
     truth, build, t, measured = _drawn(M=2, N=1, n_tp=3)
     candidates = [dict(M=1, N=0), dict(M=2, N=1), dict(M=9, N=9)]       # too few, the truth, unbuildable
+    calls = []
     sel = select_order(truth.replace(M=1, N=0), build, t, measured, candidates=candidates, train_until=15.0,
-                       free=("sigma_w",), n_design=2, n_local=1, max_evaluations=30)
+                       free=("sigma_w",), n_design=2, n_local=1, max_evaluations=30, workers=workers,
+                       progress=lambda done, total: calls.append((done, total)))
+    assert calls[0] == (0, 3) and calls[-1] == (3, 3)
+    if workers == 2:     # each candidate's fit is the one a single process makes, to the bit
+        one = select_order(truth.replace(M=1, N=0), build, t, measured, candidates=candidates, train_until=15.0,
+                           free=("sigma_w",), n_design=2, n_local=1, max_evaluations=30)
+        assert [(c.changes, c.bic) for c in sel.candidates] == [(c.changes, c.bic) for c in one.candidates]
     assert sel.chosen.changes == dict(M=2, N=1)
     assert [c.changes for c in sel.candidates][-1] == dict(M=9, N=9)      # sorted by BIC: the unbuildable last
     failed = sel.candidates[-1]
