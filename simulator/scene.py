@@ -100,6 +100,11 @@ ROBUSTNESS_MATRIX = {
     "blur and noise": dict(blur_px=1.4, noise_gray=4.0),
     "240 px, 30 fps": dict(image_size=(240, 240), focal_px=500.0, fps=30.0),
     "hard": dict(instruments=3, instrument_radius_scale=1.6, marker_contrast=0.55, light_gain=0.8, noise_gray=3.0),
+    # the shared development set's look (another renderer's, ../shared/data/foreign-paper-4s), as
+    # far as ours can draw it: a dark aperture edge then a bright bevel, wet highlights, one wide
+    # instrument, blur and noise (not its screws, brushed plate texture or vignetting)
+    "foreign look": dict(aperture="dark_ring", specular=1.2, shininess=60.0, instruments=1,
+                         instrument_radius_scale=1.3, blur_px=1.0, noise_gray=2.5),
 }
 
 
