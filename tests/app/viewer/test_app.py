@@ -74,6 +74,17 @@ _X_SCALES_JS = """() => Object.values((window.__viserTestpoints || {}).uplots ||
   (v.chart.root.querySelector('.u-title') || {}).textContent || '', v.chart.scales.x.min, v.chart.scales.x.max])"""
 
 
+def _open_app(p, port: int):
+    """Chromium (software WebGL) on the app at ``port``, once its model is ready: ``(browser, page)``."""
+    browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+        "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run"])
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    page.goto(f"http://127.0.0.1:{port}")
+    page.wait_for_selector("canvas", timeout=60000)
+    page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
+    return browser, page
+
+
 @pytest.fixture(scope="module")
 def app_server(short_recording, tmp_path_factory):
     from app.viewer import serve
@@ -411,12 +422,7 @@ def test_a_tracks_file_opens_in_chromium_with_its_point_model_and_its_model_is_s
         assert not app.s.has_images and app.frusta == [] and app.g_left is None
         assert app.b_model is not None and app.b_model.model is points
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=[
-                "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run"])
-            page = browser.new_page(viewport={"width": 1400, "height": 900})
-            page.goto(f"http://127.0.0.1:{port}")
-            page.wait_for_selector("canvas", timeout=60000)
-            page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
+            browser, page = _open_app(p, port)
             page.get_by_text("Images", exact=True).first.click()
             page.get_by_text("No images", exact=False).first.wait_for(timeout=30000)
             _plots_draw_their_lines(page, "a tracks file")
@@ -488,12 +494,7 @@ def test_a_foreign_recording_draws_its_plots_and_fits_in_chromium(tmp_path):
     try:
         assert app.s.has_images and app.s.truth_deflection is not None    # scored against the truth
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=[
-                "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run"])
-            page = browser.new_page(viewport={"width": 1400, "height": 900})
-            page.goto(f"http://127.0.0.1:{port}")
-            page.wait_for_selector("canvas", timeout=60000)
-            page.get_by_text("model ready", exact=False).first.wait_for(timeout=30000)
+            browser, page = _open_app(p, port)
             _plots_draw_their_lines(page, "a foreign recording, paused")
             page.get_by_text("Play", exact=True).first.click()
             _wait(lambda: app.playing, what="playback started from the page")
