@@ -281,6 +281,22 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
     horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
     out = np.full((horizons.size, t.size, est.config.n_markers), np.nan)
     n_ef = est.n_ef
+    # a lead of k frame steps is the one-step transition to the k-th power: one expm per set of
+    # fundamentals, not one per fundamentals and horizon (a tracked run moves them hundreds of times)
+    steps = np.diff(t)
+    step = float(np.median(steps)) if steps.size else 0.0
+    uniform = step > 0 and bool(np.all(np.abs(steps - step) <= 1e-9 * step + 4e-12))
+    one_step: dict = {}
+
+    def transition(key: int, om):
+        lead = key * 2e-12
+        k = int(round(lead / step)) if uniform else 0
+        if k < 1 or k > 4096 or abs(lead - k * step) > 4e-12 * k:   # not a whole number of frame steps
+            return est.dynamics.transition(lead, om)
+        if om not in one_step:
+            one_step[om] = est.dynamics.transition(step, om)
+        return np.linalg.matrix_power(one_step[om], k)
+
     with one_blas_thread():
         for h, lead in enumerate(horizons):
             j = lead_source_frames(t, lead)
@@ -303,7 +319,7 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
             static = est.H_markers[:, n_ef:]                                            # (n_markers, n_static)
             for key, om, sel in groups:
                 om = None if om is None or om == est.dynamics.omegas else om
-                G = est.dynamics.transition(key * 2e-12, om)[:n_ef].T @ est.psi_markers.T  # (n_base, n_markers)
+                G = transition(int(key), om)[:n_ef].T @ est.psi_markers.T  # (n_base, n_markers)
                 out[h, sel] = states[j[sel], :nbase] @ G
                 if static.shape[1]:                     # the static states do not move
                     out[h, sel] += states[j[sel], s0:] @ static.T
