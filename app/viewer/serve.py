@@ -32,16 +32,16 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: M
 
     threadpool_limits(1, user_api="blas")
     session = Session(path, model, selection, log=log)
+    b = None
+    if b_points is not None:           # refused (a ValueError) before a port is taken
+        from ..session.points import point_comparison
+
+        b = point_comparison(session, b_points, b_source)
     server = viser.ViserServer(host=host, port=port, verbose=False)
     if port and server.get_port() != port:       # viser moves to the next free port: say so
         log(f"membrane app: port {port} was taken; serving at port {server.get_port()} instead")
     guard_gui_messages(server)
     quiet_malformed_frames()
-    b = None
-    if b_points is not None:
-        from ..session.points import point_comparison
-
-        b = point_comparison(session, b_points, b_source)
     app = MembraneApp(server, session, save_dir=save_dir, exporter=export_playback, b=b)
     if export_root is not None:
         app.export_root = Path(export_root)

@@ -87,3 +87,33 @@ def test_sweep_refuses_an_unbounded_local_cluster_and_a_bad_scheduler_address(tm
     assert "--workers 1000: at most 4 x the" in err and not (tmp_path / "o1").exists()
     assert main(["sweep", str(tmp_path / "spec.toml"), "--out", str(tmp_path / "o2"), "--scheduler", "bogus"]) == 2
     assert "--scheduler bogus: not a Dask scheduler's address" in capsys.readouterr().err
+
+
+def test_app_refuses_a_point_model_of_other_markers_before_serving(tmp_path, capsys):
+    """`membrane app TRACKS --params points.json` with a point model fitted to 5 markers, for tracks
+    of 40: a clear error, exit code 2, and no port taken (the app is never served)."""
+    import json
+    import socket
+
+    from estimator.points import PointModel
+    from formats import save_tracks
+
+    from ...conftest import synthetic_tracks
+
+    tracks, *_ = synthetic_tracks(F=100, n=40)
+    save_tracks(tmp_path / "tracks.npz", tracks)
+    model = PointModel(dt_s=float(tracks.t[1] - tracks.t[0]), t0_s=0.0, f_cardiac_hz=0.9, f_resp_hz=None, n_tp=1,
+                       n_tr=0, n_sb=0, measurement=(0, 1, 2), mean_mm=np.zeros(15),
+                       basis=np.tile([0.0, 0.0, 1.0], 5)[:, None], residual_var_mm2=np.zeros(15),
+                       ar=np.zeros((1, 0)), sigma_ar_mm=np.zeros(1), state0=np.array([[0.7, -0.4, 0.0]]),
+                       sigma_theta=0.0, sigma_level=0.0, sigma_v_mm=1.0)
+    (tmp_path / "points.json").write_text(model.to_json())
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    assert main(["app", str(tmp_path / "tracks.npz"), "--params", str(tmp_path / "points.json"),
+                 "--port", str(port)]) == 2
+    assert "the point model was fitted to 5 markers" in capsys.readouterr().err
+    with socket.socket() as s:                              # the port is free again: nothing serves on it
+        s.bind(("127.0.0.1", port))
+    assert json.loads((tmp_path / "points.json").read_text())["kind"] == "points"
