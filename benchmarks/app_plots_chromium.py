@@ -23,7 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.viewer import serve  # noqa: E402
-from tests.app.viewer.test_app import _PLOT_PIXELS_JS, _X_SCALES_JS, CHROMIUM, _free_port  # noqa: E402
+from benchmarks.browser_probes import CHROMIUM, PLOT_PIXELS_JS, X_SCALES_JS, free_port  # noqa: E402
 
 
 def main() -> None:
@@ -34,7 +34,7 @@ def main() -> None:
     args = ap.parse_args()
     from playwright.sync_api import sync_playwright
 
-    port = _free_port()
+    port = free_port()
     server, app = serve(args.recording, port=port, block=False, log=lambda *a: None, export_root="/tmp/plots-exports")
     url = f"http://127.0.0.1:{port}"
     failures = total = 0
@@ -61,13 +61,13 @@ def main() -> None:
                     drawn = False
                     t0 = time.time()
                     while time.time() - t0 < 10 and not drawn:
-                        drawn = dict(page.evaluate(_PLOT_PIXELS_JS)).get("deflection [mm]", {}).get("blue", 0) > 50
+                        drawn = dict(page.evaluate(PLOT_PIXELS_JS)).get("deflection [mm]", {}).get("blue", 0) > 50
                         time.sleep(0.1)
                     total += 1
                     if not drawn:
                         failures += 1
                         print(f"page {page_no}, N = {n}: the deflection plot drew nothing in 10 s; x scales "
-                              f"{json.dumps(page.evaluate(_X_SCALES_JS))}", flush=True)
+                              f"{json.dumps(page.evaluate(X_SCALES_JS))}", flush=True)
                 page.close()
                 other.close()
             browser.close()

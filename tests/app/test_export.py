@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from .viewer.test_app import CHROMIUM
+from benchmarks.browser_probes import CHROMIUM
 
 
 def test_an_export_of_tracks_writes_the_scene_the_page_and_every_nth_frame(tmp_path):

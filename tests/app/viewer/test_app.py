@@ -9,23 +9,18 @@ to artifacts/.
 """
 
 import os
-import socket
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from benchmarks.browser_probes import CHROMIUM, free_port as _free_port
+from benchmarks.browser_probes import PLOT_PIXELS_JS as _PLOT_PIXELS_JS, X_SCALES_JS as _X_SCALES_JS
+
 pytestmark = pytest.mark.slow       # a browser and servers: minutes
 
-CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parents[3] / "artifacts"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait(cond, timeout=30.0, what="condition"):
@@ -35,19 +30,6 @@ def _wait(cond, timeout=30.0, what="condition"):
             return
         time.sleep(0.1)
     raise AssertionError(f"timed out waiting for {what() if callable(what) else what}")
-
-
-#: Per uPlot canvas: its title and its count of pixels by colour class (the lines' strokes).
-_PLOT_PIXELS_JS = """() => Array.from(document.querySelectorAll('.uplot')).map(u => {
-  const title = (u.querySelector('.u-title') || {}).textContent || '';
-  const c = u.querySelector('canvas'); const n = {blue: 0, red: 0, purple: 0, black: 0, yellow: 0};
-  if (!c || !c.width || !c.height) return [title, n];   // being laid out again: nothing drawn yet
-  const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-  for (let i = 0; i < d.length; i += 4) { const r = d[i], g = d[i + 1], b = d[i + 2]; if (d[i + 3] < 50) continue;
-    if (r > 200 && g > 160 && b < 90) n.yellow++;
-    else if (b > 150 && r < 100 && g < 100) n.blue++; else if (r > 150 && g < 100 && b < 100) n.red++;
-    else if (r > 100 && b > 100 && g < 80) n.purple++; else if (r < 60 && g < 60 && b < 60) n.black++; }
-  return [title, n]; })"""
 
 
 def _plots_draw_their_lines(page, what: str) -> None:
@@ -67,11 +49,6 @@ def _plots_draw_their_lines(page, what: str) -> None:
 
     _wait(lambda: not missing(), timeout=30,
           what=lambda: f"the plots' lines ({what}): {missing()}; x scales {page.evaluate(_X_SCALES_JS)}")
-
-
-#: Per uPlot chart viser's client registered: its title and its x scale's bounds (null bounds draw nothing).
-_X_SCALES_JS = """() => Object.values((window.__viserTestpoints || {}).uplots || {}).map(v => [
-  (v.chart.root.querySelector('.u-title') || {}).textContent || '', v.chart.scales.x.min, v.chart.scales.x.max])"""
 
 
 def _open_app(p, port: int):

@@ -4,7 +4,7 @@ app.export.export_playback, the port moved (and said) when taken."""
 from app.export import export_playback
 from app.viewer import serve
 
-from .test_app import _free_port
+from benchmarks.browser_probes import free_port as _free_port
 
 
 def test_serve_starts_the_app_with_its_export_and_says_where(tracks_file, tmp_path):
