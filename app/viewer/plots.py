@@ -94,13 +94,19 @@ class PlotsMixin:
                     nan if d.truth is None else d.truth, nan if d.smoothed is None else d.smoothed, b)
         return (*data, self._unlocked_band(data))
 
+    def _b_positions(self) -> np.ndarray | None:
+        """B's predicted 3-D positions (F, n_markers, 3) when B predicts them (a point model,
+        :class:`app.session.points.PointPrediction`); None for a membrane model, whose positions
+        are its rest points moved along the normal by its deflections."""
+        return getattr(self.b_model.run, "position_prior_mm", None)
+
     def _b_series(self, m: int) -> np.ndarray:
         """B's prediction of marker ``m`` in the plotted coordinate: a point model's predicted 3-D
         position's world coordinate, or a deflection (and a membrane model's rest point moved by it)."""
-        run = self.b_model.run
-        if self._coordinate != "deflection" and hasattr(run, "position_prior_mm"):
-            return run.position_prior_mm[:, m, "xyz".index(self._coordinate)]
-        return self.s.model_coordinate(m, run.prior_mm[:, m], self._coordinate)
+        pos = self._b_positions()
+        if self._coordinate != "deflection" and pos is not None:
+            return pos[:, m, "xyz".index(self._coordinate)]
+        return self.s.model_coordinate(m, self.b_model.run.prior_mm[:, m], self._coordinate)
 
     def _on_coordinate(self, event) -> None:
         value = str(self.g_coordinate.value)

@@ -27,6 +27,7 @@ class SceneMixin:
         self.server.initial_camera.up = up
         self.membrane = None                   # the vertex-coloured mesh, re-sent each frame (render_frame)
         self.mesh_vertices = np.zeros((0, 3), np.float32)   # what was sent last (viser units, m)
+        self._held_out_coloured = True         # the held-out markers' colours are per marker (re-sent once when not)
         ang = np.linspace(0, 2 * np.pi, 121)
         rim = fr.to_world(np.column_stack([fr.radius_mm * np.cos(ang), fr.radius_mm * np.sin(ang)]))
         sc.add_line_segments("/rim", np.stack([rim[:-1], rim[1:]], axis=1) * M_PER_MM, colors=(30, 30, 30),
@@ -257,16 +258,15 @@ class SceneMixin:
             if self._color_by == "error":       # each held-out marker in the colour of its prediction's error
                 err = np.abs((v.predicted[ho] - ref[ho]) @ s.frame.normal)
                 self.pc["held_out"].colors = cmap[np.clip((err - lo) / (hi - lo) * 255, 0, 255).astype(int)]
-            elif getattr(self, "_held_out_coloured", True):      # back to one colour: sent once, not per frame
+            elif self._held_out_coloured:      # back to one colour: sent once, not per frame
                 self.pc["held_out"].colors = np.array([(245, 140, 20)], np.uint8)
             self._held_out_coloured = self._color_by == "error"
             missing = ~measured_ok & v.is_measurement & ~v.rejected
             set_points(self.pc["missing"], ((ex(v.predicted[missing]) + lift) * M_PER_MM).astype(np.float32))
             set_points(self.pc["rejected"], ((ex(v.predicted[v.rejected]) + lift) * M_PER_MM).astype(np.float32))
             if self.b_model is not None:
-                b_run = self.b_model.run       # a point model predicts 3-D positions; a membrane model deflections
-                b_pred = (b_run.position_prior_mm[k] if hasattr(b_run, "position_prior_mm")
-                          else s.frame.to_world(s.xy, b_run.prior_mm[k]))
+                b_pos = self._b_positions()
+                b_pred = b_pos[k] if b_pos is not None else s.frame.to_world(s.xy, self.b_model.run.prior_mm[k])
                 self.pc["b_predicted"].points = ((ex(b_pred) + lift) * M_PER_MM).astype(np.float32)
             else:
                 set_points(self.pc["b_predicted"], np.zeros((0, 3), np.float32))
