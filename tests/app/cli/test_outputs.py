@@ -93,6 +93,24 @@ def test_no_command_replaces_or_writes_into_an_input(short_recording, tmp_path, 
     assert "--max-evaluations" in capsys.readouterr().err
 
 
+def test_an_unwritable_folder_is_refused_before_any_work(short_recording, tmp_path, capsys):
+    """Issue 25: a folder that cannot take a file is found before the work, for every command that
+    writes one. /proc refuses new files even to root (CI runs as root, where a chmod'ed folder
+    would still be writable)."""
+    _synthetic_tracks(tmp_path / "T.npz", F=60)
+    cases = [
+        ["run", str(tmp_path / "T.npz"), "--out", "/proc/r.npz"],
+        ["fit", str(tmp_path / "T.npz"), "--params-out", "/proc/p.json"],
+        ["track", str(short_recording), "--out", "/proc/t.npz"],
+        ["calibrate", str(short_recording), "--out", "/proc/cal.yaml"],
+        ["evaluate", str(tmp_path / "T.npz"), "--report", "/proc/rep"],
+    ]
+    for argv in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "the folder /proc is not writable" in err and "Traceback" not in err, (argv, err)
+
+
 def test_written_files_get_ordinary_permissions(tmp_path):
     import os
     import stat
