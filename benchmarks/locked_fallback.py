@@ -1,12 +1,12 @@
 """Wild predictions while not locked (issue 22): perfect tracks, no frequency given.
 
-    python benchmarks/locked_fallback.py [--cases paper:14:0,paper:20:1,drift:20:0,drift:20:2]
+    python benchmarks/locked_fallback.py [--cases paper:14:0,paper:20:1,drift:20:0,drift:20:2] [--leads 0.1,0.2,0.3,0.5]
 
 The simulator's FEM membrane at the marker centres (the truth), half the markers hidden at
 random, run with the defaults but no frequency (the cardiac fundamental is found in the first
-6 s, starting from 0.9 Hz). Scored 0.5 s and 0.1 s ahead at held-out markers after 3 s: the filter's own
-predictions ("before": the fallback of estimator.horizon.safe_ahead switched off) and the
-results' ahead_mm ("after").
+6 s, starting from 0.9 Hz). Scored at each lead at held-out markers after 3 s, max / mean (mm):
+the filter's own predictions (the fallback of estimator.horizon.safe_ahead switched off) and
+the results' ahead_mm.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from formats import Tracks  # noqa: E402
 from simulator.simulate import build_scene, run_physics  # noqa: E402
 
 
-def case(preset: str, seconds: float, seed: int) -> str:
+def case(preset: str, seconds: float, seed: int, leads) -> list[str]:
     scene = build_scene(preset, seed)
     p = scene.preset
     t = np.arange(int(seconds * p.fps)) / p.fps
@@ -39,7 +39,7 @@ def case(preset: str, seconds: float, seed: int) -> str:
                                                      omega=2 * np.pi * 0.9)
 
     def go():
-        return run_tracks(tracks, model, n_measurement=30, seed=0, horizons_s=(0.1, 0.5), smooth=False).results
+        return run_tracks(tracks, model, n_measurement=30, seed=0, horizons_s=tuple(leads), smooth=False).results
 
     after = go()
     keep = run_module.safe_ahead
@@ -55,21 +55,24 @@ def case(preset: str, seconds: float, seed: int) -> str:
         return f"{np.nanmax(e):.2f} / {np.nanmean(e):.3f}"
 
     unlocked = t[~after.locked]
-    return (f"| {preset}, {seconds:g} s, seed {seed} | {err(before, 1)} | {err(after, 1)} | {err(before, 0)} | "
-            f"{err(after, 0)} | "
-            f"{'0-' + format(unlocked.max(), '.1f') + ' s' if unlocked.size else 'never'} | {np.abs(defl).max():.1f} |")
+    name = (f"{preset}, {seconds:g} s, seed {seed} (not locked "
+            f"{'0-' + format(unlocked.max(), '.1f') + ' s' if unlocked.size else 'never'}; largest deflection "
+            f"{np.abs(defl).max():.1f} mm)")
+    return [f"| {name} | {label} | " + " | ".join(err(res, h) for h in range(len(leads))) + " |"
+            for label, res in (("filter only", before), ("results", after))]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="paper:14:0,paper:20:1,drift:20:0,drift:20:2")
+    ap.add_argument("--leads", default="0.1,0.2,0.3,0.5")
     args = ap.parse_args(argv)
-    print("| recording | 0.5 s before: max / mean (mm) | 0.5 s after | 0.1 s before | 0.1 s after | not locked | "
-          "largest deflection (mm) |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    leads = [float(x) for x in args.leads.split(",")]
+    print("| recording | predictions | " + " | ".join(f"{h:g} s ahead: max / mean (mm)" for h in leads) + " |")
+    print("| --- | --- | " + " | ".join("---:" for _ in leads) + " |")
     for c in args.cases.split(","):
         preset, seconds, seed = c.split(":")
-        print(case(preset, float(seconds), int(seed)), flush=True)
+        print("\n".join(case(preset, float(seconds), int(seed), leads)), flush=True)
     return 0
 
 

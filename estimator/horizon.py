@@ -28,10 +28,12 @@ def lead_source_frames(t: np.ndarray, horizon_s: float) -> np.ndarray:
     return np.searchsorted(t, t - horizon_s + 1e-9, side="right") - 1
 
 
-#: Leads (in cardiac periods) below which a prediction from an unlocked frame is kept: the
-#: modes' motion extrapolated over a quarter of a period is better than the fallback (measured:
-#: benchmarks/locked_fallback.py, 0.1 s and 0.5 s ahead).
+#: Leads (in cardiac periods) below which a prediction from an unlocked frame is kept when the
+#: run has too little past to score the two predictions against each other (see :func:`safe_ahead`).
 SHORT_LEAD_PERIODS = 0.25
+#: The past a run needs behind a prediction to score the filter against the fallback: a quarter of
+#: a cardiac period of predicted frames (and at least 4), so that one beat's phase does not decide.
+MIN_SCORED_PERIODS = 0.25
 #: Cardiac periods after a start, an excitation restart (an acquisition) or a re-initialisation
 #: during which the filter is not ``locked``: its oscillators are being learnt again.
 LOCK_PERIODS = 2.0
@@ -100,17 +102,32 @@ def provisional_period(t: np.ndarray, x: np.ndarray, band_hz=(0.6, 3.5)) -> floa
 
 def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: np.ndarray,
                omega_hz: np.ndarray | None, horizons_s, reinit_times=(), known: np.ndarray | None = None,
-               guess_period: float = 1.0) -> np.ndarray:
-    """The predictions ahead with a fallback where they were made from a frame that was not
-    ``locked``: where the fundamental is ``known``, the posterior one whole number of cardiac
-    periods before the predicted frame (the motion as it was, at the period found: never an
-    excitation extrapolated before it is learnt); before it is known, or with less than a
-    period of the segment behind, the posterior held. Leads shorter than ``SHORT_LEAD_PERIODS``
-    of a period (``guess_period`` while none is known) keep the filter's prediction: over them it
-    extrapolates the modes' motion, which it has, more than the excitation, which it may not."""
+               guess_period: float = 1.0, restart_times=()) -> np.ndarray:
+    """The predictions ahead, with a fallback where they were made from a frame that was not ``locked``.
+
+    The fallback is the motion as it was: where the fundamental is ``known``, the posterior one
+    whole number of cardiac periods before the predicted frame (never an excitation
+    extrapolated before it is learnt); before it is known, from a provisional period of the
+    motion so far (:func:`provisional_period`); with less than a period of the segment behind,
+    the posterior held.
+
+    Which of the two a prediction from an unlocked frame ``j`` is, is decided from the run's own
+    past, causally. Over the last period of predicted frames up to ``j`` whose predictions were
+    made since the last restart of the excitation (``restart_times``) or re-initialisation
+    (``reinit_times``), each prediction's mean squared difference from the posterior there is
+    taken: the filter's own prediction at that lead, and the fallback made at the period known
+    at ``j`` (where it was a period before, when it is one here). The result is the two combined
+    with weights inverse to those errors (Bates and Granger 1969): the filter's prediction where
+    it has been following the motion at that lead, the motion a period before where it has not.
+    With less than ``MIN_SCORED_PERIODS`` of a period scored (just after a restart), it is the
+    motion a period before; while no period is known, the filter's prediction for leads under
+    ``SHORT_LEAD_PERIODS`` of ``guess_period`` (it extrapolates the modes' motion) and the
+    posterior held beyond (measured: benchmarks/locked_fallback.py).
+    """
     out = ahead.copy()
     horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
     starts = np.sort(np.asarray([r for r in reinit_times if r is not None], dtype=np.float64))
+    regimes = np.sort(np.asarray([r for r in (*reinit_times, *restart_times) if r is not None], dtype=np.float64))
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         motion = np.nanmean(posterior, axis=1)           # the whole membrane's mean deflection
@@ -127,21 +144,72 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
             periods[block] = provisional_period(t[j0:jk + 1], motion[j0:jk + 1])
         return periods[block]
 
+    def fallback_frame(k: int, jk: int) -> int:
+        """The frame whose posterior is the fallback prediction of frame k made at frame jk."""
+        T = period_at(jk)
+        if T is None:
+            return jk
+        m = np.ceil((t[k] - t[jk]) / T - 1e-9)
+        tp = t[k] - m * T
+        seg = starts[starts < t[jk]]
+        if tp < t[0] - 1e-9 or (seg.size and tp <= seg[-1]):
+            return jk
+        i = int(np.clip(np.searchsorted(t, tp), 1, t.size - 1))
+        return min(i - 1 if abs(t[i - 1] - tp) <= abs(t[i] - tp) else i, jk)   # the nearest frame
+
+    def back_frames(ks: np.ndarray, js: np.ndarray, T: float | None, jk: int) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised :func:`fallback_frame` of frames ``ks`` made at ``js`` with the period ``T``
+        known at ``jk``, and where it is the motion a period before (not the posterior held)."""
+        if T is None:
+            return js.copy(), np.zeros(ks.size, bool)
+        tp = t[ks] - np.ceil((t[ks] - t[js]) / T - 1e-9) * T
+        i = np.clip(np.searchsorted(t, tp), 1, t.size - 1)
+        near = np.where(np.abs(t[i - 1] - tp) <= np.abs(t[i] - tp), i - 1, i)
+        seg = starts[starts < t[jk]]
+        ok = (tp >= t[0] - 1e-9) & ((tp > seg[-1]) if seg.size else True)
+        return np.where(ok, np.minimum(near, js), js), ok
+
+    def msd(pred: np.ndarray, ref: np.ndarray) -> float:
+        d = pred - ref
+        ok = np.isfinite(d)
+        return float(np.mean(d[ok] ** 2)) if ok.any() else np.nan
+
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     for h, lead in enumerate(horizons):
         j = lead_source_frames(t, lead)
         bad = np.flatnonzero((j >= 0) & ~locked[np.maximum(j, 0)] & np.isfinite(out[h]).any(axis=1))
+        if not bad.size:
+            continue
+        d = ahead[h] - posterior                                 # the filter's own errors, summed per frame
+        ok = np.isfinite(d)
+        sq_filter, n_filter = np.where(ok, d * d, 0.0).sum(axis=1), ok.sum(axis=1)
         for k in bad:
             jk = j[k]
-            src = jk
             T = period_at(jk)
-            if (t[k] - t[jk]) < SHORT_LEAD_PERIODS * (T if T is not None else guess_period):
-                continue        # a short lead: the filter's own extrapolation of the motion, not of the excitation
-            if T is not None:
-                m = np.ceil((t[k] - t[jk]) / T - 1e-9)
-                tp = t[k] - m * T
-                seg = starts[starts < t[jk]]
-                if tp >= t[0] - 1e-9 and (not seg.size or tp > seg[-1]):
-                    i = int(np.clip(np.searchsorted(t, tp), 1, t.size - 1))
-                    src = min(i - 1 if abs(t[i - 1] - tp) <= abs(t[i] - tp) else i, jk)   # the nearest frame
-            out[h, k] = posterior[src]
+            period = T if T is not None else guess_period
+            src = fallback_frame(k, jk)
+            back = posterior[src]
+            # the predicted frames scored at jk: the last period of them, predicted in this regime
+            i0 = int(np.searchsorted(t, t[jk] - period + 1e-9))
+            seg = regimes[regimes <= t[jk]]
+            if seg.size:
+                i0 = max(i0, int(np.searchsorted(t, seg[-1] + lead - 1e-9)))
+            ks = np.arange(i0, jk + 1)
+            ks = ks[j[ks] >= 0]
+            back_ks, periodic = back_frames(ks, j[ks], T, jk)
+            if src != jk:                          # the fallback here is a period before: score it where it was one
+                ks, back_ks = ks[periodic], back_ks[periodic]
+            if ks.size < max(4, MIN_SCORED_PERIODS * period / dt):
+                # too little past to score the two: the motion a period before, or else the rule
+                if src != jk or (t[k] - t[jk]) >= SHORT_LEAD_PERIODS * period:
+                    out[h, k] = back
+                continue
+            n_f = n_filter[ks].sum()                                    # the filter's own predictions there
+            ef = sq_filter[ks].sum() / n_f if n_f else np.nan
+            eb = msd(posterior[back_ks], posterior[ks])                 # the fallback, at the period known at jk
+            if not (np.isfinite(ef) and np.isfinite(eb)) or ef + eb <= 0:
+                continue
+            w = eb / (ef + eb)                                          # the filter's weight
+            pred = w * ahead[h, k] + (1.0 - w) * back
+            out[h, k] = np.where(np.isfinite(pred), pred, back)
     return out

@@ -165,7 +165,8 @@ def ahead_and_lock(est, t, states, posterior, omega_hz, omega_ref, horizons_s):
     made from an unlocked frame."""
     locked = locked_frames(t, est, omega_hz)
     ahead = safe_ahead(t, ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), posterior, locked,
-                       omega_hz, horizons_s, est.reinit_times, frequency_known(t, est), period_s(est.config.omega))
+                       omega_hz, horizons_s, est.reinit_times, frequency_known(t, est), period_s(est.config.omega),
+                       restart_times=est.restart_times)
     return ahead, locked
 
 
