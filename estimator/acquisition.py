@@ -42,21 +42,43 @@ class FrequencyMixin:
         """Move the transition tables' reference fundamentals (cardiac, respiratory; rad/s), the
         oscillators' phases and the frequency states kept (an external frequency tracker's step)."""
         self.omega_ref = np.array(omega_ref, dtype=np.float64)
+        self._grid_omega = float(self.omega_ref[0])
         self._cached = None
 
+    #: A tracked deviation moves the reference when it passes this many bins (``omega_bin``):
+    #: with the reference on a fixed grid of bins, a deviation that hovers at a bin's edge does
+    #: not move it back and forth (each move is a return to Python and, on a grid point not yet
+    #: visited, new transition tables).
+    REBIN_AT_BINS = 0.75
+
+    @property
+    def rebin_step(self) -> float:
+        """The grid of the reference fundamentals, rad/s: ``omega_bin`` times the cardiac
+        fundamental the excitation (re)started at (fixed until the next restart, so that the
+        tables of a grid point are computed once)."""
+        return self.config.omega_bin * self._grid_omega
+
+    @property
+    def rebin_threshold(self) -> float:
+        """The tracked deviation, rad/s, beyond which :meth:`rebin` moves the reference."""
+        return self.REBIN_AT_BINS * self.rebin_step
+
     def rebin(self) -> None:
-        """Move the reference fundamentals to the estimate when a tracked deviation leaves its
-        bin (``omega_bin``, relative to the cardiac fundamental): the transition tables follow,
-        the oscillators' phases are untouched. The fundamentals are kept in their
+        """Move a reference fundamental when its tracked deviation passes :attr:`rebin_threshold`:
+        to the point of the grid (:attr:`rebin_step`) nearest the estimate, the rest of the
+        deviation kept as the state, so that the fundamental itself does not move. The transition
+        tables follow, the oscillators' phases are untouched. The fundamentals are kept in their
         physiological bands (a filter that lost lock cannot run away)."""
-        half = 0.5 * self.config.omega_bin * self.omega_ref[0]
+        limit, step = self.rebin_threshold, self.rebin_step
         bands = (CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ)
         for i in range(self.n_freq):
             j = self.n_base + i
-            if abs(self.x[j]) > half:
+            if abs(self.x[j]) > limit:
                 lo, hi = hz_to_rad_s(0.8 * bands[i][0]), hz_to_rad_s(1.2 * bands[i][1])
-                self.omega_ref[i] = float(np.clip(self.omega_ref[i] + self.x[j], lo, hi))
-                self.x[j] = 0.0
+                target = float(np.clip(self.omega_ref[i] + self.x[j], lo, hi))
+                ref = float(np.clip(step * np.round(target / step), lo, hi))
+                self.omega_ref[i] = ref
+                self.x[j] = target - ref
 
     def _acquire(self, t: float, u: np.ndarray) -> None:
         """Buffer the measurements until the fundamentals can be found, then find them
@@ -115,6 +137,7 @@ class FrequencyMixin:
         """New reference fundamentals: the oscillator and frequency states back to their prior
         (the filter learns the series again at the new frequencies), the modes kept."""
         self.omega_ref = np.asarray(omega_ref, dtype=np.float64)
+        self._grid_omega = float(self.omega_ref[0])
         self.n_restarts += 1
         self.restart_times.append(self.t)
         nb = self._nb

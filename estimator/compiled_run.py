@@ -10,6 +10,8 @@ acquisition due (:meth:`MembraneEstimator.acquire`), a reset.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from formats.units import rad_s_to_hz
@@ -105,9 +107,9 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 step[k] = -1                               # no prediction across the pause
                 starts.add(k)
             dts = uniq * 1e-12
-            half_bin = 0.5 * cfg.omega_bin * est.omega_ref[0]
+            rebin_at = est.rebin_threshold
             done, status = kernel.run(
-                x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref, half_bin, H,
+                x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref, rebin_at, H,
                 cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
                 rejected_m, ll, nis, cov, ri, omega_hz, omega_std_hz, x_pri, P_pri, P_post, Phis, k, hi, *ws.args())
             omega_ref[k:done] = est.omega_ref
@@ -130,13 +132,12 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 omega_hz[done - 1] = rad_s_to_hz(est.omegas[:n_fund])
                 omega_std_hz[done - 1] = rad_s_to_hz(est.omegas_std[:n_fund])
                 omega_ref[done - 1] = est.omega_ref
-            diverged = None
-            for i in range(k, done):
-                finite = bool(np.isfinite(states[i]).all()) and (i < done - 1 or bool(np.isfinite(P.diagonal()).all()))
-                reason = monitor.check(i, float(t[i]), nis[i], int(used_m[i].sum()),
-                                       float(np.nanmax(np.abs(post[i]), initial=0.0)), finite)
-                if reason is not None and diverged is None:
-                    diverged = (i, reason)
+            finite = np.isfinite(states[k:done]).all(axis=1)
+            finite[-1] &= bool(np.isfinite(P.diagonal()).all())
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)          # a frame with no marker: all NaN
+                post_max = np.nan_to_num(np.nanmax(np.abs(post[k:done]), axis=1), nan=0.0)
+            diverged = monitor.check_frames(k, t[k:done], nis[k:done], used_m[k:done].sum(axis=1), post_max, finite)
             if diverged is not None and cfg.on_divergence != "warn":
                 i, reason = diverged
                 if cfg.on_divergence == "stop":

@@ -187,6 +187,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
         w = np.sqrt(c.mu / c.rho) * self.basis.k
         force = c.initial_std_mm * c.mu * self.basis.k[0] ** 2
         self.omega_ref = np.array(c.omegas)
+        self._grid_omega = float(self.omega_ref[0])        # the grid of the reference (FrequencyMixin.rebin_step)
         std = np.concatenate([np.full(self.n_ef, c.initial_std_mm), c.initial_std_mm * w, np.full(self.n_z, force),
                               self._frequency_prior_std(), np.full(self.n_static, c.static_std_mm)])
         self._prior_std = std

@@ -23,6 +23,8 @@ __all__ = ["NIS_LIMIT", "WINDOW_S", "DIVERGED_MM", "OK", "WARNED", "RESET", "Hea
 NIS_LIMIT = 25.0
 WINDOW_S = 1.0
 DIVERGED_MM = 1000.0
+#: Chunks longer than this are checked at once (:meth:`HealthMonitor.check_frames`).
+VECTORISE_FRAMES = 24
 #: Health codes per frame (the results' ``health``).
 OK, WARNED, RESET = 0, 1, 2
 
@@ -69,6 +71,44 @@ class HealthMonitor:
                                         f"expects over {WINDOW_S:g} s (NIS per measurement {r:.3g})")
         self._bad = False
         return None
+
+    def check_frames(self, k0: int, t: np.ndarray, nis: np.ndarray, m: np.ndarray, posterior_max_abs: np.ndarray,
+                     finite: np.ndarray) -> tuple[int, str] | None:
+        """:meth:`check` of frames ``k0, k0 + 1, ...`` (arrays of one value per frame), with the
+        same result: the first diverged frame and its reason, or None. In a chunk of more than
+        ``VECTORISE_FRAMES`` frames that are all finite and bounded and in which no window's NIS
+        passes the limit (the usual case), it is decided from running sums over the whole chunk
+        at once; shorter chunks are checked frame by frame (cheaper than the arrays' set-up)."""
+        t, nis, m = np.asarray(t, np.float64), np.asarray(nis, np.float64), np.asarray(m, np.int64)
+        if t.size > VECTORISE_FRAMES and finite.all() and not (posterior_max_abs > DIVERGED_MM).any():
+            add = (m > 0) & np.isfinite(nis)
+            ht = np.array([h[0] for h in self._hist] + list(t[add]))
+            hn = np.concatenate([[h[1] for h in self._hist], nis[add]])
+            hm = np.concatenate([[h[2] for h in self._hist], m[add]])
+            n_hist = len(self._hist)
+            hi = n_hist + np.cumsum(add)                      # entries added up to and including each frame
+            lo = np.searchsorted(ht, t - WINDOW_S, side="left")   # the window's first entry at each frame
+            cn = np.concatenate([[0.0], np.cumsum(hn)])
+            cm = np.concatenate([[0.0], np.cumsum(hm)])
+            s_n, s_m = cn[hi] - cn[lo], cm[hi] - cm[lo]
+            lo_c = np.minimum(lo, np.maximum(hi - 1, 0))
+            span = np.where(hi > lo, ht[np.maximum(hi - 1, 0)] - ht[lo_c], -np.inf) if ht.size else np.full(t.size, -np.inf)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                over = (s_m >= 10) & (span >= 0.5 * WINDOW_S) & (s_n / np.where(s_m > 0, s_m, 1) > NIS_LIMIT)
+            if not over.any():
+                keep = int(lo[-1]) if t.size else 0
+                self._hist = list(zip(ht[keep:].tolist(), hn[keep:].tolist(), hm[keep:].astype(int).tolist()))
+                self._sum[:] = (float(hn[keep:].sum()), float(hm[keep:].sum()))
+                if t.size:
+                    self._bad = False
+                return None
+        first = None
+        for i in range(t.size):
+            reason = self.check(k0 + i, float(t[i]), float(nis[i]), int(m[i]), float(posterior_max_abs[i]),
+                                bool(finite[i]))
+            if reason is not None and first is None:
+                first = (k0 + i, reason)
+        return first
 
     def _flag(self, k: int, t: float, reason: str) -> str:
         self.codes[k] = max(self.codes[k], WARNED)

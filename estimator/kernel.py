@@ -349,7 +349,7 @@ if HAVE_NUMBA:
         return 0
 
     @njit(cache=True)
-    def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, half_bin, H, cols, r_var, gate,
+    def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, rebin_at, H, cols, r_var, gate,
             Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega_hz,
             omega_std_hz,
             x_pri, P_pri, P_post, Phis, k0, k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc, iw, dw,
@@ -366,7 +366,8 @@ if HAVE_NUMBA:
         the frequency columns of ``D`` are filled from the posterior before each prediction
         (the extended filter's Jacobian, ``dt G_i D z`` and, with rates, ``dt^2 / 2 G_i D z``),
         and the run returns early after a frame whose frequency deviation left its bin
-        (``|d omega_i| > half_bin``) so that the caller moves the reference and the tables.
+        (``|d omega_i| > rebin_at``, the estimator's ``rebin_threshold``) so that the caller moves the
+        reference and the tables.
 
         Returns ``(k, status)``: frames done up to ``k`` (exclusive); status 0 when ``k1`` was
         reached, 1 for a rebin after frame ``k - 1``, 2 when the innovation covariance lost
@@ -435,7 +436,7 @@ if HAVE_NUMBA:
                     dev = x[n_base + f]                 # the tracked deviation, rad/s
                     omega_hz[k, f] = (omega_ref[f] + dev) / (2 * math.pi)
                     omega_std_hz[k, f] = math.sqrt(max(P[n_base + f, n_base + f], 0.0)) / (2 * math.pi)
-                    if abs(dev) > half_bin:
+                    if abs(dev) > rebin_at:
                         rebin = True
                 else:
                     omega_hz[k, f] = omega_ref[f] / (2 * math.pi)

@@ -102,24 +102,34 @@ def _tracking_estimator(**kw):
     return MembraneEstimator(cfg)
 
 
-def test_rebin_moves_the_reference_by_the_deviation_only_beyond_half_a_bin_and_within_the_band():
-    """The rule of FrequencyMixin.rebin, checked on the state: a deviation within half a bin stays a
-    state; beyond it the reference takes it (and the state is 0); the reference stays within 0.8x the
-    cardiac band's low end and 1.2x its high end."""
+def test_rebin_moves_the_reference_to_the_grid_only_beyond_the_threshold_and_within_the_band():
+    """The rule of FrequencyMixin.rebin, checked on the state: a deviation within REBIN_AT_BINS of
+    a bin stays a state; beyond it the reference moves to the nearest point of the grid of
+    omega_bin times the starting fundamental, and the state keeps the rest, so the fundamental
+    (reference + state) is unchanged; a deviation that goes back by less than the threshold
+    does not move it back; the reference stays within 0.8x the cardiac band's low end and 1.2x
+    its high end."""
     from estimator.frequency import CARDIAC_BAND_HZ
 
     est = _tracking_estimator()
     j, w0 = est.n_base, est.omega_ref[0]
-    half = 0.5 * est.config.omega_bin * w0
-    est.x[j] = 0.9 * half
+    step = est.config.omega_bin * w0
+    assert est.rebin_step == pytest.approx(step, rel=1e-15)
+    est.x[j] = 0.7 * step
     est.rebin()
-    assert est.omega_ref[0] == w0 and est.x[j] == 0.9 * half
-    est.x[j] = 1.5 * half
+    assert est.omega_ref[0] == w0 and est.x[j] == 0.7 * step
+    est.x[j] = 1.3 * step                                      # the nearest grid point: w0 + 1 step
     est.rebin()
-    assert est.omega_ref[0] == pytest.approx(w0 + 1.5 * half, rel=1e-15) and est.x[j] == 0.0
+    ref = step * np.round(w0 / step + 1.3)
+    assert est.omega_ref[0] == pytest.approx(ref, rel=1e-15)
+    assert est.omega_ref[0] + est.x[j] == pytest.approx(w0 + 1.3 * step, rel=1e-15)
+    est.x[j] -= 0.6 * step                                     # back by less than the threshold: stays
+    est.rebin()
+    assert est.omega_ref[0] == pytest.approx(ref, rel=1e-15)
     est.x[j] = 1e3                                             # a runaway deviation: clipped to the band
     est.rebin()
-    assert est.omega_ref[0] == pytest.approx(2 * np.pi * 1.2 * CARDIAC_BAND_HZ[1])
+    assert est.omega_ref[0] + est.x[j] == pytest.approx(2 * np.pi * 1.2 * CARDIAC_BAND_HZ[1])
+    assert est.omega_ref[0] <= 2 * np.pi * 1.2 * CARDIAC_BAND_HZ[1] + 1e-12
 
 
 def test_move_reference_keeps_the_oscillators_and_changes_the_transition():

@@ -59,3 +59,33 @@ def test_the_monitor_flags_by_its_documented_rules_and_counts_an_episode_once():
     assert mon2.check(2, 2 * dt, np.nan, 0, 0.0, True) is None
     assert "reaches" in mon2.check(3, 3 * dt, np.nan, 0, 2 * DIVERGED_MM, True) and len(mon2.events) == 2
 
+
+
+def test_check_frames_is_check_frame_by_frame():
+    """The chunk's vectorised check gives what checking its frames one by one gives (the first
+    diverged frame and reason, the codes, the events and the window carried into the next
+    chunk), on random runs with NaN innovations, frames with no measurement, innovation bursts,
+    non-finite states and runaway deflections, split into chunks at random."""
+    from estimator.health import HealthMonitor
+
+    rng = np.random.default_rng(7)
+    for trial in range(60):
+        F = int(rng.integers(5, 400))
+        t = np.cumsum(rng.uniform(0.005, 0.03, F))
+        nis = rng.chisquare(3, F) * np.where(rng.uniform(size=F) < 0.1, rng.uniform(1, 300), 1.0)
+        nis[rng.uniform(size=F) < 0.05] = np.nan
+        m = rng.integers(0, 6, F)
+        post = rng.normal(0, 5, F)
+        post[rng.uniform(size=F) < 0.01] = 2e3
+        finite = rng.uniform(size=F) > 0.01
+        if trial % 3 == 0:                                      # clean runs: the vectorised path
+            nis, post, finite = rng.chisquare(3, F), rng.normal(0, 5, F), np.ones(F, bool)
+        ref, chunked = HealthMonitor(F), HealthMonitor(F)
+        expect = [ref.check(k, t[k], nis[k], int(m[k]), abs(post[k]), bool(finite[k])) for k in range(F)]
+        cuts = np.unique(np.concatenate([[0, F], rng.integers(0, F, 4)]))
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            first = chunked.check_frames(int(a), t[a:b], nis[a:b], m[a:b], np.abs(post[a:b]), finite[a:b])
+            firsts = [(k, r) for k, r in enumerate(expect[a:b], start=int(a)) if r is not None]
+            assert first == (firsts[0] if firsts else None)       # the window carried across chunks
+        np.testing.assert_array_equal(chunked.codes, ref.codes)
+        assert chunked.events == ref.events
