@@ -5,6 +5,8 @@ oscillators restart there). :class:`FrequencyMixin` is a part of :class:`estimat
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from formats.units import hz_to_rad_s
@@ -63,6 +65,11 @@ class FrequencyMixin:
         """The tracked deviation, rad/s, beyond which :meth:`rebin` moves the reference."""
         return self.REBIN_AT_BINS * self.rebin_step
 
+    def rebin_band(self, i: int = 0) -> tuple[float, float]:
+        """The band the reference fundamental ``i`` (0 cardiac, 1 respiratory) is kept in, rad/s."""
+        band = (CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ)[i]
+        return hz_to_rad_s(0.8 * band[0]), hz_to_rad_s(1.2 * band[1])
+
     def rebin(self) -> None:
         """Move a reference fundamental when its tracked deviation passes :attr:`rebin_threshold`:
         to the point of the grid (:attr:`rebin_step`) nearest the estimate, the rest of the
@@ -70,13 +77,12 @@ class FrequencyMixin:
         tables follow, the oscillators' phases are untouched. The fundamentals are kept in their
         physiological bands (a filter that lost lock cannot run away)."""
         limit, step = self.rebin_threshold, self.rebin_step
-        bands = (CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ)
         for i in range(self.n_freq):
             j = self.n_base + i
             if abs(self.x[j]) > limit:
-                lo, hi = hz_to_rad_s(0.8 * bands[i][0]), hz_to_rad_s(1.2 * bands[i][1])
-                target = float(np.clip(self.omega_ref[i] + self.x[j], lo, hi))
-                ref = float(np.clip(step * np.round(target / step), lo, hi))
+                lo, hi = self.rebin_band(i)
+                target = min(max(self.omega_ref[i] + self.x[j], lo), hi)
+                ref = min(max(step * math.floor(target / step + 0.5), lo), hi)   # the kernel rounds alike
                 self.omega_ref[i] = ref
                 self.x[j] = target - ref
 

@@ -10,6 +10,7 @@ acquisition due (:meth:`MembraneEstimator.acquire`), a reset.
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -27,6 +28,11 @@ __all__ = ["run_compiled", "CHUNK_FRAMES"]
 #: Frames per call of the compiled whole-run kernel (the transitions of a chunk's distinct
 #: time steps are tabulated for it).
 CHUNK_FRAMES = 2048
+
+
+#: Grid points of the reference fundamental on either side of the current one whose transition
+#: tables the kernel gets, so that a tracked frequency's rebin to them stays in compiled code.
+GRID_NEIGHBOURS = 3
 
 
 def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covariance, should_stop, progress,
@@ -72,6 +78,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
         keys[1:] = np.round(np.diff(t) * 1e12).astype(np.int64)
     est.start_segment(float(t[0]))
     monitor = HealthMonitor(F)
+    stacked: dict = {}                        # the kernel's table sets by step keys and references
     # acting on a divergence needs the run back in Python soon after it: short chunks then
     chunk = CHUNK_FRAMES if cfg.on_divergence == "warn" else 64
     k = seg0 = 0                              # seg0: the first frame after the last long pause
@@ -100,19 +107,34 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
             if gap_start:
                 chunk_keys[0] = 0                          # the pause's step is not tabulated (not taken)
             uniq, step = np.unique(chunk_keys, return_inverse=True)
-            blocks = [est.kernel_blocks(key * 1e-12) for key in uniq]
-            Bds, Cs, Ds, Qs = (np.ascontiguousarray(np.stack([b[i] for b in blocks])) for i in range(4))
+            # the tables at the current reference, then at the grid points around it (a rebin to
+            # one of them stays in the kernel)
+            refs = [est.omega_ref.copy()]
+            grid_step, n0 = est.rebin_step, 0
+            if est.n_freq == 1:
+                n_c = math.floor(est.omega_ref[0] / grid_step + 0.5)
+                n0 = n_c - GRID_NEIGHBOURS
+                refs += [np.array([grid_step * n, est.omega_ref[1]]) for n in range(n0, n_c + GRID_NEIGHBOURS + 1)]
+            tables_key = (uniq.tobytes(), *(float(r[0]) for r in refs), float(est.omega_ref[1]))
+            tables = stacked.get(tables_key)
+            if tables is None:                     # the same tables again after a revisit: stacked once
+                blocks = [est.kernel_blocks(key * 1e-12, ref) for ref in refs for key in uniq]
+                tables = tuple(np.ascontiguousarray(np.stack([b[i] for b in blocks])) for i in range(4))
+                if len(stacked) >= 64:
+                    stacked.pop(next(iter(stacked)))
+                stacked[tables_key] = tables
+            Bds, Cs, Ds, Qs = tables
+            band_lo, band_hi = est.rebin_band(0)
             step = _steps(step, k, hi, F)
             if gap_start:
                 step[k] = -1                               # no prediction across the pause
                 starts.add(k)
             dts = uniq * 1e-12
-            rebin_at = est.rebin_threshold
             done, status = kernel.run(
-                x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref, rebin_at, H,
+                x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref,
+                est.rebin_threshold, grid_step, n0, len(refs) - 1, band_lo, band_hi, omega_ref, H,
                 cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
                 rejected_m, ll, nis, cov, ri, omega_hz, omega_std_hz, x_pri, P_pri, P_post, Phis, k, hi, *ws.args())
-            omega_ref[k:done] = est.omega_ref
             if status == 2:
                 raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
             est.t = float(t[done - 1])

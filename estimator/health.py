@@ -92,7 +92,10 @@ class HealthMonitor:
             cm = np.concatenate([[0.0], np.cumsum(hm)])
             s_n, s_m = cn[hi] - cn[lo], cm[hi] - cm[lo]
             lo_c = np.minimum(lo, np.maximum(hi - 1, 0))
-            span = np.where(hi > lo, ht[np.maximum(hi - 1, 0)] - ht[lo_c], -np.inf) if ht.size else np.full(t.size, -np.inf)
+            if ht.size:
+                span = np.where(hi > lo, ht[np.maximum(hi - 1, 0)] - ht[lo_c], -np.inf)
+            else:
+                span = np.full(t.size, -np.inf)
             with np.errstate(invalid="ignore", divide="ignore"):
                 over = (s_m >= 10) & (span >= 0.5 * WINDOW_S) & (s_n / np.where(s_m > 0, s_m, 1) > NIS_LIMIT)
             if not over.any():

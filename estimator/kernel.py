@@ -349,7 +349,8 @@ if HAVE_NUMBA:
         return 0
 
     @njit(cache=True)
-    def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, rebin_at, H, cols, r_var, gate,
+    def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, rebin_at, grid_step, grid_n0,
+            n_grid, band_lo, band_hi, ref_out, H, cols, r_var, gate,
             Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega_hz,
             omega_std_hz,
             x_pri, P_pri, P_post, Phis, k0, k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc, iw, dw,
@@ -365,9 +366,13 @@ if HAVE_NUMBA:
         With tracked fundamentals (``Gf`` of shape (n_freq, nz, nz), ``d Omega / d omega_i``),
         the frequency columns of ``D`` are filled from the posterior before each prediction
         (the extended filter's Jacobian, ``dt G_i D z`` and, with rates, ``dt^2 / 2 G_i D z``),
-        and the run returns early after a frame whose frequency deviation left its bin
-        (``|d omega_i| > rebin_at``, the estimator's ``rebin_threshold``) so that the caller moves the
-        reference and the tables.
+        and a frequency deviation that passes ``rebin_at`` (the estimator's ``rebin_threshold``)
+        moves the reference (:meth:`estimator.MembraneEstimator.rebin`'s rule): here, for one
+        tracked fundamental whose new grid point ``grid_step * n`` is one of the ``n_grid`` whose
+        tables follow the current reference's (table sets ``1 + n - grid_n0``, each of
+        ``len(dts)`` steps: the step ``s`` of set ``g`` is entry ``g * len(dts) + s``) and lies in
+        ``band_lo .. band_hi``; otherwise the run returns after that frame so that the caller
+        moves it. ``ref_out[k]`` records the reference after frame ``k``.
 
         Returns ``(k, status)``: frames done up to ``k`` (exclusive); status 0 when ``k1`` was
         reached, 1 for a rebin after frame ``k - 1``, 2 when the innovation covariance lost
@@ -378,15 +383,18 @@ if HAVE_NUMBA:
         nz = Gf.shape[1]
         nb = 2 * Bds.shape[2]
         n_base = nb + nz
+        n_steps = dts.shape[0]
+        base = 0                                      # the table set of the current reference
         for k in range(k0, k1):
             s = step[k]
             if s >= 0:
+                s += base
                 if n_freq > 0:
                     D0 = Ds[s]
                     for i in range(D0.shape[0]):
                         for j in range(D0.shape[1]):
                             Dk[i, j] = D0[i, j]
-                    dt = dts[s]
+                    dt = dts[s - base]
                     for i in range(nz):
                         acc = 0.0
                         for j in range(nz):
@@ -442,5 +450,22 @@ if HAVE_NUMBA:
                     omega_hz[k, f] = omega_ref[f] / (2 * math.pi)
                     omega_std_hz[k, f] = 0.0
             if rebin:
-                return k + 1, 1
+                moved = False
+                if n_freq == 1 and n_grid > 0:
+                    target = min(max(omega_ref[0] + x[n_base], band_lo), band_hi)
+                    n_new = math.floor(target / grid_step + 0.5)
+                    ref = grid_step * n_new
+                    if grid_n0 <= n_new < grid_n0 + n_grid and band_lo <= ref <= band_hi:
+                        omega_ref[0] = ref
+                        x[n_base] = target - ref
+                        states[k, n_base] = x[n_base]
+                        omega_hz[k, 0] = (ref + x[n_base]) / (2 * math.pi)
+                        base = (1 + n_new - grid_n0) * n_steps
+                        moved = True
+                if not moved:
+                    ref_out[k, 0] = omega_ref[0]
+                    ref_out[k, 1] = omega_ref[1]
+                    return k + 1, 1
+            ref_out[k, 0] = omega_ref[0]
+            ref_out[k, 1] = omega_ref[1]
         return k1, 0

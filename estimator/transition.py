@@ -14,10 +14,11 @@ from . import blocks
 class TransitionMixin:
     """The transitions of :class:`estimator.MembraneEstimator` (see the module docstring)."""
 
-    def _omegas(self):
-        """The fundamentals of the transition tables: the config's (exactly) until tracking or
-        an acquisition moves them."""
-        om = (float(self.omega_ref[0]), float(self.omega_ref[1]))
+    def _omegas(self, omega_ref=None):
+        """The fundamentals of the transition tables (``omega_ref``, default the current
+        reference): the config's (exactly) until tracking or an acquisition moves them."""
+        ref = self.omega_ref if omega_ref is None else omega_ref
+        om = (float(ref[0]), float(ref[1]))
         return None if om == self.dynamics.omegas else om
 
     def _blocks_for(self, dt: float):
@@ -31,19 +32,22 @@ class TransitionMixin:
             self.backend = "numpy"
             return None
 
-    def kernel_blocks(self, dt: float):
+    def kernel_blocks(self, dt: float, omega_ref=None):
         """The transition's blocks in the kernel's layout and ``Q``, for a step ``dt`` at the
-        current reference fundamentals (cached); a ValueError when the transition lacks the
-        block structure. With tracked frequencies, ``C`` and ``D`` cover ``g = (z, d_omega)``
+        reference fundamentals ``omega_ref`` (default the current ones; cached); a ValueError
+        when the transition lacks the block structure. With tracked frequencies, ``C`` and ``D``
+        cover ``g = (z, d_omega)``
         (the frequency states are random walks; their columns of ``D`` are left zero here and
         filled per step by :meth:`fill_frequency_columns`) and ``Q`` adds their noise."""
+        ref = self.omega_ref if omega_ref is None else omega_ref
         last = self._last_blocks                        # the per-frame path: mostly the same step again
-        if last is not None and last[0] == dt and last[1] == (self.omega_ref[0], self.omega_ref[1]):
+        if last is not None and last[0] == dt and last[1] == (ref[0], ref[1]):
             return last[2]
-        key = (self.dynamics.key(dt), *self.dynamics.omega_key(self._omegas()))
+        omegas = self._omegas(ref)
+        key = (self.dynamics.key(dt), *self.dynamics.omega_key(omegas))
         hit = self._blocks.get(key)
         if hit is None:
-            Phi, Q = self.dynamics.discretize(dt, self._omegas())
+            Phi, Q = self.dynamics.discretize(dt, omegas)
             Bd, C, D = blocks.kernel_blocks(Phi, self._nb)
             if self.n_state > self.n_base:
                 nf, nz = self.n_state - self.n_base, self.n_z
@@ -55,7 +59,7 @@ class TransitionMixin:
             if len(self._blocks) >= 256:
                 self._blocks.pop(next(iter(self._blocks)))
             self._blocks[key] = hit
-        self._last_blocks = (dt, (self.omega_ref[0], self.omega_ref[1]), hit)
+        self._last_blocks = (dt, (ref[0], ref[1]), hit)
         return hit
 
     def fill_frequency_columns(self, D: np.ndarray, dt: float, x: np.ndarray) -> None:
