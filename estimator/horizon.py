@@ -169,10 +169,29 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
         ok = (tp >= t[0] - 1e-9) & ((tp > seg[-1]) if seg.size else True)
         return np.where(ok, np.minimum(near, js), js), ok
 
-    def msd(pred: np.ndarray, ref: np.ndarray) -> float:
-        d = pred - ref
-        ok = np.isfinite(d)
-        return float(np.mean(d[ok] ** 2)) if ok.any() else np.nan
+    lagged: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def lag_sq(lag: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per frame i: the sum over markers of ``(posterior[i] - posterior[i - lag])^2`` and its count."""
+        if lag not in lagged:
+            sq, n = np.zeros(t.size), np.zeros(t.size)
+            if 0 < lag < t.size:
+                d = posterior[lag:] - posterior[:-lag]
+                ok = np.isfinite(d)
+                sq[lag:], n[lag:] = np.where(ok, d * d, 0.0).sum(axis=1), ok.sum(axis=1)
+            lagged[lag] = (sq, n)
+        return lagged[lag]
+
+    def msd_back(ks: np.ndarray, back_ks: np.ndarray) -> float:
+        """The mean squared difference of ``posterior[back_ks]`` from ``posterior[ks]``."""
+        lags = ks - back_ks
+        total = count = 0.0
+        for lag in np.unique(lags):
+            sel = ks[lags == lag]
+            sq, n = lag_sq(int(lag))
+            total += sq[sel].sum()
+            count += n[sel].sum()
+        return total / count if count else np.nan
 
     dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     for h, lead in enumerate(horizons):
@@ -206,7 +225,7 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
                 continue
             n_f = n_filter[ks].sum()                                    # the filter's own predictions there
             ef = sq_filter[ks].sum() / n_f if n_f else np.nan
-            eb = msd(posterior[back_ks], posterior[ks])                 # the fallback, at the period known at jk
+            eb = msd_back(ks, back_ks)                                  # the fallback, at the period known at jk
             if not (np.isfinite(ef) and np.isfinite(eb)) or ef + eb <= 0:
                 continue
             w = eb / (ef + eb)                                          # the filter's weight
