@@ -31,9 +31,11 @@ def lead_source_frames(t: np.ndarray, horizon_s: float) -> np.ndarray:
 #: Leads (in cardiac periods) below which a prediction from an unlocked frame is kept when the
 #: run has too little past to score the two predictions against each other (see :func:`safe_ahead`).
 SHORT_LEAD_PERIODS = 0.25
-#: The past a run needs behind a prediction to score the filter against the fallback: a quarter of
-#: a cardiac period of predicted frames (and at least 4), so that one beat's phase does not decide.
-MIN_SCORED_PERIODS = 0.25
+#: The past a run needs behind a prediction to score the filter against the fallback: a cardiac
+#: period of predicted frames (and at least 5), so that the scores average over the beat's phases
+#: (a quarter period was tried first: on a drifting heart rate's vision tracks it followed the
+#: filter's transient after an acquisition, 0.3 s ahead 0.645 mm at 6-8 s against 0.489 before).
+MIN_SCORED_PERIODS = 1.0
 #: Cardiac periods after a start, an excitation restart (an acquisition) or a re-initialisation
 #: during which the filter is not ``locked``: its oscillators are being learnt again.
 LOCK_PERIODS = 2.0
@@ -119,7 +121,8 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
     at ``j`` (where it was a period before, when it is one here). The result is the two combined
     with weights inverse to those errors (Bates and Granger 1969): the filter's prediction where
     it has been following the motion at that lead, the motion a period before where it has not.
-    With less than ``MIN_SCORED_PERIODS`` of a period scored (just after a restart), it is the
+    A lead of one frame is the filter's own prior (the results' ``prior_mm``) and is kept.
+    With less than ``MIN_SCORED_PERIODS`` periods scored (just after a restart), it is the
     motion a period before; while no period is known, the filter's prediction for leads under
     ``SHORT_LEAD_PERIODS`` of ``guess_period`` (it extrapolates the modes' motion) and the
     posterior held beyond (measured: benchmarks/locked_fallback.py).
@@ -204,6 +207,8 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
         sq_filter, n_filter = np.where(ok, d * d, 0.0).sum(axis=1), ok.sum(axis=1)
         for k in bad:
             jk = j[k]
+            if t[k] - t[jk] < 1.5 * dt:
+                continue                    # one frame ahead: the filter's own prior (prior_mm), kept
             T = period_at(jk)
             period = T if T is not None else guess_period
             src = fallback_frame(k, jk)
@@ -218,7 +223,7 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
             back_ks, periodic = back_frames(ks, j[ks], T, jk)
             if src != jk:                          # the fallback here is a period before: score it where it was one
                 ks, back_ks = ks[periodic], back_ks[periodic]
-            if ks.size < max(4, MIN_SCORED_PERIODS * period / dt):
+            if ks.size + 1 < max(5, MIN_SCORED_PERIODS * period / dt):      # (+ 1: a period's frames, rounded)
                 # too little past to score the two: the motion a period before, or else the rule
                 if src != jk or (t[k] - t[jk]) >= SHORT_LEAD_PERIODS * period:
                     out[h, k] = back

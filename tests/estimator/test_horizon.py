@@ -42,8 +42,8 @@ def test_locked_windows_are_the_documented_ones():
 def test_fallback_is_the_motion_one_period_before():
     """Predictions made from unlocked frames by a filter that has been wrong all along (99) are the
     posterior whole periods before the predicted frame (closed form for a sampled sinusoid),
-    locked ones are left as they are, and before a period of the motion exists it is the
-    posterior held."""
+    locked ones and those one frame ahead (the filter's prior) are left as they are, and before a
+    period of the motion exists it is the posterior held."""
     t = np.arange(0, 10, 0.05)
     f = 1.0
     post = np.sin(2 * np.pi * f * t)[:, None] * np.array([1.0, 2.0])
@@ -56,6 +56,8 @@ def test_fallback_is_the_motion_one_period_before():
         np.testing.assert_allclose(out[h, k], post[k], atol=1e-9)       # one period of 1 s back: the same phase
         kept = np.flatnonzero((j >= 0) & locked[np.maximum(j, 0)])
         assert (out[h, kept] == 99.0).all()
+    one_frame = safe_ahead(t, ahead[:1], post, locked, np.full((t.size, 1), f), (0.05,))
+    assert (one_frame == 99.0).all()                                     # a frame ahead: the prior, kept
     # before a period of the motion exists: the posterior held
     j = np.searchsorted(t, t - 0.5 + 1e-9, side="right") - 1
     early = np.flatnonzero((j >= 0) & (t < 1.0))
@@ -64,7 +66,7 @@ def test_fallback_is_the_motion_one_period_before():
 
 def test_filter_and_fallback_are_combined_by_their_past_errors():
     """Closed form: a sinusoid on a linear drift c t, so that the motion one period T before is off
-    by -c T at every frame, and a filter whose predictions are off by a: once a quarter period of
+    by -c T at every frame, and a filter whose predictions are off by a: once a period of
     predicted frames lies behind, the result is w (post + a) + (1 - w) (post - c T) with
     w = (c T)^2 / (a^2 + (c T)^2) (weights inverse to the past mean squared errors); a filter
     that was right all along is kept as it is."""
@@ -77,14 +79,14 @@ def test_filter_and_fallback_are_combined_by_their_past_errors():
     locked = np.zeros(t.size, bool)
     out = safe_ahead(t, ahead, post, locked, np.full((t.size, 1), 1.0 / T), (lead,))
     w = (c * T) ** 2 / (a ** 2 + (c * T) ** 2)
-    k = np.flatnonzero(t >= 2 * T + lead + 0.25 * T)      # a period scored behind, its fallback a period back
+    k = np.flatnonzero(t >= 3 * T + lead)                 # a period scored behind, each with its fallback a period back
     np.testing.assert_allclose(out[0, k], w * (post[k] + a) + (1 - w) * (post[k] - c * T), atol=1e-9)
     right = safe_ahead(t, post[None].copy(), post, locked, np.full((t.size, 1), 1.0 / T), (lead,))
     np.testing.assert_allclose(right[0, k], post[k], atol=1e-12)
-    # after a re-initialisation the filter's past is not scored: the fallback until a quarter
-    # period of predictions made since lies behind
+    # after a restart the filter's past is not scored: the fallback until a period of
+    # predictions made since lies behind
     after = safe_ahead(t, ahead, post, locked, np.full((t.size, 1), 1.0 / T), (lead,), restart_times=(5.0,))
-    fresh = np.flatnonzero((t[np.maximum(j, 0)] >= 5.0) & (t[np.maximum(j, 0)] < 5.0 + lead + 0.2 * T))
+    fresh = np.flatnonzero((t[np.maximum(j, 0)] >= 5.0) & (t[np.maximum(j, 0)] < 5.0 + lead + 0.9 * T))
     np.testing.assert_allclose(after[0, fresh], post[fresh] - c * T, atol=1e-9)
 
 
