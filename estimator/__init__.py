@@ -9,7 +9,8 @@ modules, in the order the model is built:
 - :mod:`estimator.frequency`: excitation frequencies from measurements;
 - :mod:`estimator.dynamics`: the exact discretisation of the joined linear system;
 - :mod:`estimator.kalman`: the Kalman filter's steps;
-- :mod:`estimator.kernel`: the compiled (numba) structured filter kernel and whole-run loop;
+- :mod:`estimator.kernel`: the compiled (numba) structured filter kernel (predict, update, read-out);
+- :mod:`estimator.kernel_run`: the whole run's compiled frame loop, with the tracked frequency's rebins;
 - :mod:`estimator.estimator`: the paper's ``update`` / ``estimate`` estimator, assembled from
   :mod:`estimator.transition` (the whole state's transition), :mod:`estimator.acquisition`
   (tracked and acquired fundamentals), :mod:`estimator.setpoint` (the paper's excitation

@@ -1,5 +1,5 @@
 """The compiled backend of the one frame loop (:func:`estimator.run.run_filter`): a whole run of
-the ``augmented`` method over measured deflections in the kernel (:func:`estimator.kernel.run`),
+the ``augmented`` method over measured deflections in the kernel (:func:`estimator.kernel_run.run`),
 chunk by chunk. The rules are the loop's, shared with the frame-by-frame backend: pauses
 (:meth:`estimator.ModelParams.is_pause`: the filter starts afresh after one), the health monitor
 and its action (:func:`estimator.run.act_on_divergence`), the predictions ahead and ``locked``
@@ -45,7 +45,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     (:func:`estimator.smoother.smooth`): ``x_pri`` (F, n), ``P_pri``, ``P_post``, ``Phi`` (F, n, n)
     and ``starts``, the first frame of each segment (the run's start, after a pause or a reset,
     and the frame whose posterior an acquisition replaced: a new model from there on)."""
-    from . import kernel
+    from . import kernel, kernel_run
 
     cfg = est.config
     F, n_markers = t.size, cfg.n_markers
@@ -130,7 +130,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 step[k] = -1                               # no prediction across the pause
                 starts.add(k)
             dts = uniq * 1e-12
-            done, status = kernel.run(
+            done, status = kernel_run.run(
                 x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref,
                 est.rebin_threshold, grid_step, n0, len(refs) - 1, band_lo, band_hi, omega_ref, H,
                 cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,

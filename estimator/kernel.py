@@ -20,7 +20,8 @@ The 2 x 2 mode blocks and the triangular solve by ``L`` are compiled loops; the 
 go to BLAS and LAPACK (scipy's ``dgemm``, ``dsyrk``, ``dgemv``, ``dpotrf``, bound in
 :mod:`estimator.blas`), called from the compiled code without the interpreter and without
 allocation. The block layout of the transition is :mod:`estimator.blocks`; the RTS backward
-pass over what :func:`run` stores is :mod:`estimator.kernel_rts`.
+pass over what the whole-run loop (:func:`estimator.kernel_run.run`) stores is
+:mod:`estimator.kernel_rts`.
 
 Floating-point work per frame, paper configuration (``N_EF = 21``, ``nb = 42``, ``ng = 11``,
 ``n = 53``, ``m`` measurements used, about 15; a multiply-add counts as 2 flops):
@@ -60,7 +61,7 @@ except ImportError:  # pragma: no cover - exercised only without numba
 if HAVE_NUMBA:
     from .blas import CH_L, CH_N, CH_T, gemm, gemv, potrf, syrk
 
-__all__ = ["HAVE_NUMBA", "Workspace", "predict", "update", "readout", "run", "LOG_2PI"]
+__all__ = ["HAVE_NUMBA", "Workspace", "predict", "update", "readout", "LOG_2PI"]
 
 LOG_2PI = math.log(2 * math.pi)
 _FM = {"contract", "reassoc"}  # fused multiply-adds and vectorised sums; NaN and inf keep their meaning
@@ -325,147 +326,3 @@ if HAVE_NUMBA:
                 v += G[k, c] * Hm[k, c]
             std[k] = math.sqrt(v) if v > 0.0 else 0.0
         return 0
-
-    @njit(cache=True)
-    def _store_phi(Phi, Bd, C, D):  # pragma: no cover - compiled
-        """The dense transition ``[[B, C], [0, D]]`` of the blocks, into ``Phi`` (n x n)."""
-        ne = Bd.shape[1]
-        nb = 2 * ne
-        n = Phi.shape[0]
-        for i in range(n):
-            for j in range(n):
-                Phi[i, j] = 0.0
-        for i in range(ne):
-            Phi[i, i] = Bd[0, i]
-            Phi[i, ne + i] = Bd[1, i]
-            Phi[ne + i, i] = Bd[2, i]
-            Phi[ne + i, ne + i] = Bd[3, i]
-        for i in range(nb):
-            for j in range(n - nb):
-                Phi[i, nb + j] = C[i, j]
-        for i in range(n - nb):
-            for j in range(n - nb):
-                Phi[nb + i, nb + j] = D[i, j]
-        return 0
-
-    @njit(cache=True)
-    def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, rebin_at, grid_step, grid_n0,
-            n_grid, band_lo, band_hi, ref_out, H, cols, r_var, gate,
-            Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega_hz,
-            omega_std_hz,
-            x_pri, P_pri, P_post, Phis, k0, k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc, iw, dw,
-            ch):  # pragma: no cover - compiled
-        """Frames ``k0 .. k1 - 1`` of a run: predict with table entry ``step[k]`` (none where
-        ``step[k] < 0``, the first frame), read out the prior, update, read out the posterior,
-        record.
-
-        With ``x_pri``, ``P_pri``, ``P_post`` and ``Phis`` of F rows (else 0 rows) it also keeps
-        what the RTS smoother's backward pass needs: each frame's prior mean and covariance, its
-        posterior covariance and the transition into it (:func:`rts_segment`).
-
-        With tracked fundamentals (``Gf`` of shape (n_freq, nz, nz), ``d Omega / d omega_i``),
-        the frequency columns of ``D`` are filled from the posterior before each prediction
-        (the extended filter's Jacobian, ``dt G_i D z`` and, with rates, ``dt^2 / 2 G_i D z``),
-        and a frequency deviation that passes ``rebin_at`` (the estimator's ``rebin_threshold``)
-        moves the reference (:meth:`estimator.MembraneEstimator.rebin`'s rule): here, for one
-        tracked fundamental whose new grid point ``grid_step * n`` is one of the ``n_grid`` whose
-        tables follow the current reference's (table sets ``1 + n - grid_n0``, each of
-        ``len(dts)`` steps: the step ``s`` of set ``g`` is entry ``g * len(dts) + s``) and lies in
-        ``band_lo .. band_hi``; otherwise the run returns after that frame so that the caller
-        moves it. ``ref_out[k]`` records the reference after frame ``k``.
-
-        Returns ``(k, status)``: frames done up to ``k`` (exclusive); status 0 when ``k1`` was
-        reached, 1 for a rebin after frame ``k - 1``, 2 when the innovation covariance lost
-        positive definiteness at frame ``k``."""
-        keep_cov = cov.shape[0] == Z.shape[0]
-        keep_smoother = P_post.shape[0] == Z.shape[0]
-        n_freq = Gf.shape[0]
-        nz = Gf.shape[1]
-        nb = 2 * Bds.shape[2]
-        n_base = nb + nz
-        n_steps = dts.shape[0]
-        base = 0                                      # the table set of the current reference
-        for k in range(k0, k1):
-            s = step[k]
-            if s >= 0:
-                s += base
-                if n_freq > 0:
-                    D0 = Ds[s]
-                    for i in range(D0.shape[0]):
-                        for j in range(D0.shape[1]):
-                            Dk[i, j] = D0[i, j]
-                    dt = dts[s - base]
-                    for i in range(nz):
-                        acc = 0.0
-                        for j in range(nz):
-                            acc += D0[i, j] * x[nb + j]
-                        xg[i] = acc                       # D z
-                    for f in range(n_freq):
-                        for i in range(nz):
-                            acc = 0.0
-                            for j in range(nz):
-                                acc += Gf[f, i, j] * xg[j]
-                            Dk[i, nz + f] = dt * acc
-                            if n_rate > 0:
-                                Dk[i, nz + n_freq + f] = 0.5 * dt * dt * acc
-                    if keep_smoother:
-                        _store_phi(Phis[k], Bds[s], Cs[s], Dk)
-                    predict(x, P, nf, Bds[s], Cs[s], Dk, Qs[s], U, V, T, Pg, xg, iw, dw, ch)
-                else:
-                    if keep_smoother:
-                        _store_phi(Phis[k], Bds[s], Cs[s], Ds[s])
-                    predict(x, P, nf, Bds[s], Cs[s], Ds[s], Qs[s], U, V, T, Pg, xg, iw, dw, ch)
-            if keep_smoother:
-                for i in range(x.shape[0]):
-                    x_pri[k, i] = x[i]
-                    for j in range(x.shape[0]):
-                        P_pri[k, i, j] = P[i, j]
-            readout(x, P, Hm, rcols, prior[k], prior_std[k], G, Pcc, iw, dw, ch)
-            m, lk, nk = update(x, P, nf, Z[k], offered[k], H, cols, r_var, gate, used[k], rejected[k], Wt, Hs, Pc,
-                               S, y, idx, iw, dw, ch)
-            if m < 0:
-                return k, 2
-            ll[k] = lk
-            nis[k] = nk
-            readout(x, P, Hm, rcols, post[k], post_std[k], G, Pcc, iw, dw, ch)
-            for i in range(x.shape[0]):
-                states[k, i] = x[i]
-            if keep_smoother:
-                for i in range(x.shape[0]):
-                    for j in range(x.shape[0]):
-                        P_post[k, i, j] = P[i, j]
-            if keep_cov:
-                for a in range(cov.shape[1]):
-                    for b in range(cov.shape[1]):
-                        cov[k, a, b] = P[cidx[a], cidx[b]]
-            rebin = False
-            for f in range(omega_hz.shape[1]):
-                if f < n_freq:
-                    dev = x[n_base + f]                 # the tracked deviation, rad/s
-                    omega_hz[k, f] = (omega_ref[f] + dev) / (2 * math.pi)
-                    omega_std_hz[k, f] = math.sqrt(max(P[n_base + f, n_base + f], 0.0)) / (2 * math.pi)
-                    if abs(dev) > rebin_at:
-                        rebin = True
-                else:
-                    omega_hz[k, f] = omega_ref[f] / (2 * math.pi)
-                    omega_std_hz[k, f] = 0.0
-            if rebin:
-                moved = False
-                if n_freq == 1 and n_grid > 0:
-                    target = min(max(omega_ref[0] + x[n_base], band_lo), band_hi)
-                    n_new = math.floor(target / grid_step + 0.5)
-                    ref = grid_step * n_new
-                    if grid_n0 <= n_new < grid_n0 + n_grid and band_lo <= ref <= band_hi:
-                        omega_ref[0] = ref
-                        x[n_base] = target - ref
-                        states[k, n_base] = x[n_base]
-                        omega_hz[k, 0] = (ref + x[n_base]) / (2 * math.pi)
-                        base = (1 + n_new - grid_n0) * n_steps
-                        moved = True
-                if not moved:
-                    ref_out[k, 0] = omega_ref[0]
-                    ref_out[k, 1] = omega_ref[1]
-                    return k + 1, 1
-            ref_out[k, 0] = omega_ref[0]
-            ref_out[k, 1] = omega_ref[1]
-        return k1, 0

@@ -1,5 +1,5 @@
 """The compiled RTS backward pass over one segment of a run (:func:`rts_segment`), from what the
-whole-run kernel stored (:func:`estimator.kernel.run`); used by :mod:`estimator.smoother`."""
+whole-run kernel stored (:func:`estimator.kernel_run.run`); used by :mod:`estimator.smoother`."""
 
 from __future__ import annotations
 

@@ -190,7 +190,7 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
     """Run the filter over all frames (the one frame loop of every run).
 
     With the measured deflections given as an array and the ``augmented`` method, the whole
-    run is one call of the compiled kernel (:func:`estimator.kernel.run`, in chunks of
+    run is one call of the compiled kernel (:func:`estimator.kernel_run.run`, in chunks of
     frames, with ``should_stop`` and ``progress`` between chunks); otherwise frame by frame.
 
     Parameters

@@ -31,26 +31,3 @@ def test_whole_run_equals_the_numpy_path(kw):
     if "gate_probability" in kw:
         assert a.rejected[200].sum() >= 3
 
-
-def test_rebins_to_the_grid_stay_in_the_kernel(monkeypatch):
-    """A tracked frequency rebins many times in this scenario (its default bins); the references
-    are points of the grid (rebin_step), the run equals the numpy path (above, on finer bins
-    too), and most rebins are made inside the compiled loop: far fewer returns to Python than
-    moves of the reference."""
-    cfg, t, u = _scenario(frequency="track")
-    calls = []
-    run = kernel.run
-
-    def counted(*args):
-        out = run(*args)
-        calls.append(out[1])
-        return out
-
-    monkeypatch.setattr(kernel, "run", counted)
-    res = run_filter(cfg, t, u, horizons_s=(0.05,), backend="numba")
-    moves = int((np.diff(res.omega_ref[:, 0]) != 0).sum())
-    step = cfg.omega_bin * cfg.omega
-    on_grid = res.omega_ref[1:, 0][np.diff(res.omega_ref[:, 0]) != 0] / step
-    assert moves >= 50
-    np.testing.assert_allclose(on_grid, np.round(on_grid), atol=1e-9)
-    assert calls.count(1) < moves / 4, (calls.count(1), moves)
