@@ -1,9 +1,9 @@
 """Stereo vision: recordings, calibration, marker detection, stereo matching, rim, tracking.
 
-numpy, scipy and OpenCV only, plus the file formats of :mod:`formats`; never imports the
-estimator (predictions come in as plain arrays). The simulator that makes synthetic
-recordings is the separate package :mod:`simulator`. The package's names are imported on
-first use.
+numpy, scipy, OpenCV and numba (the search windows' compiled pass, :mod:`vision.windows`), plus
+the file formats of :mod:`formats`; never imports the estimator (predictions come in as plain
+arrays). The simulator that makes synthetic recordings is the separate package
+:mod:`simulator`. The package's names are imported on first use.
 """
 
 from __future__ import annotations

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from .surround import cut_fraction, surround_arc
+from .windows import HAVE_NUMBA, window_moments
 
 __all__ = ["MarkerParams", "Detections", "detect_markers", "measure_in_windows", "background", "print_style"]
 
@@ -307,10 +308,13 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     if bg is None:
         bg = background(gray, params.diameter_px)
     exp_d = np.full(K, params.diameter_px) if expected_diameter is None else np.asarray(expected_diameter, float)
-    idx, ci, diff = _window_darkness(gray, bg, centers, half, radius)
+    if HAVE_NUMBA:
+        idx, ci, c, m = window_moments(gray, bg, centers, half, radius)
+    else:
+        idx, ci, diff = _window_darkness(gray, bg, centers, half, radius)
+        c, m = _blob_moments(diff, half) if idx.size else (None, None)
     if idx.size == 0:
         return uv, ok
-    c, m = _blob_moments(diff, half)
     s = m[:, 0]
     s_safe = np.where(s > 0, s, 1)
     mu, mv = m[:, 1] / s_safe, m[:, 2] / s_safe

@@ -14,6 +14,10 @@ __all__ = ["surround_arc", "cut_fraction", "RING_SAMPLES"]
 RING_SAMPLES = 32
 
 
+#: Pixels between the rings and the edge of the blurred crop (the blur's kernel reaches 3).
+RING_MARGIN = 6
+
+
 def surround_arc(gray: np.ndarray, uv: np.ndarray, radius: np.ndarray, contrast: np.ndarray, *,
                  level: float = 0.25) -> np.ndarray:
     """The fraction of the ring around each marker that something other than the membrane covers.
@@ -44,8 +48,13 @@ def surround_arc(gray: np.ndarray, uv: np.ndarray, radius: np.ndarray, contrast:
     inside &= (mu.min(axis=1) >= 1) & (mv.min(axis=1) >= 1) & (mu.max(axis=1) <= W - 2) & (mv.max(axis=1) <= H - 2)
     if not inside.any():
         return out
-    img = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 0.8)
-    ring = cv2.remap(img, mu[inside], mv[inside], cv2.INTER_LINEAR)
+    # the blur only where the rings are: a crop RING_MARGIN px beyond them (the blur's 7-tap
+    # kernel and the bilinear read need 4), or the image's own edge, gives the same values there
+    mu_in, mv_in = mu[inside], mv[inside]
+    x0, y0 = max(int(mu_in.min()) - RING_MARGIN, 0), max(int(mv_in.min()) - RING_MARGIN, 0)
+    x1, y1 = min(int(mu_in.max()) + RING_MARGIN + 1, W), min(int(mv_in.max()) + RING_MARGIN + 1, H)
+    img = cv2.GaussianBlur(gray[y0:y1, x0:x1].astype(np.float32), (0, 0), 0.8)
+    ring = cv2.remap(img, mu_in - np.float32(x0), mv_in - np.float32(y0), cv2.INTER_LINEAR)
     dev = np.abs(ring - np.median(ring, axis=1, keepdims=True))
     out[inside] = (dev > level * c[inside, None]).mean(axis=1)
     return out

@@ -102,3 +102,4 @@ def test_printed_rings_are_recognised_and_measured():
     _, ok_as_disc = measure_in_windows(rings, centres, 11, params, expected_diameter=np.full(3, 13.0),
                                        expected_ratio=np.ones(3))
     assert not ok_as_disc.any()                              # an annulus's moments are not a disc's
+

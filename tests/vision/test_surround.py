@@ -18,3 +18,28 @@ def test_surround_arc_of_a_straight_edge_is_its_closed_form_angle():
         assert arc == pytest.approx(expected, abs=1.5 / RING_SAMPLES)   # the ring's samples
     assert cut_fraction(5.5, 7.5) == pytest.approx(np.arccos(5.5 / 7.5) / np.pi)
     assert surround_arc(np.full((50, 50), 200, np.uint8), np.array([[2.0, 25.0]]), 8.0, 150.0)[0] == 1.0
+
+
+def test_the_blurred_crop_reads_what_the_whole_blurred_image_reads():
+    """The rings are read from a blur of a crop around them; the same samples read from OpenCV's
+    blur of the whole image (the reference, computed here) give the same fractions, for rings
+    anywhere, touching the image's edges included."""
+    import cv2
+
+    rng = np.random.default_rng(5)
+    img = np.clip(rng.normal(120, 40, (140, 160)), 0, 255).astype(np.uint8)
+    uv = np.column_stack([rng.uniform(-3, 163, 60), rng.uniform(-3, 143, 60)])
+    radius, contrast = rng.uniform(3, 14, 60), rng.uniform(10, 80, 60)
+    got = surround_arc(img, uv, radius, contrast)
+    ang = 2 * np.pi * np.arange(RING_SAMPLES) / RING_SAMPLES
+    mu = (uv[:, :1] + radius[:, None] * np.cos(ang)[None]).astype(np.float32)
+    mv = (uv[:, 1:] + radius[:, None] * np.sin(ang)[None]).astype(np.float32)
+    inside = (mu.min(axis=1) >= 1) & (mv.min(axis=1) >= 1) & (mu.max(axis=1) <= 160 - 2) & (mv.max(axis=1) <= 140 - 2)
+    ring = cv2.remap(cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.8), mu[inside], mv[inside], cv2.INTER_LINEAR)
+    want = np.ones(60)
+    want[inside] = (np.abs(ring - np.median(ring, axis=1, keepdims=True)) > 0.25 * contrast[inside, None]).mean(axis=1)
+    assert inside.sum() >= 30 and (~inside).sum() >= 3
+    np.testing.assert_array_equal(got, want)
+    # one ring alone, its crop at the image's corner
+    one = surround_arc(img, uv[inside][:1], radius[inside][:1], contrast[inside][:1])
+    np.testing.assert_array_equal(one, want[inside][:1])
