@@ -91,19 +91,15 @@ class HealthMonitor:
             cn = np.concatenate([[0.0], np.cumsum(hn)])
             cm = np.concatenate([[0.0], np.cumsum(hm)])
             s_n, s_m = cn[hi] - cn[lo], cm[hi] - cm[lo]
-            lo_c = np.minimum(lo, np.maximum(hi - 1, 0))
-            if ht.size:
-                span = np.where(hi > lo, ht[np.maximum(hi - 1, 0)] - ht[lo_c], -np.inf)
-            else:
-                span = np.full(t.size, -np.inf)
+            last, first = np.maximum(hi - 1, 0), np.minimum(lo, np.maximum(hi - 1, 0))
+            span = np.where(hi > lo, ht[last] - ht[first], -np.inf) if ht.size else np.full(t.size, -np.inf)
             with np.errstate(invalid="ignore", divide="ignore"):
                 over = (s_m >= 10) & (span >= 0.5 * WINDOW_S) & (s_n / np.where(s_m > 0, s_m, 1) > NIS_LIMIT)
             if not over.any():
-                keep = int(lo[-1]) if t.size else 0
+                keep = int(lo[-1])                            # the window left after the chunk
                 self._hist = list(zip(ht[keep:].tolist(), hn[keep:].tolist(), hm[keep:].astype(int).tolist()))
                 self._sum[:] = (float(hn[keep:].sum()), float(hm[keep:].sum()))
-                if t.size:
-                    self._bad = False
+                self._bad = False
                 return None
         first = None
         for i in range(t.size):

@@ -147,22 +147,10 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
             periods[block] = provisional_period(t[j0:jk + 1], motion[j0:jk + 1])
         return periods[block]
 
-    def fallback_frame(k: int, jk: int) -> int:
-        """The frame whose posterior is the fallback prediction of frame k made at frame jk."""
-        T = period_at(jk)
-        if T is None:
-            return jk
-        m = np.ceil((t[k] - t[jk]) / T - 1e-9)
-        tp = t[k] - m * T
-        seg = starts[starts < t[jk]]
-        if tp < t[0] - 1e-9 or (seg.size and tp <= seg[-1]):
-            return jk
-        i = int(np.clip(np.searchsorted(t, tp), 1, t.size - 1))
-        return min(i - 1 if abs(t[i - 1] - tp) <= abs(t[i] - tp) else i, jk)   # the nearest frame
-
     def back_frames(ks: np.ndarray, js: np.ndarray, T: float | None, jk: int) -> tuple[np.ndarray, np.ndarray]:
-        """Vectorised :func:`fallback_frame` of frames ``ks`` made at ``js`` with the period ``T``
-        known at ``jk``, and where it is the motion a period before (not the posterior held)."""
+        """The frames whose posteriors are the fallback predictions of frames ``ks`` made at
+        ``js`` with the period ``T`` known at ``jk`` (the nearest frame whole periods before, or
+        the posterior held), and where it is the motion a period before."""
         if T is None:
             return js.copy(), np.zeros(ks.size, bool)
         tp = t[ks] - np.ceil((t[ks] - t[js]) / T - 1e-9) * T
@@ -211,7 +199,7 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
                 continue                    # one frame ahead: the filter's own prior (prior_mm), kept
             T = period_at(jk)
             period = T if T is not None else guess_period
-            src = fallback_frame(k, jk)
+            src = int(back_frames(np.array([k]), np.array([jk]), T, jk)[0][0])
             back = posterior[src]
             # the predicted frames scored at jk: the last period of them, predicted in this regime
             i0 = int(np.searchsorted(t, t[jk] - period + 1e-9))
