@@ -84,6 +84,21 @@ def run_ours(cfg, t, y, mask, backend=None):
     return elapsed / t.size, priors, posts, est
 
 
+def run_step(cfg, t, y, mask):
+    """The per-frame API in one call a frame, ``step`` (the prior at every marker, then the
+    update): the same numbers as :func:`run_ours`."""
+    est = MembraneEstimator(cfg)
+    priors = np.empty((t.size, cfg.n_markers))
+    posts = np.empty((t.size, est.P.shape[0]))
+    with one_blas_thread():
+        t0 = time.perf_counter()
+        for k in range(t.size):
+            priors[k], _ = est.step(y[k], mask[k], t[k])
+            posts[k] = est.x[: est.P.shape[0]]
+        elapsed = time.perf_counter() - t0
+    return elapsed / t.size, priors, posts, est
+
+
 def run_whole(cfg, t, y, mask):
     """The whole-run path (one compiled call): prior mean and std at every marker, update,
     posterior mean and std, per frame; the time of the frame loop alone (see the second figure)."""
@@ -208,6 +223,7 @@ def main(seconds: float = 20.0, repeat: int = 5) -> None:
     for backend in ("numpy", "numba"):
         best = min((run_ours(c, t, y, mask, backend) for _ in range(repeat)), key=lambda r: r[0])
         rows[backend] = best
+    rows["step"] = min((run_step(c, t, y, mask) for _ in range(repeat)), key=lambda r: r[0])
     whole = min((run_whole(c, t, y, mask) for _ in range(repeat)), key=lambda r: r[0])
     diff = lambda post: np.abs(post - post_fp).max() / np.abs(post_fp).max()  # noqa: E731
     print(f"  filterpy KalmanFilter, dense (predict, H x, update):       {fp * 1e6:7.1f} us")
@@ -215,6 +231,9 @@ def main(seconds: float = 20.0, repeat: int = 5) -> None:
           f"({fp / rows['numpy'][0]:4.1f}x filterpy; posteriors {diff(rows['numpy'][2]):.1e} from filterpy's)")
     print(f"  compiled kernel, estimate + update (the per-frame API):    {rows['numba'][0] * 1e6:7.1f} us  "
           f"({fp / rows['numba'][0]:4.1f}x filterpy; posteriors {diff(rows['numba'][2]):.1e} from filterpy's)")
+    print(f"  compiled kernel, step (estimate + update in one call):     {rows['step'][0] * 1e6:7.1f} us  "
+          f"({fp / rows['step'][0]:4.1f}x filterpy, target 7x; posteriors {diff(rows['step'][2]):.1e} from "
+          f"filterpy's; priors {np.abs(rows['step'][1] - rows['numba'][1]).max():.1e} from estimate's)")
     post_whole = whole[1].states
     print(f"  compiled kernel, whole run with prior and posterior mean+std at all 40 markers, per frame, "
           f"setup and predictions ahead included: {whole[0] * 1e6:7.1f} us  ({fp / whole[0]:4.1f}x filterpy; "

@@ -5,6 +5,9 @@
     prior = est.estimate(t_k)                  # prediction step: deflections at all markers
     report = est.update(u_k, mask_k, t_k)      # filter step with the available measurements
 
+or both in one call, ``prior, report = est.step(u_k, mask_k, t_k)``: the same numbers, and
+with the compiled kernel one compiled call a frame.
+
 ``estimate`` does not change the filter; it caches the prediction it made so that an
 ``update`` at the same time reuses it. Deflection mean and standard deviation at any
 point ``(r, phi)`` and on a mesh of the disk are available at any time >= the last update.
@@ -160,6 +163,12 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             self._last_blocks = None               # (dt, reference fundamentals, blocks) of the last call
             self._used = np.zeros(self.H.shape[0], bool)
             self._rejected = np.zeros(self.H.shape[0], bool)
+            self._all_offered = np.ones(self.H.shape[0], bool)
+            ws = self._ws                              # what kernel.step takes after the frame's arrays
+            self._step_args = (self._nf, self._Hm, self._Hc, self._cols, self.measurement_variance,
+                               0.0 if self.gate_threshold is None else self.gate_threshold, self._used,
+                               self._rejected, ws.offered, ws.U, ws.V, ws.T, ws.Pg, ws.xg, ws.Wt, ws.Hs, ws.Pc,
+                               ws.S, ws.y, ws.idx, ws.iw, ws.dw, ws.ch)
             self._read = (np.empty(c.n_markers), np.empty(c.n_markers), kernel.Workspace(
                 self.n_state, self._nb, 1, nc, c.n_markers).G)
         self.reset()
@@ -324,6 +333,58 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
         self.n_nan += n_nan
         self.n_updates += 1
         return StepReport(t, used, rejected, n_nan, ll, nis)
+
+    def step(self, u, mask, t: float) -> tuple[np.ndarray, StepReport]:
+        """``estimate(t)`` and then ``update(u, mask, t)`` in one call: the prior deflection at
+        every marker, shape (n_markers,), and the update's :class:`StepReport`.
+
+        The same numbers as the two calls. With the compiled kernel, the prediction, the
+        read-out and the update are one compiled call on preallocated buffers, which is what
+        a frame loop that reads the prior and then updates wants; the first update, a frame
+        across a long pause, the setpoint method and a search for the fundamentals still due
+        take the two calls.
+        """
+        tf, last = float(t), self.t
+        if (self.backend != "numba" or last is None or not tf >= last or self.config.is_pause(tf - last)
+                or self._fit is not None or not all(self._acquired.values())):
+            prior = self.estimate(t)
+            return prior, self.update(u, mask, t)
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != self._used.shape:
+            raise ValueError(f"u must have shape ({self._used.size},) (one value per measurement point), got {u.shape}")
+        if mask is None:
+            mask = self._all_offered
+        else:
+            mask = np.asarray(mask)
+            if mask.shape != self._used.shape:
+                raise ValueError(f"mask must have shape ({self._used.size},), got {mask.shape}")
+            if mask.dtype != bool:
+                mask = mask.astype(bool)
+        hit = self._blocks_for(tf - last)
+        if hit is None:                        # switched to the numpy path for good
+            prior = self.estimate(t)
+            return prior, self.update(u, mask, t)
+        Bd, C, D, Q = hit
+        if self.n_freq:
+            D = D.copy()
+            self.fill_frequency_columns(D, tf - last, self.x)
+        x, P = self._xb, self._Pb
+        mean = np.empty(self._Hm.shape[0])
+        n_used, ll, nis, n_nan = kernel.step(self.x, self.P, x, P, Bd, C, D, Q, u, mask, mean, *self._step_args)
+        if n_used < 0:                         # the state is unchanged; the buffers hold no prior
+            self._cached = None
+            if n_used == -2:
+                raise ValueError("u contains infinite values")
+            raise np.linalg.LinAlgError(kalman.NOT_POSITIVE_DEFINITE)
+        self._xb, self._Pb = self.x, self.P
+        self.x, self.P, self._cached = x, P, None
+        self.t = tf
+        if self.n_freq:
+            self.rebin()
+        self.log_likelihood += ll
+        self.n_nan += n_nan
+        self.n_updates += 1
+        return mean, StepReport(tf, self._used.copy(), self._rejected.copy(), n_nan, ll, nis)
 
     # ---------------------------------------------------------------- pauses
     def _gap_prior(self) -> tuple[np.ndarray, np.ndarray]:

@@ -61,7 +61,7 @@ except ImportError:  # pragma: no cover - exercised only without numba
 if HAVE_NUMBA:
     from .blas import CH_L, CH_N, CH_T, gemm, gemv, potrf, syrk
 
-__all__ = ["HAVE_NUMBA", "Workspace", "predict", "update", "readout", "LOG_2PI"]
+__all__ = ["HAVE_NUMBA", "Workspace", "predict", "update", "readout", "step", "LOG_2PI"]
 
 LOG_2PI = math.log(2 * math.pi)
 _FM = {"contract", "reassoc"}  # fused multiply-adds and vectorised sums; NaN and inf keep their meaning
@@ -93,6 +93,7 @@ class Workspace:
         self.iw = np.empty(8, np.int32)
         self.dw = np.empty(4)
         self.ch = np.frombuffer(b"NTLUR", np.uint8).copy()   # the BLAS characters, by index
+        self.offered = np.empty(max(m_all, 1), np.bool_)
 
     def args(self):
         """The scratch arrays in the order :func:`run` takes them (from ``Dk`` on)."""
@@ -326,3 +327,39 @@ if HAVE_NUMBA:
                 v += G[k, c] * Hm[k, c]
             std[k] = math.sqrt(v) if v > 0.0 else 0.0
         return 0
+
+    @njit(cache=True, fastmath=_FM)
+    def step(x0, P0, x, P, Bd, C, D, Q, z, mask, mean, nf, Hm, H, cols, r_var, gate, used, rejected,
+             offered, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, iw, dw, ch):  # pragma: no cover - compiled
+        """One frame of the per-frame API in one call: the prior ``(x, P)`` of ``(x0, P0)``
+        (:func:`predict`), its mean at the read-out rows ``Hm`` (``mean``), then :func:`update`
+        in place with the measurements ``z`` that ``mask`` offers and that are not NaN.
+
+        Returns ``(m, log_likelihood, nis, n_nan)`` as :func:`update` does, with ``n_nan`` the
+        offered NaN measurements; ``m = -2`` (nothing done) when an offered measurement is
+        infinite."""
+        n_nan = 0
+        for r in range(z.shape[0]):
+            v = z[r]
+            if mask[r] and math.isinf(v):
+                return -2, 0.0, np.nan, 0
+            nan = math.isnan(v)
+            n_nan += mask[r] and nan
+            offered[r] = mask[r] and not nan
+        n = x0.shape[0]
+        for i in range(n):
+            x[i] = x0[i]
+        for i in range(nf):
+            pi, qi = P[i], P0[i]
+            for j in range(nf):
+                pi[j] = qi[j]
+        predict(x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch)
+        K, nc = Hm.shape
+        for k in range(K):
+            s = 0.0
+            for c in range(nc):
+                s += Hm[k, c] * x[cols[c]]
+            mean[k] = s
+        m, ll, nis = update(x, P, nf, z, offered, H, cols, r_var, gate, used, rejected, Wt, Hs, Pc, S, y, idx,
+                            iw, dw, ch)
+        return m, ll, nis, n_nan

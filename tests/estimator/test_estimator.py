@@ -59,6 +59,103 @@ def test_filter_matches_filterpy_step_by_step():
         assert report.n_used == mask.sum()
 
 
+def test_step_is_estimate_then_update_and_matches_filterpy():
+    """``step`` (one compiled call a frame) against filterpy's KalmanFilter on the same masked
+    data with NaNs, frames with no measurement and irregular steps: prior at the markers,
+    posterior, log-likelihood and the report, to 1e-9."""
+    cfg = _paper(sigma_w=3.0, sigma_theta=2.0)
+    est = MembraneEstimator(cfg)
+    nf = est.P.shape[0]
+    kf = KalmanFilter(dim_x=nf, dim_z=cfg.n_cp)
+    kf.x, kf.P = est.x[:nf].reshape(-1, 1).copy(), est.P.copy()
+    H_full = np.hstack([est.H, np.zeros((est.H.shape[0], nf - est.n_ef))])
+    r_meas = np.asarray(cfg.marker_r_mm)[list(cfg.measurement)]
+    rng = np.random.default_rng(11)
+    t, n_nan = 0.0, 0
+    for k in range(150):
+        dt, mask = _masked_run(rng, cfg, k)
+        t += dt
+        u = 5 * np.sin(4.1 * t) * (1 - (r_meas / 60) ** 2) + rng.normal(0, 0.3, cfg.n_cp)
+        u[rng.uniform(size=cfg.n_cp) < 0.1] = np.nan
+        if k:
+            Phi, Q = est.dynamics.discretize(t - est.t)
+            kf.predict(F=Phi, Q=Q)
+        prior, report = est.step(u, mask, t)
+        use = mask & ~np.isnan(u)
+        n_nan += int((mask & np.isnan(u)).sum())
+        np.testing.assert_allclose(prior, est.H_markers @ kf.x.ravel()[: est.n_ef], rtol=1e-9, atol=1e-9)
+        if use.any():
+            kf.update(u[use].reshape(-1, 1), R=cfg.sigma_v_mm**2 * np.eye(use.sum()), H=H_full[use])
+            assert report.log_likelihood == pytest.approx(
+                multivariate_normal(np.zeros(use.sum()), kf.S).logpdf(kf.y.ravel()), rel=1e-9)
+        np.testing.assert_allclose(est.x, kf.x.ravel(), rtol=1e-9, atol=1e-9 * np.abs(kf.x).max())
+        np.testing.assert_allclose(est.P, kf.P, rtol=1e-9, atol=1e-9 * np.abs(kf.P).max())
+        assert np.array_equal(report.used, use) and report.t == t
+    assert est.n_nan == n_nan and est.n_updates == 150
+
+
+@pytest.mark.parametrize("overrides", [
+    {"gate_probability": 0.999, "frame_states": True},
+    {"frequency": "track", "acquire_s": 2.0},
+    {"frequency": "track", "n_tr": 1, "omega_resp": 1.5},
+])
+def test_step_equals_estimate_and_update_on_the_numpy_path(overrides):
+    """``step`` on the compiled path against ``estimate`` + ``update`` on the numpy path (an
+    independent implementation, tested against filterpy above), with the gate and frame states,
+    tracked and acquired fundamentals, respiration, an outlier and a long pause: 1e-9."""
+    cfg = _paper(**overrides)
+    fast, ref = MembraneEstimator(cfg), MembraneEstimator(cfg, backend="numpy")
+    r_meas = np.asarray(cfg.marker_r_mm)[list(cfg.measurement)]
+    rng = np.random.default_rng(3)
+    times = np.concatenate([np.arange(0, 4, 1 / 72), 6.0 + np.arange(0, 1, 1 / 72)])  # a 2 s pause
+    for k, t in enumerate(times):
+        u = (5 * np.sin(2 * np.pi * 1.1 * t) * (1 - (r_meas / 60) ** 2) + np.sin(1.5 * t)
+             + rng.normal(0, 0.3, cfg.n_cp))
+        if k == 150:
+            u[4] += 30.0                                   # a wrong association
+        mask = rng.uniform(size=cfg.n_cp) < 0.6
+        prior, report = fast.step(u, mask, t)
+        expect = ref.estimate(t)
+        expect_report = ref.update(u, mask, t)
+        np.testing.assert_allclose(prior, expect, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(fast.x, ref.x, rtol=1e-9, atol=1e-9 * max(np.abs(ref.x).max(), 1.0))
+        np.testing.assert_allclose(fast.P, ref.P, rtol=1e-9, atol=1e-9 * np.abs(ref.P).max())
+        assert np.array_equal(report.used, expect_report.used)
+        assert np.array_equal(report.rejected, expect_report.rejected)
+        assert report.log_likelihood == pytest.approx(expect_report.log_likelihood, rel=1e-9, abs=1e-9)
+    np.testing.assert_allclose(fast.omega_ref, ref.omega_ref, rtol=1e-12)
+    assert fast.gaps == ref.gaps and len(fast.acquisitions) == len(ref.acquisitions)
+
+
+def test_step_rejects_bad_input_and_keeps_the_state():
+    est, ref = MembraneEstimator(_paper()), MembraneEstimator(_paper(), backend="numpy")
+    rng = np.random.default_rng(0)
+    for k in range(5):
+        u = rng.normal(0, 1, 30)
+        est.step(u, None, k / 72)
+        ref.update(u, None, k / 72)
+    x, P = est.x.copy(), est.P.copy()
+    u = np.zeros(30)
+    u[3] = np.inf
+    with pytest.raises(ValueError, match="infinite"):
+        est.step(u, None, 5 / 72)
+    with pytest.raises(ValueError, match=r"u must have shape \(30,\)"):
+        est.step(np.zeros(29), None, 5 / 72)
+    with pytest.raises(ValueError, match=r"mask must have shape \(30,\)"):
+        est.step(np.zeros(30), np.ones(3, bool), 5 / 72)
+    with pytest.raises(ValueError, match="must not go backwards"):
+        est.step(np.zeros(30), None, 1 / 72)
+    with pytest.raises(ValueError, match="finite"):
+        est.step(np.zeros(30), None, np.nan)
+    assert np.array_equal(est.x, x) and np.array_equal(est.P, P) and est.n_updates == 5
+    # the frame after the refused ones starts from the state they left alone
+    np.testing.assert_allclose(est.estimate(5 / 72), ref.estimate(5 / 72), rtol=1e-9, atol=1e-12)
+    prior, _ = est.step(np.ones(30), None, 5 / 72)
+    np.testing.assert_allclose(prior, ref.estimate(5 / 72), rtol=1e-9, atol=1e-12)
+    ref.update(np.ones(30), None, 5 / 72)
+    np.testing.assert_allclose(est.x, ref.x, rtol=1e-9, atol=1e-12)
+
+
 def _analytic_membrane(cfg, theta, t, r, phi, est):
     """Steady state of one eigenmode driven by p(t) = sum theta Fourier terms (closed form)."""
     k = est.basis.k[0]
