@@ -32,6 +32,7 @@ from scipy.stats import qmc
 from formats.units import hz_to_rad_s
 
 from .config import MembraneConfig, ModelParams
+from .fit_workers import FitWorkers, can_fork, hessian
 from .frequency import find_fundamentals
 from .run import run_filter
 
@@ -228,22 +229,6 @@ def _bounds(base: ModelParams, free, factor: float = 1e4) -> list[tuple[float, f
     return out
 
 
-def _hessian(f: Callable, x: np.ndarray, h: float = 1e-3) -> np.ndarray:
-    """Central-difference Hessian of ``f`` at ``x`` (2 k^2 + 1 evaluations)."""
-    k = x.size
-    H = np.zeros((k, k))
-    f0 = f(x)
-    for i in range(k):
-        ei = np.zeros(k)
-        ei[i] = h
-        H[i, i] = (f(x + ei) - 2 * f0 + f(x - ei)) / h**2
-        for j in range(i):
-            ej = np.zeros(k)
-            ej[j] = h
-            H[i, j] = H[j, i] = (f(x + ei + ej) - f(x + ei - ej) - f(x - ei + ej) + f(x - ei - ej)) / (4 * h * h)
-    return H
-
-
 def default_free(model: ModelParams, *, rimless: bool = False) -> list[str]:
     """The parameters a fit frees when none are named: :data:`DEFAULT_FREE`, with ``omega_resp``
     when the model breathes, ``sigma_omega`` when its fundamentals are tracked, and
@@ -262,7 +247,7 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
         free=None, train_until: float | None = None, n_design: int = 16, n_local: int = 2,
         max_evaluations: int = 600, seed: int = 0, objective: str = "innovations", n_folds: int = 3,
         progress: Callable[[int, float], None] | None = None,
-        should_stop: Callable[[], bool] | None = None) -> FitResult:
+        should_stop: Callable[[], bool] | None = None, workers: int = 1) -> FitResult:
     """Maximum-likelihood fit of ``base``'s free parameters to the measurements.
 
     Parameters
@@ -293,6 +278,11 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
     should_stop : callable() -> bool, optional
         Checked before each evaluation; True stops the fit as Ctrl-C does (the best so far,
         ``interrupted`` set).
+
+    workers : int
+        Processes that evaluate the objective (:mod:`estimator.fit_workers`, fork only): the
+        design, the local searches and the Hessian's points are shared out; the result is
+        the one process's.
 
     A KeyboardInterrupt (Ctrl-C) stops the fit: the best parameters so far are returned,
     with ``interrupted`` set.
@@ -335,22 +325,34 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
     bounds = _bounds(base, free)
     design_box = _bounds(base, free, factor=10.0)
     x0 = np.array([math.log(getattr(base, name)) for name in free])
-    interrupted = False
+    interrupted, optimum = False, None
+    pool = FitWorkers(obj, workers, should_stop) if workers > 1 and can_fork() else None
+    evaluate = (lambda pts: [obj(p) for p in pts]) if pool is None else pool.map
     try:
         # global stage: the start and a scrambled Sobol design over a box (a factor 10 either side)
         lo, hi = np.array(design_box).T
         design = qmc.scale(qmc.Sobol(len(free), scramble=True, seed=seed).random(max(n_design, 1)), lo, hi)
         points = [x0, *design]
-        values = [obj(p) for p in points]
+        values = evaluate(points)
         order = np.argsort(values)[: max(n_local, 1)]
         # local stage: Powell's derivative-free search within the bounds (the likelihood of these
         # models has ridges and a rough surface on which gradient steps stalled)
-        for i in order:
-            optimize.minimize(obj, points[i], method="Powell", bounds=bounds,
-                              options={"maxfev": max_evaluations, "xtol": 1e-3, "ftol": 1e-5})
+        options = {"maxfev": max_evaluations, "xtol": 1e-3, "ftol": 1e-5}
+        if pool is None:
+            for i in order:
+                optimize.minimize(obj, points[i], method="Powell", bounds=bounds, options=options)
+        else:
+            pool.searches([points[i] for i in order], bounds, options)
+        # the Hessian of the objective at the optimum, for the standard errors (below); the
+        # optimum is the best before it (a point of the Hessian does not replace it)
+        optimum = obj.best
+        H = hessian(evaluate, optimum[1]) if optimum[1] is not None else None
     except KeyboardInterrupt:
         interrupted = True
-    best_value, best_x = obj.best
+    finally:
+        if pool is not None:
+            pool.close()
+    best_value, best_x = optimum if optimum is not None else obj.best
     if best_x is None:
         raise ValueError("no parameters gave a finite likelihood: the model breaks down on these data")
     fitted_model = obj.model(best_x)
@@ -363,7 +365,6 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
     corr = np.full((k, k), np.nan)
     if not interrupted:
         try:
-            H = _hessian(obj, best_x)
             w, V = np.linalg.eigh(0.5 * (H + H.T))
             good = w > 1e-8 * max(float(np.abs(w).max()), 1e-300)
             # the covariance on the directions the likelihood curves (a pseudo-inverse); a parameter

@@ -89,7 +89,7 @@ def cmd_fit(args) -> int:
 
     result = fit(model, build, t, geo.measured_mm, free=free, train_until=args.train_until,
                  max_evaluations=args.max_evaluations, objective=args.objective or "innovations", progress=progress,
-                 **design)
+                 workers=os.cpu_count() or 1, **design)
     sys.stderr.write("\n")
     doc = {"input": str(src), **result.to_json(),
            "geometry": {"radius_mm": build(result.params).radius_mm, "rimless": geo.rimless,
