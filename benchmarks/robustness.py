@@ -1,6 +1,6 @@
 """The whole pipeline on the simulator's robustness matrix: what another lab's rig changes.
 
-    python benchmarks/robustness.py [--seconds 12] [--cache DIR] [--only NAME ...] [--before]
+    python benchmarks/robustness.py [--seconds 12] [--cache DIR] [--only NAME ...] [--before] [--model n_te=2 ...]
 
 Each variant of :data:`simulator.ROBUSTNESS_MATRIX` (the rim's look and the plate, lighting,
 the markers' size, contrast and print, the instruments, blur and noise, resolution and frame
@@ -102,7 +102,8 @@ def score(rec: Recording, run, seconds_skip: float = 3.0) -> dict:
     return out
 
 
-def run_variant(name: str, overrides: dict, cache: Path, seconds: float, before: bool, seed: int = 0) -> dict:
+def run_variant(name: str, overrides: dict, cache: Path, seconds: float, before: bool, seed: int = 0,
+                model_changes: dict | None = None) -> dict:
     slug = "".join(c if c.isalnum() else "_" for c in name).strip("_")
     path = cache / f"{slug}-{seconds:g}s-seed{seed}"
     if not (path / "recording.json").exists():
@@ -116,6 +117,8 @@ def run_variant(name: str, overrides: dict, cache: Path, seconds: float, before:
                                  acquire_s=6.0, log=quiet)
     else:
         model = resolve_plan(RunOptions(), InputFacts.of_recording(rec), log=quiet).model     # the defaults
+    if model_changes:
+        model = model.replace(**model_changes)
     t0 = time.perf_counter()
     run = run_recording(rec, model, horizons_s=(0.1,), smooth=False, log=quiet,
                         tracker_options={"surround_check": False} if before else None)
@@ -160,7 +163,16 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", help="variant names (default: all)")
     ap.add_argument("--before", action="store_true", help="the previous wave's configuration")
     ap.add_argument("--json", help="also write the rows to this file")
+    ap.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="changes of the model's parameters, e.g. n_te=2 (numbers as numbers)")
     args = ap.parse_args()
+    changes = {}
+    for item in args.model:
+        key, _, value = item.partition("=")
+        try:
+            changes[key] = json.loads(value)
+        except json.JSONDecodeError:
+            changes[key] = value
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     rows = {}
@@ -168,7 +180,7 @@ def main() -> None:
         if args.only and name not in args.only:
             continue
         try:
-            rows[name] = run_variant(name, ov, cache, args.seconds, args.before)
+            rows[name] = run_variant(name, ov, cache, args.seconds, args.before, model_changes=changes)
         except ValueError as e:                      # the pipeline refused the recording: say why
             rows[name] = {"failed": str(e)}
         print(f"{name}: " + json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in rows[name].items()}),

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from .surround import cut_fraction, surround_arc
-from .windows import HAVE_NUMBA, window_moments
+from .windows import HAVE_NUMBA, window_moments, window_shapes
 
 __all__ = ["MarkerParams", "Detections", "detect_markers", "measure_in_windows", "background", "print_style"]
 
@@ -315,26 +315,14 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
         c, m = _blob_moments(diff, half) if idx.size else (None, None)
     if idx.size == 0:
         return uv, ok
-    s = m[:, 0]
-    s_safe = np.where(s > 0, s, 1)
-    mu, mv = m[:, 1] / s_safe, m[:, 2] / s_safe
-    cuu = m[:, 3] / s_safe - mu * mu
-    cvv = m[:, 4] / s_safe - mv * mv
-    cuv = m[:, 5] / s_safe - mu * mv
-    tr, det = cuu + cvv, cuu * cvv - cuv * cuv
-    disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
-    l1, l2 = np.maximum(tr / 2 + disc, 1e-9), np.maximum(tr / 2 - disc, 1e-9)
-    # a uniform disc of diameter D has second moments D^2 / 16 along every axis
-    dmean = 2 * (np.sqrt(l1) + np.sqrt(l2))
-    ratio = np.sqrt(l2 / l1)
-    good = (c >= params.min_contrast) & (s > 0)
     # an annulus of radii (rho R, R) has second moments (R^2 + rho^2 R^2) / 4: its moment diameter is
     # sqrt(1 + rho^2) times a disc's
     exp_m = exp_d[idx] * math.sqrt(1.0 + params.ring_inner ** 2)
-    good &= (dmean >= diameter_range[0] * exp_m) & (dmean <= diameter_range[1] * exp_m)
-    min_ratio = params.min_axis_ratio if expected_ratio is None else min_ratio_fraction * np.asarray(expected_ratio)[idx]
-    good &= ratio >= min_ratio
-    good &= m[:, 6] <= 1.6 * np.pi * (dmean / 2 + 1.0) ** 2   # compact: the dark area of about one disc
+    min_ratio = np.full(idx.size, params.min_axis_ratio) if expected_ratio is None else \
+        min_ratio_fraction * np.asarray(expected_ratio, float)[idx]
+    shapes = window_shapes if HAVE_NUMBA else blob_shapes
+    mu, mv, good = shapes(m, c, exp_m, min_ratio, float(params.min_contrast), float(diameter_range[0]),
+                          float(diameter_range[1]))
     if surround_check and good.any():
         g = np.flatnonzero(good)
         centre = ci[idx[g]] + np.column_stack([mu[g], mv[g]])
@@ -392,6 +380,31 @@ def _window_darkness(gray: np.ndarray, bg: np.ndarray, centers: np.ndarray, half
     d2 = (ox[None] - frac[:, :1]) ** 2 + (oy[None] - frac[:, 1:]) ** 2
     diff[d2 > (rad.astype(np.float32) ** 2)[:, None]] = 0.0
     return idx, ci, diff
+
+
+def blob_shapes(m, c, exp_m, min_ratio, min_contrast: float, low: float, high: float):
+    """The blobs' centres ``(mu, mv)`` (offsets from the window's centre pixel) and which are
+    accepted, from the raw moments ``m`` (K, 7) and contrasts ``c`` (K,) of :func:`_blob_moments`:
+    contrast at least ``min_contrast``; moment diameter ``2 (sqrt(l1) + sqrt(l2))`` (a uniform
+    disc of diameter D has second moments D^2 / 16 along every axis) within ``low .. high``
+    times the expected ``exp_m``; axis ratio ``sqrt(l2 / l1)`` at least ``min_ratio``; compact
+    (a dark area of about one disc). :func:`vision.windows.window_shapes` is its compiled twin."""
+    s = m[:, 0]
+    s_safe = np.where(s > 0, s, 1)
+    mu, mv = m[:, 1] / s_safe, m[:, 2] / s_safe
+    cuu = m[:, 3] / s_safe - mu * mu
+    cvv = m[:, 4] / s_safe - mv * mv
+    cuv = m[:, 5] / s_safe - mu * mv
+    tr, det = cuu + cvv, cuu * cvv - cuv * cuv
+    disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+    l1, l2 = np.maximum(tr / 2 + disc, 1e-9), np.maximum(tr / 2 - disc, 1e-9)
+    dmean = 2 * (np.sqrt(l1) + np.sqrt(l2))
+    ratio = np.sqrt(l2 / l1)
+    good = (c >= min_contrast) & (s > 0)
+    good &= (dmean >= low * exp_m) & (dmean <= high * exp_m)
+    good &= ratio >= min_ratio
+    good &= m[:, 6] <= 1.6 * np.pi * (dmean / 2 + 1.0) ** 2
+    return mu, mv, good
 
 
 def _window_offsets(half: int) -> tuple[np.ndarray, np.ndarray]:

@@ -55,7 +55,11 @@ def surround_arc(gray: np.ndarray, uv: np.ndarray, radius: np.ndarray, contrast:
     x1, y1 = min(int(mu_in.max()) + RING_MARGIN + 1, W), min(int(mv_in.max()) + RING_MARGIN + 1, H)
     img = cv2.GaussianBlur(gray[y0:y1, x0:x1].astype(np.float32), (0, 0), 0.8)
     ring = cv2.remap(img, mu_in - np.float32(x0), mv_in - np.float32(y0), cv2.INTER_LINEAR)
-    dev = np.abs(ring - np.median(ring, axis=1, keepdims=True))
+    # each ring's median as np.median takes it (the mean of the two middle values, in float32),
+    # from one partition: np.median's own overhead is several times the arithmetic here
+    mid = RING_SAMPLES // 2
+    part = np.partition(ring, (mid - 1, mid), axis=1)
+    dev = np.abs(ring - ((part[:, mid - 1] + part[:, mid]) / np.float32(2))[:, None])
     out[inside] = (dev > level * c[inside, None]).mean(axis=1)
     return out
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["window_moments", "HAVE_NUMBA"]
+__all__ = ["window_moments", "window_shapes", "HAVE_NUMBA"]
 
 
 def window_moments(gray: np.ndarray, bg: np.ndarray, centers: np.ndarray, half: int, radius):
@@ -81,11 +81,44 @@ def _moments_kernel_py(gray, bg, centers, radius, half):  # pragma: no cover - c
     return idx, ci, c, m
 
 
+def _shapes_kernel_py(m, c, exp_m, min_ratio, min_contrast, low, high):  # pragma: no cover - compiled
+    K = m.shape[0]
+    mu, mv = np.empty(K), np.empty(K)
+    good = np.zeros(K, np.bool_)
+    cmin = np.float32(min_contrast)                   # a float32 contrast against a weak Python float
+    area = 1.6 * np.pi
+    for k in range(K):
+        s = m[k, 0]
+        ss = s if s > 0 else 1.0
+        a, b = m[k, 1] / ss, m[k, 2] / ss
+        mu[k], mv[k] = a, b
+        cuu = m[k, 3] / ss - a * a
+        cvv = m[k, 4] / ss - b * b
+        cuv = m[k, 5] / ss - a * b
+        tr, det = cuu + cvv, cuu * cvv - cuv * cuv
+        q = tr * tr / 4 - det
+        disc = np.sqrt(q if not q < 0 else 0.0)       # np.maximum's NaN rule
+        l1, l2 = tr / 2 + disc, tr / 2 - disc
+        l1 = l1 if not l1 < 1e-9 else 1e-9
+        l2 = l2 if not l2 < 1e-9 else 1e-9
+        dmean = 2 * (np.sqrt(l1) + np.sqrt(l2))
+        half = dmean / 2 + 1.0
+        good[k] = (c[k] >= cmin and s > 0 and dmean >= low * exp_m[k] and dmean <= high * exp_m[k]
+                   and np.sqrt(l2 / l1) >= min_ratio[k] and m[k, 6] <= area * (half * half))
+    return mu, mv, good
+
+
+def window_shapes(m, c, exp_m, min_ratio, min_contrast: float, low: float, high: float):
+    """:func:`vision.markers.blob_shapes` compiled: the same ``(mu, mv, good)``."""
+    return _shapes_kernel(m, c, exp_m, min_ratio, min_contrast, low, high)
+
+
 try:
     from numba import njit
 
     _moments_kernel = njit(cache=True)(_moments_kernel_py)
+    _shapes_kernel = njit(cache=True)(_shapes_kernel_py)
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only without numba
-    _moments_kernel = None
+    _moments_kernel = _shapes_kernel = None
     HAVE_NUMBA = False
