@@ -304,14 +304,21 @@ if HAVE_NUMBA:
         return m, -0.5 * (nis + 2.0 * logdet + m * LOG_2PI), nis
 
     @njit(cache=True, fastmath=_FM)
-    def readout(x, P, Hm, cols, mean, std, G, Pcc, iw, dw, ch):  # pragma: no cover - compiled
-        """Deflection mean ``Hm x[cols]`` and its standard deviation at the points (rows of ``Hm``)."""
+    def readout_mean(x, Hm, cols, mean):  # pragma: no cover - compiled
+        """Deflection mean ``Hm x[cols]`` at the points (rows of ``Hm``), into ``mean``."""
         K, nc = Hm.shape
         for k in range(K):
             s = 0.0
             for c in range(nc):
                 s += Hm[k, c] * x[cols[c]]
             mean[k] = s
+        return 0
+
+    @njit(cache=True, fastmath=_FM)
+    def readout(x, P, Hm, cols, mean, std, G, Pcc, iw, dw, ch):  # pragma: no cover - compiled
+        """Deflection mean ``Hm x[cols]`` and its standard deviation at the points (rows of ``Hm``)."""
+        K, nc = Hm.shape
+        readout_mean(x, Hm, cols, mean)
         c0 = cols[0]
         if cols[nc - 1] - c0 == nc - 1:                 # contiguous columns: P's block in place
             gemm(ch, CH_N, CH_N, nc, K, nc, 1.0, P[c0:, c0:], P.shape[1], Hm, nc, 0.0, G, nc, iw, dw)
@@ -354,12 +361,7 @@ if HAVE_NUMBA:
             for j in range(nf):
                 pi[j] = qi[j]
         predict(x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch)
-        K, nc = Hm.shape
-        for k in range(K):
-            s = 0.0
-            for c in range(nc):
-                s += Hm[k, c] * x[cols[c]]
-            mean[k] = s
+        readout_mean(x, Hm, cols, mean)
         m, ll, nis = update(x, P, nf, z, offered, H, cols, r_var, gate, used, rejected, Wt, Hs, Pc, S, y, idx,
                             iw, dw, ch)
         return m, ll, nis, n_nan
