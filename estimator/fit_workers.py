@@ -8,8 +8,8 @@ fit in one process returns. The workers share two things with the parent: a coun
 evaluations and the best value with its parameters, which the parent reads while it waits
 (the progress it reports, and the best so far when it is stopped).
 
-Ctrl-C is the parent's: the workers ignore it, and the parent stops them and keeps the best
-so far, as the one-process fit does. ``should_stop`` is checked by the parent while it waits.
+Ctrl-C is the parent's: the workers ignore it, and the parent stops them (SIGTERM, with its
+default action in the workers) and keeps the best so far, as the one-process fit does. ``should_stop`` is checked by the parent while it waits.
 Fork only (the objective holds closures that are inherited, not pickled).
 """
 
@@ -36,6 +36,10 @@ def can_fork() -> bool:
 
 def _init_worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # Ctrl-C is the parent's to handle
+    # the parent's stop is SIGTERM (Pool.terminate): its default action, whatever handler the
+    # parent had (the command's raises in the main thread, which a worker waiting for work in a
+    # semaphore never sees when BLAS's threads take the signal: the parent then waits forever)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     obj = _STATE[0]
     obj.progress, obj.should_stop = _report, None
 

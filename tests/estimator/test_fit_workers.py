@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from estimator.fit_workers import can_fork, hessian
+from estimator.fit_workers import FitWorkers, can_fork, hessian
 from estimator.identify import fit
 from tests.estimator.test_identify import FREE, _problem
 
@@ -87,3 +87,35 @@ def test_ctrl_c_to_the_process_group_stops_a_parallel_fit_with_the_best_so_far()
     assert proc.returncode == 0, err
     assert last[:2] == ["interrupted", "True"] and int(last[2]) > 5 and last[3] == "0", out
     assert "Traceback" not in err, err
+
+
+class _SignalProbe:
+    """An objective for the workers to evaluate: 1 where the worker ignores SIGINT and takes
+    SIGTERM's default action, 0 otherwise."""
+
+    free = ("a",)
+
+    def __init__(self):
+        self.n, self.best, self.progress, self.should_stop = 0, (np.inf, None), None, None
+
+    def __call__(self, theta):
+        ok = signal.getsignal(signal.SIGTERM) == signal.SIG_DFL and signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+        return 1.0 if ok else 0.0
+
+
+@needs_fork
+def test_the_workers_take_sigterms_default_action_whatever_the_parent_handles():
+    """The command installs a SIGTERM handler that raises in the main thread, and forked workers
+    inherit it; SIGTERM is how the parent stops them. With that handler a worker ends with a
+    traceback of the command's exception, or, when the signal lands on one of its BLAS threads
+    while its main thread waits for work in a semaphore, not at all (a test run hung so, the
+    parent waiting on it). The workers take SIGTERM's default action and ignore Ctrl-C."""
+    from app.cli import _on_sigterm
+
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        with FitWorkers(_SignalProbe(), 2) as workers:
+            assert workers.map([np.zeros(1)] * 6) == [1.0] * 6
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert not multiprocessing.active_children()
