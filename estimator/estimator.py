@@ -349,7 +349,8 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
                 or self._fit is not None or not all(self._acquired.values())):
             prior = self.estimate(t)
             return prior, self.update(u, mask, t)
-        u = np.asarray(u, dtype=np.float64)
+        # contiguous: a strided column of a larger array would compile the kernel once more
+        u = np.ascontiguousarray(u, dtype=np.float64)
         if u.shape != self._used.shape:
             raise ValueError(f"u must have shape ({self._used.size},) (one value per measurement point), got {u.shape}")
         if mask is None:
@@ -358,8 +359,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             mask = np.asarray(mask)
             if mask.shape != self._used.shape:
                 raise ValueError(f"mask must have shape ({self._used.size},), got {mask.shape}")
-            if mask.dtype != bool:
-                mask = mask.astype(bool)
+            mask = np.ascontiguousarray(mask, dtype=bool)
         hit = self._blocks_for(tf - last)
         if hit is None:                        # switched to the numpy path for good
             prior = self.estimate(t)
