@@ -293,11 +293,18 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
                 raise ValueError(f"mask must have shape ({m},), got {mask.shape}")
             if mask.dtype != bool:
                 mask = mask.astype(bool)
-        nan = np.isnan(u)
-        n_nan = int((nan & mask).sum())
-        offered = mask & ~nan
-        if np.isinf(u).any() and np.isinf(u[offered]).any():     # the usual case costs one pass
-            raise ValueError("u contains infinite values")
+        if self.backend == "numba":                    # one compiled pass
+            u, mask = np.ascontiguousarray(u), np.ascontiguousarray(mask)
+            offered = np.empty(m, bool)
+            n_nan = kernel.offered_measurements(u, mask, offered)
+            if n_nan < 0:
+                raise ValueError("u contains infinite values")
+        else:
+            nan = np.isnan(u)
+            n_nan = int((nan & mask).sum())
+            offered = mask & ~nan
+            if np.isinf(u).any() and np.isinf(u[offered]).any():     # the usual case costs one pass
+                raise ValueError("u contains infinite values")
         x_prior, P_prior = self._prior(t)
         if self.backend == "numba":
             x, P = self._xb, self._Pb

@@ -303,6 +303,20 @@ if HAVE_NUMBA:
             used[idx[k]] = True
         return m, -0.5 * (nis + 2.0 * logdet + m * LOG_2PI), nis
 
+    @njit(cache=True)
+    def offered_measurements(z, mask, offered):  # pragma: no cover - compiled
+        """``offered = mask & ~isnan(z)`` in place; returns the offered NaN count, or -1 when an
+        offered measurement is infinite."""
+        n_nan = 0
+        for r in range(z.shape[0]):
+            v = z[r]
+            if mask[r] and math.isinf(v):
+                return -1
+            nan = math.isnan(v)
+            n_nan += mask[r] and nan
+            offered[r] = mask[r] and not nan
+        return n_nan
+
     @njit(cache=True, fastmath=_FM)
     def readout_mean(x, Hm, cols, mean):  # pragma: no cover - compiled
         """Deflection mean ``Hm x[cols]`` at the points (rows of ``Hm``), into ``mean``."""
@@ -345,14 +359,9 @@ if HAVE_NUMBA:
         Returns ``(m, log_likelihood, nis, n_nan)`` as :func:`update` does, with ``n_nan`` the
         offered NaN measurements; ``m = -2`` (nothing done) when an offered measurement is
         infinite."""
-        n_nan = 0
-        for r in range(z.shape[0]):
-            v = z[r]
-            if mask[r] and math.isinf(v):
-                return -2, 0.0, np.nan, 0
-            nan = math.isnan(v)
-            n_nan += mask[r] and nan
-            offered[r] = mask[r] and not nan
+        n_nan = offered_measurements(z, mask, offered)
+        if n_nan < 0:
+            return -2, 0.0, np.nan, 0
         n = x0.shape[0]
         for i in range(n):
             x[i] = x0[i]

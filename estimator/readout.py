@@ -53,12 +53,17 @@ class ReadoutMixin:
         mean : ndarray of shape (n_markers,)
             mm; with ``return_std``, also the standard deviation of the same shape.
         """
-        if self.backend == "numba" and return_std:
+        if self.backend == "numba":
             x, P = self._prior(self._check_time(t))
-            mean, std, G = self._read
-            ws = self._ws
-            kernel.readout(x, P, self._Hm, self._cols, mean, std, G, ws.Pcc, ws.iw, ws.dw, ws.ch)
-            return mean.copy(), std.copy()
+            if self.backend == "numba":                # (a prior without the block structure switches for good)
+                if not return_std:
+                    mean = np.empty(self._Hm.shape[0])
+                    kernel.readout_mean(x, self._Hm, self._cols, mean)
+                    return mean
+                mean, std, G = self._read
+                ws = self._ws
+                kernel.readout(x, P, self._Hm, self._cols, mean, std, G, ws.Pcc, ws.iw, ws.dw, ws.ch)
+                return mean.copy(), std.copy()
         return self.deflection_at(self.H_markers, t, return_std=return_std)
 
     def _H_numpy(self) -> np.ndarray:

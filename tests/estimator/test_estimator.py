@@ -235,6 +235,20 @@ def test_nan_counts_as_missing():
     assert report.n_used == 0 and report.log_likelihood == 0.0 and est.n_nan == 31
 
 
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_an_offered_infinite_measurement_is_refused_and_a_masked_one_ignored(backend):
+    est = MembraneEstimator(_paper(), backend=backend)
+    u, mask = np.zeros(30), np.ones(30, bool)
+    u[7] = np.inf
+    with pytest.raises(ValueError, match="infinite"):
+        est.update(u, mask, 0.0)
+    assert est.t is None and est.n_updates == 0
+    mask[7] = False
+    u[9] = np.nan
+    report = est.update(u, mask, 0.0)
+    assert report.n_used == 28 and report.n_nan == 1 and not report.used[7] and not report.used[9]
+
+
 def test_bad_shapes_and_times():
     est = MembraneEstimator(_paper())
     with pytest.raises(ValueError, match=r"u must have shape \(30,\)"):
