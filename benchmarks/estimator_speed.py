@@ -69,31 +69,20 @@ def scenario(seconds: float, seed: int = 0):
     return cfg, t, truth, y, mask
 
 
-def run_ours(cfg, t, y, mask, backend=None):
-    """The per-frame API, ``estimate`` (the prior at every marker) + ``update``."""
+def run_ours(cfg, t, y, mask, backend=None, one_call=False):
+    """The per-frame API, ``estimate`` (the prior at every marker) + ``update``, or with
+    ``one_call`` ``step`` (both in one call: the same numbers)."""
     est = MembraneEstimator(cfg, backend=backend)
     priors = np.empty((t.size, cfg.n_markers))
     posts = np.empty((t.size, est.P.shape[0]))
     with one_blas_thread():
         t0 = time.perf_counter()
         for k in range(t.size):
-            priors[k] = est.estimate(t[k])
-            est.update(y[k], mask[k], t[k])
-            posts[k] = est.x[: est.P.shape[0]]
-        elapsed = time.perf_counter() - t0
-    return elapsed / t.size, priors, posts, est
-
-
-def run_step(cfg, t, y, mask):
-    """The per-frame API in one call a frame, ``step`` (the prior at every marker, then the
-    update): the same numbers as :func:`run_ours`."""
-    est = MembraneEstimator(cfg)
-    priors = np.empty((t.size, cfg.n_markers))
-    posts = np.empty((t.size, est.P.shape[0]))
-    with one_blas_thread():
-        t0 = time.perf_counter()
-        for k in range(t.size):
-            priors[k], _ = est.step(y[k], mask[k], t[k])
+            if one_call:
+                priors[k], _ = est.step(y[k], mask[k], t[k])
+            else:
+                priors[k] = est.estimate(t[k])
+                est.update(y[k], mask[k], t[k])
             posts[k] = est.x[: est.P.shape[0]]
         elapsed = time.perf_counter() - t0
     return elapsed / t.size, priors, posts, est
@@ -223,7 +212,7 @@ def main(seconds: float = 20.0, repeat: int = 5) -> None:
     for backend in ("numpy", "numba"):
         best = min((run_ours(c, t, y, mask, backend) for _ in range(repeat)), key=lambda r: r[0])
         rows[backend] = best
-    rows["step"] = min((run_step(c, t, y, mask) for _ in range(repeat)), key=lambda r: r[0])
+    rows["step"] = min((run_ours(c, t, y, mask, one_call=True) for _ in range(repeat)), key=lambda r: r[0])
     whole = min((run_whole(c, t, y, mask) for _ in range(repeat)), key=lambda r: r[0])
     diff = lambda post: np.abs(post - post_fp).max() / np.abs(post_fp).max()  # noqa: E731
     print(f"  filterpy KalmanFilter, dense (predict, H x, update):       {fp * 1e6:7.1f} us")

@@ -163,7 +163,6 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             self._last_blocks = None               # (dt, reference fundamentals, blocks) of the last call
             self._used = np.zeros(self.H.shape[0], bool)
             self._rejected = np.zeros(self.H.shape[0], bool)
-            self._all_offered = np.ones(self.H.shape[0], bool)
             ws = self._ws                              # what kernel.step takes after the frame's arrays
             self._step_args = (self._nf, self._Hm, self._Hc, self._cols, self.measurement_variance,
                                0.0 if self.gate_threshold is None else self.gate_threshold, self._used,
@@ -281,20 +280,9 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
         t = self._check_time(t)
         if self.t is not None and self.config.is_pause(t - self.t):
             self.reinitialise()
-        u = np.asarray(u, dtype=np.float64)
-        m = self.n_measurement
-        if u.shape != (m,):
-            raise ValueError(f"u must have shape ({m},) (one value per measurement point), got {u.shape}")
-        if mask is None:
-            mask = np.ones(m, bool)
-        else:
-            mask = np.asarray(mask)
-            if mask.shape != (m,):
-                raise ValueError(f"mask must have shape ({m},), got {mask.shape}")
-            if mask.dtype != bool:
-                mask = mask.astype(bool)
+        u, mask = self._measurements(u, mask)
+        m = u.size
         if self.backend == "numba":                    # one compiled pass
-            u, mask = np.ascontiguousarray(u), np.ascontiguousarray(mask)
             offered = np.empty(m, bool)
             n_nan = kernel.offered_measurements(u, mask, offered)
             if n_nan < 0:
@@ -325,7 +313,30 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             used, rejected, ll, nis = inn.used, inn.rejected, inn.log_likelihood, inn.nis
         if self._fit is not None:
             self._reconstruct_excitation(x, t)
-        if self.backend == "numba":   # the posterior becomes the state, the old state the next prior's buffers
+        self._accept(x, P, t, ll, n_nan)
+        if not all(self._acquired.values()):
+            self._acquire(t, np.where(offered & used, u, np.nan) if self.gate_threshold is not None else
+                          np.where(offered, u, np.nan))
+        return StepReport(t, used, rejected, n_nan, ll, nis)
+
+    def _measurements(self, u, mask) -> tuple[np.ndarray, np.ndarray]:
+        """``u`` (float64) and ``mask`` (bool, None: all) checked against the measurement points,
+        contiguous (a strided column of a larger array would compile the kernel once more)."""
+        m = self.n_measurement
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if u.shape != (m,):
+            raise ValueError(f"u must have shape ({m},) (one value per measurement point), got {u.shape}")
+        if mask is None:
+            return u, np.ones(m, bool)
+        mask = np.asarray(mask)
+        if mask.shape != (m,):
+            raise ValueError(f"mask must have shape ({m},), got {mask.shape}")
+        return u, np.ascontiguousarray(mask, dtype=bool)
+
+    def _accept(self, x, P, t: float, ll: float, n_nan: int) -> None:
+        """The posterior ``(x, P)`` at ``t`` becomes the state (with the compiled kernel the old
+        state becomes the next prior's buffers); a tracked frequency rebins; the counts."""
+        if self.backend == "numba":
             self._xb, self._Pb = self.x, self.P
         self.x, self.P, self._cached = x, P, None
         if self._t_first is None:
@@ -333,13 +344,9 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
         self.t = t
         if self.n_freq:
             self.rebin()
-        if not all(self._acquired.values()):
-            self._acquire(t, np.where(offered & used, u, np.nan) if self.gate_threshold is not None else
-                          np.where(offered, u, np.nan))
         self.log_likelihood += ll
         self.n_nan += n_nan
         self.n_updates += 1
-        return StepReport(t, used, rejected, n_nan, ll, nis)
 
     def step(self, u, mask, t: float) -> tuple[np.ndarray, StepReport]:
         """``estimate(t)`` and then ``update(u, mask, t)`` in one call: the prior deflection at
@@ -356,17 +363,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
                 or self._fit is not None or not all(self._acquired.values())):
             prior = self.estimate(t)
             return prior, self.update(u, mask, t)
-        # contiguous: a strided column of a larger array would compile the kernel once more
-        u = np.ascontiguousarray(u, dtype=np.float64)
-        if u.shape != self._used.shape:
-            raise ValueError(f"u must have shape ({self._used.size},) (one value per measurement point), got {u.shape}")
-        if mask is None:
-            mask = self._all_offered
-        else:
-            mask = np.asarray(mask)
-            if mask.shape != self._used.shape:
-                raise ValueError(f"mask must have shape ({self._used.size},), got {mask.shape}")
-            mask = np.ascontiguousarray(mask, dtype=bool)
+        u, mask = self._measurements(u, mask)
         hit = self._blocks_for(tf - last)
         if hit is None:                        # switched to the numpy path for good
             prior = self.estimate(t)
@@ -383,14 +380,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             if n_used == -2:
                 raise ValueError("u contains infinite values")
             raise np.linalg.LinAlgError(kalman.NOT_POSITIVE_DEFINITE)
-        self._xb, self._Pb = self.x, self.P
-        self.x, self.P, self._cached = x, P, None
-        self.t = tf
-        if self.n_freq:
-            self.rebin()
-        self.log_likelihood += ll
-        self.n_nan += n_nan
-        self.n_updates += 1
+        self._accept(x, P, tf, ll, n_nan)
         return mean, StepReport(tf, self._used.copy(), self._rejected.copy(), n_nan, ll, nis)
 
     # ---------------------------------------------------------------- pauses
