@@ -41,10 +41,11 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     Python when a tracked frequency leaves its bin (new transition tables) or when the
     fundamentals are due to be acquired.
 
-    ``store`` (a dict) is filled with what the RTS smoother's backward pass needs
-    (:func:`estimator.smoother.smooth`): ``x_pri`` (F, n), ``P_pri``, ``P_post``, ``Phi`` (F, n, n)
-    and ``starts``, the first frame of each segment (the run's start, after a pause or a reset,
-    and the frame whose posterior an acquisition replaced: a new model from there on)."""
+    ``store`` (a dict) is filled with what the smoother's backward pass needs
+    (:func:`estimator.kernel_rts.smooth_segment`): ``P_post`` (F, n, n), each frame's transition
+    blocks ``Bd``, ``C``, ``D`` and its update (``m`` measurements: ``W``, ``Hb``, ``yb``), and
+    ``starts``, the first frame of each segment (the run's start, after a pause or a reset, and
+    the frame whose posterior an acquisition replaced: a new model from there on)."""
     from . import kernel, kernel_run
 
     cfg = est.config
@@ -65,8 +66,12 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     omega_hz, omega_std_hz, omega_ref = np.empty((F, n_fund)), np.empty((F, n_fund)), np.empty((F, 2))
     ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.measurement_columns.size, n_markers)
     n_keep = F if store is not None else 0
-    x_pri, P_pri = np.empty((n_keep, est.n_state)), np.empty((n_keep, est.n_state, est.n_state))
-    P_post, Phis = np.empty((n_keep, est.n_state, est.n_state)), np.empty((n_keep, est.n_state, est.n_state))
+    n, ne, nc = est.n_state, est.n_ef, est.measurement_columns.size
+    ng = max(n - 2 * ne, 1)
+    P_post = np.empty((n_keep, n, n))
+    sBd, sC, sD = np.empty((n_keep, 4, ne)), np.empty((n_keep, 2 * ne, ng)), np.empty((n_keep, ng, ng))
+    sW, sHb = np.empty((n_keep, max(len(meas), 1), n)), np.empty((n_keep, max(len(meas), 1), nc))
+    sy, sm = np.empty((n_keep, max(len(meas), 1))), np.zeros(n_keep, np.int64)
     starts = {0}
     x, P = est.x, est.P                      # the kernel works on the estimator's own state
     gate = 0.0 if est.gate_threshold is None else est.gate_threshold
@@ -134,7 +139,8 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref,
                 est.rebin_threshold, grid_step, n0, len(refs) - 1, band_lo, band_hi, omega_ref, H,
                 cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
-                rejected_m, ll, nis, cov, ri, omega_hz, omega_std_hz, x_pri, P_pri, P_post, Phis, k, hi, *ws.args())
+                rejected_m, ll, nis, cov, ri, omega_hz, omega_std_hz, P_post, sBd, sC, sD, sW, sHb, sy, sm, k, hi,
+                *ws.args())
             if status == 2:
                 raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
             est.t = float(t[done - 1])
@@ -174,7 +180,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     used, rejected = np.zeros((F, n_markers), bool), np.zeros((F, n_markers), bool)
     used[:, meas], rejected[:, meas] = used_m, rejected_m
     if store is not None:
-        store.update(x_pri=x_pri, P_pri=P_pri, P_post=P_post, Phi=Phis, starts=sorted(starts))
+        store.update(P_post=P_post, Bd=sBd, C=sC, D=sD, W=sW, Hb=sHb, yb=sy, m=sm, starts=sorted(starts))
     ahead, locked = ahead_and_lock(est, t, states, post, omega_hz, omega_ref, horizons_s)
     return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),

@@ -17,25 +17,43 @@ if HAVE_NUMBA:
     from .kernel import predict, readout, update
 
     @njit(cache=True)
-    def _store_phi(Phi, Bd, C, D):  # pragma: no cover - compiled
-        """The dense transition ``[[B, C], [0, D]]`` of the blocks, into ``Phi`` (n x n)."""
-        ne = Bd.shape[1]
-        nb = 2 * ne
-        n = Phi.shape[0]
-        for i in range(n):
-            for j in range(n):
-                Phi[i, j] = 0.0
-        for i in range(ne):
-            Phi[i, i] = Bd[0, i]
-            Phi[i, ne + i] = Bd[1, i]
-            Phi[ne + i, i] = Bd[2, i]
-            Phi[ne + i, ne + i] = Bd[3, i]
-        for i in range(nb):
-            for j in range(n - nb):
-                Phi[i, nb + j] = C[i, j]
-        for i in range(n - nb):
-            for j in range(n - nb):
-                Phi[nb + i, nb + j] = D[i, j]
+    def _store_blocks(k, sBd, sC, sD, Bd, C, D):  # pragma: no cover - compiled
+        """Frame ``k``'s transition ``[[B, C], [0, D]]`` as its blocks, for the smoother."""
+        for r in range(Bd.shape[0]):
+            for i in range(Bd.shape[1]):
+                sBd[k, r, i] = Bd[r, i]
+        for i in range(C.shape[0]):
+            for j in range(C.shape[1]):
+                sC[k, i, j] = C[i, j]
+        for i in range(D.shape[0]):
+            for j in range(D.shape[1]):
+                sD[k, i, j] = D[i, j]
+        return 0
+
+    @njit(cache=True)
+    def _store_update(k, m, sW, sHb, sy, sm, Wt, H, S, y, idx):  # pragma: no cover - compiled
+        """Frame ``k``'s update as the smoother needs it, from :func:`estimator.kernel.update`'s
+        workspace: ``m`` measurements used (rows ``idx``), ``W^T = L^-1 H P^-`` (``Wt``), the
+        whitened innovations ``L^-1 y`` (``y``) and ``Hb = L^-1 H[idx]`` (``S = L L^T``, with
+        ``L[a, j]`` at ``S[j, a]``)."""
+        sm[k] = max(m, 0)
+        n, nc = Wt.shape[1], H.shape[1]
+        for a in range(m):
+            wa, ha = Wt[a], sHb[k, a]
+            for i in range(n):
+                sW[k, a, i] = wa[i]
+            sy[k, a] = y[a]
+            r = idx[a]
+            for c in range(nc):
+                ha[c] = H[r, c]
+            for j in range(a):                        # forward substitution by L
+                l = S[j, a]
+                hj = sHb[k, j]
+                for c in range(nc):
+                    ha[c] -= l * hj[c]
+            inv = 1.0 / S[a, a]
+            for c in range(nc):
+                ha[c] *= inv
         return 0
 
     @njit(cache=True)
@@ -43,15 +61,16 @@ if HAVE_NUMBA:
             n_grid, band_lo, band_hi, ref_out, H, cols, r_var, gate,
             Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega_hz,
             omega_std_hz,
-            x_pri, P_pri, P_post, Phis, k0, k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc, iw, dw,
-            ch):  # pragma: no cover - compiled
+            P_post, sBd, sC, sD, sW, sHb, sy, sm, k0, k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc,
+            iw, dw, ch):  # pragma: no cover - compiled
         """Frames ``k0 .. k1 - 1`` of a run: predict with table entry ``step[k]`` (none where
         ``step[k] < 0``, the first frame), read out the prior, update, read out the posterior,
         record.
 
-        With ``x_pri``, ``P_pri``, ``P_post`` and ``Phis`` of F rows (else 0 rows) it also keeps
-        what the RTS smoother's backward pass needs: each frame's prior mean and covariance, its
-        posterior covariance and the transition into it (:func:`rts_segment`).
+        With ``P_post`` and the other stores of F rows (else 0 rows) it also keeps what the
+        smoother's backward pass needs (:func:`estimator.kernel_rts.smooth_segment`): each frame's
+        posterior covariance, the transition into it as its blocks (``sBd``, ``sC``, ``sD``) and
+        its update's ``sm`` measurements, whitened (:func:`_store_update`).
 
         With tracked fundamentals (``Gf`` of shape (n_freq, nz, nz), ``d Omega / d omega_i``),
         the frequency columns of ``D`` are filled from the posterior before each prediction
@@ -99,17 +118,12 @@ if HAVE_NUMBA:
                             if n_rate > 0:
                                 Dk[i, nz + n_freq + f] = 0.5 * dt * dt * acc
                     if keep_smoother:
-                        _store_phi(Phis[k], Bds[s], Cs[s], Dk)
+                        _store_blocks(k, sBd, sC, sD, Bds[s], Cs[s], Dk)
                     predict(x, P, nf, Bds[s], Cs[s], Dk, Qs[s], U, V, T, Pg, xg, iw, dw, ch)
                 else:
                     if keep_smoother:
-                        _store_phi(Phis[k], Bds[s], Cs[s], Ds[s])
+                        _store_blocks(k, sBd, sC, sD, Bds[s], Cs[s], Ds[s])
                     predict(x, P, nf, Bds[s], Cs[s], Ds[s], Qs[s], U, V, T, Pg, xg, iw, dw, ch)
-            if keep_smoother:
-                for i in range(x.shape[0]):
-                    x_pri[k, i] = x[i]
-                    for j in range(x.shape[0]):
-                        P_pri[k, i, j] = P[i, j]
             readout(x, P, Hm, rcols, prior[k], prior_std[k], G, Pcc, iw, dw, ch)
             m, lk, nk = update(x, P, nf, Z[k], offered[k], H, cols, r_var, gate, used[k], rejected[k], Wt, Hs, Pc,
                                S, y, idx, iw, dw, ch)
@@ -117,6 +131,8 @@ if HAVE_NUMBA:
                 return k, 2
             ll[k] = lk
             nis[k] = nk
+            if keep_smoother:
+                _store_update(k, m, sW, sHb, sy, sm, Wt, H, S, y, idx)
             readout(x, P, Hm, rcols, post[k], post_std[k], G, Pcc, iw, dw, ch)
             for i in range(x.shape[0]):
                 states[k, i] = x[i]

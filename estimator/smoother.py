@@ -13,7 +13,10 @@ with ``C_k`` from a Cholesky solve (not an inverse). Missing and gated measureme
 nothing special: they are absent from the forward pass. Where the filter restarted its
 excitation states (an acquisition of the fundamentals: a new model from that frame on) or
 started afresh after a pause longer than ``max_gap_s``, the run is smoothed in segments, each
-from its own frames.
+from its own frames. Where a tracked fundamental's reference moved after a frame's update (a
+rebin: the state becomes the deviation from the new reference), that frame's prior is
+re-expressed alike, so that ``x^s - x^-`` compares like with like (else the reference's step
+would enter the smoothed deviation of the frames before).
 
 Memory: three (F, n, n) float64 arrays, ``24 F n^2`` bytes (about 100 MB for a 20 s run at
 72 fps with the paper's 53 states).
@@ -123,8 +126,8 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
     True abandons it (None is returned). ``backend`` as :class:`MembraneEstimator`'s: with numba
     (the default where it is installed) the forward pass is the compiled whole-run kernel, which
     keeps each frame's prior, posterior covariance and transition, and the backward pass is
-    compiled too (:func:`estimator.kernel_rts.rts_segment`); the numpy path runs the filter frame by
-    frame. Both give the same numbers (to round-off; the tests hold them equal to 1e-9).
+    compiled too (:func:`estimator.kernel_rts.smooth_segment`, the same numbers through the
+    adjoint recursion, with no inverse); the numpy path runs the filter frame by frame. Both give the same numbers (to round-off; the tests hold them equal to 1e-9).
 
     A ValueError when the method is ``setpoint`` (its excitation is not a state of the
     filter) or the smoother would need more than ``max_bytes`` of memory.
@@ -161,12 +164,16 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
             xp[k], Pp[k] = est.prior(t[k])
             restarts = est.n_restarts
             paused = bool(k) and bool(config.is_pause(t[k] - t[k - 1]))
+            ref = est.omega_ref.copy()
             est.update(measured[k, meas], None, t[k])
+            for i in np.flatnonzero(est.omega_ref[:est.n_freq] != ref[:est.n_freq]):
+                xp[k, est.n_base + i] -= est.omega_ref[i] - ref[i]     # the prior as a deviation from the
+                #                                                        new reference (see the module)
             if (est.n_restarts != restarts or paused) and k:
                 starts.append(k)                    # a new model from this frame's posterior on, or a
                 #                                     fresh start after a pause (nothing links the two)
             x[k], P[k] = est.x, est.P
-        return _backward(est, t, starts, x, P, xp, Pp, Phi, keep_alpha_cov, compiled=False)
+        return _backward(est, t, starts, x, P, xp, Pp, Phi, keep_alpha_cov)
 
 
 def _refusal(config: MembraneConfig, n_frames: int, n_state: int, max_bytes: int) -> str | None:
@@ -180,13 +187,10 @@ def _refusal(config: MembraneConfig, n_frames: int, n_state: int, max_bytes: int
     return None
 
 
-def _backward(est: MembraneEstimator, t, starts, x, P, xp, Pp, Phi, keep_alpha_cov: bool, *, compiled: bool
-              ) -> Smoothed:
-    """The backward pass over each segment (from each of ``starts`` to the next) of a forward pass
-    that kept the filtered ``x``, ``P``, the priors ``xp``, ``Pp`` and the transitions ``Phi``,
-    with the read-out at the markers: compiled (:func:`estimator.kernel_rts.rts_segment`), falling
-    back to :func:`rts_backward` on a segment whose prior covariance lost positive definiteness,
-    or :func:`rts_backward` throughout."""
+def _backward(est: MembraneEstimator, t, starts, x, P, xp, Pp, Phi, keep_alpha_cov: bool) -> Smoothed:
+    """The RTS backward pass (:func:`rts_backward`) over each segment (from each of ``starts``
+    to the next) of a forward pass that kept the filtered ``x``, ``P``, the priors ``xp``,
+    ``Pp`` and the transitions ``Phi``, with the read-out at the markers."""
     F, n = x.shape
     segments = list(zip(starts, [*starts[1:], F]))
     rows = np.ascontiguousarray(est.H_markers)
@@ -195,13 +199,8 @@ def _backward(est: MembraneEstimator, t, starts, x, P, xp, Pp, Phi, keep_alpha_c
     mean, std = np.empty((F, rows.shape[0])), np.empty((F, rows.shape[0]))
     xs = np.empty((F, n))
     acov = np.empty((F if keep_alpha_cov else 0, ri.size, ri.size))
-    if compiled:
-        from .kernel_rts import rts_segment
     with one_blas_thread():
         for a, b in segments:
-            if compiled and not rts_segment(x, P, xp, Pp, Phi, a, b, rows, cols, ri, xs, mean, std, acov):
-                continue
-
             def readout(k, xk, Pk, a=a):
                 mean[a + k] = rows @ xk[cols]
                 std[a + k] = modal_std(rows, Pk[np.ix_(cols, cols)])
@@ -209,6 +208,33 @@ def _backward(est: MembraneEstimator, t, starts, x, P, xp, Pp, Phi, keep_alpha_c
                     acov[a + k] = Pk[np.ix_(ri, ri)]
 
             xs[a:b] = rts_backward(x[a:b], P[a:b], xp[a:b], Pp[a:b], Phi[a:b], readout=readout)[0]
+    return Smoothed(t=np.asarray(t, float), mean_mm=mean, std_mm=std, states=xs, segments=segments,
+                    alpha_cov=acov if keep_alpha_cov else None)
+
+
+def _backward_compiled(est: MembraneEstimator, t, states, store: dict, keep_alpha_cov: bool) -> Smoothed:
+    """The compiled backward pass (:func:`estimator.kernel_rts.smooth_segment`) over each
+    segment of a compiled forward run that filled ``store``
+    (:func:`estimator.compiled_run.run_compiled`)."""
+    from .kernel import Workspace
+    from .kernel_rts import smooth_segment
+
+    F, n = states.shape
+    starts = store["starts"]
+    segments = list(zip(starts, [*starts[1:], F]))
+    rows = np.ascontiguousarray(est.H_markers)
+    cols = np.ascontiguousarray(est.measurement_columns, dtype=np.int64)
+    ri = np.ascontiguousarray(est.readout_index, dtype=np.int64)
+    J = np.union1d(cols, ri).astype(np.int64)          # the states read out
+    cpos, rpos = np.searchsorted(J, cols), np.searchsorted(J, ri)
+    mean, std = np.empty((F, rows.shape[0])), np.empty((F, rows.shape[0]))
+    xs = np.empty((F, n))
+    acov = np.empty((F if keep_alpha_cov else 0, ri.size, ri.size))
+    ch = Workspace(1, 0, 1, 1).ch
+    with one_blas_thread():
+        for a, b in segments:
+            smooth_segment(states, store["P_post"], store["Bd"], store["C"], store["D"], store["W"], store["Hb"],
+                           store["yb"], store["m"], a, b, rows, cols, J, cpos, rpos, xs, mean, std, acov, ch)
     return Smoothed(t=np.asarray(t, float), mean_mm=mean, std_mm=std, states=xs, segments=segments,
                     alpha_cov=acov if keep_alpha_cov else None)
 
@@ -249,5 +275,4 @@ def _smooth_compiled(est: MembraneEstimator, t, measured, keep_alpha_cov: bool, 
     run = run_compiled(est, t, measured, horizons_s, False, should_stop, None, store=store)
     if run is None:
         return None, None
-    return run, _backward(est, t, store["starts"], run.states, store["P_post"], store["x_pri"], store["P_pri"],
-                          store["Phi"], keep_alpha_cov, compiled=True)
+    return run, _backward_compiled(est, t, run.states, store, keep_alpha_cov)
