@@ -39,3 +39,28 @@ def test_compiled_smoother_equals_the_numpy_smoother(case):
     np.testing.assert_allclose(a.mean_mm, b.mean_mm, atol=1e-9, rtol=0)
     np.testing.assert_allclose(a.std_mm, b.std_mm, atol=1e-9, rtol=1e-9)
     np.testing.assert_allclose(a.alpha_cov, b.alpha_cov, atol=1e-9, rtol=1e-9)
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_smoothed_fundamental_does_not_step_where_the_reference_moves(backend):
+    """A rebin moves a tracked fundamental's reference and keeps the rest as the state: the
+    fundamental itself (reference + deviation) does not move. The smoothed fundamental must not
+    step there either. Comparing the new frame's smoothed deviation with its prior's deviation
+    from the old reference made it step by about the reference's step (median 0.84 of it on this
+    run); now the step at a rebin is of the size of any other frame's (median 0.04 of the
+    reference's step)."""
+    from estimator import MembraneEstimator
+    from estimator.smoother import filter_and_smooth
+
+    cfg = _config(n=12, sigma_theta=0.3, frequency="track", sigma_omega=0.3)
+    t = np.arange(500) / 72
+    measured, _ = sample_model(cfg, t, rng=4, missing=0.4)
+    cfg = cfg.replace(omega=cfg.omega * 1.03)
+    run, _ = filter_and_smooth(cfg, t, measured, horizons_s=())
+    sm = smooth(cfg, t, measured, backend=backend)
+    ref = run.omega_ref[:, 0]
+    moved = np.flatnonzero(np.diff(ref) != 0) + 1           # frames whose update moved the reference
+    assert moved.size > 50
+    fundamental = ref + sm.states[:, MembraneEstimator(cfg).n_base]
+    ratio = np.abs(np.diff(fundamental))[moved - 1] / np.abs(np.diff(ref))[moved - 1]
+    assert np.median(ratio) < 0.2
