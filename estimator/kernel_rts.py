@@ -40,8 +40,8 @@ _FM = {"contract", "reassoc"}
 
 
 @njit(cache=True, fastmath=_FM)
-def _readout(k, states, P_post, lam, Lam, rows, cols, J, cpos, rpos, xs, mean, std, acov, PJ, T1, Ms, G,
-             ch, iw, dw):  # pragma: no cover - compiled
+def _readout(k, states, P_post, lam, Lam, rows, cols, J, cpos, rpos, xs, mean, std, acov, PJ, T1, Ms, Mcc,
+             G, ch, iw, dw):  # pragma: no cover - compiled
     """Frame ``k``'s smoothed mean (into ``xs[k]``), the deflection and its standard deviation
     at the points ``rows`` (on state columns ``cols``), and the smoothed covariance of the
     states ``J[rpos]`` when ``acov`` has rows."""
@@ -65,18 +65,19 @@ def _readout(k, states, P_post, lam, Lam, rows, cols, J, cpos, rpos, xs, mean, s
             Ms[a, b] = v
             Ms[b, a] = v
     K, nc = rows.shape
+    for c in range(nc):                                  # P^s at the read-out columns
+        mc, sc = Mcc[c], Ms[cpos[c]]
+        for e in range(nc):
+            mc[e] = sc[cpos[e]]
+    gemm(ch, CH_N, CH_N, nc, K, nc, 1.0, Mcc, nc, rows, nc, 0.0, G, nc, iw, dw)    # G = rows P^s_cc
     for p in range(K):
         s = 0.0
-        for c in range(nc):
-            s += rows[p, c] * xk[cols[c]]
-        mean[k, p] = s
         v = 0.0
+        rp, gp = rows[p], G[p]
         for c in range(nc):
-            acc = 0.0
-            mc = Ms[cpos[c]]
-            for e in range(nc):
-                acc += mc[cpos[e]] * rows[p, e]
-            v += rows[p, c] * acc
+            s += rp[c] * xk[cols[c]]
+            v += gp[c] * rp[c]
+        mean[k, p] = s
         std[k, p] = math.sqrt(v) if v > 0.0 else 0.0
     if acov.shape[0] > 0:
         for i in range(rpos.size):
@@ -225,13 +226,13 @@ def smooth_segment(states, P_post, sBd, sC, sD, sW, sHb, sy, sm, a, b, rows, col
     At, E, X = np.empty((m_all, n)), np.empty((m_all, m_all)), np.empty((n, nc))
     G1, HEH, r = np.empty((m_all, nc)), np.empty((nc, nc)), np.empty(m_all)
     Y, Z, GG, lg = np.empty((nb, ng)), np.empty((ng, ng)), np.empty((ng, ng)), np.empty(ng)
-    G = np.empty((1, 1))
+    Mcc, G = np.empty((nc, nc)), np.empty((rows.shape[0], nc))
     iw = np.empty(8, np.int32)
     dw = np.empty(4)
     k = b - 1
     while True:
-        _readout(k, states, P_post, lam, Lam, rows, cols, J, cpos, rpos, xs, mean, std, acov, PJ, T1, Ms, G,
-                 ch, iw, dw)
+        _readout(k, states, P_post, lam, Lam, rows, cols, J, cpos, rpos, xs, mean, std, acov, PJ, T1, Ms, Mcc,
+                 G, ch, iw, dw)
         if k == a:
             break
         m = sm[k]
