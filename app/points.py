@@ -78,8 +78,10 @@ def membrane_positions(frame, xy: np.ndarray, prior_mm, prior_std_mm, posterior_
     n = frame.normal
     lateral = np.eye(3) - np.outer(n, n)
     cov = (prior_std_mm ** 2)[..., None, None] * np.outer(n, n) + sigma_v_mm ** 2 * lateral
+    rest = frame.to_world(xy)                      # (M, 3): every frame's markers move from here along n
+
     def world(u):
-        return frame.to_world(np.broadcast_to(xy, u.shape + (2,)), u)
+        return rest + u[..., None] * n
 
     return dict(position_prior_mm=world(prior_mm), position_posterior_mm=world(posterior_mm),
                 position_ahead_mm=world(ahead_mm), position_prior_cov_mm2=cov)
