@@ -18,8 +18,14 @@ rebin: the state becomes the deviation from the new reference), that frame's pri
 re-expressed alike, so that ``x^s - x^-`` compares like with like (else the reference's step
 would enter the smoothed deviation of the frames before).
 
-Memory: three (F, n, n) float64 arrays, ``24 F n^2`` bytes (about 100 MB for a 20 s run at
-72 fps with the paper's 53 states).
+The compiled path (:func:`estimator.kernel_rts.smooth_segment`) gives the same numbers through
+the equivalent adjoint recursion (the modified Bryson-Frazier form), from what the compiled
+forward run keeps: each frame's posterior covariance, its update's whitened gain and its
+transition's blocks.
+
+Memory: the numpy path keeps three (F, n, n) float64 arrays, ``24 F n^2`` bytes (about 100 MB
+for a 20 s run at 72 fps with the paper's 53 states), the bound :func:`smoother_bytes` states;
+the compiled path about two thirds of that.
 """
 
 from __future__ import annotations
