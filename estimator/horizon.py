@@ -14,6 +14,11 @@ import numpy as np
 
 from formats.units import rad_s_to_hz
 
+from .kernel import HAVE_NUMBA
+
+if HAVE_NUMBA:
+    from numba import njit
+
 __all__ = ["lead_source_frames", "locked_frames", "safe_ahead", "frequency_known", "LOCK_PERIODS"]
 
 
@@ -147,81 +152,96 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
             periods[block] = provisional_period(t[j0:jk + 1], motion[j0:jk + 1])
         return periods[block]
 
-    def back_frames(ks: np.ndarray, js: np.ndarray, T: float | None, jk: int) -> tuple[np.ndarray, np.ndarray]:
-        """The frames whose posteriors are the fallback predictions of frames ``ks`` made at
-        ``js`` with the period ``T`` known at ``jk`` (the nearest frame whole periods before, or
-        the posterior held), and where it is the motion a period before."""
-        if T is None:
-            return js.copy(), np.zeros(ks.size, bool)
-        tp = t[ks] - np.ceil((t[ks] - t[js]) / T - 1e-9) * T
-        i = np.clip(np.searchsorted(t, tp), 1, t.size - 1)
-        near = np.where(np.abs(t[i - 1] - tp) <= np.abs(t[i] - tp), i - 1, i)
-        seg = starts[starts < t[jk]]
-        ok = (tp >= t[0] - 1e-9) & ((tp > seg[-1]) if seg.size else True)
-        return np.where(ok, np.minimum(near, js), js), ok
-
-    lagged: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-    def lag_sq(lag: int) -> tuple[np.ndarray, np.ndarray]:
-        """Per frame i: the sum over markers of ``(posterior[i] - posterior[i - lag])^2`` and its count."""
-        if lag not in lagged:
-            sq, n = np.zeros(t.size), np.zeros(t.size)
-            if 0 < lag < t.size:
-                d = posterior[lag:] - posterior[:-lag]
-                ok = np.isfinite(d)
-                sq[lag:], n[lag:] = np.where(ok, d * d, 0.0).sum(axis=1), ok.sum(axis=1)
-            lagged[lag] = (sq, n)
-        return lagged[lag]
-
-    def msd_back(ks: np.ndarray, back_ks: np.ndarray) -> float:
-        """The mean squared difference of ``posterior[back_ks]`` from ``posterior[ks]``."""
-        lags = ks - back_ks
-        total = count = 0.0
-        for lag in np.unique(lags):
-            sel = ks[lags == lag]
-            sq, n = lag_sq(int(lag))
-            total += sq[sel].sum()
-            count += n[sel].sum()
-        return total / count if count else np.nan
-
     dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     for h, lead in enumerate(horizons):
         j = lead_source_frames(t, lead)
         bad = np.flatnonzero((j >= 0) & ~locked[np.maximum(j, 0)] & np.isfinite(out[h]).any(axis=1))
+        bad = bad[t[bad] - t[j[bad]] >= 1.5 * dt]          # one frame ahead: the filter's own prior, kept
         if not bad.size:
             continue
         d = ahead[h] - posterior                                 # the filter's own errors, summed per frame
         ok = np.isfinite(d)
-        sq_filter, n_filter = np.where(ok, d * d, 0.0).sum(axis=1), ok.sum(axis=1)
-        for k in bad:
-            jk = j[k]
-            if t[k] - t[jk] < 1.5 * dt:
-                continue                    # one frame ahead: the filter's own prior (prior_mm), kept
-            T = period_at(jk)
-            period = T if T is not None else guess_period
-            src = int(back_frames(np.array([k]), np.array([jk]), T, jk)[0][0])
-            back = posterior[src]
-            # the predicted frames scored at jk: the last period of them, predicted in this regime
-            i0 = int(np.searchsorted(t, t[jk] - period + 1e-9))
-            seg = regimes[regimes <= t[jk]]
-            if seg.size:
-                i0 = max(i0, int(np.searchsorted(t, seg[-1] + lead - 1e-9)))
-            ks = np.arange(i0, jk + 1)
-            ks = ks[j[ks] >= 0]
-            back_ks, periodic = back_frames(ks, j[ks], T, jk)
-            if src != jk:                          # the fallback here is a period before: score it where it was one
-                ks, back_ks = ks[periodic], back_ks[periodic]
-            if ks.size + 1 < max(5, MIN_SCORED_PERIODS * period / dt):      # (+ 1: a period's frames, rounded)
-                # too little past to score the two: the motion a period before, or else the rule
-                if src != jk or (t[k] - t[jk]) >= SHORT_LEAD_PERIODS * period:
-                    out[h, k] = back
-                continue
-            n_f = n_filter[ks].sum()                                    # the filter's own predictions there
-            ef = sq_filter[ks].sum() / n_f if n_f else np.nan
-            eb = msd_back(ks, back_ks)                                  # the fallback, at the period known at jk
-            if not (np.isfinite(ef) and np.isfinite(eb)) or ef + eb <= 0:
-                continue
-            w = eb / (ef + eb)                                          # the filter's weight
-            pred = w * ahead[h, k] + (1.0 - w) * back
-            out[h, k] = np.where(np.isfinite(pred), pred, back)
+        sq_filter, n_filter = np.where(ok, d * d, 0.0).sum(axis=1), ok.sum(axis=1).astype(np.float64)
+        known_period = np.array([np.nan if (T := period_at(int(j[k]))) is None else T for k in bad])
+        _combine(t, j, bad, known_period, float(guess_period), float(lead), dt, starts, regimes, posterior,
+                 ahead[h], sq_filter, n_filter, out[h], MIN_SCORED_PERIODS, SHORT_LEAD_PERIODS)
     return out
+
+
+def _back_frame(i: int, ji: int, T: float, t: np.ndarray, seg_last: float):
+    """The frame whose posterior is the fallback prediction of frame ``i`` made at ``ji`` with
+    the period ``T`` (NaN: none known): the nearest frame whole periods before, or the posterior
+    held (``ji``); and whether it is the motion a period before (after ``seg_last``, the last
+    re-initialisation)."""
+    if np.isnan(T):
+        return ji, False
+    tp = t[i] - np.ceil((t[i] - t[ji]) / T - 1e-9) * T
+    idx = min(max(int(np.searchsorted(t, tp)), 1), t.size - 1)
+    near = idx - 1 if abs(t[idx - 1] - tp) <= abs(t[idx] - tp) else idx
+    ok = tp >= t[0] - 1e-9 and tp > seg_last
+    return (min(near, ji) if ok else ji), ok
+
+
+def _combine(t, j, bad, known_period, guess_period, lead, dt, starts, regimes, posterior, ahead_h, sq_filter,
+             n_filter, out_h, min_scored, short_lead):
+    """:func:`safe_ahead`'s rule at each unlocked frame ``bad[q]`` of one horizon, in place on
+    ``out_h`` (the period known at each one's source frame in ``known_period``, NaN for none)."""
+    F, M = posterior.shape
+    ks = np.empty(F, np.int64)
+    backs = np.empty(F, np.int64)
+    for q in range(bad.size):
+        k = bad[q]
+        jk = j[k]
+        T = known_period[q]
+        period = guess_period if np.isnan(T) else T
+        ns = np.searchsorted(starts, t[jk])                  # the re-initialisations before t[jk]
+        seg_last = starts[ns - 1] if ns > 0 else -np.inf
+        src = _back_frame(k, jk, T, t, seg_last)[0]
+        # the predicted frames scored at jk: the last period of them, predicted in this regime
+        i0 = int(np.searchsorted(t, t[jk] - period + 1e-9))
+        nr = np.searchsorted(regimes, t[jk], side="right")
+        if nr > 0:
+            i0 = max(i0, int(np.searchsorted(t, regimes[nr - 1] + lead - 1e-9)))
+        count = 0
+        for i in range(i0, jk + 1):
+            if j[i] < 0:
+                continue
+            b, periodic = _back_frame(i, j[i], T, t, seg_last)
+            if src != jk and not periodic:     # the fallback here is a period before: scored where it was one
+                continue
+            ks[count] = i
+            backs[count] = b
+            count += 1
+        if count + 1 < max(5.0, min_scored * period / dt):           # (+ 1: a period's frames, rounded)
+            # too little past to score the two: the motion a period before, or else the rule
+            if src != jk or (t[k] - t[jk]) >= short_lead * period:
+                for m in range(M):
+                    out_h[k, m] = posterior[src, m]
+            continue
+        sf = nf = 0.0                                                 # the filter's own predictions there
+        for c in range(count):
+            sf += sq_filter[ks[c]]
+            nf += n_filter[ks[c]]
+        ef = sf / nf if nf > 0 else np.nan
+        sb = nb = 0.0                                  # the fallback, at the period known at jk
+        for c in range(count):
+            i, b = ks[c], backs[c]
+            if i - b <= 0 or i - b >= F:
+                continue
+            for m in range(M):
+                dm = posterior[i, m] - posterior[b, m]
+                if np.isfinite(dm):
+                    sb += dm * dm
+                    nb += 1.0
+        eb = sb / nb if nb > 0 else np.nan
+        if not (np.isfinite(ef) and np.isfinite(eb)) or ef + eb <= 0:
+            continue
+        w = eb / (ef + eb)                                          # the filter's weight
+        for m in range(M):
+            pred = w * ahead_h[k, m] + (1.0 - w) * posterior[src, m]
+            out_h[k, m] = pred if np.isfinite(pred) else posterior[src, m]
+
+
+if HAVE_NUMBA:                   # one loop, compiled where numba is (about 100x the interpreter's speed)
+    _back_frame = njit(cache=True)(_back_frame)
+    _combine = njit(cache=True)(_combine)

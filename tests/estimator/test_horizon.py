@@ -112,3 +112,35 @@ def test_no_wild_predictions_on_perfect_tracks_without_a_frequency():
     err = np.abs(res.ahead_mm[0][rows][:, held] - defl[rows][:, held])
     assert np.nanmax(np.abs(defl)) > 8 and np.nanmax(err) < 3.0
     assert not res.locked[t < 6.0].any() and res.locked[-1]
+
+
+def test_compiled_fallback_loop_is_the_interpreted_one():
+    """The fallback's loop runs compiled (numba) where numba is and as plain Python where it is
+    not: both give the same predictions on a run with a re-initialisation, a restart, NaN
+    measurements and a period found only from the motion (no frequency known before 4 s)."""
+    import estimator.horizon as horizon
+
+    if not hasattr(horizon._combine, "py_func"):
+        import pytest
+        pytest.fail("numba is a dependency of the project (pyproject.toml)")
+    rng = np.random.default_rng(3)
+    t = np.arange(0, 12, 1 / 50)
+    post = np.sin(2 * np.pi * 1.2 * t)[:, None] * rng.uniform(0.5, 2, 6) + rng.normal(scale=0.05, size=(t.size, 6))
+    post[rng.random(post.shape) < 0.1] = np.nan
+    ahead = post[None] + rng.normal(scale=0.3, size=(3, t.size, 6))
+    locked = (t > 7.0) & (t < 9.0)
+    known = t >= 4.0
+    omega_hz = np.full((t.size, 1), 1.2)
+    args = (t, ahead, post, locked, omega_hz, (0.1, 0.3, 0.5))
+    kw = dict(reinit_times=(9.5,), restart_times=(4.0,), known=known)
+    compiled = safe_ahead(*args, **kw)
+    keep = horizon._combine, horizon._back_frame
+    try:
+        horizon._combine, horizon._back_frame = keep[0].py_func, keep[1].py_func
+        interpreted = safe_ahead(*args, **kw)
+    finally:
+        horizon._combine, horizon._back_frame = keep
+    changed = np.isfinite(compiled) & (compiled != ahead)
+    assert changed.sum() > 1000                                  # the fallback acted
+    np.testing.assert_allclose(compiled, interpreted, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.isnan(compiled), np.isnan(interpreted))
