@@ -168,6 +168,13 @@ if HAVE_NUMBA:
                         omega_hz[k, 0] = (ref + x[n_base]) / (2 * math.pi)
                         base = (1 + n_new - grid_n0) * n_steps
                         moved = True
+                    elif min(max(ref, band_lo), band_hi) == omega_ref[0]:
+                        # at the band's edge already, pushed beyond it: the reference stays (the
+                        # rule clamps it to the band), the deviation is clamped; no new tables
+                        x[n_base] = target - omega_ref[0]
+                        states[k, n_base] = x[n_base]
+                        omega_hz[k, 0] = (omega_ref[0] + x[n_base]) / (2 * math.pi)
+                        moved = True
                 if not moved:
                     ref_out[k, 0] = omega_ref[0]
                     ref_out[k, 1] = omega_ref[1]

@@ -31,3 +31,30 @@ def test_whole_run_equals_the_numpy_path(kw):
     if "gate_probability" in kw:
         assert a.rejected[200].sum() >= 3
 
+
+
+def test_tracked_frequency_held_at_its_band_edge_equals_the_numpy_path(monkeypatch):
+    """A heart slower than the cardiac band: the tracked fundamental runs to the band's lower
+    edge and is held there (the rebin clamps it) frame after frame. The compiled run keeps it
+    there without returning to Python each time, and gives the numpy path's numbers."""
+    from estimator import MembraneEstimator
+    from estimator import kernel_run as kr
+
+    # started at 0.51 Hz: the grid point nearest the band's edge (0.48 Hz) lies outside the band
+    cfg, t, _ = _scenario(F=1000, frequency="track", sigma_omega=0.1, omega=2 * np.pi * 0.51)
+    rng = np.random.default_rng(1)
+    r = np.asarray(cfg.marker_r_mm)
+    u = 6 * np.sin(2 * np.pi * 0.4 * t)[:, None] * (1 - (r / 60) ** 2)[None, :] + rng.normal(0, 0.1, (t.size, r.size))
+    u[rng.uniform(size=u.shape) < 0.5] = np.nan
+    calls = []
+    real = kr.run
+    monkeypatch.setattr(kr, "run", lambda *a: calls.append(1) or real(*a))
+    a = run_filter(cfg, t, u, horizons_s=(), backend="numba")
+    b = run_filter(cfg, t, u, horizons_s=(), backend="numpy")
+    lo = MembraneEstimator(cfg).rebin_band(0)[0]
+    at_edge = np.flatnonzero(a.omega_ref[:, 0] == lo)
+    assert at_edge.size > 100                                   # held at the edge for most of the run
+    assert len(calls) < at_edge.size / 10       # ... without a return to Python per rebin (480 returns before)
+    for name in ("prior_mm", "prior_std_mm", "posterior_mm", "states", "omega_hz", "omega_ref"):
+        A, B = getattr(a, name), getattr(b, name)
+        np.testing.assert_allclose(A, B, rtol=1e-9, atol=1e-9 * np.nanmax(np.abs(B)), err_msg=name)
