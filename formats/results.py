@@ -32,7 +32,7 @@ OPTIONAL_SHAPES = {
     "smoothed_mm": ("F", "M"), "smoothed_std_mm": ("F", "M"), "omega_hz": ("F", "E"), "omega_std_hz": ("F", "E"),
     "log_likelihood": ("F",), "nis": ("F",), "rejected": ("F", "M"),
     "posterior_std_mm": ("F", "M"), "used": ("F", "M"), "tracking_rejected": ("F", "M"), "health": ("F",),
-    "frame_offset_mm": ("F", 3),
+    "frame_offset_mm": ("F", 3), "prior_std_scale": ("F",),
     # the spec's "3-D positions" (optional, version 1)
     "position_prior_mm": ("F", "M", 3), "position_posterior_mm": ("F", "M", 3),
     "position_ahead_mm": ("H", "F", "M", 3), "position_prior_cov_mm2": ("F", "M", 3, 3), "locked": ("F",),
@@ -74,6 +74,9 @@ class Results:
         The health monitor's state per frame: 0 ok, 1 warned, 2 reset (this project).
     frame_offset_mm : ndarray of shape (F, 3), optional
         The residual-frame states (offset along the normal, two tilts as mm at the rim) (this project).
+    prior_std_scale : ndarray of shape (F,), optional
+        The factor ``prior_std_mm`` carries: the model's prior standard deviation times it is the
+        one reported (:func:`estimator.calibration.innovation_scale`) (this project).
     position_prior_mm, position_posterior_mm : ndarray of shape (F, M, 3), optional
         Predicted and estimated 3-D positions in the world frame (spec, "3-D positions").
     position_ahead_mm : ndarray of shape (H, F, M, 3), optional
@@ -110,6 +113,7 @@ class Results:
     tracking_rejected: np.ndarray | None = None
     health: np.ndarray | None = None
     frame_offset_mm: np.ndarray | None = None
+    prior_std_scale: np.ndarray | None = None
     position_prior_mm: np.ndarray | None = None
     position_posterior_mm: np.ndarray | None = None
     position_ahead_mm: np.ndarray | None = None

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimator import FilterRun, MembraneConfig, ModelParams, run_filter, select_measurement
+from estimator.calibration import innovation_scale
 from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Results, Tracks, fit_frame_to_points
 
 from .plan import DEFAULT_HORIZONS_S
@@ -171,8 +172,13 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
     is_meas = np.zeros(cfg.n_markers, bool)
     is_meas[list(cfg.measurement)] = True
     xy = np.asarray(xy, float)
+    # the reported sigma: the model's, scaled by the run's recent innovations (estimator.calibration)
+    meas = list(cfg.measurement)
+    scale = innovation_scale(run.t, np.asarray(measured, float)[:, meas], run.prior_mm[:, meas],
+                             run.prior_std_mm[:, meas], run.used[:, meas])
+    prior_std = run.prior_std_mm * scale[:, None]
     # the 3-D positions from the frame the deflections were measured in (they do not depend on it)
-    positions = membrane_positions(frame, xy, run.prior_mm, run.prior_std_mm, run.posterior_mm,
+    positions = membrane_positions(frame, xy, run.prior_mm, prior_std, run.posterior_mm,
                                    run.ahead_mm, cfg.sigma_v_mm)
     out_frame, out_xy, shift = reported_frame(run, frame, xy)
 
@@ -182,7 +188,8 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
     return Results(
         t=run.t, frame=out_frame, marker_xy_mm=out_xy, marker_rest_mm=out_frame.to_world(out_xy),
         is_measurement=is_meas, measured_mm=moved(measured), prior_mm=moved(run.prior_mm),
-        posterior_mm=moved(run.posterior_mm), prior_std_mm=run.prior_std_mm, horizons_s=run.horizons_s,
+        posterior_mm=moved(run.posterior_mm), prior_std_mm=prior_std, prior_std_scale=scale,
+        horizons_s=run.horizons_s,
         ahead_mm=moved(run.ahead_mm), log_likelihood=run.log_likelihood, rejected=run.rejected,
         params_json=cfg.to_json(), posterior_std_mm=run.posterior_std_mm, used=run.used,
         tracking_rejected=tracking_rejected, omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz, nis=run.nis,

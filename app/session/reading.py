@@ -10,6 +10,7 @@ import threading
 import numpy as np
 
 from estimator import FilterRun, deflection_series, modal_std, point_rows
+from estimator.calibration import innovation_scale
 
 from ..evaluation.metrics import error_stats
 from ..pipeline import DEFAULT_SKIP_S
@@ -178,7 +179,22 @@ class ReadingMixin:
         truth = None if self.truth_deflection is None else self.truth_deflection[:, m]
         sm = hit[1].mean_mm[:, m] if (hit is not None and hit[0] is cur) else None
         return MarkerSeries(self.t, self.measured[:, m], run.prior_mm[:, m], run.posterior_mm[:, m], truth, sm,
-                            run.prior_std_mm[:, m])
+                            run.prior_std_mm[:, m] * self._prior_std_scale(cur))
+
+    def _prior_std_scale(self, cur) -> np.ndarray:
+        """(F,) the factor of the prior's reported standard deviation in the current model's run,
+        as the results file has it (:func:`estimator.calibration.innovation_scale`); once per run."""
+        with self._lock:
+            hit = getattr(self, "_scale_cache", None)
+            if hit is not None and hit[0] is cur:
+                return hit[1]
+        run = cur.run
+        meas = list(run.config.measurement)
+        scale = innovation_scale(run.t, self.measured[:, meas], run.prior_mm[:, meas], run.prior_std_mm[:, meas],
+                                 run.used[:, meas])
+        with self._lock:
+            self._scale_cache = (cur, scale)
+        return scale
 
     def marker_coordinate_series(self, m: int, coordinate: str = "deflection") -> MarkerSeries:
         """:meth:`marker_series` in one coordinate: ``deflection`` (along the normal, from the rim

@@ -55,7 +55,8 @@ def test_marker_and_point_series(session):
 def test_a_marker_in_world_coordinates_is_its_positions(session):
     """The plot's x, y, z of a marker: measured and true values are the 3-D positions (tracks and
     the simulator's truth, lateral motion included), the model's the 3-D positions the results
-    write (position_prior_mm, app.points.membrane_positions); its band the normal's share."""
+    write (position_prior_mm, app.points.membrane_positions); its band the normal's share of the
+    reported sigma (the results' prior_std_mm, scaled by the run's innovations)."""
     from app.pipeline import assemble_results
 
     cur = session.current
@@ -67,7 +68,7 @@ def test_a_marker_in_world_coordinates_is_its_positions(session):
         np.testing.assert_allclose(d.truth, session.recording.truth.position_mm[
             :, int(np.argmin(np.linalg.norm(session.recording.truth.position_mm[0] - d_truth0(session, m), axis=1))), c])
         np.testing.assert_allclose(d.prior, res.position_prior_mm[:, m, c], atol=1e-9)
-        np.testing.assert_allclose(d.prior_std, abs(session.frame.normal[c]) * cur.run.prior_std_mm[:, m])
+        np.testing.assert_allclose(d.prior_std, abs(session.frame.normal[c]) * res.prior_std_mm[:, m])   # as reported
     assert session.marker_coordinate_series(m, "deflection").prior is not None
     with pytest.raises(ValueError, match="coordinate must be one of"):
         session.marker_coordinate_series(m, "w")

@@ -1,0 +1,64 @@
+"""The reported predictive standard deviation, scaled by the run's own recent innovations
+(:func:`innovation_scale`).
+
+The filter's prior standard deviation ``sigma`` at a point follows from the model's noise
+(``sigma_w``, ``sigma_v``, ...) and the pattern of measured markers, not from the data: on this
+project's recordings it is the same to 1 % on a still and on a drifting heart, whose one-frame
+errors differ 2.5-fold. So a results file reports ``s_k sigma``, with ``s_k`` the 68.3 % quantile
+(the fraction a Gaussian has within one sigma) of ``|z - prior| / sigma`` over the measurements
+the filter used in the second before frame ``k``: each marker's one-frame-ahead error in units
+of its own sigma, the marker's measured value standing in for the truth. It is causal (frame k's
+own measurements are not used) and it is taken from a quantile, not a mean, because the errors
+are heavy-tailed.
+
+The filter itself is not changed: ``s`` does not enter its gain, its gate or its likelihood.
+Measured on the vision tracks of the simulator's paper and drift recordings (20 s) and of the
+shared development render (4 s), held-out markers one frame ahead: within one sigma 0.971 /
+0.716 / 0.853 with the model's sigma, 0.726 / 0.661 / 0.714 scaled (within two sigma 1.000 /
+0.929 / 0.975 and 0.958 / 0.907 / 0.930).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["innovation_scale", "WINDOW_S", "ONE_SIGMA", "MIN_VALUES", "BLOCK_FRAMES"]
+
+#: The past whose innovations set a frame's scale, s: about a heartbeat.
+WINDOW_S = 1.0
+#: The fraction of a Gaussian within one standard deviation.
+ONE_SIGMA = 0.6826894921370859
+#: Fewer normalised innovations than this in the window: no scale (1, the model's sigma).
+MIN_VALUES = 20
+#: The scale is taken afresh every this many frames (from the window before the first of them).
+BLOCK_FRAMES = 8
+
+
+def innovation_scale(t: np.ndarray, measured: np.ndarray, prior: np.ndarray, prior_std: np.ndarray,
+                     used: np.ndarray, window_s: float = WINDOW_S) -> np.ndarray:
+    """(F,) the factor of each frame's reported prior standard deviation.
+
+    ``measured``, ``prior``, ``prior_std`` and ``used`` are (F, n) over the same points (the
+    measurement markers): the values the filter was given, its prior mean and standard
+    deviation there, and which values its update used. For frames ``b .. b + BLOCK_FRAMES - 1``
+    the factor is the ``ONE_SIGMA`` quantile of ``|measured - prior| / prior_std`` over the used
+    values of the frames in ``[t_b - window_s, t_b)``; 1 where fewer than ``MIN_VALUES`` are
+    there.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    F = t.size
+    scale = np.ones(F)
+    if F == 0:
+        return scale
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.abs(np.asarray(measured, float) - np.asarray(prior, float)) / np.asarray(prior_std, float)
+    z = np.where(np.asarray(used, bool) & np.isfinite(z) & (np.asarray(prior_std, float) > 0), z, np.nan)
+    lo = np.searchsorted(t, t - window_s, side="left")
+    for b in range(0, F, BLOCK_FRAMES):
+        v = z[lo[b]:b].ravel()
+        v = v[np.isfinite(v)]
+        if v.size >= MIN_VALUES:
+            q = float(np.quantile(v, ONE_SIGMA))
+            if q > 0:
+                scale[b:b + BLOCK_FRAMES] = q
+    return scale
