@@ -14,8 +14,11 @@ are heavy-tailed.
 The filter itself is not changed: ``s`` does not enter its gain, its gate or its likelihood.
 Measured on the vision tracks of the simulator's paper and drift recordings (20 s) and of the
 shared development render (4 s), held-out markers one frame ahead: within one sigma 0.971 /
-0.716 / 0.853 with the model's sigma, 0.726 / 0.661 / 0.714 scaled (within two sigma 1.000 /
-0.929 / 0.975 and 0.958 / 0.907 / 0.930).
+0.716 / 0.853 with the model's sigma, 0.726 / 0.659 / 0.708 scaled (within two sigma 1.000 /
+0.929 / 0.975 and 0.957 / 0.905 / 0.926). The window, the quantile and the blocks were chosen on
+those three; windows of 0.5-2 s give within one sigma within 0.03 of these. A mean of the
+squared normalised innovations instead of the quantile, or a quantile of two sigma, did worse
+on them (the tails are heavier at the held-out markers than at the measured ones).
 """
 
 from __future__ import annotations
