@@ -35,13 +35,14 @@ from formats.lazy import lazy_names
 #: ``membrane`` command's start) does not load every submodule and its dependencies.
 _WHERE = {
     "CollocationSystem": "model", "EXCITATION_SHAPES": "config", "FREQUENCY_MODES": "config", "FilterRecorder": "run",
-    "FilterRun": "run", "Fundamentals": "frequency", "METHODS": "config", "MembraneConfig": "config",
+    "FilterRun": "run", "Fundamentals": "frequency", "InnovationScale": "calibration", "METHODS": "config", "MembraneConfig": "config",
     "MembraneDynamics": "dynamics", "MembraneEstimator": "estimator", "ModalBasis": "model", "ModelParams": "config",
     "PAPER_N_MEASUREMENT": "config", "PRESETS": "config", "SlidingFourierFit": "excitation",
     "StepReport": "estimator", "ahead_predictions": "run", "bessel_zeros": "model",
     "choose_measurement_markers": "config", "coefficients_to_state": "excitation", "collocation_system": "model",
     "deflection_series": "run", "disk_mesh": "model", "dominant_omega": "frequency", "excitation_shapes": "model",
-    "find_fundamentals": "frequency", "fourier_design": "excitation", "lead_source_frames": "run",
+    "find_fundamentals": "frequency", "fourier_design": "excitation", "innovation_scale": "calibration",
+    "lead_source_frames": "run",
     "modal_std": "estimator", "oscillator_bank": "excitation", "point_rows": "run", "preset": "config",
     "run_filter": "run", "select_measurement": "config", "state_to_coefficients": "excitation",
     "van_loan": "dynamics",
@@ -49,11 +50,11 @@ _WHERE = {
 
 __all__ = [
     "CollocationSystem", "EXCITATION_SHAPES", "FREQUENCY_MODES", "FilterRecorder", "FilterRun",
-    "Fundamentals", "METHODS", "MembraneConfig", "MembraneDynamics", "MembraneEstimator", "ModalBasis",
+    "Fundamentals", "InnovationScale", "METHODS", "MembraneConfig", "MembraneDynamics", "MembraneEstimator", "ModalBasis",
     "ModelParams", "PAPER_N_MEASUREMENT", "PRESETS", "SlidingFourierFit", "StepReport", "ahead_predictions",
     "bessel_zeros", "choose_measurement_markers", "coefficients_to_state", "collocation_system",
     "deflection_series", "disk_mesh", "dominant_omega", "excitation_shapes", "find_fundamentals",
-    "fourier_design", "lead_source_frames", "modal_std", "oscillator_bank", "point_rows", "preset",
+    "fourier_design", "innovation_scale", "lead_source_frames", "modal_std", "oscillator_bank", "point_rows", "preset",
     "run_filter", "select_measurement", "state_to_coefficients", "van_loan"
 ]
 

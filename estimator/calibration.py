@@ -11,6 +11,10 @@ of its own sigma, the marker's measured value standing in for the truth. It is c
 own measurements are not used) and it is taken from a quantile, not a mean, because the errors
 are heavy-tailed.
 
+Frame by frame (the per-frame API: :meth:`estimator.MembraneEstimator.step`), the same factor
+comes from :class:`InnovationScale`, fed each frame's measurements, prior and the update's
+``used`` after the update.
+
 The filter itself is not changed: ``s`` does not enter its gain, its gate or its likelihood.
 Measured on the vision tracks of the simulator's paper and drift recordings (20 s) and of the
 shared development render (4 s), held-out markers one frame ahead: within one sigma 0.971 /
@@ -25,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["innovation_scale", "WINDOW_S", "ONE_SIGMA", "MIN_VALUES", "BLOCK_FRAMES"]
+__all__ = ["innovation_scale", "InnovationScale", "WINDOW_S", "ONE_SIGMA", "MIN_VALUES", "BLOCK_FRAMES"]
 
 #: The past whose innovations set a frame's scale, s: about a heartbeat.
 WINDOW_S = 1.0
@@ -65,3 +69,50 @@ def innovation_scale(t: np.ndarray, measured: np.ndarray, prior: np.ndarray, pri
             if q > 0:
                 scale[b:b + BLOCK_FRAMES] = q
     return scale
+
+
+class InnovationScale:
+    """:func:`innovation_scale` frame by frame, for the per-frame API. For each frame ``t``:
+    report the prior standard deviation times :meth:`scale_for` ``(t)``, then, after the update,
+    :meth:`add` the frame's measurements, prior mean and standard deviation at the measurement
+    markers and the update's ``used``. The factors are the whole run's :func:`innovation_scale`.
+    """
+
+    def __init__(self, window_s: float = WINDOW_S):
+        if not (np.isfinite(window_s) and window_s > 0):
+            raise ValueError(f"window_s = {window_s!r} must be a positive number of seconds")
+        self.window_s = float(window_s)
+        self._t: list[float] = []
+        self._z: list[np.ndarray] = []
+        self._n = 0                          # frames added
+        self._scale = 1.0
+
+    def scale_for(self, t: float) -> float:
+        """The factor of frame ``t``'s prior standard deviation, ``t`` the frame after those added
+        (a block's first frame takes it afresh from the window before it; 1 until ``MIN_VALUES``
+        normalised innovations are there)."""
+        if self._n % BLOCK_FRAMES == 0:
+            v = [z for ti, z in zip(self._t, self._z) if ti >= float(t) - self.window_s]
+            v = np.concatenate(v) if v else np.empty(0)
+            self._scale = 1.0
+            if v.size >= MIN_VALUES:
+                q = float(np.quantile(v, ONE_SIGMA))
+                if q > 0:
+                    self._scale = q
+        return self._scale
+
+    def add(self, t: float, measured, prior, prior_std, used) -> None:
+        """Frame ``t``'s values at the measurement markers, after its update."""
+        t = float(t)
+        if not np.isfinite(t) or (self._t and t < self._t[-1]):
+            raise ValueError(f"t = {t!r}: times must be finite and not go backwards")
+        prior_std = np.asarray(prior_std, float)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z = np.abs(np.asarray(measured, float) - np.asarray(prior, float)) / prior_std
+        ok = np.asarray(used, bool) & np.isfinite(z) & (prior_std > 0)
+        self._t.append(t)
+        self._z.append(z[ok])
+        self._n += 1
+        while self._t[0] < t - self.window_s:         # before every window still to come
+            self._t.pop(0)
+            self._z.pop(0)

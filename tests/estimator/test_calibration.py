@@ -54,3 +54,27 @@ def test_scale_is_causal_and_ignores_values_not_used():
     few = innovation_scale(t, measured, prior, sigma, np.zeros_like(used))       # nothing used: the model's sigma
     np.testing.assert_array_equal(few, np.ones(t.size))
     assert MIN_VALUES > 1
+
+
+def test_frame_by_frame_gives_the_whole_runs_factors():
+    """InnovationScale, fed frame by frame as the per-frame API would, gives the factors of
+    innovation_scale over the whole run (with gaps in time and frames with nothing used)."""
+    import pytest
+
+    from estimator.calibration import InnovationScale
+
+    t, measured, prior, sigma, used = _errors(1.7, F=400)
+    t = t.copy()
+    t[200:] += 0.7                                   # a gap
+    used[100:130] = False                            # frames with nothing used
+    batch = innovation_scale(t, measured, prior, sigma, used)
+    cal = InnovationScale()
+    online = []
+    for k in range(t.size):
+        online.append(cal.scale_for(t[k]))
+        cal.add(t[k], measured[k], prior[k], sigma[k], used[k])
+    np.testing.assert_array_equal(np.array(online), batch)
+    with pytest.raises(ValueError, match="go backwards"):
+        cal.add(t[0], measured[0], prior[0], sigma[0], used[0])
+    with pytest.raises(ValueError, match="positive number"):
+        InnovationScale(window_s=float("nan"))
