@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["innovation_scale", "InnovationScale", "WINDOW_S", "ONE_SIGMA", "MIN_VALUES", "BLOCK_FRAMES"]
+__all__ = ["BLOCK_FRAMES", "MIN_VALUES", "ONE_SIGMA", "WINDOW_S", "InnovationScale", "innovation_scale"]
 
 #: The past whose innovations set a frame's scale, s: about a heartbeat.
 WINDOW_S = 1.0

@@ -3,7 +3,13 @@
 import numpy as np
 from scipy import stats
 
-from estimator.calibration import BLOCK_FRAMES, MIN_VALUES, ONE_SIGMA, WINDOW_S, innovation_scale
+from estimator.calibration import (
+    BLOCK_FRAMES,
+    MIN_VALUES,
+    ONE_SIGMA,
+    WINDOW_S,
+    innovation_scale,
+)
 
 
 def _errors(c, F=1000, n=20, seed=0):

@@ -4,7 +4,12 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from estimator.horizon import LOCK_PERIODS, locked_frames, provisional_period, safe_ahead
+from estimator.horizon import (
+    LOCK_PERIODS,
+    locked_frames,
+    provisional_period,
+    safe_ahead,
+)
 
 
 def test_provisional_period_of_a_heartbeat_with_harmonics():
@@ -118,7 +123,7 @@ def test_compiled_fallback_loop_is_the_interpreted_one():
     """The fallback's loop runs compiled (numba) where numba is and as plain Python where it is
     not: both give the same predictions on a run with a re-initialisation, a restart, NaN
     measurements and a period found only from the motion (no frequency known before 4 s)."""
-    import estimator.horizon as horizon
+    from estimator import horizon
 
     if not hasattr(horizon._combine, "py_func"):
         import pytest
@@ -132,7 +137,7 @@ def test_compiled_fallback_loop_is_the_interpreted_one():
     known = t >= 4.0
     omega_hz = np.full((t.size, 1), 1.2)
     args = (t, ahead, post, locked, omega_hz, (0.1, 0.3, 0.5))
-    kw = dict(reinit_times=(9.5,), restart_times=(4.0,), known=known)
+    kw = {"reinit_times": (9.5,), "restart_times": (4.0,), "known": known}
     compiled = safe_ahead(*args, **kw)
     keep = horizon._combine, horizon._back_frame
     try:
