@@ -148,7 +148,12 @@ def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
 
 
 def _cache_row(cache: Path, row: dict) -> dict:
-    """Write the row to ``cache/KEY.json`` unless a row for the key exists (first finisher wins)."""
+    """Write the row to ``cache/KEY.json`` unless a row for the key exists (first finisher wins).
+
+    The first to claim the key writes the row and logs the completion. A task re-run after its
+    worker was lost finds the claim: it keeps the row that is there (not counted), logging the
+    completion the lost worker did not get to log; where the lost worker died before writing the
+    row, this run writes it and counts."""
     from formats import write_text_atomic
 
     target = cache / f"{row['key']}.json"
@@ -160,15 +165,28 @@ def _cache_row(cache: Path, row: dict) -> dict:
             if target.exists():
                 break
             time.sleep(0.05)
-        out = json.loads(target.read_text()) if target.exists() else dict(row)
-        out["counted"] = False
-        return out
-    os.close(fd)
+        if target.exists():
+            out = json.loads(target.read_text())
+            out["counted"] = False
+            _log_completion(cache, row["key"], once=True)
+            return out
+        # the claimant died between its claim and its row: this run's row is the one
+    else:
+        os.close(fd)
     write_text_atomic(target, text)
     row["counted"] = True
-    with open(cache / "completions.log", "a") as log:          # one line per counted completion
-        log.write(row["key"] + "\n")
+    _log_completion(cache, row["key"], once=False)
     return row
+
+
+def _log_completion(cache: Path, key: str, *, once: bool) -> None:
+    """One line per counted completion in ``cache/completions.log`` (with ``once``, not when the
+    key is there already)."""
+    log = cache / "completions.log"
+    if once and log.exists() and key in log.read_text().split():
+        return
+    with open(log, "a") as f:
+        f.write(key + "\n")
 
 
 def _json_default(v):

@@ -69,3 +69,26 @@ def test_a_bad_input_fails_alone_and_a_damaged_cache_row_runs_again(tmp_path, cl
     rows = run_sweep(spec, tmp_path / "out", client=client, log=logs.append)
     assert any("unreadable" in m and str(row_file) in m for m in logs)
     assert json.loads(row_file.read_text())["measurement_mean_0.05"] == by["a.npz"]["measurement_mean_0.05"]
+
+
+def test_a_task_rerun_after_its_worker_died_mid_write_is_cached_and_counted_once(tmp_path):
+    """The two moments a worker can die inside the cache's write, replayed without Dask: after
+    its claim but before its row (the re-run writes the row and counts), and after its row but
+    before its completion line (the re-run keeps that row, not counted, and logs the completion
+    once). Every task ends with one row and one completion."""
+    from app.sweep.tasks import _cache_row
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "a.json.claim").write_text("")                       # died before its row
+    out = _cache_row(cache, {"key": "a", "value": 1})
+    assert out["counted"] and json.loads((cache / "a.json").read_text())["value"] == 1
+    (cache / "b.json.claim").write_text("")                       # died before its completion line
+    (cache / "b.json").write_text(json.dumps({"key": "b", "value": 2}))
+    out = _cache_row(cache, {"key": "b", "value": 3})
+    assert not out["counted"] and out["value"] == 2                # the row that was there
+    again = _cache_row(cache, {"key": "b", "value": 4})           # a third run of b: nothing more logged
+    assert not again["counted"]
+    assert sorted(_completions(tmp_path)) == ["a", "b"]
+    _cache_row(cache, {"key": "c", "value": 5})
+    assert sorted(_completions(tmp_path)) == ["a", "b", "c"]
