@@ -17,7 +17,8 @@ Scored against the simulator's truth:
 - 3-D error of the measurements: median, 99th percentile, maximum, and the count beyond 2 mm;
 - identity swaps (a measurement nearer another true marker, or > 4 mm from its own);
 - held-out markers: prediction error one frame and 0.1 s ahead (mean, max), after 3 s, and
-  the fraction of one-frame errors within one predicted sigma (68 % is honest).
+  the fraction of one-frame errors within one and two predicted sigma (68 % and 95 % are
+  honest; the results' sigma, scaled by the run's innovations, estimator.calibration).
 
 ``--before`` runs the configuration of the previous wave: no gate, no frame states, no
 surround check of the measured markers.
@@ -94,6 +95,7 @@ def score(rec: Recording, run, seconds_skip: float = 3.0) -> dict:
         out["held_100ms_max_mm"] = float(np.nanmax(d))
     cal = ev.calibration.get("prior_held_out")
     out["within_1sigma_pct"] = None if cal is None or cal.within_1sigma is None else 100 * cal.within_1sigma
+    out["within_2sigma_pct"] = None if cal is None or cal.within_2sigma is None else 100 * cal.within_2sigma
     # the distribution of |error| / sigma at the held-out markers, one frame ahead
     held = ~res.is_measurement
     z = np.abs(res.prior_mm - ev.reference_mm)[ev.rows][:, held] / res.prior_std_mm[ev.rows][:, held]
@@ -143,6 +145,7 @@ COLUMNS = [
     ("held-out 1 frame mean / max (mm)", lambda r: f"{r['held_1f_mean_mm']:.3f} / {r['held_1f_max_mm']:.2f}"),
     ("0.1 s mean (mm)", lambda r: "-" if r["held_100ms_mean_mm"] is None else f"{r['held_100ms_mean_mm']:.3f}"),
     ("within 1 sigma", lambda r: "-" if r["within_1sigma_pct"] is None else f"{r['within_1sigma_pct']:.0f} %"),
+    ("within 2 sigma", lambda r: "-" if r.get("within_2sigma_pct") is None else f"{r['within_2sigma_pct']:.0f} %"),
 ]
 
 
