@@ -28,7 +28,14 @@ def recordings_dir() -> Path:
 
 
 def ensure_sample_recording(path: Path | None = None, *, seconds: float = SAMPLE_SECONDS) -> Path:
-    """The sample recording's directory, generated first if it is not there."""
+    """The sample recording's directory, generated first if it is not there.
+
+    It is generated into ``<path>.partial`` beside it and renamed when whole, so an interrupted
+    generation (Ctrl-C, a killed process) leaves no half-made sample: the next call removes the
+    ``.partial`` folder, which only this function writes, and starts again. A non-empty ``path``
+    without a recording is not ours to delete: a ValueError says so."""
+    import shutil
+
     from simulator import simulate_recording
 
     path = Path(path) if path is not None else recordings_dir() / "sample"
@@ -36,5 +43,13 @@ def ensure_sample_recording(path: Path | None = None, *, seconds: float = SAMPLE
         return path
     if path.exists() and any(path.iterdir()):
         raise ValueError(f"{path}: exists but holds no recording.json (an interrupted generation?); remove it")
+    partial = path.with_name(path.name + ".partial")
+    if partial.exists():
+        print(f"removing {partial}, left by an interrupted generation")
+        shutil.rmtree(partial)
     print(f"generating the sample recording into {path} (paper preset, {seconds:g} s; once)")
-    return simulate_recording(path, preset_name="paper", seconds=seconds, seed=SAMPLE_SEED)
+    simulate_recording(partial, preset_name="paper", seconds=seconds, seed=SAMPLE_SEED)
+    if path.exists():
+        path.rmdir()                              # empty (checked above)
+    os.replace(partial, path)
+    return path

@@ -26,3 +26,28 @@ def test_generated_once_then_reused_and_a_half_made_folder_is_refused(tmp_path, 
     (tmp_path / "half" / "left").mkdir()
     with pytest.raises(ValueError, match="holds no recording.json"):
         ensure_sample_recording(tmp_path / "half", seconds=0.5)
+
+
+def test_an_interrupted_generation_leaves_no_half_made_sample(tmp_path, monkeypatch):
+    """The sample is generated beside its folder and renamed when whole: a generation killed
+    midway leaves only ``sample.partial``, which the next start removes before generating again;
+    the sample itself is never half made."""
+    import simulator
+
+    from app import sample
+
+    real = simulator.simulate_recording
+
+    def killed(out, **kw):
+        (out / "left").mkdir(parents=True)
+        (out / "left" / "000000.png").write_bytes(b"half")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(simulator, "simulate_recording", killed)
+    with pytest.raises(KeyboardInterrupt):
+        sample.ensure_sample_recording(tmp_path / "sample", seconds=0.5)
+    assert not (tmp_path / "sample").exists() and (tmp_path / "sample.partial").is_dir()
+    monkeypatch.setattr(simulator, "simulate_recording", real)
+    path = sample.ensure_sample_recording(tmp_path / "sample", seconds=0.5)
+    assert (path / "recording.json").is_file() and not (tmp_path / "sample.partial").exists()
+    assert not (path / "left" / "000000.png").read_bytes() == b"half"
