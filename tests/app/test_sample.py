@@ -33,7 +33,6 @@ def test_an_interrupted_generation_leaves_no_half_made_sample(tmp_path, monkeypa
     midway leaves only ``sample.partial``, which the next start removes before generating again;
     the sample itself is never half made."""
     import simulator
-
     from app import sample
 
     real = simulator.simulate_recording
@@ -50,4 +49,4 @@ def test_an_interrupted_generation_leaves_no_half_made_sample(tmp_path, monkeypa
     monkeypatch.setattr(simulator, "simulate_recording", real)
     path = sample.ensure_sample_recording(tmp_path / "sample", seconds=0.5)
     assert (path / "recording.json").is_file() and not (tmp_path / "sample.partial").exists()
-    assert not (path / "left" / "000000.png").read_bytes() == b"half"
+    assert (path / "left" / "000000.png").read_bytes() != b"half"
