@@ -7,7 +7,7 @@ import math
 
 from formats.progress import Progress   # the commands' progress report (a tqdm bar, or a line every 10 s)
 
-from .outputs import check_output
+from .outputs import check_inputs_exist, check_output
 
 
 #: The longest recording ``membrane simulate`` makes, s.
@@ -72,6 +72,7 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_track(args) -> int:
+    check_inputs_exist(args.recording)
     from formats import save_tracks
     from vision.recording import Recording
 

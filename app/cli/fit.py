@@ -12,12 +12,14 @@ import numpy as np
 from formats.progress import Progress   # the commands' progress report (a tqdm bar, or a line every 10 s)
 
 from .options import membrane_only, plan_for
-from .outputs import check_output
+from .outputs import check_inputs_exist, check_output
 
 
 def cmd_fit(args) -> int:
     import json
     from pathlib import Path
+
+    check_inputs_exist(args.input, getattr(args, "params", None))
 
     from estimator import select_measurement
     from estimator.identify import fit

@@ -1,4 +1,5 @@
-"""The one output policy of every command (:func:`check_output`)."""
+"""The one output policy of every command (:func:`check_output`), and the inputs' first check
+(:func:`check_inputs_exist`)."""
 
 from __future__ import annotations
 
@@ -44,3 +45,14 @@ def check_output(path, option: str, *, inputs=(), folder: bool = False, allow=()
         os.unlink(probe)
     except OSError as e:
         raise ValueError(f"{option} {out}: the folder {probe_dir} is not writable ({e.strerror})") from None
+
+
+def check_inputs_exist(*paths) -> None:
+    """Refuse at once an input path that does not exist (before a command loads its heavy
+    modules: an argument error is answered in the time the command takes to start). ``None``
+    entries are skipped; what an existing input holds is each reader's to check."""
+    from pathlib import Path
+
+    for p in paths:
+        if p is not None and not Path(p).exists():
+            raise ValueError(f"{p}: no such file or folder")

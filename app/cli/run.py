@@ -11,11 +11,13 @@ from formats.progress import Progress   # the commands' progress report (a tqdm 
 
 from ..pipeline.plan import DEFAULT_HORIZONS_S
 from .options import plan_for, point_params
-from .outputs import check_output
+from .outputs import check_inputs_exist, check_output
 
 
 def cmd_run(args) -> int:
     from pathlib import Path
+
+    check_inputs_exist(args.input, args.params)
 
     from formats import load_tracks, save_results, save_tracks
     from vision.recording import Recording
@@ -92,6 +94,8 @@ def _run_points(args, model, t0) -> int:
 
 def cmd_evaluate(args) -> int:
     from pathlib import Path
+
+    check_inputs_exist(args.input, getattr(args, "truth", None), getattr(args, "params", None))
 
     from formats import load_results, load_tracks, load_truth, read_npz, save_results
     from vision.recording import Recording

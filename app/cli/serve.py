@@ -10,12 +10,14 @@ import time
 from formats.progress import Progress   # the commands' progress report (a tqdm bar, or a line every 10 s)
 
 from .options import plan_for, point_params
-from .outputs import check_output
+from .outputs import check_inputs_exist, check_output
 
 
 def cmd_app(args) -> int:
     import socket
     from pathlib import Path
+
+    check_inputs_exist(args.recording)
 
     from ..viewer import serve
 
@@ -82,6 +84,7 @@ def app_model(args):
 
 
 def cmd_export(args) -> int:
+    check_inputs_exist(args.recording)
     from ..export import export_playback
     from ..session import Session
 

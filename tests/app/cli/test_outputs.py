@@ -126,3 +126,27 @@ def test_written_files_get_ordinary_permissions(tmp_path):
         assert stat.S_IMODE(p.stat().st_mode) == 0o600 and p.read_text() == "y"
     finally:
         os.umask(umask)
+
+
+def test_a_missing_input_is_refused_before_the_heavy_modules_load(tmp_path, capsys):
+    """Every command that reads an input names a missing one (and a missing --params or
+    --truth) at once, before it loads the estimator, vision or the app: checked here in a fresh
+    interpreter, where those modules must still be unloaded after the refusal."""
+    import subprocess
+    import sys
+
+    missing = str(tmp_path / "none")
+    cases = [["run", missing, "--out", str(tmp_path / "r.npz")],
+             ["evaluate", missing, "--report", str(tmp_path / "rep")],
+             ["fit", missing, "--params-out", str(tmp_path / "p.json")],
+             ["track", missing, "--out", str(tmp_path / "t.npz")],
+             ["export", missing, "--out", str(tmp_path / "x")],
+             ["app", missing]]
+    code = ("import sys; from app.cli import main; rc = main(sys.argv[1:]); "
+            "heavy = [m for m in ('estimator.estimator', 'vision.recording', 'app.pipeline.run', 'app.viewer') "
+            "if m in sys.modules]; print('HEAVY', heavy); sys.exit(rc)")
+    for argv in cases:
+        p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2, (argv, p.stderr)
+        assert f"{missing}: no such file or folder" in p.stderr, (argv, p.stderr)
+        assert "HEAVY []" in p.stdout, (argv, p.stdout)
