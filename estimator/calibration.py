@@ -29,7 +29,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["BLOCK_FRAMES", "MIN_VALUES", "ONE_SIGMA", "WINDOW_S", "InnovationScale", "innovation_scale"]
+__all__ = ["BLOCK_FRAMES", "MIN_VALUES", "ONE_SIGMA", "WINDOW_S", "InnovationScale", "innovation_scale",
+           "run_scale"]
 
 #: The past whose innovations set a frame's scale, s: about a heartbeat.
 WINDOW_S = 1.0
@@ -55,21 +56,40 @@ def innovation_scale(t: np.ndarray, measured: np.ndarray, prior: np.ndarray, pri
     t = np.asarray(t, dtype=np.float64)
     F = t.size
     scale = np.ones(F)
-    if F == 0:
-        return scale
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.abs(np.asarray(measured, float) - np.asarray(prior, float)) / np.asarray(prior_std, float)
-    z = np.where(np.asarray(used, bool) & np.isfinite(z) & (np.asarray(prior_std, float) > 0), z, np.nan)
+    z = np.where(_usable(used, prior_std), _normalised(measured, prior, prior_std), np.nan)
     lo = np.searchsorted(t, t - window_s, side="left")
     for b in range(0, F, BLOCK_FRAMES):
         v = z[lo[b]:b].ravel()
-        v = v[np.isfinite(v)]
-        if v.size >= MIN_VALUES:
-            q = float(np.quantile(v, ONE_SIGMA))
-            if q > 0:
-                scale[b:b + BLOCK_FRAMES] = q
+        scale[b:b + BLOCK_FRAMES] = _factor(v[np.isfinite(v)])
     return scale
 
+
+def run_scale(run, measured: np.ndarray) -> np.ndarray:
+    """:func:`innovation_scale` of a :class:`estimator.FilterRun` over the deflections it was
+    given, ``measured`` (F, n_markers): at its measurement markers."""
+    meas = list(run.config.measurement)
+    return innovation_scale(run.t, np.asarray(measured, float)[:, meas], run.prior_mm[:, meas],
+                            run.prior_std_mm[:, meas], run.used[:, meas])
+
+
+def _normalised(measured, prior, prior_std) -> np.ndarray:
+    """``|measured - prior| / prior_std`` (NaN or inf where it is not defined)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.abs(np.asarray(measured, float) - np.asarray(prior, float)) / np.asarray(prior_std, float)
+
+
+def _usable(used, prior_std) -> np.ndarray:
+    """The values that count: used by the update, with a positive standard deviation."""
+    with np.errstate(invalid="ignore"):
+        return np.asarray(used, bool) & (np.asarray(prior_std, float) > 0)
+
+
+def _factor(values: np.ndarray) -> float:
+    """The ``ONE_SIGMA`` quantile of finite normalised innovations; 1 with fewer than ``MIN_VALUES``."""
+    if values.size < MIN_VALUES:
+        return 1.0
+    q = float(np.quantile(values, ONE_SIGMA))
+    return q if q > 0 else 1.0
 
 class InnovationScale:
     """:func:`innovation_scale` frame by frame, for the per-frame API. For each frame ``t``:
@@ -93,12 +113,7 @@ class InnovationScale:
         normalised innovations are there)."""
         if self._n % BLOCK_FRAMES == 0:
             v = [z for ti, z in zip(self._t, self._z) if ti >= float(t) - self.window_s]
-            v = np.concatenate(v) if v else np.empty(0)
-            self._scale = 1.0
-            if v.size >= MIN_VALUES:
-                q = float(np.quantile(v, ONE_SIGMA))
-                if q > 0:
-                    self._scale = q
+            self._scale = _factor(np.concatenate(v) if v else np.empty(0))
         return self._scale
 
     def add(self, t: float, measured, prior, prior_std, used) -> None:
@@ -106,12 +121,9 @@ class InnovationScale:
         t = float(t)
         if not np.isfinite(t) or (self._t and t < self._t[-1]):
             raise ValueError(f"t = {t!r}: times must be finite and not go backwards")
-        prior_std = np.asarray(prior_std, float)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            z = np.abs(np.asarray(measured, float) - np.asarray(prior, float)) / prior_std
-        ok = np.asarray(used, bool) & np.isfinite(z) & (prior_std > 0)
+        z = _normalised(measured, prior, prior_std)
         self._t.append(t)
-        self._z.append(z[ok])
+        self._z.append(z[_usable(used, prior_std) & np.isfinite(z)])
         self._n += 1
         while self._t[0] < t - self.window_s:         # before every window still to come
             self._t.pop(0)

@@ -19,8 +19,8 @@ symmetric result is computed on one triangle and mirrored, so ``P`` stays exactl
 The 2 x 2 mode blocks and the triangular solve by ``L`` are compiled loops; the dense products
 go to BLAS and LAPACK (scipy's ``dgemm``, ``dsyrk``, ``dgemv``, ``dpotrf``, bound in
 :mod:`estimator.blas`), called from the compiled code without the interpreter and without
-allocation. The block layout of the transition is :mod:`estimator.blocks`; the RTS backward
-pass over what the whole-run loop (:func:`estimator.kernel_run.run`) stores is
+allocation. The block layout of the transition is :mod:`estimator.blocks`; the smoother's
+backward pass over what the whole-run loop (:func:`estimator.kernel_run.run`) stores is
 :mod:`estimator.kernel_rts`.
 
 Floating-point work per frame, paper configuration (``N_EF = 21``, ``nb = 42``, ``ng = 11``,

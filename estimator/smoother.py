@@ -131,9 +131,11 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
     ``should_stop`` (checked every 64 frames, or between the compiled run's chunks) returning
     True abandons it (None is returned). ``backend`` as :class:`MembraneEstimator`'s: with numba
     (the default where it is installed) the forward pass is the compiled whole-run kernel, which
-    keeps each frame's prior, posterior covariance and transition, and the backward pass is
-    compiled too (:func:`estimator.kernel_rts.smooth_segment`, the same numbers through the
-    adjoint recursion, with no inverse); the numpy path runs the filter frame by frame. Both give the same numbers (to round-off; the tests hold them equal to 1e-9).
+    keeps each frame's posterior covariance, its update's whitened gain and its transition's
+    blocks, and the backward pass is compiled too (:func:`estimator.kernel_rts.smooth_segment`,
+    the same numbers through the adjoint recursion, with no inverse); the numpy path runs the
+    filter frame by frame and RTS. Both give the same numbers (to round-off; the tests hold them
+    equal to 1e-9).
 
     A ValueError when the method is ``setpoint`` (its excitation is not a state of the
     filter) or the smoother would need more than ``max_bytes`` of memory.
@@ -179,7 +181,7 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
                 starts.append(k)                    # a new model from this frame's posterior on, or a
                 #                                     fresh start after a pause (nothing links the two)
             x[k], P[k] = est.x, est.P
-        return _backward(est, t, starts, x, P, xp, Pp, Phi, keep_alpha_cov)
+        return _backward(est, t, starts, n, keep_alpha_cov, _rts_segments(x, P, xp, Pp, Phi, keep_alpha_cov))
 
 
 def _refusal(config: MembraneConfig, n_frames: int, n_state: int, max_bytes: int) -> str | None:
@@ -193,11 +195,12 @@ def _refusal(config: MembraneConfig, n_frames: int, n_state: int, max_bytes: int
     return None
 
 
-def _backward(est: MembraneEstimator, t, starts, x, P, xp, Pp, Phi, keep_alpha_cov: bool) -> Smoothed:
-    """The RTS backward pass (:func:`rts_backward`) over each segment (from each of ``starts``
-    to the next) of a forward pass that kept the filtered ``x``, ``P``, the priors ``xp``,
-    ``Pp`` and the transitions ``Phi``, with the read-out at the markers."""
-    F, n = x.shape
+def _backward(est: MembraneEstimator, t, starts, n: int, keep_alpha_cov: bool, segment) -> Smoothed:
+    """The backward pass over each segment (from each of ``starts`` to the next), with the
+    read-out at the markers: ``segment(a, b, rows, cols, ri, xs, mean, std, acov)`` smooths
+    frames ``a .. b - 1`` into the arrays (:func:`rts_backward` on the numpy path,
+    :func:`estimator.kernel_rts.smooth_segment` compiled)."""
+    F = np.asarray(t).size
     segments = list(zip(starts, [*starts[1:], F]))
     rows = np.ascontiguousarray(est.H_markers)
     cols = np.ascontiguousarray(est.measurement_columns, dtype=np.int64)
@@ -207,42 +210,40 @@ def _backward(est: MembraneEstimator, t, starts, x, P, xp, Pp, Phi, keep_alpha_c
     acov = np.empty((F if keep_alpha_cov else 0, ri.size, ri.size))
     with one_blas_thread():
         for a, b in segments:
-            def readout(k, xk, Pk, a=a):
-                mean[a + k] = rows @ xk[cols]
-                std[a + k] = modal_std(rows, Pk[np.ix_(cols, cols)])
-                if keep_alpha_cov:
-                    acov[a + k] = Pk[np.ix_(ri, ri)]
-
-            xs[a:b] = rts_backward(x[a:b], P[a:b], xp[a:b], Pp[a:b], Phi[a:b], readout=readout)[0]
+            segment(a, b, rows, cols, ri, xs, mean, std, acov)
     return Smoothed(t=np.asarray(t, float), mean_mm=mean, std_mm=std, states=xs, segments=segments,
                     alpha_cov=acov if keep_alpha_cov else None)
 
 
-def _backward_compiled(est: MembraneEstimator, t, states, store: dict, keep_alpha_cov: bool) -> Smoothed:
-    """The compiled backward pass (:func:`estimator.kernel_rts.smooth_segment`) over each
-    segment of a compiled forward run that filled ``store``
+def _rts_segments(x, P, xp, Pp, Phi, keep_alpha_cov: bool):
+    """The numpy path's segment smoother for :func:`_backward`, over the filtered ``x``, ``P``,
+    the priors ``xp``, ``Pp`` and the transitions ``Phi`` the forward pass kept."""
+    def segment(a, b, rows, cols, ri, xs, mean, std, acov):
+        def readout(k, xk, Pk):
+            mean[a + k] = rows @ xk[cols]
+            std[a + k] = modal_std(rows, Pk[np.ix_(cols, cols)])
+            if keep_alpha_cov:
+                acov[a + k] = Pk[np.ix_(ri, ri)]
+
+        xs[a:b] = rts_backward(x[a:b], P[a:b], xp[a:b], Pp[a:b], Phi[a:b], readout=readout)[0]
+    return segment
+
+
+def _compiled_segments(states, store: dict):
+    """The compiled segment smoother for :func:`_backward`
+    (:func:`estimator.kernel_rts.smooth_segment`), over what a compiled forward run stored
     (:func:`estimator.compiled_run.run_compiled`)."""
     from .kernel import Workspace
     from .kernel_rts import smooth_segment
 
-    F, n = states.shape
-    starts = store["starts"]
-    segments = list(zip(starts, [*starts[1:], F]))
-    rows = np.ascontiguousarray(est.H_markers)
-    cols = np.ascontiguousarray(est.measurement_columns, dtype=np.int64)
-    ri = np.ascontiguousarray(est.readout_index, dtype=np.int64)
-    J = np.union1d(cols, ri).astype(np.int64)          # the states read out
-    cpos, rpos = np.searchsorted(J, cols), np.searchsorted(J, ri)
-    mean, std = np.empty((F, rows.shape[0])), np.empty((F, rows.shape[0]))
-    xs = np.empty((F, n))
-    acov = np.empty((F if keep_alpha_cov else 0, ri.size, ri.size))
     ch = Workspace(1, 0, 1, 1).ch
-    with one_blas_thread():
-        for a, b in segments:
-            smooth_segment(states, store["P_post"], store["Bd"], store["C"], store["D"], store["W"], store["Hb"],
-                           store["yb"], store["m"], a, b, rows, cols, J, cpos, rpos, xs, mean, std, acov, ch)
-    return Smoothed(t=np.asarray(t, float), mean_mm=mean, std_mm=std, states=xs, segments=segments,
-                    alpha_cov=acov if keep_alpha_cov else None)
+
+    def segment(a, b, rows, cols, ri, xs, mean, std, acov):
+        J = np.union1d(cols, ri).astype(np.int64)          # the states read out
+        cpos, rpos = np.searchsorted(J, cols), np.searchsorted(J, ri)
+        smooth_segment(states, store["P_post"], store["Bd"], store["C"], store["D"], store["W"], store["Hb"],
+                       store["yb"], store["m"], a, b, rows, cols, J, cpos, rpos, xs, mean, std, acov, ch)
+    return segment
 
 
 def filter_and_smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, horizons_s=(0.05, 0.1, 0.2),
@@ -281,4 +282,5 @@ def _smooth_compiled(est: MembraneEstimator, t, measured, keep_alpha_cov: bool, 
     run = run_compiled(est, t, measured, horizons_s, False, should_stop, None, store=store)
     if run is None:
         return None, None
-    return run, _backward_compiled(est, t, run.states, store, keep_alpha_cov)
+    return run, _backward(est, t, store["starts"], est.n_state, keep_alpha_cov,
+                          _compiled_segments(run.states, store))

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimator import FilterRun, MembraneConfig, ModelParams, run_filter, select_measurement
-from estimator.calibration import innovation_scale
+from estimator.calibration import run_scale
 from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Results, Tracks, fit_frame_to_points
 
 from .plan import DEFAULT_HORIZONS_S
@@ -173,9 +173,7 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
     is_meas[list(cfg.measurement)] = True
     xy = np.asarray(xy, float)
     # the reported sigma: the model's, scaled by the run's recent innovations (estimator.calibration)
-    meas = list(cfg.measurement)
-    scale = innovation_scale(run.t, np.asarray(measured, float)[:, meas], run.prior_mm[:, meas],
-                             run.prior_std_mm[:, meas], run.used[:, meas])
+    scale = run_scale(run, measured)
     prior_std = run.prior_std_mm * scale[:, None]
     # the 3-D positions from the frame the deflections were measured in (they do not depend on it)
     positions = membrane_positions(frame, xy, run.prior_mm, prior_std, run.posterior_mm,

@@ -56,6 +56,7 @@ class Session(ReadingMixin):
         self.listeners: list = []
         self.fit_status = ""
         self._smoothed: dict = {}                      # id(SessionModel) -> (that SessionModel, Smoothed)
+        self._scale_cache = None                       # (SessionModel, its run's prior-sigma factor)
         self.last_fit = None
         self.previous_model: ModelParams | None = None
         self.pending_fit = None                        # a fit that predicted worse: shown, not applied

@@ -10,7 +10,7 @@ import threading
 import numpy as np
 
 from estimator import FilterRun, deflection_series, modal_std, point_rows
-from estimator.calibration import innovation_scale
+from estimator.calibration import run_scale
 
 from ..evaluation.metrics import error_stats
 from ..pipeline import DEFAULT_SKIP_S
@@ -183,15 +183,12 @@ class ReadingMixin:
 
     def _prior_std_scale(self, cur) -> np.ndarray:
         """(F,) the factor of the prior's reported standard deviation in the current model's run,
-        as the results file has it (:func:`estimator.calibration.innovation_scale`); once per run."""
+        as the results file has it (:func:`estimator.calibration.run_scale`); once per run."""
         with self._lock:
-            hit = getattr(self, "_scale_cache", None)
-            if hit is not None and hit[0] is cur:
-                return hit[1]
-        run = cur.run
-        meas = list(run.config.measurement)
-        scale = innovation_scale(run.t, self.measured[:, meas], run.prior_mm[:, meas], run.prior_std_mm[:, meas],
-                                 run.used[:, meas])
+            hit = self._scale_cache
+        if hit is not None and hit[0] is cur:
+            return hit[1]
+        scale = run_scale(cur.run, self.measured)
         with self._lock:
             self._scale_cache = (cur, scale)
         return scale
