@@ -23,14 +23,23 @@ shared development render (4 s), held-out markers one frame ahead: within one si
 those three; windows of 0.5-2 s give within one sigma within 0.03 of these. A mean of the
 squared normalised innovations instead of the quantile, or a quantile of two sigma, did worse
 on them (the tails are heavier at the held-out markers than at the measured ones).
+
+A prediction ahead (the results' ``ahead_mm``, including the fallback of predictions made while
+not locked) has its own sigma, :func:`ahead_std`: the reported prior sigma at the frame after the
+one it was made from, widened by a lead's error common to every marker, ``sqrt(a^2 + c^2)``. The
+``c^2`` is taken as the scale is, from the same window, blocks and quantile: the ``ONE_SIGMA``
+quantile of ``e^2 - a^2`` over the measurements whose frames were predicted from data before the
+block (``e``: their error at that lead), which makes ``ONE_SIGMA`` of those errors fall within
+``sqrt(a^2 + c^2)`` (``e <= sqrt(a^2 + c^2)`` is ``e^2 - a^2 <= c^2``). So it covers the fallback
+where the fallback is what was predicted, and grows with the lead as the run's own errors do.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["BLOCK_FRAMES", "MIN_VALUES", "ONE_SIGMA", "WINDOW_S", "InnovationScale", "innovation_scale",
-           "run_scale"]
+__all__ = ["BLOCK_FRAMES", "MIN_VALUES", "ONE_SIGMA", "WINDOW_S", "InnovationScale", "ahead_std",
+           "innovation_scale", "run_ahead_std", "run_scale"]
 
 #: The past whose innovations set a frame's scale, s: about a heartbeat.
 WINDOW_S = 1.0
@@ -70,6 +79,53 @@ def run_scale(run, measured: np.ndarray) -> np.ndarray:
     meas = list(run.config.measurement)
     return innovation_scale(run.t, np.asarray(measured, float)[:, meas], run.prior_mm[:, meas],
                             run.prior_std_mm[:, meas], run.used[:, meas])
+
+
+def ahead_std(t: np.ndarray, lead_s: float, measured: np.ndarray, ahead: np.ndarray, prior_std: np.ndarray,
+              used: np.ndarray, scored: np.ndarray, window_s: float = WINDOW_S) -> np.ndarray:
+    """(F, n) the standard deviation of each prediction ``lead_s`` ahead (module docstring).
+
+    ``measured``, ``ahead``, ``prior_std`` (the reported, scaled prior sigma) and ``used`` are (F, n)
+    over every marker; ``scored`` (n,) marks the markers whose measured values count (the
+    measurement markers). The prediction of frame k, made at frame ``j`` (the horizon rule,
+    :func:`estimator.horizon.lead_source_frames`), has ``sqrt(a^2 + c_j^2)`` with ``a`` the prior
+    sigma of frame ``j + 1`` (made from data up to ``j``; of frame k for a lead under a frame) and ``c_j^2`` from the predictions of the
+    frames in ``[t_b - window_s, t_b]``, ``b`` the first frame of ``j``'s block, all of them known
+    at ``j``. Where that window holds fewer than ``MIN_VALUES`` values, every frame up to ``t_b``
+    counts; with fewer still (the run's first frames at that lead), NaN: not known yet.
+    """
+    from .horizon import lead_source_frames
+
+    t = np.asarray(t, dtype=np.float64)
+    F = t.size
+    j = lead_source_frames(t, lead_s)
+    src = np.minimum(np.maximum(j + 1, 0), np.arange(F))      # a lead under a frame (0): frame k's own prior
+    with np.errstate(invalid="ignore"):
+        a = np.where(j[:, None] >= 0, np.asarray(prior_std, float)[src], np.nan)
+        d = (np.asarray(measured, float) - np.asarray(ahead, float)) ** 2 - a * a
+    ok = np.asarray(used, bool) & np.asarray(scored, bool)[None, :] & np.isfinite(d)
+    d = np.where(ok, d, np.nan)
+    lo = np.searchsorted(t, t - window_s, side="left")
+    c2 = np.full(F, np.nan)
+    for b in range(0, F, BLOCK_FRAMES):
+        v = d[lo[b]:b + 1].ravel()
+        v = v[np.isfinite(v)]
+        if v.size < MIN_VALUES:
+            v = d[:b + 1].ravel()
+            v = v[np.isfinite(v)]
+        if v.size >= MIN_VALUES:
+            c2[b:b + BLOCK_FRAMES] = max(0.0, float(np.quantile(v, ONE_SIGMA)))
+    ck = np.where(j >= 0, c2[np.maximum(j, 0)], np.nan)
+    return np.sqrt(a * a + ck[:, None])
+
+
+def run_ahead_std(run, measured: np.ndarray, prior_std: np.ndarray) -> np.ndarray:
+    """(H, F, n_markers) :func:`ahead_std` of each of a :class:`estimator.FilterRun`'s horizons,
+    from the deflections it was given and its reported (scaled) prior sigma."""
+    scored = np.zeros(run.prior_mm.shape[1], bool)
+    scored[list(run.config.measurement)] = True
+    return np.stack([ahead_std(run.t, lead, measured, run.ahead_mm[h], prior_std, run.used, scored)
+                     for h, lead in enumerate(np.asarray(run.horizons_s, float).reshape(-1))])
 
 
 def _normalised(measured, prior, prior_std) -> np.ndarray:

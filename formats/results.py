@@ -32,7 +32,7 @@ OPTIONAL_SHAPES = {
     "smoothed_mm": ("F", "M"), "smoothed_std_mm": ("F", "M"), "omega_hz": ("F", "E"), "omega_std_hz": ("F", "E"),
     "log_likelihood": ("F",), "nis": ("F",), "rejected": ("F", "M"),
     "posterior_std_mm": ("F", "M"), "used": ("F", "M"), "tracking_rejected": ("F", "M"), "health": ("F",),
-    "frame_offset_mm": ("F", 3), "prior_std_scale": ("F",),
+    "frame_offset_mm": ("F", 3), "prior_std_scale": ("F",), "ahead_std_mm": ("H", "F", "M"),
     # the spec's "3-D positions" (optional, version 1)
     "position_prior_mm": ("F", "M", 3), "position_posterior_mm": ("F", "M", 3),
     "position_ahead_mm": ("H", "F", "M", 3), "position_prior_cov_mm2": ("F", "M", 3, 3), "locked": ("F",),
@@ -77,6 +77,10 @@ class Results:
     prior_std_scale : ndarray of shape (F,), optional
         The factor ``prior_std_mm`` carries: the model's prior standard deviation times it is the
         one reported (:func:`estimator.calibration.innovation_scale`) (this project).
+    ahead_std_mm : ndarray of shape (H, F, M), optional
+        The standard deviation of each ``ahead_mm`` along the normal, the fallback's included
+        (:func:`estimator.calibration.ahead_std`); NaN where the run has not yet scored enough of
+        its own predictions at that lead (this project).
     position_prior_mm, position_posterior_mm : ndarray of shape (F, M, 3), optional
         Predicted and estimated 3-D positions in the world frame (spec, "3-D positions").
     position_ahead_mm : ndarray of shape (H, F, M, 3), optional
@@ -114,6 +118,7 @@ class Results:
     health: np.ndarray | None = None
     frame_offset_mm: np.ndarray | None = None
     prior_std_scale: np.ndarray | None = None
+    ahead_std_mm: np.ndarray | None = None
     position_prior_mm: np.ndarray | None = None
     position_posterior_mm: np.ndarray | None = None
     position_ahead_mm: np.ndarray | None = None

@@ -385,6 +385,10 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
                                         extra_variance=noise),
              "prior_measurement": coverage(results.prior_mm, results.prior_std_mm, ref, meas_i, rows,
                                            extra_variance=noise)}
+    if results.ahead_std_mm is not None:            # each horizon's own sigma (estimator.calibration.ahead_std)
+        for h, lead in enumerate(np.asarray(results.horizons_s, float).reshape(-1)):
+            calib[f"ahead_{lead:g}_s_held_out"] = coverage(results.ahead_mm[h], results.ahead_std_mm[h], ref, held_i,
+                                                           rows, extra_variance=noise)
     if results.smoothed_mm is not None:
         recon["smoothed_held_out"] = error_stats(results.smoothed_mm, ref, held, rows)
         recon["smoothed_measurement"] = error_stats(results.smoothed_mm, ref, meas, rows)

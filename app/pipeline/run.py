@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimator import FilterRun, MembraneConfig, ModelParams, run_filter, select_measurement
-from estimator.calibration import run_scale
+from estimator.calibration import run_ahead_std, run_scale
 from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Results, Tracks, fit_frame_to_points
 
 from .plan import DEFAULT_HORIZONS_S
@@ -188,7 +188,7 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
         is_measurement=is_meas, measured_mm=moved(measured), prior_mm=moved(run.prior_mm),
         posterior_mm=moved(run.posterior_mm), prior_std_mm=prior_std, prior_std_scale=scale,
         horizons_s=run.horizons_s,
-        ahead_mm=moved(run.ahead_mm), log_likelihood=run.log_likelihood, rejected=run.rejected,
+        ahead_mm=moved(run.ahead_mm), ahead_std_mm=run_ahead_std(run, measured, prior_std), log_likelihood=run.log_likelihood, rejected=run.rejected,
         params_json=cfg.to_json(), posterior_std_mm=run.posterior_std_mm, used=run.used,
         tracking_rejected=tracking_rejected, omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz, nis=run.nis,
         health=run.health, smoothed_mm=None if smoothed is None else moved(smoothed.mean_mm),

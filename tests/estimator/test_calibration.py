@@ -8,6 +8,7 @@ from estimator.calibration import (
     MIN_VALUES,
     ONE_SIGMA,
     WINDOW_S,
+    ahead_std,
     innovation_scale,
 )
 
@@ -84,3 +85,80 @@ def test_frame_by_frame_gives_the_whole_runs_factors():
         cal.add(t[0], measured[0], prior[0], sigma[0], used[0])
     with pytest.raises(ValueError, match="positive number"):
         InnovationScale(window_s=float("nan"))
+
+
+def _ahead_errors(tau, F=1500, n=24, lead=0.1, seed=1):
+    """Predictions ``lead`` ahead whose errors are N(0, a_m^2 + tau^2): a marker's own sigma a_m
+    (the reported prior sigma) and a lead's error tau common to all markers."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(F) / 72
+    a = np.tile(rng.uniform(0.05, 0.4, n), (F, 1))
+    truth = rng.normal(size=(F, n))
+    ahead = truth + np.sqrt(a ** 2 + tau ** 2) * rng.normal(size=(F, n))
+    used = rng.random((F, n)) < 0.5
+    scored = np.arange(n) < n // 2                    # the measurement markers; the rest held out
+    return t, truth, ahead, a, used, scored, lead
+
+
+def test_ahead_sigma_recovers_the_leads_common_error():
+    """With errors N(0, a^2 + tau^2), the sigma ahead is sqrt(a^2 + tau^2) to the sampling error,
+    and ONE_SIGMA of the held-out markers' errors (never used for it) fall within it."""
+    for tau in (0.0, 0.3, 1.0):
+        t, truth, ahead, a, used, scored, lead = _ahead_errors(tau)
+        s = ahead_std(t, lead, truth, ahead, a, used, scored)
+        late = t >= lead + WINDOW_S + BLOCK_FRAMES / 72
+        assert np.isfinite(s[late]).all()
+        c = np.sqrt(np.maximum(s[late] ** 2 - a[late] ** 2, 0.0))      # the lead's error it found
+        if tau > 0:
+            assert abs(np.median(c) / tau - 1) < 0.05, (tau, np.median(c))
+        else:
+            assert np.median(c) < 0.1                                    # a^2 alone already covers
+        z = np.abs(ahead - truth)[late][:, ~scored] / s[late][:, ~scored]
+        assert abs(np.mean(z <= 1) - ONE_SIGMA) < 0.02, (tau, np.mean(z <= 1))
+        first = int(np.searchsorted(t, lead - 1e-9))                     # no prediction made yet
+        assert np.isnan(s[:first]).all()
+
+
+def test_ahead_sigma_is_the_root_of_the_quantile_condition():
+    """The closed form c^2 = quantile(e^2 - a^2) against scipy's brentq on the condition itself:
+    ONE_SIGMA of the window's |e| / sqrt(a^2 + c^2) at most 1 (heavy-tailed errors)."""
+    from scipy.optimize import brentq
+
+    from estimator.horizon import lead_source_frames
+
+    rng = np.random.default_rng(3)
+    t, truth, ahead, a, used, scored, lead = _ahead_errors(0.5)
+    ahead = truth + 0.4 * rng.standard_t(2.5, size=truth.shape)            # heavy tails, not Gaussian
+    s = ahead_std(t, lead, truth, ahead, a, used, scored)
+    j = lead_source_frames(t, lead)
+    for k in (400, 777, 1400):
+        b = (j[k] // BLOCK_FRAMES) * BLOCK_FRAMES
+        lo = int(np.searchsorted(t, t[b] - WINDOW_S, side="left"))
+        rows = np.arange(lo, b + 1)
+        src = lead_source_frames(t, lead)[rows] + 1
+        m = used[rows] & scored[None, :]
+        e, av = np.abs(ahead - truth)[rows][m], a[src][m]
+        root = brentq(lambda c: np.mean(e / np.sqrt(av ** 2 + c ** 2) <= 1) - ONE_SIGMA - 1e-9, 0.0, 50.0, xtol=1e-12)
+        c = np.sqrt(s[k] ** 2 - a[j[k] + 1] ** 2)
+        # the empirical fraction steps at the data: the closed form's root lies on the same step
+        assert abs(np.mean(e / np.sqrt(av ** 2 + c[0] ** 2) <= 1) - np.mean(e / np.sqrt(av ** 2 + root ** 2) <= 1)) \
+            <= 1.0 / e.size + 1e-12
+        assert abs(c[0] - root) / root < 0.02
+
+
+def test_ahead_sigma_is_causal():
+    """A prediction made at frame j takes its sigma from predicted frames known at j: changing the
+    measurement of frame k changes no sigma of a prediction made in a block that starts before k."""
+    from estimator.horizon import lead_source_frames
+
+    t, truth, ahead, a, used, scored, lead = _ahead_errors(0.3)
+    s = ahead_std(t, lead, truth, ahead, a, used, scored)
+    k = 700
+    changed = truth.copy()
+    changed[k] += 10.0
+    used[k] = True
+    s2 = ahead_std(t, lead, changed, ahead, a, used, scored)
+    j = lead_source_frames(t, lead)
+    before = (j // BLOCK_FRAMES) * BLOCK_FRAMES < k
+    np.testing.assert_array_equal(s2[before], s[before])
+    assert not np.array_equal(s2[~before], s[~before])

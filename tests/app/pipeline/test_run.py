@@ -66,6 +66,13 @@ def test_run_over_tracks_assembles_the_results(tmp_path, validate_format):
     late = tracks.t > 1.5
     assert np.abs(res.prior_mm[late, 8:] - u[late, 8:]).mean() < 0.05       # held-out markers, the closed form
     assert res.used[:, 8:].sum() == 0 and res.used.sum() == np.isfinite(res.measured_mm[:, :8]).sum()
+    # each prediction ahead has its sigma: never below the reported prior sigma of the frame after the
+    # one it was made from (estimator.calibration.ahead_std), NaN only before predictions can be scored
+    assert res.ahead_std_mm.shape == res.ahead_mm.shape
+    j = np.searchsorted(tracks.t, tracks.t - 0.1 + 1e-9, side="right") - 1
+    later = (j >= 0) & (tracks.t > 1.0)
+    assert np.isfinite(res.ahead_std_mm[1, later]).all()
+    assert (res.ahead_std_mm[1, later] >= res.prior_std_mm[j[later] + 1] - 1e-12).all()
 
 
 def test_results_report_the_plane_the_markers_rest_on_when_the_rim_is_found_off():
