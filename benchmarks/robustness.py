@@ -18,7 +18,9 @@ Scored against the simulator's truth:
 - identity swaps (a measurement nearer another true marker, or > 4 mm from its own);
 - held-out markers: prediction error one frame and 0.1 s ahead (mean, max), after 3 s, and
   the fraction of one-frame errors within one and two predicted sigma (68 % and 95 % are
-  honest; the results' sigma, scaled by the run's innovations, estimator.calibration).
+  honest; the results' sigma, scaled by the run's innovations, estimator.calibration);
+- 0.5 s ahead: mean and max at the held-out markers, the max at every marker, and both leads'
+  errors within one and two of their own sigma (the results' ``ahead_std_mm``).
 
 ``--before`` runs the configuration of the previous wave: no gate, no frame states, no
 surround check of the measured markers.
@@ -86,13 +88,20 @@ def score(rec: Recording, run, seconds_skip: float = 3.0) -> dict:
     out["held_1f_mean_mm"], out["held_1f_max_mm"] = one.mean, one.max
     out["held_100ms_mean_mm"] = None
     h = np.asarray(res.horizons_s)
-    if h.size and np.min(np.abs(h - 0.1)) < 1e-9:
-        j = int(np.argmin(np.abs(h - 0.1)))
+    for lead, key in ((0.1, "100ms"), (0.5, "500ms")):
+        if not (h.size and np.min(np.abs(h - lead)) < 1e-9):
+            continue
+        j = int(np.argmin(np.abs(h - lead)))
         rows = ev.rows
         held = ~res.is_measurement
         d = np.abs(res.ahead_mm[j][rows][:, held] - ev.reference_mm[rows][:, held])
-        out["held_100ms_mean_mm"] = float(np.nanmean(d))
-        out["held_100ms_max_mm"] = float(np.nanmax(d))
+        out[f"held_{key}_mean_mm"] = float(np.nanmean(d))
+        out[f"held_{key}_max_mm"] = float(np.nanmax(d))
+        out[f"all_{key}_max_mm"] = float(np.nanmax(np.abs(res.ahead_mm[j][rows] - ev.reference_mm[rows])))
+        cal = ev.calibration.get(f"ahead_{lead:g}_s_held_out")      # the prediction's own sigma (ahead_std_mm)
+        if cal is not None and cal.within_1sigma is not None:
+            out[f"ahead_{key}_within_1sigma_pct"] = 100 * cal.within_1sigma
+            out[f"ahead_{key}_within_2sigma_pct"] = 100 * cal.within_2sigma
     cal = ev.calibration.get("prior_held_out")
     out["within_1sigma_pct"] = None if cal is None or cal.within_1sigma is None else 100 * cal.within_1sigma
     out["within_2sigma_pct"] = None if cal is None or cal.within_2sigma is None else 100 * cal.within_2sigma
@@ -122,7 +131,7 @@ def run_variant(name: str, overrides: dict, cache: Path, seconds: float, before:
     if model_changes:
         model = model.replace(**model_changes)
     t0 = time.perf_counter()
-    run = run_recording(rec, model, horizons_s=(0.1,), smooth=False, log=quiet,
+    run = run_recording(rec, model, horizons_s=(0.1, 0.5), smooth=False, log=quiet,
                         tracker_options={"surround_check": False} if before else None)
     out = score(rec, run)
     out["hidden_truth_pct"] = float(100 * (~(rec.truth.visible_left & rec.truth.visible_right)).mean())
@@ -146,6 +155,11 @@ COLUMNS = [
     ("0.1 s mean (mm)", lambda r: "-" if r["held_100ms_mean_mm"] is None else f"{r['held_100ms_mean_mm']:.3f}"),
     ("within 1 sigma", lambda r: "-" if r["within_1sigma_pct"] is None else f"{r['within_1sigma_pct']:.0f} %"),
     ("within 2 sigma", lambda r: "-" if r.get("within_2sigma_pct") is None else f"{r['within_2sigma_pct']:.0f} %"),
+    ("0.5 s mean / max, max at all markers (mm)", lambda r: "-" if "held_500ms_mean_mm" not in r else
+     f"{r['held_500ms_mean_mm']:.3f} / {r['held_500ms_max_mm']:.2f}, {r['all_500ms_max_mm']:.2f}"),
+    ("σ ahead within 1 / 2 σ: 0.1 s; 0.5 s", lambda r: "-" if "ahead_500ms_within_1sigma_pct" not in r else
+     f"{r['ahead_100ms_within_1sigma_pct']:.0f} / {r['ahead_100ms_within_2sigma_pct']:.0f} %; "
+     f"{r['ahead_500ms_within_1sigma_pct']:.0f} / {r['ahead_500ms_within_2sigma_pct']:.0f} %"),
 ]
 
 
