@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimator.calibration import ahead_std
 from estimator.points import PointModel, is_point_params, run_points
 from formats import Results, Tracks, fit_frame_to_points
 
@@ -48,10 +49,12 @@ def point_results(model: PointModel, run, tracks: Tracks) -> Results:
     is_meas = np.zeros(model.n_markers, bool)
     is_meas[list(model.measurement)] = True
     measured = np.where(seen, defl(pos), np.nan)
+    ahead = defl(run.ahead_mm)
     return Results(
         t=tracks.t, frame=frame, marker_xy_mm=xy, marker_rest_mm=frame.to_world(xy), is_measurement=is_meas,
         measured_mm=measured, prior_mm=defl(run.prior_mm), posterior_mm=defl(run.posterior_mm), prior_std_mm=std,
-        horizons_s=run.horizons_s, ahead_mm=defl(run.ahead_mm), log_likelihood=run.log_likelihood, nis=run.nis,
+        horizons_s=run.horizons_s, ahead_mm=ahead, log_likelihood=run.log_likelihood, nis=run.nis,
+        ahead_std_mm=ahead_std(tracks.t, run.horizons_s, measured, ahead, std, run.used, is_meas),
         params_json=model.to_json(), posterior_std_mm=post_std, used=run.used,
         rejected=np.zeros_like(run.used), position_prior_mm=run.prior_mm, position_posterior_mm=run.posterior_mm,
         position_ahead_mm=run.ahead_mm, position_prior_cov_mm2=run.prior_cov_mm2, locked=run.locked,

@@ -81,22 +81,30 @@ def run_scale(run, measured: np.ndarray) -> np.ndarray:
                             run.prior_std_mm[:, meas], run.used[:, meas])
 
 
-def ahead_std(t: np.ndarray, lead_s: float, measured: np.ndarray, ahead: np.ndarray, prior_std: np.ndarray,
+def ahead_std(t: np.ndarray, horizons_s, measured: np.ndarray, ahead: np.ndarray, prior_std: np.ndarray,
               used: np.ndarray, scored: np.ndarray, window_s: float = WINDOW_S) -> np.ndarray:
-    """(F, n) the standard deviation of each prediction ``lead_s`` ahead (module docstring).
+    """(H, F, n) the standard deviation of each prediction ahead, ``ahead`` (H, F, n) at the leads
+    ``horizons_s`` (module docstring).
 
-    ``measured``, ``ahead``, ``prior_std`` (the reported, scaled prior sigma) and ``used`` are (F, n)
-    over every marker; ``scored`` (n,) marks the markers whose measured values count (the
-    measurement markers). The prediction of frame k, made at frame ``j`` (the horizon rule,
+    ``measured``, ``prior_std`` (the reported prior sigma) and ``used`` are (F, n) over every
+    marker; ``scored`` (n,) marks the markers whose measured values count (the measurement
+    markers). The prediction of frame k, made at frame ``j`` (the horizon rule,
     :func:`estimator.horizon.lead_source_frames`), has ``sqrt(a^2 + c_j^2)`` with ``a`` the prior
-    sigma of frame ``j + 1`` (made from data up to ``j``; of frame k for a lead under a frame) and ``c_j^2`` from the predictions of the
-    frames in ``[t_b - window_s, t_b]``, ``b`` the first frame of ``j``'s block, all of them known
-    at ``j``. Where that window holds fewer than ``MIN_VALUES`` values, every frame up to ``t_b``
-    counts; with fewer still (the run's first frames at that lead), NaN: not known yet.
+    sigma of frame ``j + 1`` (made from data up to ``j``; of frame k for a lead under a frame) and
+    ``c_j^2`` from that lead's predictions of the frames in ``[t_b - window_s, t_b]``, ``b`` the
+    first frame of ``j``'s block, all of them known at ``j``. Where that window holds fewer than
+    ``MIN_VALUES`` values, every frame up to ``t_b`` counts; with fewer still (the run's first
+    frames at that lead), NaN: not known yet.
     """
+    leads = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
+    return np.stack([_lead_std(np.asarray(t, dtype=np.float64), float(lead), measured, ahead[h], prior_std, used,
+                               scored, window_s) for h, lead in enumerate(leads)]).reshape(np.shape(ahead))
+
+
+def _lead_std(t, lead_s, measured, ahead, prior_std, used, scored, window_s) -> np.ndarray:
+    """:func:`ahead_std` at one lead: (F, n)."""
     from .horizon import lead_source_frames
 
-    t = np.asarray(t, dtype=np.float64)
     F = t.size
     j = lead_source_frames(t, lead_s)
     src = np.minimum(np.maximum(j + 1, 0), np.arange(F))      # a lead under a frame (0): frame k's own prior
@@ -120,12 +128,11 @@ def ahead_std(t: np.ndarray, lead_s: float, measured: np.ndarray, ahead: np.ndar
 
 
 def run_ahead_std(run, measured: np.ndarray, prior_std: np.ndarray) -> np.ndarray:
-    """(H, F, n_markers) :func:`ahead_std` of each of a :class:`estimator.FilterRun`'s horizons,
+    """(H, F, n_markers) :func:`ahead_std` of a :class:`estimator.FilterRun`'s predictions ahead,
     from the deflections it was given and its reported (scaled) prior sigma."""
     scored = np.zeros(run.prior_mm.shape[1], bool)
     scored[list(run.config.measurement)] = True
-    return np.stack([ahead_std(run.t, lead, measured, run.ahead_mm[h], prior_std, run.used, scored)
-                     for h, lead in enumerate(np.asarray(run.horizons_s, float).reshape(-1))])
+    return ahead_std(run.t, run.horizons_s, measured, run.ahead_mm, prior_std, run.used, scored)
 
 
 def _normalised(measured, prior, prior_std) -> np.ndarray:

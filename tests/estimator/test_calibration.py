@@ -105,7 +105,7 @@ def test_ahead_sigma_recovers_the_leads_common_error():
     and ONE_SIGMA of the held-out markers' errors (never used for it) fall within it."""
     for tau in (0.0, 0.3, 1.0):
         t, truth, ahead, a, used, scored, lead = _ahead_errors(tau)
-        s = ahead_std(t, lead, truth, ahead, a, used, scored)
+        s = ahead_std(t, [lead], truth, ahead[None], a, used, scored)[0]
         late = t >= lead + WINDOW_S + BLOCK_FRAMES / 72
         assert np.isfinite(s[late]).all()
         c = np.sqrt(np.maximum(s[late] ** 2 - a[late] ** 2, 0.0))      # the lead's error it found
@@ -129,7 +129,7 @@ def test_ahead_sigma_is_the_root_of_the_quantile_condition():
     rng = np.random.default_rng(3)
     t, truth, ahead, a, used, scored, lead = _ahead_errors(0.5)
     ahead = truth + 0.4 * rng.standard_t(2.5, size=truth.shape)            # heavy tails, not Gaussian
-    s = ahead_std(t, lead, truth, ahead, a, used, scored)
+    s = ahead_std(t, [lead], truth, ahead[None], a, used, scored)[0]
     j = lead_source_frames(t, lead)
     for k in (400, 777, 1400):
         b = (j[k] // BLOCK_FRAMES) * BLOCK_FRAMES
@@ -152,12 +152,12 @@ def test_ahead_sigma_is_causal():
     from estimator.horizon import lead_source_frames
 
     t, truth, ahead, a, used, scored, lead = _ahead_errors(0.3)
-    s = ahead_std(t, lead, truth, ahead, a, used, scored)
+    s = ahead_std(t, [lead], truth, ahead[None], a, used, scored)[0]
     k = 700
     changed = truth.copy()
     changed[k] += 10.0
     used[k] = True
-    s2 = ahead_std(t, lead, changed, ahead, a, used, scored)
+    s2 = ahead_std(t, [lead], changed, ahead[None], a, used, scored)[0]
     j = lead_source_frames(t, lead)
     before = (j // BLOCK_FRAMES) * BLOCK_FRAMES < k
     np.testing.assert_array_equal(s2[before], s[before])
