@@ -53,6 +53,102 @@ def van_loan(A_c: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np
     return Phi, 0.5 * (Q + Q.T)
 
 
+class ClosedFormTransition:
+    """``Phi = expm(A_c dt)`` in closed form, for a generator of this model's structure.
+
+    ``A_c = [[A_r, K], [0, Omega]]``: ``A_r`` has one 2 x 2 block per mode on ``(alpha_i,
+    alpha'_i)`` (the modes are decoupled), ``Omega = omega_c G_c + omega_r G_r`` turns each
+    oscillator pair at ``s = j omega_c + l omega_r`` and leaves the constants. With
+    ``A_r = V Lambda V^-1`` (per mode) and ``Omega = W M W^-1`` (``W`` the same for every
+    frequency: ``(1, +-i) / sqrt 2`` on each pair, eigenvalues ``+-i s``),
+
+        Phi_11 = V e^(Lambda dt) V^-1,   Phi_22 = the pairs' rotations by s dt,
+        Phi_12 = int_0^dt e^(A_r (dt - u)) K e^(Omega u) du = V (K~ o Psi) W^-1,
+
+    ``K~ = V^-1 K W`` and ``Psi_ab = e^(lambda_a dt) dt phi1((mu_b - lambda_a) dt)``,
+    ``phi1(x) = (e^x - 1) / x``. Only ``Psi`` and the rotations depend on the frequencies, so a
+    tracked frequency costs a few element-wise products instead of an ``expm`` of the whole
+    generator. :meth:`of` returns None where ``A_r`` lacks the block form or a mode's
+    eigenvectors are ill-conditioned (near critical damping): then ``expm`` it is.
+    """
+
+    #: A mode block whose eigenvector matrix is worse conditioned than this is left to expm.
+    MAX_CONDITION = 1e6
+    #: Entries of ``A_r`` outside the mode blocks up to this fraction of its largest are round-off
+    #: (the collocation's pseudo-inverse leaves ~1e-11; ill-placed points that couple the modes
+    #: leave 1e-7 and more) and are taken as zero.
+    TOL = 1e-10
+
+    def __init__(self, lam, V, Vinv, Kt, pair_rate_c, pair_rate_r, n_ef, n_z, pairs_a, pairs_b):
+        self.lam, self.V, self.Vinv, self.Kt = lam, V, Vinv, Kt
+        self.rate_c, self.rate_r = pair_rate_c, pair_rate_r
+        self.n_ef, self.n_z = n_ef, n_z
+        self.pa, self.pb = pairs_a, pairs_b
+
+    @classmethod
+    def of(cls, A_c: np.ndarray, n_ef: int, Gc: np.ndarray, Gr: np.ndarray):
+        ne, nb = n_ef, 2 * n_ef
+        n = A_c.shape[0]
+        nz = n - nb
+        idx = np.arange(ne)
+        Ar = A_c[:nb, :nb]
+        blocks = np.empty((ne, 2, 2))
+        blocks[:, 0, 0], blocks[:, 0, 1] = Ar[idx, idx], Ar[idx, idx + ne]
+        blocks[:, 1, 0], blocks[:, 1, 1] = Ar[idx + ne, idx], Ar[idx + ne, idx + ne]
+        rest = Ar.copy()
+        rest[idx, idx] = rest[idx, idx + ne] = rest[idx + ne, idx] = rest[idx + ne, idx + ne] = 0.0
+        scale = max(float(np.abs(Ar).max(initial=0.0)), 1e-300)
+        if np.abs(rest).max(initial=0.0) > cls.TOL * scale or (nz and np.abs(A_c[nb:, :nb]).max() > 0):
+            return None                                      # coupled modes (the collocation's round-off aside)
+        lam, vec = np.linalg.eig(blocks)                     # (ne, 2), (ne, 2, 2)
+        if not np.all(np.isfinite(lam)) or np.linalg.cond(vec).max() > cls.MAX_CONDITION:
+            return None
+        inv = np.linalg.inv(vec)
+        # the state's order (alpha_0..alpha_ne-1, alpha'_0..): eigenvector a = (mode i, branch q) at 2 i + q
+        V = np.zeros((nb, nb), complex)
+        Vinv = np.zeros((nb, nb), complex)
+        for q in range(2):
+            for r in range(2):
+                V[idx + r * ne, 2 * idx + q] = vec[:, r, q]
+                Vinv[2 * idx + q, idx + r * ne] = inv[:, q, r]
+        # the oscillators: pairs (a, b) with Omega[a, b] = s, Omega[b, a] = -s; the constants alone
+        pa, pb = np.nonzero(np.triu(np.abs(Gc) + np.abs(Gr)))
+        W = np.zeros((nz, nz), complex)
+        free = np.ones(nz, bool)
+        free[pa] = free[pb] = False
+        W[free, free] = 1.0
+        h = 1 / np.sqrt(2)
+        W[pa, pa], W[pb, pa] = h, 1j * h                       # eigenvalue +i s in column pa
+        W[pa, pb], W[pb, pb] = h, -1j * h                      # -i s in column pb
+        Winv = W.conj().T
+        if np.abs(W @ Winv - np.eye(nz)).max() > 1e-12:      # pairs overlap: not this structure
+            return None
+        Kt = Vinv @ A_c[:nb, nb:] @ W
+        return cls(lam.reshape(-1), (V, Winv), Vinv, Kt, Gc[pa, pb], Gr[pa, pb], ne, nz, pa, pb)
+
+    def __call__(self, dt: float, omegas) -> np.ndarray:
+        ne, nz = self.n_ef, self.n_z
+        nb = 2 * ne
+        V, Winv = self.V
+        s = self.rate_c * omegas[0] + self.rate_r * omegas[1]
+        mu = np.zeros(nz, complex)
+        mu[self.pa], mu[self.pb] = 1j * s, -1j * s
+        el = np.exp(self.lam * dt)
+        x = (mu[None, :] - self.lam[:, None]) * dt
+        with np.errstate(invalid="ignore", divide="ignore"):
+            phi1 = np.where(np.abs(x) > 1e-8, np.expm1(x) / np.where(x == 0, 1, x), 1 + 0.5 * x)
+        Psi = el[:, None] * dt * phi1
+        Phi = np.zeros((nb + nz, nb + nz))
+        Phi[:nb, :nb] = ((V * el[None, :]) @ self.Vinv).real
+        Phi[:nb, nb:] = (V @ (self.Kt * Psi) @ Winv).real
+        c, sn = np.cos(s * dt), np.sin(s * dt)
+        D = Phi[nb:, nb:]
+        D[np.arange(nz), np.arange(nz)] = 1.0
+        a, b = self.pa, self.pb
+        D[a, a], D[b, b], D[a, b], D[b, a] = c, c, sn, -sn
+        return Phi
+
+
 class MembraneDynamics:
     """Continuous model of a config and its cached exact discretisations.
 
@@ -93,6 +189,7 @@ class MembraneDynamics:
         Gc, Gr = frequency_generators(c.n_te, c.n_tp, c.n_tr, c.n_sb)
         self.G_omega = np.zeros((2, n, n))          # d A_c / d omega_c, d A_c / d omega_r
         self.G_omega[0, nb:, nb:], self.G_omega[1, nb:, nb:] = Gc, Gr
+        self._closed = ClosedFormTransition.of(A_c, self.n_ef, Gc, Gr)     # None: expm for every Phi
         self._cache: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._phi_cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._q_cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
@@ -147,9 +244,9 @@ class MembraneDynamics:
             _, Q = van_loan(A, self.Qc, dt)
         else:
             Q = self._q_near(dt, omegas)
-        # Phi from its own expm: inside Van Loan's block matrix a large Qc (sigma_w = 1e9) takes the
+        # Phi on its own: inside Van Loan's block matrix a large Qc (sigma_w = 1e9) takes the
         # scaling and squaring with it, and Phi came out with relative errors of 1e-6
-        Phi = self._expm(A, dt)
+        Phi = self._phi(A, dt, omegas)
         self._check(Phi, Q, dt)
         return self._remember(self._cache, key, (Phi, Q))
 
@@ -192,9 +289,17 @@ class MembraneDynamics:
                 Phi = np.linalg.matrix_power(Phi_b, k)
                 break
         else:
-            Phi = self._expm(self.generator(omegas), key[0] * 1e-12)
+            Phi = self._phi(self.generator(omegas), key[0] * 1e-12, omegas)
         self._check(Phi, None, key[0] * 1e-12)
         return self._remember(self._phi_cache, key, Phi)
+
+    def _phi(self, A: np.ndarray, dt: float, omegas) -> np.ndarray:
+        """``expm(A dt)`` of the generator ``A`` at ``omegas``: in closed form where the model has its
+        structure (:class:`ClosedFormTransition`), else by scipy's expm."""
+        if self._closed is not None:
+            with np.errstate(over="ignore", invalid="ignore"):
+                return self._closed(dt, self.omegas if omegas is None else omegas)
+        return self._expm(A, dt)
 
     def _expm(self, A: np.ndarray, dt: float) -> np.ndarray:
         with np.errstate(over="ignore", invalid="ignore"), warnings.catch_warnings():

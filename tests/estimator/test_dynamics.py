@@ -75,3 +75,60 @@ def test_exact_response_to_the_fourier_input():
 def test_negative_step_is_refused():
     with pytest.raises(ValueError, match="must not go backwards"):
         MembraneDynamics(_config()).discretize(-0.01)
+
+
+def _block_part(dyn):
+    """The generator with the mode blocks' round-off coupling (1e-11 of A_r, from the collocation's
+    pseudo-inverse) removed: what the closed form represents exactly."""
+    A = dyn.A_c.copy()
+    ne = dyn.n_ef
+    keep = np.zeros((2 * ne, 2 * ne), bool)
+    i = np.arange(ne)
+    for r in (0, ne):
+        for c in (0, ne):
+            keep[i + r, i + c] = True
+    A[: 2 * ne, : 2 * ne][~keep] = 0.0
+    return A
+
+
+@pytest.mark.parametrize("kw", [{}, {"n_tr": 2, "omega_resp": 1.6}, {"n_tr": 1, "n_sb": 1, "omega_resp": 1.5},
+                                {"n_te": 3, "excitation": "modes"}, {"d": 30.0}, {"mu": 50.0, "d": 0.0}])
+def test_closed_form_transition_against_scipys_expm(kw):
+    """Phi of the closed form (estimator.dynamics.ClosedFormTransition) at the model's and at other
+    (tracked) fundamentals, over steps from 0 to 0.5 s: scipy's expm of the generator to 1e-13 of
+    Phi's largest entry (the block part), 1e-9 with the round-off coupling left in."""
+    from scipy.linalg import expm
+
+    dyn = MembraneDynamics(_config(**kw))
+    assert dyn._closed is not None
+    G = dyn.G_omega
+    for om in (dyn.omegas, (dyn.omegas[0] * 1.13, dyn.omegas[1] * 0.9)):
+        d0, d1 = om[0] - dyn.omegas[0], om[1] - dyn.omegas[1]
+        for dt in (0.0, 1e-7, 1 / 72, 0.2, 0.5):
+            ref = expm((_block_part(dyn) + d0 * G[0] + d1 * G[1]) * dt)
+            Phi = dyn._closed(dt, om)
+            scale = np.abs(ref).max()
+            assert np.abs(Phi - ref).max() <= 1e-13 * scale, (om, dt, np.abs(Phi - ref).max() / scale)
+            full = expm(dyn.generator(om) * dt)
+            assert np.abs(Phi - full).max() <= 1e-9 * scale
+    # the discretisation uses it
+    np.testing.assert_array_equal(dyn.discretize(0.05, (dyn.omegas[0] * 1.1, dyn.omegas[1]))[0],
+                                  dyn._closed(dyn.key(0.05) * 1e-12, (dyn.omegas[0] * 1.1, dyn.omegas[1])))
+
+
+def test_closed_form_refuses_coupled_modes_and_critical_damping():
+    """Where the form does not hold, no closed form (expm is used): modes coupled by the
+    collocation, or a mode damped critically (its eigenvectors coincide)."""
+    from estimator.dynamics import ClosedFormTransition
+
+    dyn = MembraneDynamics(_config())
+    ne, nb = dyn.n_ef, 2 * dyn.n_ef
+    Gc, Gr = dyn.G_omega[0, nb:, nb:], dyn.G_omega[1, nb:, nb:]
+    coupled = dyn.A_c.copy()
+    coupled[ne, 1] = 1e-6 * np.abs(coupled).max()              # alpha'_0 driven by alpha_1
+    assert ClosedFormTransition.of(coupled, ne, Gc, Gr) is None
+    critical = dyn.A_c.copy()
+    w = 4.0
+    critical[ne, 0], critical[ne, ne] = -(w ** 2), -2 * w       # alpha'' = -w^2 alpha - 2 w alpha'
+    assert ClosedFormTransition.of(critical, ne, Gc, Gr) is None
+    assert ClosedFormTransition.of(dyn.A_c, ne, Gc, Gr) is not None

@@ -72,7 +72,9 @@ def test_huge_noise_levels_keep_an_accurate_transition():
     est = MembraneEstimator(cfg)
     Phi, _ = est.dynamics.discretize(1 / 72)
     dt = est.dynamics.key(1 / 72) * 1e-12                    # the step as cached, to 1 ps
-    np.testing.assert_allclose(Phi, expm(est.dynamics.A_c * dt), rtol=1e-12, atol=1e-14)
+    # Phi is in closed form (estimator.dynamics.ClosedFormTransition), which leaves out the
+    # collocation's round-off coupling of the modes (1e-11 of A_r): 1e-14 in Phi
+    np.testing.assert_allclose(Phi, expm(est.dynamics.A_c * dt), rtol=1e-12, atol=1e-13)
     from estimator.blocks import structure
 
     structure(Phi, 2 * est.n_ef)
