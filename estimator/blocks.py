@@ -34,9 +34,14 @@ def structure(Phi: np.ndarray, nb: int, *, tol: float = 1e-12):
     return B2, np.ascontiguousarray(Phi[:nb, nb:]), np.ascontiguousarray(Phi[nb:, nb:])
 
 
-def kernel_blocks(Phi: np.ndarray, nb: int):
+def kernel_blocks(Phi: np.ndarray, nb: int, *, check: bool = True):
     """``(Bd, C, D)`` in the kernel's layout: the mode blocks as four rows ``b00, b01, b10, b11``
-    of shape (4, nb // 2), then ``C`` (nb, ng) and ``D`` (ng, ng), C-contiguous."""
-    B2, C, D = structure(Phi, nb)
-    Bd = np.ascontiguousarray(np.stack([B2[:, 0, 0], B2[:, 0, 1], B2[:, 1, 0], B2[:, 1, 1]]))
-    return Bd, C, D
+    of shape (4, nb // 2), then ``C`` (nb, ng) and ``D`` (ng, ng), C-contiguous. ``check=False``
+    for a ``Phi`` block-structured by construction (the entries outside the blocks are not looked at)."""
+    if check:
+        structure(Phi, nb)
+    ne = nb // 2
+    idx = np.arange(ne)
+    Bd = np.empty((4, ne))
+    Bd[0], Bd[1], Bd[2], Bd[3] = Phi[idx, idx], Phi[idx, idx + ne], Phi[idx + ne, idx], Phi[idx + ne, idx + ne]
+    return Bd, np.ascontiguousarray(Phi[:nb, nb:]), np.ascontiguousarray(Phi[nb:, nb:])

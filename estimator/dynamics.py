@@ -65,8 +65,8 @@ class ClosedFormTransition:
         Phi_11 = V e^(Lambda dt) V^-1,   Phi_22 = the pairs' rotations by s dt,
         Phi_12 = int_0^dt e^(A_r (dt - u)) K e^(Omega u) du = V (K~ o Psi) W^-1,
 
-    ``K~ = V^-1 K W`` and ``Psi_ab = e^(lambda_a dt) dt phi1((mu_b - lambda_a) dt)``,
-    ``phi1(x) = (e^x - 1) / x``. Only ``Psi`` and the rotations depend on the frequencies, so a
+    ``K~ = V^-1 K W`` and ``Psi_ab = (e^(mu_b dt) - e^(lambda_a dt)) / (mu_b - lambda_a)``
+    (``e^(lambda_a dt) dt (1 + x/2 + x^2/6 + x^3/24)``, ``x = (mu_b - lambda_a) dt``, where ``|x| < 1e-3``). Only ``Psi`` and the rotations depend on the frequencies, so a
     tracked frequency costs a few element-wise products instead of an ``expm`` of the whole
     generator. :meth:`of` returns None where ``A_r`` lacks the block form or a mode's
     eigenvectors are ill-conditioned (near critical damping): then ``expm`` it is.
@@ -84,6 +84,7 @@ class ClosedFormTransition:
         self.rate_c, self.rate_r = pair_rate_c, pair_rate_r
         self.n_ef, self.n_z = n_ef, n_z
         self.pa, self.pb = pairs_a, pairs_b
+        self._p11: dict[float, np.ndarray] = {}
 
     @classmethod
     def of(cls, A_c: np.ndarray, n_ef: int, Gc: np.ndarray, Gr: np.ndarray):
@@ -134,12 +135,21 @@ class ClosedFormTransition:
         mu = np.zeros(nz, complex)
         mu[self.pa], mu[self.pb] = 1j * s, -1j * s
         el = np.exp(self.lam * dt)
-        x = (mu[None, :] - self.lam[:, None]) * dt
-        with np.errstate(invalid="ignore", divide="ignore"):
-            phi1 = np.where(np.abs(x) > 1e-8, np.expm1(x) / np.where(x == 0, 1, x), 1 + 0.5 * x)
-        Psi = el[:, None] * dt * phi1
+        gap = mu[None, :] - self.lam[:, None]
+        x = gap * dt
+        with np.errstate(invalid="ignore", divide="ignore"):    # the divided difference, or its series near 0
+            Psi = (np.exp(mu * dt)[None, :] - el[:, None]) / gap
+        near = np.abs(x) < 1e-3
+        if near.any():
+            xn = x[near]
+            Psi[near] = (el[:, None] * dt * np.ones_like(x))[near] * (1 + xn / 2 + xn * xn / 6 + xn ** 3 / 24)
         Phi = np.zeros((nb + nz, nb + nz))
-        Phi[:nb, :nb] = ((V * el[None, :]) @ self.Vinv).real
+        p11 = self._p11.get(dt)                          # the modes' own part: the same at every frequency
+        if p11 is None:
+            if len(self._p11) >= 64:
+                self._p11.pop(next(iter(self._p11)))
+            p11 = self._p11[dt] = ((V * el[None, :]) @ self.Vinv).real
+        Phi[:nb, :nb] = p11
         Phi[:nb, nb:] = (V @ (self.Kt * Psi) @ Winv).real
         c, sn = np.cos(s * dt), np.sin(s * dt)
         D = Phi[nb:, nb:]
@@ -292,6 +302,11 @@ class MembraneDynamics:
             Phi = self._phi(self.generator(omegas), key[0] * 1e-12, omegas)
         self._check(Phi, None, key[0] * 1e-12)
         return self._remember(self._phi_cache, key, Phi)
+
+    @property
+    def closed_form(self) -> "ClosedFormTransition | None":
+        """The closed form of ``Phi`` (None where the model lacks its structure: expm)."""
+        return self._closed
 
     def _phi(self, A: np.ndarray, dt: float, omegas) -> np.ndarray:
         """``expm(A dt)`` of the generator ``A`` at ``omegas``: in closed form where the model has its

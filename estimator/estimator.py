@@ -161,6 +161,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             self._Hm = np.ascontiguousarray(self.H_markers)
             self._blocks: dict[int, tuple] = {}
             self._last_blocks = None               # (dt, reference fundamentals, blocks) of the last call
+            self._extra_cache: dict[int, tuple] = {}   # the frequency and static states' transition per step
             self._used = np.zeros(self.H.shape[0], bool)
             self._rejected = np.zeros(self.H.shape[0], bool)
             ws = self._ws                              # what kernel.step takes after the frame's arrays

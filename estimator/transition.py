@@ -48,18 +48,33 @@ class TransitionMixin:
         hit = self._blocks.get(key)
         if hit is None:
             Phi, Q = self.dynamics.discretize(dt, omegas)
-            Bd, C, D = blocks.kernel_blocks(Phi, self._nb)
-            if self.n_state > self.n_base:
-                nf, nz = self.n_state - self.n_base, self.n_z
-                F_f, Q_f = self._extra_dynamics(dt)
-                C = np.ascontiguousarray(np.hstack([C, np.zeros((self._nb, nf))]))
-                D = np.block([[D, np.zeros((nz, nf))], [np.zeros((nf, nz)), F_f]])
-                Q = np.block([[Q, np.zeros((self.n_base, nf))], [np.zeros((nf, self.n_base)), Q_f]])
+            # a closed-form Phi has the blocks by construction (estimator.dynamics.ClosedFormTransition)
+            Bd, C, D = blocks.kernel_blocks(Phi, self._nb, check=self.dynamics.closed_form is None)
+            if self.n_state > self.n_base:             # the frequency and static states after the model's
+                nb, nz, n0 = self._nb, self.n_z, self.n_base
+                F_f, Q_f = self._extra_dynamics_cached(key[0], dt)
+                C2 = np.zeros((nb, C.shape[1] + F_f.shape[0]))
+                C2[:, : C.shape[1]] = C
+                D2 = np.zeros((nz + F_f.shape[0],) * 2)
+                D2[:nz, :nz], D2[nz:, nz:] = D, F_f
+                Q2 = np.zeros((self.n_state, self.n_state))
+                Q2[:n0, :n0], Q2[n0:, n0:] = Q, Q_f
+                C, D, Q = C2, D2, Q2
             hit = (Bd, C, D, np.ascontiguousarray(Q[: self._nf, : self._nf]))
             if len(self._blocks) >= 256:
                 self._blocks.pop(next(iter(self._blocks)))
             self._blocks[key] = hit
         self._last_blocks = (dt, (ref[0], ref[1]), hit)
+        return hit
+
+    def _extra_dynamics_cached(self, key: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_extra_dynamics` of a step (its cache key ``key``), computed once per step."""
+        cache = self._extra_cache
+        hit = cache.get(key)
+        if hit is None:
+            if len(cache) >= 256:
+                cache.pop(next(iter(cache)))
+            hit = cache[key] = self._extra_dynamics(dt)
         return hit
 
     def fill_frequency_columns(self, D: np.ndarray, dt: float, x: np.ndarray) -> None:
