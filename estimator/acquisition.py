@@ -121,10 +121,13 @@ class FrequencyMixin:
         need_r = not self._acquired["respiratory"] and span >= max(c.acquire_s, RESPIRATION_ACQUIRE_S)
         if not (need_c or need_r):
             return
+        # a cardiac peak only at the band's edge is not one yet: looked for again a second later,
+        # up to twice the acquisition's span (then the edge is taken: a heart that slow)
+        edge = "raise" if need_c and span < 2 * c.acquire_s else "clip"
         try:
-            found = find_fundamentals(ts, us)
+            found = find_fundamentals(ts, us, cardiac_at_edge=edge)
         except ValueError:
-            return                                      # too little data yet: later
+            return                                      # too little data yet, or no peak in the band: later
         self.acquisitions.append((t, found))
         new = self.omega_ref.copy()
         if need_c:

@@ -126,7 +126,7 @@ def _refine(f: np.ndarray, power: np.ndarray, f0: float, n_harmonics: int, tol: 
 
 def find_fundamentals(t: np.ndarray, measured: np.ndarray, *, cardiac_band_hz=CARDIAC_BAND_HZ,
                       respiratory_band_hz=RESPIRATORY_BAND_HZ, n_harmonics: int = 6,
-                      min_respiratory_share: float = 0.05) -> Fundamentals:
+                      min_respiratory_share: float = 0.05, cardiac_at_edge: str = "clip") -> Fundamentals:
     """The cardiac fundamental and, when present, the respiratory one, of measurements.
 
     Parameters
@@ -139,6 +139,10 @@ def find_fundamentals(t: np.ndarray, measured: np.ndarray, *, cardiac_band_hz=CA
     min_respiratory_share : float
         A respiratory series is reported when its first three harmonics hold at least this
         share of the power and its peak stands out of the band's median by a factor of 10.
+    cardiac_at_edge : {'clip', 'raise'}
+        Where the cardiac fundamental's refined peak lies outside the cardiac band (the
+        spectrum only rises towards the band's edge: no peak inside it yet), ``'clip'`` reports
+        the edge and ``'raise'`` raises a ValueError (the acquisition then looks again later).
 
     The respiratory series is looked for first; its first three harmonics are then removed
     from the spectrum before the cardiac fundamental is searched (breathing's harmonics fall
@@ -156,7 +160,10 @@ def find_fundamentals(t: np.ndarray, measured: np.ndarray, *, cardiac_band_hz=CA
     def share(f0, harmonics, p):
         return float(sum(p[np.abs(f - h * f0) <= res].sum() for h in range(1, harmonics + 1)) / max(total, 1e-300))
 
-    def search(band, harmonics, p):
+    if cardiac_at_edge not in ("clip", "raise"):
+        raise ValueError(f"cardiac_at_edge must be 'clip' or 'raise', got {cardiac_at_edge!r}")
+
+    def search(band, harmonics, p, at_edge="clip"):
         lo, hi = band
         sel = (f >= lo) & (f <= min(hi, f[-1] / 1.5))
         if not sel.any():
@@ -177,6 +184,9 @@ def find_fundamentals(t: np.ndarray, measured: np.ndarray, *, cardiac_band_hz=CA
             if k == 1 or (local_max and p[j] >= 0.1 * pp):
                 break
         f0 = _refine(f, p, f0, harmonics, 0.25 * res)
+        if at_edge == "raise" and not lo <= f0 <= hi:
+            raise ValueError(f"no spectral peak inside the band {band} Hz yet (the largest lies at {f0:.3g} Hz, "
+                             f"beyond its edge)")
         return float(np.clip(f0, lo, hi))
 
     fr = search(respiratory_band_hz, 3, power) if span * respiratory_band_hz[0] >= 1.0 else None
@@ -194,7 +204,7 @@ def find_fundamentals(t: np.ndarray, measured: np.ndarray, *, cardiac_band_hz=CA
                 cardiac_power[np.abs(f - h * fr) <= res] = 0.0
     cardiac_power = cardiac_power.copy() if cardiac_power is power else cardiac_power
     cardiac_power[f < 0.8 * cardiac_band_hz[0]] = 0.0       # breathing and drift leak below the band
-    fc = search(cardiac_band_hz, n_harmonics, cardiac_power)
+    fc = search(cardiac_band_hz, n_harmonics, cardiac_power, cardiac_at_edge)
     if fc is None:
         raise ValueError(f"the cardiac band {cardiac_band_hz} Hz lies above the sampling's Nyquist frequency")
     return Fundamentals(fc, fr, share(fc, n_harmonics, power), share_r)
