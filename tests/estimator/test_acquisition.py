@@ -143,3 +143,24 @@ def test_move_reference_keeps_the_oscillators_and_changes_the_transition():
     Phi, _ = est.dynamics.discretize(1 / 72, tuple(est.omega_ref))      # the moved reference's transition
     np.testing.assert_allclose(after[:est.n_base], Phi @ est.x[:est.n_base], rtol=1e-12, atol=1e-12)
     assert not np.allclose(before, after)
+
+
+def test_acquisition_waits_for_a_peak_inside_the_band():
+    """A motion whose spectrum peaks only below the cardiac band (0.5 Hz): with acquire_s = 3 the
+    acquisition takes no edge value at 3, 4 or 5 s; it takes the band's edge (0.6 Hz) at twice
+    acquire_s (a heart that slow), and the run is not locked before."""
+    law = lambda s: np.full_like(s, 0.5)  # noqa: E731
+    t, u, r, phi = _membrane_signal(law, T=9.0)
+    cfg = MembraneConfig(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3,
+                         omega=2 * np.pi * 1.0, frequency="track", sigma_theta=0.05, sigma_v_mm=0.05, sigma_w=0.1,
+                         acquire_s=3.0)
+    est = MembraneEstimator(cfg)
+    for k in range(t.size):
+        est.step(np.where(np.isfinite(u[k]), u[k], 0.0), np.isfinite(u[k]), t[k])
+    assert len(est.acquisitions) == 1
+    found_at, found = est.acquisitions[0]
+    assert 6.0 <= found_at - t[0] < 6.0 + 2 / 72 and found.cardiac_hz == pytest.approx(0.6)
+    run = run_filter(cfg, t, u)                         # the compiled frame loop alike
+    k6 = int(np.flatnonzero(t - t[0] >= 6.0)[0])                 # set to the edge there, not before
+    assert run.omega_hz[k6, 0] == pytest.approx(0.6, rel=0.01) and abs(run.omega_hz[k6 - 1, 0] - 0.6) > 0.1
+    assert not run.locked[:k6].any()

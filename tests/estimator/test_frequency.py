@@ -55,6 +55,21 @@ def test_respiration_and_heartbeat():
     assert found.respiratory_share > 0.5
 
 
+def test_a_peak_beyond_the_bands_edge_is_clipped_or_refused():
+    """A 0.5 Hz motion (below the cardiac band's 0.6 Hz) over 6 s: the cardiac search's largest
+    value is at the band's edge, and its refined peak beyond it. 'clip' reports the edge (the
+    default), 'raise' says there is no peak in the band; a 0.9 Hz heart is found either way."""
+    t = np.arange(0, 6, 1 / 72)
+    slow = _series(t, [(3.0, 0.5, 0.0)])
+    assert find_fundamentals(t, slow).cardiac_hz == pytest.approx(0.6)
+    with pytest.raises(ValueError, match="no spectral peak inside the band"):
+        find_fundamentals(t, slow, cardiac_at_edge="raise")
+    heart = _series(t, [(3.0, 0.9, 0.0), (1.0, 1.8, 0.4)])
+    assert find_fundamentals(t, heart, cardiac_at_edge="raise").cardiac_hz == pytest.approx(0.9, rel=0.01)
+    with pytest.raises(ValueError, match="cardiac_at_edge"):
+        find_fundamentals(t, heart, cardiac_at_edge="nearest")
+
+
 # ------------------------------------------------------------------ tracking
 
 
