@@ -66,9 +66,9 @@ class ClosedFormTransition:
         Phi_12 = int_0^dt e^(A_r (dt - u)) K e^(Omega u) du = V (K~ o Psi) W^-1,
 
     ``K~ = V^-1 K W`` and ``Psi_ab = (e^(mu_b dt) - e^(lambda_a dt)) / (mu_b - lambda_a)``
-    (``e^(lambda_a dt) dt (1 + x/2 + x^2/6 + x^3/24)``, ``x = (mu_b - lambda_a) dt``, where ``|x| < 1e-3``). Only ``Psi`` and the rotations depend on the frequencies, so a
-    tracked frequency costs a few element-wise products instead of an ``expm`` of the whole
-    generator. :meth:`of` returns None where ``A_r`` lacks the block form or a mode's
+    (its series ``e^(lambda_a dt) dt (1 + x/2 + x^2/6 + x^3/24)``, ``x = (mu_b - lambda_a) dt``,
+    where ``|x| < 1e-3``). Only ``Psi`` and the rotations depend on the frequencies, so a tracked
+    frequency costs a few element-wise products instead of an ``expm`` of the whole generator. :meth:`of` returns None where ``A_r`` lacks the block form or a mode's
     eigenvectors are ill-conditioned (near critical damping): then ``expm`` it is.
     """
 
@@ -79,15 +79,17 @@ class ClosedFormTransition:
     #: leave 1e-7 and more) and are taken as zero.
     TOL = 1e-10
 
-    def __init__(self, lam, V, Vinv, Kt, pair_rate_c, pair_rate_r, n_ef, n_z, pairs_a, pairs_b):
-        self.lam, self.V, self.Vinv, self.Kt = lam, V, Vinv, Kt
-        self.rate_c, self.rate_r = pair_rate_c, pair_rate_r
+    def __init__(self, lam, V, Vinv, Winv, Kt, rates, pairs, n_ef: int, n_z: int):
+        self.lam, self.V, self.Vinv, self.Winv, self.Kt = lam, V, Vinv, Winv, Kt
+        self.rate_c, self.rate_r = rates          # each pair's turning rate per unit cardiac / respiratory omega
+        self.pa, self.pb = pairs                  # the pairs' two states
         self.n_ef, self.n_z = n_ef, n_z
-        self.pa, self.pb = pairs_a, pairs_b
         self._p11: dict[float, np.ndarray] = {}
 
     @classmethod
-    def of(cls, A_c: np.ndarray, n_ef: int, Gc: np.ndarray, Gr: np.ndarray):
+    def of(cls, A_c: np.ndarray, n_ef: int, Gc: np.ndarray, Gr: np.ndarray) -> ClosedFormTransition | None:
+        """The closed form of the generator ``A_c`` (``n_ef`` modes; ``Gc``, ``Gr`` the oscillators'
+        generators per unit fundamental), or None where it lacks the structure."""
         ne, nb = n_ef, 2 * n_ef
         n = A_c.shape[0]
         nz = n - nb
@@ -125,12 +127,13 @@ class ClosedFormTransition:
         if np.abs(W @ Winv - np.eye(nz)).max() > 1e-12:      # pairs overlap: not this structure
             return None
         Kt = Vinv @ A_c[:nb, nb:] @ W
-        return cls(lam.reshape(-1), (V, Winv), Vinv, Kt, Gc[pa, pb], Gr[pa, pb], ne, nz, pa, pb)
+        return cls(lam.reshape(-1), V, Vinv, Winv, Kt, (Gc[pa, pb], Gr[pa, pb]), (pa, pb), ne, nz)
 
     def __call__(self, dt: float, omegas) -> np.ndarray:
+        """``Phi`` over a step ``dt`` at the fundamentals ``omegas = (omega_c, omega_r)``, rad/s."""
         ne, nz = self.n_ef, self.n_z
         nb = 2 * ne
-        V, Winv = self.V
+        V, Winv = self.V, self.Winv
         s = self.rate_c * omegas[0] + self.rate_r * omegas[1]
         mu = np.zeros(nz, complex)
         mu[self.pa], mu[self.pb] = 1j * s, -1j * s
@@ -142,7 +145,7 @@ class ClosedFormTransition:
         near = np.abs(x) < 1e-3
         if near.any():
             xn = x[near]
-            Psi[near] = (el[:, None] * dt * np.ones_like(x))[near] * (1 + xn / 2 + xn * xn / 6 + xn ** 3 / 24)
+            Psi[near] = np.broadcast_to(el[:, None], x.shape)[near] * dt * (1 + xn / 2 + xn * xn / 6 + xn ** 3 / 24)
         Phi = np.zeros((nb + nz, nb + nz))
         p11 = self._p11.get(dt)                          # the modes' own part: the same at every frequency
         if p11 is None:
@@ -304,7 +307,7 @@ class MembraneDynamics:
         return self._remember(self._phi_cache, key, Phi)
 
     @property
-    def closed_form(self) -> "ClosedFormTransition | None":
+    def closed_form(self) -> ClosedFormTransition | None:
         """The closed form of ``Phi`` (None where the model lacks its structure: expm)."""
         return self._closed
 

@@ -149,8 +149,7 @@ def test_acquisition_waits_for_a_peak_inside_the_band():
     """A motion whose spectrum peaks only below the cardiac band (0.5 Hz): with acquire_s = 3 the
     acquisition takes no edge value at 3, 4 or 5 s; it takes the band's edge (0.6 Hz) at twice
     acquire_s (a heart that slow), and the run is not locked before."""
-    law = lambda s: np.full_like(s, 0.5)  # noqa: E731
-    t, u, r, phi = _membrane_signal(law, T=9.0)
+    t, u, r, phi = _membrane_signal(lambda s: np.full_like(s, 0.5), T=9.0)
     cfg = MembraneConfig(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3,
                          omega=2 * np.pi * 1.0, frequency="track", sigma_theta=0.05, sigma_v_mm=0.05, sigma_w=0.1,
                          acquire_s=3.0)

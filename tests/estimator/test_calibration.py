@@ -138,7 +138,10 @@ def test_ahead_sigma_is_the_root_of_the_quantile_condition():
         src = lead_source_frames(t, lead)[rows] + 1
         m = used[rows] & scored[None, :]
         e, av = np.abs(ahead - truth)[rows][m], a[src][m]
-        root = brentq(lambda c: np.mean(e / np.sqrt(av ** 2 + c ** 2) <= 1) - ONE_SIGMA - 1e-9, 0.0, 50.0, xtol=1e-12)
+        def condition(c, e=e, av=av):
+            return np.mean(e / np.sqrt(av ** 2 + c ** 2) <= 1) - ONE_SIGMA - 1e-9
+
+        root = brentq(condition, 0.0, 50.0, xtol=1e-12)
         c = np.sqrt(s[k] ** 2 - a[j[k] + 1] ** 2)
         # the empirical fraction steps at the data: the closed form's root lies on the same step
         assert abs(np.mean(e / np.sqrt(av ** 2 + c[0] ** 2) <= 1) - np.mean(e / np.sqrt(av ** 2 + root ** 2) <= 1)) \
