@@ -32,6 +32,8 @@ quantile of ``e^2 - a^2`` over the measurements whose frames were predicted from
 block (``e``: their error at that lead), which makes ``ONE_SIGMA`` of those errors fall within
 ``sqrt(a^2 + c^2)`` (``e <= sqrt(a^2 + c^2)`` is ``e^2 - a^2 <= c^2``). So it covers the fallback
 where the fallback is what was predicted, and grows with the lead as the run's own errors do.
+After a restart of the excitation (an acquisition) or a re-initialisation only the predictions
+made since count; until there are enough of them, the largest ``c^2`` of the run so far.
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ def run_scale(run, measured: np.ndarray) -> np.ndarray:
 
 
 def ahead_std(t: np.ndarray, horizons_s, measured: np.ndarray, ahead: np.ndarray, prior_std: np.ndarray,
-              used: np.ndarray, scored: np.ndarray, window_s: float = WINDOW_S) -> np.ndarray:
+              used: np.ndarray, scored: np.ndarray, regime_starts=(), window_s: float = WINDOW_S) -> np.ndarray:
     """(H, F, n) the standard deviation of each prediction ahead, ``ahead`` (H, F, n) at the leads
     ``horizons_s`` (module docstring).
 
@@ -92,16 +94,21 @@ def ahead_std(t: np.ndarray, horizons_s, measured: np.ndarray, ahead: np.ndarray
     :func:`estimator.horizon.lead_source_frames`), has ``sqrt(a^2 + c_j^2)`` with ``a`` the prior
     sigma of frame ``j + 1`` (made from data up to ``j``; of frame k for a lead under a frame) and
     ``c_j^2`` from that lead's predictions of the frames in ``[t_b - window_s, t_b]``, ``b`` the
-    first frame of ``j``'s block, all of them known at ``j``. Where that window holds fewer than
-    ``MIN_VALUES`` values, every frame up to ``t_b`` counts; with fewer still (the run's first
-    frames at that lead), NaN: not known yet.
+    first frame of ``j``'s block, all of them known at ``j``.
+
+    Only predictions of the same regime count: made at or after the last of ``regime_starts``
+    (the run's restarts and re-initialisations, :func:`estimator.horizon.regime_starts`) before
+    ``t_b``. Where the window holds fewer than ``MIN_VALUES`` of them, every one since that start
+    counts; with fewer still (just after a start), the largest ``c^2`` the run has had so far (the
+    worst it has been, not the old regime's latest), and NaN before it has had any.
     """
     leads = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
+    starts = np.sort(np.asarray(regime_starts, dtype=np.float64).reshape(-1))
     return np.stack([_lead_std(np.asarray(t, dtype=np.float64), float(lead), measured, ahead[h], prior_std, used,
-                               scored, window_s) for h, lead in enumerate(leads)]).reshape(np.shape(ahead))
+                               scored, starts, window_s) for h, lead in enumerate(leads)]).reshape(np.shape(ahead))
 
 
-def _lead_std(t, lead_s, measured, ahead, prior_std, used, scored, window_s) -> np.ndarray:
+def _lead_std(t, lead_s, measured, ahead, prior_std, used, scored, starts, window_s) -> np.ndarray:
     """:func:`ahead_std` at one lead: (F, n)."""
     from .horizon import lead_source_frames
 
@@ -114,15 +121,22 @@ def _lead_std(t, lead_s, measured, ahead, prior_std, used, scored, window_s) -> 
     ok = np.asarray(used, bool) & np.asarray(scored, bool)[None, :] & np.isfinite(d)
     d = np.where(ok, d, np.nan)
     lo = np.searchsorted(t, t - window_s, side="left")
+    made = np.where(j >= 0, t[np.maximum(j, 0)], -np.inf)   # when each frame's prediction was made (non-decreasing)
     c2 = np.full(F, np.nan)
+    worst = np.nan
     for b in range(0, F, BLOCK_FRAMES):
-        v = d[lo[b]:b + 1].ravel()
+        ns = int(np.searchsorted(starts, t[b], side="right"))
+        first = int(np.searchsorted(made, starts[ns - 1], side="left")) if ns else 0   # this regime's first
+        v = d[max(lo[b], first):b + 1].ravel()
         v = v[np.isfinite(v)]
         if v.size < MIN_VALUES:
-            v = d[:b + 1].ravel()
+            v = d[first:b + 1].ravel()
             v = v[np.isfinite(v)]
         if v.size >= MIN_VALUES:
             c2[b:b + BLOCK_FRAMES] = max(0.0, float(np.quantile(v, ONE_SIGMA)))
+            worst = c2[b] if np.isnan(worst) else max(worst, c2[b])
+        else:
+            c2[b:b + BLOCK_FRAMES] = worst
     ck = np.where(j >= 0, c2[np.maximum(j, 0)], np.nan)
     return np.sqrt(a * a + ck[:, None])
 
@@ -132,7 +146,8 @@ def run_ahead_std(run, measured: np.ndarray, prior_std: np.ndarray) -> np.ndarra
     from the deflections it was given and its reported (scaled) prior sigma."""
     scored = np.zeros(run.prior_mm.shape[1], bool)
     scored[list(run.config.measurement)] = True
-    return ahead_std(run.t, run.horizons_s, measured, run.ahead_mm, prior_std, run.used, scored)
+    return ahead_std(run.t, run.horizons_s, measured, run.ahead_mm, prior_std, run.used, scored,
+                     regime_starts=run.regime_starts)
 
 
 def _normalised(measured, prior, prior_std) -> np.ndarray:

@@ -20,6 +20,7 @@ from formats.units import rad_s_to_hz
 from . import kalman
 from .estimator import MembraneEstimator
 from .health import HealthMonitor
+from .horizon import regime_starts
 from .run import FilterRun, act_on_divergence, ahead_and_lock, one_blas_thread
 
 __all__ = ["run_compiled", "CHUNK_FRAMES"]
@@ -187,7 +188,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                      ahead_mm=ahead, locked=locked, used=used,
                      rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
                      omega_hz=omega_hz, omega_std_hz=omega_std_hz, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps),
-                     health=monitor.codes, health_events=tuple(monitor.events))
+                     health=monitor.codes, health_events=tuple(monitor.events), regime_starts=regime_starts(est))
 
 
 def _steps(step_chunk: np.ndarray, k: int, hi: int, F: int) -> np.ndarray:

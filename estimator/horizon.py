@@ -19,7 +19,7 @@ from .kernel import HAVE_NUMBA
 if HAVE_NUMBA:
     from numba import njit
 
-__all__ = ["lead_source_frames", "locked_frames", "safe_ahead", "frequency_known", "LOCK_PERIODS"]
+__all__ = ["lead_source_frames", "locked_frames", "safe_ahead", "frequency_known", "regime_starts", "LOCK_PERIODS"]
 
 
 def lead_source_frames(t: np.ndarray, horizon_s: float) -> np.ndarray:
@@ -70,6 +70,15 @@ def locked_frames(t: np.ndarray, est, omega_hz: np.ndarray) -> np.ndarray:
         if after.size:
             locked &= ~((t > r) & (t < t[after[0]] + window))
     return locked
+
+
+def regime_starts(est) -> tuple[float, ...]:
+    """The times from which a run's predictions start afresh, sorted: each restart of the
+    excitation's states (an acquisition; the posterior of that frame is the new regime's) and
+    the first instant after each re-initialisation (a long pause, a reset)."""
+    starts = [float(r) for r in est.restart_times if r is not None]
+    starts += [float(np.nextafter(r, np.inf)) for r in est.reinit_times if r is not None]
+    return tuple(sorted(starts))
 
 
 def frequency_known(t: np.ndarray, est) -> np.ndarray:

@@ -25,7 +25,7 @@ from formats.units import period_s, rad_s_to_hz
 from .config import MembraneConfig
 from .estimator import MembraneEstimator, modal_std, readout_index
 from .health import RESET, Diverged, HealthMonitor
-from .horizon import frequency_known, lead_source_frames, locked_frames, safe_ahead
+from .horizon import frequency_known, lead_source_frames, locked_frames, regime_starts, safe_ahead
 
 __all__ = ["FilterRun", "FilterRecorder", "run_filter", "ahead_predictions", "lead_source_frames", "deflection_series",
            "point_rows", "readout_index",
@@ -77,6 +77,9 @@ class FilterRun:
     locked : ndarray of bool, shape (F,)
         Where the predictions are forecasts (:func:`locked_frames`); ``ahead_mm`` made from
         other frames is the fallback of :func:`safe_ahead`.
+    regime_starts : tuple of float
+        Where the run's predictions start afresh (:func:`estimator.horizon.regime_starts`): a
+        prediction made at a frame at or after one of these times belongs to that regime.
     """
 
     config: MembraneConfig
@@ -100,6 +103,7 @@ class FilterRun:
     health: np.ndarray | None = None
     health_events: tuple = ()
     locked: np.ndarray | None = None
+    regime_starts: tuple = ()
 
     @property
     def total_log_likelihood(self) -> float:
@@ -156,7 +160,8 @@ class FilterRecorder:
                          alpha_cov=self.cov, omega_hz=self.omega_hz, omega_std_hz=self.omega_std_hz,
                          omega_ref=self.omega_ref, nis=self.nis, gaps=tuple(est.gaps),
                          health=None if monitor is None else monitor.codes,
-                         health_events=() if monitor is None else tuple(monitor.events))
+                         health_events=() if monitor is None else tuple(monitor.events),
+                         regime_starts=regime_starts(est))
 
 
 def ahead_and_lock(est, t, states, posterior, omega_hz, omega_ref, horizons_s):

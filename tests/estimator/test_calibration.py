@@ -165,3 +165,31 @@ def test_ahead_sigma_is_causal():
     before = (j // BLOCK_FRAMES) * BLOCK_FRAMES < k
     np.testing.assert_array_equal(s2[before], s[before])
     assert not np.array_equal(s2[~before], s[~before])
+
+
+def test_ahead_sigma_starts_afresh_with_a_new_regime():
+    """Errors of a lead's common size 0.1 before a restart at 7 s and 1.0 after it: a second after
+    the restart the sigma is the new regime's (not a mix with the old one's); just after it, with
+    too few new predictions scored, it is the largest the run has had so far."""
+    from estimator.horizon import lead_source_frames
+
+    t, truth, ahead, a, used, scored, lead = _ahead_errors(0.1, F=1500)
+    rng = np.random.default_rng(5)
+    a = np.full_like(a, 0.01)
+    start = 7.0
+    j = lead_source_frames(t, lead)
+    made = np.where(j >= 0, t[np.maximum(j, 0)], -np.inf)
+    tau = np.where(made >= start, 1.0, 0.1)[:, None]
+    ahead = truth + np.sqrt(a ** 2 + tau ** 2) * rng.normal(size=truth.shape)
+    s = ahead_std(t, [lead], truth, ahead[None], a, used, scored, regime_starts=[start])[0]
+    mixed = ahead_std(t, [lead], truth, ahead[None], a, used, scored)[0]
+    c = np.sqrt(np.maximum(s[:, 0] ** 2 - a[:, 0] ** 2, 0.0))
+    late = made >= start + WINDOW_S + lead + BLOCK_FRAMES / 72       # a whole window of the new regime
+    assert abs(np.median(c[late]) - 1.0) < 0.05
+    soon = (made >= start) & (made < start + lead)                  # no prediction of the new regime scored
+    before = np.isfinite(s[:, 0]) & (made < start)                 # every sigma the run had before
+    worst = np.sqrt(np.max(s[before, 0] ** 2 - a[before, 0] ** 2))
+    np.testing.assert_allclose(c[soon], worst, rtol=1e-12)
+    assert np.median(c[soon]) < 0.2                                  # the old regime's size ...
+    mix = (made >= start + lead + 0.2) & (made < start + 0.6)
+    assert np.median(np.sqrt(np.maximum(mixed[mix, 0] ** 2 - a[mix, 0] ** 2, 0))) < 0.9 * np.median(c[mix])
