@@ -25,7 +25,13 @@ from formats.units import period_s, rad_s_to_hz
 from .config import MembraneConfig
 from .estimator import MembraneEstimator, modal_std, readout_index
 from .health import RESET, Diverged, HealthMonitor
-from .horizon import frequency_known, lead_source_frames, locked_frames, regime_starts, safe_ahead
+from .horizon import (
+    frequency_known,
+    lead_source_frames,
+    locked_frames,
+    regime_starts,
+    safe_ahead,
+)
 
 __all__ = ["FilterRun", "FilterRecorder", "run_filter", "ahead_predictions", "lead_source_frames", "deflection_series",
            "point_rows", "readout_index",
