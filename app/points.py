@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.calibration import ahead_std
+from estimator.calibration import ahead_std, innovation_scale
 from estimator.points import PointModel, is_point_params, run_points
 from formats import Results, Tracks, fit_frame_to_points
 
@@ -44,12 +44,18 @@ def point_results(model: PointModel, run, tracks: Tracks) -> Results:
     def defl(p):
         return frame.to_membrane(p)[1]
 
-    std = np.sqrt(np.maximum(np.einsum("i,fmij,j->fm", n, run.prior_cov_mm2, n), 0.0))
+    model_std = np.sqrt(np.maximum(np.einsum("i,fmij,j->fm", n, run.prior_cov_mm2, n), 0.0))
     post_std = np.sqrt(np.maximum(np.einsum("i,fmij,j->fm", n, run.posterior_cov_mm2, n), 0.0))
     is_meas = np.zeros(model.n_markers, bool)
     is_meas[list(model.measurement)] = True
     measured = np.where(seen, defl(pos), np.nan)
     ahead = defl(run.ahead_mm)
+    # the reported sigma, as the membrane model's: the model's scaled by the run's recent innovations
+    # along the normal (estimator.calibration); the whole covariance with it
+    meas = list(model.measurement)
+    scale = innovation_scale(tracks.t, measured[:, meas], defl(run.prior_mm)[:, meas], model_std[:, meas],
+                             run.used[:, meas])
+    std = model_std * scale[:, None]
     return Results(
         t=tracks.t, frame=frame, marker_xy_mm=xy, marker_rest_mm=frame.to_world(xy), is_measurement=is_meas,
         measured_mm=measured, prior_mm=defl(run.prior_mm), posterior_mm=defl(run.posterior_mm), prior_std_mm=std,
@@ -57,7 +63,8 @@ def point_results(model: PointModel, run, tracks: Tracks) -> Results:
         ahead_std_mm=ahead_std(tracks.t, run.horizons_s, measured, ahead, std, run.used, is_meas),
         params_json=model.to_json(), posterior_std_mm=post_std, used=run.used,
         rejected=np.zeros_like(run.used), position_prior_mm=run.prior_mm, position_posterior_mm=run.posterior_mm,
-        position_ahead_mm=run.ahead_mm, position_prior_cov_mm2=run.prior_cov_mm2, locked=run.locked,
+        position_ahead_mm=run.ahead_mm, position_prior_cov_mm2=run.prior_cov_mm2 * (scale ** 2)[:, None, None, None],
+        prior_std_scale=scale, locked=run.locked,
         omega_hz=np.tile([model.f_cardiac_hz] + ([model.f_resp_hz] if model.f_resp_hz else []), (tracks.n_frames, 1)),
     )
 

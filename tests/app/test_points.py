@@ -51,6 +51,16 @@ def test_fit_then_run_on_the_heart_phantom_beats_per_point_ar(tmp_path, validate
     # the deflections are the 3-D predictions projected on the results' normal
     n = res.frame.normal
     np.testing.assert_allclose(res.prior_mm, (res.position_prior_mm - res.frame.center_mm) @ n, atol=1e-9)
+    # the reported sigma is honest on the held-out span (the measured positions as reference, which
+    # the filter sees only after predicting them): about 68 % of the one-frame and 0.4 s errors
+    # along the normal within it (the model's own sigma held them all: 1.67 mm on 0.06 mm errors)
+    test = np.arange(750) >= 600
+    for pred, sd in ((res.prior_mm, res.prior_std_mm), (res.ahead_mm[1], res.ahead_std_mm[1])):
+        z = (np.abs(pred - res.measured_mm) / sd)[test][:, 1:]
+        z = z[np.isfinite(z)]
+        assert 0.55 < np.mean(z <= 1) < 0.8 and np.mean(z <= 2) > 0.85, (np.mean(z <= 1), np.mean(z <= 2))
+    np.testing.assert_allclose(np.einsum("i,fmij,j->fm", n, res.position_prior_cov_mm2, n), res.prior_std_mm ** 2,
+                               rtol=1e-9)
     validate_format(out)
 
 
