@@ -57,8 +57,10 @@ class FrequencyMixin:
     def rebin_step(self) -> float:
         """The grid of the reference fundamentals, rad/s: ``omega_bin`` times the cardiac
         fundamental the excitation (re)started at (fixed until the next restart, so that the
-        tables of a grid point are computed once)."""
-        return self.config.omega_bin * self._grid_omega
+        tables of a grid point are computed once), taken into the band the reference is kept in
+        (a start far outside it, e.g. 1e-29 Hz, made a grid of 1e30 points to the band)."""
+        lo, hi = self.rebin_band(0)
+        return self.config.omega_bin * min(max(self._grid_omega, lo), hi)
 
     @property
     def rebin_threshold(self) -> float:

@@ -58,3 +58,17 @@ def test_tracked_frequency_held_at_its_band_edge_equals_the_numpy_path(monkeypat
     for name in ("prior_mm", "prior_std_mm", "posterior_mm", "states", "omega_hz", "omega_ref"):
         A, B = getattr(a, name), getattr(b, name)
         np.testing.assert_allclose(A, B, rtol=1e-9, atol=1e-9 * np.nanmax(np.abs(B)), err_msg=name)
+
+
+def test_a_start_far_outside_the_band_runs_and_equals_the_numpy_path():
+    """A tracked fundamental started at 1e-29 Hz (found by the app's option fuzzing): its grid of
+    reference frequencies made indices of 1e30 to reach the band, and the compiled run stopped
+    with an OverflowError. The grid is now that of the band's edge: the run ends, and both paths
+    give the same numbers."""
+    cfg, t, u = _scenario(F=300, frequency="track", omega=2 * np.pi * 2.3e-29)
+    a = run_filter(cfg, t, u, horizons_s=(0.1,), backend="numba")
+    b = run_filter(cfg, t, u, horizons_s=(0.1,), backend="numpy")
+    for name in ("prior_mm", "posterior_mm", "states", "omega_hz", "omega_ref"):
+        A, B = getattr(a, name), getattr(b, name)
+        np.testing.assert_allclose(A, B, rtol=1e-9, atol=1e-9 * np.nanmax(np.abs(B)), err_msg=name)
+    assert np.isfinite(a.posterior_mm).all()
