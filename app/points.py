@@ -49,16 +49,15 @@ def point_results(model: PointModel, run, tracks: Tracks) -> Results:
     is_meas = np.zeros(model.n_markers, bool)
     is_meas[list(model.measurement)] = True
     measured = np.where(seen, defl(pos), np.nan)
-    ahead = defl(run.ahead_mm)
+    prior, ahead = defl(run.prior_mm), defl(run.ahead_mm)
     # the reported sigma, as the membrane model's: the model's scaled by the run's recent innovations
     # along the normal (estimator.calibration); the whole covariance with it
     meas = list(model.measurement)
-    scale = innovation_scale(tracks.t, measured[:, meas], defl(run.prior_mm)[:, meas], model_std[:, meas],
-                             run.used[:, meas])
+    scale = innovation_scale(tracks.t, measured[:, meas], prior[:, meas], model_std[:, meas], run.used[:, meas])
     std = model_std * scale[:, None]
     return Results(
         t=tracks.t, frame=frame, marker_xy_mm=xy, marker_rest_mm=frame.to_world(xy), is_measurement=is_meas,
-        measured_mm=measured, prior_mm=defl(run.prior_mm), posterior_mm=defl(run.posterior_mm), prior_std_mm=std,
+        measured_mm=measured, prior_mm=prior, posterior_mm=defl(run.posterior_mm), prior_std_mm=std,
         horizons_s=run.horizons_s, ahead_mm=ahead, log_likelihood=run.log_likelihood, nis=run.nis,
         ahead_std_mm=ahead_std(tracks.t, run.horizons_s, measured, ahead, std, run.used, is_meas),
         params_json=model.to_json(), posterior_std_mm=post_std, used=run.used,

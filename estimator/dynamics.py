@@ -252,14 +252,13 @@ class MembraneDynamics:
             self._cache.move_to_end(key)
             return hit
         dt = key[0] * 1e-12
-        A = self.generator(omegas)
         if omegas is None or tuple(omegas) == self.omegas:
-            _, Q = van_loan(A, self.Qc, dt)
+            _, Q = van_loan(self.A_c, self.Qc, dt)
         else:
             Q = self._q_near(dt, omegas)
         # Phi on its own: inside Van Loan's block matrix a large Qc (sigma_w = 1e9) takes the
         # scaling and squaring with it, and Phi came out with relative errors of 1e-6
-        Phi = self._phi(A, dt, omegas)
+        Phi = self._phi(dt, omegas)
         self._check(Phi, Q, dt)
         return self._remember(self._cache, key, (Phi, Q))
 
@@ -302,7 +301,7 @@ class MembraneDynamics:
                 Phi = np.linalg.matrix_power(Phi_b, k)
                 break
         else:
-            Phi = self._phi(self.generator(omegas), key[0] * 1e-12, omegas)
+            Phi = self._phi(key[0] * 1e-12, omegas)
         self._check(Phi, None, key[0] * 1e-12)
         return self._remember(self._phi_cache, key, Phi)
 
@@ -311,13 +310,13 @@ class MembraneDynamics:
         """The closed form of ``Phi`` (None where the model lacks its structure: expm)."""
         return self._closed
 
-    def _phi(self, A: np.ndarray, dt: float, omegas) -> np.ndarray:
-        """``expm(A dt)`` of the generator ``A`` at ``omegas``: in closed form where the model has its
-        structure (:class:`ClosedFormTransition`), else by scipy's expm."""
+    def _phi(self, dt: float, omegas) -> np.ndarray:
+        """``expm(A_c dt)`` of the generator at ``omegas`` (None: the config's): in closed form where
+        the model has its structure (:class:`ClosedFormTransition`), else by scipy's expm."""
         if self._closed is not None:
             with np.errstate(over="ignore", invalid="ignore"):
                 return self._closed(dt, self.omegas if omegas is None else omegas)
-        return self._expm(A, dt)
+        return self._expm(self.generator(omegas), dt)
 
     def _expm(self, A: np.ndarray, dt: float) -> np.ndarray:
         with np.errstate(over="ignore", invalid="ignore"), warnings.catch_warnings():
