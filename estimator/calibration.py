@@ -38,7 +38,14 @@ made since count; until there are enough of them, the largest ``c^2`` of the run
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from .kernel import HAVE_NUMBA
+
+if HAVE_NUMBA:
+    from numba import njit
 
 __all__ = ["BLOCK_FRAMES", "MIN_VALUES", "ONE_SIGMA", "WINDOW_S", "InnovationScale", "ahead_std",
            "innovation_scale", "run_ahead_std", "run_scale"]
@@ -68,10 +75,10 @@ def innovation_scale(t: np.ndarray, measured: np.ndarray, prior: np.ndarray, pri
     F = t.size
     scale = np.ones(F)
     z = np.where(_usable(used, prior_std), _normalised(measured, prior, prior_std), np.nan)
-    lo = np.searchsorted(t, t - window_s, side="left")
-    for b in range(0, F, BLOCK_FRAMES):
-        v = z[lo[b]:b].ravel()
-        scale[b:b + BLOCK_FRAMES] = _factor(v[np.isfinite(v)])
+    b = np.arange(0, F, BLOCK_FRAMES)
+    q = block_quantiles(z, np.searchsorted(t, t[b] - window_s, side="left"), b, ONE_SIGMA, MIN_VALUES)
+    q = np.where(q > 0, q, 1.0)                          # NaN (too few values) and 0: the model's sigma
+    scale[:] = np.repeat(q, BLOCK_FRAMES)[:F]
     return scale
 
 
@@ -120,23 +127,20 @@ def _lead_std(t, lead_s, measured, ahead, prior_std, used, scored, starts, windo
         d = (np.asarray(measured, float) - np.asarray(ahead, float)) ** 2 - a * a
     ok = np.asarray(used, bool) & np.asarray(scored, bool)[None, :] & np.isfinite(d)
     d = np.where(ok, d, np.nan)
-    lo = np.searchsorted(t, t - window_s, side="left")
     made = np.where(j >= 0, t[np.maximum(j, 0)], -np.inf)   # when each frame's prediction was made (non-decreasing)
-    c2 = np.full(F, np.nan)
-    worst = np.nan
-    for b in range(0, F, BLOCK_FRAMES):
-        ns = int(np.searchsorted(starts, t[b], side="right"))
-        first = int(np.searchsorted(made, starts[ns - 1], side="left")) if ns else 0   # this regime's first
-        v = d[max(lo[b], first):b + 1].ravel()
-        v = v[np.isfinite(v)]
-        if v.size < MIN_VALUES:
-            v = d[first:b + 1].ravel()
-            v = v[np.isfinite(v)]
-        if v.size >= MIN_VALUES:
-            c2[b:b + BLOCK_FRAMES] = max(0.0, float(np.quantile(v, ONE_SIGMA)))
-            worst = c2[b] if np.isnan(worst) else max(worst, c2[b])
-        else:
-            c2[b:b + BLOCK_FRAMES] = worst
+    b = np.arange(0, F, BLOCK_FRAMES)
+    ns = np.searchsorted(starts, t[b], side="right")
+    first = np.zeros(b.size, np.int64)                 # each block's regime's first frame
+    if starts.size:
+        first = np.where(ns > 0, np.searchsorted(made, starts[np.maximum(ns - 1, 0)], side="left"), 0)
+    lo = np.maximum(np.searchsorted(t, t[b] - window_s, side="left"), first)
+    q = block_quantiles(d, lo, b + 1, ONE_SIGMA, MIN_VALUES)
+    few = np.flatnonzero(np.isnan(q))                    # too few in the window: all of the regime's so far
+    if few.size:
+        q[few] = block_quantiles(d, first[few], b[few] + 1, ONE_SIGMA, MIN_VALUES)
+    q = np.maximum(q, 0.0)                               # (NaN stays NaN)
+    worst = np.fmax.accumulate(q)                        # the largest so far (NaN before any)
+    c2 = np.repeat(np.where(np.isnan(q), worst, q), BLOCK_FRAMES)[:F]
     ck = np.where(j >= 0, c2[np.maximum(j, 0)], np.nan)
     return np.sqrt(a * a + ck[:, None])
 
@@ -148,6 +152,67 @@ def run_ahead_std(run, measured: np.ndarray, prior_std: np.ndarray) -> np.ndarra
     scored[list(run.config.measurement)] = True
     return ahead_std(run.t, run.horizons_s, measured, run.ahead_mm, prior_std, run.used, scored,
                      regime_starts=run.regime_starts)
+
+
+def block_quantiles(values: np.ndarray, start: np.ndarray, stop: np.ndarray, q: float,
+                    min_values: int) -> np.ndarray:
+    """(B,) the ``q`` quantile (numpy's default, linear) of the finite entries of the rows
+    ``values[start[i]:stop[i]]`` of ``values`` (F, n), for each block ``i``; NaN where fewer
+    than ``min_values`` are finite. Compiled when numba is there (equal to ``np.quantile``)."""
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    values = values.reshape(values.shape[0], -1)
+    start = np.ascontiguousarray(start, dtype=np.int64).reshape(-1)
+    stop = np.ascontiguousarray(stop, dtype=np.int64).reshape(-1)
+    if start.shape != stop.shape:
+        raise ValueError(f"start {start.shape} and stop {stop.shape} must have the same shape")
+    if HAVE_NUMBA:
+        return _block_quantiles_compiled(values, start, stop, float(q), int(min_values))
+    out = np.full(start.size, np.nan)
+    for i, (a, b) in enumerate(zip(start, stop)):
+        v = values[max(a, 0):max(b, 0)].ravel()
+        v = v[np.isfinite(v)]
+        if v.size >= max(min_values, 1):
+            out[i] = np.quantile(v, q)
+    return out
+
+
+def _sorted_quantile(s, q):  # pragma: no cover - compiled
+    """``np.quantile(s, q)`` (method "linear") of the sorted, finite ``s``, as numpy computes it."""
+    n = s.shape[0]
+    vi = (n - 1) * q
+    if vi >= n - 1:
+        return s[n - 1]
+    if vi < 0:
+        return s[0]
+    prev = math.floor(vi)
+    g = vi - prev
+    a, b = s[prev], s[prev + 1]
+    diff = b - a
+    return b - diff * (1 - g) if g >= 0.5 else a + diff * g
+
+
+def _block_quantiles_py(values, start, stop, q, min_values):  # pragma: no cover - compiled
+    F, n = values.shape
+    out = np.full(start.shape[0], np.nan)
+    buf = np.empty(F * n)
+    for i in range(start.shape[0]):
+        m = 0
+        for r in range(max(start[i], 0), min(stop[i], F)):
+            for c in range(n):
+                v = values[r, c]
+                if math.isfinite(v):
+                    buf[m] = v
+                    m += 1
+        if m >= max(min_values, 1):
+            s = buf[:m]
+            s.sort()
+            out[i] = _sorted_quantile(s, q)
+    return out
+
+
+if HAVE_NUMBA:
+    _sorted_quantile = njit(cache=True)(_sorted_quantile)
+    _block_quantiles_compiled = njit(cache=True)(_block_quantiles_py)
 
 
 def _normalised(measured, prior, prior_std) -> np.ndarray:

@@ -193,3 +193,50 @@ def test_ahead_sigma_starts_afresh_with_a_new_regime():
     assert np.median(c[soon]) < 0.2                                  # the old regime's size ...
     mix = (made >= start + lead + 0.2) & (made < start + 0.6)
     assert np.median(np.sqrt(np.maximum(mixed[mix, 0] ** 2 - a[mix, 0] ** 2, 0))) < 0.9 * np.median(c[mix])
+
+
+def _block_quantiles_reference(values, start, stop, q, min_values):
+    out = np.full(len(start), np.nan)
+    for i, (a, b) in enumerate(zip(start, stop)):
+        v = values[max(a, 0):max(b, 0)].ravel()
+        v = v[np.isfinite(v)]
+        if v.size >= max(min_values, 1):
+            out[i] = np.quantile(v, q)
+    return out
+
+
+def test_block_quantiles_are_numpys_quantiles(monkeypatch):
+    """The windows' quantiles (compiled, and the numpy path without numba) equal np.quantile of
+    the windows' finite values exactly: NaN and inf left out, windows too small NaN, empty and
+    reversed windows, one or two values, the quantiles 0 and 1."""
+    from estimator import calibration
+
+    rng = np.random.default_rng(3)
+    values = rng.standard_t(3, (300, 7))
+    values[rng.random(values.shape) < 0.4] = np.nan
+    values[rng.random(values.shape) < 0.02] = np.inf
+    values[5:40] = np.nan                                        # a stretch with nothing finite
+    start = np.concatenate([rng.integers(-5, 300, 200), [0, 10, 50, 50, 299]])
+    stop = np.concatenate([start[:200] + rng.integers(-3, 80, 200), [300, 12, 50, 49, 300]])
+    for q in (0.0, ONE_SIGMA, 0.5, 1.0):
+        for min_values in (0, 1, 2, MIN_VALUES):
+            want = _block_quantiles_reference(values, start, stop, q, min_values)
+            got = calibration.block_quantiles(values, start, stop, q, min_values)
+            np.testing.assert_array_equal(got, want)
+            assert np.isnan(want).any() and np.isfinite(want).any()
+    monkeypatch.setattr(calibration, "HAVE_NUMBA", False)
+    np.testing.assert_array_equal(calibration.block_quantiles(values, start, stop, ONE_SIGMA, MIN_VALUES),
+                                  _block_quantiles_reference(values, start, stop, ONE_SIGMA, MIN_VALUES))
+
+
+def test_the_scale_without_numba_is_the_same(monkeypatch):
+    """innovation_scale and ahead_std on the numpy path (no numba) equal the compiled path's."""
+    from estimator import calibration
+
+    t, measured, prior, sigma, used = _errors(1.3, F=600)
+    ahead = prior[None] + 0.1
+    args = (t, [0.0, 0.5], measured, np.stack([prior, ahead[0]]), sigma, used, np.ones(20, bool))
+    s, a = innovation_scale(t, measured, prior, sigma, used), ahead_std(*args, regime_starts=[2.0])
+    monkeypatch.setattr(calibration, "HAVE_NUMBA", False)
+    np.testing.assert_array_equal(innovation_scale(t, measured, prior, sigma, used), s)
+    np.testing.assert_array_equal(ahead_std(*args, regime_starts=[2.0]), a)
