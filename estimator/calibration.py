@@ -176,17 +176,19 @@ def block_quantiles(values: np.ndarray, start: np.ndarray, stop: np.ndarray, q: 
     return out
 
 
-def _sorted_quantile(s, q):  # pragma: no cover - compiled
-    """``np.quantile(s, q)`` (method "linear") of the sorted, finite ``s``, as numpy computes it."""
-    n = s.shape[0]
+def _quantile(v, q):  # pragma: no cover - compiled
+    """``np.quantile(v, q)`` (method "linear") of the finite ``v``, as numpy computes it, from one
+    partition (the two order statistics it needs: the k-th and the least above it)."""
+    n = v.shape[0]
     vi = (n - 1) * q
     if vi >= n - 1:
-        return s[n - 1]
+        return v.max()
     if vi < 0:
-        return s[0]
-    prev = math.floor(vi)
-    g = vi - prev
-    a, b = s[prev], s[prev + 1]
+        return v.min()
+    k = math.floor(vi)
+    g = vi - k
+    part = np.partition(v, k)
+    a, b = part[k], part[k + 1:].min()
     diff = b - a
     return b - diff * (1 - g) if g >= 0.5 else a + diff * g
 
@@ -204,14 +206,12 @@ def _block_quantiles_py(values, start, stop, q, min_values):  # pragma: no cover
                     buf[m] = v
                     m += 1
         if m >= max(min_values, 1):
-            s = buf[:m]
-            s.sort()
-            out[i] = _sorted_quantile(s, q)
+            out[i] = _quantile(buf[:m], q)
     return out
 
 
 if HAVE_NUMBA:
-    _sorted_quantile = njit(cache=True)(_sorted_quantile)
+    _quantile = njit(cache=True)(_quantile)
     _block_quantiles_compiled = njit(cache=True)(_block_quantiles_py)
 
 
