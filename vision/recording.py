@@ -19,6 +19,8 @@ from formats import RecordingError, RecordingMeta, Truth, load_truth, read_recor
 
 from formats.calibration import CalibrationError, StereoCalibration, load_calibration
 
+from .png import read_gray8
+
 __all__ = ["Recording"]
 
 
@@ -64,7 +66,14 @@ class _Source:
     def read(self, k: int) -> np.ndarray:
         if self.kind == "images":
             file = self.path(k)
-            img = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+            img = None
+            if file.suffix.lower() == ".png":             # 8-bit grayscale PNG: the fast path
+                try:
+                    img = read_gray8(file)
+                except OSError:
+                    img = None                            # cv2 reports it below
+            if img is None:
+                img = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
             if img is None:
                 raise RecordingError(f"{file}: unreadable or corrupt image ({self.side} frame {k})")
         else:
@@ -157,8 +166,9 @@ class Recording:
     def iter_gray(self, start: int = 0, stop: int | None = None, *, read_ahead: int = 8, threads: int = 2):
         """Frames ``start .. stop - 1`` as grayscale pairs, decoded ahead in worker threads.
 
-        ``cv2.imread`` releases the GIL, so decoding overlaps with whatever the caller does
-        with the previous frames (PNG decoding is the largest cost of a run).
+        The decoders (:mod:`vision.png`'s zlib and compiled pass, ``cv2.imread``) release the
+        GIL, so decoding overlaps with whatever the caller does with the previous frames (PNG
+        decoding is the largest cost of a run after the tracking).
         """
         from collections import deque
         from concurrent.futures import ThreadPoolExecutor

@@ -58,12 +58,28 @@ def test_opens_a_valid_recording(tmp_path, validate_format):
 def test_opening_is_lazy(tmp_path, monkeypatch):
     root = make_recording(tmp_path / "r", n=30)
     calls = []
-    real = cv2.imread
-    monkeypatch.setattr(cv2, "imread", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
+    import vision.recording as vr
+
+    real, real_png = cv2.imread, vr.read_gray8
+    monkeypatch.setattr(cv2, "imread", lambda *a, **k: calls.append(str(a[0])) or real(*a, **k))
+    monkeypatch.setattr(vr, "read_gray8", lambda p: calls.append(str(p)) or real_png(p))
     rec = Recording(root)
-    assert len(calls) == 2  # frame 0 of each camera, to check the sizes
+    assert len(calls) == 2  # frame 0 of each camera, to check the sizes (grayscale PNG: the fast path alone)
     rec.frame(17)
     assert len(calls) == 4 and calls[-1].endswith("000017.png")
+
+
+def test_frames_decode_as_opencv_decodes_them(tmp_path):
+    """Grayscale PNG frames (the fast path) and BGR ones (OpenCV) read as cv2.imread reads them."""
+    root = make_recording(tmp_path / "r", n=3)
+    rng = np.random.default_rng(5)
+    bgr = rng.integers(0, 255, (48, 64, 3), np.uint8)
+    cv2.imwrite(str(root / "right/000001.png"), bgr)
+    rec = Recording(root)
+    for k in range(3):
+        for side, img in zip(("left", "right"), rec.frame(k)):
+            np.testing.assert_array_equal(img, cv2.imread(str(root / f"{side}/{k:06d}.png"), cv2.IMREAD_UNCHANGED))
+    assert rec.frame(1)[1].shape == (48, 64, 3)
 
 
 def test_timestamps_csv(tmp_path):
