@@ -43,3 +43,27 @@ def test_the_blurred_crop_reads_what_the_whole_blurred_image_reads():
     # one ring alone, its crop at the image's corner
     one = surround_arc(img, uv[inside][:1], radius[inside][:1], contrast[inside][:1])
     np.testing.assert_array_equal(one, want[inside][:1])
+
+
+def test_the_compiled_passes_equal_the_numpy_path():
+    """surround_arc's compiled passes give the numpy path's fractions exactly: rings anywhere
+    (off the image, NaN centres, zero radius), scalar and per-ring radius and contrast."""
+    from vision import surround
+
+    if surround._ring_coords is None:
+        pytest.skip("numba is not installed: only the numpy path exists")
+    rng = np.random.default_rng(11)
+    for trial in range(20):
+        H, W = rng.integers(30, 200, 2)
+        img = np.clip(rng.normal(120, 50, (H, W)), 0, 255).astype(np.uint8)
+        K = int(rng.integers(1, 40))
+        uv = np.column_stack([rng.uniform(-5, W + 5, K), rng.uniform(-5, H + 5, K)])
+        uv[rng.random(K) < 0.1] = np.nan
+        radius = rng.uniform(0, 15, K) if trial % 2 else 6.5
+        contrast = rng.uniform(5, 80, K) if trial % 3 else 40.0
+        level = float(rng.uniform(0.1, 1.0))
+        got = surround_arc(img, uv, radius, contrast, level=level)
+        r = np.broadcast_to(np.asarray(radius, float), (K,))
+        c = np.broadcast_to(np.asarray(contrast, float), (K,))
+        want = surround._surround_arc_numpy(img, uv, r, c, level)
+        np.testing.assert_array_equal(got, want)
