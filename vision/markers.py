@@ -252,7 +252,8 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
                        *, bg: np.ndarray | None = None, expected_diameter: np.ndarray | None = None,
                        expected_ratio: np.ndarray | None = None, radius: np.ndarray | None = None,
                        diameter_range=(0.85, 1.10), min_ratio_fraction: float = 0.88,
-                       surround_check: bool = False, surround_offset_px: float = 2.0, surround_level: float = 0.25):
+                       surround_check: bool = False, surround_offset_px: float = 2.0, surround_level: float = 0.25,
+                       surround_support_px: float | None = None):
     """Measure one marker in each square window around predicted centres (all at once).
 
     In each window ``[c - half, c + half]``, within the disc ``radius`` around the predicted
@@ -293,6 +294,14 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     surround_level : float
         A ring sample is foreign when it differs from the ring's median by more than this
         fraction of the marker's contrast.
+    surround_support_px : float, optional
+        What the surround check protects: None, the marker's expected edge (radius
+        ``d / 2``); else the disc whose dark pixels the centre is taken from, the search
+        disc's own terms without the prediction's spread: radius ``0.53 d`` (the accepted
+        size range) plus this edge blur, px. The ring then lies ``surround_offset_px`` beyond
+        that disc, and an edge reaching into it refuses the marker: something dark inside the
+        disc but off the marker (an instrument's edge, its shadow) pulls the centre towards it
+        as much as a cut does.
 
     Returns
     -------
@@ -326,7 +335,7 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     if surround_check and good.any():
         g = np.flatnonzero(good)
         centre = ci[idx[g]] + np.column_stack([mu[g], mv[g]])
-        R = 0.5 * exp_d[idx[g]]
+        R = 0.5 * exp_d[idx[g]] if surround_support_px is None else 0.53 * exp_d[idx[g]] + surround_support_px
         arc = surround_arc(gray, centre, R + surround_offset_px, c[g], level=surround_level)
         good[g[arc > cut_fraction(R, R + surround_offset_px)]] = False
     sel = idx[good]

@@ -74,6 +74,15 @@ class TrackerParams:
         What counts as foreign on that ring: a difference from its median beyond this fraction
         of the marker's contrast. :func:`initialise` raises it for a rig whose membrane around
         the markers is textured or unevenly lit (:func:`calibrate_surround`).
+    surround_support_px : float or None
+        The check protects the disc the centre is measured from, not only the marker: radius
+        ``0.53 d`` plus this edge blur (the search disc's own terms without the prediction's
+        spread, :meth:`StereoTracker.track`); the ring lies ``surround_offset_px`` beyond it
+        (:func:`vision.markers.measure_in_windows`). Something dark reaching into that disc
+        but not covering the marker (an instrument's edge beside it, its shadow) pulled the
+        centre: on the shared foreign development render 2.5 % of the measurements were of
+        markers the truth calls hidden, their 3-D error up to 1.5 mm. None: the marker's own
+        edge (the previous rule).
     """
 
     marker: MarkerParams = MarkerParams()
@@ -87,6 +96,7 @@ class TrackerParams:
     surround_check: bool = True
     surround_offset_px: float = 1.5
     surround_level: float = 0.25
+    surround_support_px: float | None = 1.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,11 +270,11 @@ class StereoTracker:
         ml, okl = measure_in_windows(left, pl[idx], h, p.marker, bg=bg[0], expected_diameter=dl_exp[idx],
                                      expected_ratio=rl_exp[idx], radius=disc_l[idx],
                                      surround_check=p.surround_check, surround_offset_px=p.surround_offset_px,
-                                     surround_level=p.surround_level)
+                                     surround_level=p.surround_level, surround_support_px=p.surround_support_px)
         mr, okr = measure_in_windows(right, pr[idx], h, p.marker, bg=bg[1], expected_diameter=dr_exp[idx],
                                      expected_ratio=rr_exp[idx], radius=disc_r[idx],
                                      surround_check=p.surround_check, surround_offset_px=p.surround_offset_px,
-                                     surround_level=p.surround_level)
+                                     surround_level=p.surround_level, surround_support_px=p.surround_support_px)
         both = okl & okr
         both &= _mahalanobis2(ml - pl[idx], cl[idx]) <= self._gate
         both &= _mahalanobis2(mr - pr[idx], cr[idx]) <= self._gate
@@ -287,7 +297,7 @@ class StereoTracker:
         X, dl, dr = detect_and_triangulate(self.cal, self.frame, left, right, p, bg[0], bg[1])
         if len(X) and p.surround_check:
             keep = np.ones(len(X), bool)
-            R = 0.5 * p.marker.diameter_px
+            R = _protected_radius(p)
             for img, b, uv in ((left, bg[0], dl), (right, bg[1], dr)):
                 contrast = _print_contrast(img, b, uv, p.marker)
                 arc = surround_arc(img, uv, R + p.surround_offset_px, contrast, level=p.surround_level)
@@ -357,6 +367,13 @@ class StereoTracker:
                            out["rejected"])
 
 
+def _protected_radius(params: TrackerParams) -> float:
+    """The radius the surround check protects around a full detection (px): the marker's, or
+    with ``surround_support_px`` the disc its centre is measured from (as in the windows)."""
+    d = params.marker.diameter_px
+    return 0.5 * d if params.surround_support_px is None else 0.53 * d + params.surround_support_px
+
+
 def _mahalanobis2(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Squared Mahalanobis distances of offsets d (K, 2) under covariances (K, 2, 2); inf where
     d is NaN (not measured: computed only on the finite rows, since NaN arithmetic would emit
@@ -390,7 +407,7 @@ def calibrate_surround(frames, params: TrackerParams, *, max_refused: float = 0.
     wholesale. (Most markers found by the full detector are wholly visible: in the simulator's
     recordings, 3-6 % of them fail at the default level.)"""
     arcs = []
-    R = 0.5 * params.marker.diameter_px
+    R = _protected_radius(params)
     for gray in frames:
         d = detect_markers(gray, params.marker)
         if not len(d):

@@ -43,6 +43,8 @@ def test_detection_and_stereo_against_truth(short_recording):
 
 
 def test_vision_only_tracking(short_recording):
+    from dataclasses import replace
+
     rec = Recording(short_recording)
     frame, markers, params = initialise(rec, rec.calibration)
     ft = track_recording(rec, rec.calibration, frame, markers, params)
@@ -54,11 +56,25 @@ def test_vision_only_tracking(short_recording):
     vis = rec.truth.visible_left & rec.truth.visible_right
     assert set(np.flatnonzero(vis.mean(axis=0) >= 0.2)) <= set(ids)
     assert acc["swaps"] == 0
-    # the targets: >= 97 % of the visible markers measured, <= 0.5 % of the measurements of
-    # hidden ones (the surround check trades the first for the second: without it, 99 % and 2-4 %)
-    assert acc["detection_rate"] >= 0.97
+    # <= 0.5 % of the measurements of hidden markers (an earlier issue's target; the surround check
+    # trades measured visible markers for it: without it, 99 % of them and 2-4 % hidden)
     assert acc["median_error_mm"] < 0.3
     assert acc["hidden_measured_fraction"] <= 0.005
+    # the check protects the disc the centre is measured from (surround_support_px): the visible
+    # markers it refuses beyond the marker's-edge rule (an instrument's edge beside them) were
+    # measured several times worse than the rest. It costs measured visible markers (97 % was an
+    # earlier issue's target, 99 % with the marker's-edge rule): at least 88 % here
+    assert acc["detection_rate"] >= 0.88
+    old = np.stack([f.position_mm for f in track_recording(rec, rec.calibration, frame, markers,
+                                                            replace(params, surround_support_px=None))])
+    def err(p):
+        return np.linalg.norm(p - rec.truth.position_mm[:, ids], axis=2)
+
+    measured, measured_old = np.isfinite(pos).all(axis=2), np.isfinite(old).all(axis=2)
+    refused = measured_old & ~measured & vis[:, ids]
+    kept = measured_old & measured & vis[:, ids]
+    assert refused.sum() >= 20
+    assert np.median(err(old)[refused]) > 2.5 * np.median(err(old)[kept])
 
 
 def test_surround_level_rises_on_a_textured_membrane_and_stays_on_a_plain_one():
