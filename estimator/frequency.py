@@ -21,7 +21,8 @@ import numpy as np
 
 from formats.units import hz_to_rad_s
 
-__all__ = ["dominant_omega", "find_fundamentals", "Fundamentals", "CARDIAC_BAND_HZ", "RESPIRATORY_BAND_HZ"]
+__all__ = ["dominant_omega", "find_fundamentals", "harmonic_fit_frequency", "Fundamentals", "CARDIAC_BAND_HZ",
+           "RESPIRATORY_BAND_HZ"]
 
 #: Where a heartbeat's fundamental can lie (36 to 210 beats per minute), Hz.
 CARDIAC_BAND_HZ = (0.6, 3.5)
@@ -207,4 +208,66 @@ def find_fundamentals(t: np.ndarray, measured: np.ndarray, *, cardiac_band_hz=CA
     fc = search(cardiac_band_hz, n_harmonics, cardiac_power, cardiac_at_edge)
     if fc is None:
         raise ValueError(f"the cardiac band {cardiac_band_hz} Hz lies above the sampling's Nyquist frequency")
+    lo, hi = cardiac_band_hz
+    if lo < fc < hi:                                       # (a peak clipped to the band's edge stays there)
+        fc = float(np.clip(harmonic_fit_frequency(t, measured, fc, n_harmonics, fr, width_hz=0.25 * res), lo, hi))
     return Fundamentals(fc, fr, share(fc, n_harmonics, power), share_r)
+
+
+def harmonic_fit_frequency(t: np.ndarray, measured: np.ndarray, f0: float, n_harmonics: int,
+                           respiratory_hz: float | None = None, *, width_hz: float) -> float:
+    """The fundamental within ``f0 +- width_hz`` whose harmonic series fits the measurements
+    best: least squares of every marker's samples (NaN left out, no gap filled) on a mean and
+    ``n_harmonics`` harmonics (with the respiratory fundamental, its first three as well),
+    the residual summed over the markers, each in units of its own variance; minimised over a
+    grid of steps a quarter of the narrowest harmonic's lobe (``1 / (4 n_harmonics T)``),
+    then by scipy's bounded scalar search around the best point. The harmonic least-squares
+    (maximum-likelihood in white noise) estimator of a periodic signal's fundamental: the
+    spectrum's peaks, taken from gap-filled data under a window whose lobe is ``2 / T`` wide,
+    move with the pattern of the gaps (on the simulator's paper recording, 0.6411 Hz for
+    0.653 after 6 s)."""
+    from scipy.optimize import minimize_scalar
+
+    t = np.asarray(t, dtype=np.float64)
+    x = np.asarray(measured, dtype=np.float64).reshape(t.size, -1)
+    span = float(t[-1] - t[0])
+    ok = np.isfinite(x)
+    n_basis = 1 + 2 * n_harmonics + (6 if respiratory_hz is not None else 0)
+    keep = ok.sum(axis=0) >= max(8, 0.3 * t.size, 2 * n_basis)
+    v = np.where(ok, x, 0.0)[:, keep]
+    ok = ok[:, keep].astype(np.float64)
+    n = ok.sum(axis=0)
+    mean = v.sum(axis=0) / np.maximum(n, 1)
+    sd = np.sqrt(np.maximum((ok * (v - mean) ** 2).sum(axis=0) / np.maximum(n, 1), 0.0))
+    good = sd > 0
+    if not good.any() or span <= 0 or width_hz <= 0:
+        return float(f0)
+    v, ok = (ok * (v - mean) / np.where(good, sd, 1.0))[:, good], ok[:, good]   # each marker in units of its sd
+    vv = (v * v).sum(axis=0)
+    tc = t - t[0] - 0.5 * span
+
+    def cost(f):
+        w = 2 * np.pi * f * tc
+        parts = [np.ones_like(tc)]
+        for h in range(1, n_harmonics + 1):
+            parts += [np.cos(h * w), np.sin(h * w)]
+        if respiratory_hz is not None:
+            wr = 2 * np.pi * respiratory_hz * tc
+            for h in range(1, 4):
+                parts += [np.cos(h * wr), np.sin(h * wr)]
+        A = np.stack(parts, axis=1)                                  # (F, p)
+        G = np.tensordot(ok[:, :, None] * A[:, None, :], A, axes=([0], [0]))   # each marker's normal equations
+        b = v.T @ A                                                  # (markers, p)
+        coef = np.linalg.solve(G + 1e-12 * np.eye(A.shape[1]), b[:, :, None])[:, :, 0]
+        return float((vv - (b * coef).sum(axis=1)).sum())
+
+    step = 1.0 / (4 * n_harmonics * span)
+    grid = f0 + np.arange(-np.ceil(width_hz / step), np.ceil(width_hz / step) + 1) * step
+    grid = grid[grid > 0]
+    costs = [cost(f) for f in grid]
+    i = int(np.argmin(costs))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    if hi <= lo:
+        return float(grid[i])
+    best = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
+    return float(best.x) if best.success and best.fun <= costs[i] else float(grid[i])

@@ -73,3 +73,49 @@ def test_a_peak_beyond_the_bands_edge_is_clipped_or_refused():
 # ------------------------------------------------------------------ tracking
 
 
+
+
+def _heartbeat_with_gaps(f, seconds=6.0, n=30, seed=0, noise=0.05):
+    """Markers moving with one periodic waveform each (8 harmonics of ``f``), 5 gaps of 0.3-1.1 s
+    per marker and white noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, seconds, 1 / 72)
+    x = np.empty((t.size, n))
+    for m in range(n):
+        ph, a = rng.uniform(0, 2 * np.pi, 8), rng.uniform(0.2, 1, 8) / np.arange(1, 9)
+        x[:, m] = sum(a[h] * np.cos(2 * np.pi * (h + 1) * f * t + ph[h]) for h in range(8)) + rng.normal(0, noise, t.size)
+        for _ in range(5):
+            s = rng.integers(0, t.size - 80)
+            x[s : s + rng.integers(20, 80), m] = np.nan
+    return t, x
+
+
+def test_the_fundamental_is_the_harmonic_least_squares_one():
+    """6 s of gappy heartbeats (data simulated at known fundamentals): the fundamental found is
+    within 0.05 % of the truth (the harmonic least-squares fit; the gap-filled spectrum's peaks
+    alone were up to 1.8 % off on the simulator's recordings), and it is the minimum of the
+    fit's residual, which scipy's least squares on each marker gives at the same points."""
+    from estimator.frequency import harmonic_fit_frequency
+
+    for f, seed in ((0.653, 0), (1.1, 1), (1.6, 2)):
+        t, x = _heartbeat_with_gaps(f, seed=seed)
+        found = find_fundamentals(t, x).cardiac_hz
+        assert abs(found - f) < 5e-4 * f, (f, found)
+
+    def residual(f0, t, x, n_h=6):
+        from scipy.linalg import lstsq
+
+        tc = t - t[0] - 0.5 * (t[-1] - t[0])
+        A = np.column_stack([np.ones_like(t)] + [g(2 * np.pi * h * f0 * tc) for h in range(1, n_h + 1)
+                                                 for g in (np.cos, np.sin)])
+        r = 0.0
+        for m in range(x.shape[1]):
+            ok = np.isfinite(x[:, m])
+            v = (x[ok, m] - x[ok, m].mean()) / x[ok, m].std()
+            r += float(np.sum((A[ok] @ lstsq(A[ok], v)[0] - v) ** 2))
+        return r
+
+    t, x = _heartbeat_with_gaps(0.9, seed=4, noise=0.2)
+    best = harmonic_fit_frequency(t, x, 0.91, 6, width_hz=0.04)
+    assert abs(best - 0.9) < 1e-3
+    assert residual(best, t, x) <= min(residual(best + d, t, x) for d in (-2e-4, 2e-4))
