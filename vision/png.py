@@ -26,6 +26,8 @@ import numpy as np
 __all__ = ["decode_gray8", "read_gray8"]
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: Larger images are left to OpenCV (whose own limit, ``OPENCV_IO_MAX_IMAGE_PIXELS``, is 2^30).
+MAX_PIXELS = 1 << 30
 
 
 def read_gray8(path) -> np.ndarray | None:
@@ -67,11 +69,15 @@ def decode_gray8(data: bytes) -> np.ndarray | None:
         elif kind == b"tRNS" or kind[0] & 0x20 == 0:      # transparency, or a critical chunk unknown here
             return None
     h, w = size
+    if h * w > MAX_PIXELS:
+        return None                                       # OpenCV's own limit decides
+    want = h * (w + 1)
     try:
-        raw = zlib.decompress(b"".join(idat))
+        inflater = zlib.decompressobj()
+        raw = inflater.decompress(b"".join(idat), want + 1)   # never more than the image holds (+1: too much data)
     except zlib.error:
         return None
-    if len(raw) != h * (w + 1):
+    if len(raw) != want or not inflater.eof:
         return None
     out = np.empty((h, w), np.uint8)
     if _unfilter(np.frombuffer(raw, np.uint8).reshape(h, w + 1), out) != 0:

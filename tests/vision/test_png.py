@@ -97,3 +97,19 @@ def test_what_the_fast_path_does_not_decode_is_left_to_opencv():
     # an ancillary chunk is skipped, as libpng skips it
     with_text = _encode(img, (2,), extra=[(b"tEXt", b"Comment\x00hello")])
     np.testing.assert_array_equal(decode_gray8(with_text), _cv2(with_text))
+
+
+def test_a_hostile_file_costs_no_more_memory_than_its_image():
+    """Image data that inflates far beyond what the header declares (a zip bomb) is not inflated
+    past it, and a header beyond OpenCV's pixel limit is left to OpenCV: both None."""
+    import tracemalloc
+
+    img = np.zeros((10, 10), np.uint8)
+    bomb = _encode(img, (0,), raw=bytes(50_000_000))            # 50 MB of zeros, about 50 kB deflated
+    tracemalloc.start()
+    assert decode_gray8(bomb) is None
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 5_000_000
+    huge = _chunk(b"IHDR", struct.pack(">IIBBBBB", 1 << 16, 1 << 15, 8, 0, 0, 0, 0))
+    assert decode_gray8(b"\x89PNG\r\n\x1a\n" + huge + _chunk(b"IDAT", zlib.compress(b"\x00")) + _chunk(b"IEND", b"")) is None
