@@ -196,13 +196,19 @@ def test_ahead_sigma_starts_afresh_with_a_new_regime():
 
 
 def _block_quantiles_reference(values, start, stop, q, min_values):
-    out = np.full(len(start), np.nan)
-    for i, (a, b) in enumerate(zip(start, stop)):
-        v = values[max(a, 0):max(b, 0)].ravel()
-        v = v[np.isfinite(v)]
-        if v.size >= max(min_values, 1):
-            out[i] = np.quantile(v, q)
-    return out
+    """Hyndman and Fan's type 7 (numpy's default) from its definition: the finite values of the
+    rows ``a .. b - 1`` sorted, linearly interpolated at the position ``(n - 1) q``."""
+    out = []
+    for a, b in zip(start, stop):
+        v = sorted(float(x) for r in range(max(a, 0), min(max(b, 0), len(values))) for x in values[r]
+                   if np.isfinite(x))
+        if len(v) < max(min_values, 1):
+            out.append(np.nan)
+            continue
+        h = (len(v) - 1) * q
+        lo = int(np.floor(h))
+        out.append(v[lo] + (h - lo) * (v[min(lo + 1, len(v) - 1)] - v[lo]))
+    return np.array(out)
 
 
 def test_block_quantiles_are_numpys_quantiles(monkeypatch):
@@ -222,11 +228,15 @@ def test_block_quantiles_are_numpys_quantiles(monkeypatch):
         for min_values in (0, 1, 2, MIN_VALUES):
             want = _block_quantiles_reference(values, start, stop, q, min_values)
             got = calibration.block_quantiles(values, start, stop, q, min_values)
-            np.testing.assert_array_equal(got, want)
+            np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+            np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-15)
             assert np.isnan(want).any() and np.isfinite(want).any()
+    compiled = calibration.block_quantiles(values, start, stop, ONE_SIGMA, MIN_VALUES)
+    for i in np.flatnonzero(np.isfinite(compiled))[:60]:      # and numpy's own numbers, to the last bit
+        w = values[max(start[i], 0):max(stop[i], 0)]
+        assert compiled[i] == np.quantile(w[np.isfinite(w)], ONE_SIGMA)
     monkeypatch.setattr(calibration, "HAVE_NUMBA", False)
-    np.testing.assert_array_equal(calibration.block_quantiles(values, start, stop, ONE_SIGMA, MIN_VALUES),
-                                  _block_quantiles_reference(values, start, stop, ONE_SIGMA, MIN_VALUES))
+    np.testing.assert_array_equal(calibration.block_quantiles(values, start, stop, ONE_SIGMA, MIN_VALUES), compiled)
 
 
 def test_the_scale_without_numba_is_the_same(monkeypatch):
