@@ -29,7 +29,6 @@ from scipy.optimize import linear_sum_assignment
 from scipy.special import chdtri
 
 from formats import MembraneFrame
-
 from formats.calibration import StereoCalibration
 from .markers import MarkerParams, background, detect_markers, measure_in_windows, print_style
 from .surround import cut_fraction, surround_arc
@@ -63,26 +62,18 @@ class TrackerParams:
     surround_check : bool
         Refuse a marker that something may cut, in either image: more of the ring
         ``surround_offset_px`` beyond its expected edge is foreign (:func:`vision.surround.surround_arc`)
-        than a straight edge through the marker's edge would cover. False: no such check (the
-        previous wave).
+        than a straight edge through the marker's edge would cover. False: no such check.
     surround_offset_px : float
-        Where that ring lies beyond the expected edge, px (1.5: on the paper-like recordings
-        it measured no hidden marker and missed 1.9 % of the visible ones in vision-only
-        tracking, against 2.6 % hidden measured and 0.7 % missed without the check; 2.0:
-        0.22 % and 1.4 %).
+        Where that ring lies beyond the disc it protects, px (1.5 against 2.0: an earlier wave).
     surround_level : float
         What counts as foreign on that ring: a difference from its median beyond this fraction
         of the marker's contrast. :func:`initialise` raises it for a rig whose membrane around
         the markers is textured or unevenly lit (:func:`calibrate_surround`).
     surround_support_px : float or None
-        The check protects the disc the centre is measured from, not only the marker: radius
-        ``0.53 d`` plus this edge blur (the search disc's own terms without the prediction's
-        spread, :meth:`StereoTracker.track`); the ring lies ``surround_offset_px`` beyond it
-        (:func:`vision.markers.measure_in_windows`). Something dark reaching into that disc
-        but not covering the marker (an instrument's edge beside it, its shadow) pulled the
-        centre: on the shared foreign development render 2.5 % of the measurements were of
-        markers the truth calls hidden, their 3-D error up to 1.5 mm. None: the marker's own
-        edge (the previous rule).
+        The check protects the disc the centre is measured from: radius ``0.53 d`` plus this
+        edge blur (the search disc without the prediction's spread); something dark reaching
+        into it pulls the centre (:func:`vision.markers.measure_in_windows`). None: the
+        marker's own edge (the previous rule).
     """
 
     marker: MarkerParams = MarkerParams()
@@ -97,6 +88,11 @@ class TrackerParams:
     surround_offset_px: float = 1.5
     surround_level: float = 0.25
     surround_support_px: float | None = 1.5
+
+    def protected_radius_px(self) -> float:
+        """The radius the surround check protects around a full detection, px (as in the windows)."""
+        d, s = self.marker.diameter_px, self.surround_support_px
+        return 0.5 * d if s is None else 0.53 * d + s
 
 
 @dataclass(frozen=True, eq=False)
@@ -297,7 +293,7 @@ class StereoTracker:
         X, dl, dr = detect_and_triangulate(self.cal, self.frame, left, right, p, bg[0], bg[1])
         if len(X) and p.surround_check:
             keep = np.ones(len(X), bool)
-            R = _protected_radius(p)
+            R = p.protected_radius_px()
             for img, b, uv in ((left, bg[0], dl), (right, bg[1], dr)):
                 contrast = _print_contrast(img, b, uv, p.marker)
                 arc = surround_arc(img, uv, R + p.surround_offset_px, contrast, level=p.surround_level)
@@ -367,13 +363,6 @@ class StereoTracker:
                            out["rejected"])
 
 
-def _protected_radius(params: TrackerParams) -> float:
-    """The radius the surround check protects around a full detection (px): the marker's, or
-    with ``surround_support_px`` the disc its centre is measured from (as in the windows)."""
-    d = params.marker.diameter_px
-    return 0.5 * d if params.surround_support_px is None else 0.53 * d + params.surround_support_px
-
-
 def _mahalanobis2(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Squared Mahalanobis distances of offsets d (K, 2) under covariances (K, 2, 2); inf where
     d is NaN (not measured: computed only on the finite rows, since NaN arithmetic would emit
@@ -407,7 +396,7 @@ def calibrate_surround(frames, params: TrackerParams, *, max_refused: float = 0.
     wholesale. (Most markers found by the full detector are wholly visible: in the simulator's
     recordings, 3-6 % of them fail at the default level.)"""
     arcs = []
-    R = _protected_radius(params)
+    R = params.protected_radius_px()
     for gray in frames:
         d = detect_markers(gray, params.marker)
         if not len(d):
