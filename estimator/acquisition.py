@@ -127,7 +127,7 @@ class FrequencyMixin:
         # up to twice the acquisition's span (then the edge is taken: a heart that slow)
         edge = "raise" if need_c and span < 2 * c.acquire_s else "clip"
         try:
-            found = find_fundamentals(ts, us, cardiac_at_edge=edge)
+            found = find_fundamentals(ts, us, cardiac_at_edge=edge, refine_cardiac=need_c)
         except ValueError:
             return                                      # too little data yet, or no peak in the band: later
         self.acquisitions.append((t, found))

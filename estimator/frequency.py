@@ -127,7 +127,8 @@ def _refine(f: np.ndarray, power: np.ndarray, f0: float, n_harmonics: int, tol: 
 
 def find_fundamentals(t: np.ndarray, measured: np.ndarray, *, cardiac_band_hz=CARDIAC_BAND_HZ,
                       respiratory_band_hz=RESPIRATORY_BAND_HZ, n_harmonics: int = 6,
-                      min_respiratory_share: float = 0.05, cardiac_at_edge: str = "clip") -> Fundamentals:
+                      min_respiratory_share: float = 0.05, cardiac_at_edge: str = "clip",
+                      refine_cardiac: bool = True) -> Fundamentals:
     """The cardiac fundamental and, when present, the respiratory one, of measurements.
 
     Parameters
@@ -144,6 +145,9 @@ def find_fundamentals(t: np.ndarray, measured: np.ndarray, *, cardiac_band_hz=CA
         Where the cardiac fundamental's refined peak lies outside the cardiac band (the
         spectrum only rises towards the band's edge: no peak inside it yet), ``'clip'`` reports
         the edge and ``'raise'`` raises a ValueError (the acquisition then looks again later).
+    refine_cardiac : bool
+        Refine the cardiac fundamental by :func:`harmonic_fit_frequency` (about 0.1 s for 30
+        markers over 6 s); False for a caller that wants only the respiratory one.
 
     The respiratory series is looked for first; its first three harmonics are then removed
     from the spectrum before the cardiac fundamental is searched (breathing's harmonics fall
@@ -209,7 +213,7 @@ def find_fundamentals(t: np.ndarray, measured: np.ndarray, *, cardiac_band_hz=CA
     if fc is None:
         raise ValueError(f"the cardiac band {cardiac_band_hz} Hz lies above the sampling's Nyquist frequency")
     lo, hi = cardiac_band_hz
-    if lo < fc < hi:                                       # (a peak clipped to the band's edge stays there)
+    if refine_cardiac and lo < fc < hi:                    # (a peak clipped to the band's edge stays there)
         fc = float(np.clip(harmonic_fit_frequency(t, measured, fc, n_harmonics, fr, width_hz=0.25 * res), lo, hi))
     return Fundamentals(fc, fr, share(fc, n_harmonics, power), share_r)
 

@@ -119,3 +119,18 @@ def test_the_fundamental_is_the_harmonic_least_squares_one():
     best = harmonic_fit_frequency(t, x, 0.91, 6, width_hz=0.04)
     assert abs(best - 0.9) < 1e-3
     assert residual(best, t, x) <= min(residual(best + d, t, x) for d in (-2e-4, 2e-4))
+
+
+def test_the_harmonic_fit_is_skipped_when_only_breathing_is_wanted(monkeypatch):
+    """refine_cardiac=False (an acquisition that has its heart rate and looks for breathing) does
+    not pay for the cardiac harmonic fit: the spectral estimate, and the fit not called."""
+    import estimator.frequency as fq
+
+    t, x = _heartbeat_with_gaps(0.653, seed=0)
+    calls = []
+    real = fq.harmonic_fit_frequency
+    monkeypatch.setattr(fq, "harmonic_fit_frequency", lambda *a, **k: calls.append(1) or real(*a, **k))
+    spectral = fq.find_fundamentals(t, x, refine_cardiac=False).cardiac_hz
+    assert not calls
+    refined = fq.find_fundamentals(t, x).cardiac_hz
+    assert len(calls) == 1 and abs(refined - 0.653) < abs(spectral - 0.653)
