@@ -112,6 +112,12 @@ def background(gray: np.ndarray, diameter_px: float) -> np.ndarray:
     return cv2.morphologyEx(gray, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))).astype(np.float32)
 
 
+def surround_radius(diameter_px, support_px: float | None):
+    """The radius the surround check protects (px): the marker's edge (``support_px`` None), or
+    the disc its centre is measured from, ``0.53 d + support_px`` (see :func:`measure_in_windows`)."""
+    return 0.5 * diameter_px if support_px is None else 0.53 * diameter_px + support_px
+
+
 def _refine(gray_f: np.ndarray, bg: np.ndarray, uv: np.ndarray, axes: np.ndarray, angle: np.ndarray):
     """Dark-weighted centroids inside each grown ellipse, all at once; returns (uv, contrast, ok)."""
     H, W = gray_f.shape
@@ -335,7 +341,7 @@ def measure_in_windows(gray: np.ndarray, centers: np.ndarray, half: int, params:
     if surround_check and good.any():
         g = np.flatnonzero(good)
         centre = ci[idx[g]] + np.column_stack([mu[g], mv[g]])
-        R = 0.5 * exp_d[idx[g]] if surround_support_px is None else 0.53 * exp_d[idx[g]] + surround_support_px
+        R = surround_radius(exp_d[idx[g]], surround_support_px)
         arc = surround_arc(gray, centre, R + surround_offset_px, c[g], level=surround_level)
         good[g[arc > cut_fraction(R, R + surround_offset_px)]] = False
     sel = idx[good]

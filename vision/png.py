@@ -41,6 +41,7 @@ def decode_gray8(data: bytes) -> np.ndarray | None:
     """:func:`read_gray8` of a PNG file's bytes."""
     if data[:8] != _SIGNATURE:
         return None
+    view = memoryview(data)                               # the chunks' bodies without copies
     pos, end = 8, len(data)
     idat = []
     size = None
@@ -50,7 +51,7 @@ def decode_gray8(data: bytes) -> np.ndarray | None:
         n, kind = struct.unpack_from(">I4s", data, pos)
         if pos + 12 + n > end:
             return None
-        body = data[pos + 8 : pos + 8 + n]
+        body = view[pos + 8 : pos + 8 + n]
         (crc,) = struct.unpack_from(">I", data, pos + 8 + n)
         if zlib.crc32(body, zlib.crc32(kind)) != crc:
             return None

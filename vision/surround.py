@@ -93,6 +93,7 @@ def _ring_coords_py(uv, r, cos, sin, W, H, margin):  # pragma: no cover - compil
     K, S = uv.shape[0], cos.shape[0]
     mu, mv = np.empty((K, S), np.float32), np.empty((K, S), np.float32)
     inside = np.zeros(K, np.bool_)
+    n = 0
     lo_u = lo_v = np.float32(np.inf)
     hi_u = hi_v = np.float32(-np.inf)
     for k in range(K):
@@ -108,11 +109,9 @@ def _ring_coords_py(uv, r, cos, sin, W, H, margin):  # pragma: no cover - compil
         inside[k] = (math.isfinite(u) and math.isfinite(v) and math.isfinite(rk) and umin >= 1 and vmin >= 1
                      and umax <= W - 2 and vmax <= H - 2)
         if inside[k]:
+            n += 1
             lo_u, hi_u = min(lo_u, umin), max(hi_u, umax)
             lo_v, hi_v = min(lo_v, vmin), max(hi_v, vmax)
-    n = 0
-    for k in range(K):
-        n += inside[k]
     box = np.zeros(4, np.int64)
     if n == 0:
         return mu[:0], mv[:0], inside, box

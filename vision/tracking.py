@@ -30,7 +30,7 @@ from scipy.special import chdtri
 
 from formats import MembraneFrame
 from formats.calibration import StereoCalibration
-from .markers import MarkerParams, background, detect_markers, measure_in_windows, print_style
+from .markers import MarkerParams, background, detect_markers, measure_in_windows, print_style, surround_radius
 from .surround import cut_fraction, surround_arc
 from .stereo import match_stereo, sampson_distance, triangulate, undistort
 
@@ -91,8 +91,7 @@ class TrackerParams:
 
     def protected_radius_px(self) -> float:
         """The radius the surround check protects around a full detection, px (as in the windows)."""
-        d, s = self.marker.diameter_px, self.surround_support_px
-        return 0.5 * d if s is None else 0.53 * d + s
+        return surround_radius(self.marker.diameter_px, self.surround_support_px)
 
 
 @dataclass(frozen=True, eq=False)

@@ -50,8 +50,7 @@ def test_the_compiled_passes_equal_the_numpy_path():
     (off the image, NaN centres, zero radius), scalar and per-ring radius and contrast."""
     from vision import surround
 
-    if surround._ring_coords is None:
-        pytest.skip("numba is not installed: only the numpy path exists")
+    assert surround._ring_coords is not None       # numba is a dependency: the compiled passes exist
     rng = np.random.default_rng(11)
     for trial in range(20):
         H, W = rng.integers(30, 200, 2)
