@@ -18,9 +18,11 @@ IEEE TAC 23(3), 1978).
 
 from __future__ import annotations
 
-from collections import OrderedDict
-
+import hashlib
+import os
+import threading
 import warnings
+from collections import OrderedDict
 
 import numpy as np
 from scipy.linalg import expm
@@ -29,7 +31,80 @@ from .config import MembraneConfig
 from .excitation import frequency_generators, oscillator_bank
 from .model import CollocationSystem, ModalBasis, collocation_system
 
-__all__ = ["MembraneDynamics", "van_loan"]
+__all__ = ["MembraneDynamics", "SHARED_CACHE_BYTES", "clear_shared_cache", "shared_entry", "van_loan"]
+
+#: The bytes of discretisations kept across :class:`MembraneDynamics` objects (see
+#: :class:`_SharedCache`): about 700 of the paper model's ``(Phi, Q)`` pairs.
+SHARED_CACHE_BYTES = 64 * 2**20
+
+
+class _SharedCache:
+    """Discretisations shared by every :class:`MembraneDynamics` of the process, keyed by a digest
+    of everything they are computed from (the generator, the oscillators' generators, the
+    config's fundamentals, the noise intensity) and the exact step and fundamentals: a model
+    built again with the same parameters (a fit's evaluations that change only a noise level, a
+    sweep's runs, the held-out folds' repeats) finds its transitions computed, equal to the bit.
+    Least recently used entries go first beyond :data:`SHARED_CACHE_BYTES`; thread-safe."""
+
+    def __init__(self):
+        self._d: OrderedDict = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            hit = self._d.get(key)
+            if hit is not None:
+                self._d.move_to_end(key)
+            return hit
+
+    def put(self, key, value):
+        size = sum(a.nbytes for a in value) if isinstance(value, tuple) else value.nbytes
+        with self._lock:
+            if key in self._d or size > SHARED_CACHE_BYTES:
+                return value
+            self._d[key] = (value, size)
+            self._bytes += size
+            while self._bytes > SHARED_CACHE_BYTES:
+                _, (_, old) = self._d.popitem(last=False)
+                self._bytes -= old
+        return value
+
+    def clear(self):
+        with self._lock:
+            self._d.clear()
+            self._bytes = 0
+
+    def after_fork(self):
+        """In a forked child (the fit's workers): a fresh lock, in case another thread of the
+        parent held this one at the fork."""
+        self._lock = threading.Lock()
+
+
+_SHARED = _SharedCache()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_SHARED.after_fork)
+
+
+def clear_shared_cache() -> None:
+    """Forget every discretisation shared across :class:`MembraneDynamics` objects."""
+    _SHARED.clear()
+
+
+def shared_entry(key, compute):
+    """The process-wide cache's entry ``key`` (:class:`_SharedCache`), ``compute()`` on a miss: a
+    key must hold everything the value is computed from."""
+    hit = _SHARED.get(key)
+    return hit[0] if hit is not None else _SHARED.put(key, compute())
+
+
+def _digest(*arrays) -> bytes:
+    h = hashlib.blake2b(digest_size=20)
+    for a in arrays:
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    return h.digest()
 
 
 def van_loan(A_c: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -207,6 +282,16 @@ class MembraneDynamics:
         self._phi_cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._q_cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._cache_size = cache_size
+        # what every discretisation is computed from, for the process-wide cache (_SharedCache)
+        # (Phi: the generator, the oscillators' generators and the fundamentals; Q: the generator and Qc)
+        self._digest_phi = _digest(A_c, self.G_omega, np.asarray(self.omegas, float))
+        self._digest_noise = _digest(Qc)
+
+    @property
+    def digest(self) -> tuple[bytes, bytes]:
+        """What this model's discretisations are computed from: digests of the generator, the
+        oscillators' generators and the fundamentals (``Phi``), and of the noise intensity."""
+        return self._digest_phi, self._digest_noise
 
     @property
     def n(self) -> int:
@@ -253,12 +338,13 @@ class MembraneDynamics:
             return hit
         dt = key[0] * 1e-12
         if omegas is None or tuple(omegas) == self.omegas:
-            _, Q = van_loan(self.A_c, self.Qc, dt)
+            Q = shared_entry(("q", *self.digest, key[0]), lambda: van_loan(self.A_c, self.Qc, dt)[1])
         else:
             Q = self._q_near(dt, omegas)
         # Phi on its own: inside Van Loan's block matrix a large Qc (sigma_w = 1e9) takes the
         # scaling and squaring with it, and Phi came out with relative errors of 1e-6
-        Phi = self._phi(dt, omegas)
+        exact = None if omegas is None else tuple(float(w) for w in omegas)
+        Phi = shared_entry(("phi", self._digest_phi, key[0], exact), lambda: self._phi(dt, omegas))
         self._check(Phi, Q, dt)
         return self._remember(self._cache, key, (Phi, Q))
 
@@ -268,7 +354,8 @@ class MembraneDynamics:
         key = (self.key(dt), *self.omega_key(near))
         Q = self._q_cache.get(key)
         if Q is None:
-            _, Q = van_loan(self.generator(near), self.Qc, dt)
+            A = self.generator(near)
+            Q = shared_entry(("q", _digest(A) + self._digest_noise, key[0]), lambda: van_loan(A, self.Qc, dt)[1])
             Q = self._remember(self._q_cache, key, Q)
         return Q
 

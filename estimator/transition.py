@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import blocks
+from .dynamics import shared_entry
 
 
 class TransitionMixin:
@@ -47,25 +48,38 @@ class TransitionMixin:
         key = (self.dynamics.key(dt), *self.dynamics.omega_key(omegas))
         hit = self._blocks.get(key)
         if hit is None:
-            Phi, Q = self.dynamics.discretize(dt, omegas)
-            # a closed-form Phi has the blocks by construction (estimator.dynamics.ClosedFormTransition)
-            Bd, C, D = blocks.kernel_blocks(Phi, self._nb, check=self.dynamics.closed_form is None)
-            if self.n_state > self.n_base:             # the frequency and static states after the model's
-                nb, nz, n0 = self._nb, self.n_z, self.n_base
-                F_f, Q_f = self._extra_dynamics_cached(key[0], dt)
-                C2 = np.zeros((nb, C.shape[1] + F_f.shape[0]))
-                C2[:, : C.shape[1]] = C
-                D2 = np.zeros((nz + F_f.shape[0],) * 2)
-                D2[:nz, :nz], D2[nz:, nz:] = D, F_f
-                Q2 = np.zeros((self.n_state, self.n_state))
-                Q2[:n0, :n0], Q2[n0:, n0:] = Q, Q_f
-                C, D, Q = C2, D2, Q2
-            hit = (Bd, C, D, np.ascontiguousarray(Q[: self._nf, : self._nf]))
+            # shared by the estimators of equal models (a fit's evaluations, the held-out folds' repeats)
+            exact = None if omegas is None else tuple(float(w) for w in omegas)
+            hit = shared_entry(("blocks", *self.dynamics.digest, self._extra_key(), key[0], exact),
+                               lambda: self._compute_blocks(dt, key[0], omegas))
             if len(self._blocks) >= 256:
                 self._blocks.pop(next(iter(self._blocks)))
             self._blocks[key] = hit
         self._last_blocks = (dt, (ref[0], ref[1]), hit)
         return hit
+
+    def _extra_key(self) -> tuple:
+        """What the states after the model's add to the transition tables (their dynamics)."""
+        c = self.config
+        return (self.n_state, self.n_base, self._nf, self.n_freq, self.n_rate, self.n_static,
+                float(c.sigma_omega), float(c.sigma_omega_rate), float(c.sigma_static))
+
+    def _compute_blocks(self, dt: float, dt_key: int, omegas):
+        """:meth:`kernel_blocks` computed (the caches missed)."""
+        Phi, Q = self.dynamics.discretize(dt, omegas)
+        # a closed-form Phi has the blocks by construction (estimator.dynamics.ClosedFormTransition)
+        Bd, C, D = blocks.kernel_blocks(Phi, self._nb, check=self.dynamics.closed_form is None)
+        if self.n_state > self.n_base:             # the frequency and static states after the model's
+            nb, nz, n0 = self._nb, self.n_z, self.n_base
+            F_f, Q_f = self._extra_dynamics_cached(dt_key, dt)
+            C2 = np.zeros((nb, C.shape[1] + F_f.shape[0]))
+            C2[:, : C.shape[1]] = C
+            D2 = np.zeros((nz + F_f.shape[0],) * 2)
+            D2[:nz, :nz], D2[nz:, nz:] = D, F_f
+            Q2 = np.zeros((self.n_state, self.n_state))
+            Q2[:n0, :n0], Q2[n0:, n0:] = Q, Q_f
+            C, D, Q = C2, D2, Q2
+        return Bd, C, D, np.ascontiguousarray(Q[: self._nf, : self._nf])
 
     def _extra_dynamics_cached(self, key: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`_extra_dynamics` of a step (its cache key ``key``), computed once per step."""

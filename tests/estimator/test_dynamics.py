@@ -132,3 +132,85 @@ def test_closed_form_refuses_coupled_modes_and_critical_damping():
     critical[ne, 0], critical[ne, ne] = -(w ** 2), -2 * w       # alpha'' = -w^2 alpha - 2 w alpha'
     assert ClosedFormTransition.of(critical, ne, Gc, Gr) is None
     assert ClosedFormTransition.of(dyn.A_c, ne, Gc, Gr) is not None
+
+
+def _lyapunov_q(A_c, Qc, dt):
+    """Q of a step by integrating P' = A_c P + P A_c^T + Qc from P(0) = 0 (scipy's DOP853)."""
+    n = A_c.shape[0]
+    lyap = lambda t, p: (A_c @ p.reshape(n, n) + p.reshape(n, n) @ A_c.T + Qc).ravel()
+    return solve_ivp(lyap, (0, dt), np.zeros(n * n), rtol=1e-11, atol=1e-12, method="DOP853").y[:, -1].reshape(n, n)
+
+
+def test_discretisations_are_shared_across_models_only_where_their_inputs_are_equal():
+    from estimator import dynamics
+
+    dynamics.clear_shared_cache()
+    dt = 0.05
+    a = MembraneDynamics(_config())
+    Pa, Qa = a.discretize(dt)
+    b = MembraneDynamics(_config())                 # the same model built again: found, not computed
+    Pb, Qb = b.discretize(dt)
+    assert Pb is Pa and Qb is Qa
+    # another noise level: the same Phi (it does not depend on the noise), its own Q
+    c = MembraneDynamics(_config(sigma_w=5.0))
+    Pc, Qc = c.discretize(dt)
+    assert Pc is Pa and Qc is not Qa
+    Q_ref = _lyapunov_q(c.A_c, c.Qc, dt)
+    np.testing.assert_allclose(Qc, Q_ref, rtol=1e-7, atol=1e-9 * np.abs(Q_ref).max())
+    # another material: its own Phi, against scipy's ODE solver
+    d = MembraneDynamics(_config(mu=1.7 * _config().mu))
+    Pd, _ = d.discretize(dt)
+    x0 = np.random.default_rng(1).normal(size=d.n)
+    sol = solve_ivp(lambda t, x: d.A_c @ x, (0, dt), x0, rtol=1e-12, atol=1e-12, method="DOP853")
+    np.testing.assert_allclose(Pd @ x0, sol.y[:, -1], rtol=1e-8, atol=1e-9)
+    # at a tracked fundamental, a model built afresh with a cold cache gives the same bits
+    om = (a.omegas[0] * 1.013, a.omegas[1])
+    warm = MembraneDynamics(_config()).discretize(dt, om)
+    dynamics.clear_shared_cache()
+    cold = MembraneDynamics(_config()).discretize(dt, om)
+    assert all(np.array_equal(w, c_) for w, c_ in zip(warm, cold))
+
+
+def test_shared_discretisations_stay_within_their_byte_budget(monkeypatch):
+    from estimator import dynamics
+
+    dynamics.clear_shared_cache()
+    dyn = MembraneDynamics(_config())
+    budget = 5 * dyn.A_c.nbytes
+    monkeypatch.setattr(dynamics, "SHARED_CACHE_BYTES", budget)
+    steps = [0.01 * (k + 1) for k in range(8)]
+    for dt in steps:
+        dyn.discretize(dt)
+    shared = dynamics._SHARED
+    assert shared._bytes == sum(size for _, size in shared._d.values()) <= budget
+    assert len(shared._d) == 5                      # the five latest of sixteen (Phi and Q of each step)
+    # the oldest steps were dropped: a new model computes them again, to the same values
+    again = MembraneDynamics(_config())
+    Phi, _ = again.discretize(steps[0])
+    np.testing.assert_array_equal(Phi, dyn.discretize(steps[0])[0])
+    dynamics.clear_shared_cache()
+
+
+def _discretise_in_child(queue):
+    queue.put(float(MembraneDynamics(_config()).discretize(0.02)[0][0, 0]))
+
+
+def test_a_forked_child_is_not_held_up_by_the_parents_lock_on_the_shared_cache():
+    """The fit's workers are forked: a lock another thread held at the fork must not stop them."""
+    import multiprocessing
+
+    from estimator import dynamics
+
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    with dynamics._SHARED._lock:                    # held, as by another thread, while forking
+        child = ctx.Process(target=_discretise_in_child, args=(queue,))
+        child.start()
+    try:
+        value = queue.get(timeout=60)
+        child.join(timeout=60)
+    finally:
+        if child.is_alive():
+            child.kill()
+    assert child.exitcode == 0
+    assert value == MembraneDynamics(_config()).discretize(0.02)[0][0, 0]
