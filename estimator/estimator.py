@@ -74,6 +74,14 @@ class StepReport:
         return int(self.used.sum())
 
 
+def _step_report(t, used, rejected, n_nan, log_likelihood, nis) -> StepReport:
+    """The :class:`StepReport` of a compiled step, built without the frozen dataclass's per-field
+    ``object.__setattr__`` (2 of a step's 30 µs): the object its constructor makes."""
+    report = object.__new__(StepReport)
+    report.__dict__.update(t=t, used=used, rejected=rejected, n_nan=n_nan, log_likelihood=log_likelihood, nis=nis)
+    return report
+
+
 def choose_backend(backend: str | None) -> str:
     """``'numba'`` (the compiled kernel of :mod:`estimator.kernel`) when available, else ``'numpy'``."""
     if backend is None:
@@ -159,8 +167,9 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             self._cols = self.measurement_columns
             self._Hc = np.ascontiguousarray(self.H)
             self._Hm = np.ascontiguousarray(self.H_markers)
+            self._n_read = self._Hm.shape[0]
             self._blocks: dict[int, tuple] = {}
-            self._last_blocks = None               # (dt, reference fundamentals, blocks) of the last call
+            self._last_blocks = None               # (dt, reference fundamentals, blocks, dt's key) of the last call
             self._extra_cache: dict[int, tuple] = {}   # the frequency and static states' transition per step
             self._used = np.zeros(self.H.shape[0], bool)
             self._rejected = np.zeros(self.H.shape[0], bool)
@@ -255,10 +264,9 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
                 D = D.copy()
                 self.fill_frequency_columns(D, t - self.t, self.x)
             x, P = self._xb, self._Pb
-            x[:] = self.x
-            P[:] = self.P
             ws = self._ws
-            kernel.predict(x, P, self._nf, Bd, C, D, Q, ws.U, ws.V, ws.T, ws.Pg, ws.xg, ws.iw, ws.dw, ws.ch)
+            kernel.predict_from(self.x, self.P, x, P, self._nf, Bd, C, D, Q, ws.U, ws.V, ws.T, ws.Pg, ws.xg, ws.iw,
+                                ws.dw, ws.ch)
         else:
             Phi, Q = self._dense_transition(t - self.t)
             x, P = kalman.predict(self.x, self.P, Phi, Q)
@@ -365,16 +373,17 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             prior = self.estimate(t)
             return prior, self.update(u, mask, t)
         u, mask = self._measurements(u, mask)
-        hit = self._blocks_for(tf - last)
+        dt = tf - last
+        hit = self._blocks_for(dt)
         if hit is None:                        # switched to the numpy path for good
             prior = self.estimate(t)
             return prior, self.update(u, mask, t)
         Bd, C, D, Q = hit
         if self.n_freq:
             D = D.copy()
-            self.fill_frequency_columns(D, tf - last, self.x)
+            self.fill_frequency_columns(D, dt, self.x)
         x, P = self._xb, self._Pb
-        mean = np.empty(self._Hm.shape[0])
+        mean = np.empty(self._n_read)
         n_used, ll, nis, n_nan = kernel.step(self.x, self.P, x, P, Bd, C, D, Q, u, mask, mean, *self._step_args)
         if n_used < 0:                         # the state is unchanged; the buffers hold no prior
             self._cached = None
@@ -382,7 +391,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
                 raise ValueError("u contains infinite values")
             raise np.linalg.LinAlgError(kalman.NOT_POSITIVE_DEFINITE)
         self._accept(x, P, tf, ll, n_nan)
-        return mean, StepReport(tf, self._used.copy(), self._rejected.copy(), n_nan, ll, nis)
+        return mean, _step_report(tf, self._used.copy(), self._rejected.copy(), n_nan, ll, nis)
 
     # ---------------------------------------------------------------- pauses
     def _gap_prior(self) -> tuple[np.ndarray, np.ndarray]:

@@ -61,7 +61,7 @@ except ImportError:  # pragma: no cover - exercised only without numba
 if HAVE_NUMBA:
     from .blas import CH_L, CH_N, CH_T, gemm, gemv, potrf, syrk
 
-__all__ = ["HAVE_NUMBA", "Workspace", "predict", "update", "readout", "step", "LOG_2PI"]
+__all__ = ["HAVE_NUMBA", "Workspace", "predict", "predict_from", "update", "readout", "step", "LOG_2PI"]
 
 LOG_2PI = math.log(2 * math.pi)
 _FM = {"contract", "reassoc"}  # fused multiply-adds and vectorised sums; NaN and inf keep their meaning
@@ -106,6 +106,12 @@ if HAVE_NUMBA:
     def predict(x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch):  # pragma: no cover - compiled
         """In place: ``x = Phi x`` and ``P = Phi P Phi^T + Q`` on the leading ``nf`` states
         (``nf = nb``: the states ``g`` are a known input, the setpoint method)."""
+        return predict_from(x, P, x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch)
+
+    @njit(cache=True, fastmath=_FM)
+    def predict_from(x0, P0, x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch):  # pragma: no cover - compiled
+        """:func:`predict` of ``(x0, P0)`` into ``(x, P)``, without copying them first (they may be
+        the same arrays): every entry of ``P0`` is read before the entry of ``P`` it gives is written."""
         ne = Bd.shape[1]
         nb = 2 * ne
         n = x.shape[0]
@@ -114,9 +120,9 @@ if HAVE_NUMBA:
         b00, b01, b10, b11 = Bd[0], Bd[1], Bd[2], Bd[3]
         # the mean: beta = B beta + C g, g = D g
         for j in range(ng):
-            xg[j] = x[nb + j]
+            xg[j] = x0[nb + j]
         for i in range(ne):
-            a, v = x[i], x[ne + i]
+            a, v = x0[i], x0[ne + i]
             x[i] = b00[i] * a + b01[i] * v
             x[ne + i] = b10[i] * a + b11[i] * v
         for i in range(nb):
@@ -129,13 +135,14 @@ if HAVE_NUMBA:
             for j in range(ng):
                 s += D[i, j] * xg[j]
             x[nb + i] = s
-        # P_bb <- B P_bb B^T, in place and elementwise: with B = [[b00, b01], [b10, b11]] (diagonal
-        # blocks), entry (i, j) of each output block needs only entry (i, j) of each input block
+        # P_bb <- B P_bb B^T, elementwise (so in place when P0 is P): with B = [[b00, b01], [b10, b11]]
+        # (diagonal blocks), entry (i, j) of each output block needs only entry (i, j) of each input block
         for i in range(ne):
             c00, c01, c10, c11 = b00[i], b01[i], b10[i], b11[i]
+            saa, sav, sva, svv = P0[i], P0[i, ne:], P0[ne + i], P0[ne + i, ne:]
             paa, pav, pva, pvv = P[i], P[i, ne:], P[ne + i], P[ne + i, ne:]
             for j in range(ne):
-                aa, av, va, vv = paa[j], pav[j], pva[j], pvv[j]
+                aa, av, va, vv = saa[j], sav[j], sva[j], svv[j]
                 ra = b00[j] * aa + b01[j] * av        # row i of (P B^T), alpha part
                 rv = b10[j] * aa + b11[j] * av
                 sa = b00[j] * va + b01[j] * vv
@@ -148,12 +155,12 @@ if HAVE_NUMBA:
             # U = B P_bg; V = C P_gg (dgemm: column-major V^T = P_gg C^T)
             for i in range(ne):
                 c00, c01, c10, c11 = b00[i], b01[i], b10[i], b11[i]
-                pa, pv, ua, uv = P[i, nb:], P[ne + i, nb:], U[i], U[ne + i]
+                pa, pv, ua, uv = P0[i, nb:], P0[ne + i, nb:], U[i], U[ne + i]
                 for j in range(ng):
                     a, v = pa[j], pv[j]
                     ua[j] = c00 * a + c01 * v
                     uv[j] = c10 * a + c11 * v
-            gemm(ch, CH_N, CH_N, ng, nb, ng, 1.0, P[nb:, nb:], ldp, C, ng, 0.0, V, ng, iw, dw)
+            gemm(ch, CH_N, CH_N, ng, nb, ng, 1.0, P0[nb:, nb:], P0.shape[1], C, ng, 0.0, V, ng, iw, dw)
             for i in range(nb):
                 ui, vi = U[i], V[i]
                 for j in range(ng):
@@ -163,7 +170,7 @@ if HAVE_NUMBA:
             # P_bg = (U + C P_gg) D^T: column-major P_bg^T (ng x nb) = D (U + C P_gg)^T
             gemm(ch, CH_T, CH_N, ng, nb, ng, 1.0, D, ng, U, ng, 0.0, P[:, nb:], ldp, iw, dw)
             # P_gg <- D P_gg D^T: Pg = D P_gg, then P_gg = Pg D^T
-            gemm(ch, CH_N, CH_N, ng, ng, ng, 1.0, P[nb:, nb:], ldp, D, ng, 0.0, Pg, ng, iw, dw)
+            gemm(ch, CH_N, CH_N, ng, ng, ng, 1.0, P0[nb:, nb:], P0.shape[1], D, ng, 0.0, Pg, ng, iw, dw)
             gemm(ch, CH_T, CH_N, ng, ng, ng, 1.0, D, ng, Pg, ng, 0.0, P[nb:, nb:], ldp, iw, dw)
             # T = C V^T by dgemm (column-major T^T = V C^T)
             gemm(ch, CH_T, CH_N, nb, nb, ng, 1.0, V, ng, C, ng, 0.0, T, nb, iw, dw)
@@ -362,14 +369,7 @@ if HAVE_NUMBA:
         n_nan = offered_measurements(z, mask, offered)
         if n_nan < 0:
             return -2, 0.0, np.nan, 0
-        n = x0.shape[0]
-        for i in range(n):
-            x[i] = x0[i]
-        for i in range(nf):
-            pi, qi = P[i], P0[i]
-            for j in range(nf):
-                pi[j] = qi[j]
-        predict(x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch)
+        predict_from(x0, P0, x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch)
         readout_mean(x, Hm, cols, mean)
         m, ll, nis = update(x, P, nf, z, offered, H, cols, r_var, gate, used, rejected, Wt, Hs, Pc, S, y, idx,
                             iw, dw, ch)

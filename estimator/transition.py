@@ -6,6 +6,8 @@ layout (cached per step and reference frequencies) or dense for the numpy path.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from . import blocks
@@ -42,8 +44,10 @@ class TransitionMixin:
         filled per step by :meth:`fill_frequency_columns`) and ``Q`` adds their noise."""
         ref = self.omega_ref if omega_ref is None else omega_ref
         last = self._last_blocks                        # the per-frame path: mostly the same step again
-        if last is not None and last[0] == dt and last[1] == (ref[0], ref[1]):
-            return last[2]
+        if last is not None and last[1] == (ref[0], ref[1]):
+            # the same step, or one in the same picosecond (the cache's key: t_k+1 - t_k jitters)
+            if last[0] == dt or (0.0 <= dt < math.inf and round(dt * 1e12) == last[3]):
+                return last[2]
         omegas = self._omegas(ref)
         key = (self.dynamics.key(dt), *self.dynamics.omega_key(omegas))
         hit = self._blocks.get(key)
@@ -55,7 +59,7 @@ class TransitionMixin:
             if len(self._blocks) >= 256:
                 self._blocks.pop(next(iter(self._blocks)))
             self._blocks[key] = hit
-        self._last_blocks = (dt, (ref[0], ref[1]), hit)
+        self._last_blocks = (dt, (ref[0], ref[1]), hit, key[0])
         return hit
 
     def _extra_key(self) -> tuple:

@@ -127,6 +127,23 @@ def test_step_equals_estimate_and_update_on_the_numpy_path(overrides):
     assert fast.gaps == ref.gaps and len(fast.acquisitions) == len(ref.acquisitions)
 
 
+def test_a_compiled_steps_report_is_the_frozen_dataclass_its_constructor_makes():
+    """``_step_report`` (the compiled step's fast constructor) against the dataclass's own
+    ``__init__``: equal fields (``dataclasses.fields``), and frozen alike."""
+    import dataclasses
+
+    from estimator.estimator import StepReport, _step_report
+
+    args = (1.5, np.array([True, False]), np.array([False, True]), 3, -2.25, 0.75)
+    fast, ref = _step_report(*args), StepReport(*args)
+    assert type(fast) is StepReport
+    for f in dataclasses.fields(StepReport):
+        assert getattr(fast, f.name) is getattr(ref, f.name)
+    assert fast.n_used == 1
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fast.t = 2.0
+
+
 def test_step_rejects_bad_input_and_keeps_the_state():
     est, ref = MembraneEstimator(_paper()), MembraneEstimator(_paper(), backend="numpy")
     rng = np.random.default_rng(0)
