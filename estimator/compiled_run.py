@@ -43,8 +43,11 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     fundamentals are due to be acquired.
 
     ``store`` (a dict) is filled with what the smoother's backward pass needs
-    (:func:`estimator.kernel_rts.smooth_segment`): ``P_post`` (F, n, n), each frame's transition
-    blocks ``Bd``, ``C``, ``D`` and its update (``m`` measurements: ``W``, ``Hb``, ``yb``), and
+    (:func:`estimator.kernel_rts.smooth_segment`): ``P_post`` (F, n (n + 1) / 2, each frame's
+    posterior covariance packed, :func:`estimator.kernel_run.pack_lower`), the run's transition
+    tables as blocks ``Bd``, ``C``, ``D`` with each frame's entry ``tab`` and the frequency columns
+    of ``D`` it filled (``Df``), each frame's update (``m`` measurements: ``W``, ``Hb``, ``yb``
+    from row ``off[k]``, a frame's rows its offered measurements), and
     ``starts``, the first frame of each segment (the run's start, after a pause or a reset, and
     the frame whose posterior an acquisition replaced: a new model from there on)."""
     from . import kernel, kernel_run
@@ -69,10 +72,18 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     n_keep = F if store is not None else 0
     n, ne, nc = est.n_state, est.n_ef, est.measurement_columns.size
     ng = max(n - 2 * ne, 1)
-    P_post = np.empty((n_keep, n, n))
-    sBd, sC, sD = np.empty((n_keep, 4, ne)), np.empty((n_keep, 2 * ne, ng)), np.empty((n_keep, ng, ng))
-    sW, sHb = np.empty((n_keep, max(len(meas), 1), n)), np.empty((n_keep, max(len(meas), 1), nc))
-    sy, sm = np.empty((n_keep, max(len(meas), 1))), np.zeros(n_keep, np.int64)
+    # the smoother's stores: a frame's rows of the update's quantities are its offered
+    # measurements (about half of them; no frame has more), P_post one triangle: the memory is
+    # what it costs (the first touch of a 160 s run's stores)
+    P_post = np.empty((n_keep, n * (n + 1) // 2))
+    stab, sDf = np.zeros(n_keep, np.int64), np.zeros((n_keep, est.n_z, est.n_freq + est.n_rate))
+    tab_sets: list = []                      # the table sets the stores index, each once (by identity)
+    tab_at: dict[int, int] = {}
+    soff = np.zeros(n_keep + 1, np.int64)
+    if n_keep:
+        np.cumsum(offered.sum(axis=1), out=soff[1:])
+    sW, sHb, sy = np.empty((soff[-1], n)), np.empty((soff[-1], nc)), np.empty(soff[-1])
+    sm = np.zeros(n_keep, np.int64)
     starts = {0}
     x, P = est.x, est.P                      # the kernel works on the estimator's own state
     gate = 0.0 if est.gate_threshold is None else est.gate_threshold
@@ -130,6 +141,9 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                     stacked.pop(next(iter(stacked)))
                 stacked[tables_key] = tables
             Bds, Cs, Ds, Qs = tables
+            if n_keep and id(tables) not in tab_at:        # kept alive in tab_sets: ids stay unique
+                tab_at[id(tables)] = sum(b.shape[0] for b, _, _ in tab_sets)
+                tab_sets.append((Bds, Cs, Ds))
             band_lo, band_hi = est.rebin_band(0)
             step = _steps(step, k, hi, F)
             if gap_start:
@@ -140,7 +154,8 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref,
                 est.rebin_threshold, grid_step, n0, len(refs) - 1, band_lo, band_hi, omega_ref, H,
                 cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
-                rejected_m, ll, nis, cov, ri, omega_hz, omega_std_hz, P_post, sBd, sC, sD, sW, sHb, sy, sm, k, hi,
+                rejected_m, ll, nis, cov, ri, omega_hz, omega_std_hz, P_post, stab, sDf, tab_at.get(id(tables), 0), sW, sHb, sy, sm, soff,
+                k, hi,
                 *ws.args())
             if status == 2:
                 raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
@@ -156,7 +171,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 starts.add(done - 1)                    # a new model from this frame's posterior on
             if status == 1 or acquiring:                # recorded as the frame-by-frame path does
                 if n_keep:
-                    P_post[done - 1] = est.P
+                    kernel_run.pack_lower(est.P, P_post[done - 1])
                 states[done - 1] = est.x
                 omega_hz[done - 1] = rad_s_to_hz(est.omegas[:n_fund])
                 omega_std_hz[done - 1] = rad_s_to_hz(est.omegas_std[:n_fund])
@@ -181,7 +196,10 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     used, rejected = np.zeros((F, n_markers), bool), np.zeros((F, n_markers), bool)
     used[:, meas], rejected[:, meas] = used_m, rejected_m
     if store is not None:
-        store.update(P_post=P_post, Bd=sBd, C=sC, D=sD, W=sW, Hb=sHb, yb=sy, m=sm, starts=sorted(starts))
+        Bd, C, D = (np.concatenate([ts[i] for ts in tab_sets]) if tab_sets else np.empty((0, *shape))
+                    for i, shape in enumerate([(4, ne), (2 * ne, ng), (ng, ng)]))
+        store.update(P_post=P_post, Bd=Bd, C=C, D=D, tab=stab, Df=sDf, W=sW, Hb=sHb, yb=sy, m=sm, off=soff,
+                     starts=sorted(starts))
     ahead, locked = ahead_and_lock(est, t, states, post, omega_hz, omega_ref, horizons_s)
     return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),

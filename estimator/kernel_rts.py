@@ -32,7 +32,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .blas import CH_N, CH_T, gemm, gemv
+from .blas import CH_N, CH_T, gemm
 
 __all__ = ["smooth_segment"]
 
@@ -47,15 +47,27 @@ def _readout(k, states, P_post, lam, Lam, rows, cols, J, cpos, rpos, xs, mean, s
     states ``J[rpos]`` when ``acov`` has rows."""
     n = states.shape[1]
     nJ = J.size
-    Pk = P_post[k]
+    Pk = P_post[k]                                     # the lower triangle, packed by rows
     xk = xs[k]
     for i in range(n):
         xk[i] = states[k, i]
-    gemv(ch, CH_T, n, n, 1.0, Pk, n, lam, 1.0, xk, iw, dw)          # x + P lambda (P symmetric)
-    for a in range(nJ):
-        pa, src = PJ[a], Pk[J[a]]
-        for i in range(n):
-            pa[i] = src[i]
+    o = 0
+    for i in range(n):                                 # x + P lambda, row i's lower part and its mirror
+        li = lam[i]
+        s = 0.0
+        for j in range(i):
+            p = Pk[o + j]
+            s += p * lam[j]
+            xk[j] += p * li
+        xk[i] += s + Pk[o + i] * li
+        o += i + 1
+    for a in range(nJ):                                # the rows J of P
+        pa, r = PJ[a], J[a]
+        o = r * (r + 1) // 2
+        for i in range(r + 1):
+            pa[i] = Pk[o + i]
+        for i in range(r + 1, n):
+            pa[i] = Pk[i * (i + 1) // 2 + r]
     # T1 = P_J Lambda (nJ x n), Ms = T1 P_J^T (nJ x nJ): P^s_JJ = P_JJ - Ms
     gemm(ch, CH_N, CH_N, n, nJ, n, 1.0, Lam, n, PJ, n, 0.0, T1, n, iw, dw)
     gemm(ch, CH_T, CH_N, nJ, nJ, n, 1.0, PJ, n, T1, n, 0.0, Ms, nJ, iw, dw)
@@ -203,22 +215,27 @@ def _through_transition(Bd, C, D, lam, Lam, Y, Z, GG, lg, ch, iw, dw):  # pragma
 
 
 @njit(cache=True)
-def smooth_segment(states, P_post, sBd, sC, sD, sW, sHb, sy, sm, a, b, rows, cols, J, cpos, rpos, xs, mean, std,
-                   acov, ch):  # pragma: no cover - compiled
+def smooth_segment(states, P_post, tBd, tC, tD, stab, sDf, sW, sHb, sy, sm, soff, a, b, rows, cols, J, cpos, rpos,
+                   xs, mean, std, acov, ch):  # pragma: no cover - compiled
     """The backward pass over frames ``a .. b - 1`` (one segment: no restart inside), in
     place: smoothed means into ``xs[a:b]``, the smoothed deflection and its standard deviation
     at the points ``rows`` (read on state columns ``cols``) into ``mean``, ``std``, and, when
     ``acov`` has rows, the smoothed covariance of the states ``J[rpos]``.
 
-    Per frame ``k`` the forward run stored the posterior ``P_post[k]``, the transition into
-    the frame as its blocks ``sBd[k]``, ``sC[k]``, ``sD[k]``, and the update's ``sm[k]``
-    measurements: ``sW[k] = W^T`` (m x n), ``sHb[k]`` (m x ``cols.size``) and ``sy[k]``.
-    ``J`` are the states read out (``cols`` is ``J[cpos]``)."""
+    Per frame ``k`` the forward run stored the posterior ``P_post[k]`` (its lower triangle packed
+    by rows, :func:`estimator.kernel_run.pack_lower`), the transition into the frame as its
+    entry ``q = stab[k]`` of the run's tables, blocks ``tBd[q]``, ``tC[q]``, ``tD[q]``, with the
+    frequency columns of ``D`` the frame filled (``sDf[k]``), and the update's ``sm[k]`` measurements from row
+    ``o = soff[k]`` on: ``sW[o : o + m] = W^T`` (m x n), ``sHb[o : o + m]`` (m x ``cols.size``)
+    and ``sy[o : o + m]``. ``J`` are the states read out (``cols`` is ``J[cpos]``)."""
     n = states.shape[1]
     nc = cols.size
-    m_all = sW.shape[1]
+    m_all = 1
+    for k in range(a, b):
+        m_all = max(m_all, sm[k])
     nJ = J.size
-    nb = 2 * sBd.shape[2]
+    nb = 2 * tBd.shape[2]
+    nz, nfc = sDf.shape[1], sDf.shape[2]
     ng = max(n - nb, 1)
     lam = np.zeros(n)
     Lam = np.zeros((n, n))
@@ -227,6 +244,7 @@ def smooth_segment(states, P_post, sBd, sC, sD, sW, sHb, sy, sm, a, b, rows, col
     G1, HEH, r = np.empty((m_all, nc)), np.empty((nc, nc)), np.empty(m_all)
     Y, Z, GG, lg = np.empty((nb, ng)), np.empty((ng, ng)), np.empty((ng, ng)), np.empty(ng)
     Mcc, G = np.empty((nc, nc)), np.empty((rows.shape[0], nc))
+    Dk = np.empty((ng, ng))
     iw = np.empty(8, np.int32)
     dw = np.empty(4)
     k = b - 1
@@ -237,7 +255,19 @@ def smooth_segment(states, P_post, sBd, sC, sD, sW, sHb, sy, sm, a, b, rows, col
             break
         m = sm[k]
         if m > 0:
-            _through_update(m, sW[k], sHb[k], sy[k], lam, Lam, cols, At, E, X, G1, HEH, r, ch, iw, dw)
-        _through_transition(sBd[k], sC[k], sD[k], lam, Lam, Y, Z, GG, lg, ch, iw, dw)
+            o = soff[k]
+            _through_update(m, sW[o : o + m], sHb[o : o + m], sy[o : o + m], lam, Lam, cols, At, E, X, G1, HEH, r,
+                            ch, iw, dw)
+        q = stab[k]
+        D = tD[q]
+        if nfc > 0:                                  # the frequency columns this frame filled
+            for i in range(D.shape[0]):
+                for j in range(D.shape[1]):
+                    Dk[i, j] = D[i, j]
+            for i in range(nz):
+                for c in range(nfc):
+                    Dk[i, nz + c] = sDf[k, i, c]
+            D = Dk
+        _through_transition(tBd[q], tC[q], D, lam, Lam, Y, Z, GG, lg, ch, iw, dw)
         k -= 1
     return 0

@@ -9,7 +9,7 @@ import math
 
 from .kernel import HAVE_NUMBA
 
-__all__ = ["run"]
+__all__ = ["pack_lower", "run"]
 
 if HAVE_NUMBA:
     from numba import njit
@@ -17,38 +17,48 @@ if HAVE_NUMBA:
     from .kernel import predict, readout, update
 
     @njit(cache=True)
-    def _store_blocks(k, sBd, sC, sD, Bd, C, D):  # pragma: no cover - compiled
-        """Frame ``k``'s transition ``[[B, C], [0, D]]`` as its blocks, for the smoother."""
-        for r in range(Bd.shape[0]):
-            for i in range(Bd.shape[1]):
-                sBd[k, r, i] = Bd[r, i]
-        for i in range(C.shape[0]):
-            for j in range(C.shape[1]):
-                sC[k, i, j] = C[i, j]
-        for i in range(D.shape[0]):
-            for j in range(D.shape[1]):
-                sD[k, i, j] = D[i, j]
+    def pack_lower(P, out):  # pragma: no cover - compiled
+        """The lower triangle of the symmetric ``P`` packed by rows into ``out``: ``P[i, j]``
+        (``j <= i``) at ``i (i + 1) / 2 + j`` (BLAS's column-major upper packing of ``P``)."""
+        o = 0
+        for i in range(P.shape[0]):
+            pi = P[i]
+            for j in range(i + 1):
+                out[o + j] = pi[j]
+            o += i + 1
         return 0
 
     @njit(cache=True)
-    def _store_update(k, m, sW, sHb, sy, sm, Wt, H, S, y, idx):  # pragma: no cover - compiled
+    def _store_transition(k, stab, sDf, tab, Dk, nz):  # pragma: no cover - compiled
+        """Frame ``k``'s transition for the smoother: its entry ``tab`` of the run's tables and,
+        with tracked frequencies, the columns of ``D`` this frame filled (``sDf[k]``)."""
+        stab[k] = tab
+        for i in range(sDf.shape[1]):
+            for c in range(sDf.shape[2]):
+                sDf[k, i, c] = Dk[i, nz + c]
+        return 0
+
+    @njit(cache=True)
+    def _store_update(k, m, sW, sHb, sy, sm, soff, Wt, H, S, y, idx):  # pragma: no cover - compiled
         """Frame ``k``'s update as the smoother needs it, from :func:`estimator.kernel.update`'s
         workspace: ``m`` measurements used (rows ``idx``), ``W^T = L^-1 H P^-`` (``Wt``), the
         whitened innovations ``L^-1 y`` (``y``) and ``Hb = L^-1 H[idx]`` (``S = L L^T``, with
-        ``L[a, j]`` at ``S[j, a]``)."""
+        ``L[a, j]`` at ``S[j, a]``); into rows ``soff[k] ..`` of the stores (each frame has the
+        rows of its offered measurements, more than it uses only where some were gated out)."""
         sm[k] = max(m, 0)
         n, nc = Wt.shape[1], H.shape[1]
+        o = soff[k]
         for a in range(m):
-            wa, ha = Wt[a], sHb[k, a]
+            wa, ha = Wt[a], sHb[o + a]
             for i in range(n):
-                sW[k, a, i] = wa[i]
-            sy[k, a] = y[a]
+                sW[o + a, i] = wa[i]
+            sy[o + a] = y[a]
             r = idx[a]
             for c in range(nc):
                 ha[c] = H[r, c]
             for j in range(a):                        # forward substitution by L
                 l = S[j, a]
-                hj = sHb[k, j]
+                hj = sHb[o + j]
                 for c in range(nc):
                     ha[c] -= l * hj[c]
             inv = 1.0 / S[a, a]
@@ -61,7 +71,7 @@ if HAVE_NUMBA:
             n_grid, band_lo, band_hi, ref_out, H, cols, r_var, gate,
             Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega_hz,
             omega_std_hz,
-            P_post, sBd, sC, sD, sW, sHb, sy, sm, k0, k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc,
+            P_post, stab, sDf, tab_base, sW, sHb, sy, sm, soff, k0, k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc,
             iw, dw, ch):  # pragma: no cover - compiled
         """Frames ``k0 .. k1 - 1`` of a run: predict with table entry ``step[k]`` (none where
         ``step[k] < 0``, the first frame), read out the prior, update, read out the posterior,
@@ -69,8 +79,11 @@ if HAVE_NUMBA:
 
         With ``P_post`` and the other stores of F rows (else 0 rows) it also keeps what the
         smoother's backward pass needs (:func:`estimator.kernel_rts.smooth_segment`): each frame's
-        posterior covariance, the transition into it as its blocks (``sBd``, ``sC``, ``sD``) and
-        its update's ``sm`` measurements, whitened (:func:`_store_update`).
+        posterior covariance (its lower triangle, packed by rows: :func:`pack_lower`), the
+        transition into it (``stab[k]``: its entry of the run's tables, this chunk's starting at
+        entry ``tab_base``; ``sDf[k]``: the frequency columns of ``D`` it filled) and its update's ``sm``
+        measurements, whitened, in rows ``soff[k] ..`` of ``sW``, ``sHb``, ``sy``
+        (:func:`_store_update`).
 
         With tracked fundamentals (``Gf`` of shape (n_freq, nz, nz), ``d Omega / d omega_i``),
         the frequency columns of ``D`` are filled from the posterior before each prediction
@@ -118,11 +131,11 @@ if HAVE_NUMBA:
                             if n_rate > 0:
                                 Dk[i, nz + n_freq + f] = 0.5 * dt * dt * acc
                     if keep_smoother:
-                        _store_blocks(k, sBd, sC, sD, Bds[s], Cs[s], Dk)
+                        _store_transition(k, stab, sDf, tab_base + s, Dk, nz)
                     predict(x, P, nf, Bds[s], Cs[s], Dk, Qs[s], U, V, T, Pg, xg, iw, dw, ch)
                 else:
                     if keep_smoother:
-                        _store_blocks(k, sBd, sC, sD, Bds[s], Cs[s], Ds[s])
+                        stab[k] = tab_base + s
                     predict(x, P, nf, Bds[s], Cs[s], Ds[s], Qs[s], U, V, T, Pg, xg, iw, dw, ch)
             readout(x, P, Hm, rcols, prior[k], prior_std[k], G, Pcc, iw, dw, ch)
             m, lk, nk = update(x, P, nf, Z[k], offered[k], H, cols, r_var, gate, used[k], rejected[k], Wt, Hs, Pc,
@@ -132,14 +145,12 @@ if HAVE_NUMBA:
             ll[k] = lk
             nis[k] = nk
             if keep_smoother:
-                _store_update(k, m, sW, sHb, sy, sm, Wt, H, S, y, idx)
+                _store_update(k, m, sW, sHb, sy, sm, soff, Wt, H, S, y, idx)
             readout(x, P, Hm, rcols, post[k], post_std[k], G, Pcc, iw, dw, ch)
             for i in range(x.shape[0]):
                 states[k, i] = x[i]
             if keep_smoother:
-                for i in range(x.shape[0]):
-                    for j in range(x.shape[0]):
-                        P_post[k, i, j] = P[i, j]
+                pack_lower(P, P_post[k])
             if keep_cov:
                 for a in range(cov.shape[1]):
                     for b in range(cov.shape[1]):

@@ -149,7 +149,7 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
         raise ValueError(f"measured has shape {measured.shape}, expected (F={F}, n_markers={config.n_markers})")
     est = MembraneEstimator(config, backend=backend)
     n = est.n_state
-    reason = _refusal(config, F, n, max_bytes)
+    reason = _refusal(config, F, n, max_bytes, est)
     if reason is not None:
         raise ValueError(reason)
     if est.backend == "numba":
@@ -159,6 +159,9 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
             if "block-structured" not in str(e):
                 raise
         est = MembraneEstimator(config, backend="numpy")
+        reason = _refusal(config, F, n, max_bytes, est)          # the numpy path needs more
+        if reason is not None:
+            raise ValueError(reason)
     meas = list(config.measurement)
     x, xp = np.empty((F, n)), np.empty((F, n))
     P, Pp, Phi = np.empty((F, n, n)), np.empty((F, n, n)), np.empty((F, n, n))
@@ -184,11 +187,24 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
         return _backward(est, t, starts, n, keep_alpha_cov, _rts_segments(x, P, xp, Pp, Phi, keep_alpha_cov))
 
 
-def _refusal(config: MembraneConfig, n_frames: int, n_state: int, max_bytes: int) -> str | None:
-    """Why a run cannot be smoothed (the setpoint method; more memory than ``max_bytes``), or None."""
+def smoother_bytes(n_frames: int, n_state: int, est: MembraneEstimator | None = None) -> int:
+    """The memory the smoother keeps for ``n_frames`` frames of ``n_state`` states: the numpy
+    path's three ``n x n`` matrices a frame, or with ``est`` on the compiled kernel what its
+    forward run keeps (:func:`estimator.compiled_run.run_compiled`: one triangle of the posterior
+    covariance, the update's rows of at most every measurement, the frequency columns of ``D``)."""
+    if est is None or est.backend != "numba":
+        return 24 * n_frames * n_state * n_state
+    n, m, nc = n_state, len(est.config.measurement), est.measurement_columns.size
+    return 8 * n_frames * (n * (n + 1) // 2 + m * (n + nc + 1) + est.n_z * (est.n_freq + est.n_rate) + 3) + 8
+
+
+def _refusal(config: MembraneConfig, n_frames: int, n_state: int, max_bytes: int,
+             est: MembraneEstimator | None = None) -> str | None:
+    """Why a run cannot be smoothed (the setpoint method; more memory than ``max_bytes``,
+    :func:`smoother_bytes`), or None."""
     if config.method != "augmented":
         return "smoothing needs the augmented method (the setpoint method's excitation is not a state)"
-    need = 24 * n_frames * n_state * n_state
+    need = smoother_bytes(n_frames, n_state, est)
     if need > max_bytes:
         return (f"smoothing {n_frames} frames of {n_state} states needs {need / 1e9:.1f} GB (more than "
                 f"{max_bytes / 1e9:.1f} GB): smooth shorter spans, or run without smoothing")
@@ -241,8 +257,9 @@ def _compiled_segments(states, store: dict):
     def segment(a, b, rows, cols, ri, xs, mean, std, acov):
         J = np.union1d(cols, ri).astype(np.int64)          # the states read out
         cpos, rpos = np.searchsorted(J, cols), np.searchsorted(J, ri)
-        smooth_segment(states, store["P_post"], store["Bd"], store["C"], store["D"], store["W"], store["Hb"],
-                       store["yb"], store["m"], a, b, rows, cols, J, cpos, rpos, xs, mean, std, acov, ch)
+        smooth_segment(states, store["P_post"], store["Bd"], store["C"], store["D"], store["tab"], store["Df"],
+                       store["W"], store["Hb"], store["yb"], store["m"], store["off"], a, b, rows, cols, J, cpos, rpos,
+                       xs, mean, std, acov, ch)
     return segment
 
 
@@ -258,13 +275,14 @@ def filter_and_smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarra
     t = np.asarray(t, dtype=np.float64)
     measured = np.asarray(measured, dtype=np.float64)
     est = MembraneEstimator(config)
-    reason = _refusal(config, t.size, est.n_state, max_bytes)
+    reason = _refusal(config, t.size, est.n_state, max_bytes, est)
     if reason is None and est.backend == "numba" and measured.shape == (t.size, config.n_markers):
         try:
             return _smooth_compiled(est, t, measured, False, None, horizons_s=horizons_s)
         except ValueError as e:  # a transition without the block structure: the numpy path
             if "block-structured" not in str(e):
                 raise
+    reason = reason or _refusal(config, t.size, est.n_state, max_bytes)    # the numpy path's need
     run = run_filter(config, t, measured, horizons_s=horizons_s)
     if reason is not None:
         log(f"not smoothed: {reason}")

@@ -44,10 +44,10 @@ class TransitionMixin:
         filled per step by :meth:`fill_frequency_columns`) and ``Q`` adds their noise."""
         ref = self.omega_ref if omega_ref is None else omega_ref
         last = self._last_blocks                        # the per-frame path: mostly the same step again
-        if last is not None and last[1] == (ref[0], ref[1]):
-            # the same step, or one in the same picosecond (the cache's key: t_k+1 - t_k jitters)
-            if last[0] == dt or (0.0 <= dt < math.inf and round(dt * 1e12) == last[3]):
-                return last[2]
+        # the same step, or one in the same picosecond (the cache's key: t_k+1 - t_k jitters)
+        if last is not None and last[1] == (ref[0], ref[1]) and (
+                last[0] == dt or (0.0 <= dt < math.inf and round(dt * 1e12) == last[3])):
+            return last[2]
         omegas = self._omegas(ref)
         key = (self.dynamics.key(dt), *self.dynamics.omega_key(omegas))
         hit = self._blocks.get(key)

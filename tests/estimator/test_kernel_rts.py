@@ -3,33 +3,43 @@
 import numpy as np
 import pytest
 
+from estimator import MembraneEstimator
 from estimator.simulate import sample_model
 from estimator.smoother import smooth
 
 from .test_smoother import _config
 
 
-@pytest.mark.parametrize("case", ["fixed", "tracked", "acquired", "paused"])
-def test_compiled_smoother_equals_the_numpy_smoother(case):
+@pytest.mark.parametrize("case", ["fixed", "tracked", "acquired", "paused", "chunked"])
+def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
     """The compiled forward run keeps the smoother's quantities and the compiled backward pass
     gives the numpy smoother's numbers (frame by frame filter, scipy solves) to 1e-9: at fixed
     frequency, with a tracked frequency that leaves its bin (rebins), with an acquisition of the
-    fundamental (a new segment) and across a pause longer than max_gap_s (a new segment)."""
+    fundamental (a new segment), across a pause longer than max_gap_s (a new segment), and over
+    chunks of 40 frames with a tracked frequency that moves the reference from chunk to chunk,
+    so that the chunks have their own transition tables (the stores index each of them)."""
+    from estimator import compiled_run
     from estimator.kernel import HAVE_NUMBA
 
     if not HAVE_NUMBA:
         pytest.fail("numba is a dependency of the project (pyproject.toml)")
-    kw = dict(frequency="track", sigma_omega=0.3) if case in ("tracked", "acquired") else {}
+    kw = dict(frequency="track", sigma_omega=0.3) if case in ("tracked", "acquired", "chunked") else {}
     cfg = _config(n=12, sigma_theta=0.3, **kw)
     t = np.arange(500) / 72
     if case == "paused":
         t[250:] += 8.0                                   # beyond the default max_gap_s of 5 s
+    if case == "chunked":
+        monkeypatch.setattr(compiled_run, "CHUNK_FRAMES", 40)
     measured, _ = sample_model(cfg, t, rng=4, missing=0.4)
     if case == "tracked":
         cfg = cfg.replace(omega=cfg.omega * 1.03)        # starts 3 % off: the tracked deviation leaves its bin
     if case == "acquired":
         cfg = cfg.replace(omega=cfg.omega * 1.05, acquire_s=3.0)
     a = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numba")
+    if case == "chunked":                                # the tables of more than one chunk were used
+        store: dict = {}
+        compiled_run.run_compiled(MembraneEstimator(cfg), t, measured, (), False, None, None, store=store)
+        assert store["tab"].max() >= store["Bd"].shape[0] // 2 > 0 and np.abs(store["Df"]).max() > 0
     b = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numpy")
     assert a.segments == b.segments
     if case in ("acquired", "paused"):

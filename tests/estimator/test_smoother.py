@@ -125,6 +125,30 @@ def test_smoother_refuses_setpoint_and_too_much_memory():
         smooth(cfg, t, np.zeros((10, cfg.n_markers)), max_bytes=1000)
 
 
+def test_the_compiled_smoothers_memory_bound_is_what_its_forward_run_keeps():
+    """``smoother_bytes`` on the compiled path against the bytes its forward run really stores
+    (every measurement offered: the bound's worst case), and below the numpy path's three
+    matrices a frame; a run that fits the first and not the second is smoothed (on the compiled
+    kernel)."""
+    from estimator.compiled_run import run_compiled
+    from estimator.smoother import smoother_bytes
+
+    cfg = _config(frequency="track", sigma_omega=0.3)
+    t = np.arange(200) / 72
+    measured, _ = sample_model(cfg, t, rng=2)
+    est = MembraneEstimator(cfg)
+    store: dict = {}
+    run_compiled(est, t, measured, (), False, None, None, store=store)
+    kept = sum(store[k].nbytes for k in ("P_post", "W", "Hb", "yb", "tab", "Df", "m", "off"))
+    bound = smoother_bytes(t.size, est.n_state, MembraneEstimator(cfg))
+    assert kept == bound
+    assert bound < smoother_bytes(t.size, est.n_state) == 24 * t.size * est.n_state ** 2
+    res = smooth(cfg, t, measured, max_bytes=int(1.5 * bound))
+    assert res.mean_mm.shape == (t.size, cfg.n_markers) and np.isfinite(res.mean_mm).all()
+    with pytest.raises(ValueError, match="needs .* GB"):
+        smooth(cfg, t, measured, max_bytes=bound - 1)
+
+
 def test_filter_and_smooth_is_the_filter_and_the_smoother_from_one_pass():
     """One forward pass for both: its filtered run equals the numpy filter frame by frame, and its
     smoothed run the numpy smoother, to 1e-9; the setpoint method is filtered and not smoothed."""
