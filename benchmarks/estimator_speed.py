@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -171,6 +172,49 @@ def run_smoothers(cfg, t, y, mask, repeat: int):
     return out
 
 
+def run_defaults(seconds: float, repeat: int) -> dict:
+    """The frame loop as ``membrane run TRACKS`` runs it, on ``seconds`` of the synthetic run
+    (its 20 s repeated): the defaults (tracked frequency, the smoother: one forward pass that
+    keeps what the backward pass needs, then the backward pass), without the smoother, and
+    without it at a fixed frequency; the best of ``repeat``, per frame, and the marginal cost
+    per frame against a 20 s run (what a longer recording adds: no start-up, no acquisition)."""
+    from estimator import run_filter
+    from estimator.smoother import filter_and_smooth
+
+    cfg0, t0, _, y0, mask0 = scenario(20.0)
+    k = max(round(seconds / 20.0), 1)
+    dt = t0[1] - t0[0]
+    t = np.concatenate([t0 + i * (t0[-1] + dt) for i in range(k)])
+    cfg = cfg0.replace(method="augmented", frequency="track", frame_states=True, acquire_s=6.0)
+    out = {}
+    for name, c, smooth in (("defaults: smoother on, frequency tracked", cfg, True),
+                            ("--smooth off", cfg, False),
+                            ("--smooth off --frequency fixed", cfg.replace(frequency="fixed", acquire_s=None), False)):
+        per = []
+        for tt, yy, mm in ((t0, y0, mask0), (t, np.tile(y0, (k, 1)), np.tile(mask0, (k, 1)))):
+            measured = np.full((tt.size, c.n_markers), np.nan)
+            measured[:, list(c.measurement)] = np.where(mm, yy, np.nan)
+            best = np.inf
+            for _ in range(repeat):
+                s0 = time.perf_counter()
+                if smooth:
+                    filter_and_smooth(c, tt, measured, horizons_s=(0.1, 0.5), log=lambda *a: None)
+                else:
+                    run_filter(c, tt, measured, horizons_s=(0.1, 0.5))
+                best = min(best, time.perf_counter() - s0)
+            per.append(best)
+        out[name] = (per[1] / t.size, (per[1] - per[0]) / (t.size - t0.size) if k > 1 else np.nan, per[1])
+    return out, t.size
+
+
+def blas_name() -> str:
+    """The BLAS numpy and scipy call (threadpoolctl's report)."""
+    from threadpoolctl import threadpool_info
+
+    libs = {f"{i.get('internal_api')} {i.get('version')}" for i in threadpool_info() if i.get("user_api") == "blas"}
+    return ", ".join(sorted(libs)) or "unknown"
+
+
 def one_core_peak_gflops() -> float:
     """One core's attainable rate: a 1000 x 1000 dgemm with BLAS pinned to one thread."""
     a = np.random.default_rng(0).normal(size=(1000, 1000))
@@ -202,6 +246,7 @@ def accuracy(cfg, t, truth, y, mask, warmup_s=5.0):
 def main(seconds: float = 20.0, repeat: int = 5) -> None:
     cfg, t, truth, y, mask = scenario(seconds)
     m = mask.mean() * 30
+    print(f"{os.cpu_count()} cores; BLAS: {blas_name()}")
     print(f"paper configuration: N_EF = {cfg.n_ef}, N_CP = {cfg.n_cp}, {cfg.n_markers} markers, "
           f"{t.size} frames at 72 fps, {m:.1f} of 30 measurements per frame")
     print(f"truth amplitude: {np.abs(truth).max():.1f} mm peak, {truth.std():.1f} mm rms")
@@ -243,6 +288,12 @@ def main(seconds: float = 20.0, repeat: int = 5) -> None:
         d = np.abs(xs - ref).max() / np.abs(ref).max()
         print(f"  {name:30s} {sec * 1e6:7.1f} us  ({sm['filterpy'][0] / sec:4.1f}x filterpy; smoothed means {d:.1e} "
               "from filterpy's)")
+    defaults, n_frames = run_defaults(160.0, min(repeat, 3))
+    print(f"\n== the frame loop of membrane run TRACKS, {n_frames} frames (160 s), per frame (the best of "
+          f"{min(repeat, 3)} runs; marginal: against 20 s) ==")
+    for name, (per, marginal, total) in defaults.items():
+        print(f"  {name:42s} {per * 1e6:7.1f} us ({total:.2f} s), marginal {marginal * 1e6:7.1f} us"
+              + ("  (target 50 us)" if name.startswith("defaults") else ""))
     print("\n== one-frame-ahead error at the 10 held-out markers (after 5 s), mm ==")
     print(f"  {'method':9s} {'sigma_w':>7s} {'sigma_th':>8s}  {'mean':>6s} {'max':>6s} {'rms':>6s}")
     for method in ("augmented", "setpoint"):
