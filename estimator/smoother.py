@@ -23,9 +23,10 @@ the equivalent adjoint recursion (the modified Bryson-Frazier form), from what t
 forward run keeps: each frame's posterior covariance, its update's whitened gain and its
 transition's blocks.
 
-Memory: the numpy path keeps three (F, n, n) float64 arrays, ``24 F n^2`` bytes (about 100 MB
-for a 20 s run at 72 fps with the paper's 53 states), the bound :func:`smoother_bytes` states;
-the compiled path about two thirds of that.
+Memory (:func:`smoother_bytes`): the numpy path keeps three (F, n, n) float64 arrays, ``24 F n^2``
+bytes (about 100 MB for a 20 s run at 72 fps with the paper's 53 states); the compiled path one
+packed triangle of each posterior covariance and the update's rows of the offered measurements,
+about 2.4 times less.
 """
 
 from __future__ import annotations
@@ -72,10 +73,11 @@ class Smoothed:
     alpha_cov: np.ndarray | None = None
 
 
-def smoother_bytes(n_frames: int, config: MembraneConfig) -> int:
-    """Memory the smoother of a run needs, bytes."""
-    n = MembraneEstimator(config, backend="numpy").n_state
-    return 24 * int(n_frames) * n * n
+def smoother_bytes(n_frames: int, config: MembraneConfig, backend: str | None = None) -> int:
+    """Memory the smoother of a run of ``n_frames`` keeps, bytes, on ``backend`` (as
+    :class:`MembraneEstimator`'s: the compiled kernel where numba is installed)."""
+    est = MembraneEstimator(config, backend=backend)
+    return _kept_bytes(int(n_frames), est.n_state, est)
 
 
 def rts_backward(x: np.ndarray, P: np.ndarray, x_prior: np.ndarray, P_prior: np.ndarray, Phi: np.ndarray,
@@ -187,7 +189,7 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
         return _backward(est, t, starts, n, keep_alpha_cov, _rts_segments(x, P, xp, Pp, Phi, keep_alpha_cov))
 
 
-def smoother_bytes(n_frames: int, n_state: int, est: MembraneEstimator | None = None) -> int:
+def _kept_bytes(n_frames: int, n_state: int, est: MembraneEstimator | None = None) -> int:
     """The memory the smoother keeps for ``n_frames`` frames of ``n_state`` states: the numpy
     path's three ``n x n`` matrices a frame, or with ``est`` on the compiled kernel what its
     forward run keeps (:func:`estimator.compiled_run.run_compiled`: one triangle of the posterior
@@ -201,10 +203,10 @@ def smoother_bytes(n_frames: int, n_state: int, est: MembraneEstimator | None = 
 def _refusal(config: MembraneConfig, n_frames: int, n_state: int, max_bytes: int,
              est: MembraneEstimator | None = None) -> str | None:
     """Why a run cannot be smoothed (the setpoint method; more memory than ``max_bytes``,
-    :func:`smoother_bytes`), or None."""
+    :func:`_kept_bytes`), or None."""
     if config.method != "augmented":
         return "smoothing needs the augmented method (the setpoint method's excitation is not a state)"
-    need = smoother_bytes(n_frames, n_state, est)
+    need = _kept_bytes(n_frames, n_state, est)
     if need > max_bytes:
         return (f"smoothing {n_frames} frames of {n_state} states needs {need / 1e9:.1f} GB (more than "
                 f"{max_bytes / 1e9:.1f} GB): smooth shorter spans, or run without smoothing")

@@ -140,9 +140,9 @@ def test_the_compiled_smoothers_memory_bound_is_what_its_forward_run_keeps():
     store: dict = {}
     run_compiled(est, t, measured, (), False, None, None, store=store)
     kept = sum(store[k].nbytes for k in ("P_post", "W", "Hb", "yb", "tab", "Df", "m", "off"))
-    bound = smoother_bytes(t.size, est.n_state, MembraneEstimator(cfg))
+    bound = smoother_bytes(t.size, cfg)
     assert kept == bound
-    assert bound < smoother_bytes(t.size, est.n_state) == 24 * t.size * est.n_state ** 2
+    assert bound < smoother_bytes(t.size, cfg, backend="numpy") == 24 * t.size * est.n_state ** 2
     res = smooth(cfg, t, measured, max_bytes=int(1.5 * bound))
     assert res.mean_mm.shape == (t.size, cfg.n_markers) and np.isfinite(res.mean_mm).all()
     with pytest.raises(ValueError, match="needs .* GB"):
