@@ -154,9 +154,8 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 x, P, P.shape[0], Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, est.n_rate, est.omega_ref,
                 est.rebin_threshold, grid_step, n0, len(refs) - 1, band_lo, band_hi, omega_ref, H,
                 cols, est.measurement_variance, gate, Hm, cols, prior, prior_std, post, post_std, states, used_m,
-                rejected_m, ll, nis, cov, ri, omega_hz, omega_std_hz, P_post, stab, sDf, tab_at.get(id(tables), 0), sW, sHb, sy, sm, soff,
-                k, hi,
-                *ws.args())
+                rejected_m, ll, nis, cov, ri, omega_hz, omega_std_hz, P_post, stab, sDf, tab_at.get(id(tables), 0),
+                sW, sHb, sy, sm, soff, k, hi, *ws.args())
             if status == 2:
                 raise np.linalg.LinAlgError(f"frame {done} (t = {t[done]:.4g} s): {kalman.NOT_POSITIVE_DEFINITE}")
             est.t = float(t[done - 1])

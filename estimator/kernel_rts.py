@@ -225,9 +225,10 @@ def smooth_segment(states, P_post, tBd, tC, tD, stab, sDf, sW, sHb, sy, sm, soff
     Per frame ``k`` the forward run stored the posterior ``P_post[k]`` (its lower triangle packed
     by rows, :func:`estimator.kernel_run.pack_lower`), the transition into the frame as its
     entry ``q = stab[k]`` of the run's tables, blocks ``tBd[q]``, ``tC[q]``, ``tD[q]``, with the
-    frequency columns of ``D`` the frame filled (``sDf[k]``), and the update's ``sm[k]`` measurements from row
-    ``o = soff[k]`` on: ``sW[o : o + m] = W^T`` (m x n), ``sHb[o : o + m]`` (m x ``cols.size``)
-    and ``sy[o : o + m]``. ``J`` are the states read out (``cols`` is ``J[cpos]``)."""
+    frequency columns of ``D`` the frame filled (``sDf[k]``), and the update's ``sm[k]``
+    measurements from row ``o = soff[k]`` on: ``sW[o : o + m] = W^T`` (m x n), ``sHb[o : o + m]``
+    (m x ``cols.size``) and ``sy[o : o + m]``. ``J`` are the states read out (``cols`` is
+    ``J[cpos]``)."""
     n = states.shape[1]
     nc = cols.size
     m_all = 1

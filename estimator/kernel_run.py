@@ -71,8 +71,8 @@ if HAVE_NUMBA:
             n_grid, band_lo, band_hi, ref_out, H, cols, r_var, gate,
             Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega_hz,
             omega_std_hz,
-            P_post, stab, sDf, tab_base, sW, sHb, sy, sm, soff, k0, k1, Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc,
-            iw, dw, ch):  # pragma: no cover - compiled
+            P_post, stab, sDf, tab_base, sW, sHb, sy, sm, soff, k0, k1,
+            Dk, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, G, Pcc, iw, dw, ch):  # pragma: no cover - compiled
         """Frames ``k0 .. k1 - 1`` of a run: predict with table entry ``step[k]`` (none where
         ``step[k] < 0``, the first frame), read out the prior, update, read out the posterior,
         record.
