@@ -46,13 +46,18 @@ class ModelParams:
     """The model of Sections III-A and III-B: everything of a config but where the markers are.
 
     The defaults are the paper's testbed (module docstring) but for the highest angular order:
-    ``N = 2`` where the paper has 3 (the ``paper`` preset). With about half of the markers
-    hidden, 21 modes are poorly determined by ~15 measurements a frame: N = 2 (15 modes)
-    predicted the held-out markers 10-25 % better one frame ahead on every simulated recording
-    measured (two 20 s recordings with different material and heart rate, and the 11 variants
-    of ``simulator.ROBUSTNESS_MATRIX``: e.g. 0.080 -> 0.065 mm, 0.152 -> 0.139 mm, 0.334 ->
-    0.301 mm with 80 % hidden). This is what ``--params`` files and the results'
-    ``params_json`` hold.
+    ``N = 1`` (9 modes) where the paper has 3 (21 modes, the ``paper`` preset). With about half
+    of the markers hidden, the modes that uniform pressure does not drive (every ``n > 0``) are
+    held only by the force noise, and where no marker is seen they wander. N = 2 (15 modes)
+    had predicted the held-out markers 10-25 % better than N = 3 one frame ahead on every
+    simulated recording measured (e.g. 0.080 -> 0.065 mm, 0.334 -> 0.301 mm with 80 % hidden);
+    N = 1 is better again, through the whole pipeline: the shared foreign development render
+    (60 % of its markers hidden after 1 s) 0.156 -> 0.102 mm, the 12 variants of
+    ``simulator.ROBUSTNESS_MATRIX`` 11 of 12 better (median 5 %, up to 13 %; "hard" equal),
+    and at 0.1 s and 0.5 s ahead likewise. Its fewer modes still represent the motion: the
+    development render's true deflections at the 30 measurement markers, all seen, fit to
+    0.029 mm at the held-out ones (0.034 mm with N = 2). This is what ``--params`` files and
+    the results' ``params_json`` hold.
 
     Parameters
     ----------
@@ -150,7 +155,7 @@ class ModelParams:
     """
 
     M: int = 3
-    N: int = 2
+    N: int = 1
     mu: float = 950.0
     d: float = 0.1
     rho: float = 0.08

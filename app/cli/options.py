@@ -99,7 +99,7 @@ omega_hz_value = number_or("auto", "a frequency in Hz", "the frequency must be >
 def add_model_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model (defaults: the preset)")
     g.add_argument("--preset", default="default", choices=sorted(PRESETS),
-                   help="the model's defaults: 'default' (M = 3, N = 2), or 'paper' (the paper's M = N = 3)")
+                   help="the model's defaults: 'default' (M = 3, N = 1), or 'paper' (the paper's M = N = 3)")
     g.add_argument("--M", type=int, help="radial modes")
     g.add_argument("--N", type=int, help="highest angular order")
     g.add_argument("--mu", type=float, help="membrane tension (mm units, see docs)")

@@ -53,7 +53,7 @@ def test_model_params_are_the_config_fields_and_the_preset():
                                       measurement=cfg.measurement)
     assert again == cfg
     paper = preset("paper", marker_r_mm=[10.0] * 30, marker_phi=np.linspace(0, 6, 30))
-    assert paper.model() == ModelParams(N=3) and ModelParams().N == 2
+    assert paper.model() == ModelParams(N=3) and ModelParams().N == 1
     assert ModelParams().omega == pytest.approx(2 * np.pi * 0.653) and ModelParams().mu == 950.0
 
 

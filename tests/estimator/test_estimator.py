@@ -307,7 +307,8 @@ def _held_out_error(scene, t, frame, measured, truth_u, model, meas):
 def test_frame_states_absorb_a_rim_plane_found_off_by_half_a_mm_and_half_a_degree():
     """Tracks of the FEM membrane measured in a frame 0.5 mm behind the true rim plane and tilted
     by 0.5 degrees: with the residual frame states the held-out markers are predicted as well as
-    in the true frame; without them the bias stays in every prediction."""
+    in the true frame; without them the bias stays in every prediction (partly absorbed by the
+    modes' mean: 1.75x the error with the states at the default N = 1, over 1.8x at N = 2)."""
     from scipy.spatial.transform import Rotation
 
     from estimator import ModelParams, select_measurement
@@ -337,7 +338,7 @@ def test_frame_states_absorb_a_rim_plane_found_off_by_half_a_mm_and_half_a_degre
                 assert np.hypot(tx, ty) == pytest.approx(60 * np.tan(np.deg2rad(0.5)), abs=0.1)
     assert errors["off", True] <= errors["true", False] * 1.02
     assert errors["off", True] == pytest.approx(errors["true", True], rel=0.02)
-    assert errors["off", False] > 1.8 * errors["off", True]
+    assert errors["off", False] > 1.5 * errors["off", True]
 
 
 def test_the_default_gate_rejects_a_misidentified_marker_and_a_burst_of_outliers_without_dragging():

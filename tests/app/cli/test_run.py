@@ -59,8 +59,8 @@ def test_heart_phantom_runs_with_one_mode(tmp_path, validate_format):
 def test_clear_errors(tmp_path, capsys):
     _synthetic_tracks(tmp_path / "tracks.npz", F=20)
     args = ["run", str(tmp_path / "tracks.npz"), "--out", str(tmp_path / "r.npz")]
-    assert main(args + ["--n-measurement", "12"]) == 2
-    assert "at least 15 collocation points" in capsys.readouterr().err          # M = 3, N = 2: 15 modes
+    assert main(args + ["--n-measurement", "8"]) == 2
+    assert "at least 9 collocation points" in capsys.readouterr().err           # M = 3, N = 1: 9 modes
     assert main(args + ["--mu", "-1"]) == 2
     assert "mu must be" in capsys.readouterr().err
     assert main(args + ["--measurement-markers", "1,99"]) == 2

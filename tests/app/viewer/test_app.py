@@ -104,13 +104,13 @@ def test_app_in_chromium(app_server):
               what=lambda: f"the not-locked band: {dict(page.evaluate(_PLOT_PIXELS_JS))}")
         # a model change re-runs the estimator and the page shows the new model
         before = app.s.current.metrics.held_out.mean
-        assert app.s.model.N == 2                      # the default (the paper's is 3)
-        box = page.get_by_label("N (angular order)")
-        box.fill("1")
+        assert app.s.model.N == 1                      # the default (the paper's is 3)
+        box = page.get_by_label("M (radial modes)")
+        box.fill("2")
         box.press("Enter")
-        _wait(lambda: app.s.model.N == 1 and not app.s.busy, what="the re-run with N = 1")
-        page.get_by_text("M=3, N=1", exact=False).first.wait_for(timeout=30000)
-        other.get_by_text("M=3, N=1", exact=False).first.wait_for(timeout=30000)  # the other tab sees it too
+        _wait(lambda: app.s.model.M == 2 and not app.s.busy, what="the re-run with M = 2")
+        page.get_by_text("M=2, N=1", exact=False).first.wait_for(timeout=30000)
+        other.get_by_text("M=2, N=1", exact=False).first.wait_for(timeout=30000)  # the other tab sees it too
         _plots_draw_their_lines(page, "after a model change")
         _plots_draw_their_lines(other, "in the other tab")
         span = (float(app.s.current.run.t[0]), float(app.s.current.run.t[-1]))   # every plot spans the recording
@@ -131,7 +131,7 @@ def test_app_in_chromium(app_server):
         app.g_coordinate.value = "deflection"
         _wait(lambda: np.allclose(app.g_deflection_plot.data[1], app.s.measured[:, m], equal_nan=True),
               what="the plot back in deflection")
-        assert app.s.current.config.n_ef == 9
+        assert app.s.current.config.n_ef == 6                  # M = 2, N = 1
         assert app.s.current.metrics.held_out.mean != before
         # scrubbing: type a frame number
         frame_box = page.locator("input[type=text]").first
