@@ -28,12 +28,13 @@ Those figures are for the model order of the time, N = 2. With the default N = 1
 predictions are better, the same rule over-covers: through the whole pipeline, after 3 s, held-out
 markers within one sigma 0.786 / 0.828 / 0.813 on the development render, the drift (25 s) and
 the paper (20 s) recordings (within two 0.976 / 0.984 / 0.965). The measured values stand in for
-the truth and carry the vision's error (about 0.07 mm along the normal on the development render):
-an innovation is the prediction's error and that noise in quadrature, so the smaller the error,
-the more the scale exceeds it (0.095 mm of error and 0.07 of noise make it 1.24x: 78 % within one
-sigma of a Gaussian, as measured at its measurement markers, 77 %). Removing an independent
-estimate of the noise's variance (e.g. from the left/right pairs' epipolar residuals) is the
-likely remedy; not done.
+the truth and carry the vision's error (about 0.07 mm along the normal on the development render),
+so the measured markers' own errors against the truth are within one sigma 77 % of the time, not
+68 %. Subtracting that error's variance in quadrature does not mend it: even with the true
+variance (an oracle, from the truth) held-out markers fall to 0.50 / 0.66 / 0.51 within one sigma,
+because the vision's error is autocorrelated (lag-1 0.4-0.7) and the prior has absorbed part of
+it, so the innovation is not the prediction's error and an independent noise. A model of the
+markers' correlated errors in the filter is the likely remedy; not done.
 
 A prediction ahead (the results' ``ahead_mm``, including the fallback of predictions made while
 not locked) has its own sigma, :func:`ahead_std`: the reported prior sigma at the frame after the
