@@ -115,7 +115,8 @@ class FrequencyMixin:
 
     def acquire(self, t: float, ts: np.ndarray, us: np.ndarray) -> None:
         """Find the fundamentals in the measurements ``us`` (F, n_measurement) at times ``ts``
-        (all so far) and restart the oscillators there (:meth:`_restart_excitation`)."""
+        (all so far) and restart the oscillators there (:meth:`_restart_excitation`), unless the
+        cardiac one agrees with the filter's own (:meth:`agrees_with_found`): then what was learnt is kept."""
         c = self.config
         self._last_try = t
         span = t - self._t_first
@@ -132,8 +133,14 @@ class FrequencyMixin:
             return                                      # too little data yet, or no peak in the band: later
         self.acquisitions.append((t, found))
         new = self.omega_ref.copy()
+        moved = None
         if need_c:
-            new[0] = hz_to_rad_s(found.cardiac_hz)
+            w = hz_to_rad_s(found.cardiac_hz)
+            if not self.agrees_with_found(0, w):
+                new[0] = w
+            elif self.n_freq == 0:                      # a fixed fundamental: the found one, the states kept
+                moved = new.copy()
+                moved[0] = w
             self._acquired["cardiac"] = True
         if need_r and (found.respiratory_hz is not None or span >= 2 * RESPIRATION_ACQUIRE_S):
             if found.respiratory_hz is not None:
@@ -143,6 +150,20 @@ class FrequencyMixin:
             self._acq_t, self._acq_u = [], []
         if not np.array_equal(new, self.omega_ref):
             self._restart_excitation(new)
+        elif moved is not None:
+            self.move_reference(moved)
+
+    #: A found fundamental within this many of the filter's standard deviations of the one it
+    #: tracks (or within one bin, ``omega_bin``) agrees with it: the oscillators learnt so far are
+    #: kept (no restart, no transient, no unlocked periods).
+    AGREE_STD = 3.0
+
+    def agrees_with_found(self, i: int, omega_found: float) -> bool:
+        """Whether fundamental ``i`` found by an acquisition (rad/s) agrees with the filter's own
+        (tracked, or the reference at a fixed frequency): then it is not restarted."""
+        now = float(self.omegas[i])
+        tol = max(self.AGREE_STD * float(self.omegas_std[i]), self.config.omega_bin * now)
+        return abs(omega_found - now) <= tol
 
     def _restart_excitation(self, omega_ref: np.ndarray) -> None:
         """New reference fundamentals: the oscillator and frequency states back to their prior

@@ -122,7 +122,8 @@ class ModelParams:
     acquire_s : float or None
         Find the fundamentals from the first ``acquire_s`` seconds of measurements
         (:func:`estimator.frequency.find_fundamentals`, causal: the filter runs on ``omega``
-        until then) and restart the oscillators there. None: ``omega`` (and ``omega_resp``)
+        until then) and restart the oscillators there (unless the found cardiac fundamental agrees
+        with the one tracked: then they are kept). None: ``omega`` (and ``omega_resp``)
         as given.
     omega_bin : float
         Relative width of the frequency bins of the transition tables (tracked frequencies

@@ -94,6 +94,35 @@ def test_acquisition_from_a_wrong_guess():
     assert abs(run.omega_hz[k6, 0] / law(3.0) - 1) < 0.02 and abs(run.omega_hz[k6 - 1, 0] / law(3.0) - 1) > 0.1
 
 
+def test_an_acquisition_that_agrees_with_the_tracked_fundamental_keeps_the_oscillators():
+    """Started at the right rate (1.1 Hz, constant), the fundamental found at 6 s agrees with the
+    one the filter tracks: no restart (the oscillators learnt so far are kept, no new regime), and
+    the predictions are forecasts from the acquisition on, not two periods later. Started 20 %
+    off, the acquisition disagrees and restarts the excitation as before."""
+    t, u, r, phi = _membrane_signal(lambda s: np.full_like(s, 1.1))
+    kw = dict(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3, frequency="track",
+              sigma_theta=0.05, sigma_v_mm=0.05, sigma_w=0.1, acquire_s=6.0)
+    right = run_filter(MembraneConfig(omega=2 * np.pi * 1.1, **kw), t, u)
+    found_at = t[int(np.flatnonzero(t - t[0] >= 6.0)[0])]
+    assert right.regime_starts == ()
+    assert not right.locked[t < found_at].any() and right.locked[t >= found_at].all()
+    assert np.abs(right.omega_hz[t >= found_at, 0] / 1.1 - 1).max() < 0.01
+    wrong = run_filter(MembraneConfig(omega=2 * np.pi * 0.88, **kw), t, u)
+    assert wrong.regime_starts == (found_at,)
+    period = 1 / 1.1
+    assert not wrong.locked[(t >= found_at) & (t < found_at + 1.9 * period)].any()
+    assert wrong.locked[t >= found_at + 2.1 * period].all()
+    # at a fixed frequency an agreeing acquisition moves the fundamental to the one found (within a
+    # bin of the guess) and keeps the oscillators; the compiled and the numpy frame loops alike
+    fixed = dict(kw, frequency="fixed", omega=2 * np.pi * 1.1 * 1.003)
+    runs = [run_filter(MembraneConfig(**fixed), t, u, backend=b) for b in ("numpy", "numba")]
+    for run in runs:
+        assert run.regime_starts == () and run.locked[t >= found_at].all()
+        assert run.omega_hz[t < found_at, 0] == pytest.approx(1.1 * 1.003, rel=1e-12)
+        assert np.abs(run.omega_hz[t >= found_at, 0] / 1.1 - 1).max() < 0.002
+    np.testing.assert_allclose(runs[1].prior_mm, runs[0].prior_mm, rtol=0, atol=1e-9)
+
+
 def _tracking_estimator(**kw):
     rng = np.random.default_rng(2)
     r, phi = 60 * np.sqrt(rng.uniform(0.02, 0.8, 8)), rng.uniform(-np.pi, np.pi, 8)

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from estimator import MembraneConfig, MembraneDynamics, ModalBasis, deflection_series, lead_source_frames, run_filter
+from estimator import (MembraneConfig, MembraneDynamics, MembraneEstimator, ModalBasis, ahead_predictions,
+                       deflection_series, lead_source_frames, run_filter)
+from estimator.horizon import safe_ahead
 
 
 def test_lead_source_frames_by_brute_force():
@@ -32,11 +34,18 @@ def test_predictions_ahead_against_expm_of_the_generator():
     run = run_filter(cfg, t, u, horizons_s=(0.0, 0.1), keep_covariance=True)
     np.testing.assert_allclose(run.ahead_mm[0], run.posterior_mm, atol=1e-12)   # zero lead: the posterior
     A_c = MembraneDynamics(cfg).A_c
-    k = 250                                   # made from a locked frame (2 periods after the start): the model's
+    k = 250                                   # made from a locked frame (2 periods after the start)
     j = lead_source_frames(t, 0.1)[k]
     assert run.locked[j] and not run.locked[0]
+    # the model's own prediction is expm of the generator applied to frame j's posterior state
+    model = ahead_predictions(MembraneEstimator(cfg), t, run.states, (0.0, 0.1))
     alpha = (expm(A_c * (t[k] - t[j])) @ run.states[j])[:1]
-    np.testing.assert_allclose(run.ahead_mm[1, k], shape * alpha[0], rtol=1e-9)
+    np.testing.assert_allclose(model[1, k], shape * alpha[0], rtol=1e-9)
+    # what the run reports is that prediction combined with the motion a period before at every frame
+    # (estimator.horizon.safe_ahead, tested on its own in test_horizon.py)
+    combined = safe_ahead(t, model, run.posterior_mm, np.zeros(t.size, bool), run.omega_hz, (0.0, 0.1),
+                          guess_period=1 / 0.653)
+    np.testing.assert_allclose(run.ahead_mm, combined, rtol=0, atol=1e-12, equal_nan=True)
     assert np.all(np.isnan(run.ahead_mm[1, :7]))                                # nothing 0.1 s before the start
     # the posterior at the markers from the states, and its std from the kept covariance
     mean, std = deflection_series(run, ModalBasis(1, 0, 60.0).values([cfg.marker_r_mm[7]], [cfg.marker_phi[7]]))
