@@ -100,8 +100,8 @@ def test_an_acquisition_that_agrees_with_the_tracked_fundamental_keeps_the_oscil
     the predictions are forecasts from the acquisition on, not two periods later. Started 20 %
     off, the acquisition disagrees and restarts the excitation as before."""
     t, u, r, phi = _membrane_signal(lambda s: np.full_like(s, 1.1))
-    kw = dict(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3, frequency="track",
-              sigma_theta=0.05, sigma_v_mm=0.05, sigma_w=0.1, acquire_s=6.0)
+    kw = {"marker_r_mm": r, "marker_phi": phi, "M": 1, "N": 0, "excitation": "modes", "n_tp": 3, "frequency": "track",
+          "sigma_theta": 0.05, "sigma_v_mm": 0.05, "sigma_w": 0.1, "acquire_s": 6.0}
     right = run_filter(MembraneConfig(omega=2 * np.pi * 1.1, **kw), t, u)
     found_at = t[int(np.flatnonzero(t - t[0] >= 6.0)[0])]
     assert right.regime_starts == ()
@@ -114,7 +114,7 @@ def test_an_acquisition_that_agrees_with_the_tracked_fundamental_keeps_the_oscil
     assert wrong.locked[t >= found_at + 2.1 * period].all()
     # at a fixed frequency an agreeing acquisition moves the fundamental to the one found (within a
     # bin of the guess) and keeps the oscillators; the compiled and the numpy frame loops alike
-    fixed = dict(kw, frequency="fixed", omega=2 * np.pi * 1.1 * 1.003)
+    fixed = {**kw, "frequency": "fixed", "omega": 2 * np.pi * 1.1 * 1.003}
     runs = [run_filter(MembraneConfig(**fixed), t, u, backend=b) for b in ("numpy", "numba")]
     for run in runs:
         assert run.regime_starts == () and run.locked[t >= found_at].all()
