@@ -116,10 +116,12 @@ def provisional_period(t: np.ndarray, x: np.ndarray, band_hz=(0.6, 3.5)) -> floa
     return (lo + i + off) * dt
 
 
-def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: np.ndarray,
+def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: np.ndarray | None,
                omega_hz: np.ndarray | None, horizons_s, reinit_times=(), known: np.ndarray | None = None,
                guess_period: float = 1.0, restart_times=()) -> np.ndarray:
-    """The predictions ahead, with a fallback where they were made from a frame that was not ``locked``.
+    """The predictions ahead, combined with a fallback where they were made from a frame that was
+    not ``locked``; ``locked=None``: at every frame (what the runs do,
+    :func:`estimator.run.ahead_and_lock`: combined, they beat the filter's own in locked stretches too).
 
     The fallback is the motion as it was: where the fundamental is ``known``, the posterior one
     whole number of cardiac periods before the predicted frame (never an excitation
@@ -164,7 +166,8 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
     dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     for h, lead in enumerate(horizons):
         j = lead_source_frames(t, lead)
-        bad = np.flatnonzero((j >= 0) & ~locked[np.maximum(j, 0)] & np.isfinite(out[h]).any(axis=1))
+        unlocked = True if locked is None else ~locked[np.maximum(j, 0)]
+        bad = np.flatnonzero((j >= 0) & unlocked & np.isfinite(out[h]).any(axis=1))
         bad = bad[t[bad] - t[j[bad]] >= 1.5 * dt]          # one frame ahead: the filter's own prior, kept
         if not bad.size:
             continue

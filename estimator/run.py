@@ -179,8 +179,7 @@ def ahead_and_lock(est, t, states, posterior, omega_hz, omega_ref, horizons_s):
     markers: 0.1 s ahead 8 % and 0.5 s ahead 11 % better in the median, every variant better;
     drift's 0.5 s 0.395 -> 0.314 mm). ``locked`` still says where the filter has its frequencies."""
     locked = locked_frames(t, est, omega_hz)
-    combined = np.zeros(t.size, bool)                    # no frame's own prediction taken unscored
-    ahead = safe_ahead(t, ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), posterior, combined,
+    ahead = safe_ahead(t, ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), posterior, None,
                        omega_hz, horizons_s, est.reinit_times, frequency_known(t, est), period_s(est.config.omega),
                        restart_times=est.restart_times)
     return ahead, locked

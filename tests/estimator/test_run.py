@@ -43,7 +43,7 @@ def test_predictions_ahead_against_expm_of_the_generator():
     np.testing.assert_allclose(model[1, k], shape * alpha[0], rtol=1e-9)
     # what the run reports is that prediction combined with the motion a period before at every frame
     # (estimator.horizon.safe_ahead, tested on its own in test_horizon.py)
-    combined = safe_ahead(t, model, run.posterior_mm, np.zeros(t.size, bool), run.omega_hz, (0.0, 0.1),
+    combined = safe_ahead(t, model, run.posterior_mm, None, run.omega_hz, (0.0, 0.1),
                           guess_period=1 / 0.653)
     np.testing.assert_allclose(run.ahead_mm, combined, rtol=0, atol=1e-12, equal_nan=True)
     assert np.all(np.isnan(run.ahead_mm[1, :7]))                                # nothing 0.1 s before the start
