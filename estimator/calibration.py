@@ -208,17 +208,20 @@ def _quantile(v, q):  # pragma: no cover - compiled
 def _block_quantiles_py(values, start, stop, q, min_values):  # pragma: no cover - compiled
     F, n = values.shape
     out = np.full(start.shape[0], np.nan)
-    buf = np.empty(F * n)
+    finite = np.empty(F * n)              # the finite values, row after row: a block's are one slice
+    row = np.zeros(F + 1, np.int64)
+    m = 0
+    for r in range(F):
+        for c in range(n):
+            v = values[r, c]
+            if math.isfinite(v):
+                finite[m] = v
+                m += 1
+        row[r + 1] = m
     for i in range(start.shape[0]):
-        m = 0
-        for r in range(max(start[i], 0), min(stop[i], F)):
-            for c in range(n):
-                v = values[r, c]
-                if math.isfinite(v):
-                    buf[m] = v
-                    m += 1
-        if m >= max(min_values, 1):
-            out[i] = _quantile(buf[:m], q)
+        a, b = row[min(max(start[i], 0), F)], row[min(max(stop[i], 0), F)]
+        if b - a >= max(min_values, 1):
+            out[i] = _quantile(finite[a:b], q)
     return out
 
 

@@ -174,7 +174,16 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
         d = ahead[h] - posterior                                 # the filter's own errors, summed per frame
         ok = np.isfinite(d)
         sq_filter, n_filter = np.where(ok, d * d, 0.0).sum(axis=1), ok.sum(axis=1).astype(np.float64)
-        known_period = np.array([np.nan if (T := period_at(int(j[k]))) is None else T for k in bad])
+        known_period = np.full(bad.size, np.nan)          # 1 / the fundamental where it is known ...
+        if omega_hz is not None:
+            f0 = omega_hz[j[bad], 0]
+            has = np.isfinite(f0) & (f0 > 0) & (True if known is None else known[j[bad]])
+            known_period[has] = 1.0 / f0[has]
+        else:
+            has = np.zeros(bad.size, bool)
+        for q in np.flatnonzero(~has):                    # ... else the motion's so far
+            T = period_at(int(j[bad[q]]))
+            known_period[q] = np.nan if T is None else T
         _combine(t, j, bad, known_period, float(guess_period), float(lead), dt, starts, regimes, posterior,
                  ahead[h], sq_filter, n_filter, out[h], MIN_SCORED_PERIODS, SHORT_LEAD_PERIODS)
     return out
@@ -201,6 +210,12 @@ def _combine(t, j, bad, known_period, guess_period, lead, dt, starts, regimes, p
     F, M = posterior.shape
     ks = np.empty(F, np.int64)
     backs = np.empty(F, np.int64)
+    # each scored frame's squared differences from its frame a period before, summed over the
+    # markers: kept for the frame it was last taken from (the period known moves little from one
+    # frame to the next, so most frames' sums are reused, not summed again over the markers)
+    cached_b = np.full(F, -1, np.int64)
+    cached_s = np.zeros(F)
+    cached_n = np.zeros(F)
     for q in range(bad.size):
         k = bad[q]
         jk = j[k]
@@ -240,11 +255,16 @@ def _combine(t, j, bad, known_period, guess_period, lead, dt, starts, regimes, p
             i, b = ks[c], backs[c]
             if i - b <= 0 or i - b >= F:
                 continue
-            for m in range(M):
-                dm = posterior[i, m] - posterior[b, m]
-                if np.isfinite(dm):
-                    sb += dm * dm
-                    nb += 1.0
+            if cached_b[i] != b:
+                si = ni = 0.0
+                for m in range(M):
+                    dm = posterior[i, m] - posterior[b, m]
+                    if np.isfinite(dm):
+                        si += dm * dm
+                        ni += 1.0
+                cached_b[i], cached_s[i], cached_n[i] = b, si, ni
+            sb += cached_s[i]
+            nb += cached_n[i]
         eb = sb / nb if nb > 0 else np.nan
         if not (np.isfinite(ef) and np.isfinite(eb)) or ef + eb <= 0:
             continue
