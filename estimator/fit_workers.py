@@ -133,22 +133,30 @@ class FitWorkers:
 
 
 def hessian(evaluate: Callable, x: np.ndarray, h: float = 1e-3) -> np.ndarray:
-    """Central-difference Hessian at ``x`` (2 k^2 + 1 evaluations), with ``evaluate(points)``
-    the objective's values at a list of points."""
+    """Central-difference Hessian at ``x`` (``k^2 + k + 1`` evaluations), with ``evaluate(points)``
+    the objective's values at a list of points.
+
+    The diagonal from ``f(x +- h e_i)``; each off-diagonal from the two diagonal steps
+    ``f(x + h e_i + h e_j)`` and ``f(x - h e_i - h e_j)`` with the axis steps already taken:
+    ``(f(x+h(ei+ej)) + f(x-h(ei+ej)) - f(x+h ei) - f(x-h ei) - f(x+h ej) - f(x-h ej) + 2 f(x)) / (2 h^2)``,
+    second-order accurate as the four-point stencil is (Abramowitz and Stegun 25.3.27), with two
+    evaluations a pair instead of four (57 instead of 99 for the default fit's 7 parameters).
+    """
     k = x.size
     e = np.eye(k) * h
     points = [x]
     for i in range(k):
         points += [x + e[i], x - e[i]]
-        for j in range(i):
-            points += [x + e[i] + e[j], x + e[i] - e[j], x - e[i] + e[j], x - e[i] - e[j]]
-    f = iter(evaluate(points))
-    f0 = next(f)
-    H = np.zeros((k, k))
     for i in range(k):
-        fp, fm = next(f), next(f)
-        H[i, i] = (fp - 2 * f0 + fm) / h**2
         for j in range(i):
-            a, b, c, d = next(f), next(f), next(f), next(f)
-            H[i, j] = H[j, i] = (a - b - c + d) / (4 * h * h)
+            points += [x + e[i] + e[j], x - e[i] - e[j]]
+    f = np.asarray(evaluate(points), dtype=np.float64)
+    f0, fp, fm = f[0], f[1:2 * k + 1:2], f[2:2 * k + 1:2]
+    H = np.diag((fp - 2 * f0 + fm) / h**2)
+    o = 2 * k + 1
+    for i in range(k):
+        for j in range(i):
+            a, b = f[o], f[o + 1]
+            o += 2
+            H[i, j] = H[j, i] = (a + b - fp[i] - fm[i] - fp[j] - fm[j] + 2 * f0) / (2 * h * h)
     return H

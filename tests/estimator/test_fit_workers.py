@@ -30,6 +30,30 @@ def test_hessian_of_a_quadratic_is_its_matrix():
     np.testing.assert_allclose(H, A, rtol=1e-6, atol=1e-6)
 
 
+def test_hessian_of_a_smooth_function_is_its_closed_form_to_second_order():
+    """f = exp(a.x) + sin(x_0 x_1) + x_2^2 x_3: the Hessian in closed form; the stencil's error
+    is O(h^2) (a tenth of h^2 relative here), and it takes k^2 + k + 1 evaluations."""
+    a = np.array([0.3, -0.2, 0.5, 0.1])
+
+    def f(p):
+        return np.exp(a @ p) + np.sin(p[0] * p[1]) + p[2] ** 2 * p[3]
+
+    x = np.array([0.4, -0.7, 1.1, 0.6])
+    want = np.exp(a @ x) * np.outer(a, a)
+    c, s = np.cos(x[0] * x[1]), np.sin(x[0] * x[1])
+    want[0, 0] += -s * x[1] ** 2
+    want[1, 1] += -s * x[0] ** 2
+    want[0, 1] += c - s * x[0] * x[1]
+    want[1, 0] = want[0, 1]
+    want[2, 2] += 2 * x[3]
+    want[2, 3] += 2 * x[2]
+    want[3, 2] = want[2, 3]
+    calls = []
+    H = hessian(lambda pts: calls.append(len(pts)) or [f(p) for p in pts], x, h=1e-3)
+    assert calls == [4 * 4 + 4 + 1]
+    np.testing.assert_allclose(H, want, rtol=0, atol=1e-5)
+
+
 @needs_fork
 def test_two_workers_recover_the_drawn_parameters_with_the_one_process_values():
     truth, start, build, t, measured, _ = _problem(5)
