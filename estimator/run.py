@@ -329,8 +329,14 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
             else:
                 okeys = np.round(omega_ref[j[ok]] * 1e9).astype(np.int64)
                 combo = np.column_stack([keys, okeys])
-                uniq, inv = np.unique(combo, axis=0, return_inverse=True)
-                groups = [(u[0], tuple(u[1:] * 1e-9), ok[inv.ravel() == i]) for i, u in enumerate(uniq)]
+                # the frames of each distinct (lead, fundamentals), in np.unique(combo, axis=0)'s order:
+                # a stable lexicographic sort and its runs (np.unique on rows sorts a structured view,
+                # ten times slower)
+                order = np.lexsort(combo.T[::-1])
+                srt = combo[order]
+                cut = np.flatnonzero(np.any(srt[1:] != srt[:-1], axis=1)) + 1
+                groups = [(srt[a, 0], tuple(srt[a, 1:] * 1e-9), ok[idx])
+                          for a, idx in zip(np.concatenate([[0], cut]), np.split(order, cut))]
             nbase, s0 = est.n_base, est.static_start
             static = est.H_markers[:, n_ef:]                                            # (n_markers, n_static)
             for key, om, sel in groups:

@@ -54,6 +54,27 @@ def test_predictions_ahead_against_expm_of_the_generator():
     assert run.total_log_likelihood == pytest.approx(run.log_likelihood.sum())
 
 
+def test_predictions_ahead_at_moved_fundamentals_against_expm():
+    """Where the reference fundamentals moved during the run (a tracked frequency's rebins), each
+    prediction ahead is expm of the generator at the fundamentals of the frame it was made from."""
+    cfg = _single_mode_config()
+    t = np.arange(0, 3, 1 / 72)
+    states = np.random.default_rng(4).normal(size=(t.size, MembraneEstimator(cfg).n_state))
+    omegas = [cfg.omega, 1.07 * cfg.omega, 0.96 * cfg.omega]
+    which = np.minimum(np.arange(t.size) * 3 // t.size, 2)            # three spans of fundamentals
+    omega_ref = np.column_stack([np.take(omegas, which), np.zeros(t.size)])
+    model = ahead_predictions(MembraneEstimator(cfg), t, states, (1 / 72, 0.1, 0.25), omega_ref=omega_ref)
+    shape = ModalBasis(1, 0, 60.0).values(cfg.marker_r_mm, cfg.marker_phi)[:, 0]
+    generators = [MembraneDynamics(cfg.replace(omega=om)).A_c for om in omegas]
+    for h, lead in enumerate((1 / 72, 0.1, 0.25)):
+        j = lead_source_frames(t, lead)
+        for k in (30, 71, 72, 150, 160, 200):                        # within and across the spans
+            if j[k] < 0:
+                continue
+            alpha = expm(generators[which[j[k]]] * (t[k] - t[j[k]])) @ states[j[k]]
+            np.testing.assert_allclose(model[h, k], shape * alpha[0], rtol=1e-9, atol=1e-12)
+
+
 def test_run_needs_one_source_of_measurements():
     cfg = _single_mode_config()
     with pytest.raises(ValueError, match="either"):
