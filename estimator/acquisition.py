@@ -1,7 +1,8 @@
 """The excitation's fundamentals in the filter: tracked (their deviations are states; the
 reference moves when one leaves its bin, :meth:`FrequencyMixin.rebin`) and acquired (found in
-the first seconds of measurements, :func:`estimator.frequency.find_fundamentals`, then the
-oscillators restart there). :class:`FrequencyMixin` is a part of :class:`estimator.MembraneEstimator`."""
+the first seconds of measurements, :func:`estimator.frequency.find_fundamentals`, provisionally
+after ``PROVISIONAL_S`` and finally after ``acquire_s``; the oscillators restart where a found one
+disagrees with the filter's own). :class:`FrequencyMixin` is a part of :class:`estimator.MembraneEstimator`."""
 
 from __future__ import annotations
 
@@ -16,6 +17,10 @@ from .frequency import CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ, find_fundamentals
 
 #: Breathing needs more periods than a heartbeat to be found, s.
 RESPIRATION_ACQUIRE_S = 15.0
+#: With a longer ``acquire_s``, the cardiac fundamental is first looked for after this many seconds
+#: (a provisional value the filter locks on and tracks from; three beats at 1 Hz, the fewest whose
+#: spectrum resolves one), then found again from the whole ``acquire_s``.
+PROVISIONAL_S = 3.0
 
 
 class FrequencyMixin:
@@ -99,49 +104,74 @@ class FrequencyMixin:
     @property
     def next_acquisition(self) -> float:
         """When the fundamentals are next looked for, s (inf when they are found or given):
-        ``acquire_s`` after the first update for the cardiac one, ``RESPIRATION_ACQUIRE_S`` for
-        the respiratory one (breathing needs more periods), then every second until found."""
+        ``PROVISIONAL_S`` after the first update for the cardiac one's provisional value (when
+        ``acquire_s`` is longer), ``acquire_s`` for its final one, ``RESPIRATION_ACQUIRE_S`` for the
+        respiratory one (breathing needs more periods), each then every second until found."""
         if all(self._acquired.values()):
             return np.inf
         if self._t_first is None:
             return np.inf
-        c = self.config
+        c, t0, tried = self.config, self._t_first, self._last_try
         due = []
         if not self._acquired["cardiac"]:
-            due.append(c.acquire_s)
+            if self._provisional is None and PROVISIONAL_S < c.acquire_s:     # (retries don't delay the final)
+                due.append(max(t0 + PROVISIONAL_S, tried["provisional"] + 1.0))
+            due.append(max(t0 + c.acquire_s, tried["final"] + 1.0))
         if not self._acquired["respiratory"]:
-            due.append(max(c.acquire_s, RESPIRATION_ACQUIRE_S))
-        return max(self._t_first + min(due), self._last_try + 1.0)
+            due.append(max(t0 + max(c.acquire_s, RESPIRATION_ACQUIRE_S), tried["final"] + 1.0))
+        return min(due)
 
     def acquire(self, t: float, ts: np.ndarray, us: np.ndarray) -> None:
         """Find the fundamentals in the measurements ``us`` (F, n_measurement) at times ``ts``
         (all so far) and restart the oscillators there (:meth:`_restart_excitation`), unless the
-        cardiac one agrees with the filter's own (:meth:`agrees_with_found`): then what was learnt is kept."""
+        cardiac one agrees with the filter's own (:meth:`agrees_with_found`): then what was learnt is kept.
+
+        Where ``acquire_s`` is longer than ``PROVISIONAL_S``, the cardiac fundamental is first
+        looked for after ``PROVISIONAL_S``, so that the filter locks early. A short span's
+        spectrum resolves little, so that look is taken only where it is clear
+        (:meth:`_provisional_outcome`): it agrees with the filter's own (the filter is locked
+        from there), or it lies beyond half the span's resolution from it and is no harmonic of
+        it (the oscillators restart there). Otherwise (a peak at the band's edge, a harmonic, a
+        value within the resolution) nothing changes and the final acquisition decides. After a
+        provisional value was taken, the final one restarts the oscillators only where it
+        disagrees with the one tracked since by more than its own span resolves
+        (:meth:`_final_agrees`): a wrong peak, not the drift the tracking has followed (the
+        spectrum of a drifting heart gives the span's mean rate, the tracking the rate now)."""
         c = self.config
-        self._last_try = t
         span = t - self._t_first
         need_c = not self._acquired["cardiac"] and span >= c.acquire_s
+        first = (not self._acquired["cardiac"] and not need_c and self._provisional is None
+                 and PROVISIONAL_S <= span < c.acquire_s)
         need_r = not self._acquired["respiratory"] and span >= max(c.acquire_s, RESPIRATION_ACQUIRE_S)
-        if not (need_c or need_r):
+        self._last_try["final" if need_c or need_r else "provisional"] = t
+        if not (need_c or need_r or first):
             return
         # a cardiac peak only at the band's edge is not one yet: looked for again a second later,
         # up to twice the acquisition's span (then the edge is taken: a heart that slow)
-        edge = "raise" if need_c and span < 2 * c.acquire_s else "clip"
+        edge = "raise" if first or (need_c and span < 2 * c.acquire_s) else "clip"
         try:
-            found = find_fundamentals(ts, us, cardiac_at_edge=edge, refine_cardiac=need_c)
+            found = find_fundamentals(ts, us, cardiac_at_edge=edge, refine_cardiac=need_c or first)
         except ValueError:
             return                                      # too little data yet, or no peak in the band: later
+        w = hz_to_rad_s(found.cardiac_hz)
+        if first:
+            self._provisional = self._provisional_outcome(w, span)
+            if self._provisional == "unclear":
+                return
         self.acquisitions.append((t, found))
         new = self.omega_ref.copy()
         moved = None
-        if need_c:
-            w = hz_to_rad_s(found.cardiac_hz)
-            if not self.agrees_with_found(0, w):
+        if need_c or first:
+            if self._provisional == "taken" and need_c:
+                agrees = self._final_agrees(w, span)
+            else:
+                agrees = self.agrees_with_found(0, w)
+            if not agrees:
                 new[0] = w
             elif self.n_freq == 0:                      # a fixed fundamental: the found one, the states kept
                 moved = new.copy()
                 moved[0] = w
-            self._acquired["cardiac"] = True
+            self._acquired["cardiac"] = need_c
         if need_r and (found.respiratory_hz is not None or span >= 2 * RESPIRATION_ACQUIRE_S):
             if found.respiratory_hz is not None:
                 new[1] = hz_to_rad_s(found.respiratory_hz)
@@ -164,6 +194,26 @@ class FrequencyMixin:
         now = float(self.omegas[i])
         tol = max(self.AGREE_STD * float(self.omegas_std[i]), self.config.omega_bin * now)
         return abs(omega_found - now) <= tol
+
+    def _provisional_outcome(self, omega_found: float, span_s: float) -> str:
+        """What a provisional cardiac fundamental (rad/s) from ``span_s`` seconds is: ``'taken'``
+        where it agrees with the filter's own (:meth:`agrees_with_found`) or lies beyond half the
+        span's spectral resolution, ``1 / (2 span_s)`` Hz, from it and from twice, three times, a
+        half and a third of it; else ``'unclear'`` (within the resolution, or a harmonic: a
+        short spectrum leaves the harmonic ambiguous, and a subharmonic was found at 3 s for a
+        1.47 Hz heart)."""
+        if self.agrees_with_found(0, omega_found):
+            return "taken"
+        now, tol = float(self.omegas[0]), math.pi / span_s
+        near = [k * now for k in (1, 2, 3)] + [now / 2, now / 3]
+        return "unclear" if any(abs(omega_found - w) <= tol for w in near) else "taken"
+
+    def _final_agrees(self, omega_found: float, span_s: float) -> bool:
+        """Whether the final acquisition's cardiac fundamental (rad/s), from ``span_s`` seconds,
+        agrees with the one tracked since the provisional one: as :meth:`agrees_with_found`, or
+        within half the spectrum's resolution over the span, ``1 / (2 span_s)`` Hz."""
+        now = float(self.omegas[0])
+        return self.agrees_with_found(0, omega_found) or abs(omega_found - now) <= math.pi / span_s
 
     def _restart_excitation(self, omega_ref: np.ndarray) -> None:
         """New reference fundamentals: the oscillator and frequency states back to their prior

@@ -163,11 +163,11 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 est.rebin()
             acquiring = t[done - 1] >= due
             if acquiring:
-                j = done
+                j, restarts = done, est.n_restarts
                 u = np.where(used_m[seg0:j] if gate > 0 else offered[seg0:j], Z[seg0:j], np.nan)
                 est.acquire(float(t[j - 1]), t[seg0:j], u)
-            if acquiring:
-                starts.add(done - 1)                    # a new model from this frame's posterior on
+                if est.n_restarts != restarts:          # a new model from this frame's posterior on (an
+                    starts.add(done - 1)                # agreeing acquisition keeps it: the numpy path's rule)
             if status == 1 or acquiring:                # recorded as the frame-by-frame path does
                 if n_keep:
                     kernel_run.pack_lower(est.P, P_post[done - 1])

@@ -123,8 +123,9 @@ class ModelParams:
         Find the fundamentals from the first ``acquire_s`` seconds of measurements
         (:func:`estimator.frequency.find_fundamentals`, causal: the filter runs on ``omega``
         until then) and restart the oscillators there (unless the found cardiac fundamental agrees
-        with the one tracked: then they are kept). None: ``omega`` (and ``omega_resp``)
-        as given.
+        with the one tracked: then they are kept); when longer than 3 s, the cardiac one is
+        looked for provisionally at 3 s too (:meth:`estimator.acquisition.FrequencyMixin.acquire`).
+        None: ``omega`` (and ``omega_resp``) as given.
     omega_bin : float
         Relative width of the frequency bins of the transition tables (tracked frequencies
         between bin centres enter to first order through the filter's frequency states).

@@ -219,7 +219,8 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
         self._acq_t: list[float] = []
         self._acq_u: list[np.ndarray] = []
         self._acquired = {"cardiac": c.acquire_s is None, "respiratory": c.acquire_s is None or not c.respiratory}
-        self._last_try = -np.inf
+        self._provisional: str | None = None           # the provisional acquisition: 'taken', 'unclear' or not yet
+        self._last_try = {"provisional": -np.inf, "final": -np.inf}     # the acquisitions' last looks
         self._xb, self._Pb = np.empty_like(self.x), np.empty_like(self.P)   # the prior's buffers
         self.t: float | None = None
         self.log_likelihood = 0.0

@@ -80,38 +80,43 @@ def test_lock_survives_a_second_without_measurements_and_the_covariance_stays_po
 
 
 def test_acquisition_from_a_wrong_guess():
-    """Started 20 % off (beyond what tracking pulls in), the fundamentals are found in the first
-    6 s and tracked from there."""
+    """Started 20 % off (beyond what tracking pulls in), the fundamental is found provisionally
+    from the first 3 s (half of acquire_s = 6 s: the filter restarts there, causally) and tracked
+    from there."""
     law = lambda s: 1.0 + 0.3 * s / 20  # noqa: E731
     t, u, r, phi = _membrane_signal(law)
     cfg = MembraneConfig(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3,
                          omega=2 * np.pi * 0.8, frequency="track", sigma_theta=0.05, sigma_v_mm=0.05, sigma_w=0.1,
                          acquire_s=6.0)
     run = run_filter(cfg, t, u)
-    late = t >= 14                                      # the acquired value is the first 6 s's mean rate
+    late = t >= 14
     assert np.abs(run.omega_hz[late, 0] / law(t[late]) - 1).max() < 0.01
-    k6 = int(np.flatnonzero(t - t[0] >= 6.0)[0])       # causal: found at the first frame 6 s in, from those 6 s
-    assert abs(run.omega_hz[k6, 0] / law(3.0) - 1) < 0.02 and abs(run.omega_hz[k6 - 1, 0] / law(3.0) - 1) > 0.1
+    k3 = int(np.flatnonzero(t - t[0] >= 3.0)[0])       # the first 3 s's mean rate, at the first frame 3 s in
+    assert abs(run.omega_hz[k3, 0] / law(1.5) - 1) < 0.02 and abs(run.omega_hz[k3 - 1, 0] / law(1.5) - 1) > 0.1
+    assert run.regime_starts[0] == t[k3]
 
 
 def test_an_acquisition_that_agrees_with_the_tracked_fundamental_keeps_the_oscillators():
-    """Started at the right rate (1.1 Hz, constant), the fundamental found at 6 s agrees with the
-    one the filter tracks: no restart (the oscillators learnt so far are kept, no new regime), and
-    the predictions are forecasts from the acquisition on, not two periods later. Started 20 %
-    off, the acquisition disagrees and restarts the excitation as before."""
+    """Started at the right rate (1.1 Hz, constant), the fundamental found provisionally at 3 s and
+    again at 6 s agrees with the one the filter tracks: no restart (the oscillators learnt so far
+    are kept, no new regime), and the predictions are forecasts from the first acquisition on, not
+    two periods later. Started 20 % off, an acquisition disagrees (here the final one, with the
+    tracking that had pulled in and then run away) and restarts the excitation: unlocked for two
+    periods after it."""
     t, u, r, phi = _membrane_signal(lambda s: np.full_like(s, 1.1))
     kw = {"marker_r_mm": r, "marker_phi": phi, "M": 1, "N": 0, "excitation": "modes", "n_tp": 3, "frequency": "track",
           "sigma_theta": 0.05, "sigma_v_mm": 0.05, "sigma_w": 0.1, "acquire_s": 6.0}
     right = run_filter(MembraneConfig(omega=2 * np.pi * 1.1, **kw), t, u)
-    found_at = t[int(np.flatnonzero(t - t[0] >= 6.0)[0])]
+    found_at = t[int(np.flatnonzero(t - t[0] >= 3.0)[0])]
     assert right.regime_starts == ()
     assert not right.locked[t < found_at].any() and right.locked[t >= found_at].all()
     assert np.abs(right.omega_hz[t >= found_at, 0] / 1.1 - 1).max() < 0.01
     wrong = run_filter(MembraneConfig(omega=2 * np.pi * 0.88, **kw), t, u)
-    assert wrong.regime_starts == (found_at,)
-    period = 1 / 1.1
-    assert not wrong.locked[(t >= found_at) & (t < found_at + 1.9 * period)].any()
-    assert wrong.locked[t >= found_at + 2.1 * period].all()
+    acquired = {round(float(a), 9) for a in (t[int(np.flatnonzero(t - t[0] >= s)[0])] for s in (3.0, 6.0))}
+    assert wrong.regime_starts and {round(r, 9) for r in wrong.regime_starts} <= acquired
+    period, last = 1 / 1.1, wrong.regime_starts[-1]
+    assert not wrong.locked[(t >= last) & (t < last + 1.9 * period)].any()
+    assert wrong.locked[t >= last + 2.1 * period].all()
     # at a fixed frequency an agreeing acquisition moves the fundamental to the one found (within a
     # bin of the guess) and keeps the oscillators; the compiled and the numpy frame loops alike
     fixed = {**kw, "frequency": "fixed", "omega": 2 * np.pi * 1.1 * 1.003}
@@ -121,6 +126,41 @@ def test_an_acquisition_that_agrees_with_the_tracked_fundamental_keeps_the_oscil
         assert run.omega_hz[t < found_at, 0] == pytest.approx(1.1 * 1.003, rel=1e-12)
         assert np.abs(run.omega_hz[t >= found_at, 0] / 1.1 - 1).max() < 0.002
     np.testing.assert_allclose(runs[1].prior_mm, runs[0].prior_mm, rtol=0, atol=1e-9)
+
+
+def test_the_final_acquisition_restarts_only_beyond_the_spectrums_resolution():
+    """After a provisional fundamental, the final acquisition (from acquire_s = 6 s) keeps the
+    oscillators where what it finds is within half the spectrum's resolution over 6 s (1/12 Hz) of
+    the one tracked, as a drifting heart's mean rate over the span is, and restarts them at the
+    found one beyond it (a wrong peak). The found value is the signal's known rate."""
+    t, u, r, phi = _membrane_signal(lambda s: np.full_like(s, 1.1), T=6.5)
+    six = t <= 6.0
+    meas = list(range(u.shape[1]))
+    for tracked_hz, restarts in ((1.1 * 1.06, False), (1.1 * 1.12, True)):   # 0.066 and 0.13 Hz off
+        cfg = MembraneConfig(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3,
+                             omega=2 * np.pi * tracked_hz, frequency="track", acquire_s=6.0)
+        est = MembraneEstimator(cfg)
+        est.start_segment(0.0)
+        est._provisional = "taken"                       # a provisional value was taken and tracked since
+        est.P[est.n_base, est.n_base] = 1e-8             # tracked closely: beyond 3 of its sigma either way
+        est.acquire(6.0, t[six], u[six][:, meas])
+        assert est.acquisitions[0][1].cardiac_hz == pytest.approx(1.1, rel=0.005)
+        assert bool(est.restart_times) == restarts
+        assert est.omega_ref[0] == pytest.approx(2 * np.pi * (1.1 if restarts else tracked_hz), rel=0.005)
+
+
+def test_a_provisional_fundamental_is_taken_only_where_a_3_s_spectrum_makes_it_clear():
+    """The rule of FrequencyMixin._provisional_outcome, at 3 s (half the resolution 1/6 Hz) with
+    the filter's own at 1 Hz, tracked closely: what agrees is taken, what lies within 1/6 Hz of it
+    or of its harmonics 2, 3, 1/2, 1/3 is not, what lies beyond all of them is."""
+    est = _tracking_estimator(omega_bin=0.005)
+    est.move_reference([2 * np.pi * 1.0, 0.0])
+    est.P[est.n_base, est.n_base] = 1e-10
+    outcome = {hz: est._provisional_outcome(2 * np.pi * hz, 3.0) for hz in
+               (1.0, 1.003, 1.05, 1.15, 1.2, 0.75, 1.45, 2.0, 2.1, 3.05, 0.5, 0.34, 1.6)}
+    assert outcome == {1.0: "taken", 1.003: "taken", 1.05: "unclear", 1.15: "unclear", 1.2: "taken",
+                       0.75: "taken", 1.45: "taken", 2.0: "unclear", 2.1: "unclear", 3.05: "unclear",
+                       0.5: "unclear", 0.34: "unclear", 1.6: "taken"}
 
 
 def _tracking_estimator(**kw):

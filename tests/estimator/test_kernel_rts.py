@@ -10,12 +10,13 @@ from estimator.smoother import smooth
 from .test_smoother import _config
 
 
-@pytest.mark.parametrize("case", ["fixed", "tracked", "acquired", "paused", "chunked"])
+@pytest.mark.parametrize("case", ["fixed", "tracked", "acquired", "agreeing", "paused", "chunked"])
 def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
     """The compiled forward run keeps the smoother's quantities and the compiled backward pass
     gives the numpy smoother's numbers (frame by frame filter, scipy solves) to 1e-9: at fixed
     frequency, with a tracked frequency that leaves its bin (rebins), with an acquisition of the
-    fundamental (a new segment), across a pause longer than max_gap_s (a new segment), and over
+    fundamental (a new segment), with acquisitions that agree with the tracked fundamental (a
+    provisional one at 3 s and the final one at 6 s: no new segment in either), across a pause longer than max_gap_s (a new segment), and over
     chunks of 40 frames with a tracked frequency that moves the reference from chunk to chunk,
     so that the chunks have their own transition tables (the stores index each of them)."""
     from estimator import compiled_run
@@ -23,7 +24,7 @@ def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
 
     if not HAVE_NUMBA:
         pytest.fail("numba is a dependency of the project (pyproject.toml)")
-    kw = dict(frequency="track", sigma_omega=0.3) if case in ("tracked", "acquired", "chunked") else {}
+    kw = dict(frequency="track", sigma_omega=0.3) if case in ("tracked", "acquired", "agreeing", "chunked") else {}
     cfg = _config(n=12, sigma_theta=0.3, **kw)
     t = np.arange(500) / 72
     if case == "paused":
@@ -35,6 +36,8 @@ def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
         cfg = cfg.replace(omega=cfg.omega * 1.03)        # starts 3 % off: the tracked deviation leaves its bin
     if case == "acquired":
         cfg = cfg.replace(omega=cfg.omega * 1.05, acquire_s=3.0)
+    if case == "agreeing":
+        cfg = cfg.replace(acquire_s=6.0)
     a = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numba")
     if case == "chunked":                                # the tables of more than one chunk were used
         store: dict = {}
@@ -44,6 +47,8 @@ def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
     assert a.segments == b.segments
     if case in ("acquired", "paused"):
         assert len(a.segments) == 2
+    if case == "agreeing":
+        assert len(a.segments) == 1
     scale = np.abs(b.states).max(axis=0) + 1e-300
     np.testing.assert_allclose(a.states / scale, b.states / scale, atol=1e-9, rtol=0)
     np.testing.assert_allclose(a.mean_mm, b.mean_mm, atol=1e-9, rtol=0)
