@@ -140,8 +140,7 @@ class FrequencyMixin:
         c = self.config
         span = t - self._t_first
         need_c = not self._acquired["cardiac"] and span >= c.acquire_s
-        first = (not self._acquired["cardiac"] and not need_c and self._provisional is None
-                 and PROVISIONAL_S <= span < c.acquire_s)
+        first = not self._acquired["cardiac"] and self._provisional is None and PROVISIONAL_S <= span < c.acquire_s
         need_r = not self._acquired["respiratory"] and span >= max(c.acquire_s, RESPIRATION_ACQUIRE_S)
         self._last_try["final" if need_c or need_r else "provisional"] = t
         if not (need_c or need_r or first):
@@ -195,25 +194,27 @@ class FrequencyMixin:
         tol = max(self.AGREE_STD * float(self.omegas_std[i]), self.config.omega_bin * now)
         return abs(omega_found - now) <= tol
 
+    def _within_resolution(self, omega_found: float, span_s: float, ratios=(1.0,)) -> bool:
+        """Whether ``omega_found`` (rad/s) lies within half the spectral resolution of a span of
+        ``span_s`` seconds, ``1 / (2 span_s)`` Hz, of one of ``ratios`` times the filter's own."""
+        now = float(self.omegas[0])
+        return any(abs(omega_found - r * now) <= math.pi / span_s for r in ratios)
+
     def _provisional_outcome(self, omega_found: float, span_s: float) -> str:
         """What a provisional cardiac fundamental (rad/s) from ``span_s`` seconds is: ``'taken'``
         where it agrees with the filter's own (:meth:`agrees_with_found`) or lies beyond half the
-        span's spectral resolution, ``1 / (2 span_s)`` Hz, from it and from twice, three times, a
-        half and a third of it; else ``'unclear'`` (within the resolution, or a harmonic: a
-        short spectrum leaves the harmonic ambiguous, and a subharmonic was found at 3 s for a
-        1.47 Hz heart)."""
+        span's spectral resolution from it and from twice, three times, a half and a third of it;
+        else ``'unclear'`` (within the resolution, or a harmonic: a short spectrum leaves the
+        harmonic ambiguous, and a subharmonic was found at 3 s for a 1.47 Hz heart)."""
         if self.agrees_with_found(0, omega_found):
             return "taken"
-        now, tol = float(self.omegas[0]), math.pi / span_s
-        near = [k * now for k in (1, 2, 3)] + [now / 2, now / 3]
-        return "unclear" if any(abs(omega_found - w) <= tol for w in near) else "taken"
+        return "unclear" if self._within_resolution(omega_found, span_s, (1, 2, 3, 1 / 2, 1 / 3)) else "taken"
 
     def _final_agrees(self, omega_found: float, span_s: float) -> bool:
         """Whether the final acquisition's cardiac fundamental (rad/s), from ``span_s`` seconds,
         agrees with the one tracked since the provisional one: as :meth:`agrees_with_found`, or
-        within half the spectrum's resolution over the span, ``1 / (2 span_s)`` Hz."""
-        now = float(self.omegas[0])
-        return self.agrees_with_found(0, omega_found) or abs(omega_found - now) <= math.pi / span_s
+        within half the spectrum's resolution over the span."""
+        return self.agrees_with_found(0, omega_found) or self._within_resolution(omega_found, span_s)
 
     def _restart_excitation(self, omega_ref: np.ndarray) -> None:
         """New reference fundamentals: the oscillator and frequency states back to their prior

@@ -152,11 +152,9 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
         motion = np.nanmean(posterior, axis=1)           # the whole membrane's mean deflection
     periods: dict[int, float | None] = {}
 
-    def period_at(jk: int) -> float | None:
-        if (omega_hz is not None and (known is None or known[jk]) and np.isfinite(omega_hz[jk, 0])
-                and omega_hz[jk, 0] > 0):
-            return 1.0 / omega_hz[jk, 0]
-        block = jk // 16                                   # not known yet: from the motion so far, per block
+    def provisional_at(jk: int) -> float | None:
+        """The period before the fundamental is known: from the motion so far, per block of frames."""
+        block = jk // 16
         if block not in periods:
             seg = starts[starts < t[jk]]
             j0 = int(np.searchsorted(t, seg[-1], side="right")) if seg.size else 0
@@ -175,14 +173,13 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
         ok = np.isfinite(d)
         sq_filter, n_filter = np.where(ok, d * d, 0.0).sum(axis=1), ok.sum(axis=1).astype(np.float64)
         known_period = np.full(bad.size, np.nan)          # 1 / the fundamental where it is known ...
+        has = np.zeros(bad.size, bool)
         if omega_hz is not None:
             f0 = omega_hz[j[bad], 0]
             has = np.isfinite(f0) & (f0 > 0) & (True if known is None else known[j[bad]])
             known_period[has] = 1.0 / f0[has]
-        else:
-            has = np.zeros(bad.size, bool)
         for q in np.flatnonzero(~has):                    # ... else the motion's so far
-            T = period_at(int(j[bad[q]]))
+            T = provisional_at(int(j[bad[q]]))
             known_period[q] = np.nan if T is None else T
         _combine(t, j, bad, known_period, float(guess_period), float(lead), dt, starts, regimes, posterior,
                  ahead[h], sq_filter, n_filter, out[h], MIN_SCORED_PERIODS, SHORT_LEAD_PERIODS)
