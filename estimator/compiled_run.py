@@ -37,7 +37,7 @@ GRID_NEIGHBOURS = 3
 
 
 def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covariance, should_stop, progress,
-                  store: dict | None = None):
+                  store: dict | None = None, read_out: np.ndarray | None = None):
     """The whole run in the compiled kernel (see :func:`run_filter`): chunk by chunk, back to
     Python when a tracked frequency leaves its bin (new transition tables) or when the
     fundamentals are due to be acquired.
@@ -49,7 +49,10 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     of ``D`` it filled (``Df``), each frame's update (``m`` measurements: ``W``, ``Hb``, ``yb``
     from row ``off[k]``, a frame's rows its offered measurements), and
     ``starts``, the first frame of each segment (the run's start, after a pause or a reset, and
-    the frame whose posterior an acquisition replaced: a new model from there on)."""
+    the frame whose posterior an acquisition replaced: a new model from there on).
+
+    ``read_out`` (sorted marker indices, or None: all) are the markers whose prior and
+    posterior the kernel reads out (:func:`run_filter`'s); the others' are NaN."""
     from . import kernel, kernel_run
 
     cfg = est.config
@@ -60,15 +63,16 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     if np.isinf(Z).any():
         raise ValueError("the measured deflections contain infinite values")
     n_fund = 2 if cfg.respiratory else 1
-    prior, prior_std = np.empty((F, n_markers)), np.empty((F, n_markers))
-    post, post_std = np.empty((F, n_markers)), np.empty((F, n_markers))
+    n_read = n_markers if read_out is None else read_out.size
+    prior, prior_std = np.empty((F, n_read)), np.empty((F, n_read))
+    post, post_std = np.empty((F, n_read)), np.empty((F, n_read))
     used_m, rejected_m = np.zeros((F, len(meas)), bool), np.zeros((F, len(meas)), bool)
     ll, nis = np.zeros(F), np.full(F, np.nan)
     states = np.empty((F, est.n_state))
     ri = est.readout_index
     cov = np.empty((F if keep_covariance else 0, ri.size, ri.size))
     omega_hz, omega_std_hz, omega_ref = np.empty((F, n_fund)), np.empty((F, n_fund)), np.empty((F, 2))
-    ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.measurement_columns.size, n_markers)
+    ws = kernel.Workspace(est.n_state, 2 * est.n_ef, len(meas), est.measurement_columns.size, n_read)
     n_keep = F if store is not None else 0
     n, ne, nc = est.n_state, est.n_ef, est.measurement_columns.size
     ng = max(n - 2 * ne, 1)
@@ -87,7 +91,8 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
     starts = {0}
     x, P = est.x, est.P                      # the kernel works on the estimator's own state
     gate = 0.0 if est.gate_threshold is None else est.gate_threshold
-    H, Hm, cols = np.ascontiguousarray(est.H), np.ascontiguousarray(est.H_markers), est.measurement_columns
+    H, cols = np.ascontiguousarray(est.H), est.measurement_columns
+    Hm = np.ascontiguousarray(est.H_markers if read_out is None else est.H_markers[read_out])
     Gf = np.ascontiguousarray(est.frequency_generators)
     keys = np.zeros(F, np.int64)
     if F > 1:
@@ -194,6 +199,8 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
             progress(F, F)
     used, rejected = np.zeros((F, n_markers), bool), np.zeros((F, n_markers), bool)
     used[:, meas], rejected[:, meas] = used_m, rejected_m
+    if read_out is not None:                                  # the markers not read out: NaN
+        prior, prior_std, post, post_std = (_at_markers(a, read_out, n_markers) for a in (prior, prior_std, post, post_std))
     if store is not None:
         Bd, C, D = (np.concatenate([ts[i] for ts in tab_sets]) if tab_sets else np.empty((0, *shape))
                     for i, shape in enumerate([(4, ne), (2 * ne, ng), (ng, ng)]))
@@ -206,6 +213,13 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                      rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
                      omega_hz=omega_hz, omega_std_hz=omega_std_hz, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps),
                      health=monitor.codes, health_events=tuple(monitor.events), regime_starts=regime_starts(est))
+
+
+def _at_markers(a: np.ndarray, read_out: np.ndarray, n_markers: int) -> np.ndarray:
+    """(F, n_markers), ``a``'s columns at the markers ``read_out``, NaN elsewhere."""
+    out = np.full((a.shape[0], n_markers), np.nan)
+    out[:, read_out] = a
+    return out
 
 
 def _steps(step_chunk: np.ndarray, k: int, hi: int, F: int) -> np.ndarray:

@@ -155,7 +155,7 @@ def held_out_log_score(config: MembraneConfig, t: np.ndarray, measured: np.ndarr
     for fold in marker_folds(config.measurement, n_folds, config.n_ef):
         rest = tuple(m for m in config.measurement if m not in fold)
         try:
-            run = run_filter(config.replace(measurement=rest), t, measured, horizons_s=())
+            run = run_filter(config.replace(measurement=rest), t, measured, horizons_s=(), read_out=fold)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):
             return -math.inf, 0
         cols = list(fold)

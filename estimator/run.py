@@ -179,6 +179,8 @@ def ahead_and_lock(est, t, states, posterior, omega_hz, omega_ref, horizons_s):
     markers: 0.1 s ahead 8 % and 0.5 s ahead 11 % better in the median, every variant better;
     drift's 0.5 s 0.395 -> 0.314 mm). ``locked`` still says where the filter has its frequencies."""
     locked = locked_frames(t, est, omega_hz)
+    if not np.size(horizons_s):                          # nothing ahead asked for (a fit's runs)
+        return np.empty((0, t.size, est.config.n_markers)), locked
     ahead = safe_ahead(t, ahead_predictions(est, t, states, horizons_s, omega_ref=omega_ref), posterior, None,
                        omega_hz, horizons_s, est.reinit_times, frequency_known(t, est), period_s(est.config.omega),
                        restart_times=est.restart_times)
@@ -201,7 +203,7 @@ Measure = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | None = None, *,
                measure: Measure | None = None, horizons_s=(0.05, 0.1, 0.2), keep_covariance: bool = False,
                should_stop: Callable[[], bool] | None = None, progress: Callable[[int, int], None] | None = None,
-               backend: str | None = None) -> FilterRun | None:
+               backend: str | None = None, read_out=None) -> FilterRun | None:
     """Run the filter over all frames (the one frame loop of every run).
 
     With the measured deflections given as an array and the ``augmented`` method, the whole
@@ -228,8 +230,13 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
     should_stop : callable, optional
         Checked every 64 frames; when it returns True the run stops and None is returned.
     progress : callable(done, total), optional
+    read_out : sequence of int, optional
+        The markers whose prior and posterior (mean and std) are read out; the others' are NaN
+        (and the health monitor's deflection bound sees these only). Default: every marker. A
+        fit's held-out score reads only the markers it leaves out (:func:`estimator.identify.held_out_log_score`).
     """
     t = np.asarray(t, dtype=np.float64)
+    read_out = _read_out(read_out, config.n_markers)
     if (measured is None) == (measure is None):
         raise ValueError("run_filter needs either the measured deflections or a measure callback")
     if measured is not None:
@@ -243,7 +250,8 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
         try:
             from .compiled_run import run_compiled
 
-            return run_compiled(est, t, measured, horizons_s, keep_covariance, should_stop, progress)
+            return run_compiled(est, t, measured, horizons_s, keep_covariance, should_stop, progress,
+                                read_out=read_out)
         except ValueError as e:  # a transition without the block structure: the numpy path, frame by frame
             if "block-structured" not in str(e):
                 raise
@@ -266,7 +274,23 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
                 act_on_divergence(est, monitor, k, t, reason)
         if progress is not None:
             progress(t.size, t.size)
+        if read_out is not None:
+            others = np.setdiff1d(np.arange(config.n_markers), read_out)
+            for a in (rec.prior, rec.prior_std, rec.post, rec.post_std):
+                a[:, others] = np.nan
         return rec.finish(est, t, horizons_s, monitor)
+
+
+def _read_out(read_out, n_markers: int) -> np.ndarray | None:
+    """``run_filter``'s ``read_out`` checked: None (every marker), or distinct marker indices, sorted."""
+    if read_out is None:
+        return None
+    idx = np.asarray(read_out)
+    if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
+        raise ValueError(f"read_out must be a non-empty sequence of marker indices, got {read_out!r}")
+    if idx.min() < 0 or idx.max() >= n_markers or np.unique(idx).size != idx.size:
+        raise ValueError(f"read_out must hold distinct marker indices in 0 .. {n_markers - 1}, got {idx.tolist()}")
+    return np.sort(idx).astype(np.int64)
 
 
 def act_on_divergence(est: MembraneEstimator, monitor: HealthMonitor, k: int, t: np.ndarray, reason: str) -> None:

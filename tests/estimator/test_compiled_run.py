@@ -72,3 +72,28 @@ def test_a_start_far_outside_the_band_runs_and_equals_the_numpy_path():
         A, B = getattr(a, name), getattr(b, name)
         np.testing.assert_allclose(A, B, rtol=1e-9, atol=1e-9 * np.nanmax(np.abs(B)), err_msg=name)
     assert np.isfinite(a.posterior_mm).all()
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_read_out_markers_equal_the_full_run_there_and_nan_elsewhere(backend):
+    """``read_out`` (a fit's held-out score reads only the markers it leaves out): the prior and
+    posterior at those markers are the numpy path's full run's, every other marker is NaN, and
+    the filter itself (states, likelihood) is untouched."""
+    cfg, t, u = _scenario(frequency="track", frame_states=True)
+    markers = [1, 4, 7, cfg.n_markers - 1]
+    full = run_filter(cfg, t, u, horizons_s=(), backend="numpy")
+    part = run_filter(cfg, t, u, horizons_s=(), backend=backend, read_out=markers[::-1])
+    others = np.setdiff1d(np.arange(cfg.n_markers), markers)
+    for name in ("prior_mm", "prior_std_mm", "posterior_mm", "posterior_std_mm"):
+        A, B = getattr(part, name), getattr(full, name)
+        np.testing.assert_allclose(A[:, markers], B[:, markers], rtol=1e-9, atol=1e-9 * np.abs(B).max(), err_msg=name)
+        assert np.isnan(A[:, others]).all(), name
+    np.testing.assert_allclose(part.states, full.states, rtol=1e-9, atol=1e-9 * np.abs(full.states).max())
+    np.testing.assert_allclose(part.log_likelihood, full.log_likelihood, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("bad", [[], [0, 0], [-1], [10**6], [0.5], [[0, 1]]])
+def test_read_out_rejects_what_is_not_distinct_marker_indices(bad):
+    cfg, t, u = _scenario(F=50)
+    with pytest.raises(ValueError, match="read_out"):
+        run_filter(cfg, t, u, horizons_s=(), read_out=bad)
