@@ -178,9 +178,48 @@ class FrequencyMixin:
         if all(self._acquired.values()):
             self._acq_t, self._acq_u = [], []
         if not np.array_equal(new, self.omega_ref):
-            self._restart_excitation(new)
+            self._restart_excitation(new, span=(ts, us))
         elif moved is not None:
             self.move_reference(moved)
+        if need_c and c.identify_mu and c.method == "augmented":
+            self._identify_mu(w, ts, us)
+
+    def _identify_mu(self, omega_found: float, ts: np.ndarray, us: np.ndarray) -> None:
+        """``mu`` identified from the acquisition span (:func:`estimator.material.identify_mu`, the
+        filter started at the found cardiac fundamental); beyond :data:`estimator.material.MU_SWITCH`
+        of the model's, with the evidence :data:`estimator.material.MU_EVIDENCE`, it becomes the model's, and the state is the span re-filtered with it (a
+        restart of the excitation whose learning began at the span's start). Each look is recorded
+        in :attr:`mu_identified` ``(t, mu of the model, mu found, switched)``."""
+        from .material import MU_EVIDENCE, MU_SWITCH, identify_mu
+
+        c = self.config
+        start = c.replace(omega=float(omega_found), omega_resp=float(self.omega_ref[1]) if c.respiratory else None)
+        mu, gain, _ = identify_mu(start, ts, us)
+        switch = mu is not None and abs(math.log(mu / c.mu)) > math.log1p(MU_SWITCH) and gain >= MU_EVIDENCE
+        self.mu_identified.append((self.t, c.mu, mu, switch))
+        if not switch:
+            return
+        other = self._refiltered((ts, us), start.replace(mu=mu))
+        if other is None:                                # the span could not be re-filtered: kept
+            self.mu_identified[-1] = (self.t, c.mu, mu, False)
+            return
+        self._dynamics_before.append((self.t, self.dynamics))     # the predictions from earlier frames use it
+        self.config, self.dynamics = c.replace(mu=mu), other.dynamics
+        for name in ("_blocks", "_extra_cache"):                    # the kernel's tables of the old model
+            if hasattr(self, name):
+                setattr(self, name, {})
+        self._last_blocks = None
+        if not (self.restart_times and self.restart_times[-1] == self.t):
+            self.n_restarts += 1
+            self.restart_times.append(self.t)
+            self.restart_learnt_from.append(float(ts[0]))
+        else:
+            self.restart_learnt_from[-1] = float(ts[0])
+        self.x[:], self.P[:] = other.x, other.P
+        self.omega_ref = other.omega_ref.copy()
+        self._grid_omega = float(start.omega)
+        self._prior_std = other._prior_std
+        self._cached = None
 
     #: A found fundamental within this many of the filter's standard deviations of the one it
     #: tracks (or within one bin, ``omega_bin``) agrees with it: the oscillators learnt so far are
@@ -216,13 +255,52 @@ class FrequencyMixin:
         within half the spectrum's resolution over the span."""
         return self.agrees_with_found(0, omega_found) or self._within_resolution(omega_found, span_s)
 
-    def _restart_excitation(self, omega_ref: np.ndarray) -> None:
-        """New reference fundamentals: the oscillator and frequency states back to their prior
-        (the filter learns the series again at the new frequencies), the modes kept."""
+    def _refiltered(self, span, start=None):
+        """The span ``(ts, us)`` re-filtered by a filter of ``start`` (default this model at the
+        current reference), or None: with the setpoint method, an empty span, a span that does not
+        end now, or one whose tracking ran off: a cardiac fundamental at the span's end beyond half
+        the span's spectral resolution from the one it started at (a cold start's tracking can be
+        pulled away before the oscillators are learnt; a heart's drift within the span is far less)."""
+        from .material import refilter
+
+        c = self.config
+        ts, us = np.asarray(span[0], np.float64), np.asarray(span[1], np.float64)
+        if c.method != "augmented" or not ts.size or ts.size != us.shape[0]:
+            return None
+        if start is None:
+            start = c.replace(omega=float(self.omega_ref[0]),
+                              omega_resp=float(self.omega_ref[1]) if c.respiratory else c.omega_resp)
+        other = refilter(start, ts, us, self.backend)
+        if other.t is None or abs(other.t - self.t) > 1e-9 * max(1.0, abs(self.t)):
+            return None
+        if abs(float(other.omegas[0]) - start.omega) > math.pi / max(ts[-1] - ts[0], 1e-9):
+            return None
+        return other
+
+    def _restart_excitation(self, omega_ref: np.ndarray, span=None, start=None) -> None:
+        """New reference fundamentals (or a new model): with the measurements of the span so far,
+        ``span = (ts, us)``, the state is theirs re-filtered from the span's start by a filter of
+        this model at these fundamentals (``start``: that filter's config; default this one's at
+        ``omega_ref``): the oscillators learnt over the span (:func:`estimator.material.refilter`).
+        Without a span (or with the setpoint method) the oscillator and frequency states go back to
+        their prior (the filter learns the series again), the modes kept."""
         self.omega_ref = np.asarray(omega_ref, dtype=np.float64)
         self._grid_omega = float(self.omega_ref[0])
-        self.n_restarts += 1
-        self.restart_times.append(self.t)
+        if self.restart_times and self.restart_times[-1] == self.t:   # the same frame's second restart
+            self.restart_learnt_from.pop()
+        else:
+            self.n_restarts += 1
+            self.restart_times.append(self.t)
+        self._cached = None
+        c = self.config
+        other = None if span is None or self.t is None else self._refiltered(span, start)
+        if other is not None:
+            self.x[:], self.P[:] = other.x, other.P             # in place: a compiled run holds these arrays
+            self.omega_ref = other.omega_ref.copy()               # (it may have rebinned on the way)
+            self._prior_std = other._prior_std
+            self.restart_learnt_from.append(float(span[0][0]))
+            return
+        self.restart_learnt_from.append(self.t)
         nb = self._nb
         self.x[nb:] = 0.0
         if self._nf > nb:
@@ -232,4 +310,3 @@ class FrequencyMixin:
             std[self.n_base : self.static_start] = self._frequency_prior_std()
             idx = np.arange(nb, self._nf)
             self.P[idx, idx] = std[nb : self._nf] ** 2
-        self._cached = None

@@ -94,7 +94,7 @@ def check_params(p, set_) -> None:
         if not (is_number(p.omega_resp) and p.omega_resp > 0):
             raise ValueError(f"omega_resp must be a finite number > 0 or None, got {p.omega_resp!r}")
         set_("omega_resp", float(p.omega_resp))
-    for name in ("rest_offsets", "frame_states"):
+    for name in ("rest_offsets", "frame_states", "identify_mu"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             raise ValueError(f"{name} must be true or false, got {getattr(p, name)!r}")
         set_(name, bool(getattr(p, name)))

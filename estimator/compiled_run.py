@@ -137,7 +137,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 n_c = math.floor(est.omega_ref[0] / grid_step + 0.5)
                 n0 = n_c - GRID_NEIGHBOURS
                 refs += [np.array([grid_step * n, est.omega_ref[1]]) for n in range(n0, n_c + GRID_NEIGHBOURS + 1)]
-            tables_key = (uniq.tobytes(), *(float(r[0]) for r in refs), float(est.omega_ref[1]))
+            tables_key = (id(est.dynamics), uniq.tobytes(), *(float(r[0]) for r in refs), float(est.omega_ref[1]))
             tables = stacked.get(tables_key)
             if tables is None:                     # the same tables again after a revisit: stacked once
                 blocks = [est.kernel_blocks(key * 1e-12, ref) for ref in refs for key in uniq]
@@ -180,6 +180,10 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
                 omega_hz[done - 1] = rad_s_to_hz(est.omegas[:n_fund])
                 omega_std_hz[done - 1] = rad_s_to_hz(est.omegas_std[:n_fund])
                 omega_ref[done - 1] = est.omega_ref
+            if acquiring and est.n_restarts != restarts:     # a restart re-filters the span: new modes too
+                post[done - 1], post_std[done - 1] = est.deflection_at(Hm)
+                if keep_covariance:
+                    cov[done - 1] = est.P[np.ix_(ri, ri)]
             finite = np.isfinite(states[k:done]).all(axis=1)
             finite[-1] &= bool(np.isfinite(P.diagonal()).all())
             with warnings.catch_warnings():
@@ -207,12 +211,13 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
         store.update(P_post=P_post, Bd=Bd, C=C, D=D, tab=stab, Df=sDf, W=sW, Hb=sHb, yb=sy, m=sm, off=soff,
                      starts=sorted(starts))
     ahead, locked = ahead_and_lock(est, t, states, post, omega_hz, omega_ref, horizons_s)
-    return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
+    return FilterRun(config=est.config, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
                      ahead_mm=ahead, locked=locked, used=used,
                      rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,
                      omega_hz=omega_hz, omega_std_hz=omega_std_hz, omega_ref=omega_ref, nis=nis, gaps=tuple(est.gaps),
-                     health=monitor.codes, health_events=tuple(monitor.events), regime_starts=regime_starts(est))
+                     health=monitor.codes, health_events=tuple(monitor.events), regime_starts=regime_starts(est),
+                     mu_identified=tuple(est.mu_identified))
 
 
 def _at_markers(a: np.ndarray, read_out: np.ndarray, n_markers: int) -> np.ndarray:

@@ -54,10 +54,8 @@ class ModelParams:
     N = 1 is better again, through the whole pipeline: the shared foreign development render
     (60 % of its markers hidden after 1 s) 0.156 -> 0.102 mm, the 12 variants of
     ``simulator.ROBUSTNESS_MATRIX`` 11 of 12 better (median 5 %, up to 13 %; "hard" equal),
-    and at 0.1 s and 0.5 s ahead likewise. Its fewer modes still represent the motion: the
-    development render's true deflections at the 30 measurement markers, all seen, fit to
-    0.029 mm at the held-out ones (0.034 mm with N = 2). This is what ``--params`` files and
-    the results' ``params_json`` hold.
+    and at 0.1 s and 0.5 s ahead likewise (README). This is what ``--params`` files and the
+    results' ``params_json`` hold.
 
     Parameters
     ----------
@@ -125,7 +123,10 @@ class ModelParams:
         until then) and restart the oscillators there (unless the found cardiac fundamental agrees
         with the one tracked: then they are kept); when longer than 3 s, the cardiac one is
         looked for provisionally at 3 s too (:meth:`estimator.acquisition.FrequencyMixin.acquire`).
-        None: ``omega`` (and ``omega_resp``) as given.
+        A restart re-filters the span at the found ones. None: ``omega`` (and ``omega_resp``) as given.
+    identify_mu : bool
+        At the final acquisition, ``mu`` is also identified from the span (:mod:`estimator.material`)
+        and, beyond 10 % from the model's, replaces it (the span re-filtered with it).
     omega_bin : float
         Relative width of the frequency bins of the transition tables (tracked frequencies
         between bin centres enter to first order through the filter's frequency states).
@@ -181,6 +182,7 @@ class ModelParams:
     sigma_omega_rate: float = 0.01
     omega_std: float = 0.05
     acquire_s: float | None = None
+    identify_mu: bool = True
     omega_bin: float = 0.005
     rest_offsets: bool = False
     frame_states: bool = False

@@ -51,8 +51,8 @@ def locked_frames(t: np.ndarray, est, omega_hz: np.ndarray) -> np.ndarray:
 
     False before the cardiac fundamental is found (when it is acquired from the measurements),
     and for ``LOCK_PERIODS`` cardiac periods after the start, after each restart of the
-    excitation's states (an acquisition that moved the fundamentals) and after each
-    re-initialisation (a long pause, a reset on divergence). A rebin of a tracked frequency
+    excitation's states (an acquisition that moved the fundamentals or ``mu``; counted from the
+    start of the span it re-filtered, where it did) and after each re-initialisation (a long pause, a reset on divergence). A rebin of a tracked frequency
     keeps the oscillators' phases and does not unlock.
     """
     t = np.asarray(t, dtype=np.float64)
@@ -63,8 +63,12 @@ def locked_frames(t: np.ndarray, est, omega_hz: np.ndarray) -> np.ndarray:
     period = 1.0 / np.maximum(np.where(np.isfinite(f), f, rad_s_to_hz(est.config.omega)), 1e-3)
     locked &= frequency_known(t, est)
     window = LOCK_PERIODS * period
-    for r in [x for x in est.restart_times if x is not None]:         # from the restart's own frame on
-        locked &= ~((t >= r) & (t < r + window))
+    # from the restart's own frame on, until LOCK_PERIODS after what it restarted with began
+    # learning: the restart itself, or the span's start where the span was re-filtered
+    learnt = getattr(est, "restart_learnt_from", None) or est.restart_times
+    for r, r0 in zip(est.restart_times, learnt):
+        if r is not None:
+            locked &= ~((t >= r) & (t < (r if r0 is None else r0) + window))
     for r in [t[0] - 1.0] + [x for x in est.reinit_times if x is not None]:   # from the first frame after it
         after = np.flatnonzero(t > r)
         if after.size:

@@ -86,6 +86,9 @@ class FilterRun:
     regime_starts : tuple of float
         Where the run's predictions start afresh (:func:`estimator.horizon.regime_starts`): a
         prediction made at a frame at or after one of these times belongs to that regime.
+    mu_identified : tuple of (t, mu, mu found, switched)
+        Each identification of ``mu`` at an acquisition (:mod:`estimator.material`); where it
+        switched, ``config`` is the model from then on.
     """
 
     config: MembraneConfig
@@ -110,6 +113,7 @@ class FilterRun:
     health_events: tuple = ()
     locked: np.ndarray | None = None
     regime_starts: tuple = ()
+    mu_identified: tuple = ()
 
     @property
     def total_log_likelihood(self) -> float:
@@ -167,7 +171,7 @@ class FilterRecorder:
                          omega_ref=self.omega_ref, nis=self.nis, gaps=tuple(est.gaps),
                          health=None if monitor is None else monitor.codes,
                          health_events=() if monitor is None else tuple(monitor.events),
-                         regime_starts=regime_starts(est))
+                         regime_starts=regime_starts(est), mu_identified=tuple(est.mu_identified))
 
 
 def ahead_and_lock(est, t, states, posterior, omega_hz, omega_ref, horizons_s):
@@ -320,56 +324,67 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
     """
     horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
     out = np.full((horizons.size, t.size, est.config.n_markers), np.nan)
-    n_ef = est.n_ef
     # a lead of k frame steps is the one-step transition to the k-th power: one expm per set of
     # fundamentals, not one per fundamentals and horizon (a tracked run moves them hundreds of times)
     steps = np.diff(t)
     step = float(np.median(steps)) if steps.size else 0.0
     uniform = step > 0 and bool(np.all(np.abs(steps - step) <= 1e-9 * step + 4e-12))
     one_step: dict = {}
+    # the model of each source frame: the one its posterior is of (mu identified during the run
+    # switches it from the acquisition's frame on, estimator.acquisition.FrequencyMixin._identify_mu)
+    switches = getattr(est, "_dynamics_before", [])
+    models = [d for _, d in switches] + [est.dynamics]
+    switch_t = np.array([s for s, _ in switches], dtype=np.float64)
 
-    def transition(key: int, om):
+    def transition(dyn, key: int, om):
         lead = key * 2e-12
         k = int(round(lead / step)) if uniform else 0
         if k < 1 or k > 4096 or abs(lead - k * step) > 4e-12 * k:   # not a whole number of frame steps
-            return est.dynamics.transition(lead, om)
-        if om not in one_step:
-            one_step[om] = est.dynamics.transition(step, om)
-        return np.linalg.matrix_power(one_step[om], k)
+            return dyn.transition(lead, om)
+        if (id(dyn), om) not in one_step:
+            one_step[id(dyn), om] = dyn.transition(step, om)
+        return np.linalg.matrix_power(one_step[id(dyn), om], k)
 
     with one_blas_thread():
         for h, lead in enumerate(horizons):
             j = lead_source_frames(t, lead)
             # no prediction across a pause longer than max_gap_s (the filter starts afresh after it)
-            ok = np.flatnonzero((j >= 0) & ~est.config.is_pause(t - t[np.maximum(j, 0)]))
-            if not ok.size:
-                continue
-            # the actual leads, to 2 ps (round-off of t_k - t_j is not a different step)
-            keys = np.round((t[ok] - t[j[ok]]) * 5e11).astype(np.int64)
-            if omega_ref is None or np.all(omega_ref == omega_ref[0]):
-                groups = [(key, None, ok[keys == key]) for key in np.unique(keys)]
-                om0 = None if omega_ref is None else tuple(omega_ref[0])
-                groups = [(key, om0, sel) for key, _, sel in groups]
-            else:
-                okeys = np.round(omega_ref[j[ok]] * 1e9).astype(np.int64)
-                combo = np.column_stack([keys, okeys])
-                # the frames of each distinct (lead, fundamentals), in np.unique(combo, axis=0)'s order:
-                # a stable lexicographic sort and its runs (np.unique on rows sorts a structured view,
-                # ten times slower)
-                order = np.lexsort(combo.T[::-1])
-                srt = combo[order]
-                cut = np.flatnonzero(np.any(srt[1:] != srt[:-1], axis=1)) + 1
-                groups = [(srt[a, 0], tuple(srt[a, 1:] * 1e-9), ok[idx])
-                          for a, idx in zip(np.concatenate([[0], cut]), np.split(order, cut))]
-            nbase, s0 = est.n_base, est.static_start
-            static = est.H_markers[:, n_ef:]                                            # (n_markers, n_static)
-            for key, om, sel in groups:
-                om = None if om is None or om == est.dynamics.omegas else om
-                G = transition(int(key), om)[:n_ef].T @ est.psi_markers.T  # (n_base, n_markers)
-                out[h, sel] = states[j[sel], :nbase] @ G
-                if static.shape[1]:                     # the static states do not move
-                    out[h, sel] += states[j[sel], s0:] @ static.T
+            ok_all = np.flatnonzero((j >= 0) & ~est.config.is_pause(t - t[np.maximum(j, 0)]))
+            regime = np.searchsorted(switch_t, t[j[ok_all]], side="right")
+            for m in np.unique(regime):
+                _ahead_of(out[h], est, models[m], transition, t, j, ok_all[regime == m], states, omega_ref)
     return out
+
+
+def _ahead_of(out, est, dyn, transition, t, j, ok, states, omega_ref) -> None:
+    """:func:`ahead_predictions` of the frames ``ok`` (their source frames ``j[ok]``, of the model
+    ``dyn``) into ``out`` (F, n_markers)."""
+    n_ef = est.n_ef
+    # the actual leads, to 2 ps (round-off of t_k - t_j is not a different step)
+    keys = np.round((t[ok] - t[j[ok]]) * 5e11).astype(np.int64)
+    if omega_ref is None or np.all(omega_ref == omega_ref[0]):
+        groups = [(key, None, ok[keys == key]) for key in np.unique(keys)]
+        om0 = None if omega_ref is None else tuple(omega_ref[0])
+        groups = [(key, om0, sel) for key, _, sel in groups]
+    else:
+        okeys = np.round(omega_ref[j[ok]] * 1e9).astype(np.int64)
+        combo = np.column_stack([keys, okeys])
+        # the frames of each distinct (lead, fundamentals), in np.unique(combo, axis=0)'s order:
+        # a stable lexicographic sort and its runs (np.unique on rows sorts a structured view,
+        # ten times slower)
+        order = np.lexsort(combo.T[::-1])
+        srt = combo[order]
+        cut = np.flatnonzero(np.any(srt[1:] != srt[:-1], axis=1)) + 1
+        groups = [(srt[a, 0], tuple(srt[a, 1:] * 1e-9), ok[idx])
+                  for a, idx in zip(np.concatenate([[0], cut]), np.split(order, cut))]
+    nbase, s0 = est.n_base, est.static_start
+    static = est.H_markers[:, n_ef:]                                            # (n_markers, n_static)
+    for key, om, sel in groups:
+        om = None if om is None or om == dyn.omegas else om
+        G = transition(dyn, int(key), om)[:n_ef].T @ est.psi_markers.T  # (n_base, n_markers)
+        out[sel] = states[j[sel], :nbase] @ G
+        if static.shape[1]:                     # the static states do not move
+            out[sel] += states[j[sel], s0:] @ static.T
 
 
 def point_rows(config, psi: np.ndarray, xy: np.ndarray) -> np.ndarray:

@@ -62,6 +62,11 @@ def cmd_run(args) -> int:
         print(f"{len(run.filter.gaps)} pause(s) longer than max_gap_s = {run.config.max_gap_s:g} s (after t = "
               + ", ".join(f"{g:.3f}" for g in run.filter.gaps[:5]) + (" ..." if len(run.filter.gaps) > 5 else "")
               + " s): the filter started afresh after each, and nothing is predicted across them")
+    for tk, mu0, mu, switched in run.filter.mu_identified:
+        print(f"mu at t = {tk:.2f} s, from the acquisition span: " + (
+            "not identified (its likelihood's maximum at the search's bound), the model's kept" if mu is None else
+            f"{mu:.4g} (the model's {mu0:.4g}): " + ("the model from there on (the results' params_json)" if switched
+                                                     else "within 10 %, or without the evidence to switch, kept")))
     if results.locked is not None and not results.locked.all():
         un = ~results.locked
         dt = float(np.median(np.diff(results.t))) if results.t.size > 1 else 0.0

@@ -81,8 +81,9 @@ def test_lock_survives_a_second_without_measurements_and_the_covariance_stays_po
 
 def test_acquisition_from_a_wrong_guess():
     """Started 20 % off (beyond what tracking pulls in), the fundamental is found provisionally
-    from the first 3 s (half of acquire_s = 6 s: the filter restarts there, causally) and tracked
-    from there."""
+    from the first 3 s (half of acquire_s = 6 s: the filter restarts there, causally, with those
+    3 s re-filtered from the found mean rate, so that it has tracked the heart's rate up to then)
+    and tracked from there."""
     law = lambda s: 1.0 + 0.3 * s / 20  # noqa: E731
     t, u, r, phi = _membrane_signal(law)
     cfg = MembraneConfig(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3,
@@ -92,7 +93,7 @@ def test_acquisition_from_a_wrong_guess():
     late = t >= 14
     assert np.abs(run.omega_hz[late, 0] / law(t[late]) - 1).max() < 0.01
     k3 = int(np.flatnonzero(t - t[0] >= 3.0)[0])       # the first 3 s's mean rate, at the first frame 3 s in
-    assert abs(run.omega_hz[k3, 0] / law(1.5) - 1) < 0.02 and abs(run.omega_hz[k3 - 1, 0] / law(1.5) - 1) > 0.1
+    assert abs(run.omega_hz[k3, 0] / law(t[k3]) - 1) < 0.01 and abs(run.omega_hz[k3 - 1, 0] / law(1.5) - 1) > 0.1
     assert run.regime_starts[0] == t[k3]
 
 
@@ -101,8 +102,9 @@ def test_an_acquisition_that_agrees_with_the_tracked_fundamental_keeps_the_oscil
     again at 6 s agrees with the one the filter tracks: no restart (the oscillators learnt so far
     are kept, no new regime), and the predictions are forecasts from the first acquisition on, not
     two periods later. Started 20 % off, an acquisition disagrees (here the final one, with the
-    tracking that had pulled in and then run away) and restarts the excitation: unlocked for two
-    periods after it."""
+    tracking that had pulled in and then run away) and restarts the excitation: a new regime, whose
+    state is the span re-filtered at the found rate (more than two periods of it), so forecasts
+    from there on."""
     t, u, r, phi = _membrane_signal(lambda s: np.full_like(s, 1.1))
     kw = {"marker_r_mm": r, "marker_phi": phi, "M": 1, "N": 0, "excitation": "modes", "n_tp": 3, "frequency": "track",
           "sigma_theta": 0.05, "sigma_v_mm": 0.05, "sigma_w": 0.1, "acquire_s": 6.0}
@@ -114,9 +116,7 @@ def test_an_acquisition_that_agrees_with_the_tracked_fundamental_keeps_the_oscil
     wrong = run_filter(MembraneConfig(omega=2 * np.pi * 0.88, **kw), t, u)
     acquired = {round(float(a), 9) for a in (t[int(np.flatnonzero(t - t[0] >= s)[0])] for s in (3.0, 6.0))}
     assert wrong.regime_starts and {round(r, 9) for r in wrong.regime_starts} <= acquired
-    period, last = 1 / 1.1, wrong.regime_starts[-1]
-    assert not wrong.locked[(t >= last) & (t < last + 1.9 * period)].any()
-    assert wrong.locked[t >= last + 2.1 * period].all()
+    assert wrong.locked[t >= wrong.regime_starts[-1]].all()
     # at a fixed frequency an agreeing acquisition moves the fundamental to the one found (within a
     # bin of the guess) and keeps the oscillators; the compiled and the numpy frame loops alike
     fixed = {**kw, "frequency": "fixed", "omega": 2 * np.pi * 1.1 * 1.003}

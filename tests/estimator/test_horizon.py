@@ -98,7 +98,9 @@ def test_filter_and_fallback_are_combined_by_their_past_errors():
 def test_no_wild_predictions_on_perfect_tracks_without_a_frequency():
     """Perfect tracks of the simulator's FEM membrane, half hidden, no frequency given: after
     3 s no 0.5 s-ahead prediction at a held-out marker is more than 3 mm from the truth (the
-    deflections reach 10 mm; before the fallback the transient after the acquisition reached 15-19 mm)."""
+    deflections reach 10 mm; before the fallback the transient after the acquisition reached 15-19 mm).
+    The provisional acquisition at 3 s restarts the excitation with those 3 s re-filtered at the
+    found rate: locked from two periods (LOCK_PERIODS) after the run's start, i.e. from 3.06 s."""
     from app.pipeline import run_tracks
     from estimator import PRESETS, ModelParams
     from formats import Tracks
@@ -116,7 +118,8 @@ def test_no_wild_predictions_on_perfect_tracks_without_a_frequency():
     held, rows = ~res.is_measurement, t >= 3.0
     err = np.abs(res.ahead_mm[0][rows][:, held] - defl[rows][:, held])
     assert np.nanmax(np.abs(defl)) > 8 and np.nanmax(err) < 3.0
-    assert not res.locked[t < 6.0].any() and res.locked[-1]
+    first = t[np.argmax(res.locked)]
+    assert 3.0 <= first <= 2 / 0.653 + 2 / scene.preset.fps and res.locked[t >= first].all()
 
 
 def test_compiled_fallback_loop_is_the_interpreted_one():
