@@ -93,13 +93,14 @@ class FrequencyMixin:
                 self.omega_ref[i] = ref
                 self.x[j] = target - ref
 
-    def _acquire(self, t: float, u: np.ndarray) -> None:
-        """Buffer the measurements until the fundamentals can be found, then find them
-        (:meth:`acquire`)."""
+    def _acquire(self, t: float, u: np.ndarray, offered: np.ndarray | None = None) -> None:
+        """Buffer the measurements (``u`` those used, ``offered`` all those offered, default
+        ``u``) until the fundamentals can be found, then find them (:meth:`acquire`)."""
         self._acq_t.append(t)
         self._acq_u.append(np.array(u, dtype=np.float64))
+        self._acq_o.append(np.array(u if offered is None else offered, dtype=np.float64))
         if t >= self.next_acquisition:
-            self.acquire(t, np.array(self._acq_t), np.array(self._acq_u))
+            self.acquire(t, np.array(self._acq_t), np.array(self._acq_u), np.array(self._acq_o))
 
     @property
     def next_acquisition(self) -> float:
@@ -121,10 +122,12 @@ class FrequencyMixin:
             due.append(max(t0 + max(c.acquire_s, RESPIRATION_ACQUIRE_S), tried["final"] + 1.0))
         return min(due)
 
-    def acquire(self, t: float, ts: np.ndarray, us: np.ndarray) -> None:
-        """Find the fundamentals in the measurements ``us`` (F, n_measurement) at times ``ts``
-        (all so far) and restart the oscillators there (:meth:`_restart_excitation`), unless the
-        cardiac one agrees with the filter's own (:meth:`agrees_with_found`): then what was learnt is kept.
+    def acquire(self, t: float, ts: np.ndarray, us: np.ndarray, offered: np.ndarray | None = None) -> None:
+        """Find the fundamentals in the measurements ``us`` (F, n_measurement; NaN where not
+        used) at times ``ts`` (all so far) and restart the oscillators there
+        (:meth:`_restart_excitation`: the span's ``offered`` measurements, default ``us``, re-filtered),
+        unless the cardiac one agrees with the filter's own (:meth:`agrees_with_found`): then what
+        was learnt is kept.
 
         Where ``acquire_s`` is longer than ``PROVISIONAL_S``, the cardiac fundamental is first
         looked for after ``PROVISIONAL_S``, so that the filter locks early. A short span's
@@ -176,13 +179,14 @@ class FrequencyMixin:
                 new[1] = hz_to_rad_s(found.respiratory_hz)
             self._acquired["respiratory"] = True
         if all(self._acquired.values()):
-            self._acq_t, self._acq_u = [], []
+            self._acq_t, self._acq_u, self._acq_o = [], [], []
+        span = (ts, us if offered is None else offered)
         if not np.array_equal(new, self.omega_ref):
-            self._restart_excitation(new, span=(ts, us))
+            self._restart_excitation(new, span=span)
         elif moved is not None:
             self.move_reference(moved)
         if need_c and c.identify_mu and c.method == "augmented":
-            self._identify_mu(w, ts, us)
+            self._identify_mu(w, *span)
 
     def _identify_mu(self, omega_found: float, ts: np.ndarray, us: np.ndarray) -> None:
         """``mu`` identified from the acquisition span (:func:`estimator.material.identify_mu`, the
@@ -196,7 +200,7 @@ class FrequencyMixin:
         start = c.replace(omega=float(omega_found), omega_resp=float(self.omega_ref[1]) if c.respiratory else None)
         mu, gain, _ = identify_mu(start, ts, us)
         switch = mu is not None and abs(math.log(mu / c.mu)) > math.log1p(MU_SWITCH) and gain >= MU_EVIDENCE
-        self.mu_identified.append((self.t, c.mu, mu, switch))
+        self.mu_identified.append((self.t, c.mu, mu, bool(switch)))
         if not switch:
             return
         other = self._refiltered((ts, us), start.replace(mu=mu))

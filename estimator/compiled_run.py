@@ -170,7 +170,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
             if acquiring:
                 j, restarts = done, est.n_restarts
                 u = np.where(used_m[seg0:j] if gate > 0 else offered[seg0:j], Z[seg0:j], np.nan)
-                est.acquire(float(t[j - 1]), t[seg0:j], u)
+                est.acquire(float(t[j - 1]), t[seg0:j], u, np.where(offered[seg0:j], Z[seg0:j], np.nan))
                 if est.n_restarts != restarts:          # a new model from this frame's posterior on (an
                     starts.add(done - 1)                # agreeing acquisition keeps it: the numpy path's rule)
             if status == 1 or acquiring:                # recorded as the frame-by-frame path does

@@ -220,7 +220,8 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
         self.reinit_times: list = []                    # t of the last update before each re-initialisation
         self.gaps: list = []                            # times of the last update before each long pause
         self._acq_t: list[float] = []
-        self._acq_u: list[np.ndarray] = []
+        self._acq_u: list[np.ndarray] = []              # the measurements used, and those offered (_acq_o)
+        self._acq_o: list[np.ndarray] = []
         self._acquired = {"cardiac": c.acquire_s is None, "respiratory": c.acquire_s is None or not c.respiratory}
         self._provisional: str | None = None           # the provisional acquisition: 'taken', 'unclear' or not yet
         self._last_try = {"provisional": -np.inf, "final": -np.inf}     # the acquisitions' last looks
@@ -328,8 +329,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             self._reconstruct_excitation(x, t)
         self._accept(x, P, t, ll, n_nan)
         if not all(self._acquired.values()):
-            self._acquire(t, np.where(offered & used, u, np.nan) if self.gate_threshold is not None else
-                          np.where(offered, u, np.nan))
+            self._acquire(t, np.where(offered & used, u, np.nan), np.where(offered, u, np.nan))
         return StepReport(t, used, rejected, n_nan, ll, nis)
 
     def _measurements(self, u, mask) -> tuple[np.ndarray, np.ndarray]:
@@ -421,7 +421,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
             self._fit = SlidingFourierFit(c.n_te, c.n_tp, c.omega, c.setpoint_window_s)
         # a search for the fundamentals still due starts again after the pause (a spectrum
         # across it means nothing)
-        self._acq_t, self._acq_u = [], []
+        self._acq_t, self._acq_u, self._acq_o = [], [], []
         self._t_first = None
         self.gaps.append(self.t)
         self.reinit_times.append(self.t)

@@ -293,7 +293,8 @@ def fit(base: ModelParams, build: Callable[[ModelParams], MembraneConfig], t: np
     """
     t0 = time.perf_counter()
     gate = base.gate_probability
-    base = base.replace(gate_probability=None)
+    # the fit decides the material: no identification of mu inside its runs, nor in the fitted model's
+    base = base.replace(gate_probability=None, identify_mu=False)
     t = np.asarray(t, dtype=np.float64)
     measured = np.asarray(measured, dtype=np.float64)
     free = tuple(default_free(base) if free is None else free)

@@ -124,6 +124,8 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
                                                          "(default: on for tracks without a membrane frame)")
     g.add_argument("--frame-states", type=on_off, help="a residual membrane frame (offset, two tilts) as filter "
                                                          "states (default: on when the input has a rim or frame)")
+    g.add_argument("--identify-mu", type=on_off, help="identify mu from the acquisition span and switch to it where "
+                                                        "it differs by more than 10 %% (default on; off: --mu as given)")
     g.add_argument("--sigma-omega", type=float, help="random walk of a tracked fundamental, rad/s per sqrt(s)")
     g.add_argument("--sigma-omega-rate", type=float, help="random walk of its rate, rad/s^2 per sqrt(s) (0: none)")
     g.add_argument("--n-tp", type=int, help="harmonics N_TP")
@@ -157,7 +159,7 @@ MODEL_FIELDS = dict(M="M", N="N", mu="mu", d="d", rho="rho", n_tp="n_tp", n_te="
                      sigma_w="sigma_w", sigma_v="sigma_v_mm", sigma_theta="sigma_theta", method="method",
                      window_s="window_s", gate_probability="gate_probability", n_tr="n_tr", n_sb="n_sb",
                      radius_margin="radius_margin", max_gap_s="max_gap_s", on_divergence="on_divergence",
-                     sigma_omega="sigma_omega", sigma_omega_rate="sigma_omega_rate")
+                     sigma_omega="sigma_omega", sigma_omega_rate="sigma_omega_rate", identify_mu="identify_mu")
 
 
 def run_options(args, **extra):
@@ -186,7 +188,8 @@ def plan_for(args, source, geometry=None, **extra):
 #: Options of the membrane model that the point model does not use (option, attribute).
 MEMBRANE_ONLY = dict((("--M", "M"), ("--N", "N"), ("--mu", "mu"), ("--n-tp", "n_tp"), ("--n-tr", "n_tr"),
                        ("--sigma-v", "sigma_v"), ("--sigma-theta", "sigma_theta"), ("--omega-hz", "omega_hz"),
-                       ("--n-measurement", "n_measurement"), ("--free", "free"), ("--params", "params")))
+                       ("--n-measurement", "n_measurement"), ("--free", "free"), ("--params", "params"),
+                       ("--identify-mu", "identify_mu")))
 
 
 def membrane_only(args, *flags) -> list[str]:
