@@ -296,7 +296,6 @@ class FrequencyMixin:
             self.n_restarts += 1
             self.restart_times.append(self.t)
         self._cached = None
-        c = self.config
         other = None if span is None or self.t is None else self._refiltered(span, start)
         if other is not None:
             self.x[:], self.P[:] = other.x, other.P             # in place: a compiled run holds these arrays
