@@ -10,7 +10,7 @@ from estimator.smoother import smooth
 from .test_smoother import _config
 
 
-@pytest.mark.parametrize("case", ["fixed", "tracked", "acquired", "agreeing", "paused", "chunked"])
+@pytest.mark.parametrize("case", ["fixed", "tracked", "acquired", "agreeing", "paused", "chunked", "material"])
 def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
     """The compiled forward run keeps the smoother's quantities and the compiled backward pass
     gives the numpy smoother's numbers (frame by frame filter, scipy solves) to 1e-9: at fixed
@@ -18,7 +18,9 @@ def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
     fundamental (a new segment), with acquisitions that agree with the tracked fundamental (a
     provisional one at 3 s and the final one at 6 s: no new segment in either), across a pause longer than max_gap_s (a new segment), and over
     chunks of 40 frames with a tracked frequency that moves the reference from chunk to chunk,
-    so that the chunks have their own transition tables (the stores index each of them)."""
+    so that the chunks have their own transition tables (the stores index each of them), and
+    with mu identified at the acquisition (a membrane of 1500, a model of 950: a new model from
+    there, a new segment)."""
     from estimator import compiled_run
     from estimator.kernel import HAVE_NUMBA
 
@@ -26,7 +28,9 @@ def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
         pytest.fail("numba is a dependency of the project (pyproject.toml)")
     kw = dict(frequency="track", sigma_omega=0.3) if case in ("tracked", "acquired", "agreeing", "chunked") else {}
     cfg = _config(n=12, sigma_theta=0.3, **kw)
-    t = np.arange(500) / 72
+    if case == "material":
+        cfg = cfg.replace(mu=1500.0)
+    t = np.arange(700 if case == "material" else 500) / 72
     if case == "paused":
         t[250:] += 8.0                                   # beyond the default max_gap_s of 5 s
     if case == "chunked":
@@ -38,6 +42,8 @@ def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
         cfg = cfg.replace(omega=cfg.omega * 1.05, acquire_s=3.0)
     if case == "agreeing":
         cfg = cfg.replace(acquire_s=6.0)
+    if case == "material":
+        cfg = cfg.replace(mu=950.0, acquire_s=6.0)
     a = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numba")
     if case == "chunked":                                # the tables of more than one chunk were used
         store: dict = {}
@@ -45,7 +51,7 @@ def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
         assert store["tab"].max() >= store["Bd"].shape[0] // 2 > 0 and np.abs(store["Df"]).max() > 0
     b = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numpy")
     assert a.segments == b.segments
-    if case in ("acquired", "paused"):
+    if case in ("acquired", "paused", "material"):
         assert len(a.segments) == 2
     if case == "agreeing":
         assert len(a.segments) == 1
