@@ -107,6 +107,8 @@ def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
         source = rec if tracks is None else tracks
         plan = resolve_plan(setting_options(setting, spec), InputFacts.of(source), log=quiet)
         model = plan.model
+        if "mu" in setting and "identify_mu" not in setting:     # a sweep of mu runs each mu as given
+            model = model.replace(identify_mu=False)
         row: dict = {"input": src.name, "path": str(src), "checksum": task["checksum"], "key": task["key"],
                      **{f"param_{k}": v for k, v in setting.items()}}
         fitted = None

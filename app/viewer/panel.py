@@ -210,6 +210,8 @@ class PanelMixin:
             sigma_v_mm=as_float(self.g_sigma_v_mm, "sigma_v"), sigma_theta=as_float(self.g_sigma_theta, "sigma_theta"))
         if abs(model.omega - self.s.model.omega) > 1e-9 * model.omega:
             model = model.replace(acquire_s=None)          # a frequency set by hand is not searched for again
+        if abs(model.mu - self.s.model.mu) > 1e-9 * model.mu:
+            model = model.replace(identify_mu=False)       # nor a mu set by hand identified
         return model, Selection(as_int(self.g_n_measurement, "measurement points"), as_int(self.g_seed, "seed"))
 
     def _on_fit(self, event) -> None:
