@@ -45,6 +45,12 @@ class FrequencyMixin:
             out[: self.n_freq] = np.sqrt(np.maximum(self.P[idx, idx], 0.0))
         return out
 
+    @property
+    def state_prior_std(self) -> np.ndarray:
+        """The prior standard deviation of every state: the first update's, to which a cold restart
+        (the oscillators) and a long pause (the dynamic states) go back."""
+        return self._prior_std
+
     def move_reference(self, omega_ref) -> None:
         """Move the transition tables' reference fundamentals (cardiac, respiratory; rad/s), the
         oscillators' phases and the frequency states kept (an external frequency tracker's step)."""
@@ -222,7 +228,7 @@ class FrequencyMixin:
         self.x[:], self.P[:] = other.x, other.P
         self.omega_ref = other.omega_ref.copy()
         self._grid_omega = float(start.omega)
-        self._prior_std = other._prior_std
+        self._prior_std = other.state_prior_std
         self._cached = None
 
     #: A found fundamental within this many of the filter's standard deviations of the one it
@@ -300,7 +306,7 @@ class FrequencyMixin:
         if other is not None:
             self.x[:], self.P[:] = other.x, other.P             # in place: a compiled run holds these arrays
             self.omega_ref = other.omega_ref.copy()               # (it may have rebinned on the way)
-            self._prior_std = other._prior_std
+            self._prior_std = other.state_prior_std
             self.restart_learnt_from.append(float(span[0][0]))
             return
         self.restart_learnt_from.append(self.t)

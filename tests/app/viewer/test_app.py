@@ -318,6 +318,24 @@ def _ws_client_works(url: str, seconds: float = 1.0) -> bool:
         return got > 0
 
 
+def test_a_mu_set_by_hand_is_not_identified(app_server):
+    """The model the panel reads keeps the identification of mu while the slider shows the
+    session's mu, and turns it off once the slider is moved (as a frequency set by hand is not
+    searched for): a mu the user chose is the one the run uses."""
+    _, app = app_server
+    _wait(lambda: not app.s.busy, what="the app to be idle")
+    model, _ = app._model_from_gui()
+    assert model.identify_mu == app.s.model.identify_mu and model.mu == app.s.model.mu
+    mu0 = app.g_mu.value
+    try:
+        app.g_mu.value = float(mu0) * 1.6
+        model, _ = app._model_from_gui()
+        assert model.identify_mu is False and model.mu == pytest.approx(float(mu0) * 1.6)
+    finally:
+        app.g_mu.value = mu0
+        _wait(lambda: not app.s.busy, what="the app to be idle again")
+
+
 def test_hostile_websocket_messages_poison_nothing(app_server):
     """Huge numbers, NaN, wrong types, unknown elements and properties, and a flood, sent straight
     to the websocket: each is refused (the server's values unchanged), and new clients and valid
