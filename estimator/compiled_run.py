@@ -211,7 +211,7 @@ def run_compiled(est: MembraneEstimator, t, measured, horizons_s, keep_covarianc
         store.update(P_post=P_post, Bd=Bd, C=C, D=D, tab=stab, Df=sDf, W=sW, Hb=sHb, yb=sy, m=sm, off=soff,
                      starts=sorted(starts))
     ahead, locked = ahead_and_lock(est, t, states, post, omega_hz, omega_ref, horizons_s)
-    return FilterRun(config=est.config, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
+    return FilterRun(config=cfg, t=t, prior_mm=prior, prior_std_mm=prior_std, posterior_mm=post,
                      posterior_std_mm=post_std, horizons_s=np.asarray(horizons_s, dtype=np.float64).reshape(-1),
                      ahead_mm=ahead, locked=locked, used=used,
                      rejected=rejected, log_likelihood=ll, states=states, alpha_cov=cov if keep_covariance else None,

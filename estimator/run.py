@@ -87,8 +87,9 @@ class FilterRun:
         Where the run's predictions start afresh (:func:`estimator.horizon.regime_starts`): a
         prediction made at a frame at or after one of these times belongs to that regime.
     mu_identified : tuple of (t, mu, mu found, switched)
-        Each identification of ``mu`` at an acquisition (:mod:`estimator.material`); where it
-        switched, ``config`` is the model from then on.
+        Each identification of ``mu`` at an acquisition (:mod:`estimator.material`; mu found None:
+        not identified); where it switched, the model from then on is ``config`` with that ``mu``
+        (``config`` is the model the run started with: run again, it gives this run).
     """
 
     config: MembraneConfig
@@ -134,6 +135,7 @@ class FilterRecorder:
         self._ri = np.ix_(est.readout_index, est.readout_index)
         self.cov = np.empty((F, est.readout_index.size, est.readout_index.size)) if keep_covariance else None
         self.meas = list(est.config.measurement)
+        self.config = est.config                # the model the run starts with (mu may be identified later)
         n_fund = 2 if est.config.respiratory else 1
         self.omega_hz, self.omega_std_hz = np.empty((F, n_fund)), np.empty((F, n_fund))
         self.omega_ref = np.empty((F, 2))
@@ -162,7 +164,7 @@ class FilterRecorder:
         horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
         t = np.asarray(t, dtype=np.float64)
         ahead, locked = ahead_and_lock(est, t, self.states, self.post, self.omega_hz, self.omega_ref, horizons)
-        return FilterRun(config=est.config, t=t, prior_mm=self.prior,
+        return FilterRun(config=self.config, t=t, prior_mm=self.prior,
                          prior_std_mm=self.prior_std, posterior_mm=self.post, posterior_std_mm=self.post_std,
                          horizons_s=horizons, locked=locked,
                          ahead_mm=ahead,

@@ -36,6 +36,7 @@ OPTIONAL_SHAPES = {
     # the spec's "3-D positions" (optional, version 1)
     "position_prior_mm": ("F", "M", 3), "position_posterior_mm": ("F", "M", 3),
     "position_ahead_mm": ("H", "F", "M", 3), "position_prior_cov_mm2": ("F", "M", 3, 3), "locked": ("F",),
+    "mu_identified": ("K", 4),
 }
 _BOOL = {"is_measurement", "rejected", "used", "tracking_rejected", "locked"}
 
@@ -89,6 +90,10 @@ class Results:
         Covariance of ``position_prior_mm`` (spec).
     locked : ndarray of bool, shape (F,), optional
         False where the estimator has no usable prediction yet (spec).
+    mu_identified : ndarray of shape (K, 4), optional
+        This project's: each identification of ``mu`` at an acquisition: time (s), the model's
+        ``mu``, the ``mu`` found (NaN: not identified), 1 where the model switched to it (the run's
+        model from then on; ``params_json`` is the model the run started with).
     extra : dict of str to ndarray
         Any other array of a file that was read (kept, written back).
     """
@@ -124,6 +129,7 @@ class Results:
     position_ahead_mm: np.ndarray | None = None
     position_prior_cov_mm2: np.ndarray | None = None
     locked: np.ndarray | None = None
+    mu_identified: np.ndarray | None = None
     extra: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property

@@ -65,7 +65,7 @@ def cmd_run(args) -> int:
     for tk, mu0, mu, switched in run.filter.mu_identified:
         print(f"mu at t = {tk:.2f} s, from the acquisition span: " + (
             "not identified (its likelihood's maximum at the search's bound), the model's kept" if mu is None else
-            f"{mu:.4g} (the model's {mu0:.4g}): " + ("the model from there on (the results' params_json)" if switched
+            f"{mu:.4g} (the model's {mu0:.4g}): " + ("the model from there on (the results' mu_identified)" if switched
                                                      else "within 10 %, or without the evidence to switch, kept")))
     if results.locked is not None and not results.locked.all():
         un = ~results.locked

@@ -194,8 +194,16 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
         tracking_rejected=tracking_rejected, omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz, nis=run.nis,
         health=run.health, smoothed_mm=None if smoothed is None else moved(smoothed.mean_mm),
         smoothed_std_mm=None if smoothed is None else smoothed.std_mm,
-        locked=run.locked, **positions,
+        locked=run.locked, mu_identified=_mu_rows(run), **positions,
     )
+
+
+def _mu_rows(run: FilterRun) -> np.ndarray | None:
+    """The results' ``mu_identified`` (K, 4) of the run's identifications (None: there were none)."""
+    looks = getattr(run, "mu_identified", ())
+    if not looks:
+        return None
+    return np.array([[tk, mu0, np.nan if mu is None else mu, float(sw)] for tk, mu0, mu, sw in looks], float)
 
 
 def reported_frame(run: FilterRun, frame: MembraneFrame, xy: np.ndarray):

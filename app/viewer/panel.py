@@ -383,8 +383,11 @@ class PanelMixin:
             self.g_undo.disabled = self.s.previous_model is None
             self.g_apply_fit.disabled = not pending
         p, sel = self.s.model, self.s.selection
+        switched = [(tk, mu) for tk, _, mu, sw in getattr(self.s.current.run, "mu_identified", ()) if sw]
         self.g_status.content = (f"model ready (run {generation}): M={p.M}, N={p.N}, method {p.method}, "
-                                 f"{sel.n_measurement} measurement points")
+                                 f"{sel.n_measurement} measurement points"
+                                 + "".join(f"; mu identified at {tk:.1f} s: {mu:.4g}, the model from there on"
+                                           for tk, mu in switched))
         self.g_metrics.content = self._metrics_md()
         self.timeline.image = self._timeline_image()          # gate rejections and held-out markers change
         self._update_colorbar()

@@ -46,7 +46,8 @@ def test_a_run_switches_to_the_identified_mu_and_predicts_the_held_out_markers(b
     off = run_filter(cfg.replace(identify_mu=False), t, y, horizons_s=(), backend=backend)
     (t_id, mu0, mu, switched), = on.mu_identified
     assert switched and mu0 == 950.0 and 6.0 <= t_id < 6.0 + 2 / 72
-    assert on.config.mu == mu == pytest.approx(1500.0, rel=0.01) and off.config.mu == 950.0 and off.mu_identified == ()
+    assert mu == pytest.approx(1500.0, rel=0.01) and off.mu_identified == ()
+    assert on.config.mu == off.config.mu == 950.0       # the model the run started with: run again, the same run
     late, held = t >= 7.0, np.setdiff1d(np.arange(truth.n_markers), truth.measurement)
     err_on = np.abs(on.prior_mm[late][:, held] - u[late][:, held]).mean()
     err_off = np.abs(off.prior_mm[late][:, held] - u[late][:, held]).mean()
