@@ -92,3 +92,30 @@ def test_a_task_rerun_after_its_worker_died_mid_write_is_cached_and_counted_once
     assert sorted(_completions(tmp_path)) == ["a", "b"]
     _cache_row(cache, {"key": "c", "value": 5})
     assert sorted(_completions(tmp_path)) == ["a", "b", "c"]
+
+
+def test_a_swept_mu_is_run_as_given(tmp_path, monkeypatch):
+    """A setting that sets mu runs that mu: the identification of mu at the acquisition is off for
+    it (estimator.material.identify_mu is never called), and on for a setting that leaves mu alone
+    (8 s of tracks: the acquisition at 6 s looks for it)."""
+    from app.sweep import read_spec, run_task, sweep_tasks
+    from estimator import material
+
+    from ..._cli_data import write_synthetic_tracks
+
+    write_synthetic_tracks(tmp_path / "a.npz", F=600, n=20, seed=0)
+    (tmp_path / "spec.toml").write_text('inputs = ["*.npz"]\nhorizons_s = [0.05]\nskip_s = 1.0\n'
+                                        'n_measurement = 14\n[grid]\nmu = [3000.0]\n')
+    (tmp_path / "spec_d.toml").write_text('inputs = ["*.npz"]\nhorizons_s = [0.05]\nskip_s = 1.0\n'
+                                          'n_measurement = 14\n[grid]\nd = [0.1]\n')
+    calls = []
+    real = material.identify_mu
+    monkeypatch.setattr(material, "identify_mu", lambda *a, **k: calls.append(1) or real(*a, **k))
+    for name, want in (("spec.toml", 0), ("spec_d.toml", 1)):
+        calls.clear()
+        spec = read_spec(tmp_path / name)
+        cache = tmp_path / f"cache_{name}"
+        cache.mkdir()
+        row, = [run_task(t, spec, str(cache)) for t in sweep_tasks(spec)]
+        assert not row.get("error"), row
+        assert len(calls) == want, name
