@@ -191,8 +191,8 @@ class FrequencyMixin:
             self._restart_excitation(new, span=span)
         elif moved is not None:
             self.move_reference(moved)
-        if need_c and c.identify_mu and c.method == "augmented":
-            self._identify_mu(w, *span)
+        if (need_c or first) and c.identify_mu and c.method == "augmented":
+            self._identify_mu(w, *span)                 # at the provisional look and again at the final one
 
     def _identify_mu(self, omega_found: float, ts: np.ndarray, us: np.ndarray) -> None:
         """``mu`` identified from the acquisition span (:func:`estimator.material.identify_mu`, the

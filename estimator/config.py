@@ -125,8 +125,8 @@ class ModelParams:
         looked for provisionally at 3 s too (:meth:`estimator.acquisition.FrequencyMixin.acquire`).
         A restart re-filters the span at the found ones. None: ``omega`` (and ``omega_resp``) as given.
     identify_mu : bool
-        At the final acquisition, ``mu`` is also identified from the span (:mod:`estimator.material`)
-        and, beyond 10 % from the model's, replaces it (the span re-filtered with it).
+        At the provisional and the final acquisition ``mu`` is also identified from the span
+        (:mod:`estimator.material`) and, beyond 10 % of the model's, replaces it (the span re-filtered).
     omega_bin : float
         Relative width of the frequency bins of the transition tables (tracked frequencies
         between bin centres enter to first order through the filter's frequency states).

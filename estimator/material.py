@@ -8,6 +8,11 @@ is the one material constant the acquisition span pins down: the innovation like
 development render) and 1476-1514 on three of one of 1500. The damping ``d`` it biases by
 30-60 % on the same recordings (occluding instruments), so it is left as given.
 
+It is identified at the provisional look (3 s) where that look is taken, and again at the final
+acquisition (6 s), which corrects a short span's mistake. On 3 s spans the search's bound matters:
+an unbounded fit of ``mu`` on the first 3 s of the heavily occluded "three wide instruments" tracks
+found 76.5 (for 950), which the bound (a factor 4) refuses as not identified.
+
 A model is switched only where the data identify ``mu`` (:func:`identify_mu`) and beyond
 :data:`MU_SWITCH` of its own, wider than that spread: on a membrane of the model's own material
 the run is unchanged.

@@ -124,8 +124,9 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
                                                          "(default: on for tracks without a membrane frame)")
     g.add_argument("--frame-states", type=on_off, help="a residual membrane frame (offset, two tilts) as filter "
                                                          "states (default: on when the input has a rim or frame)")
-    g.add_argument("--identify-mu", type=on_off, help="identify mu from the acquisition span and switch to it where "
-                                                        "it differs by more than 10 %% (default on; off: --mu as given)")
+    g.add_argument("--identify-mu", type=on_off, help="identify mu from the acquisition spans (3 and 6 s) and switch to "
+                                                        "it where it differs by more than 10 %% (default on; off: --mu as "
+                                                        "given)")
     g.add_argument("--sigma-omega", type=float, help="random walk of a tracked fundamental, rad/s per sqrt(s)")
     g.add_argument("--sigma-omega-rate", type=float, help="random walk of its rate, rad/s^2 per sqrt(s) (0: none)")
     g.add_argument("--n-tp", type=int, help="harmonics N_TP")

@@ -114,3 +114,16 @@ def test_a_restart_takes_the_state_of_a_filter_run_over_the_span_at_the_found_fu
     np.testing.assert_allclose(est.x, other.x, rtol=1e-9, atol=1e-9 * np.abs(other.x).max())
     np.testing.assert_allclose(est.P, other.P, rtol=1e-9, atol=1e-9 * np.abs(other.P).max())
     np.testing.assert_allclose(est.omega_ref, other.omega_ref, rtol=1e-12)
+
+
+def test_mu_is_identified_at_the_provisional_look_and_confirmed_at_the_final_one():
+    """Started at a wrong fundamental, the provisional look at 3 s is taken (beyond the 3 s
+    spectrum's resolution) and identifies mu from those 3 s already: the model switches there; the
+    final look at 6 s finds it again within 10 % and keeps it."""
+    truth, t, y, _ = _sampled(1500.0, seconds=8.0)
+    run = run_filter(truth.replace(mu=950.0, frequency="track", acquire_s=6.0, omega=2 * np.pi * 1.6), t, y,
+                     horizons_s=())
+    (t3, mu0, mu3, sw3), (t6, mu0_6, mu6, sw6) = run.mu_identified
+    assert 3.0 <= t3 < 3.0 + 2 / 72 and 6.0 <= t6 < 6.0 + 2 / 72
+    assert sw3 and mu0 == 950.0 and mu3 == pytest.approx(1500.0, rel=0.02)
+    assert not sw6 and mu0_6 == mu3 and mu6 == pytest.approx(1500.0, rel=0.01)

@@ -97,7 +97,7 @@ def test_a_task_rerun_after_its_worker_died_mid_write_is_cached_and_counted_once
 def test_a_swept_mu_is_run_as_given(tmp_path, monkeypatch):
     """A setting that sets mu runs that mu: the identification of mu at the acquisition is off for
     it (estimator.material.identify_mu is never called), and on for a setting that leaves mu alone
-    (8 s of tracks: the acquisition at 6 s looks for it)."""
+    (8 s of tracks: the acquisitions look for it, the provisional one at 3 s and the final at 6 s)."""
     from app.sweep import read_spec, run_task, sweep_tasks
     from estimator import material
 
@@ -111,7 +111,7 @@ def test_a_swept_mu_is_run_as_given(tmp_path, monkeypatch):
     calls = []
     real = material.identify_mu
     monkeypatch.setattr(material, "identify_mu", lambda *a, **k: calls.append(1) or real(*a, **k))
-    for name, want in (("spec.toml", 0), ("spec_d.toml", 1)):
+    for name, want in (("spec.toml", 0), ("spec_d.toml", 2)):
         calls.clear()
         spec = read_spec(tmp_path / name)
         cache = tmp_path / f"cache_{name}"
