@@ -197,37 +197,46 @@ class FrequencyMixin:
     def _identify_mu(self, omega_found: float, ts: np.ndarray, us: np.ndarray) -> None:
         """``mu`` identified from the acquisition span (:func:`estimator.material.identify_mu`, the
         filter started at the found cardiac fundamental); beyond :data:`estimator.material.MU_SWITCH`
-        of the model's, with the evidence :data:`estimator.material.MU_EVIDENCE`, it becomes the model's, and the state is the span re-filtered with it (a
-        restart of the excitation whose learning began at the span's start). Each look is recorded
-        in :attr:`mu_identified` ``(t, mu of the model, mu found, switched)``."""
+        of the model's, with the evidence :data:`estimator.material.MU_EVIDENCE`, it becomes the
+        model's, and the state is the span re-filtered with it (a restart of the excitation whose
+        learning began at the span's start). Each look is recorded in :attr:`mu_identified`
+        ``(t, mu of the model, mu found, switched)``."""
         from .material import MU_EVIDENCE, MU_SWITCH, identify_mu
 
         c = self.config
         start = c.replace(omega=float(omega_found), omega_resp=float(self.omega_ref[1]) if c.respiratory else None)
         mu, gain, _ = identify_mu(start, ts, us)
         switch = mu is not None and abs(math.log(mu / c.mu)) > math.log1p(MU_SWITCH) and gain >= MU_EVIDENCE
-        self.mu_identified.append((self.t, c.mu, mu, bool(switch)))
-        if not switch:
+        other = self._refiltered((ts, us), start.replace(mu=mu)) if switch else None   # None: kept
+        self.mu_identified.append((self.t, c.mu, mu, other is not None))
+        if other is None:
             return
-        other = self._refiltered((ts, us), start.replace(mu=mu))
-        if other is None:                                # the span could not be re-filtered: kept
-            self.mu_identified[-1] = (self.t, c.mu, mu, False)
-            return
-        self._dynamics_before.append((self.t, self.dynamics))     # the predictions from earlier frames use it
+        self.dynamics_before.append((self.t, self.dynamics))     # the predictions from earlier frames use it
         self.config, self.dynamics = c.replace(mu=mu), other.dynamics
         for name in ("_blocks", "_extra_cache"):                    # the kernel's tables of the old model
             if hasattr(self, name):
                 setattr(self, name, {})
         self._last_blocks = None
-        if not (self.restart_times and self.restart_times[-1] == self.t):
+        self._record_restart(float(ts[0]))
+        self._take_state(other, start.omega)
+
+    def _record_restart(self, learnt_from: float) -> None:
+        """A restart of the excitation at this frame, what it restarted with learning from
+        ``learnt_from`` (a frame's second restart, a switch of mu after new fundamentals, replaces
+        the first's record)."""
+        if self.restart_times and self.restart_times[-1] == self.t:
+            self.restart_learnt_from[-1] = learnt_from
+        else:
             self.n_restarts += 1
             self.restart_times.append(self.t)
-            self.restart_learnt_from.append(float(ts[0]))
-        else:
-            self.restart_learnt_from[-1] = float(ts[0])
+            self.restart_learnt_from.append(learnt_from)
+
+    def _take_state(self, other, grid_omega: float) -> None:
+        """The state of the re-filtered ``other`` (in place: a compiled run holds these arrays) and
+        its reference (it may have rebinned on the way, on the grid of ``grid_omega``)."""
         self.x[:], self.P[:] = other.x, other.P
         self.omega_ref = other.omega_ref.copy()
-        self._grid_omega = float(start.omega)
+        self._grid_omega = float(grid_omega)
         self._prior_std = other.state_prior_std
         self._cached = None
 
@@ -287,29 +296,21 @@ class FrequencyMixin:
             return None
         return other
 
-    def _restart_excitation(self, omega_ref: np.ndarray, span=None, start=None) -> None:
-        """New reference fundamentals (or a new model): with the measurements of the span so far,
-        ``span = (ts, us)``, the state is theirs re-filtered from the span's start by a filter of
-        this model at these fundamentals (``start``: that filter's config; default this one's at
-        ``omega_ref``): the oscillators learnt over the span (:func:`estimator.material.refilter`).
-        Without a span (or with the setpoint method) the oscillator and frequency states go back to
+    def _restart_excitation(self, omega_ref: np.ndarray, span=None) -> None:
+        """New reference fundamentals: with the measurements of the span so far, ``span = (ts,
+        us)``, the state is theirs re-filtered from the span's start by a filter of this model at
+        these fundamentals (:meth:`_refiltered`): the oscillators learnt over the span. Without a
+        span, or where it cannot be re-filtered, the oscillator and frequency states go back to
         their prior (the filter learns the series again), the modes kept."""
         self.omega_ref = np.asarray(omega_ref, dtype=np.float64)
         self._grid_omega = float(self.omega_ref[0])
-        if self.restart_times and self.restart_times[-1] == self.t:   # the same frame's second restart
-            self.restart_learnt_from.pop()
-        else:
-            self.n_restarts += 1
-            self.restart_times.append(self.t)
         self._cached = None
-        other = None if span is None or self.t is None else self._refiltered(span, start)
+        other = None if span is None or self.t is None else self._refiltered(span)
         if other is not None:
-            self.x[:], self.P[:] = other.x, other.P             # in place: a compiled run holds these arrays
-            self.omega_ref = other.omega_ref.copy()               # (it may have rebinned on the way)
-            self._prior_std = other.state_prior_std
-            self.restart_learnt_from.append(float(span[0][0]))
+            self._record_restart(float(span[0][0]))
+            self._take_state(other, self.omega_ref[0])
             return
-        self.restart_learnt_from.append(self.t)
+        self._record_restart(self.t)
         nb = self._nb
         self.x[nb:] = 0.0
         if self._nf > nb:

@@ -216,7 +216,7 @@ class MembraneEstimator(TransitionMixin, FrequencyMixin, SetpointMixin, ReadoutM
         self.restart_times: list = []                   # t of each restart of the excitation's states
         self.restart_learnt_from: list = []             # ... and when what it restarted with began learning
         self.mu_identified: list = []                   # (t, mu, mu found, switched) of each identification
-        self._dynamics_before: list = []                # (t, the dynamics until then) of each switch of mu
+        self.dynamics_before: list = []                 # (t, the dynamics until then) of each switch of mu
         self.reinit_times: list = []                    # t of the last update before each re-initialisation
         self.gaps: list = []                            # times of the last update before each long pause
         self._acq_t: list[float] = []

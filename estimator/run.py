@@ -334,7 +334,7 @@ def ahead_predictions(est: MembraneEstimator, t: np.ndarray, states: np.ndarray,
     one_step: dict = {}
     # the model of each source frame: the one its posterior is of (mu identified during the run
     # switches it from the acquisition's frame on, estimator.acquisition.FrequencyMixin._identify_mu)
-    switches = getattr(est, "_dynamics_before", [])
+    switches = est.dynamics_before
     models = [d for _, d in switches] + [est.dynamics]
     switch_t = np.array([s for s, _ in switches], dtype=np.float64)
 

@@ -200,10 +200,10 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
 
 def _mu_rows(run: FilterRun) -> np.ndarray | None:
     """The results' ``mu_identified`` (K, 4) of the run's identifications (None: there were none)."""
-    looks = getattr(run, "mu_identified", ())
-    if not looks:
+    if not run.mu_identified:
         return None
-    return np.array([[tk, mu0, np.nan if mu is None else mu, float(sw)] for tk, mu0, mu, sw in looks], float)
+    return np.array([[tk, mu0, np.nan if mu is None else mu, float(sw)] for tk, mu0, mu, sw in run.mu_identified],
+                    float)
 
 
 def reported_frame(run: FilterRun, frame: MembraneFrame, xy: np.ndarray):
