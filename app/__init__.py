@@ -12,24 +12,10 @@
 - :mod:`app.cli`: the ``membrane`` command (a package: parser, shared options, one module per
   command group); :mod:`app.sample`: the sample recording.
 
-The package's names are imported on first use (the command starts without them).
+The package's names are imported on first use (``lazy_loader``, from ``__init__.pyi``), so that
+the ``membrane`` command starts without scipy, numba, OpenCV and viser.
 """
 
-from __future__ import annotations
+import lazy_loader as lazy
 
-from formats.lazy import lazy_names
-
-#: Where each public name lives; imported on first use, so that ``import app`` (and the
-#: ``membrane`` command's start) does not load every submodule and its dependencies.
-_WHERE = {
-    "FrameView": "session", "MarkerGeometry": "pipeline", "RunResult": "pipeline", "Selection": "session",
-    "Session": "session", "run_recording": "pipeline", "run_tracks": "pipeline", "track_only": "pipeline",
-    "RunOptions": "pipeline", "InputFacts": "pipeline", "RunPlan": "pipeline", "resolve_plan": "pipeline",
-}
-
-__all__ = [
-    "FrameView", "MarkerGeometry", "RunResult", "Selection", "Session", "run_recording", "run_tracks",
-    "track_only", "RunOptions", "InputFacts", "RunPlan", "resolve_plan"
-]
-
-__getattr__, __dir__ = lazy_names(__name__, _WHERE)
+__getattr__, __dir__, __all__ = lazy.attach_stub(__name__, __file__)

@@ -1,7 +1,7 @@
 """The point model in the headless pipeline: tracks of points without a rim (real hearts).
 
 ``membrane fit TRACKS`` on tracks without a membrane frame identifies the point model
-(:mod:`estimator.points`, :func:`estimator.points_fit.fit_points`) and writes it as a
+(:mod:`estimator.points.model`, :func:`estimator.points.fit.fit_points`) and writes it as a
 parameters file with ``"kind": "points"``; ``membrane run`` and ``membrane evaluate`` given
 such a file run it (:func:`run_point_tracks`). The results carry the spec's 3-D positions
 and, as every results file, the deflections along the normal of the plane fitted through
@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.calibration import ahead_std, innovation_scale
-from estimator.points import PointModel, is_point_params, run_points
+from estimator.points.model import PointModel, is_point_params, run_points
+from estimator.run.calibration import ahead_std, innovation_scale
 from formats import Results, Tracks, fit_frame_to_points
 
 __all__ = ["read_point_params", "run_point_tracks", "point_results", "membrane_positions"]
@@ -51,7 +51,7 @@ def point_results(model: PointModel, run, tracks: Tracks) -> Results:
     measured = np.where(seen, defl(pos), np.nan)
     prior, ahead = defl(run.prior_mm), defl(run.ahead_mm)
     # the reported sigma, as the membrane model's: the model's scaled by the run's recent innovations
-    # along the normal (estimator.calibration); the whole covariance with it
+    # along the normal (estimator.run.calibration); the whole covariance with it
     meas = list(model.measurement)
     scale = innovation_scale(tracks.t, measured[:, meas], prior[:, meas], model_std[:, meas], run.used[:, meas])
     std = model_std * scale[:, None]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import sys
 import time
+
 import numpy as np
 
 from app.viewer import serve

@@ -26,7 +26,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.special import j1
 
 from estimator import MembraneEstimator, ModalBasis, choose_measurement_markers, preset, run_filter
-from estimator.run import one_blas_thread
+from estimator.run.filter_run import one_blas_thread
 
 
 def heart_pressure(n_harmonics: int = 8):
@@ -128,9 +128,9 @@ def run_smoothers(cfg, t, y, mask, repeat: int):
     """The RTS smoother over the whole run, per frame: filterpy's ``batch_filter`` +
     ``rts_smoother`` (dense, every frame's covariance kept), this project's numpy smoother (frame
     by frame filter, scipy solves) and the compiled one (the whole-run kernel keeps what the
-    backward pass needs; :func:`estimator.smoother.filter_and_smooth` returns the filtered run
+    backward pass needs; :func:`estimator.run.smoother.filter_and_smooth` returns the filtered run
     too). Returns per-frame seconds and the largest difference of the smoothed means."""
-    from estimator.smoother import filter_and_smooth, smooth
+    from estimator.run.smoother import filter_and_smooth, smooth
 
     est = MembraneEstimator(cfg, backend="numpy")
     meas = list(cfg.measurement)
@@ -179,7 +179,7 @@ def run_defaults(seconds: float, repeat: int) -> dict:
     without it at a fixed frequency; the best of ``repeat``, per frame, and the marginal cost
     per frame against a 20 s run (what a longer recording adds: no start-up, no acquisition)."""
     from estimator import run_filter
-    from estimator.smoother import filter_and_smooth
+    from estimator.run.smoother import filter_and_smooth
 
     cfg0, t0, _, y0, mask0 = scenario(20.0)
     k = max(round(seconds / 20.0), 1)

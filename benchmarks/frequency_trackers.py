@@ -27,9 +27,9 @@ import time
 
 import numpy as np
 
-from estimator import MembraneEstimator, ModelParams, find_fundamentals, select_measurement
-from estimator.run import FilterRecorder, one_blas_thread
 from app.pipeline import make_config
+from estimator import MembraneEstimator, ModelParams, find_fundamentals, select_measurement
+from estimator.run.filter_run import FilterRecorder, one_blas_thread
 
 
 def _simulated(seconds: float = 20.0, seed: int = 0):

@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.points import run_point_tracks  # noqa: E402
-from estimator.points_fit import fit_points  # noqa: E402
+from estimator.points.fit import fit_points  # noqa: E402
 from formats import load_tracks  # noqa: E402
 
 STEPS = (1, 10, 20, 40)

@@ -12,7 +12,7 @@ Protocol of the data's source (Zhang et al., IEEE SPL 2022): online prediction 1
 and 40 samples ahead, scored over samples 600-749. Everything the model learns comes from
 samples before 600: its order (M, N, N_TP, N_TE and the excitation shapes) chosen by BIC,
 then a maximum-likelihood fit of mu, d, sigma_w, sigma_v, sigma_theta, omega and the radius
-margin (:mod:`estimator.identify`), with a rest offset per measured point (the phantom has
+margin (:mod:`estimator.fit.identify`), with a rest offset per measured point (the phantom has
 no rim). It then runs online over all samples.
 
 (a) Prediction of each point, the model measuring all four points; baselines last value,
@@ -40,8 +40,8 @@ from app.evaluation.baselines import at_horizons, baseline_predictions
 from app.evaluation.metrics import coverage
 from app.pipeline import marker_geometry
 from estimator import ModelParams, dominant_omega, run_filter
-from estimator.identify import fit
-from estimator.orders import select_order
+from estimator.fit.identify import fit
+from estimator.fit.orders import select_order
 from formats import load_tracks
 
 __all__ = ["evaluate_heart_phantom", "format_heart_report", "STEPS", "SCORE_FROM", "HEART"]

@@ -27,7 +27,7 @@ import numpy as np
 from app.evaluation import evaluate
 from app.pipeline import InputFacts, RunOptions, marker_geometry, resolve_plan, run_tracks, track_only
 from estimator import select_measurement
-from estimator.identify import fit
+from estimator.fit.identify import fit
 from vision.recording import Recording
 
 

@@ -5,7 +5,7 @@
 The simulator's FEM membrane at the marker centres (the truth), half the markers hidden at
 random, run with the defaults but no frequency (the cardiac fundamental is found in the first
 6 s, starting from 0.9 Hz). Scored at each lead at held-out markers after 3 s, max / mean (mm):
-the filter's own predictions (the fallback of estimator.horizon.safe_ahead switched off) and
+the filter's own predictions (the fallback of estimator.run.horizon.safe_ahead switched off) and
 the results' ahead_mm.
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import estimator.run as run_module  # noqa: E402
+import estimator.run.filter_run as run_module  # noqa: E402
 from app.pipeline import run_tracks  # noqa: E402
 from estimator import PRESETS, ModelParams  # noqa: E402
 from formats import Tracks  # noqa: E402

@@ -18,7 +18,7 @@ Scored against the simulator's truth:
 - identity swaps (a measurement nearer another true marker, or > 4 mm from its own);
 - held-out markers: prediction error one frame and 0.1 s ahead (mean, max), after 3 s, and
   the fraction of one-frame errors within one and two predicted sigma (68 % and 95 % are
-  honest; the results' sigma, scaled by the run's innovations, estimator.calibration);
+  honest; the results' sigma, scaled by the run's innovations, estimator.run.calibration);
 - 0.5 s ahead: mean and max at the held-out markers, the max at every marker, and both leads'
   errors within one and two of their own sigma (the results' ``ahead_std_mm``).
 

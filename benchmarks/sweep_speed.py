@@ -51,7 +51,7 @@ def main() -> None:
         best = None
         try:
             # warm the workers (imports, numba's cache) outside the timing
-            client.run(lambda: __import__("estimator.kernel"))
+            client.run(lambda: __import__("estimator.filter.kernel"))
             for rep in range(a.repeats):
                 out = work / f"out{workers}_{rep}"
                 shutil.rmtree(out, ignore_errors=True)          # an empty cache: every task runs

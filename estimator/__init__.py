@@ -1,61 +1,29 @@
 """Model-based motion estimation of a circular elastic membrane (Bader et al., Sections III-IV).
 
-numpy and scipy (and numba for the compiled kernel); knows nothing of images or browsers. The
-modules, in the order the model is built:
+numpy and scipy (and numba for the compiled kernels); knows nothing of images or browsers. The
+package is cut into rooms by role, each importing only the rooms below it:
 
-- :mod:`estimator.config`: the model's parameters, their bounds, and a run's configuration;
-- :mod:`estimator.model`: Bessel eigenmodes, excitation shapes, collocation (Eqs. (5)-(14));
-- :mod:`estimator.excitation`: the Fourier series of the excitation and its setpoint fit;
-- :mod:`estimator.frequency`: excitation frequencies from measurements;
-- :mod:`estimator.dynamics`: the exact discretisation of the joined linear system;
-- :mod:`estimator.kalman`: the Kalman filter's steps;
-- :mod:`estimator.kernel`: the compiled (numba) structured filter kernel (predict, update, read-out);
-- :mod:`estimator.kernel_run`: the whole run's compiled frame loop, with the tracked frequency's rebins;
-- :mod:`estimator.estimator`: the paper's ``update`` / ``estimate`` estimator, assembled from
-  :mod:`estimator.transition` (the whole state's transition), :mod:`estimator.acquisition`
-  (tracked and acquired fundamentals), :mod:`estimator.setpoint` (the paper's excitation
-  reconstruction) and :mod:`estimator.readout` (deflections and the excitation read out);
-- :mod:`estimator.health`: the health monitor of a run (NIS, finiteness, runaway estimates);
-- :mod:`estimator.horizon`: the horizon rule, ``locked`` and the fallback while not locked;
-- :mod:`estimator.run`: a whole run over the frames of a recording or tracks;
-- :mod:`estimator.smoother`: the RTS smoother over a run;
-- :mod:`estimator.identify`: maximum-likelihood fits, standard errors, order selection;
-- :mod:`estimator.simulate`: exact samples of the filter's own model (identification tests);
-- :mod:`estimator.points`, :mod:`estimator.points_fit`: the point model of tracks without a rim
-  (3-D positions) and its identification.
+- :mod:`estimator.model`: the model's parameters, the Bessel eigenmodes and collocation
+  (Eqs. (5)-(14)), the excitation's Fourier series and the exact discretisation;
+- :mod:`estimator.filter`: the Kalman filter's steps, the compiled kernels, the step object
+  :class:`MembraneEstimator` (predict, update, read out) and the frame loops' two backends;
+- :mod:`estimator.online`: what a run decides while it runs: the fundamentals found from the
+  measurements, the material identified, the span re-filtered (:class:`Acquisition`);
+- :mod:`estimator.run`: a whole run (:func:`run_filter`), its predictions ahead and ``locked``,
+  the RTS smoother, the calibration of the reported sigma;
+- :mod:`estimator.points`: the point model of tracks without a rim (3-D positions) and its fit;
+- :mod:`estimator.fit`: maximum-likelihood identification and order selection.
 
-The package's names are imported on first use.
+Usage::
+
+    from estimator import ModelParams, run_filter
+    config = ModelParams().build(marker_r_mm, marker_phi)
+    run = run_filter(config, t, measured_mm, horizons_s=(0.05, 0.1))
+
+The package's names are imported on first use (``lazy_loader``, from ``__init__.pyi``), so that
+the ``membrane`` command starts without scipy and numba.
 """
 
-from __future__ import annotations
+import lazy_loader as lazy
 
-from formats.lazy import lazy_names
-
-#: Where each public name lives; imported on first use, so that ``import estimator`` (and the
-#: ``membrane`` command's start) does not load every submodule and its dependencies.
-_WHERE = {
-    "CollocationSystem": "model", "EXCITATION_SHAPES": "config", "FREQUENCY_MODES": "config", "FilterRecorder": "run",
-    "FilterRun": "run", "Fundamentals": "frequency", "InnovationScale": "calibration", "METHODS": "config", "MembraneConfig": "config",
-    "MembraneDynamics": "dynamics", "MembraneEstimator": "estimator", "ModalBasis": "model", "ModelParams": "config",
-    "PAPER_N_MEASUREMENT": "config", "PRESETS": "config", "SlidingFourierFit": "excitation",
-    "StepReport": "estimator", "ahead_predictions": "run", "bessel_zeros": "model",
-    "choose_measurement_markers": "config", "coefficients_to_state": "excitation", "collocation_system": "model",
-    "deflection_series": "run", "disk_mesh": "model", "dominant_omega": "frequency", "excitation_shapes": "model",
-    "find_fundamentals": "frequency", "fourier_design": "excitation", "innovation_scale": "calibration",
-    "lead_source_frames": "run",
-    "modal_std": "estimator", "oscillator_bank": "excitation", "point_rows": "run", "preset": "config",
-    "run_filter": "run", "select_measurement": "config", "state_to_coefficients": "excitation",
-    "van_loan": "dynamics",
-}
-
-__all__ = [
-    "CollocationSystem", "EXCITATION_SHAPES", "FREQUENCY_MODES", "FilterRecorder", "FilterRun",
-    "Fundamentals", "InnovationScale", "METHODS", "MembraneConfig", "MembraneDynamics", "MembraneEstimator", "ModalBasis",
-    "ModelParams", "PAPER_N_MEASUREMENT", "PRESETS", "SlidingFourierFit", "StepReport", "ahead_predictions",
-    "bessel_zeros", "choose_measurement_markers", "coefficients_to_state", "collocation_system",
-    "deflection_series", "disk_mesh", "dominant_omega", "excitation_shapes", "find_fundamentals",
-    "fourier_design", "innovation_scale", "lead_source_frames", "modal_std", "oscillator_bank", "point_rows", "preset",
-    "run_filter", "select_measurement", "state_to_coefficients", "van_loan"
-]
-
-__getattr__, __dir__ = lazy_names(__name__, _WHERE)
+__getattr__, __dir__, __all__ = lazy.attach_stub(__name__, __file__)

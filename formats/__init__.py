@@ -11,8 +11,15 @@ read and written by OpenCV's ``cv2.FileStorage``), which is imported by name, no
 
 from .frame import DEFAULT_RADIUS_MARGIN, MembraneFrame, fit_frame_to_points
 from .npz import FormatError, read_npz, write_bytes_atomic, write_npz_atomic, write_text_atomic
-from .recording import (DEFAULT_MARKER_DIAMETER_MM, RecordingError, RecordingMeta, Truth, load_truth,
-                        read_recording_meta, read_timestamps)
+from .recording import (
+                        DEFAULT_MARKER_DIAMETER_MM,
+                        RecordingError,
+                        RecordingMeta,
+                        Truth,
+                        load_truth,
+                        read_recording_meta,
+                        read_timestamps,
+)
 from .results import Results, load_results, save_results
 from .tracks import Tracks, load_tracks, save_tracks
 

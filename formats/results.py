@@ -5,7 +5,7 @@ optional arrays and this project's own optional arrays (documented in the README
 typed optional fields; anything else a file holds is kept in :attr:`Results.extra`.
 
 The horizon rule of ``ahead_mm`` ("a prediction for frame k made from data up to
-``t_k - h``") is decided in one place, :func:`estimator.run.lead_source_frames`.
+``t_k - h``") is decided in one place, :func:`estimator.run.filter_run.lead_source_frames`.
 """
 
 from __future__ import annotations
@@ -77,10 +77,10 @@ class Results:
         The residual-frame states (offset along the normal, two tilts as mm at the rim) (this project).
     prior_std_scale : ndarray of shape (F,), optional
         The factor ``prior_std_mm`` carries: the model's prior standard deviation times it is the
-        one reported (:func:`estimator.calibration.innovation_scale`) (this project).
+        one reported (:func:`estimator.run.calibration.innovation_scale`) (this project).
     ahead_std_mm : ndarray of shape (H, F, M), optional
         The standard deviation of each ``ahead_mm`` along the normal, the fallback's included
-        (:func:`estimator.calibration.ahead_std`); NaN where the run has not yet scored enough of
+        (:func:`estimator.run.calibration.ahead_std`); NaN where the run has not yet scored enough of
         its own predictions at that lead (this project).
     position_prior_mm, position_posterior_mm : ndarray of shape (F, M, 3), optional
         Predicted and estimated 3-D positions in the world frame (spec, "3-D positions").

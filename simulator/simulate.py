@@ -20,14 +20,24 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from common.progress import Progress
 from formats import MembraneFrame, write_npz_atomic, write_text_atomic
-from formats.progress import Progress
 from formats.calibration import StereoCalibration, save_calibration
 
 from .physics import MembraneFem, disk_fem_mesh
 from .render import MembraneScene, board_pose, finish_image, pixel_rays, ray_hits_rods, render_chessboard
-from .scene import (Camera, Excitation, SimPreset, heart_pulse_coefficients, load_shape_function, make_cameras,
-                    make_instruments, membrane_pose, place_markers, sim_preset)
+from .scene import (
+    Camera,
+    Excitation,
+    SimPreset,
+    heart_pulse_coefficients,
+    load_shape_function,
+    make_cameras,
+    make_instruments,
+    membrane_pose,
+    place_markers,
+    sim_preset,
+)
 
 __all__ = ["simulate_recording", "SimulatedScene", "build_scene", "marker_visibility", "run_physics",
            "RENDER_SUPERSAMPLING"]

@@ -11,14 +11,15 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("formats", "estimator", "vision", "simulator", "app")
+PACKAGES = ("common", "formats", "estimator", "vision", "simulator", "app")
 ALLOWED = {
-    "formats": {"formats"},
-    "estimator": {"formats", "estimator"},
-    "vision": {"formats", "vision"},
-    "simulator": {"formats", "estimator", "vision", "simulator"},
-    "app": {"formats", "estimator", "vision", "simulator", "app"},
-    "benchmarks": {"formats", "estimator", "vision", "simulator", "app", "benchmarks"},
+    "common": {"common"},
+    "formats": {"common", "formats"},
+    "estimator": {"common", "formats", "estimator"},
+    "vision": {"common", "formats", "vision"},
+    "simulator": {"common", "formats", "estimator", "vision", "simulator"},
+    "app": {"common", "formats", "estimator", "vision", "simulator", "app"},
+    "benchmarks": {"common", "formats", "estimator", "vision", "simulator", "app", "benchmarks"},
 }
 
 

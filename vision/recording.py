@@ -16,7 +16,6 @@ import cv2
 import numpy as np
 
 from formats import RecordingError, RecordingMeta, Truth, load_truth, read_recording_meta, read_timestamps
-
 from formats.calibration import CalibrationError, StereoCalibration, load_calibration
 
 from .png import read_gray8

@@ -19,8 +19,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from formats import MembraneFrame
-
 from formats.calibration import StereoCalibration
+
 from .stereo import triangulate, undistort
 
 __all__ = ["static_image", "rim_ellipse", "rim_edge_points", "fit_rim_circle", "find_rim"]

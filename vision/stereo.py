@@ -15,7 +15,6 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from formats import MembraneFrame
-
 from formats.calibration import StereoCalibration
 
 __all__ = ["undistort", "sampson_distance", "triangulate", "match_stereo"]

@@ -30,9 +30,10 @@ from scipy.special import chdtri
 
 from formats import MembraneFrame
 from formats.calibration import StereoCalibration
+
 from .markers import MarkerParams, background, detect_markers, measure_in_windows, print_style, surround_radius
-from .surround import cut_fraction, surround_arc
 from .stereo import match_stereo, sampson_distance, triangulate, undistort
+from .surround import cut_fraction, surround_arc
 
 __all__ = ["TrackerParams", "MarkerMap", "FrameTracks", "StereoTracker", "build_marker_map", "marker_params_for",
            "detect_and_triangulate", "initialise", "track_recording"]

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import math
 
-
-from formats.progress import Progress   # the commands' progress report (a tqdm bar, or a line every 10 s)
+from common.progress import Progress  # the commands' progress report (a tqdm bar, or a line every 10 s)
 
 from .outputs import check_inputs_exist, check_output
-
 
 #: The longest recording ``membrane simulate`` makes, s.
 MAX_SIMULATE_S = 3600.0
@@ -29,8 +27,8 @@ def cmd_simulate(args) -> int:
 def cmd_calibrate(args) -> int:
     from pathlib import Path
 
-    from vision.calibrate import calibrate_stereo
     from formats.calibration import save_calibration
+    from vision.calibrate import calibrate_stereo
     from vision.recording import Recording
 
     # the recording's own calibration file is not read: calibrate replaces it (even a broken one, with --force)

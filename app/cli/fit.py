@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from formats.progress import Progress   # the commands' progress report (a tqdm bar, or a line every 10 s)
+from common.progress import Progress  # the commands' progress report (a tqdm bar, or a line every 10 s)
 
 from .options import membrane_only, plan_for
 from .outputs import check_inputs_exist, check_output
@@ -22,8 +22,8 @@ def cmd_fit(args) -> int:
     check_inputs_exist(args.input, getattr(args, "params", None))
 
     from estimator import select_measurement
-    from estimator.identify import fit
-    from estimator.orders import select_order
+    from estimator.fit.identify import fit
+    from estimator.fit.orders import select_order
     from formats import load_tracks, write_text_atomic
     from vision.recording import Recording
 
@@ -61,7 +61,7 @@ def cmd_fit(args) -> int:
         meas = select_measurement(tracks.n_markers, markers=args.measurement_markers, n_measurement=args.n_measurement,
                                   seed=args.seed)
         t = tracks.t
-    from estimator.identify import default_free
+    from estimator.fit.identify import default_free
 
     free = args.free if args.free is not None else default_free(model, rimless=geo.rimless)
     build = lambda m: geo.config(meas, m)  # noqa: E731
@@ -120,7 +120,7 @@ def cmd_fit(args) -> int:
 def _fit_points(args, tracks, out, meas) -> int:
     import json
 
-    from estimator.points_fit import fit_points
+    from estimator.points.fit import fit_points
     from formats import write_text_atomic
 
     horizons = args.fit_horizons or (round(float(np.median(np.diff(tracks.t))), 9), 0.4)

@@ -7,7 +7,6 @@ import argparse
 import math
 import sys
 
-
 from estimator import EXCITATION_SHAPES, FREQUENCY_MODES, METHODS, PAPER_N_MEASUREMENT, PRESETS
 
 

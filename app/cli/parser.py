@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-
 from ..pipeline.plan import DEFAULT_SKIP_S
 from .data import cmd_calibrate, cmd_simulate, cmd_track
 from .fit import cmd_fit

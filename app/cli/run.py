@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from formats.progress import Progress   # the commands' progress report (a tqdm bar, or a line every 10 s)
+from common.progress import Progress  # the commands' progress report (a tqdm bar, or a line every 10 s)
 
 from ..pipeline.plan import DEFAULT_HORIZONS_S
 from .options import plan_for, point_params
@@ -22,7 +22,7 @@ def cmd_run(args) -> int:
     from formats import load_tracks, save_results, save_tracks
     from vision.recording import Recording
 
-    from ..pipeline import run as _run   # noqa: F401 - the runs' modules loaded before the clock starts (start-up)
+    from ..pipeline import run as _run  # noqa: F401 - the runs' modules loaded before the clock starts (start-up)
 
     check_output(args.out, "--out", inputs=[args.input, args.params])
     if args.tracks_out:

@@ -6,8 +6,7 @@ import math
 import sys
 import time
 
-
-from formats.progress import Progress   # the commands' progress report (a tqdm bar, or a line every 10 s)
+from common.progress import Progress  # the commands' progress report (a tqdm bar, or a line every 10 s)
 
 from .options import plan_for, point_params
 from .outputs import check_inputs_exist, check_output
@@ -85,10 +84,10 @@ def app_model(args):
 
 def cmd_export(args) -> int:
     check_inputs_exist(args.recording)
+    from pathlib import Path
+
     from ..export import export_playback
     from ..session import Session
-
-    from pathlib import Path
 
     check_output(args.out, "--out", inputs=[args.recording], folder=True)
     if Path(args.recording).resolve() in Path(args.out).resolve().parents:
@@ -118,11 +117,10 @@ MAX_WORKERS_PER_CORE = 4
 
 
 def cmd_sweep(args) -> int:
+    import os
     from pathlib import Path
 
     from ..sweep import read_spec, run_sweep, write_sweep_report, write_tables
-
-    import os
 
     cores = os.cpu_count() or 1
     if args.workers is not None and args.workers > MAX_WORKERS_PER_CORE * cores:

@@ -7,8 +7,16 @@
 """
 
 from .baselines import BASELINE_NAMES, baseline_predictions
-from .metrics import (DEFAULT_SKIP_S, ErrorStats, Evaluation, HorizonScores, error_stats, evaluate,
-                      reference_deflection, scored_frames)
+from .metrics import (
+                      DEFAULT_SKIP_S,
+                      ErrorStats,
+                      Evaluation,
+                      HorizonScores,
+                      error_stats,
+                      evaluate,
+                      reference_deflection,
+                      scored_frames,
+)
 from .report import print_table, write_report
 
 __all__ = ["BASELINE_NAMES", "DEFAULT_SKIP_S", "ErrorStats", "Evaluation", "HorizonScores", "baseline_predictions",

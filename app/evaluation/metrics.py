@@ -20,9 +20,9 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from common.units import hz_to_rad_s
 from estimator import ModelParams, dominant_omega, run_filter
 from formats import Results
-from formats.units import hz_to_rad_s
 
 from ..pipeline import make_config
 from ..pipeline.plan import DEFAULT_SKIP_S, SCORED_HORIZONS_S, scored_horizons_s
@@ -193,7 +193,7 @@ def _model_of(results: Results) -> ModelParams | None:
     params = results.params()
     if params is None:
         return None
-    from estimator.points import is_point_params
+    from estimator.points.model import is_point_params
 
     if is_point_params(params):          # the point model: scored on what its results file holds
         return None
@@ -385,7 +385,7 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
                                         extra_variance=noise),
              "prior_measurement": coverage(results.prior_mm, results.prior_std_mm, ref, meas_i, rows,
                                            extra_variance=noise)}
-    if results.ahead_std_mm is not None:            # each horizon's own sigma (estimator.calibration.ahead_std)
+    if results.ahead_std_mm is not None:            # each horizon's own sigma (estimator.run.calibration.ahead_std)
         for h, lead in enumerate(np.asarray(results.horizons_s, float).reshape(-1)):
             calib[f"ahead_{lead:g}_s_held_out"] = coverage(results.ahead_mm[h], results.ahead_std_mm[h], ref, held_i,
                                                            rows, extra_variance=noise)

@@ -7,26 +7,11 @@ benchmarks drive; it imports no GUI code, so tests run it directly.
   (what the input is), :func:`resolve_plan` into a :class:`RunPlan`, and every policy a run
   has (defaults, frequencies, static states, measurement count, horizons, skip);
 - :mod:`app.pipeline.run`: marker geometry, the runs over tracks and recordings, the results.
+
+The package's names are imported on first use (``lazy_loader``, from ``__init__.pyi``), so that
+the ``membrane`` command starts without scipy, numba, OpenCV and viser.
 """
 
-from __future__ import annotations
+import lazy_loader as lazy
 
-from formats.lazy import lazy_names
-
-#: Where each public name lives; imported on first use (the ``membrane`` command's options read
-#: the plan's defaults without loading the runs and their dependencies).
-_WHERE = {n: "plan" for n in ("RunOptions", "InputFacts", "RunPlan", "resolve_plan", "model_from_options",
-    "frequency_policy", "structure_policy", "check_against_data", "planned_measurement_count", "scored_horizons_s",
-    "params_mapping", "read_params", "DEFAULT_FREQUENCY", "DEFAULT_ACQUIRE_S", "DEFAULT_HORIZONS_S",
-    "DEFAULT_SKIP_S", "SCORED_HORIZONS_S")} | {n: "run" for n in ("MarkerGeometry", "RunResult", "marker_geometry",
-    "make_config", "assemble_results", "reported_frame", "run_warnings", "smoothed_run", "run_tracks",
-    "run_recording", "recording_calibration", "track_only")}
-
-__all__ = ["RunOptions", "InputFacts", "RunPlan", "resolve_plan", "model_from_options", "frequency_policy",
-           "structure_policy", "check_against_data", "planned_measurement_count", "scored_horizons_s",
-           "params_mapping", "read_params", "DEFAULT_FREQUENCY", "DEFAULT_ACQUIRE_S", "DEFAULT_HORIZONS_S",
-           "DEFAULT_SKIP_S", "SCORED_HORIZONS_S", "MarkerGeometry", "RunResult", "marker_geometry", "make_config",
-           "assemble_results", "reported_frame", "run_warnings", "smoothed_run", "run_tracks", "run_recording",
-           "recording_calibration", "track_only"]
-
-__getattr__, __dir__ = lazy_names(__name__, _WHERE)
+__getattr__, __dir__, __all__ = lazy.attach_stub(__name__, __file__)

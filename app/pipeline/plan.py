@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.units import hz_to_rad_s, rad_s_to_hz
 from estimator import PAPER_N_MEASUREMENT, PRESETS, ModelParams
-from formats.units import hz_to_rad_s, rad_s_to_hz
 
 __all__ = ["RunOptions", "InputFacts", "RunPlan", "resolve_plan", "model_from_options", "frequency_policy",
            "structure_policy", "check_against_data", "planned_measurement_count", "scored_horizons_s",
@@ -366,7 +366,6 @@ def params_mapping(path):
     """The parameters mapping of a JSON file (what ``membrane fit --params-out`` writes: the model
     under ``"params"``, or the parameters at the top level); a clear error when it is not JSON."""
     import json
-
     from pathlib import Path
 
     p = Path(path)
@@ -386,7 +385,7 @@ def params_mapping(path):
 def read_params(path) -> ModelParams:
     """Membrane-model parameters from a JSON file (:func:`params_mapping`); a clear error for
     anything else, a point model included."""
-    from estimator.points import is_point_params
+    from estimator.points.model import is_point_params
 
     data = params_mapping(path)
     if is_point_params(data):

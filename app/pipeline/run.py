@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimator import FilterRun, MembraneConfig, ModelParams, run_filter, select_measurement
-from estimator.calibration import run_ahead_std, run_scale
+from estimator.run.calibration import run_ahead_std, run_scale
 from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Results, Tracks, fit_frame_to_points
 
 from .plan import DEFAULT_HORIZONS_S
@@ -152,9 +152,9 @@ def run_warnings(results: Results) -> list[str]:
 
 
 def smoothed_run(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, log=print):
-    """The RTS-smoothed run (:func:`estimator.smoother.smooth`), or None with the reason logged
+    """The RTS-smoothed run (:func:`estimator.run.smoother.smooth`), or None with the reason logged
     where it does not apply (the setpoint method, too long a run for memory)."""
-    from estimator.smoother import smooth
+    from estimator.run.smoother import smooth
 
     try:
         return smooth(config, t, measured)
@@ -172,7 +172,7 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
     is_meas = np.zeros(cfg.n_markers, bool)
     is_meas[list(cfg.measurement)] = True
     xy = np.asarray(xy, float)
-    # the reported sigma: the model's, scaled by the run's recent innovations (estimator.calibration)
+    # the reported sigma: the model's, scaled by the run's recent innovations (estimator.run.calibration)
     scale = run_scale(run, measured)
     prior_std = run.prior_std_mm * scale[:, None]
     # the 3-D positions from the frame the deflections were measured in (they do not depend on it)
@@ -240,7 +240,7 @@ def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, 
     meas = select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
     config = geo.config(meas, model)
     if smooth:          # one forward pass for both where the compiled kernel applies
-        from estimator.smoother import filter_and_smooth
+        from estimator.run.smoother import filter_and_smooth
 
         run, sm = filter_and_smooth(config, tracks.t, geo.measured_mm, horizons_s=horizons_s, log=log)
     else:

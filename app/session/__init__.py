@@ -8,8 +8,18 @@ model, per-frame results; testable without a browser.
 """
 
 from .core import Session
-from .views import (COLOR_BY, COORDINATES, ESTIMATES, OCCLUSION_CODES, FrameView, MarkerSeries, PanelMetrics,
-                    PointSeries, Selection, SessionModel)
+from .views import (
+                    COLOR_BY,
+                    COORDINATES,
+                    ESTIMATES,
+                    OCCLUSION_CODES,
+                    FrameView,
+                    MarkerSeries,
+                    PanelMetrics,
+                    PointSeries,
+                    Selection,
+                    SessionModel,
+)
 
 __all__ = ["Selection", "PanelMetrics", "SessionModel", "FrameView", "PointSeries", "MarkerSeries", "Session",
            "COLOR_BY", "ESTIMATES", "COORDINATES", "OCCLUSION_CODES"]

@@ -16,10 +16,18 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator import (MembraneConfig, MembraneEstimator, ModalBasis, ModelParams, disk_mesh, point_rows, run_filter,
-                       select_measurement)
-from estimator.estimator import readout_index
-from formats.units import hz_to_rad_s
+from common.units import hz_to_rad_s
+from estimator import (
+    MembraneConfig,
+    MembraneEstimator,
+    ModalBasis,
+    ModelParams,
+    disk_mesh,
+    point_rows,
+    run_filter,
+    select_measurement,
+)
+from estimator.filter.estimator import readout_index
 from vision.recording import Recording
 
 from ..pipeline import InputFacts, RunOptions, make_config, resolve_plan, run_recording
@@ -222,14 +230,14 @@ class Session(ReadingMixin):
     def fit(self, *, free=None, train_until: float | None = None, objective: str = "innovations",
             max_evaluations: int = 150, wait: bool = False) -> int:
         """Fit the current model's parameters to the cached measurements in the background
-        (:func:`estimator.identify.fit`, on the same latest-wins generations as
+        (:func:`estimator.fit.identify.fit`, on the same latest-wins generations as
         :meth:`set_model`: a model change during the fit stops it), then install the fitted
         model. The model before it is kept for :meth:`undo_fit`; :attr:`fit_status` says how
         far it is, :attr:`last_fit` holds the result. The fit runs at fixed fundamentals
         (started at the run's median cardiac frequency) and the model keeps its frequency mode.
         The held-out-markers objective needs more than N_EF measurement markers; with fewer the
         innovations are fitted, and :attr:`fit_status` says so. Returns the generation."""
-        from estimator.identify import fit as ml_fit
+        from estimator.fit.identify import fit as ml_fit
 
         model, selection = self.model, self.selection
         cfg, _ = self.validate(model, selection)
@@ -246,7 +254,7 @@ class Session(ReadingMixin):
         budget = 16 + 2 * max_evaluations
         note = ""
         if objective == "held-out-markers" and len(meas) - 1 < cfg.n_ef:
-            # (estimator.identify.marker_folds): the markers left in cannot carry the model
+            # (estimator.fit.identify.marker_folds): the markers left in cannot carry the model
             objective = "innovations"
             note = (f"held-out markers needs more than N_EF = {cfg.n_ef} measurement markers (there are {len(meas)}): "
                     "the innovations were fitted instead. ")

@@ -1,4 +1,4 @@
-"""A point model (:mod:`estimator.points`, ``membrane fit --model points``) beside the session's
+"""A point model (:mod:`estimator.points.model`, ``membrane fit --model points``) beside the session's
 membrane model: ``membrane app TRACKS --params points.json`` opens the tracks with the
 membrane model to tune (A) and the fitted point model as B, the baseline it is compared with.
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator.points import PointModel
+from estimator.points.model import PointModel
 from formats import Tracks
 
 from .views import PanelMetrics

@@ -10,7 +10,7 @@ import threading
 import numpy as np
 
 from estimator import FilterRun, deflection_series, modal_std, point_rows
-from estimator.calibration import run_scale
+from estimator.run.calibration import run_scale
 
 from ..evaluation.metrics import error_stats
 from ..pipeline import DEFAULT_SKIP_S
@@ -48,11 +48,11 @@ class ReadingMixin:
                             available_per_frame=ev.available_per_frame, within_1sigma=cov, held_out_3d=h3d)
 
     def smoothed(self, *, wait: bool = True):
-        """The RTS-smoothed estimate of the current model (:func:`estimator.smoother.smooth`),
+        """The RTS-smoothed estimate of the current model (:func:`estimator.run.smoother.smooth`),
         computed once per model: with ``wait`` False, None until it is ready (it is computed in
         the background and :attr:`listeners` hear ``(generation, None)``). A ValueError when
         the model cannot be smoothed (the setpoint method)."""
-        from estimator.smoother import smooth
+        from estimator.run.smoother import smooth
 
         with self._lock:
             cur, gen = self.current, self._generation
@@ -183,7 +183,7 @@ class ReadingMixin:
 
     def _prior_std_scale(self, cur) -> np.ndarray:
         """(F,) the factor of the prior's reported standard deviation in the current model's run,
-        as the results file has it (:func:`estimator.calibration.run_scale`); once per run."""
+        as the results file has it (:func:`estimator.run.calibration.run_scale`); once per run."""
         with self._lock:
             hit = self._scale_cache
         if hit is not None and hit[0] is cur:

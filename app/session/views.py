@@ -9,10 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator import (FilterRun, MembraneConfig, ModalBasis, ModelParams)
+from estimator import FilterRun, MembraneConfig, ModalBasis, ModelParams
 
 from ..evaluation.metrics import ErrorStats
-
 
 #: What the app colours by: the membrane's deflection or its standard deviation, or (``error``)
 #: the held-out markers by their prediction's error against the truth (or, without truth, the
@@ -74,7 +73,7 @@ class SessionModel:
         The read-out rows of the mesh vertices (:func:`estimator.point_rows`: the
         eigenfunctions, then the residual frame's ``[1, x / a, y / a]`` when the model has it).
     readout : ndarray of int
-        The state indices those rows read (:func:`estimator.estimator.readout_index`).
+        The state indices those rows read (:func:`estimator.filter.estimator.readout_index`).
     is_measurement : ndarray of bool, shape (n_markers,)
     metrics : PanelMetrics
     """

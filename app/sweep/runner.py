@@ -6,10 +6,8 @@ import json
 import os
 from pathlib import Path
 
-
 from .spec import SweepSpec
 from .tasks import run_task, sweep_tasks
-
 
 #: How long a sweep waits for the scheduler it is given, s.
 SCHEDULER_TIMEOUT_S = 10.0

@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from formats.units import rad_s_to_hz
+from common.units import rad_s_to_hz
 
 from ..pipeline.plan import DEFAULT_HORIZONS_S, DEFAULT_SKIP_S, RunOptions, model_from_options
-
 
 TASKS = ("run", "fit")
 

@@ -83,8 +83,8 @@ def run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
 
 def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
     from estimator import select_measurement
-    from estimator.identify import fit as ml_fit
-    from estimator.run import one_blas_thread
+    from estimator.fit.identify import fit as ml_fit
+    from estimator.run.filter_run import one_blas_thread
     from formats import load_tracks
 
     from ..evaluation.metrics import error_stats, reference_deflection, scored_frames

@@ -5,7 +5,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-
 M_PER_MM = 1e-3  # mm -> m for the scene
 
 #: The occlusion timeline's colours, one per :data:`app.session.OCCLUSION_CODES`.

@@ -10,14 +10,13 @@ from pathlib import Path
 import numpy as np
 import viser.uplot as uplot
 
+from common.units import hz_to_rad_s, rad_s_to_hz
 from estimator import METHODS, ModelParams
-from formats.units import hz_to_rad_s, rad_s_to_hz
 
 from ..session import COLOR_BY, COORDINATES, ESTIMATES, Selection
 from .drawing import colorbar
 from .patches import reported
 from .plots import BAND, plot_scales
-
 
 #: Exports of a recording the app keeps in its export folder (older ones are removed).
 MAX_EXPORTS = 5

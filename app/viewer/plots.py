@@ -8,7 +8,6 @@ import viser.uplot as uplot
 
 from ..session import COORDINATES
 
-
 BAND = (2, 3)                                 # the deflection and frequency plots' +-2 sigma band series
 
 
@@ -118,7 +117,7 @@ class PlotsMixin:
         self._refresh_plots()
 
     def _unlocked_band(self, data) -> np.ndarray:
-        """The frames where the estimator is not locked (:func:`estimator.horizon.locked_frames`: its
+        """The frames where the estimator is not locked (:func:`estimator.run.horizon.locked_frames`: its
         predictions ahead there are the fallback), as a thick yellow line along the bottom of the plot;
         NaN (no line) where it is locked."""
         locked = self.s.current.run.locked
@@ -143,7 +142,7 @@ class PlotsMixin:
     def _nis_data(self):
         """NIS per measurement of each update, with the 95 % interval a consistent filter's would
         lie in (chi2 with m degrees of freedom, over m), frame by frame."""
-        from scipy.special import chdtri       # chi2's quantiles (scipy.stats takes a second to import)
+        from scipy.special import chdtri  # chi2's quantiles (scipy.stats takes a second to import)
 
         run = self.s.current.run
         m = run.used.sum(axis=1).astype(float)

@@ -9,8 +9,18 @@ import time
 import cv2
 import numpy as np
 
-from .drawing import (DIVERGING, FRUSTUM_EVERY, IMAGE_EVERY, M_PER_MM, SEQUENTIAL, TIMELINE_H_MM, colorbar, glb_mesh,
-                      rot_to_wxyz, set_points)
+from .drawing import (
+    DIVERGING,
+    FRUSTUM_EVERY,
+    IMAGE_EVERY,
+    M_PER_MM,
+    SEQUENTIAL,
+    TIMELINE_H_MM,
+    colorbar,
+    glb_mesh,
+    rot_to_wxyz,
+    set_points,
+)
 from .patches import reported
 
 

@@ -24,7 +24,7 @@ def serve(recording=None, *, host: str = "127.0.0.1", port: int = 8080, model: M
     """Start the app on ``recording`` (a recording directory or a tracks file; default: the sample
     recording); returns ``(server, app)`` when ``block`` is False. ``save_dir``: where the panel's
     "Save model" writes ``fitted.json`` (none: saving is off). ``b_points``: a point model
-    (:class:`estimator.points.PointModel`, from ``b_source``) shown as B beside the membrane model."""
+    (:class:`estimator.points.model.PointModel`, from ``b_source``) shown as B beside the membrane model."""
     path = Path(recording) if recording is not None else ensure_sample_recording()
     # The app's matrix products are small (per-frame mesh and marker updates): BLAS threads
     # only slow them on these 2-core machines, so the whole app process uses one.

@@ -65,7 +65,7 @@ def test_fit_then_run_on_the_heart_phantom_beats_per_point_ar(tmp_path, validate
 
 
 def test_point_params_refuse_membrane_options_and_recordings(tmp_path, capsys):
-    from estimator.points import PointModel
+    from estimator.points.model import PointModel
 
     m = PointModel(dt_s=0.04, t0_s=0.0, f_cardiac_hz=1.0, f_resp_hz=None, n_tp=1, n_tr=0, n_sb=0,
                    measurement=(0, 1, 2), mean_mm=np.zeros(12), basis=np.eye(12)[:, :2], residual_var_mm2=np.zeros(12),

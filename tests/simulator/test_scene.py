@@ -8,8 +8,15 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from simulator.scene import (Excitation, heart_pulse_coefficients, make_cameras, make_instruments, membrane_pose,
-                             place_markers, sim_preset)
+from simulator.scene import (
+    Excitation,
+    heart_pulse_coefficients,
+    make_cameras,
+    make_instruments,
+    membrane_pose,
+    place_markers,
+    sim_preset,
+)
 
 
 def test_both_cameras_look_at_the_membrane_centre_and_see_it_inside_the_image():

@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from formats.calibration import StereoCalibration, save_calibration
 from formats import RecordingError
+from formats.calibration import StereoCalibration, save_calibration
 from vision.recording import Recording
 
 

@@ -9,7 +9,7 @@ import pytest
 from app.cli import main
 from app.pipeline import make_config
 from estimator import ModelParams, run_filter, select_measurement
-from estimator.identify import fit
+from estimator.fit.identify import fit
 from simulator.simulate import build_scene, run_physics
 
 from ..._cli_data import write_synthetic_tracks as _synthetic_tracks

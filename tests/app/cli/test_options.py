@@ -6,8 +6,18 @@ import argparse
 import pytest
 
 from app.cli import build_parser, run_options
-from app.cli.options import (acquire_s_value, float_list, free_list, gate_value, int_list, omega_hz_value, on_off,
-                             port_number, positive_int, seed_value)
+from app.cli.options import (
+    acquire_s_value,
+    float_list,
+    free_list,
+    gate_value,
+    int_list,
+    omega_hz_value,
+    on_off,
+    port_number,
+    positive_int,
+    seed_value,
+)
 
 
 def test_value_parsers_accept_their_values():

@@ -143,7 +143,7 @@ def test_a_missing_input_is_refused_before_the_heavy_modules_load(tmp_path, caps
              ["export", missing, "--out", str(tmp_path / "x")],
              ["app", missing]]
     code = ("import sys; from app.cli import main; rc = main(sys.argv[1:]); "
-            "heavy = [m for m in ('estimator.estimator', 'vision.recording', 'app.pipeline.run', 'app.viewer') "
+            "heavy = [m for m in ('estimator.filter.estimator', 'vision.recording', 'app.pipeline.run', 'app.viewer') "
             "if m in sys.modules]; print('HEAVY', heavy); sys.exit(rc)")
     for argv in cases:
         p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=60)

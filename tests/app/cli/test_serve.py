@@ -95,7 +95,7 @@ def test_app_refuses_a_point_model_of_other_markers_before_serving(tmp_path, cap
     import json
     import socket
 
-    from estimator.points import PointModel
+    from estimator.points.model import PointModel
     from formats import save_tracks
 
     from ...conftest import synthetic_tracks

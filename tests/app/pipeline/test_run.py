@@ -67,7 +67,7 @@ def test_run_over_tracks_assembles_the_results(tmp_path, validate_format):
     assert np.abs(res.prior_mm[late, 8:] - u[late, 8:]).mean() < 0.05       # held-out markers, the closed form
     assert res.used[:, 8:].sum() == 0 and res.used.sum() == np.isfinite(res.measured_mm[:, :8]).sum()
     # each prediction ahead has its sigma: never below the reported prior sigma of the frame after the
-    # one it was made from (estimator.calibration.ahead_std), NaN only before predictions can be scored
+    # one it was made from (estimator.run.calibration.ahead_std), NaN only before predictions can be scored
     assert res.ahead_std_mm.shape == res.ahead_mm.shape
     j = np.searchsorted(tracks.t, tracks.t - 0.1 + 1e-9, side="right") - 1
     later = (j >= 0) & (tracks.t > 1.0)
@@ -84,8 +84,7 @@ def test_results_report_the_plane_the_markers_rest_on_when_the_rim_is_found_off(
     from scipy.spatial.transform import Rotation
 
     from formats import MembraneFrame
-
-    from ...estimator.test_estimator import _fem_markers
+    from tests.estimator.filter.test_estimator import _fem_markers
 
     scene, t, pos, u_true = _fem_markers()
     fr = scene.frame

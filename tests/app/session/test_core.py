@@ -75,7 +75,7 @@ def test_default_measurement_count_and_too_many(short_recording):
 
 
 def test_fit_installs_the_fitted_model_and_undo_restores_the_previous(session):
-    from estimator.identify import log_likelihood
+    from estimator.fit.identify import log_likelihood
 
     session.set_model(ModelParams(), Selection(n_measurement=24), wait=True)
     before = session.model

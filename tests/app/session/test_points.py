@@ -7,7 +7,7 @@ import pytest
 
 from app.session import Session
 from app.session.points import point_comparison
-from estimator.points import PointModel
+from estimator.points.model import PointModel
 from formats import save_tracks
 
 from ...conftest import synthetic_tracks

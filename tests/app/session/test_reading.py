@@ -85,7 +85,7 @@ def test_frame_view_colours_by_what_is_asked(session):
 
 
 def test_smoothed_view_is_the_smoother_of_the_current_model(session):
-    from estimator.smoother import smooth
+    from estimator.run.smoother import smooth
 
     session.set_model(ModelParams(), Selection(n_measurement=24), wait=True)
     assert session.frame_view(50, estimate="smoothed").estimate == "filtered"     # not computed yet

@@ -6,8 +6,16 @@ from types import SimpleNamespace
 
 import pytest
 
-from app.session.views import (COLOR_BY, COORDINATES, ESTIMATES, OCCLUSION_CODES, Selection, finite_or_none,
-                               held_out_mean, mm_text)
+from app.session.views import (
+    COLOR_BY,
+    COORDINATES,
+    ESTIMATES,
+    OCCLUSION_CODES,
+    Selection,
+    finite_or_none,
+    held_out_mean,
+    mm_text,
+)
 
 
 def test_the_choices_are_the_documented_ones():

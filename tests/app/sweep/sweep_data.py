@@ -4,7 +4,6 @@ from app.sweep import read_spec
 
 from ..._cli_data import write_synthetic_tracks
 
-
 SPEC = """
 inputs = ["*.npz"]
 horizons_s = [0.05, 0.1]

@@ -31,7 +31,7 @@ def test_each_row_is_what_run_and_evaluate_give(tmp_path, client, capsys):
             # states start again from zero, so its posteriors differ from the sweep's own run by about 1e-6
             # relative. These runs are never locked (2.8 s, shorter than the acquisition), so every
             # prediction ahead combines the filter's and the fallback's by their past errors
-            # (estimator.horizon.safe_ahead), differences of nearby predictions: they carry that 1e-6
+            # (estimator.run.horizon.safe_ahead), differences of nearby predictions: they carry that 1e-6
             # into the scores as 1e-6 to 1.2e-5 relative (measured over the 12 rows)
             assert r[f"held_out_mean_{h:g}"] == pytest.approx(want["held_out"]["mean"], rel=1e-4)
             assert r[f"measurement_mean_{h:g}"] == pytest.approx(want["measurement"]["mean"], rel=1e-4)

@@ -96,10 +96,10 @@ def test_a_task_rerun_after_its_worker_died_mid_write_is_cached_and_counted_once
 
 def test_a_swept_mu_is_run_as_given(tmp_path, monkeypatch):
     """A setting that sets mu runs that mu: the identification of mu at the acquisition is off for
-    it (estimator.material.identify_mu is never called), and on for a setting that leaves mu alone
+    it (estimator.online.material.identify_mu is never called), and on for a setting that leaves mu alone
     (8 s of tracks: the acquisitions look for it, the provisional one at 3 s and the final at 6 s)."""
     from app.sweep import read_spec, run_task, sweep_tasks
-    from estimator import material
+    from estimator.online import material
 
     from ..._cli_data import write_synthetic_tracks
 

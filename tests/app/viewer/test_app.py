@@ -15,8 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks.browser_probes import CHROMIUM, free_port as _free_port
-from benchmarks.browser_probes import PLOT_PIXELS_JS as _PLOT_PIXELS_JS, X_SCALES_JS as _X_SCALES_JS
+from benchmarks.browser_probes import CHROMIUM
+from benchmarks.browser_probes import PLOT_PIXELS_JS as _PLOT_PIXELS_JS
+from benchmarks.browser_probes import X_SCALES_JS as _X_SCALES_JS
+from benchmarks.browser_probes import free_port as _free_port
 
 pytestmark = pytest.mark.slow       # a browser and servers: minutes
 

@@ -3,7 +3,6 @@ app.export.export_playback, the port moved (and said) when taken."""
 
 from app.export import export_playback
 from app.viewer import serve
-
 from benchmarks.browser_probes import free_port as _free_port
 
 
