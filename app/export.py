@@ -23,6 +23,7 @@ with the model: it is a playback of one run, with viser's own play/pause and tim
 
 from __future__ import annotations
 
+import base64
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +99,6 @@ def export_playback(session, out_dir, *, every: int = 1, seconds: float | None =
             app.close()                                  # this app leaves with its server
         server.stop()
     client = _client_html()
-    import base64
 
     # what viser's StateSerializer.as_html writes (the recording as the client's embedded data),
     # from the bytes already serialised (a serializer serialises once)

@@ -12,21 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.points.model import PointModel, is_point_params, run_points
+from estimator.points.model import PointModel, run_points
 from estimator.run.calibration import ahead_std, innovation_scale
 from formats import Results, Tracks, fit_frame_to_points
 
-__all__ = ["read_point_params", "run_point_tracks", "point_results", "membrane_positions"]
-
-
-def read_point_params(path) -> PointModel | None:
-    """The point model of a parameters file, or None when the file holds a membrane model."""
-    from .pipeline import params_mapping
-
-    data = params_mapping(path)
-    if not is_point_params(data):
-        return None
-    return PointModel.from_mapping(data, source=str(path))
+__all__ = ["run_point_tracks", "point_results", "membrane_positions"]
 
 
 def point_results(model: PointModel, run, tracks: Tracks) -> Results:

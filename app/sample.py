@@ -9,7 +9,10 @@ the first time, with a progress bar, in about 25 s on two cores.
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
+
+from simulator import simulate_recording
 
 __all__ = ["recordings_dir", "ensure_sample_recording", "SAMPLE_SECONDS", "SAMPLE_SEED"]
 
@@ -34,10 +37,6 @@ def ensure_sample_recording(path: Path | None = None, *, seconds: float = SAMPLE
     generation (Ctrl-C, a killed process) leaves no half-made sample: the next call removes the
     ``.partial`` folder, which only this function writes, and starts again. A non-empty ``path``
     without a recording is not ours to delete: a ValueError says so."""
-    import shutil
-
-    from simulator import simulate_recording
-
     path = Path(path) if path is not None else recordings_dir() / "sample"
     if (path / "recording.json").is_file():
         return path

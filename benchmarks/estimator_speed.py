@@ -26,7 +26,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.special import j1
 
 from estimator import MembraneEstimator, ModalBasis, choose_measurement_markers, preset, run_filter
-from estimator.run.filter_run import one_blas_thread
+from common.threads import one_blas_thread
 
 
 def heart_pressure(n_harmonics: int = 8):

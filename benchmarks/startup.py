@@ -14,6 +14,7 @@ import statistics
 import subprocess
 import sys
 import time
+import shutil
 
 CASES = {"membrane --help": ["--help"], "an argument error (run without --out)": ["run", "x.npz"]}
 
@@ -26,7 +27,6 @@ def main(argv=None) -> int:
     print(f"{os.cpu_count()} cores; {args.repeat} fresh processes per case")
     print("| case | best (s) | median (s) |")
     print("| --- | ---: | ---: |")
-    import shutil
 
     script = shutil.which("membrane")
     runners = [("python -c", [sys.executable, "-c", code])] + ([("console script", [script])] if script else [])

@@ -10,6 +10,8 @@ from __future__ import annotations
 import sys
 import time
 
+from tqdm import tqdm
+
 __all__ = ["Progress", "LOG_EVERY_S"]
 
 #: Seconds between the lines written into a log.
@@ -40,8 +42,6 @@ class Progress:
             self._tick_log(done, total)
 
     def _tick_bar(self, done: int, total: int) -> None:
-        from tqdm import tqdm
-
         if self._bar is None:
             self._bar = tqdm(total=total, desc=f"{self.label:8s}", file=self.stream, leave=True, mininterval=0.2,
                              unit="")

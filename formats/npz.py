@@ -119,8 +119,6 @@ def _savez_mixed(f, arrays: dict[str, np.ndarray], compress: bool) -> None:
     """``np.savez_compressed`` with each member's compression chosen: deflated (when ``compress``)
     unless a float or complex array of :data:`STORE_FLOATS_FROM_BYTES` or more, which is stored.
     The file is a standard ``.npz`` (``np.load`` reads either kind of member)."""
-    import zipfile
-
     with zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
         for key, val in arrays.items():
             val = np.asanyarray(val)

@@ -10,6 +10,7 @@ geometrically, and, as extra arrays, the instruments and specular highlights).
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import sys
 import time
@@ -253,8 +254,6 @@ def simulate_recording(out_dir, *, preset_name: str = "paper", seconds: float = 
     jobs = [(fields[c], t[c], c) for c in chunks]
     done = 0
     if workers > 1:
-        import multiprocessing as mp
-
         # forkserver, not fork: forking a process whose OpenCV or BLAS thread pools are running
         # can deadlock the children (seen when tests had used cv2 before simulating).
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("forkserver"), initializer=_init_worker,

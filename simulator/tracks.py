@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimator import ModalBasis
+from formats import MembraneFrame, Tracks, save_tracks
+
 __all__ = ["write_fundamental_mode_tracks"]
 
 
@@ -13,9 +16,6 @@ def write_fundamental_mode_tracks(path, F: int = 300, fps: float = 72.0, n: int 
     """Write a tracks file of ``n`` markers on a 60 mm membrane moving in its fundamental mode
     ``8 sin(2 pi 0.653 t) J_0(c_01 r / a)`` mm, seen through a tilted frame, ``missing`` of the
     positions NaN at random. Returns ``(u, frame)``: the true deflections (F, n) and the frame."""
-    from estimator import ModalBasis
-    from formats import MembraneFrame, Tracks, save_tracks
-
     rng = np.random.default_rng(seed)
     a = 60.0
     frame = MembraneFrame.from_plane([3.0, -2.0, 300.0], [0.1, -0.2, -1.0], a)

@@ -24,7 +24,7 @@ tilt), below 0.01 px here, so the centroid is taken as the projected centre.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -356,8 +356,6 @@ def print_style(gray: np.ndarray, params: MarkerParams) -> float:
     rings as a fraction of the outer one. Markers are detected without the dark-centre test,
     and the dark fraction ``f`` of each one's disc (within 1 px of its edge) is measured: a
     disc gives about 1, a ring with inner radius ``rho R`` gives ``1 - (rho R / (R - 1))^2``."""
-    from dataclasses import replace
-
     probe = replace(params, ring_inner=0.5)
     d = detect_markers(gray, probe)
     if len(d) < 3:

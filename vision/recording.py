@@ -10,6 +10,8 @@ what is wrong.
 
 from __future__ import annotations
 
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -169,9 +171,6 @@ class Recording:
         GIL, so decoding overlaps with whatever the caller does with the previous frames (PNG
         decoding is the largest cost of a run after the tracking).
         """
-        from collections import deque
-        from concurrent.futures import ThreadPoolExecutor
-
         stop = self.n_frames if stop is None else min(stop, self.n_frames)
         if self._left.kind == "video" or threads < 1:  # a video is read sequentially
             for k in range(start, stop):

@@ -32,6 +32,7 @@ from formats import MembraneFrame
 from formats.calibration import StereoCalibration
 
 from .markers import MarkerParams, background, detect_markers, measure_in_windows, print_style, surround_radius
+from .rim import find_rim
 from .stereo import match_stereo, sampson_distance, triangulate, undistort
 from .surround import cut_fraction, surround_arc
 
@@ -420,8 +421,6 @@ def initialise(rec, cal: StereoCalibration, *, params: TrackerParams | None = No
     The paper picks the measuring points in one initialisation frame; with instruments
     covering up to half of the markers at any time, frames spread over the recording find
     every marker that is ever visible. Returns ``(frame, markers, params)``."""
-    from .rim import find_rim
-
     ks = np.unique(np.linspace(0, rec.n_frames - 1, min(n_rim_frames, rec.n_frames)).astype(int))
     grays = [rec.gray(int(k)) for k in ks]
     frame, _ = find_rim(cal, [g[0] for g in grays], [g[1] for g in grays])

@@ -22,7 +22,9 @@ Each command imports its heavy modules when it runs, so ``membrane --help`` star
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 
 from .options import plan_for, run_options
 from .outputs import check_output
@@ -42,9 +44,6 @@ def _on_sigterm(signum, frame):
 
 
 def main(argv=None) -> int:
-    import signal
-    import threading
-
     parser = build_parser()
     args = parser.parse_args(argv)
     previous = None

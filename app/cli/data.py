@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 from common.progress import Progress  # the commands' progress report (a tqdm bar, or a line every 10 s)
 
@@ -25,8 +26,6 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from pathlib import Path
-
     from formats.calibration import save_calibration
     from vision.calibrate import calibrate_stereo
     from vision.recording import Recording

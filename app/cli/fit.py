@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -16,9 +18,6 @@ from .outputs import check_inputs_exist, check_output
 
 
 def cmd_fit(args) -> int:
-    import json
-    from pathlib import Path
-
     check_inputs_exist(args.input, getattr(args, "params", None))
 
     from estimator import select_measurement
@@ -28,6 +27,7 @@ def cmd_fit(args) -> int:
     from vision.recording import Recording
 
     from ..pipeline import MarkerGeometry, marker_geometry
+    from ..pipeline.run import run_plan
 
     out = Path(args.params_out)
     check_output(out, "--params-out", inputs=[args.input, args.params])
@@ -41,7 +41,7 @@ def cmd_fit(args) -> int:
         plan = plan_for(args, rec)
         model = plan.model
         print(f"{src}: tracking with the starting model (the fit uses the measured deflections)")
-        run = plan.run(rec, horizons_s=(), smooth=False, progress=Progress("track"))
+        run = run_plan(plan, rec, horizons_s=(), smooth=False, progress=Progress("track"))
         res = run.results
         geo = MarkerGeometry(res.frame, res.marker_xy_mm, res.measured_mm, rimless=False)
         t, meas = res.t, tuple(run.config.measurement)
@@ -118,8 +118,6 @@ def cmd_fit(args) -> int:
 
 
 def _fit_points(args, tracks, out, meas) -> int:
-    import json
-
     from estimator.points.fit import fit_points
     from formats import write_text_atomic
 

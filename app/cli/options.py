@@ -202,7 +202,7 @@ def point_params(args):
     model's options do not apply to it and are refused beside it."""
     if not getattr(args, "params", None):
         return None
-    from ..points import read_point_params
+    from ..pipeline.plan import read_point_params
 
     model = read_point_params(args.params)
     if model is None:

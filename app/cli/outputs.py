@@ -3,6 +3,10 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+from pathlib import Path
+
 
 def check_output(path, option: str, *, inputs=(), folder: bool = False, allow=()) -> None:
     """Refuse, before any work, an output that cannot be written or would replace an input
@@ -11,10 +15,6 @@ def check_output(path, option: str, *, inputs=(), folder: bool = False, allow=()
     link to one); it must not be one of ``inputs`` (files or recording directories) nor lie
     inside an input directory, except the paths in ``allow`` (a recording's own calibration
     file, which ``calibrate`` writes); a folder output must not contain an input either."""
-    import os
-    import tempfile
-    from pathlib import Path
-
     out = Path(path)
     parent = out.parent if str(out.parent) else Path(".")
     if not parent.is_dir():
@@ -51,8 +51,6 @@ def check_inputs_exist(*paths) -> None:
     """Refuse at once an input path that does not exist (before a command loads its heavy
     modules: an argument error is answered in the time the command takes to start). ``None``
     entries are skipped; what an existing input holds is each reader's to check."""
-    from pathlib import Path
-
     for p in paths:
         if p is not None and not Path(p).exists():
             raise ValueError(f"{p}: no such file or folder")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -15,14 +16,12 @@ from .outputs import check_inputs_exist, check_output
 
 
 def cmd_run(args) -> int:
-    from pathlib import Path
-
     check_inputs_exist(args.input, args.params)
 
     from formats import load_tracks, save_results, save_tracks
     from vision.recording import Recording
 
-    from ..pipeline import run as _run  # noqa: F401 - the runs' modules loaded before the clock starts (start-up)
+    from ..pipeline.run import run_plan  # the runs' modules loaded before the clock starts (start-up)
 
     check_output(args.out, "--out", inputs=[args.input, args.params])
     if args.tracks_out:
@@ -36,7 +35,7 @@ def cmd_run(args) -> int:
     if points is not None:
         return _run_points(args, points, t0)
     source = Recording(args.input) if Path(args.input).is_dir() else load_tracks(args.input)
-    run = plan_for(args, source).run(source, progress=Progress("run"))
+    run = run_plan(plan_for(args, source), source, progress=Progress("run"))
     n_frames, duration = source.n_frames, source.t[-1] - source.t[0]
     elapsed = time.perf_counter() - t0
     results = run.results
@@ -78,8 +77,6 @@ def cmd_run(args) -> int:
 
 
 def _run_points(args, model, t0) -> int:
-    from pathlib import Path
-
     from formats import load_tracks, save_results
 
     from ..points import run_point_tracks
@@ -98,8 +95,6 @@ def _run_points(args, model, t0) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from pathlib import Path
-
     check_inputs_exist(args.input, getattr(args, "truth", None), getattr(args, "params", None))
 
     from formats import load_results, load_tracks, load_truth, read_npz, save_results
@@ -107,6 +102,7 @@ def cmd_evaluate(args) -> int:
 
     from ..evaluation import evaluate, print_table, write_report
     from ..pipeline import scored_horizons_s
+    from ..pipeline.run import run_plan
 
     src = Path(args.input)
     check_output(args.report, "--report", inputs=[args.input, args.truth, args.params], folder=True)
@@ -133,7 +129,7 @@ def cmd_evaluate(args) -> int:
         title = f"Evaluation of the tracks {src.name} (point model)"
     elif src.is_dir():
         rec = Recording(src)
-        results = plan_for(args, rec).run(rec, progress=Progress("run"), horizons_s=leads(rec.t)).results
+        results = run_plan(plan_for(args, rec), rec, progress=Progress("run"), horizons_s=leads(rec.t)).results
         ran = True
         truth = rec.truth
         title = f"Evaluation of {src}"
@@ -142,7 +138,7 @@ def cmd_evaluate(args) -> int:
         title = f"Evaluation of {src.name}"
     else:  # a tracks file: run the estimator over it first, then score against the measurements
         tracks = load_tracks(src)
-        results = plan_for(args, tracks).run(tracks, horizons_s=leads(tracks.t)).results
+        results = run_plan(plan_for(args, tracks), tracks, horizons_s=leads(tracks.t)).results
         tracks_pos = tracks.position_mm
         ran = True
         title = f"Evaluation of the tracks {src.name}"

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import argparse
+import errno
+import ipaddress
 import math
+import os
+import socket
 import sys
 import time
+from pathlib import Path
 
 from common.progress import Progress  # the commands' progress report (a tqdm bar, or a line every 10 s)
 
@@ -13,9 +19,6 @@ from .outputs import check_inputs_exist, check_output
 
 
 def cmd_app(args) -> int:
-    import socket
-    from pathlib import Path
-
     check_inputs_exist(args.recording)
 
     from ..viewer import serve
@@ -29,13 +32,10 @@ def cmd_app(args) -> int:
         try:
             probe.bind(addr)
         except OSError as e:
-            import errno
-
             why = ("another program serves on that port? choose --port" if e.errno == errno.EADDRINUSE else
                    "not an address of this machine" if e.errno == errno.EADDRNOTAVAIL else "")
             raise ValueError(f"cannot serve at {args.host}:{args.port}: {e.strerror or e}" + (f" ({why})" if why else
                                                                                                  "")) from None
-    import ipaddress
 
     try:
         loopback = ipaddress.ip_address(addr[0]).is_loopback
@@ -61,9 +61,6 @@ def app_model(args):
     """The app's input and model: the same model options, ``--params`` and policies as ``membrane run``.
     A point model's ``--params`` (``membrane fit --model points``) is B (:func:`cmd_app`); the
     membrane model to tune beside it is then the input's default."""
-    import argparse
-    from pathlib import Path
-
     from formats import load_tracks
     from vision.recording import Recording
 
@@ -84,7 +81,6 @@ def app_model(args):
 
 def cmd_export(args) -> int:
     check_inputs_exist(args.recording)
-    from pathlib import Path
 
     from ..export import export_playback
     from ..session import Session
@@ -117,9 +113,6 @@ MAX_WORKERS_PER_CORE = 4
 
 
 def cmd_sweep(args) -> int:
-    import os
-    from pathlib import Path
-
     from ..sweep import read_spec, run_sweep, write_sweep_report, write_tables
 
     cores = os.cpu_count() or 1

@@ -16,17 +16,22 @@ The error statistics are :func:`error_stats`, the one place they are computed.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, fields
 
 import numpy as np
+from scipy.stats import chi2
 
 from common.units import hz_to_rad_s
 from estimator import ModelParams, dominant_omega, run_filter
+from estimator.points.model import is_point_params
 from formats import Results
 
 from ..pipeline import make_config
 from ..pipeline.plan import DEFAULT_SKIP_S, SCORED_HORIZONS_S, scored_horizons_s
 from .baselines import BASELINE_NAMES, baseline_predictions
+from .positions import position_scores, reference_positions
+from .stats import Coverage, ErrorStats, coverage, error_stats, marker_truth
 
 __all__ = ["ErrorStats", "HorizonScores", "Evaluation", "Coverage", "Consistency", "error_stats", "coverage",
            "consistency", "scored_frames", "reference_deflection", "marker_truth", "method_predictions", "evaluate", "DEFAULT_HORIZONS",
@@ -36,65 +41,6 @@ DEFAULT_HORIZONS = SCORED_HORIZONS_S  # and one frame period first (app.pipeline
 #: The fewest frames an evaluation is made of.
 MIN_FRAMES = 10
 ESTIMATOR_METHODS = ("augmented", "setpoint")
-
-
-@dataclass(frozen=True)
-class ErrorStats:
-    """Mean, maximum and RMS of absolute errors (mm), over ``n`` values (None when n = 0)."""
-
-    mean: float | None
-    max: float | None
-    rms: float | None
-    n: int
-
-    def to_dict(self) -> dict:
-        return {"mean": self.mean, "max": self.max, "rms": self.rms, "n": self.n}
-
-
-def error_stats(pred: np.ndarray, ref: np.ndarray, columns: np.ndarray, rows: np.ndarray) -> ErrorStats:
-    """Mean, max and RMS of ``|pred - ref|`` over the selected frames and markers (NaN-aware).
-
-    Parameters
-    ----------
-    pred, ref : ndarray of shape (F, n_markers)
-    columns : ndarray of bool, shape (n_markers,)
-    rows : ndarray of bool, shape (F,)
-    """
-    columns, rows = np.asarray(columns, bool), np.asarray(rows, bool)
-    if not columns.any():
-        return ErrorStats(None, None, None, 0)
-    e = np.abs(pred[rows][:, columns] - ref[rows][:, columns])
-    e = e[np.isfinite(e)]
-    if e.size == 0:
-        return ErrorStats(None, None, None, 0)
-    return ErrorStats(float(e.mean()), float(e.max()), float(np.sqrt((e**2).mean())), int(e.size))
-
-
-@dataclass(frozen=True)
-class Coverage:
-    """How often errors fall within one and two predicted standard deviations (a calibrated
-    Gaussian: 68.3 % and 95.4 %), over ``n`` values (None when n = 0)."""
-
-    within_1sigma: float | None
-    within_2sigma: float | None
-    n: int
-
-    def to_dict(self) -> dict:
-        return {"within_1sigma": self.within_1sigma, "within_2sigma": self.within_2sigma, "n": self.n}
-
-
-def coverage(pred: np.ndarray, std: np.ndarray, ref: np.ndarray, columns: np.ndarray, rows: np.ndarray, *,
-             extra_variance: float = 0.0) -> Coverage:
-    """The coverage of ``pred +- std`` over the chosen rows (frames) and columns (markers);
-    ``extra_variance`` is added to ``std**2`` (the measurement noise, when the reference is
-    the measured deflection rather than the truth)."""
-    e = (pred - ref)[np.ix_(rows, columns)]
-    s = np.sqrt(std[np.ix_(rows, columns)] ** 2 + extra_variance)
-    ok = np.isfinite(e) & np.isfinite(s) & (s > 0)
-    if not ok.any():
-        return Coverage(None, None, 0)
-    z = np.abs(e[ok]) / s[ok]
-    return Coverage(float(np.mean(z <= 1.0)), float(np.mean(z <= 2.0)), int(ok.sum()))
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,8 +76,6 @@ class Consistency:
 
 def consistency(results: Results, ref: np.ndarray, *, extra_variance: float = 0.0) -> Consistency:
     """NIS (from the results' ``nis`` and ``used``) and NEES at the held-out markers over time."""
-    from scipy.stats import chi2
-
     F = results.t.size
     meas, held = results.is_measurement, ~results.is_measurement
     if results.nis is not None and results.used is not None:
@@ -163,22 +107,6 @@ def scored_frames(t: np.ndarray, skip_s: float = DEFAULT_SKIP_S) -> np.ndarray:
     return rows
 
 
-def marker_truth(frame, xy: np.ndarray, truth, *, tol_mm: float = 3.0):
-    """The truth at markers at membrane coordinates ``xy`` (n, 2) of ``frame``: each marker's truth
-    index (-1 where none lies within ``tol_mm``), true positions (F, n, 3) and true deflections
-    along ``frame``'s normal (F, n), NaN for the unmatched. The one place a truth is put beside
-    markers (the evaluation's deflections and 3-D positions, the app's session)."""
-    from vision.accuracy import match_markers_to_truth
-
-    ids = match_markers_to_truth(frame, xy, truth, tol_mm=tol_mm)
-    ok = ids >= 0
-    pos = np.full((truth.position_mm.shape[0], ids.size, 3), np.nan)
-    pos[:, ok] = truth.position_mm[:, ids[ok]]
-    u = np.full(pos.shape[:2], np.nan)
-    u[:, ok] = frame.to_membrane(pos[:, ok])[1]
-    return ids, pos, u
-
-
 def reference_deflection(results: Results, truth=None, *, tol_mm: float = 3.0) -> tuple[np.ndarray, str]:
     """The deflection to score against, (F, n_markers), and its name ('truth' or 'measured')."""
     if truth is None:
@@ -193,8 +121,6 @@ def _model_of(results: Results) -> ModelParams | None:
     params = results.params()
     if params is None:
         return None
-    from estimator.points.model import is_point_params
-
     if is_point_params(params):          # the point model: scored on what its results file holds
         return None
     known = {f.name for f in fields(ModelParams)}
@@ -395,13 +321,10 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
         if results.smoothed_std_mm is not None:
             calib["smoothed_held_out"] = coverage(results.smoothed_mm, results.smoothed_std_mm, ref, held_i, rows,
                                                   extra_variance=noise)
-    from .positions import position_scores, reference_positions
 
     pos_ref, pos_name = reference_positions(results, truth, tracks_position_mm)
     positions = position_scores(results, pos_ref, rows)
     with np.errstate(invalid="ignore"):
-        import warnings
-
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a marker never measured: NaN
             per_marker = np.nanmean(np.abs(results.prior_mm - ref)[rows], axis=0)

@@ -13,7 +13,7 @@ import numpy as np
 
 from formats import Results
 
-from .metrics import ErrorStats, marker_truth
+from .stats import ErrorStats, marker_truth
 
 __all__ = ["reference_positions", "position_scores", "distance_stats"]
 

@@ -1,4 +1,5 @@
 """The names of :mod:`app.pipeline` (the lazy face of ``__init__.py`` reads them from here)."""
+from .geometry import MarkerGeometry, make_config, marker_geometry
 from .plan import (
     DEFAULT_ACQUIRE_S,
     DEFAULT_FREQUENCY,
@@ -8,24 +9,26 @@ from .plan import (
     InputFacts,
     RunOptions,
     RunPlan,
+    after_fit,
     check_against_data,
+    for_fit,
     frequency_policy,
     model_from_options,
     params_mapping,
     planned_measurement_count,
     read_params,
+    read_point_params,
     resolve_plan,
     scored_horizons_s,
     structure_policy,
+    with_user_changes,
 )
 from .run import (
-    MarkerGeometry,
     RunResult,
     assemble_results,
-    make_config,
-    marker_geometry,
     recording_calibration,
     reported_frame,
+    run_plan,
     run_recording,
     run_tracks,
     run_warnings,
@@ -33,4 +36,11 @@ from .run import (
     track_only,
 )
 
-__all__ = ['DEFAULT_ACQUIRE_S', 'DEFAULT_FREQUENCY', 'DEFAULT_HORIZONS_S', 'DEFAULT_SKIP_S', 'InputFacts', 'MarkerGeometry', 'RunOptions', 'RunPlan', 'RunResult', 'SCORED_HORIZONS_S', 'assemble_results', 'check_against_data', 'frequency_policy', 'make_config', 'marker_geometry', 'model_from_options', 'params_mapping', 'planned_measurement_count', 'read_params', 'recording_calibration', 'reported_frame', 'resolve_plan', 'run_recording', 'run_tracks', 'run_warnings', 'scored_horizons_s', 'smoothed_run', 'structure_policy', 'track_only']
+__all__ = [
+    "DEFAULT_ACQUIRE_S", "DEFAULT_FREQUENCY", "DEFAULT_HORIZONS_S", "DEFAULT_SKIP_S", "SCORED_HORIZONS_S", "InputFacts",
+    "MarkerGeometry", "RunOptions", "RunPlan", "RunResult", "after_fit", "assemble_results", "check_against_data",
+    "for_fit", "frequency_policy", "make_config", "marker_geometry", "model_from_options", "params_mapping",
+    "planned_measurement_count", "read_params", "read_point_params", "recording_calibration", "reported_frame",
+    "resolve_plan", "run_plan", "run_recording", "run_tracks", "run_warnings", "scored_horizons_s", "smoothed_run",
+    "structure_policy", "track_only", "with_user_changes",
+]

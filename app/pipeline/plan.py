@@ -23,17 +23,23 @@ fundamental), which its API and tests use; what a *run* defaults to differs only
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from common.units import hz_to_rad_s, rad_s_to_hz
-from estimator import PAPER_N_MEASUREMENT, PRESETS, ModelParams
+from estimator import PAPER_N_MEASUREMENT, PRESETS, ModelParams, dominant_omega
+from estimator.points.model import PointModel, is_point_params
+
+from .geometry import marker_geometry
 
 __all__ = ["RunOptions", "InputFacts", "RunPlan", "resolve_plan", "model_from_options", "frequency_policy",
            "structure_policy", "check_against_data", "planned_measurement_count", "scored_horizons_s",
-           "params_mapping", "read_params", "DEFAULT_FREQUENCY", "DEFAULT_ACQUIRE_S", "DEFAULT_HORIZONS_S",
+           "params_mapping", "read_params", "read_point_params", "with_user_changes", "for_fit", "after_fit",
+           "DEFAULT_FREQUENCY", "DEFAULT_ACQUIRE_S", "DEFAULT_HORIZONS_S",
            "DEFAULT_SKIP_S", "SCORED_HORIZONS_S"]
 
 #: A run's fundamentals: tracked by the filter (``ModelParams.frequency``), unless a parameters
@@ -136,8 +142,6 @@ class InputFacts:
     def of_tracks(cls, tracks, geometry=None) -> "InputFacts":
         """The facts of :class:`formats.Tracks` (``geometry``: its :func:`app.pipeline.marker_geometry`)."""
         if geometry is None:
-            from .run import marker_geometry
-
             geometry = marker_geometry(tracks)
         return cls("tracks", np.asarray(tracks.t, float), rimless=geometry.rimless, n_markers=tracks.n_markers,
                    measured_mm=geometry.measured_mm)
@@ -186,18 +190,6 @@ class RunPlan:
         """The measurement selection as keyword arguments of :func:`app.pipeline.run_tracks`."""
         return dict(measurement_markers=self.measurement_markers, n_measurement=self.n_measurement, seed=self.seed)
 
-    def run(self, source, *, progress=None, log=print, horizons_s=None, smooth=None):
-        """Run the plan on a :class:`vision.recording.Recording` or :class:`formats.Tracks`
-        (:func:`app.pipeline.run_recording`, :func:`app.pipeline.run_tracks`)."""
-        from .run import run_recording, run_tracks
-
-        h = self.horizons_s if horizons_s is None else tuple(horizons_s)
-        sm = self.smooth if smooth is None else bool(smooth)
-        if is_recording(source):
-            return run_recording(source, self.model, horizons_s=h, smooth=sm, progress=progress, log=log,
-                                 **self.selection)
-        return run_tracks(source, self.model, horizons_s=h, smooth=sm, log=log, **self.selection)
-
 
 def model_from_options(opts: RunOptions) -> ModelParams:
     """The model before the data are seen: the preset, or the parameters file, then the options
@@ -232,7 +224,7 @@ def model_from_options(opts: RunOptions) -> ModelParams:
             raise ValueError(f"--n-tr {n_tr} / --n-sb {n_sb} need the respiratory fundamental: give "
                              "--omega-resp-hz, or let it be found in the measurements (not --acquire-s off)")
         changes["acquire_s"] = float(opts.acquire_s or DEFAULT_ACQUIRE_S)   # frequency_policy decides it again
-    return base.replace(**changes)
+    return with_user_changes(base, changes)
 
 
 def planned_measurement_count(measurement_markers=None, n_measurement: int | None = None,
@@ -308,8 +300,6 @@ def frequency_policy(model: ModelParams, omega_option=None, *, hint_hz: float | 
         if measured is None:
             raise ValueError("--omega-hz auto needs measurements (a tracks file); a recording's fundamentals are "
                              "found in its first seconds by default")
-        from estimator import dominant_omega
-
         omega = dominant_omega(t, measured)
         log(f"--omega-hz auto: {rad_s_to_hz(omega):.4f} Hz (the measurements' spectral peak)")
         return model.replace(omega=omega, acquire_s=None)
@@ -365,9 +355,6 @@ def structure_policy(model: ModelParams, *, rimless: bool, rest_offsets: bool | 
 def params_mapping(path):
     """The parameters mapping of a JSON file (what ``membrane fit --params-out`` writes: the model
     under ``"params"``, or the parameters at the top level); a clear error when it is not JSON."""
-    import json
-    from pathlib import Path
-
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"{p}: no such parameters file")
@@ -385,8 +372,6 @@ def params_mapping(path):
 def read_params(path) -> ModelParams:
     """Membrane-model parameters from a JSON file (:func:`params_mapping`); a clear error for
     anything else, a point model included."""
-    from estimator.points.model import is_point_params
-
     data = params_mapping(path)
     if is_point_params(data):
         raise ValueError(f"{path} holds a point model (membrane fit of tracks without a rim); it runs on tracks files "
@@ -394,3 +379,46 @@ def read_params(path) -> ModelParams:
     return ModelParams.from_mapping(data, source=str(path))
 
 
+def read_point_params(path) -> PointModel | None:
+    """The point model of a parameters file, or None when the file holds a membrane model."""
+    data = params_mapping(path)
+    if not is_point_params(data):
+        return None
+    return PointModel.from_mapping(data, source=str(path))
+
+
+#: A value set by hand stops the search that would otherwise set it: each field, and what it stops.
+STOPS_SEARCH = {"omega": {"acquire_s": None}, "mu": {"identify_mu": False}}
+
+
+def with_user_changes(model: ModelParams, changes: dict) -> ModelParams:
+    """``model`` with the fields a user set by hand (``changes``, a mapping of
+    :class:`estimator.ModelParams` fields; None: not set). A value set by hand stops its automatic
+    search (:data:`STOPS_SEARCH`): a cardiac frequency is not acquired again, a ``mu`` is not
+    identified, unless ``changes`` sets the search itself. The one home of this rule: the command
+    line and sweeps (through :func:`resolve_plan`) and the app's panel (with the fields its user
+    moved) all come here."""
+    out = {k: v for k, v in dict(changes).items() if v is not None}
+    for name, stops in STOPS_SEARCH.items():
+        if name in out:
+            for k, v in stops.items():
+                out.setdefault(k, v)
+    return model.replace(**out) if out else model
+
+
+def for_fit(model: ModelParams, omega_hz=None) -> ModelParams:
+    """The model a fit starts from: its fundamentals fixed (a fit identifies a model, not a
+    frequency tracker) and not acquired, at the median of a run's tracked cardiac frequency
+    ``omega_hz`` (F, n_fund; Hz) where one is given. :func:`after_fit` takes it back."""
+    start = model.replace(frequency="fixed", acquire_s=None)
+    if omega_hz is not None:
+        f = np.asarray(omega_hz, float)[:, 0]
+        if np.isfinite(f).any():
+            start = start.replace(omega=hz_to_rad_s(float(np.nanmedian(f))))
+    return start
+
+
+def after_fit(fitted: ModelParams, model: ModelParams) -> ModelParams:
+    """A fitted model back in the frequency mode of the ``model`` the fit started from (tracked,
+    if it was), its fitted fundamentals as the start (not acquired again)."""
+    return fitted.replace(frequency=model.frequency, acquire_s=None)

@@ -9,52 +9,25 @@ this module places the markers (:func:`marker_geometry`), runs, and assembles th
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from estimator import FilterRun, MembraneConfig, ModelParams, run_filter, select_measurement
 from estimator.run.calibration import run_ahead_std, run_scale
-from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Results, Tracks, fit_frame_to_points
+from estimator.run.smoother import filter_and_smooth, smooth
+from formats import MembraneFrame, Results, Tracks
+from vision.calibrate import calibrate_stereo
+from vision.tracking import StereoTracker, initialise, track_recording
 
-from .plan import DEFAULT_HORIZONS_S
+from ..points import membrane_positions
+from .geometry import MarkerGeometry, make_config, marker_geometry
+from .plan import RunPlan, is_recording
 
 __all__ = ["MarkerGeometry", "RunResult", "marker_geometry", "make_config", "assemble_results", "reported_frame",
-           "run_warnings", "smoothed_run", "run_tracks", "run_recording", "recording_calibration", "track_only"]
-
-
-@dataclass(frozen=True, eq=False)
-class MarkerGeometry:
-    """Where the markers of a run are.
-
-    Attributes
-    ----------
-    frame : MembraneFrame
-    xy_mm : ndarray of shape (n_markers, 2)
-        Membrane coordinates of each marker.
-    measured_mm : ndarray of shape (F, n_markers)
-        Measured deflection, NaN where the marker is missing.
-    rimless : bool
-        True when the frame was fitted to the markers (tracks without a membrane frame): its
-        radius is then a modelling choice (``ModelParams.radius_margin``).
-    """
-
-    frame: MembraneFrame
-    xy_mm: np.ndarray
-    measured_mm: np.ndarray
-    rimless: bool = False
-
-    def frame_for(self, model: ModelParams) -> MembraneFrame:
-        """The frame a model runs in: this one, or, without a rim, with the model's radius margin."""
-        if not self.rimless or model.radius_margin is None:
-            return self.frame
-        r = float(np.hypot(self.xy_mm[:, 0], self.xy_mm[:, 1]).max())
-        f = self.frame
-        return MembraneFrame(f.center_mm, f.normal, f.x_axis, model.radius_margin * max(r, 1e-6))
-
-    def config(self, measurement, model: ModelParams) -> MembraneConfig:
-        """The estimator config of ``model`` for these markers (see :func:`make_config`)."""
-        return make_config(self.xy_mm, self.frame_for(model), measurement, model)
+           "run_warnings", "smoothed_run", "run_tracks", "run_recording", "run_plan", "recording_calibration",
+           "track_only"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,38 +59,6 @@ class RunResult:
     frame_tracks: list | None = None
     calibration: object | None = None
     markers: object | None = None
-
-
-def marker_geometry(tracks: Tracks, *, radius_margin: float = DEFAULT_RADIUS_MARGIN) -> MarkerGeometry:
-    """Membrane frame, marker membrane coordinates and measured deflections of tracks.
-
-    Each marker's ``(x, y)`` is its mean position over the frames where it was seen,
-    projected into the rim plane. Without a frame in the file, the plane is fitted through
-    the markers' mean positions (:func:`formats.fit_frame_to_points`).
-    """
-    seen = tracks.available()
-    never = np.flatnonzero(~seen.any(axis=0))
-    if never.size:
-        raise ValueError(f"markers {never.tolist()} have no finite position in any frame of the tracks")
-    with np.errstate(invalid="ignore"):
-        mean_pos = np.nanmean(np.where(seen[..., None], tracks.position_mm, np.nan), axis=0)
-    frame = tracks.frame if tracks.frame is not None else fit_frame_to_points(mean_pos, radius_margin=radius_margin)
-    xy, _ = frame.to_membrane(mean_pos)
-    _, u = frame.to_membrane(tracks.position_mm)
-    return MarkerGeometry(frame, xy, np.where(seen, u, np.nan), rimless=tracks.frame is None)
-
-
-def make_config(xy: np.ndarray, frame: MembraneFrame, measurement, model: ModelParams) -> MembraneConfig:
-    """An estimator config of ``model`` for markers at membrane coordinates ``xy`` (n_markers, 2)."""
-    r = np.hypot(xy[:, 0], xy[:, 1])
-    outside = np.flatnonzero(r >= frame.radius_mm)
-    if outside.size:
-        raise ValueError(
-            f"markers {outside.tolist()} lie at r = {r[outside].round(2).tolist()} mm, outside the membrane "
-            f"radius {frame.radius_mm:.2f} mm"
-        )
-    return MembraneConfig.from_model(model, marker_r_mm=r, marker_phi=np.arctan2(xy[:, 1], xy[:, 0]),
-                                     measurement=tuple(measurement), radius_mm=frame.radius_mm)
 
 
 def run_warnings(results: Results) -> list[str]:
@@ -154,8 +95,6 @@ def run_warnings(results: Results) -> list[str]:
 def smoothed_run(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, log=print):
     """The RTS-smoothed run (:func:`estimator.run.smoother.smooth`), or None with the reason logged
     where it does not apply (the setpoint method, too long a run for memory)."""
-    from estimator.run.smoother import smooth
-
     try:
         return smooth(config, t, measured)
     except ValueError as e:
@@ -166,8 +105,6 @@ def smoothed_run(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *,
 def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measured: np.ndarray, *,
                      tracking_rejected: np.ndarray | None = None, smoothed=None) -> Results:
     """The results file of a run: the one place it is assembled."""
-    from ..points import membrane_positions
-
     cfg = run.config
     is_meas = np.zeros(cfg.n_markers, bool)
     is_meas[list(cfg.measurement)] = True
@@ -232,7 +169,7 @@ def reported_frame(run: FilterRun, frame: MembraneFrame, xy: np.ndarray):
 
 
 def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
-               seed: int = 0, horizons_s=DEFAULT_HORIZONS_S, smooth: bool = True, log=print) -> RunResult:
+               seed: int = 0, horizons_s, smooth: bool = True, log=print) -> RunResult:
     """``membrane run`` on tracks: frame, measurement selection, filter, (smoother,) results.
     Without a membrane frame in the file, the rim radius is ``model.radius_margin`` times the
     farthest marker's distance (default 1.25)."""
@@ -240,8 +177,6 @@ def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, 
     meas = select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
     config = geo.config(meas, model)
     if smooth:          # one forward pass for both where the compiled kernel applies
-        from estimator.run.smoother import filter_and_smooth
-
         run, sm = filter_and_smooth(config, tracks.t, geo.measured_mm, horizons_s=horizons_s, log=log)
     else:
         run, sm = run_filter(config, tracks.t, geo.measured_mm, horizons_s=horizons_s), None
@@ -252,8 +187,6 @@ def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, 
 # ----------------------------------------------------------------------------- recordings
 def recording_calibration(rec, *, log=print):
     """The recording's calibration: ``calibration.yaml``, or computed from ``calibration/``."""
-    from vision.calibrate import calibrate_stereo
-
     if rec.calibration is not None:
         return rec.calibration, None
     if rec.board is None:
@@ -278,8 +211,6 @@ def _tracks_from(frame, markers, t, frame_tracks) -> Tracks:
 
 def track_only(rec, *, progress=None, log=print) -> Tracks:
     """``membrane track``: vision only (each marker predicted by its own last measurement)."""
-    from vision.tracking import initialise, track_recording
-
     cal, _ = recording_calibration(rec, log=log)
     frame, markers, params = initialise(rec, cal)
     log(f"rim: centre {np.round(frame.center_mm, 2).tolist()} mm, radius {frame.radius_mm:.2f} mm; "
@@ -289,7 +220,7 @@ def track_only(rec, *, progress=None, log=print) -> Tracks:
 
 
 def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
-                  seed: int = 0, horizons_s=DEFAULT_HORIZONS_S, progress=None, smooth: bool = True,
+                  seed: int = 0, horizons_s, progress=None, smooth: bool = True,
                   log=print, tracker_options: dict | None = None) -> RunResult:
     """``membrane run REC``: calibration, rim and markers, model-guided tracking, estimation
     (and the RTS smoother over the tracked measurements).
@@ -298,15 +229,9 @@ def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measur
     ``tracker_options`` override fields of :class:`vision.tracking.TrackerParams` (for
     benchmarks: e.g. ``{"surround_check": False}``).
     """
-    import cv2
-
-    from vision.tracking import StereoTracker, initialise
-
     cal, _ = recording_calibration(rec, log=log)
     frame, markers, tparams = initialise(rec, cal)
     if tracker_options:
-        from dataclasses import replace
-
         tparams = replace(tparams, **tracker_options)
     n_markers = len(markers)
     meas = select_measurement(n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
@@ -339,3 +264,14 @@ def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measur
                                tracking_rejected=np.stack([f.rejected for f in frame_tracks]), smoothed=sm)
     return RunResult(results, run, config, _tracks_from(frame, markers, rec.t, frame_tracks), frame_tracks, cal,
                      markers)
+
+
+def run_plan(plan: RunPlan, source, *, progress=None, log=print, horizons_s=None, smooth=None) -> RunResult:
+    """Run ``plan`` on a :class:`vision.recording.Recording` or :class:`formats.Tracks`
+    (:func:`run_recording`, :func:`run_tracks`), at its horizons and smoothing unless given."""
+    h = plan.horizons_s if horizons_s is None else tuple(horizons_s)
+    sm = plan.smooth if smooth is None else bool(smooth)
+    if is_recording(source):
+        return run_recording(source, plan.model, horizons_s=h, smooth=sm, progress=progress, log=log,
+                             **plan.selection)
+    return run_tracks(source, plan.model, horizons_s=h, smooth=sm, log=log, **plan.selection)

@@ -10,13 +10,13 @@ GUI reads :meth:`Session.frame_view`, :meth:`Session.point_series` and
 
 from __future__ import annotations
 
+import json
 import threading
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from common.units import hz_to_rad_s
 from estimator import (
     MembraneConfig,
     MembraneEstimator,
@@ -28,9 +28,14 @@ from estimator import (
     select_measurement,
 )
 from estimator.filter.estimator import readout_index
+from estimator.fit.identify import fit as ml_fit
+from formats import load_tracks, write_text_atomic
 from vision.recording import Recording
 
-from ..pipeline import InputFacts, RunOptions, make_config, resolve_plan, run_recording
+from ..evaluation.stats import marker_truth
+from ..pipeline.geometry import make_config, marker_geometry
+from ..pipeline.plan import DEFAULT_HORIZONS_S, InputFacts, RunOptions, after_fit, for_fit, resolve_plan
+from ..pipeline.run import run_recording
 from .reading import ReadingMixin
 from .views import Selection, SessionModel, finite_or_none, held_out_mean, mm_text
 
@@ -105,7 +110,7 @@ class Session(ReadingMixin):
         if model is None:
             model = resolve_plan(RunOptions(), InputFacts.of_recording(rec), log=log).model
         run = run_recording(rec, model, n_measurement=selection.n_measurement, seed=selection.seed,
-                            progress=progress, log=log)
+                            horizons_s=DEFAULT_HORIZONS_S, progress=progress, log=log)
         self.calibration, self.markers = run.calibration, run.markers
         # the measurements in the rim frame they were measured in (the results report a moved one,
         # app.pipeline.reported_frame, which the session's own results move to in the same way)
@@ -117,8 +122,6 @@ class Session(ReadingMixin):
         self.tracking_rejected = run.results.tracking_rejected
         self.xy = run.markers.xy_mm
         if rec.truth is not None and rec.truth.t.shape == self.t.shape:
-            from ..evaluation.metrics import marker_truth
-
             ids, pos, u = marker_truth(self.frame, self.xy, rec.truth)
             if np.all(ids >= 0):
                 self.truth_positions, self.truth_deflection = pos, u                # (F, n_markers, 3), (F, n_markers)
@@ -128,10 +131,6 @@ class Session(ReadingMixin):
     def _open_tracks(self, model):
         """A tracks file (the spec's): its markers' 3-D positions are the measurements, in its membrane
         frame, or, without one, in a plane fitted through the markers (``membrane run``'s rule)."""
-        from formats import load_tracks
-
-        from ..pipeline import marker_geometry
-
         tracks = load_tracks(self.source)
         geo = marker_geometry(tracks)
         if model is None:
@@ -237,8 +236,6 @@ class Session(ReadingMixin):
         (started at the run's median cardiac frequency) and the model keeps its frequency mode.
         The held-out-markers objective needs more than N_EF measurement markers; with fewer the
         innovations are fitted, and :attr:`fit_status` says so. Returns the generation."""
-        from estimator.fit.identify import fit as ml_fit
-
         model, selection = self.model, self.selection
         cfg, _ = self.validate(model, selection)
         with self._lock:
@@ -246,10 +243,7 @@ class Session(ReadingMixin):
             gen = self._generation
         self.busy, self.progress = True, 0.0
         self.fit_status = "fitting ..."
-        omega_hz = self.current.run.omega_hz
-        start = model.replace(frequency="fixed", acquire_s=None)
-        if omega_hz is not None and np.isfinite(omega_hz[:, 0]).any():
-            start = start.replace(omega=hz_to_rad_s(float(np.nanmedian(omega_hz[:, 0]))))
+        start = for_fit(model, self.current.run.omega_hz)
         meas = cfg.measurement
         budget = 16 + 2 * max_evaluations
         note = ""
@@ -274,7 +268,7 @@ class Session(ReadingMixin):
                              progress=prog, should_stop=lambda: gen != self._generation)
                 if gen != self._generation:
                     return                                 # a newer change has taken over
-                fitted = res.params.replace(frequency=model.frequency, acquire_s=None)
+                fitted = after_fit(res.params, model)
                 out = self._compute(fitted, selection, gen)
                 if out is not None:
                     self.last_fit = res
@@ -352,10 +346,6 @@ class Session(ReadingMixin):
     def save_model(self, path) -> Path:
         """Write the current model as a parameters file (what ``membrane fit --params-out`` writes
         under ``"params"``, which ``membrane run --params`` reads), atomically; returns the path."""
-        import json
-
-        from formats import write_text_atomic
-
         with self._lock:
             cur = self.current
         m = cur.model

@@ -16,6 +16,7 @@ import numpy as np
 from estimator.points.model import PointModel
 from formats import Tracks
 
+from ..points import run_point_tracks
 from .views import PanelMetrics
 
 
@@ -55,8 +56,6 @@ def point_comparison(session, model: PointModel, source: str = "the parameters f
     """Run ``model`` over ``session``'s 3-D positions (``membrane run --params``'s filter and
     results, :func:`app.points.run_point_tracks`) in the session's membrane frame, and score it
     as the panel scores A. A ValueError names a model that does not fit the input."""
-    from ..points import run_point_tracks
-
     if not isinstance(model, PointModel):
         raise ValueError(f"expected a PointModel, got {type(model).__name__}")
     if model.n_markers != session.n_markers:

@@ -11,9 +11,11 @@ import numpy as np
 
 from estimator import FilterRun, deflection_series, modal_std, point_rows
 from estimator.run.calibration import run_scale
+from estimator.run.smoother import smooth
 
-from ..evaluation.metrics import error_stats
-from ..pipeline import DEFAULT_SKIP_S
+from ..evaluation.metrics import error_stats, evaluate
+from ..pipeline.plan import DEFAULT_SKIP_S
+from ..pipeline.run import assemble_results
 from .views import COLOR_BY, COORDINATES, ESTIMATES, FrameView, MarkerSeries, PanelMetrics, PointSeries
 
 
@@ -23,8 +25,6 @@ class ReadingMixin:
     def _metrics(self, run: FilterRun, is_meas: np.ndarray) -> PanelMetrics:
         """``membrane evaluate``'s numbers for this run (the same function on the same results),
         with the start-up shortened on a short recording (``skip_s``, shown in the panel)."""
-        from ..pipeline import assemble_results
-
         results = assemble_results(run, self.frame, self.xy, self.measured)
         return self.results_metrics(results, is_meas)
 
@@ -32,8 +32,6 @@ class ReadingMixin:
         """The panel's numbers of a results file over this session's input (:meth:`_metrics`;
         also a point model's, :mod:`app.session.points`): held-out one frame ahead and at the
         results' first horizon."""
-        from ..evaluation import evaluate
-
         skip = min(DEFAULT_SKIP_S, 0.3 * (self.t[-1] - self.t[0]))
         truth = self.recording.truth if self.truth_deflection is not None else None
         ev = evaluate(results, truth, horizons=(float(results.horizons_s[0]),), skip_s=skip, baselines=False,
@@ -52,8 +50,6 @@ class ReadingMixin:
         computed once per model: with ``wait`` False, None until it is ready (it is computed in
         the background and :attr:`listeners` hear ``(generation, None)``). A ValueError when
         the model cannot be smoothed (the setpoint method)."""
-        from estimator.run.smoother import smooth
-
         with self._lock:
             cur, gen = self.current, self._generation
         if cur.config.method != "augmented":

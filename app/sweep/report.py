@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import csv
+import io
 from pathlib import Path
 
 import numpy as np
+
+from formats import write_bytes_atomic, write_text_atomic
 
 from .spec import SweepSpec
 
@@ -12,10 +16,6 @@ from .spec import SweepSpec
 def write_tables(rows: list[dict], out_dir) -> tuple[Path, Path | None]:
     """``results.csv`` always and ``results.parquet`` when pyarrow is installed (typed,
     compressed, columnar: what large sweeps are analysed from); returns their paths."""
-    import csv
-    import io
-
-    from formats import write_bytes_atomic, write_text_atomic
 
     out = Path(out_dir)
     cols = list(dict.fromkeys(k for r in rows for k in r if k != "counted"))
@@ -40,7 +40,6 @@ def write_sweep_report(rows: list[dict], spec: SweepSpec, out_dir) -> Path:
     """``report.md``: the best setting per input and per group (the input's folder), a ranking
     of the settings by their mean rank over the inputs, and one sensitivity figure per swept
     parameter (the error against it: mean over everything else, and the range)."""
-    from formats import write_bytes_atomic, write_text_atomic
 
     out = Path(out_dir)
     if spec.task == "fit":
@@ -104,8 +103,6 @@ def write_sweep_report(rows: list[dict], spec: SweepSpec, out_dir) -> Path:
 
 
 def _sensitivity_figures(rows, params, metric) -> dict[str, bytes]:
-    import io
-
     import matplotlib
 
     matplotlib.use("Agg")

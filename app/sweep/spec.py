@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from common.units import rad_s_to_hz
+from estimator import ModelParams
 
 from ..pipeline.plan import DEFAULT_HORIZONS_S, DEFAULT_SKIP_S, RunOptions, model_from_options
 
@@ -42,8 +43,6 @@ class SweepSpec:
 
 
 def _model_fields() -> dict:
-    from estimator import ModelParams
-
     return {f.name: f for f in fields(ModelParams)}
 
 

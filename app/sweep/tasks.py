@@ -8,11 +8,21 @@ import json
 import math
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from ..pipeline.plan import InputFacts, resolve_plan
+from common.threads import one_blas_thread
+from estimator import select_measurement
+from estimator.fit.identify import fit as ml_fit
+from formats import load_tracks, write_text_atomic
+from vision.recording import Recording
+
+from ..evaluation.metrics import error_stats, reference_deflection, scored_frames
+from ..pipeline.geometry import marker_geometry
+from ..pipeline.plan import InputFacts, after_fit, for_fit, resolve_plan
+from ..pipeline.run import run_plan, track_only
 from .spec import SweepSpec, setting_options
 
 
@@ -82,14 +92,6 @@ def run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
 
 
 def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
-    from estimator import select_measurement
-    from estimator.fit.identify import fit as ml_fit
-    from estimator.run.filter_run import one_blas_thread
-    from formats import load_tracks
-
-    from ..evaluation.metrics import error_stats, reference_deflection, scored_frames
-    from ..pipeline import marker_geometry
-
     t0 = time.perf_counter()
     quiet = lambda *a: None  # noqa: E731
     src = Path(task["input"])
@@ -97,8 +99,6 @@ def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
     truth = None
     with one_blas_thread():
         if src.is_dir():
-            from vision.recording import Recording
-
             rec = Recording(src)
             truth = rec.truth
             tracks = None
@@ -106,32 +106,26 @@ def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
             tracks = load_tracks(src)
         source = rec if tracks is None else tracks
         plan = resolve_plan(setting_options(setting, spec), InputFacts.of(source), log=quiet)
-        model = plan.model
-        if "mu" in setting and "identify_mu" not in setting:     # a sweep of mu runs each mu as given
-            model = model.replace(identify_mu=False)
+        model = plan.model                       # a swept mu is run as given (the plan's rule)
         row: dict = {"input": src.name, "path": str(src), "checksum": task["checksum"], "key": task["key"],
                      **{f"param_{k}": v for k, v in setting.items()}}
         fitted = None
         if spec.task == "fit" or setting.get("fitted"):
             if tracks is None:
-                from ..pipeline import track_only
-
                 tracks = track_only(rec, log=quiet)
             geo = marker_geometry(tracks)
             meas = select_measurement(tracks.n_markers, n_measurement=spec.n_measurement, seed=spec.seed)
             fopts = {k: v for k, v in spec.fit.items() if k in ("free", "train_until", "objective",
                                                                 "max_evaluations")}
-            fitted = ml_fit(model.replace(frequency="fixed"), lambda m: geo.config(meas, m), tracks.t,
+            fitted = ml_fit(for_fit(model), lambda m: geo.config(meas, m), tracks.t,
                             geo.measured_mm, **fopts)
             row.update({f"fit_{k}": v for k, v in fitted.values.items()})
             row.update({f"fit_se_{k}": (v if math.isfinite(v) else None) for k, v in fitted.std_errors.items()})
             row.update(fit_log_likelihood=fitted.log_likelihood, fit_bic=fitted.bic,
                        fit_evaluations=fitted.n_evaluations)
-            model = fitted.params.replace(frequency=model.frequency, acquire_s=None)
+            model = after_fit(fitted.params, model)
         if spec.task == "run":
-            from dataclasses import replace
-
-            run = replace(plan, model=model).run(tracks if not src.is_dir() else rec, log=quiet)
+            run = run_plan(replace(plan, model=model), tracks if not src.is_dir() else rec, log=quiet)
             res = run.results
             ref, ref_name = reference_deflection(res, truth)
             rows = scored_frames(res.t, spec.skip_s)
@@ -156,8 +150,6 @@ def _cache_row(cache: Path, row: dict) -> dict:
     worker was lost finds the claim: it keeps the row that is there (not counted), logging the
     completion the lost worker did not get to log; where the lost worker died before writing the
     row, this run writes it and counts."""
-    from formats import write_text_atomic
-
     target = cache / f"{row['key']}.json"
     text = json.dumps(row, default=_json_default)
     try:

@@ -25,6 +25,7 @@ the app adds to viser's message handling, :mod:`.drawing` colours and geometry h
 from __future__ import annotations
 
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +72,6 @@ class MembraneApp(PanelMixin, SceneMixin, TimelineMixin, PlotsMixin):
         self._estimate = "filtered"
         self._syncing = False     # True while the model's widgets are set from the session (not a user change)
         # decoded frames, read ahead in a thread during playback (decoding is ~2.4 ms a pair)
-        from concurrent.futures import ThreadPoolExecutor
 
         self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="membrane-decode")
         self._decoded: dict = {}

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import struct
+
 import cv2
 import numpy as np
 
@@ -77,9 +80,6 @@ def glb_mesh(vertices: np.ndarray, faces: np.ndarray, rgba: np.ndarray) -> bytes
     ``trimesh.Trimesh(vertices, faces, vertex_colors=rgba).export(file_type="glb")`` writes
     (indices, positions, normalised 8-bit RGBA), assembled directly. The live app re-sends its
     membrane every frame, and trimesh's exporter took 0.5 ms of the 3 ms a frame may cost."""
-    import json
-    import struct
-
     v = np.ascontiguousarray(vertices, dtype="<f4")
     f = np.ascontiguousarray(faces, dtype="<u4")
     c = np.ascontiguousarray(rgba, dtype=np.uint8)

@@ -3,6 +3,8 @@ coming back (:class:`PanelMixin`, a part of :class:`app.viewer.MembraneApp`)."""
 
 from __future__ import annotations
 
+import re
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -13,6 +15,7 @@ import viser.uplot as uplot
 from common.units import hz_to_rad_s, rad_s_to_hz
 from estimator import METHODS, ModelParams
 
+from ..pipeline.plan import with_user_changes
 from ..session import COLOR_BY, COORDINATES, ESTIMATES, Selection
 from .drawing import colorbar
 from .patches import reported
@@ -25,9 +28,6 @@ MAX_EXPORTS = 5
 def prune_exports(root: Path, name: str, *, keep: int) -> int:
     """Remove all but the ``keep`` newest export folders of recording ``name`` under ``root``
     (only folders the app made: ``NAME-YYYYmmdd-HHMMSS[-n]`` holding an ``index.html``)."""
-    import re
-    import shutil
-
     pattern = re.compile(re.escape(name) + r"-\d{8}-\d{6}(-\d+)?$")
     mine = sorted((p for p in root.glob(f"{name}-*") if p.is_dir() and pattern.match(p.name)
                    and (p / "index.html").is_file()), key=lambda p: p.stat().st_mtime)
@@ -201,16 +201,17 @@ class PanelMixin:
                 raise ValueError(f"{name} must be a finite number, got {v!r}")
             return float(v)
 
-        model = self.s.model.with_method(str(self.g_method.value)).replace(
+        base = self.s.model.with_method(str(self.g_method.value))
+        values = dict(
             M=as_int(self.g_M, "M"), N=as_int(self.g_N, "N"), mu=as_float(self.g_mu, "mu"),
             d=as_float(self.g_damping, "d"), rho=as_float(self.g_rho, "rho"),
             omega=hz_to_rad_s(as_float(self.g_omega_hz, "omega")), n_tp=as_int(self.g_n_tp, "N_TP"),
             n_te=as_int(self.g_n_te, "N_TE"), sigma_w=as_float(self.g_sigma_w, "sigma_w"),
             sigma_v_mm=as_float(self.g_sigma_v_mm, "sigma_v"), sigma_theta=as_float(self.g_sigma_theta, "sigma_theta"))
-        if abs(model.omega - self.s.model.omega) > 1e-9 * model.omega:
-            model = model.replace(acquire_s=None)          # a frequency set by hand is not searched for again
-        if abs(model.mu - self.s.model.mu) > 1e-9 * model.mu:
-            model = model.replace(identify_mu=False)       # nor a mu set by hand identified
+        # the controls the user moved (a float control's round trip is not a move): the plan's rule
+        # stops the search of what was set by hand (app.pipeline.plan.with_user_changes)
+        moved = {k: v for k, v in values.items() if not _same(v, getattr(base, k))}
+        model = with_user_changes(base.replace(**values), moved)
         return model, Selection(as_int(self.g_n_measurement, "measurement points"), as_int(self.g_seed, "seed"))
 
     def _on_fit(self, event) -> None:
@@ -393,3 +394,10 @@ class PanelMixin:
         self.g_occlusion_stats.content = self._occlusion_md()
         self._refresh_plots()
         self.show(self.frame)
+
+
+def _same(a, b) -> bool:
+    """Whether a control's value is the model's (floats to a relative 1e-9)."""
+    if isinstance(a, float) or isinstance(b, float):
+        return abs(float(a) - float(b)) <= 1e-9 * max(abs(float(a)), abs(float(b)), 1e-300)
+    return a == b

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["NIS_LIMIT", "WINDOW_S", "DIVERGED_MM", "OK", "WARNED", "RESET", "HealthMonitor", "Diverged"]
+__all__ = ["NIS_LIMIT", "WINDOW_S", "DIVERGED_MM", "OK", "WARNED", "RESET", "HealthMonitor", "Diverged", "act_on_divergence"]
 
 NIS_LIMIT = 25.0
 WINDOW_S = 1.0
@@ -115,3 +115,15 @@ class HealthMonitor:
             self.events.append((k, float(t), reason))
         self._bad = True
         return reason
+
+
+def act_on_divergence(est, monitor: HealthMonitor, k: int, t: np.ndarray, reason: str) -> None:
+    """The config's ``on_divergence`` at frame ``k``."""
+    action = est.config.on_divergence
+    if action == "stop":
+        raise Diverged(f"frame {k} (t = {t[k]:.4g} s): the filter diverged: {reason} (on_divergence = 'stop')")
+    if action == "reset":
+        est.reinitialise()
+        est.gaps.pop()                                   # a reset, not a pause
+        monitor.codes[k] = RESET
+        monitor.restart()

@@ -1,15 +1,119 @@
 """The whole run's frame loop in compiled code: predict with the frame's table entry, read out
 the prior, update, read out the posterior, record, and move a tracked frequency's reference on
-its grid (:func:`run`). It calls the kernel's steps (:mod:`estimator.filter.kernel`); its caller is
-:func:`estimator.filter.compiled.run_compiled`."""
+its grid (:func:`run_chunk`). It calls the kernel's steps (:mod:`estimator.filter.kernel`); its
+caller is :func:`estimator.filter.compiled.run_compiled`, which hands it a few typed records::
+
+    done, status = run_chunk(state, data, tables, grid, out, store, k0, k1, workspace)
+
+The compiled entry itself takes the records' arrays one by one (numba compiles flat arguments).
+"""
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
-from estimator.filter.kernel import HAVE_NUMBA
+import numpy as np
 
-__all__ = ["pack_lower", "run"]
+from estimator.filter.kernel import HAVE_NUMBA, Workspace
+
+__all__ = ["ChunkTables", "FilterState", "Measurements", "Outputs", "ReferenceGrid", "SmootherStore", "pack_lower",
+           "run_chunk"]
+
+
+class FilterState(NamedTuple):
+    """The filter's state, updated in place: mean ``x`` (n,), covariance ``P`` (nf, nf), ``nf``
+    filtered states."""
+    x: np.ndarray
+    P: np.ndarray
+    nf: int
+
+
+class Measurements(NamedTuple):
+    """The run's measurements ``Z`` (F, m) and which were ``offered`` (F, m); the measurement
+    matrix ``H`` (m, n_cols) on the state columns ``cols``, the noise variance and the gate."""
+    Z: np.ndarray
+    offered: np.ndarray
+    H: np.ndarray
+    cols: np.ndarray
+    r_var: float
+    gate: float
+
+
+class ChunkTables(NamedTuple):
+    """A chunk's transitions: each frame's entry ``step`` (F,; -1: no prediction), the blocks
+    ``Bds``, ``Cs``, ``Ds`` and noise ``Qs`` of each entry, the entries' steps ``dts``, s, and the
+    chunk's first entry among the run's tables (``tab_base``, for the smoother's store)."""
+    step: np.ndarray
+    Bds: np.ndarray
+    Cs: np.ndarray
+    Ds: np.ndarray
+    Qs: np.ndarray
+    dts: np.ndarray
+    tab_base: int
+
+
+class ReferenceGrid(NamedTuple):
+    """The tracked fundamentals: their generators ``Gf`` (n_freq, nz, nz), ``n_rate`` rate states,
+    the reference ``omega_ref`` (2,; moved in place), the deviation that rebins, the grid's step,
+    its first point ``grid_n0`` and ``n_grid`` points with tables, the band kept, rad/s."""
+    Gf: np.ndarray
+    n_rate: int
+    omega_ref: np.ndarray
+    rebin_at: float
+    grid_step: float
+    grid_n0: int
+    n_grid: int
+    band_lo: float
+    band_hi: float
+
+
+class Outputs(NamedTuple):
+    """What each frame records: the read-out rows ``Hm`` on columns ``rcols``, the prior and
+    posterior mean and std there, the states, used and rejected measurements, log-likelihoods,
+    NIS, the covariance of the states ``cidx`` (F or 0 rows), the fundamentals and the reference."""
+    Hm: np.ndarray
+    rcols: np.ndarray
+    prior: np.ndarray
+    prior_std: np.ndarray
+    post: np.ndarray
+    post_std: np.ndarray
+    states: np.ndarray
+    used: np.ndarray
+    rejected: np.ndarray
+    ll: np.ndarray
+    nis: np.ndarray
+    cov: np.ndarray
+    cidx: np.ndarray
+    omega_hz: np.ndarray
+    omega_std_hz: np.ndarray
+    ref_out: np.ndarray
+
+
+class SmootherStore(NamedTuple):
+    """What the RTS smoother's backward pass needs, F rows (or 0: not kept): see
+    :func:`estimator.filter.compiled.run_compiled`."""
+    P_post: np.ndarray
+    stab: np.ndarray
+    sDf: np.ndarray
+    sW: np.ndarray
+    sHb: np.ndarray
+    sy: np.ndarray
+    sm: np.ndarray
+    soff: np.ndarray
+
+
+def run_chunk(state: FilterState, data: Measurements, tables: ChunkTables, grid: ReferenceGrid, out: Outputs,
+              store: SmootherStore, k0: int, k1: int, ws: Workspace) -> tuple[int, int]:
+    """Frames ``k0 .. k1 - 1`` of a run in the compiled loop (:func:`_run`, which says what it
+    does); returns ``(k, status)``."""
+    return _run(state.x, state.P, state.nf, data.Z, data.offered, tables.step, tables.Bds, tables.Cs, tables.Ds,
+                tables.Qs, tables.dts, grid.Gf, grid.n_rate, grid.omega_ref, grid.rebin_at, grid.grid_step,
+                grid.grid_n0, grid.n_grid, grid.band_lo, grid.band_hi, out.ref_out, data.H, data.cols, data.r_var,
+                data.gate, out.Hm, out.rcols, out.prior, out.prior_std, out.post, out.post_std, out.states, out.used,
+                out.rejected, out.ll, out.nis, out.cov, out.cidx, out.omega_hz, out.omega_std_hz, store.P_post,
+                store.stab, store.sDf, tables.tab_base, store.sW, store.sHb, store.sy, store.sm, store.soff, k0, k1,
+                *ws.args())
 
 if HAVE_NUMBA:
     from numba import njit
@@ -67,7 +171,7 @@ if HAVE_NUMBA:
         return 0
 
     @njit(cache=True)
-    def run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, rebin_at, grid_step, grid_n0,
+    def _run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, rebin_at, grid_step, grid_n0,
             n_grid, band_lo, band_hi, ref_out, H, cols, r_var, gate,
             Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega_hz,
             omega_std_hz,

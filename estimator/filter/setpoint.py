@@ -21,7 +21,7 @@
     The discrete process noise of ``beta`` includes the effect of the input's drift
     ``sigma_theta`` within a step.
 
-:class:`SetpointMixin` is a part of :class:`estimator.MembraneEstimator`.
+:class:`SetpointReconstruction` is held by :class:`estimator.MembraneEstimator` with this method.
 """
 
 from __future__ import annotations
@@ -29,15 +29,25 @@ from __future__ import annotations
 import numpy as np
 
 from common.units import period_s
-from estimator.model.excitation import coefficients_to_state
+from estimator.model.excitation import SlidingFourierFit, coefficients_to_state
+
+__all__ = ["SetpointReconstruction"]
 
 
-class SetpointMixin:
-    """The setpoint method of :class:`estimator.MembraneEstimator` (see the module docstring)."""
+class SetpointReconstruction:
+    """The setpoint method's excitation: setpoints from the posterior's motion, Eq. (12) solved for
+    ``p``, fitted by Eq. (13) over a sliding window; the fitted series is the next input.
 
-    def _setpoint_weights(self) -> None:
-        """The setpoint's weights ``p^S = W_acc a'' + W_vel a' + W_pos a`` (Eq. (12) solved for ``p``)."""
-        c, col = self.config, self.dynamics.colloc
+    Parameters
+    ----------
+    config : MembraneConfig
+    dynamics : MembraneDynamics
+    """
+
+    def __init__(self, config, dynamics):
+        self.config = c = config
+        col = dynamics.colloc
+        self.n_ef = dynamics.n_ef
         # Setpoints, Eq. (12) solved for p: p^S = W_acc a'' + W_vel a' + W_pos a.
         # Eq. (12) is projected onto the modes by Psi^+ (as the reduced system (14) is) and
         # then solved for p with b = Psi^+ X: p^S = b^+ Psi^+ (rho Psi a'' + d Psi a' - mu Psi_mu a).
@@ -46,22 +56,29 @@ class SetpointMixin:
         # (uniform pressure is not): a systematic under-estimate of the excitation.
         Psi_p = np.linalg.pinv(col.Psi)
         Wp = np.linalg.pinv(Psi_p @ col.X) @ Psi_p
-        self._W_acc = c.rho * Wp @ col.Psi
-        self._W_vel = c.d * Wp @ col.Psi
-        self._W_pos = -c.mu * Wp @ col.Psi_mu
+        self.W_acc = c.rho * Wp @ col.Psi
+        self.W_vel = c.d * Wp @ col.Psi
+        self.W_pos = -c.mu * Wp @ col.Psi_mu
+        self.restart()
 
-    def _reconstruct_excitation(self, x: np.ndarray, t: float) -> None:
-        """The setpoint method: fit Eq. (13) and write the fitted series into ``x[z]``."""
-        n, nb = self.n_ef, self._nb
+    def restart(self) -> None:
+        """A new fit (the run's start, after a long pause)."""
+        c = self.config
+        self.fit = SlidingFourierFit(c.n_te, c.n_tp, c.omega, c.setpoint_window_s)
+
+    def reconstruct(self, x_before: np.ndarray, t_before: float | None, x: np.ndarray, t: float,
+                    t_first: float) -> None:
+        """Fit Eq. (13) with the setpoint of the step from ``(x_before, t_before)`` to the
+        posterior ``(x, t)`` and write the fitted series into ``x[z]`` (in place); ``t_first`` is
+        the segment's first update (the warm-up counts from there)."""
+        n, nb = self.n_ef, 2 * self.n_ef
         period = period_s(self.config.omega)
-        if self._t_first is None:
-            self._t_first = t
-        warm = t - self._t_first >= self.config.setpoint_warmup_periods * period
-        if warm and self.t is not None and 0 < t - self.t <= 0.1 * period:
-            dt = t - self.t
-            a0, v0 = self.x[:n], self.x[n:nb]
+        warm = t - t_first >= self.config.setpoint_warmup_periods * period
+        if warm and t_before is not None and 0 < t - t_before <= 0.1 * period:
+            dt = t - t_before
+            a0, v0 = x_before[:n], x_before[n:nb]
             a1, v1 = x[:n], x[n:nb]
             acc = (v1 - v0) / dt
-            setpoint = self._W_acc @ acc + self._W_vel @ (0.5 * (v0 + v1)) + self._W_pos @ (0.5 * (a0 + a1))
-            self._fit.add(t - 0.5 * dt, setpoint)
-        x[nb:] = coefficients_to_state(self._fit.coefficients(), t, self.config.omega)
+            setpoint = self.W_acc @ acc + self.W_vel @ (0.5 * (v0 + v1)) + self.W_pos @ (0.5 * (a0 + a1))
+            self.fit.add(t - 0.5 * dt, setpoint)
+        x[nb:] = coefficients_to_state(self.fit.coefficients(), t, self.config.omega)

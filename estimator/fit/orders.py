@@ -6,6 +6,8 @@ frames after the span as a check."""
 from __future__ import annotations
 
 import math
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
@@ -91,8 +93,6 @@ def select_order(base: ModelParams, build: Callable[[ModelParams], MembraneConfi
 
     ``workers`` > 1 fits the candidates in that many forked processes (each fit is the same
     computation as in one process: the same design, the same start, BLAS on one thread)."""
-    import multiprocessing
-
     global _JOB
     candidates = default_orders(base) if candidates is None else list(candidates)
     fit_options = {"n_design": 8, "n_local": 1, "max_evaluations": 200, **fit_options}
@@ -108,8 +108,6 @@ def select_order(base: ModelParams, build: Callable[[ModelParams], MembraneConfi
             results = map(_fit_candidate, range(len(candidates)))
             pool = None
         else:
-            from concurrent.futures import ProcessPoolExecutor
-
             pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
             results = pool.map(_fit_candidate, range(len(candidates)))
         try:

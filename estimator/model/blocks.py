@@ -6,14 +6,20 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["structure", "kernel_blocks"]
+__all__ = ["NotBlockStructured", "structure", "kernel_blocks"]
+
+
+class NotBlockStructured(ValueError):
+    """A transition without the kernel's block structure (collocation points so ill-placed that
+    the modes couple): the compiled kernel cannot take it, the numpy path can. The frame loops
+    and the step object fall back on this type, never on a message's text."""
 
 
 def structure(Phi: np.ndarray, nb: int, *, tol: float = 1e-12):
     """The blocks ``(B2, C, D)`` of a transition ``Phi`` of the form above.
 
     ``B2`` is of shape (nb // 2, 2, 2), ``B2[i] = Phi[[i, i + ne]][:, [i, i + ne]]``.
-    Raises ValueError when ``Phi`` does not have that form (entries outside the blocks
+    Raises :class:`NotBlockStructured` when ``Phi`` does not have that form (entries outside the blocks
     larger than ``tol`` times its largest entry).
     """
     ne = nb // 2
@@ -29,7 +35,7 @@ def structure(Phi: np.ndarray, nb: int, *, tol: float = 1e-12):
     scale = max(float(np.abs(Phi).max()), 1e-300)
     off = max(float(np.abs(rest).max()), float(np.abs(Phi[nb:, :nb]).max()) if n > nb else 0.0)
     if off > tol * scale:
-        raise ValueError(f"the transition is not block-structured (largest entry outside the blocks "
+        raise NotBlockStructured(f"the transition is not block-structured (largest entry outside the blocks "
                          f"{off:.3g}, relative {off / scale:.3g})")
     return B2, np.ascontiguousarray(Phi[:nb, nb:]), np.ascontiguousarray(Phi[nb:, nb:])
 

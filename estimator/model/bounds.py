@@ -11,10 +11,15 @@ import numpy as np
 from common.units import hz_to_rad_s, period_s
 
 __all__ = ["METHODS", "FREQUENCY_MODES", "EXCITATION_SHAPES", "MAX_VALUE", "MAX_ORDER", "MAX_STATES", "is_number",
-           "check_params"]
+           "check_params", "CARDIAC_BAND_HZ", "RESPIRATORY_BAND_HZ"]
 
 METHODS = ("setpoint", "augmented")
 FREQUENCY_MODES = ("fixed", "track")
+
+#: Where a heartbeat's fundamental can lie (36 to 210 beats per minute), Hz.
+CARDIAC_BAND_HZ = (0.6, 3.5)
+#: Where breathing's fundamental can lie (6 to 36 breaths per minute), Hz.
+RESPIRATORY_BAND_HZ = (0.1, 0.6)
 
 
 def is_number(v) -> bool:

@@ -18,16 +18,14 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from common.units import hz_to_rad_s
+from estimator.model.bounds import CARDIAC_BAND_HZ, RESPIRATORY_BAND_HZ
 
 __all__ = ["dominant_omega", "find_fundamentals", "harmonic_fit_frequency", "Fundamentals", "CARDIAC_BAND_HZ",
            "RESPIRATORY_BAND_HZ"]
 
-#: Where a heartbeat's fundamental can lie (36 to 210 beats per minute), Hz.
-CARDIAC_BAND_HZ = (0.6, 3.5)
-#: Where breathing's fundamental can lie (6 to 36 breaths per minute), Hz.
-RESPIRATORY_BAND_HZ = (0.1, 0.6)
 
 
 def _mean_rows(measured: np.ndarray) -> np.ndarray:
@@ -230,8 +228,6 @@ def harmonic_fit_frequency(t: np.ndarray, measured: np.ndarray, f0: float, n_har
     spectrum's peaks, taken from gap-filled data under a window whose lobe is ``2 / T`` wide,
     move with the pattern of the gaps (on the simulator's paper recording, 0.6411 Hz for
     0.653 after 6 s)."""
-    from scipy.optimize import minimize_scalar
-
     t = np.asarray(t, dtype=np.float64)
     x = np.asarray(measured, dtype=np.float64).reshape(t.size, -1)
     span = float(t[-1] - t[0])

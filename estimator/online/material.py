@@ -1,26 +1,24 @@
 """The membrane's material identified from the first seconds of measurements, and the filter
-re-run over them (:class:`estimator.online.acquisition.FrequencyMixin` calls both at an acquisition).
+re-run over them (:class:`estimator.online.acquisition.Acquisition` calls both at an acquisition).
 
 ``mu`` (with ``rho`` fixed: ``mu / rho``, the squared wave speed, sets every mode's frequency)
-is the one material constant the acquisition span pins down: the innovation likelihood of
-6 s of tracks, maximised over ``mu`` alone, found 920-990 on six recordings of a membrane of
-950 (renders with the vision in the loop, the physics simulator's tracks, the foreign
-development render) and 1476-1514 on three of one of 1500. The damping ``d`` it biases by
-30-60 % on the same recordings (occluding instruments), so it is left as given.
-
-It is identified at the provisional look (3 s) where that look is taken, and again at the final
-acquisition (6 s), which corrects a short span's mistake. On 3 s spans the search's bound matters:
-an unbounded fit of ``mu`` on the first 3 s of the heavily occluded "three wide instruments" tracks
-found 76.5 (for 950), which the bound (a factor 4) refuses as not identified.
+is the one material constant an acquisition span pins down; the damping ``d`` is biased by
+occluding instruments and left as given (the measurements are in ``docs/results.md``). It is
+identified at the provisional look (3 s) where that look is taken, and again at the final
+acquisition (6 s), which corrects a short span's mistake. The search is bounded (a factor
+:data:`MU_SEARCH_FACTOR` either side): on short, heavily occluded spans an unbounded search can
+run far off, and a maximum at the bound is refused as not identified.
 
 A model is switched only where the data identify ``mu`` (:func:`identify_mu`) and beyond
-:data:`MU_SWITCH` of its own, wider than that spread: on a membrane of the model's own material
-the run is unchanged.
+:data:`MU_SWITCH` of its own: on a membrane of the model's own material the run is unchanged.
 
 :func:`refilter` is the filter re-run over a span with a new model (new fundamentals, a new
 ``mu``): the state at the span's end that a filter of that model would have, from the same
 measurements (causal: the span ends at the frame where it is computed). A restart from it
-has the oscillators learnt over the span, not reset to their prior.
+has the oscillators learnt over the span, not reset to their prior::
+
+    mu, gain, n = identify_mu(config, ts, us)
+    other = refilter(config.replace(mu=mu), ts, us, backend="numba")
 """
 
 from __future__ import annotations
@@ -30,7 +28,9 @@ import math
 import numpy as np
 from scipy import optimize
 
-__all__ = ["MU_EVIDENCE", "MU_SEARCH_FACTOR", "MU_SWITCH", "identify_mu", "refilter"]
+from estimator.filter.loop import filter_span
+
+__all__ = ["MU_EVIDENCE", "MU_SEARCH_FACTOR", "MU_SWITCH", "identify_mu", "refilter", "span_deflections"]
 
 #: The relative change of ``mu`` beyond which an identified one replaces the model's.
 MU_SWITCH = 0.10
@@ -40,7 +40,7 @@ MU_SEARCH_FACTOR = 4.0
 MU_EVIDENCE = 0.5 * 10.828
 
 
-def _full(config, us: np.ndarray) -> np.ndarray:
+def span_deflections(config, us: np.ndarray) -> np.ndarray:
     """The span's measurements ``us`` (F, n_measurement) as deflections of every marker (NaN elsewhere)."""
     full = np.full((us.shape[0], config.n_markers), np.nan)
     full[:, list(config.measurement)] = us
@@ -58,19 +58,17 @@ def identify_mu(config, ts: np.ndarray, us: np.ndarray) -> tuple[float | None, f
     (a switch needs :data:`MU_EVIDENCE`: a likelihood ratio test of the one parameter at 0.1 %);
     ``mu`` None where the maximum lies at the search's bound (not identified: a model whose
     excitation absorbs the material, e.g. one mode driven by its own series)."""
-    from estimator.run.filter_run import run_filter
-
     base = config.replace(acquire_s=None, gate_probability=None, identify_mu=False)
-    full = _full(config, us)
+    full = span_deflections(config, us)
     n = [0]
 
     def negative_ll(log_mu: float) -> float:
         n[0] += 1
         try:
-            run = run_filter(base.replace(mu=math.exp(log_mu)), ts, full, horizons_s=())
+            _, record = filter_span(base.replace(mu=math.exp(log_mu)), ts, full)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):
             return math.inf
-        ll = run.total_log_likelihood
+        ll = float(record.log_likelihood.sum())
         return -ll if math.isfinite(ll) else math.inf
 
     l0, w = math.log(config.mu), math.log(MU_SEARCH_FACTOR)
@@ -83,20 +81,7 @@ def identify_mu(config, ts: np.ndarray, us: np.ndarray) -> tuple[float | None, f
 
 def refilter(config, ts: np.ndarray, us: np.ndarray, backend: str):
     """A new :class:`estimator.MembraneEstimator` of ``config`` (no acquisition) run over the
-    span's measurements ``us`` at ``ts``: its state is the one at ``ts[-1]``."""
-    from estimator.filter.estimator import MembraneEstimator
-
-    est = MembraneEstimator(config.replace(acquire_s=None, identify_mu=False), backend=backend)
-    if est.backend == "numba":
-        from estimator.filter.compiled import run_compiled
-
-        try:
-            run_compiled(est, ts, _full(config, us), (), False, None, None)
-            return est
-        except ValueError as e:              # a transition without the block structure: frame by frame
-            if "block-structured" not in str(e):
-                raise
-            est = MembraneEstimator(config.replace(acquire_s=None, identify_mu=False), backend="numpy")
-    for k in range(ts.size):
-        est.update(us[k], None, float(ts[k]))
+    span's measurements ``us`` (F, n_measurement) at ``ts``: its state is the one at ``ts[-1]``."""
+    est, _ = filter_span(config.replace(acquire_s=None, identify_mu=False), ts, span_deflections(config, us),
+                         backend=backend)
     return est

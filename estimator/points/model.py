@@ -38,7 +38,7 @@ import json
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.linalg import solve_discrete_lyapunov
+from scipy.linalg import block_diag, solve_discrete_lyapunov
 
 from estimator.run.horizon import lead_source_frames
 
@@ -413,8 +413,6 @@ def _decoupled(Phi, Q, h, x, P, Y, seen, Bm, r_v, x_prior, x_post, ll, nis):
 
 def _joint(Phi, Q, h, x, P, Y, seen, Bm, r_v, x_prior, x_post, ll, nis):
     """The joint filter of all components (frames that see only some measured coordinates)."""
-    from scipy.linalg import block_diag
-
     F, K, s = Y.shape[0], x.shape[0], x.shape[1]
     A = block_diag(*Phi)
     W = block_diag(*Q)

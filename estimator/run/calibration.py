@@ -55,6 +55,7 @@ import math
 import numpy as np
 
 from estimator.filter.kernel import HAVE_NUMBA
+from estimator.run.horizon import lead_source_frames
 
 if HAVE_NUMBA:
     from numba import njit
@@ -129,8 +130,6 @@ def ahead_std(t: np.ndarray, horizons_s, measured: np.ndarray, ahead: np.ndarray
 
 def _lead_std(t, lead_s, measured, ahead, prior_std, used, scored, starts, window_s) -> np.ndarray:
     """:func:`ahead_std` at one lead: (F, n)."""
-    from estimator.run.horizon import lead_source_frames
-
     F = t.size
     j = lead_source_frames(t, lead_s)
     src = np.minimum(np.maximum(j + 1, 0), np.arange(F))      # a lead under a frame (0): frame k's own prior

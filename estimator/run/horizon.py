@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,7 +19,40 @@ from estimator.filter.kernel import HAVE_NUMBA
 if HAVE_NUMBA:
     from numba import njit
 
-__all__ = ["lead_source_frames", "locked_frames", "safe_ahead", "frequency_known", "regime_starts", "LOCK_PERIODS"]
+__all__ = ["RunHistory", "lead_source_frames", "locked_frames", "safe_ahead", "frequency_known", "regime_starts",
+           "LOCK_PERIODS"]
+
+
+@dataclass(frozen=True)
+class RunHistory:
+    """What happened to a run's filter that its predictions ahead and ``locked`` depend on.
+
+    Attributes
+    ----------
+    config : MembraneConfig
+        The model the run started with.
+    acquired_at : tuple of float
+        The times of the acquisitions that found the fundamentals.
+    restart_times, restart_learnt_from : tuple of float
+        Each restart of the excitation's states, and when what it restarted with began learning.
+    reinit_times : tuple of float
+        The last update before each re-initialisation (a long pause, a reset).
+    """
+
+    config: object
+    acquired_at: tuple = ()
+    restart_times: tuple = ()
+    restart_learnt_from: tuple = ()
+    reinit_times: tuple = ()
+
+    @classmethod
+    def of(cls, config, est, online=None) -> RunHistory:
+        """The history of a run of ``config`` that ended with the estimator ``est`` and the
+        acquisition ``online`` (None: none)."""
+        if online is None:
+            return cls(config, reinit_times=tuple(est.reinit_times))
+        return cls(config, tuple(a for a, _ in online.acquisitions), tuple(online.restart_times),
+                   tuple(online.restart_learnt_from), tuple(est.reinit_times))
 
 
 def lead_source_frames(t: np.ndarray, horizon_s: float) -> np.ndarray:
@@ -45,7 +79,7 @@ MIN_SCORED_PERIODS = 1.0
 LOCK_PERIODS = 2.0
 
 
-def locked_frames(t: np.ndarray, est, omega_hz: np.ndarray) -> np.ndarray:
+def locked_frames(t: np.ndarray, history: RunHistory, omega_hz: np.ndarray) -> np.ndarray:
     """(F,) bool: the frames at which the run's predictions are forecasts (the spec's ``locked``).
 
     False before the cardiac fundamental is found (when it is acquired from the measurements),
@@ -58,38 +92,39 @@ def locked_frames(t: np.ndarray, est, omega_hz: np.ndarray) -> np.ndarray:
     locked = np.ones(t.size, bool)
     if t.size == 0:
         return locked
-    f = omega_hz[:, 0] if omega_hz is not None else np.full(t.size, rad_s_to_hz(est.config.omega))
-    period = 1.0 / np.maximum(np.where(np.isfinite(f), f, rad_s_to_hz(est.config.omega)), 1e-3)
-    locked &= frequency_known(t, est)
+    f0 = rad_s_to_hz(history.config.omega)
+    f = omega_hz[:, 0] if omega_hz is not None else np.full(t.size, f0)
+    period = 1.0 / np.maximum(np.where(np.isfinite(f), f, f0), 1e-3)
+    locked &= frequency_known(t, history)
     window = LOCK_PERIODS * period
     # from the restart's own frame on, until LOCK_PERIODS after what it restarted with began
     # learning: the restart itself, or the span's start where the span was re-filtered
-    learnt = getattr(est, "restart_learnt_from", None) or est.restart_times
-    for r, r0 in zip(est.restart_times, learnt):
+    learnt = history.restart_learnt_from or history.restart_times
+    for r, r0 in zip(history.restart_times, learnt):
         if r is not None:
             locked &= ~((t >= r) & (t < (r if r0 is None else r0) + window))
-    for r in [t[0] - 1.0] + [x for x in est.reinit_times if x is not None]:   # from the first frame after it
+    for r in [t[0] - 1.0] + [x for x in history.reinit_times if x is not None]:   # from the first frame after it
         after = np.flatnonzero(t > r)
         if after.size:
             locked &= ~((t > r) & (t < t[after[0]] + window))
     return locked
 
 
-def regime_starts(est) -> tuple[float, ...]:
+def regime_starts(history: RunHistory) -> tuple[float, ...]:
     """The times from which a run's predictions start afresh, sorted: each restart of the
     excitation's states (an acquisition; the posterior of that frame is the new regime's) and
     the first instant after each re-initialisation (a long pause, a reset)."""
-    starts = [float(r) for r in est.restart_times if r is not None]
-    starts += [float(np.nextafter(r, np.inf)) for r in est.reinit_times if r is not None]
+    starts = [float(r) for r in history.restart_times if r is not None]
+    starts += [float(np.nextafter(r, np.inf)) for r in history.reinit_times if r is not None]
     return tuple(sorted(starts))
 
 
-def frequency_known(t: np.ndarray, est) -> np.ndarray:
+def frequency_known(t: np.ndarray, history: RunHistory) -> np.ndarray:
     """(F,) bool: frames at which the cardiac fundamental in use was given or found."""
     t = np.asarray(t, dtype=np.float64)
-    if est.config.acquire_s is None:
+    if history.config.acquire_s is None:
         return np.ones(t.size, bool)
-    found = [a for a, _ in est.acquisitions]
+    found = list(history.acquired_at)
     return t >= (found[0] if found else np.inf)
 
 

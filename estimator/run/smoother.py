@@ -36,9 +36,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
+from common.threads import one_blas_thread
 from estimator.filter.estimator import MembraneEstimator, modal_std
+from estimator.filter.frames import StoreTooLarge
+from estimator.filter.kernel import Workspace
+from estimator.filter.kernel_rts import smooth_segment
 from estimator.model.config import MembraneConfig
-from estimator.run.filter_run import one_blas_thread
+from estimator.run.filter_run import run_filter
 
 __all__ = ["Smoothed", "smooth", "filter_and_smooth", "smoother_bytes", "rts_backward"]
 
@@ -150,43 +154,49 @@ def smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, max_b
     if measured.shape != (F, config.n_markers):
         raise ValueError(f"measured has shape {measured.shape}, expected (F={F}, n_markers={config.n_markers})")
     est = MembraneEstimator(config, backend=backend)
-    n = est.n_state
-    reason = _refusal(config, F, n, max_bytes, est)
+    reason = _refusal(config, F, est.n_state, max_bytes, est)
     if reason is not None:
         raise ValueError(reason)
-    if est.backend == "numba":
+    return _filter_and_store(config, t, measured, (), keep_alpha_cov, should_stop, backend, max_bytes)[1]
+
+
+def filter_and_smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, horizons_s,
+                      max_bytes: int = MAX_BYTES, log=print):
+    """The filtered run (:func:`estimator.run.filter_run.run_filter`) and its smoothed run
+    (:func:`smooth`) from one forward pass (the run keeps what the backward pass needs). Returns
+    ``(run, smoothed)``, ``smoothed`` None with the reason logged where smoothing does not apply
+    (the setpoint method, too long a run for memory)."""
+    t = np.asarray(t, dtype=np.float64)
+    measured = np.asarray(measured, dtype=np.float64)
+    est = MembraneEstimator(config)
+    reason = _refusal(config, t.size, est.n_state, max_bytes, est)
+    if reason is None and measured.shape == (t.size, config.n_markers):
         try:
-            return _smooth_compiled(est, t, measured, keep_alpha_cov, should_stop)[1]
-        except ValueError as e:  # a transition without the block structure: the numpy path
-            if "block-structured" not in str(e):
-                raise
-        est = MembraneEstimator(config, backend="numpy")
-        reason = _refusal(config, F, n, max_bytes, est)          # the numpy path needs more
-        if reason is not None:
-            raise ValueError(reason)
-    meas = list(config.measurement)
-    x, xp = np.empty((F, n)), np.empty((F, n))
-    P, Pp, Phi = np.empty((F, n, n)), np.empty((F, n, n)), np.empty((F, n, n))
-    starts = [0]
-    with one_blas_thread():
-        for k in range(F):
-            if should_stop is not None and k % 64 == 0 and should_stop():
-                return None
-            if k:
-                Phi[k] = est.transition(t[k] - t[k - 1])[0]
-            xp[k], Pp[k] = est.prior(t[k])
-            restarts = est.n_restarts
-            paused = bool(k) and bool(config.is_pause(t[k] - t[k - 1]))
-            ref = est.omega_ref.copy()
-            est.update(measured[k, meas], None, t[k])
-            for i in np.flatnonzero(est.omega_ref[:est.n_freq] != ref[:est.n_freq]):
-                xp[k, est.n_base + i] -= est.omega_ref[i] - ref[i]     # the prior as a deviation from the
-                #                                                        new reference (see the module)
-            if (est.n_restarts != restarts or paused) and k:
-                starts.append(k)                    # a new model from this frame's posterior on, or a
-                #                                     fresh start after a pause (nothing links the two)
-            x[k], P[k] = est.x, est.P
-        return _backward(est, t, starts, n, keep_alpha_cov, _rts_segments(x, P, xp, Pp, Phi, keep_alpha_cov))
+            return _filter_and_store(config, t, measured, horizons_s, False, None, None, max_bytes)
+        except StoreTooLarge as e:              # the numpy path's store (a fallback from the kernel)
+            reason = str(e)
+    if reason is not None:
+        log(f"not smoothed: {reason}")
+    return run_filter(config, t, measured, horizons_s=horizons_s), None
+
+
+def _filter_and_store(config, t, measured, horizons_s, keep_alpha_cov: bool, should_stop, backend, max_bytes: int):
+    """One forward run that keeps the smoother's quantities, then the backward pass per segment
+    (compiled, or RTS on the numpy path's store). Returns ``(run, smoothed)``, or ``(None, None)``
+    when ``should_stop`` stopped it; a ValueError where the numpy path (a transition without the
+    kernel's block structure) would need more than ``max_bytes`` (:class:`StoreTooLarge`)."""
+    store: dict = {"max_bytes": max_bytes}
+    run = run_filter(config, t, measured, horizons_s=horizons_s, should_stop=should_stop, backend=backend,
+                     store=store)
+    if run is None:
+        return None, None
+    est = MembraneEstimator(config, backend="numpy" if store["kind"] == "numpy" else backend)
+    if store["kind"] == "numpy":
+        segment = _rts_segments(store["x"], store["P"], store["x_prior"], store["P_prior"], store["Phi"],
+                                keep_alpha_cov)
+    else:
+        segment = _compiled_segments(run.states, store)
+    return run, _backward(est, t, store["starts"], est.n_state, keep_alpha_cov, segment)
 
 
 def _kept_bytes(n_frames: int, n_state: int, est: MembraneEstimator | None = None) -> int:
@@ -251,9 +261,6 @@ def _compiled_segments(states, store: dict):
     """The compiled segment smoother for :func:`_backward`
     (:func:`estimator.filter.kernel_rts.smooth_segment`), over what a compiled forward run stored
     (:func:`estimator.filter.compiled.run_compiled`)."""
-    from estimator.filter.kernel import Workspace
-    from estimator.filter.kernel_rts import smooth_segment
-
     ch = Workspace(1, 0, 1, 1).ch
 
     def segment(a, b, rows, cols, ri, xs, mean, std, acov):
@@ -263,44 +270,3 @@ def _compiled_segments(states, store: dict):
                        store["W"], store["Hb"], store["yb"], store["m"], store["off"], a, b, rows, cols, J, cpos, rpos,
                        xs, mean, std, acov, ch)
     return segment
-
-
-def filter_and_smooth(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *, horizons_s=(0.05, 0.1, 0.2),
-                      max_bytes: int = MAX_BYTES, log=print):
-    """The filtered run (:func:`estimator.run.filter_run.run_filter`) and its smoothed run (:func:`smooth`)
-    from one forward pass where the compiled kernel applies (the run keeps what the backward
-    pass needs); else the two one after the other. Returns ``(run, smoothed)``, ``smoothed``
-    None with the reason logged where smoothing does not apply (the setpoint method, too long a
-    run for memory)."""
-    from estimator.run.filter_run import run_filter
-
-    t = np.asarray(t, dtype=np.float64)
-    measured = np.asarray(measured, dtype=np.float64)
-    est = MembraneEstimator(config)
-    reason = _refusal(config, t.size, est.n_state, max_bytes, est)
-    if reason is None and est.backend == "numba" and measured.shape == (t.size, config.n_markers):
-        try:
-            return _smooth_compiled(est, t, measured, False, None, horizons_s=horizons_s)
-        except ValueError as e:  # a transition without the block structure: the numpy path
-            if "block-structured" not in str(e):
-                raise
-    reason = reason or _refusal(config, t.size, est.n_state, max_bytes)    # the numpy path's need
-    run = run_filter(config, t, measured, horizons_s=horizons_s)
-    if reason is not None:
-        log(f"not smoothed: {reason}")
-        return run, None
-    return run, smooth(config, t, measured, max_bytes=max_bytes, backend="numpy")
-
-
-def _smooth_compiled(est: MembraneEstimator, t, measured, keep_alpha_cov: bool, should_stop, *, horizons_s=()):
-    """:func:`smooth` on the compiled kernel: one forward run that keeps the smoother's
-    quantities, then the compiled backward pass per segment. Returns ``(run, smoothed)``, or
-    ``(None, None)`` when ``should_stop`` stopped it."""
-    from estimator.filter.compiled import run_compiled
-
-    store: dict = {}
-    run = run_compiled(est, t, measured, horizons_s, False, should_stop, None, store=store)
-    if run is None:
-        return None, None
-    return run, _backward(est, t, store["starts"], est.n_state, keep_alpha_cov,
-                          _compiled_segments(run.states, store))

@@ -32,21 +32,20 @@ def test_an_interrupted_generation_leaves_no_half_made_sample(tmp_path, monkeypa
     """The sample is generated beside its folder and renamed when whole: a generation killed
     midway leaves only ``sample.partial``, which the next start removes before generating again;
     the sample itself is never half made."""
-    import simulator
     from app import sample
 
-    real = simulator.simulate_recording
+    real = sample.simulate_recording
 
     def killed(out, **kw):
         (out / "left").mkdir(parents=True)
         (out / "left" / "000000.png").write_bytes(b"half")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(simulator, "simulate_recording", killed)
+    monkeypatch.setattr(sample, "simulate_recording", killed)
     with pytest.raises(KeyboardInterrupt):
         sample.ensure_sample_recording(tmp_path / "sample", seconds=0.5)
     assert not (tmp_path / "sample").exists() and (tmp_path / "sample.partial").is_dir()
-    monkeypatch.setattr(simulator, "simulate_recording", real)
+    monkeypatch.setattr(sample, "simulate_recording", real)
     path = sample.ensure_sample_recording(tmp_path / "sample", seconds=0.5)
     assert (path / "recording.json").is_file() and not (tmp_path / "sample.partial").exists()
     assert (path / "left" / "000000.png").read_bytes() != b"half"

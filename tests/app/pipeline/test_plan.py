@@ -163,3 +163,33 @@ def test_params_file_is_read_and_checked(tmp_path):
         read_params(tmp_path / "s.json")
     with pytest.raises(ValueError, match="no such parameters file"):
         read_params(tmp_path / "absent.json")
+
+
+def test_a_value_set_by_hand_stops_its_search_on_every_route():
+    """The plan's rule (with_user_changes), as the command line, the panel and sweeps reach it: a mu
+    set by hand is not identified, a cardiac frequency set by hand is not acquired, unless the
+    search itself is set too; a model left alone keeps both searches."""
+    from app.pipeline import InputFacts, RunOptions, resolve_plan, with_user_changes
+
+    facts = InputFacts("tracks", np.arange(0, 10, 1 / 72))
+    assert resolve_plan(RunOptions(), facts, log=lambda *a: None).model.identify_mu is True
+    assert resolve_plan(RunOptions(changes={"mu": 1500.0}), facts, log=lambda *a: None).model.identify_mu is False
+    kept = resolve_plan(RunOptions(changes={"mu": 1500.0, "identify_mu": True}), facts, log=lambda *a: None).model
+    assert kept.identify_mu is True and kept.mu == 1500.0
+    base = ModelParams(acquire_s=6.0)
+    moved = with_user_changes(base, {"omega": 2 * np.pi * 1.3, "d": None})
+    assert moved.acquire_s is None and moved.omega == pytest.approx(2 * np.pi * 1.3) and moved.d == base.d
+    assert with_user_changes(base, {"d": 0.2}).acquire_s == 6.0
+
+
+def test_a_fit_runs_at_fixed_fundamentals_and_its_model_keeps_the_mode():
+    from app.pipeline import after_fit, for_fit
+
+    model = ModelParams(frequency="track", acquire_s=6.0, omega=2 * np.pi)
+    omega_hz = np.array([[1.1], [np.nan], [1.3], [1.2]])
+    start = for_fit(model, omega_hz)
+    assert start.frequency == "fixed" and start.acquire_s is None
+    assert start.omega == pytest.approx(2 * np.pi * 1.2)                  # the tracked frequency's median
+    assert for_fit(model).omega == model.omega
+    back = after_fit(start.replace(mu=1234.0), model)
+    assert back.frequency == "track" and back.acquire_s is None and back.mu == 1234.0

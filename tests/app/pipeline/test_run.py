@@ -1,12 +1,11 @@
-"""Runs of a plan (app/pipeline/run.py): the markers' geometry, a run over tracks assembled into its
+"""Runs of a plan (app/pipeline/run.py): a run over tracks assembled into its
 results, the rim plane the results report, and the run's warnings."""
 
 import json
 
 import numpy as np
-import pytest
 
-from app.pipeline import marker_geometry, run_tracks, structure_policy
+from app.pipeline import run_tracks, structure_policy
 from estimator import ModelParams
 from formats import Tracks, save_results
 
@@ -29,28 +28,6 @@ def test_run_warnings_name_what_went_wrong():
     assert any("diverged" in w for w in run_warnings(runaway))
     inconsistent = SimpleNamespace(**{**vars(ok), "nis": np.full(F, 2 * 400.0)})
     assert any("20 times larger" in w for w in run_warnings(inconsistent))
-
-
-def test_geometry_with_and_without_a_frame_in_the_file():
-    tracks, frame, xy, u = synthetic_tracks()
-    geo = marker_geometry(tracks)
-    np.testing.assert_allclose(geo.xy_mm, xy, atol=1e-9)
-    seen = np.isfinite(geo.measured_mm)
-    np.testing.assert_allclose(geo.measured_mm[seen], u[seen], atol=1e-9)
-    # without a frame: the plane through the markers' mean positions, radius 1.25 x the farthest marker
-    geo2 = marker_geometry(Tracks(tracks.t, tracks.position_mm))
-    mean_pos = np.nanmean(tracks.position_mm, axis=0)
-    np.testing.assert_allclose(geo2.frame.center_mm, mean_pos.mean(axis=0), atol=1e-9)
-    np.testing.assert_allclose((mean_pos - geo2.frame.center_mm) @ geo2.frame.normal,
-                               np.nanmean(geo2.measured_mm, axis=0), atol=1e-9)
-    assert geo2.frame.radius_mm == pytest.approx(1.25 * np.hypot(*geo2.xy_mm.T).max())
-
-
-def test_a_marker_never_seen_is_named():
-    tracks, _, _, _ = synthetic_tracks()
-    tracks.position_mm[:, 4] = np.nan
-    with pytest.raises(ValueError, match=r"markers \[4\] have no finite position"):
-        marker_geometry(tracks)
 
 
 def test_run_over_tracks_assembles_the_results(tmp_path, validate_format):

@@ -96,10 +96,10 @@ def test_a_task_rerun_after_its_worker_died_mid_write_is_cached_and_counted_once
 
 def test_a_swept_mu_is_run_as_given(tmp_path, monkeypatch):
     """A setting that sets mu runs that mu: the identification of mu at the acquisition is off for
-    it (estimator.online.material.identify_mu is never called), and on for a setting that leaves mu alone
+    it (estimator.online.material.identify_mu, as the acquisition calls it, is never called), and on for a setting that leaves mu alone
     (8 s of tracks: the acquisitions look for it, the provisional one at 3 s and the final at 6 s)."""
     from app.sweep import read_spec, run_task, sweep_tasks
-    from estimator.online import material
+    from estimator.online import acquisition
 
     from ..._cli_data import write_synthetic_tracks
 
@@ -109,8 +109,8 @@ def test_a_swept_mu_is_run_as_given(tmp_path, monkeypatch):
     (tmp_path / "spec_d.toml").write_text('inputs = ["*.npz"]\nhorizons_s = [0.05]\nskip_s = 1.0\n'
                                           'n_measurement = 14\n[grid]\nd = [0.1]\n')
     calls = []
-    real = material.identify_mu
-    monkeypatch.setattr(material, "identify_mu", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = acquisition.identify_mu
+    monkeypatch.setattr(acquisition, "identify_mu", lambda *a, **k: calls.append(1) or real(*a, **k))
     for name, want in (("spec.toml", 0), ("spec_d.toml", 2)):
         calls.clear()
         spec = read_spec(tmp_path / name)

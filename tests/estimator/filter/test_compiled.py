@@ -48,8 +48,8 @@ def test_tracked_frequency_held_at_its_band_edge_equals_the_numpy_path(monkeypat
     u = 6 * np.sin(2 * np.pi * 0.4 * t)[:, None] * (1 - (r / 60) ** 2)[None, :] + rng.normal(0, 0.1, (t.size, r.size))
     u[rng.uniform(size=u.shape) < 0.5] = np.nan
     calls = []
-    real = kr.run
-    monkeypatch.setattr(kr, "run", lambda *a: calls.append(1) or real(*a))
+    real = kr.run_chunk
+    monkeypatch.setattr(kr, "run_chunk", lambda *a: calls.append(1) or real(*a))
     a = run_filter(cfg, t, u, horizons_s=(), backend="numba")
     b = run_filter(cfg, t, u, horizons_s=(), backend="numpy")
     lo = MembraneEstimator(cfg).rebin_band(0)[0]

@@ -102,9 +102,13 @@ def test_step_is_estimate_then_update_and_matches_filterpy():
 def test_step_equals_estimate_and_update_on_the_numpy_path(overrides):
     """``step`` on the compiled path against ``estimate`` + ``update`` on the numpy path (an
     independent implementation, tested against filterpy above), with the gate and frame states,
-    tracked and acquired fundamentals, respiration, an outlier and a long pause: 1e-9."""
+    tracked and acquired fundamentals (each with its run's acquisition), respiration, an outlier and
+    a long pause: 1e-9."""
+    from estimator import Acquisition
+
     cfg = _paper(**overrides)
     fast, ref = MembraneEstimator(cfg), MembraneEstimator(cfg, backend="numpy")
+    fast_acq, ref_acq = Acquisition(cfg), Acquisition(cfg)
     r_meas = np.asarray(cfg.marker_r_mm)[list(cfg.measurement)]
     rng = np.random.default_rng(3)
     times = np.concatenate([np.arange(0, 4, 1 / 72), 6.0 + np.arange(0, 1, 1 / 72)])  # a 2 s pause
@@ -117,6 +121,8 @@ def test_step_equals_estimate_and_update_on_the_numpy_path(overrides):
         prior, report = fast.step(u, mask, t)
         expect = ref.estimate(t)
         expect_report = ref.update(u, mask, t)
+        fast_acq.offer(fast, t, np.where(report.used, u, np.nan), np.where(mask, u, np.nan))
+        ref_acq.offer(ref, t, np.where(expect_report.used, u, np.nan), np.where(mask, u, np.nan))
         np.testing.assert_allclose(prior, expect, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(fast.x, ref.x, rtol=1e-9, atol=1e-9 * max(np.abs(ref.x).max(), 1.0))
         np.testing.assert_allclose(fast.P, ref.P, rtol=1e-9, atol=1e-9 * np.abs(ref.P).max())
@@ -124,7 +130,9 @@ def test_step_equals_estimate_and_update_on_the_numpy_path(overrides):
         assert np.array_equal(report.rejected, expect_report.rejected)
         assert report.log_likelihood == pytest.approx(expect_report.log_likelihood, rel=1e-9, abs=1e-9)
     np.testing.assert_allclose(fast.omega_ref, ref.omega_ref, rtol=1e-12)
-    assert fast.gaps == ref.gaps and len(fast.acquisitions) == len(ref.acquisitions)
+    assert fast.gaps == ref.gaps and len(fast_acq.acquisitions) == len(ref_acq.acquisitions)
+    if cfg.acquire_s is not None:
+        assert fast_acq.acquisitions
 
 
 def test_a_compiled_steps_report_is_the_frozen_dataclass_its_constructor_makes():

@@ -20,6 +20,7 @@ def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
     so that the chunks have their own transition tables (the stores index each of them), and
     with mu identified at the acquisition (a membrane of 1500, a model of 950: a new model from
     there, a new segment)."""
+    from estimator import Acquisition
     from estimator.filter import compiled as compiled_run
     from estimator.filter.kernel import HAVE_NUMBA
 
@@ -46,7 +47,7 @@ def test_compiled_smoother_equals_the_numpy_smoother(case, monkeypatch):
     a = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numba")
     if case == "chunked":                                # the tables of more than one chunk were used
         store: dict = {}
-        compiled_run.run_compiled(MembraneEstimator(cfg), t, measured, (), False, None, None, store=store)
+        compiled_run.run_compiled(MembraneEstimator(cfg), t, measured, online=Acquisition(cfg), store=store)
         assert store["tab"].max() >= store["Bd"].shape[0] // 2 > 0 and np.abs(store["Df"]).max() > 0
     b = smooth(cfg, t, measured, keep_alpha_cov=True, backend="numpy")
     assert a.segments == b.segments

@@ -21,14 +21,14 @@ def test_rebins_to_the_grid_stay_in_the_kernel(monkeypatch):
 
     cfg, t, u = _scenario(frequency="track")
     calls = []
-    run = kernel_run.run
+    run = kernel_run.run_chunk
 
     def counted(*args):
         out = run(*args)
         calls.append(out[1])
         return out
 
-    monkeypatch.setattr(kernel_run, "run", counted)
+    monkeypatch.setattr(kernel_run, "run_chunk", counted)
     res = run_filter(cfg, t, u, horizons_s=(0.05,), backend="numba")
     moves = int((np.diff(res.omega_ref[:, 0]) != 0).sum())
     step = cfg.omega_bin * cfg.omega

@@ -112,7 +112,7 @@ def test_held_out_log_score_is_the_gaussian_log_density_of_left_out_markers():
     score, n = held_out_log_score(cfg, t, measured, 3)
     ref, n_ref = 0.0, 0
     for fold in marker_folds(cfg.measurement, 3, cfg.n_ef):
-        run = run_filter(cfg.replace(measurement=tuple(m for m in cfg.measurement if m not in fold)), t, measured)
+        run = run_filter(cfg.replace(measurement=tuple(m for m in cfg.measurement if m not in fold)), t, measured, horizons_s=(0.05, 0.1, 0.2))
         for m in fold:
             ok = np.isfinite(measured[:, m])
             sd = np.sqrt(run.prior_std_mm[ok, m] ** 2 + truth.sigma_v_mm**2)

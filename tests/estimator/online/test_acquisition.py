@@ -1,10 +1,10 @@
-"""Tracked and acquired fundamentals (estimator/acquisition.py) against signals of known frequency,
+"""Tracked and acquired fundamentals (estimator/online/acquisition.py; the tracking is the step object's own) against signals of known frequency,
 and the reference moved by a bin exactly as the rule says."""
 
 import numpy as np
 import pytest
 
-from estimator import MembraneConfig, MembraneEstimator, ModalBasis, run_filter
+from estimator import Acquisition, MembraneConfig, MembraneEstimator, ModalBasis, run_filter
 
 
 def _membrane_signal(f_of_t, T=20.0, fs=72.0, resp=None, n=10, noise=0.05, seed=0):
@@ -38,7 +38,7 @@ def _tracked(t, u, r, phi, **kw):
     cfg = MembraneConfig(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3,
                          omega=2 * np.pi * 1.05, frequency="track", sigma_theta=0.05, sigma_v_mm=0.05, sigma_w=0.1,
                          **kw)
-    return run_filter(cfg, t, u)
+    return run_filter(cfg, t, u, horizons_s=(0.05, 0.1, 0.2))
 
 
 @pytest.mark.parametrize("law, name", [(lambda s: 1.0 + 0.3 * s / 20, "a 30 % chirp over 20 s"),
@@ -89,7 +89,7 @@ def test_acquisition_from_a_wrong_guess():
     cfg = MembraneConfig(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3,
                          omega=2 * np.pi * 0.8, frequency="track", sigma_theta=0.05, sigma_v_mm=0.05, sigma_w=0.1,
                          acquire_s=6.0)
-    run = run_filter(cfg, t, u)
+    run = run_filter(cfg, t, u, horizons_s=(0.05, 0.1, 0.2))
     late = t >= 14
     assert np.abs(run.omega_hz[late, 0] / law(t[late]) - 1).max() < 0.01
     k3 = int(np.flatnonzero(t - t[0] >= 3.0)[0])       # the first 3 s's mean rate, at the first frame 3 s in
@@ -108,19 +108,19 @@ def test_an_acquisition_that_agrees_with_the_tracked_fundamental_keeps_the_oscil
     t, u, r, phi = _membrane_signal(lambda s: np.full_like(s, 1.1))
     kw = {"marker_r_mm": r, "marker_phi": phi, "M": 1, "N": 0, "excitation": "modes", "n_tp": 3, "frequency": "track",
           "sigma_theta": 0.05, "sigma_v_mm": 0.05, "sigma_w": 0.1, "acquire_s": 6.0}
-    right = run_filter(MembraneConfig(omega=2 * np.pi * 1.1, **kw), t, u)
+    right = run_filter(MembraneConfig(omega=2 * np.pi * 1.1, **kw), t, u, horizons_s=(0.05, 0.1, 0.2))
     found_at = t[int(np.flatnonzero(t - t[0] >= 3.0)[0])]
     assert right.regime_starts == ()
     assert not right.locked[t < found_at].any() and right.locked[t >= found_at].all()
     assert np.abs(right.omega_hz[t >= found_at, 0] / 1.1 - 1).max() < 0.01
-    wrong = run_filter(MembraneConfig(omega=2 * np.pi * 0.88, **kw), t, u)
+    wrong = run_filter(MembraneConfig(omega=2 * np.pi * 0.88, **kw), t, u, horizons_s=(0.05, 0.1, 0.2))
     acquired = {round(float(a), 9) for a in (t[int(np.flatnonzero(t - t[0] >= s)[0])] for s in (3.0, 6.0))}
     assert wrong.regime_starts and {round(r, 9) for r in wrong.regime_starts} <= acquired
     assert wrong.locked[t >= wrong.regime_starts[-1]].all()
     # at a fixed frequency an agreeing acquisition moves the fundamental to the one found (within a
     # bin of the guess) and keeps the oscillators; the compiled and the numpy frame loops alike
     fixed = {**kw, "frequency": "fixed", "omega": 2 * np.pi * 1.1 * 1.003}
-    runs = [run_filter(MembraneConfig(**fixed), t, u, backend=b) for b in ("numpy", "numba")]
+    runs = [run_filter(MembraneConfig(**fixed), t, u, backend=b, horizons_s=(0.05, 0.1, 0.2)) for b in ("numpy", "numba")]
     for run in runs:
         assert run.regime_starts == () and run.locked[t >= found_at].all()
         assert run.omega_hz[t < found_at, 0] == pytest.approx(1.1 * 1.003, rel=1e-12)
@@ -139,24 +139,25 @@ def test_the_final_acquisition_restarts_only_beyond_the_spectrums_resolution():
     for tracked_hz, restarts in ((1.1 * 1.06, False), (1.1 * 1.12, True)):   # 0.066 and 0.13 Hz off
         cfg = MembraneConfig(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3,
                              omega=2 * np.pi * tracked_hz, frequency="track", acquire_s=6.0)
-        est = MembraneEstimator(cfg)
+        est, acquisition = MembraneEstimator(cfg), Acquisition(cfg)
         est.start_segment(0.0)
-        est._provisional = "taken"                       # a provisional value was taken and tracked since
+        acquisition.assume_provisional_taken()           # a provisional value was taken and tracked since
         est.P[est.n_base, est.n_base] = 1e-8             # tracked closely: beyond 3 of its sigma either way
-        est.acquire(6.0, t[six], u[six][:, meas])
-        assert est.acquisitions[0][1].cardiac_hz == pytest.approx(1.1, rel=0.005)
-        assert bool(est.restart_times) == restarts
+        assert acquisition.decide(est, 6.0, t[six], u[six][:, meas]) == restarts
+        assert acquisition.acquisitions[0][1].cardiac_hz == pytest.approx(1.1, rel=0.005)
+        assert bool(acquisition.restart_times) == restarts
         assert est.omega_ref[0] == pytest.approx(2 * np.pi * (1.1 if restarts else tracked_hz), rel=0.005)
 
 
 def test_a_provisional_fundamental_is_taken_only_where_a_3_s_spectrum_makes_it_clear():
-    """The rule of FrequencyMixin._provisional_outcome, at 3 s (half the resolution 1/6 Hz) with
+    """The rule of Acquisition.provisional_outcome, at 3 s (half the resolution 1/6 Hz) with
     the filter's own at 1 Hz, tracked closely: what agrees is taken, what lies within 1/6 Hz of it
     or of its harmonics 2, 3, 1/2, 1/3 is not, what lies beyond all of them is."""
     est = _tracking_estimator(omega_bin=0.005)
     est.move_reference([2 * np.pi * 1.0, 0.0])
     est.P[est.n_base, est.n_base] = 1e-10
-    outcome = {hz: est._provisional_outcome(2 * np.pi * hz, 3.0) for hz in
+    acquisition = Acquisition(est.config)
+    outcome = {hz: acquisition.provisional_outcome(est, 2 * np.pi * hz, 3.0) for hz in
                (1.0, 1.003, 1.05, 1.15, 1.2, 0.75, 1.45, 2.0, 2.1, 3.05, 0.5, 0.34, 1.6)}
     assert outcome == {1.0: "taken", 1.003: "taken", 1.05: "unclear", 1.15: "unclear", 1.2: "taken",
                        0.75: "taken", 1.45: "taken", 2.0: "unclear", 2.1: "unclear", 3.05: "unclear",
@@ -172,13 +173,13 @@ def _tracking_estimator(**kw):
 
 
 def test_rebin_moves_the_reference_to_the_grid_only_beyond_the_threshold_and_within_the_band():
-    """The rule of FrequencyMixin.rebin, checked on the state: a deviation within REBIN_AT_BINS of
+    """The rule of MembraneEstimator.rebin, checked on the state: a deviation within REBIN_AT_BINS of
     a bin stays a state; beyond it the reference moves to the nearest point of the grid of
     omega_bin times the starting fundamental, and the state keeps the rest, so the fundamental
     (reference + state) is unchanged; a deviation that goes back by less than the threshold
     does not move it back; the reference stays within 0.8x the cardiac band's low end and 1.2x
     its high end."""
-    from estimator.online.frequency import CARDIAC_BAND_HZ
+    from estimator.model.bounds import CARDIAC_BAND_HZ
 
     est = _tracking_estimator()
     j, w0 = est.n_base, est.omega_ref[0]
@@ -222,13 +223,15 @@ def test_acquisition_waits_for_a_peak_inside_the_band():
     cfg = MembraneConfig(marker_r_mm=r, marker_phi=phi, M=1, N=0, excitation="modes", n_tp=3,
                          omega=2 * np.pi * 1.0, frequency="track", sigma_theta=0.05, sigma_v_mm=0.05, sigma_w=0.1,
                          acquire_s=3.0)
-    est = MembraneEstimator(cfg)
+    est, acquisition = MembraneEstimator(cfg), Acquisition(cfg)
     for k in range(t.size):
-        est.step(np.where(np.isfinite(u[k]), u[k], 0.0), np.isfinite(u[k]), t[k])
-    assert len(est.acquisitions) == 1
-    found_at, found = est.acquisitions[0]
+        seen = np.isfinite(u[k])
+        _, report = est.step(np.where(seen, u[k], 0.0), seen, t[k])
+        acquisition.offer(est, t[k], np.where(report.used, u[k], np.nan), np.where(seen, u[k], np.nan))
+    assert len(acquisition.acquisitions) == 1
+    found_at, found = acquisition.acquisitions[0]
     assert 6.0 <= found_at - t[0] < 6.0 + 2 / 72 and found.cardiac_hz == pytest.approx(0.6)
-    run = run_filter(cfg, t, u)                         # the compiled frame loop alike
+    run = run_filter(cfg, t, u, horizons_s=(0.05, 0.1, 0.2))                         # the compiled frame loop alike
     k6 = int(np.flatnonzero(t - t[0] >= 6.0)[0])                 # set to the edge there, not before
     assert run.omega_hz[k6, 0] == pytest.approx(0.6, rel=0.01) and abs(run.omega_hz[k6 - 1, 0] - 0.6) > 0.1
     assert not run.locked[:k6].any()

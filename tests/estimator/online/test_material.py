@@ -70,17 +70,16 @@ def test_predictions_ahead_use_the_model_of_their_source_frame():
     (:func:`estimator.run.filter_run.ahead_predictions`) is psi (expm(A_c 0.5) x_j), x_j the posterior state of
     its source frame and A_c the generator of the model that state belongs to: mu = 950 before the
     switch at 6 s, the identified one from there on (scipy's expm of each model's generator)."""
-    from estimator import MembraneEstimator
-    from estimator.filter.compiled import run_compiled
+    from estimator import Acquisition, MembraneEstimator, run_frames
     from estimator.run.filter_run import ahead_predictions
 
     truth, t, y, _ = _sampled(1500.0, seconds=9.0)
     cfg = truth.replace(mu=950.0, acquire_s=6.0)
-    est = MembraneEstimator(cfg)
-    run = run_compiled(est, t, y, (), False, None, None)
-    (t_id, _, mu, switched), = run.mu_identified
+    est, acquisition, run = run_frames(cfg, t, y, new_online=Acquisition)
+    (t_id, _, mu, switched), = acquisition.mu_identified
     assert switched and est.config.mu == mu
-    ahead = ahead_predictions(est, t, run.states, (0.5,), omega_ref=run.omega_ref)[0]
+    ahead = ahead_predictions(est, t, run.states, (0.5,), omega_ref=run.omega_ref,
+                              dynamics_before=acquisition.dynamics_before)[0]
     for k in (int(np.searchsorted(t, 5.0)), int(np.searchsorted(t, 6.2)), int(np.searchsorted(t, 8.0))):
         j = k - 36
         model = (cfg if t[j] < t_id else cfg.replace(mu=mu)).replace(omega=float(run.omega_ref[j, 0]))
@@ -95,18 +94,18 @@ def test_a_restart_takes_the_state_of_a_filter_run_over_the_span_at_the_found_fu
     look at 3 s is then unclear) and the acquisition at 6 s restarts the excitation: the state there
     is that of a filter of the found fundamental run from the first frame over the same
     measurements (a separate estimator), not the oscillators' prior."""
-    from estimator import MembraneEstimator
+    from estimator import Acquisition, MembraneEstimator
 
     truth, t, y, _ = _sampled(950.0, seconds=7.0)
     cfg = truth.replace(frequency="track", acquire_s=6.0, omega=2 * np.pi * 0.7, identify_mu=False)
     meas = list(cfg.measurement)
-    est = MembraneEstimator(cfg)
+    est, acquisition = MembraneEstimator(cfg), Acquisition(cfg)
     for k in range(t.size):
-        est.update(y[k, meas], None, t[k])
-        if est.restart_times:
+        report = est.update(y[k, meas], None, t[k])
+        if acquisition.offer(est, t[k], np.where(report.used, y[k, meas], np.nan), y[k, meas]):
             break
-    assert est.restart_times and 6.0 <= t[k] < 6.0 + 2 / 72
-    found = 2 * np.pi * est.acquisitions[-1][1].cardiac_hz
+    assert acquisition.restart_times and 6.0 <= t[k] < 6.0 + 2 / 72
+    found = 2 * np.pi * acquisition.acquisitions[-1][1].cardiac_hz
     assert abs(found / (2 * np.pi) - 1.0) < 0.05
     other = MembraneEstimator(cfg.replace(acquire_s=None, omega=found))
     for i in range(k + 1):

@@ -4,7 +4,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from estimator.run.horizon import LOCK_PERIODS, locked_frames, provisional_period, safe_ahead
+from estimator.run.horizon import LOCK_PERIODS, RunHistory, locked_frames, provisional_period, safe_ahead
 
 
 def test_provisional_period_of_a_heartbeat_with_harmonics():
@@ -19,9 +19,8 @@ def test_provisional_period_of_a_heartbeat_with_harmonics():
 
 
 def _est(acquire_s=None, acquisitions=(), restarts=(), reinits=(), f=1.0):
-    return SimpleNamespace(config=SimpleNamespace(acquire_s=acquire_s, omega=2 * np.pi * f),
-                           acquisitions=[(a, None) for a in acquisitions], restart_times=list(restarts),
-                           reinit_times=list(reinits))
+    return RunHistory(config=SimpleNamespace(acquire_s=acquire_s, omega=2 * np.pi * f), acquired_at=tuple(acquisitions),
+                      restart_times=tuple(restarts), reinit_times=tuple(reinits))
 
 
 def test_locked_windows_are_the_documented_ones():

@@ -138,7 +138,7 @@ def test_the_compiled_smoothers_memory_bound_is_what_its_forward_run_keeps():
     measured, _ = sample_model(cfg, t, rng=2)
     est = MembraneEstimator(cfg)
     store: dict = {}
-    run_compiled(est, t, measured, (), False, None, None, store=store)
+    run_compiled(est, t, measured, store=store)
     kept = sum(store[k].nbytes for k in ("P_post", "W", "Hb", "yb", "tab", "Df", "m", "off"))
     bound = smoother_bytes(t.size, cfg)
     assert kept == bound
@@ -167,5 +167,5 @@ def test_filter_and_smooth_is_the_filter_and_the_smoother_from_one_pass():
     np.testing.assert_allclose(sm.mean_mm, b.mean_mm, atol=1e-9, rtol=0)
     np.testing.assert_allclose(sm.std_mm, b.std_mm, atol=1e-9, rtol=1e-9)
     said = []
-    run, sm = filter_and_smooth(cfg.replace(method="setpoint", frequency="fixed"), t, measured, log=said.append)
+    run, sm = filter_and_smooth(cfg.replace(method="setpoint", frequency="fixed"), t, measured, log=said.append, horizons_s=(0.05, 0.1, 0.2))
     assert sm is None and "augmented" in said[0] and run.prior_mm.shape == (400, 12)
