@@ -6,7 +6,7 @@ REC defaults to a 20 s ``drift`` recording (heart rate 1.0 -> 1.3 Hz, respirator
 at 0.25 Hz), generated when absent. The whole pipeline runs (vision in the loop), with the
 recording's ``excitation_hz`` hint ignored, in these configurations:
 
-- fixed frequency at the preset's 0.653 Hz guess (the previous wave: the user had to know it);
+- fixed frequency at the preset's 0.653 Hz guess (version 0.1: the user had to know it);
 - fixed at the frequency found in the first 6 s;
 - found in the first 6 s, then tracked (EKF; the default of ``membrane run``);
 - the same with the recording's simulated material (mu = 1500, d = 0.15) or ``--params``.
@@ -44,7 +44,7 @@ def main(path: str | None, params: str | None) -> None:
         t = rec.t
         truth_hz = 1.0 + 0.3 * (t - t[0]) / (t[-1] - t[0])          # the drift preset's law
     configs = {
-        "fixed 0.653 Hz (previous wave)": ModelParams(omega=2 * math.pi * 0.653, frequency="fixed"),
+        "fixed 0.653 Hz (version 0.1)": ModelParams(omega=2 * math.pi * 0.653, frequency="fixed"),
         "found in 6 s, then fixed": frequency_policy(ModelParams(frequency="fixed"), None, acquire_s=6.0, log=quiet),
         "found in 6 s, tracked": frequency_policy(ModelParams(frequency="track"), None, acquire_s=6.0, log=quiet),
         "found, tracked, material of the simulator": frequency_policy(

@@ -21,7 +21,7 @@ no rim). It then runs online over all samples.
     out), against a linear regression of the POI on the three others fitted on samples
     before 600 (a data-driven baseline the model does not get) and their mean.
 
-For comparison, the previous wave's model is scored too: one uniform excitation shape, the
+For comparison, version 0.2's model is scored too: one uniform excitation shape, the
 rim at 1.25 times the farthest point, no offsets, the noise and material from a grid
 searched on samples 300-599 for the smallest one-step error.
 """
@@ -64,7 +64,7 @@ def _scores(pred_hfm: np.ndarray, ref: np.ndarray, columns, rows) -> list[dict]:
 
 
 def _grid(omega: float, radius: float):
-    """The previous wave's grid (uniform shape, 1.25 rim)."""
+    """Version 0.2's grid (uniform shape, 1.25 rim)."""
     k1 = 2.405 / radius
     for ratio, decay, sw, n_tp, st in itertools.product((1.5, 3.0, 6.0), (2.0, 8.0, 30.0), (0.5, 2.0, 8.0),
                                                         (4, 8), (0.5, 4.0)):
@@ -127,7 +127,7 @@ def evaluate_heart_phantom(path, *, quick: bool = False) -> dict:
     run = run_filter(geo.config(tuple(all4), model_a), t, u, horizons_s=horizons)
     a["membrane model (fitted)"] = _scores(run.ahead_mm, u, all4, rows)
     old = grid_best(tuple(all4), all4)
-    a["membrane model (previous wave)"] = _scores(run_filter(geo.config(tuple(all4), old), t, u,
+    a["membrane model (0.2)"] = _scores(run_filter(geo.config(tuple(all4), old), t, u,
                                                              horizons_s=horizons).ahead_mm, u, all4, rows)
     for name, pred in baseline_predictions(t, u, horizons, omega=omega, fourier_window_periods=4.0,
                                            ar_window=250).items():
@@ -150,7 +150,7 @@ def evaluate_heart_phantom(path, *, quick: bool = False) -> dict:
                                                         extra_variance=model_b.sigma_v_mm**2)
     res["calibration"] = {k: v.to_dict() for k, v in calib.items()}
     old = grid_best(others, np.array([0]))
-    b["membrane model (previous wave)"] = _scores(run_filter(geo.config(others, old), t, u,
+    b["membrane model (0.2)"] = _scores(run_filter(geo.config(others, old), t, u,
                                                              horizons_s=(0.0,) + horizons).ahead_mm, u,
                                                   np.array([0]), rows)
     A = np.column_stack([u[:, 1:4], np.ones(t.size)])

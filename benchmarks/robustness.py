@@ -22,7 +22,7 @@ Scored against the simulator's truth:
 - 0.5 s ahead: mean and max at the held-out markers, the max at every marker, and both leads'
   errors within one and two of their own sigma (the results' ``ahead_std_mm``).
 
-``--before`` runs the configuration of the previous wave: no gate, no frame states, no
+``--before`` runs version 0.2's configuration: no gate, no frame states, no
 surround check of the measured markers.
 """
 
@@ -178,7 +178,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=12.0)
     ap.add_argument("--cache", default="/tmp/membrane-robustness")
     ap.add_argument("--only", nargs="*", help="variant names (default: all)")
-    ap.add_argument("--before", action="store_true", help="the previous wave's configuration")
+    ap.add_argument("--before", action="store_true", help="version 0.2's configuration")
     ap.add_argument("--json", help="also write the rows to this file")
     ap.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
                     help="changes of the model's parameters, e.g. n_te=2 (numbers as numbers)")

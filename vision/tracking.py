@@ -66,7 +66,7 @@ class TrackerParams:
         ``surround_offset_px`` beyond its expected edge is foreign (:func:`vision.surround.surround_arc`)
         than a straight edge through the marker's edge would cover. False: no such check.
     surround_offset_px : float
-        Where that ring lies beyond the disc it protects, px (1.5 against 2.0: an earlier wave).
+        Where that ring lies beyond the disc it protects, px (1.5 against 2.0 before version 0.3).
     surround_level : float
         What counts as foreign on that ring: a difference from its median beyond this fraction
         of the marker's contrast. :func:`initialise` raises it for a rig whose membrane around

@@ -9,7 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from common.progress import Progress  # the commands' progress report (a tqdm bar, or a line every 10 s)
 
@@ -118,10 +117,10 @@ def cmd_fit(args) -> int:
 
 
 def _fit_points(args, tracks, out, meas) -> int:
-    from estimator.points.fit import fit_points
+    from estimator.points.fit import default_fit_horizons_s, fit_points
     from formats import write_text_atomic
 
-    horizons = args.fit_horizons or (round(float(np.median(np.diff(tracks.t))), 9), 0.4)
+    horizons = args.fit_horizons or default_fit_horizons_s(tracks.t)
     ignored = membrane_only(args, "--free", "--M", "--N", "--n-tp", "--n-tr", "--omega-hz", "--params")
     if ignored and args.model == "points":
         raise ValueError(f"{', '.join(ignored)}: options of the membrane model; the point model chooses its orders "

@@ -155,6 +155,7 @@ class MembraneEstimator:
         self.n_ef, self.n_z, self.n_base = lay.n_ef, lay.n_z, lay.n_base       # (alpha, alpha', z)
         self.n_freq, self.n_rate = lay.n_freq, lay.n_rate     # tracked fundamentals, their rates
         self.n_static, self.static_start, self.n_state = lay.n_static, lay.static_start, lay.n_state
+        self._nf = lay.n_filtered                         # the filter's states (read every step)
         self.tables = TransitionTables(config, dyn, lay)
         self.frequency_generators = self.tables.frequency_generators
         r, phi = np.asarray(c.marker_r_mm), np.asarray(c.marker_phi)
@@ -388,7 +389,7 @@ class MembraneEstimator:
                 self.fill_frequency_columns(D, t - self.t, self.x)
             x, P = self._xb, self._Pb
             ws = self._ws
-            kernel.predict_from(self.x, self.P, x, P, self.layout.n_filtered, Bd, C, D, Q, ws.U, ws.V, ws.T,
+            kernel.predict_from(self.x, self.P, x, P, self._nf, Bd, C, D, Q, ws.U, ws.V, ws.T,
                                 ws.Pg, ws.xg, ws.iw, ws.dw, ws.ch)
         else:
             Phi, Q = self.tables.dense(t - self.t, self.omega_ref, self.x)
@@ -425,7 +426,7 @@ class MembraneEstimator:
             if np.isinf(u).any() and np.isinf(u[offered]).any():     # the usual case costs one pass
                 raise ValueError("u contains infinite values")
         x_prior, P_prior = self._prior(t)
-        nf = self.layout.n_filtered
+        nf = self._nf
         if self.backend == "numba":
             x, P = self._xb, self._Pb
             if x_prior is not x:          # the first update: no prediction was made into the buffers

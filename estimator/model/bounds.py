@@ -5,16 +5,24 @@ field may hold, and the limits beyond which the filter's arithmetic or memory fa
 from __future__ import annotations
 
 import math
+from typing import Literal, get_args
 
 import numpy as np
 
 from common.units import hz_to_rad_s, period_s
 
-__all__ = ["METHODS", "FREQUENCY_MODES", "EXCITATION_SHAPES", "MAX_VALUE", "MAX_ORDER", "MAX_STATES", "is_number",
+__all__ = ["Method", "FrequencyMode", "ExcitationShape", "OnDivergence", "METHODS", "FREQUENCY_MODES",
+           "EXCITATION_SHAPES", "ON_DIVERGENCE", "MAX_VALUE", "MAX_ORDER", "MAX_STATES", "is_number",
            "check_params", "CARDIAC_BAND_HZ", "RESPIRATORY_BAND_HZ"]
 
-METHODS = ("setpoint", "augmented")
-FREQUENCY_MODES = ("fixed", "track")
+#: The modes of the model, as types (checked once, where a :class:`~estimator.ModelParams` is made).
+Method = Literal["setpoint", "augmented"]
+FrequencyMode = Literal["fixed", "track"]
+ExcitationShape = Literal["uniform", "modes"]
+OnDivergence = Literal["warn", "reset", "stop"]
+METHODS = get_args(Method)
+FREQUENCY_MODES = get_args(FrequencyMode)
+ON_DIVERGENCE = get_args(OnDivergence)
 
 #: Where a heartbeat's fundamental can lie (36 to 210 beats per minute), Hz.
 CARDIAC_BAND_HZ = (0.6, 3.5)
@@ -27,7 +35,7 @@ def is_number(v) -> bool:
 
 
 #: The spatial excitation functions (:func:`estimator.model.modes.excitation_shapes`).
-EXCITATION_SHAPES = ("uniform", "modes")
+EXCITATION_SHAPES = get_args(ExcitationShape)
 #: Largest values of the model's numbers: beyond them squares and products in the filter
 #: (variances, ``mu k^2``, force noise ``sigma_w mu k^2``) leave float64's range or lose all
 #: precision; nothing physical is near them (mm and s units).
@@ -113,8 +121,8 @@ def check_params(p, set_) -> None:
             raise ValueError(f"{name} = {v!r} is beyond {MAX_VALUE[name]:g}, where the model's arithmetic no "
                              "longer stays finite")
         set_(name, float(v))
-    if p.on_divergence not in ("warn", "reset", "stop"):
-        raise ValueError(f"on_divergence must be 'warn', 'reset' or 'stop', got {p.on_divergence!r}")
+    if p.on_divergence not in ON_DIVERGENCE:
+        raise ValueError(f"on_divergence must be one of {ON_DIVERGENCE}, got {p.on_divergence!r}")
     if not (is_number(p.max_gap_s) and p.max_gap_s > 0):
         raise ValueError(f"max_gap_s must be a number of seconds > 0, got {p.max_gap_s!r}")
     if not (is_number(p.omega_bin) and 1e-5 <= p.omega_bin <= 0.1):

@@ -24,7 +24,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from common.units import hz_to_rad_s, period_s
-from estimator.model.bounds import EXCITATION_SHAPES, FREQUENCY_MODES, METHODS, check_params, is_number
+from estimator.model.bounds import (EXCITATION_SHAPES, FREQUENCY_MODES, METHODS, ExcitationShape, FrequencyMode, Method,
+                                    OnDivergence, check_params, is_number)
 
 __all__ = ["ModelParams", "MembraneConfig", "METHODS", "FREQUENCY_MODES", "EXCITATION_SHAPES", "PRESETS",
            "PAPER_N_MEASUREMENT", "preset", "choose_measurement_markers", "select_measurement"]
@@ -47,14 +48,11 @@ class ModelParams:
     The defaults are the paper's testbed (module docstring) but for the highest angular order:
     ``N = 1`` (9 modes) where the paper has 3 (21 modes, the ``paper`` preset). With about half
     of the markers hidden, the modes that uniform pressure does not drive (every ``n > 0``) are
-    held only by the force noise, and where no marker is seen they wander. N = 2 (15 modes)
-    had predicted the held-out markers 10-25 % better than N = 3 one frame ahead on every
-    simulated recording measured (e.g. 0.080 -> 0.065 mm, 0.334 -> 0.301 mm with 80 % hidden);
-    N = 1 is better again, through the whole pipeline: the shared foreign development render
-    (60 % of its markers hidden after 1 s) 0.156 -> 0.102 mm, the 12 variants of
-    ``simulator.ROBUSTNESS_MATRIX`` 11 of 12 better (median 5 %, up to 13 %; "hard" equal),
-    and at 0.1 s and 0.5 s ahead likewise (README). This is what ``--params`` files and the
-    results' ``params_json`` hold.
+    held only by the force noise, and where no marker is seen they wander; fewer of them predict
+    held-out markers better (measured in ``docs/results.md`` and ``CHANGELOG.md``). The defaults
+    are the estimator's; what a *run* defaults to (tracked fundamentals, an acquisition, the frame
+    states) is the run plan's (:mod:`app.pipeline.plan`). The parameters files (``--params``) and
+    the results' ``params_json`` hold every field.
 
     Parameters
     ----------
@@ -164,11 +162,11 @@ class ModelParams:
     omega: float = hz_to_rad_s(0.653)
     n_te: int = 1
     n_tp: int = 5
-    excitation: str = "uniform"
+    excitation: ExcitationShape = "uniform"
     sigma_w: float = 0.5
     sigma_v_mm: float = 0.3
     sigma_theta: float = 0.5
-    method: str = "augmented"
+    method: Method = "augmented"
     window_s: float | None = None
     setpoint_warmup_periods: float = 1.0
     initial_std_mm: float = 20.0
@@ -176,7 +174,7 @@ class ModelParams:
     n_tr: int = 0
     n_sb: int = 0
     omega_resp: float | None = None
-    frequency: str = "fixed"
+    frequency: FrequencyMode = "fixed"
     sigma_omega: float = 0.05
     sigma_omega_rate: float = 0.01
     omega_std: float = 0.05
@@ -189,7 +187,7 @@ class ModelParams:
     sigma_static: float = 0.0
     radius_margin: float | None = None
     max_gap_s: float = 5.0
-    on_divergence: str = "warn"
+    on_divergence: OnDivergence = "warn"
 
     def __post_init__(self):
         check_params(self, lambda k, v: object.__setattr__(self, k, v))   # frozen: normalised in place

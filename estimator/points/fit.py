@@ -40,11 +40,17 @@ from scipy.optimize import minimize
 from estimator.online.frequency import RESPIRATORY_BAND_HZ, find_fundamentals
 from estimator.points.model import PointModel, oscillator_frequencies, run_points
 
-__all__ = ["fit_points", "PointFit", "OBJECTIVES", "DEFAULT_FIT_HORIZONS_S", "MAX_AR_ORDER"]
+__all__ = ["fit_points", "PointFit", "OBJECTIVES", "default_fit_horizons_s", "MAX_AR_ORDER"]
 
 OBJECTIVES = ("ahead", "innovations")
-#: The horizons the ``ahead`` objective scores when none are given, s.
-DEFAULT_FIT_HORIZONS_S = (0.04, 0.4)
+#: The longer lead the ``ahead`` objective scores when none are given, s (beside one frame).
+FIT_LEAD_S = 0.4
+
+
+def default_fit_horizons_s(t: np.ndarray) -> tuple[float, float]:
+    """The leads the ``ahead`` objective scores when none are given: one frame step of ``t`` (its
+    median) and :data:`FIT_LEAD_S`; the one home of this default (``membrane fit`` asks here)."""
+    return (round(float(np.median(np.diff(np.asarray(t, float)))), 9), FIT_LEAD_S)
 #: The largest AR order considered.
 MAX_AR_ORDER = 24
 _TP = (1, 2, 3, 5, 8)
@@ -250,7 +256,7 @@ def _ahead_score(model, t, pos, horizons, score_from):
 
 
 def fit_points(t, position_mm, measurement, *, train_until_s: float | None = None, objective: str = "ahead",
-               fit_horizons_s=DEFAULT_FIT_HORIZONS_S, orders: dict | None = None, validation_split: float = 0.7,
+               fit_horizons_s=None, orders: dict | None = None, validation_split: float = 0.7,
                max_evaluations: int = 150, log=print) -> PointFit:
     """Identify a point model from the frames before ``train_until_s`` (all frames: None).
 
@@ -264,7 +270,7 @@ def fit_points(t, position_mm, measurement, *, train_until_s: float | None = Non
         The markers the model measures (at least one).
     objective : {'ahead', 'innovations'}
     fit_horizons_s : sequence of float
-        Horizons of the ``'ahead'`` objective, s.
+        Horizons of the ``'ahead'`` objective, s (default :func:`default_fit_horizons_s`: one frame and 0.4 s).
     orders : dict, optional
         Candidate lists to search instead of the defaults: keys ``K``, ``n_tp``, ``n_tr``,
         ``n_sb``, ``p`` (a single value each fixes that order).
@@ -285,6 +291,8 @@ def fit_points(t, position_mm, measurement, *, train_until_s: float | None = Non
     if n_tr_frames < 50:
         raise ValueError(f"the training span has {n_tr_frames} frames; the point model needs at least 50")
     dt = float(np.median(np.diff(t[train])))
+    if fit_horizons_s is None:
+        fit_horizons_s = default_fit_horizons_s(t)
     horizons = tuple(float(h) for h in np.atleast_1d(fit_horizons_s))
     if not horizons or any(not (math.isfinite(h) and 0 <= h < 0.5 * (t[train][-1] - t[0])) for h in horizons):
         raise ValueError(f"fit horizons must be >= 0 s and shorter than half the training span, got {list(horizons)}")

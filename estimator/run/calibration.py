@@ -15,26 +15,12 @@ Frame by frame (the per-frame API: :meth:`estimator.MembraneEstimator.step`), th
 comes from :class:`InnovationScale`, fed each frame's measurements, prior and the update's
 ``used`` after the update.
 
-The filter itself is not changed: ``s`` does not enter its gain, its gate or its likelihood.
-Measured on the vision tracks of the simulator's paper and drift recordings (20 s) and of the
-shared development render (4 s), held-out markers one frame ahead: within one sigma 0.971 /
-0.716 / 0.853 with the model's sigma, 0.726 / 0.659 / 0.708 scaled (within two sigma 1.000 /
-0.929 / 0.975 and 0.957 / 0.905 / 0.926). The window, the quantile and the blocks were chosen on
-those three; windows of 0.5-2 s give within one sigma within 0.03 of these. A mean of the
-squared normalised innovations instead of the quantile, or a quantile of two sigma, did worse
-on them (the tails are heavier at the held-out markers than at the measured ones).
-
-Those figures are for the model order of the time, N = 2. With the default N = 1, whose
-predictions are better, the same rule over-covers: through the whole pipeline, after 3 s, held-out
-markers within one sigma 0.786 / 0.828 / 0.813 on the development render, the drift (25 s) and
-the paper (20 s) recordings (within two 0.976 / 0.984 / 0.965). The measured values stand in for
-the truth and carry the vision's error (about 0.07 mm along the normal on the development render),
-so the measured markers' own errors against the truth are within one sigma 77 % of the time, not
-68 %. Subtracting that error's variance in quadrature does not mend it: even with the true
-variance (an oracle, from the truth) held-out markers fall to 0.50 / 0.66 / 0.51 within one sigma,
-because the vision's error is autocorrelated (lag-1 0.4-0.7) and the prior has absorbed part of
-it, so the innovation is not the prediction's error and an independent noise. A model of the
-markers' correlated errors in the filter is the likely remedy; not done.
+The filter itself is not changed: ``s`` does not enter its gain, its gate or its likelihood. The
+window, the quantile and the blocks were chosen on the simulator's paper and drift recordings and
+the shared development render. The measured values stand in for the truth and carry the vision's
+error, which is autocorrelated and partly absorbed by the prior, so the scaled sigma over-covers
+where the prediction is good (the coverage measured, and the remedies tried, are in the changelog
+and in issue 42).
 
 A prediction ahead (the results' ``ahead_mm``, including the fallback of predictions made while
 not locked) has its own sigma, :func:`ahead_std`: the reported prior sigma at the frame after the

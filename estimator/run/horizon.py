@@ -71,8 +71,8 @@ def lead_source_frames(t: np.ndarray, horizon_s: float) -> np.ndarray:
 SHORT_LEAD_PERIODS = 0.25
 #: The past a run needs behind a prediction to score the filter against the fallback: a cardiac
 #: period of predicted frames (and at least 5), so that the scores average over the beat's phases
-#: (a quarter period was tried first: on a drifting heart rate's vision tracks it followed the
-#: filter's transient after an acquisition, 0.3 s ahead 0.645 mm at 6-8 s against 0.489 before).
+#: (a shorter window follows the filter's transient after an acquisition on a drifting heart rate;
+#: the measurements are in the changelog).
 MIN_SCORED_PERIODS = 1.0
 #: Cardiac periods after a start, an excitation restart (an acquisition) or a re-initialisation
 #: during which the filter is not ``locked``: its oscillators are being learnt again.
