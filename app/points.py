@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.points.model import PointModel, run_points
+from estimator.points.model import PointModel
+from estimator.points.run import run_points
 from estimator.run.calibration import ahead_std, innovation_scale
 from formats import Results, Tracks, fit_frame_to_points
 

@@ -25,8 +25,8 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.special import j1
 
-from estimator import MembraneEstimator, ModalBasis, choose_measurement_markers, preset, run_filter
 from common.threads import one_blas_thread
+from estimator import MembraneEstimator, ModalBasis, choose_measurement_markers, preset, run_filter
 
 
 def heart_pressure(n_harmonics: int = 8):

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import statistics
 import subprocess
 import sys
 import time
-import shutil
 
 CASES = {"membrane --help": ["--help"], "an argument error (run without --out)": ["run", "x.npz"]}
 

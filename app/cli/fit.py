@@ -9,7 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-
 from common.progress import Progress  # the commands' progress report (a tqdm bar, or a line every 10 s)
 
 from .options import membrane_only, plan_for
@@ -135,7 +134,7 @@ def _fit_points(args, tracks, out, meas) -> int:
     if objective not in ("ahead", "innovations"):
         raise ValueError(f"--objective {objective}: the point model fits 'ahead' (default) or 'innovations'")
     res = fit_points(tracks.t, tracks.position_mm, meas, train_until_s=args.train_until, objective=objective,
-                     fit_horizons_s=horizons, max_evaluations=min(args.max_evaluations, 150))
+                     fit_horizons_s=horizons, max_evaluations=min(args.max_evaluations, 150), direct=args.direct)
     doc = {"input": str(args.input), "model": "points", "objective": res.objective,
            "objective_value": res.objective_value, "report": res.report, "params": res.model.to_dict()}
     write_text_atomic(out, json.dumps(doc, indent=1) + "\n")

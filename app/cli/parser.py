@@ -77,6 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "a membrane frame")
     ft.add_argument("--fit-horizons", type=float_list, help="horizons of the 'ahead' objective, s (default: one "
                                                              "frame and 0.4 s)")
+    ft.add_argument("--direct", type=on_off, default=True,
+                    help="point model: also its direct predictions at each lead (a filter, a ridge and a kernel "
+                         "regression on the filtered trajectory, combined with weights chosen on the held-back "
+                         "span; on|off, default on)")
     add_model_options(ft)
     ft.set_defaults(func=cmd_fit)
 

@@ -38,7 +38,9 @@ import numpy as np
 from scipy.optimize import minimize
 
 from estimator.online.frequency import RESPIRATORY_BAND_HZ, find_fundamentals
-from estimator.points.model import PointModel, oscillator_frequencies, run_points
+from estimator.points.direct import DirectPredictor, Fold, fit_direct
+from estimator.points.model import PointModel, component_blocks, oscillator_frequencies
+from estimator.points.run import ahead_components, run_points
 
 __all__ = ["fit_points", "PointFit", "OBJECTIVES", "default_fit_horizons_s", "MAX_AR_ORDER"]
 
@@ -257,7 +259,7 @@ def _ahead_score(model, t, pos, horizons, score_from):
 
 def fit_points(t, position_mm, measurement, *, train_until_s: float | None = None, objective: str = "ahead",
                fit_horizons_s=None, orders: dict | None = None, validation_split: float = 0.7,
-               max_evaluations: int = 150, log=print) -> PointFit:
+               max_evaluations: int = 150, direct: bool = True, log=print) -> PointFit:
     """Identify a point model from the frames before ``train_until_s`` (all frames: None).
 
     Parameters
@@ -274,6 +276,10 @@ def fit_points(t, position_mm, measurement, *, train_until_s: float | None = Non
     orders : dict, optional
         Candidate lists to search instead of the defaults: keys ``K``, ``n_tp``, ``n_tr``,
         ``n_sb``, ``p`` (a single value each fixes that order).
+    direct : bool
+        Also the direct predictions at each lead (:mod:`estimator.points.direct`), their weights
+        chosen on the held-back part of the span (``validation_split``) against a model identified
+        on the part before it.
     """
     t0c = time.perf_counter()
     if objective not in OBJECTIVES:
@@ -390,10 +396,43 @@ def fit_points(t, position_mm, measurement, *, train_until_s: float | None = Non
                                 fatol=1e-9 if objective == "ahead" else 1e-3))
     x = np.clip(res.x, lo, hi)
     model = model_on(train, x)
+    # the tracked cardiac phase, where it predicts the held-back frames better (its cost: one run)
+    sub_model = model_on(sub, x)
+    scores = {tp: _ahead_score(sub_model.replace(track_phase=tp), t[train], score_pos[train], horizons,
+                               cut - int(np.flatnonzero(train)[0])) for tp in (False, True)}
+    track = bool(scores[True] < scores[False])
+    model, sub_model = model.replace(track_phase=track), sub_model.replace(track_phase=track)
+    say(f"cardiac phase {'tracked' if track else 'fixed'}: held-back RMS 3-D error at the fit horizons "
+        f"{math.sqrt(scores[True]):.4f} mm tracked, {math.sqrt(scores[False]):.4f} mm fixed")
+    info["track_phase"] = track
     val = float(min(res.fun, min(costs)))
     say(f"noise by the {objective!r} objective ({evaluations} evaluations): sigma_theta = {model.sigma_theta:.4g}, "
         f"sigma_level = {model.sigma_level:.4g} mm/sqrt(s), sigma_v = {model.sigma_v_mm:.4g} mm; "
         + (f"held-back RMS 3-D error at {[round(h, 4) for h in horizons]} s: {math.sqrt(val):.4f} mm"
            if objective == "ahead" else f"log-likelihood {-val:.2f}"))
     info["objective_value"] = val
+    if direct:
+        model = model.replace(direct=_direct(model, sub_model, t[train], score_pos[train], Y[train],
+                                             cut - int(np.flatnonzero(train)[0]), say))
+        info["direct"] = {"leads": list(model.direct.leads), "weights": model.direct.weights.round(3).tolist()}
     return PointFit(model, objective, val, evaluations, time.perf_counter() - t0c, report)
+
+
+def _direct(model: PointModel, sub_model: PointModel, t, pos, Y, cut: int, log) -> DirectPredictor:
+    """The direct predictors of ``model`` (:func:`estimator.points.direct.fit_direct`), their
+    regularisation and weights chosen on the frames from ``cut`` on, predicted by regressions trained
+    before it and by ``sub_model``'s filter (identified on the frames before ``cut``)."""
+    F, M = pos.shape[:2]
+    full = run_points(model, t, pos)
+    run = run_points(sub_model, t, pos)
+    post = run.posterior_mm.reshape(F, 3 * M)
+    Phi = component_blocks(sub_model)[0]
+
+    def disp(lead, frames):
+        ang = None if run.angles is None else run.angles[frames]
+        at = sub_model.mean_mm + ahead_components(sub_model, Phi, run.posterior_states[frames], ang, lead) @ sub_model.basis.T
+        return at - post[frames]
+
+    held = Fold(frames=np.arange(cut, F), post=post, disp=disp)
+    return fit_direct(Y, full.posterior_mm.reshape(F, 3 * M), [held], model.measurement, M, model.dt_s,
+                      1.0 / (model.f_cardiac_hz * model.dt_s), log=log)

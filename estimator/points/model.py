@@ -24,7 +24,7 @@ coefficients estimated from the training span it is a fixed Fourier series.
 The columns of ``B`` on the measured rows are orthonormal, so when every measured
 coordinate of a frame is present, ``z = B^T (y - m)`` is a sufficient statistic with white
 noise ``sigma_v^2 I``: the filter is then one small filter per component
-(:func:`run_points`, vectorised over the components). A frame where only some measured points
+(:func:`estimator.points.run.run_points`, vectorised over the components). A frame where only some measured points
 are seen couples the components; such a run uses the joint filter (dense, slower).
 Points that are not measured are read out through their rows of ``B`` (a regression on the
 components over the training span).
@@ -35,14 +35,14 @@ The AR block steps once per frame, so frame times must be uniform (the model's `
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import block_diag, solve_discrete_lyapunov
+from scipy.linalg import solve_discrete_lyapunov
 
-from estimator.run.horizon import lead_source_frames
+from estimator.points.direct import DirectPredictor
 
-__all__ = ["PointModel", "PointRun", "run_points", "initial_state", "oscillator_frequencies", "component_blocks",
+__all__ = ["PointModel", "initial_state", "oscillator_frequencies", "oscillator_orders", "component_blocks",
            "is_point_params"]
 
 #: The ``kind`` a point model's parameters carry in a parameters file.
@@ -60,6 +60,16 @@ def oscillator_frequencies(f_cardiac_hz: float, n_tp: int, f_resp_hz: float | No
         out += [k * f_cardiac_hz + s * j * f_resp_hz for k in range(1, n_tp + 1) for j in range(1, n_sb + 1)
                 for s in (-1, 1)]
     return np.asarray(out, dtype=np.float64)
+
+
+def oscillator_orders(n_tp: int, n_tr: int = 0, n_sb: int = 0, respiratory: bool = False) -> np.ndarray:
+    """(n_osc, 2): each oscillator's frequency as ``a f_c + b f_r`` (the order of
+    :func:`oscillator_frequencies`), so that a tracked cardiac fundamental moves each by ``a``."""
+    out = [(k, 0) for k in range(1, n_tp + 1)]
+    if respiratory:
+        out += [(0, j) for j in range(1, n_tr + 1)]
+        out += [(k, s * j) for k in range(1, n_tp + 1) for j in range(1, n_sb + 1) for s in (-1, 1)]
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,6 +104,13 @@ class PointModel:
         Drift of the oscillator coefficients and of the level, mm per sqrt(s).
     sigma_v_mm : float
         Measurement noise, mm.
+    track_phase : bool
+        The cardiac fundamental of the oscillators follows the run (each frame the cardiac period
+        of the measured trajectory so far, :func:`estimator.points.direct.causal_period`, within
+        :data:`estimator.points.run.PHASE_TRACK_BAND` of ``f_cardiac_hz``): a heart whose rate drifts keeps its phase.
+    direct : DirectPredictor or None
+        The direct predictions at each lead that the predictions ahead (and the position now of
+        markers not measured) are (:mod:`estimator.points.direct`); None: the filter's own.
     info : dict
         How the model was chosen (orders, criteria, objective): reported, not used.
     """
@@ -115,6 +132,8 @@ class PointModel:
     sigma_theta: float
     sigma_level: float
     sigma_v_mm: float
+    track_phase: bool = False
+    direct: DirectPredictor | None = None
     info: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -144,6 +163,9 @@ class PointModel:
             v = float(getattr(self, name))
             if not (np.isfinite(v) and 0 <= v < 1e6):
                 raise ValueError(f"point model: {name} must be in [0, 1e6), got {v}")
+        if self.direct is not None and (self.direct.train_post_mm.shape[1] != S
+                                        or set(self.direct.rows) != set(self.measured_rows().tolist())):
+            raise ValueError("point model: the direct predictors are of other markers than the model's")
         if not (np.all(np.isfinite(self.basis)) and np.all(np.isfinite(self.mean_mm))
                 and np.all(np.isfinite(self.ar)) and np.all(self.sigma_ar_mm >= 0)
                 and np.all(self.residual_var_mm2 >= 0) and np.all(np.isfinite(self.state0))):
@@ -184,9 +206,10 @@ class PointModel:
 
     # --- parameters files
     def to_dict(self) -> dict:
-        d = asdict(self)
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "direct"}
         d = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
         d["measurement"] = list(self.measurement)
+        d["direct"] = None if self.direct is None else self.direct.to_dict()
         return {"kind": POINT_KIND, **d}
 
     def to_json(self) -> str:
@@ -198,7 +221,7 @@ class PointModel:
             raise ValueError(f"{source}: not a point model (no \"kind\": \"{POINT_KIND}\")")
         names = set(cls.__dataclass_fields__)
         unknown = set(data) - names - {"kind"}
-        missing = {n for n in names if n != "info"} - set(data)
+        missing = {n for n in names if n not in ("info", "direct", "track_phase")} - set(data)
         if unknown or missing:
             raise ValueError(f"{source}: point model keys: unknown {sorted(unknown)}, missing {sorted(missing)}")
         try:
@@ -212,6 +235,10 @@ class PointModel:
                 kw["f_resp_hz"] = float(kw["f_resp_hz"])
             if not isinstance(kw.get("info", {}), dict):
                 raise ValueError("info must be an object")
+            if not isinstance(kw.get("track_phase", False), bool):
+                raise ValueError(f"track_phase must be true or false, got {kw['track_phase']!r}")
+            if kw.get("direct") is not None:
+                kw["direct"] = DirectPredictor.from_mapping(kw["direct"])
             return cls(**kw)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{source}: point model: {e}") from None
@@ -273,174 +300,3 @@ def initial_state(model: PointModel, t_first: float) -> tuple[np.ndarray, np.nda
     P[:, np.arange(no), np.arange(no)] = model.sigma_theta ** 2
     P[:, no, no] = model.sigma_level ** 2
     return x, P
-
-
-@dataclass(frozen=True, eq=False)
-class PointRun:
-    """What :func:`run_points` computed, F frames, M markers, H horizons (world frame, mm)."""
-
-    t: np.ndarray
-    horizons_s: np.ndarray
-    prior_mm: np.ndarray           # (F, M, 3)
-    prior_cov_mm2: np.ndarray      # (F, M, 3, 3)
-    posterior_mm: np.ndarray       # (F, M, 3)
-    posterior_cov_mm2: np.ndarray  # (F, M, 3, 3)
-    ahead_mm: np.ndarray           # (H, F, M, 3)
-    log_likelihood: np.ndarray     # (F,)
-    nis: np.ndarray                # (F,)
-    used: np.ndarray               # (F, M) bool
-    locked: np.ndarray             # (F,) bool
-    joint: bool                    # True when the joint (dense) filter ran
-
-    @property
-    def total_log_likelihood(self) -> float:
-        return float(self.log_likelihood.sum())
-
-
-def _check_times(model: PointModel, t: np.ndarray) -> None:
-    if t.size >= 2:
-        dt = np.diff(t)
-        bad = np.flatnonzero(np.abs(dt - model.dt_s) > 0.01 * model.dt_s)
-        if bad.size:
-            k = int(bad[0])
-            raise ValueError(f"the point model steps once per frame of {model.dt_s:g} s, but frames {k} -> {k + 1} are "
-                             f"{dt[k]:g} s apart ({bad.size} such steps): it needs uniform frame times")
-
-
-def _readout_cov(B: np.ndarray, theta_cov: np.ndarray, resid: np.ndarray, M: int) -> np.ndarray:
-    """(F, M, 3, 3) covariance of every marker's position from the components' covariance
-    (F, K, K) (or their variances (F, K)) and the unexplained variance ``resid`` (3 M,)."""
-    Bm = B.reshape(M, 3, -1)
-    if theta_cov.ndim == 2:
-        cov = np.einsum("mik,fk,mjk->fmij", Bm, theta_cov, Bm)
-    else:
-        cov = np.einsum("mik,fkl,mjl->fmij", Bm, theta_cov, Bm)
-    return cov + np.eye(3) * resid.reshape(M, 3)[None, :, :, None]
-
-
-def run_points(model: PointModel, t, position_mm, *, horizons_s=(), joint: bool | None = None) -> PointRun:
-    """The point model's Kalman filter over frames ``t`` of marker positions (F, M, 3), NaN
-    where a marker is missing; only the model's measurement markers are used.
-
-    Returns the prior, posterior and ahead 3-D positions of every marker (the rule of
-    :func:`estimator.run.filter_run.lead_source_frames`) and the innovation log-likelihood per frame.
-    ``joint`` forces the joint (dense) filter (True) or refuses it (False); by default it runs
-    only when some frame sees part of the measured coordinates.
-    """
-    t = np.asarray(t, dtype=np.float64)
-    pos = np.asarray(position_mm, dtype=np.float64)
-    M = model.n_markers
-    if pos.ndim != 3 or pos.shape[1:] != (M, 3) or pos.shape[0] != t.size:
-        raise ValueError(f"positions must be (F = {t.size}, M = {M}, 3), got {pos.shape}")
-    _check_times(model, t)
-    F, K, s = t.size, model.n_components, model.block_size
-    rows = model.measured_rows()
-    Bm = model.basis[rows]
-    Y = pos.reshape(F, 3 * M)[:, rows] - model.mean_mm[rows]
-    seen = np.isfinite(Y)
-    partial = bool((seen.any(axis=1) & ~seen.all(axis=1)).any())
-    if joint is None:
-        joint = partial
-    elif not joint and partial:
-        raise ValueError("some frames see only part of the measured coordinates: the joint filter is needed")
-    Phi, Q, h, _ = component_blocks(model)
-    x, P = initial_state(model, float(t[0]) if F else model.t0_s)
-    r_v = model.sigma_v_mm ** 2
-    x_prior = np.empty((F, K, s))
-    x_post = np.empty((F, K, s))
-    ll = np.zeros(F)
-    nis = np.full(F, np.nan)
-    if joint:
-        th_prior, th_post = _joint(Phi, Q, h, x, P, Y, seen, Bm, r_v, x_prior, x_post, ll, nis)
-    else:
-        th_prior, th_post = _decoupled(Phi, Q, h, x, P, Y, seen, Bm, r_v, x_prior, x_post, ll, nis)
-    B = model.basis
-    mean = model.mean_mm
-    prior = (mean + (x_prior @ h) @ B.T).reshape(F, M, 3)
-    post = (mean + (x_post @ h) @ B.T).reshape(F, M, 3)
-    prior_cov = _readout_cov(B, th_prior, model.residual_var_mm2, M)
-    post_cov = _readout_cov(B, th_post, model.residual_var_mm2, M)
-    horizons = np.atleast_1d(np.asarray(horizons_s, dtype=np.float64))
-    ahead = np.full((horizons.size, F, M, 3), np.nan)
-    for hi, lead in enumerate(horizons):
-        src = lead_source_frames(t, lead)
-        ok = src >= 0
-        for n in np.unique(np.arange(F)[ok] - src[ok]):
-            ks = np.flatnonzero(ok & (np.arange(F) - src == n))
-            Pn = np.stack([np.linalg.matrix_power(Phi[c], int(n)) for c in range(K)])
-            th = np.einsum("s,kst,fkt->fk", h, Pn, x_post[src[ks]])
-            ahead[hi, ks] = (mean + th @ B.T).reshape(-1, M, 3)
-    used = np.zeros((F, M), bool)
-    used[:, list(model.measurement)] = seen.reshape(F, -1, 3).all(axis=2)
-    # locked: the filter's state has seen a full cardiac period of measurements
-    n_period = int(np.ceil(1.0 / (model.f_cardiac_hz * model.dt_s)))
-    locked = np.cumsum(seen.any(axis=1)) >= n_period
-    return PointRun(t, horizons, prior, prior_cov, post, post_cov, ahead, ll, nis, used, locked, bool(joint))
-
-
-def _decoupled(Phi, Q, h, x, P, Y, seen, Bm, r_v, x_prior, x_post, ll, nis):
-    """One filter per component (every frame sees all measured coordinates or none)."""
-    F, K = Y.shape[0], x.shape[0]
-    PhiT = Phi.transpose(0, 2, 1)
-    th_prior = np.empty((F, K))
-    th_post = np.empty((F, K))
-    n_perp = Bm.shape[0] - K
-    for k in range(F):
-        if k:
-            x = np.einsum("kij,kj->ki", Phi, x)
-            P = Phi @ P @ PhiT + Q
-        x_prior[k] = x
-        Ph = P @ h                                    # (K, s)
-        var = Ph @ h                                  # (K,)
-        th_prior[k] = var
-        if seen[k, 0]:
-            z = Y[k] @ Bm                             # the components' measurement
-            S = var + r_v
-            r = z - x @ h
-            G = Ph / S[:, None]
-            x = x + G * r[:, None]
-            P = P - G[:, :, None] * Ph[:, None, :]
-            perp = Y[k] - Bm @ z
-            q = float(r @ (r / S)) + (float(perp @ perp) / r_v if n_perp > 0 else 0.0)
-            ll[k] = -0.5 * (q + np.log(2 * np.pi * S).sum() + n_perp * np.log(2 * np.pi * r_v))
-            nis[k] = q
-            th_post[k] = var - (Ph * G).sum(axis=1)
-        else:
-            th_post[k] = var
-        x_post[k] = x
-    return th_prior, th_post
-
-
-def _joint(Phi, Q, h, x, P, Y, seen, Bm, r_v, x_prior, x_post, ll, nis):
-    """The joint filter of all components (frames that see only some measured coordinates)."""
-    F, K, s = Y.shape[0], x.shape[0], x.shape[1]
-    A = block_diag(*Phi)
-    W = block_diag(*Q)
-    Hth = np.kron(np.eye(K), h)                       # (K, K s): the components from the state
-    xs = x.reshape(-1)
-    Pj = block_diag(*P)
-    th_prior = np.empty((F, K, K))
-    th_post = np.empty((F, K, K))
-    for k in range(F):
-        if k:
-            xs = A @ xs
-            Pj = A @ Pj @ A.T + W
-        x_prior[k] = xs.reshape(K, s)
-        th_prior[k] = Hth @ Pj @ Hth.T
-        obs = seen[k]
-        if obs.any():
-            H = Bm[obs] @ Hth
-            PH = Pj @ H.T
-            S = H @ PH + r_v * np.eye(int(obs.sum()))
-            r = Y[k, obs] - H @ xs
-            c = np.linalg.cholesky(S)
-            a = np.linalg.solve(c, r)
-            G = np.linalg.solve(c.T, np.linalg.solve(c, PH.T)).T
-            xs = xs + G @ r
-            Pj = Pj - G @ PH.T
-            Pj = 0.5 * (Pj + Pj.T)
-            ll[k] = -0.5 * (a @ a + 2 * np.log(np.diag(c)).sum() + obs.sum() * np.log(2 * np.pi))
-            nis[k] = a @ a
-        x_post[k] = xs.reshape(K, s)
-        th_post[k] = Hth @ Pj @ Hth.T
-    return th_prior, th_post

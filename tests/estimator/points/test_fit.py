@@ -5,7 +5,7 @@ import pytest
 from scipy.signal import lfilter
 
 from estimator.points.fit import fit_points
-from estimator.points.model import run_points
+from estimator.points.run import run_points
 
 DT = 0.04
 
