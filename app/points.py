@@ -56,6 +56,7 @@ def point_results(model: PointModel, run, tracks: Tracks) -> Results:
         position_ahead_mm=run.ahead_mm, position_prior_cov_mm2=run.prior_cov_mm2 * (scale ** 2)[:, None, None, None],
         prior_std_scale=scale, locked=run.locked,
         omega_hz=np.tile([model.f_cardiac_hz] + ([model.f_resp_hz] if model.f_resp_hz else []), (tracks.n_frames, 1)),
+        extra={"marker_index": np.asarray(tracks.extra["marker_index"])} if "marker_index" in tracks.extra else {},
     )
 
 

@@ -10,7 +10,7 @@ read and written by OpenCV's ``cv2.FileStorage``), which is imported by name, no
 """
 
 from .frame import DEFAULT_RADIUS_MARGIN, MembraneFrame, fit_frame_to_points
-from .npz import FormatError, read_npz, write_bytes_atomic, write_npz_atomic, write_text_atomic
+from .npz import FormatError, read_npz, strict_json, write_bytes_atomic, write_npz_atomic, write_text_atomic
 from .recording import (
                         DEFAULT_MARKER_DIAMETER_MM,
                         RecordingError,
@@ -26,6 +26,6 @@ from .tracks import Tracks, load_tracks, save_tracks
 __all__ = [
     "DEFAULT_MARKER_DIAMETER_MM", "DEFAULT_RADIUS_MARGIN", "FormatError", "MembraneFrame", "RecordingError",
     "RecordingMeta", "Results", "Tracks", "Truth", "fit_frame_to_points", "load_results",
-    "load_tracks", "load_truth", "read_npz", "read_recording_meta", "read_timestamps", "save_results", "save_tracks",
+    "load_tracks", "load_truth", "read_npz", "read_recording_meta", "strict_json", "read_timestamps", "save_results", "save_tracks",
     "write_bytes_atomic", "write_npz_atomic", "write_text_atomic",
 ]

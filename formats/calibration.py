@@ -16,6 +16,8 @@ from functools import cached_property
 import cv2
 import numpy as np
 
+from .npz import output_mode
+
 __all__ = ["StereoCalibration", "CalibrationError", "load_calibration", "save_calibration", "skew"]
 
 _DIST_SIZES = (4, 5, 8, 12, 14)
@@ -90,11 +92,32 @@ class StereoCalibration:
         return cv2.projectPoints(pts, rvec, tvec, K, D)[0].reshape(-1, 2)
 
 
+#: The focal lengths a calibration may have, px (beyond them it is no camera: an error in the file).
+FOCAL_PX = (1.0, 1e6)
+#: The shortest baseline a stereo calibration may have, mm.
+MIN_BASELINE_MM = 1e-3
+
+
+def _cv_reason(e: cv2.error) -> str:
+    """OpenCV's own words for an error, without its source file and line."""
+    msg = " ".join(str(getattr(e, "msg", e)).split())
+    return msg.split("error: ", 1)[-1]
+
+
 def _mat(fs: cv2.FileStorage, path: str, name: str) -> np.ndarray:
     node = fs.getNode(name)
     if node.empty() or node.isNone():
         raise CalibrationError(f"{path}: node '{name}' missing")
-    m = node.mat()
+    if not node.isMap():
+        raise CalibrationError(f"{path}: node '{name}' is not a matrix (an !!opencv-matrix with rows, cols, dt, data)")
+    try:
+        m = node.mat()
+    except cv2.error as e:                 # e.g. a data list of another length than rows x cols
+        rows, cols, data = (node.getNode(k) for k in ("rows", "cols", "data"))
+        if not (rows.empty() or cols.empty() or data.empty()) and data.size() != rows.real() * cols.real():
+            raise CalibrationError(f"{path}: node '{name}' declares {rows.real():g} x {cols.real():g} but its data has "
+                                   f"{data.size()} values") from None
+        raise CalibrationError(f"{path}: node '{name}' is not a valid matrix (OpenCV: {_cv_reason(e)})") from None
     if m is None:
         raise CalibrationError(f"{path}: node '{name}' is not a matrix")
     m = np.asarray(m, dtype=np.float64)
@@ -144,6 +167,17 @@ def load_calibration(path) -> StereoCalibration:
         K = mats[n]
         if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-9 or np.any(K[2, :2] != 0) or K[1, 0] != 0:
             raise CalibrationError(f"{path}: '{n}' is not a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+        lo, hi = FOCAL_PX
+        if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi):
+            raise CalibrationError(f"{path}: '{n}' has focal lengths {K[0, 0]:.4g} / {K[1, 1]:.4g} px, outside "
+                                   f"{lo:g} .. {hi:g} px: not a camera")
+        w, h = size
+        if not (-w <= K[0, 2] <= 2 * w and -h <= K[1, 2] <= 2 * h):
+            raise CalibrationError(f"{path}: '{n}' has its principal point ({K[0, 2]:.4g}, {K[1, 2]:.4g}) px far outside "
+                                   f"the {w} x {h} px image")
+    if np.linalg.norm(mats["T"]) < MIN_BASELINE_MM:
+        raise CalibrationError(f"{path}: 'T' = {mats['T'].ravel().tolist()}: the cameras are at the same place "
+                               f"(a baseline under {MIN_BASELINE_MM:g} mm): no depth can be triangulated")
     return StereoCalibration(mats["K1"], mats["D1"].ravel(), mats["K2"], mats["D2"].ravel(), mats["R"],
                              mats["T"].ravel(), (size[0], size[1]))
 
@@ -159,6 +193,7 @@ def save_calibration(path, cal: StereoCalibration, *, rms_px: float | None = Non
     if not os.path.isdir(folder):
         raise OSError(f"{path}: the folder {folder} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".partial.yaml", dir=folder)
+    os.fchmod(fd, output_mode(path))          # the mode every output file has (mkstemp's is owner-only)
     os.close(fd)
     try:
         fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
@@ -179,6 +214,7 @@ def save_calibration(path, cal: StereoCalibration, *, rms_px: float | None = Non
         fs.release()
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
+        os.chmod(tmp, output_mode(path))       # (FileStorage may have written the file anew)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -10,6 +10,7 @@ disk) leaves the previous file intact and no partial file behind.
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 import zipfile
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FormatError", "read_npz", "require", "check_times", "write_npz_atomic", "write_text_atomic",
+__all__ = ["FormatError", "KIND_KEYS", "npz_kind", "read_npz", "require", "check_times", "output_mode", "strict_json", "write_npz_atomic", "write_text_atomic",
            "write_bytes_atomic"]
 
 
@@ -49,6 +50,25 @@ def read_npz(path) -> dict[str, np.ndarray]:
     except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError, RuntimeError,
             MemoryError) as e:
         raise FormatError(f"{path}: not a readable .npz file ({type(e).__name__}: {e})") from e
+
+
+#: The array that makes an .npz a results file, and a tracks file (the spec's required ones).
+KIND_KEYS = {"results": "prior_mm", "tracks": "position_mm"}
+
+
+def npz_kind(path) -> str:
+    """``'results'`` or ``'tracks'``: what an ``.npz`` of the spec is, by its required arrays; a
+    :class:`FormatError` naming what it lacks when it is neither (a results file without
+    ``prior_mm`` is named as one, not read as broken tracks)."""
+    keys = set(read_npz(path))
+    for kind, key in KIND_KEYS.items():
+        if key in keys:
+            return kind
+    looks = "results" if keys & {"ahead_mm", "posterior_mm", "measured_mm", "horizons_s"} else None
+    if looks:
+        raise FormatError(f"{path}: looks like a results file but lacks its required array 'prior_mm'")
+    raise FormatError(f"{path}: neither a tracks file (no 'position_mm') nor a results file (no 'prior_mm'); it has "
+                      f"{sorted(keys)}")
 
 
 def require(path, data: dict, key: str, ndim: int, kinds: str = "fiu") -> np.ndarray:
@@ -84,14 +104,7 @@ def _atomic(path, write) -> Path:
         raise OSError(f"{path}: the folder {folder} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=folder)
     try:
-        # the permissions a plain open() would give (mkstemp's are owner-only), or the replaced file's
-        if path.exists():
-            mode = path.stat().st_mode & 0o777
-        else:
-            umask = os.umask(0)
-            os.umask(umask)
-            mode = 0o666 & ~umask
-        os.fchmod(fd, mode)
+        os.fchmod(fd, output_mode(path))
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -138,6 +151,36 @@ def write_npz_atomic(path, arrays: dict[str, np.ndarray], *, compress: bool = Tr
 def write_text_atomic(path, text: str) -> Path:
     """Write UTF-8 ``text`` to ``path`` atomically; returns the path."""
     return _atomic(path, lambda f: f.write(text.encode("utf-8")))
+
+
+def strict_json(obj, **kwargs) -> str:
+    """``json.dumps`` of ``obj`` as strict JSON: a NaN or an infinity (which Python writes as bare
+    ``NaN`` / ``Infinity``, refused by strict parsers) is ``null``; numpy scalars and arrays as numbers
+    and lists. The one JSON writer of every output."""
+    def clean(v):
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, np.ndarray):
+            return clean(v.tolist())
+        if isinstance(v, (np.integer, np.bool_)):
+            return v.item()
+        if isinstance(v, (float, np.floating)):
+            return float(v) if np.isfinite(v) else None
+        return v
+    return json.dumps(clean(obj), allow_nan=False, **kwargs)
+
+
+def output_mode(path) -> int:
+    """The permissions an atomic write gives ``path``: the replaced file's, or what a plain open()
+    would give (``mkstemp``'s temporary file is owner-only): the one rule of every output file."""
+    path = Path(path)
+    if path.exists():
+        return path.stat().st_mode & 0o777
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
 
 
 def write_bytes_atomic(path, data: bytes) -> Path:

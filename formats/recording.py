@@ -22,7 +22,7 @@ import numpy as np
 
 from .npz import FormatError, read_npz
 
-__all__ = ["RecordingError", "RecordingMeta", "read_recording_meta", "read_timestamps", "Truth", "load_truth",
+__all__ = ["inside", "RecordingError", "RecordingMeta", "read_recording_meta", "read_timestamps", "Truth", "load_truth",
            "REQUIRED_KEYS", "DEFAULT_MARKER_DIAMETER_MM"]
 
 #: The most frames a recording may declare.
@@ -80,6 +80,24 @@ class RecordingMeta:
     raw: dict = field(default_factory=dict)
 
 
+def inside(root: Path, rel: str, key: str, given: str | None = None) -> Path:
+    """``root / rel``, where ``rel`` is a path of ``recording.json``'s key ``key``: relative to the
+    recording's folder (the spec) and, after symlinks, inside it. A :class:`RecordingError` names the
+    key and the path otherwise: a recording from elsewhere must not make the program read the user's
+    other files. ``given`` is the value as written where ``rel`` is made from it (a frame of a pattern)."""
+    where = f"{root / 'recording.json'}: '{key}' = {(rel if given is None else given)!r}"
+    p = Path(rel)
+    if p.is_absolute():
+        raise RecordingError(f"{where} is an absolute path; every path in recording.json is relative to the "
+                             "recording's folder and must lie inside it")
+    target = root / p
+    real_root, real = os.path.realpath(root), os.path.realpath(target)
+    if os.path.commonpath([real_root, real]) != real_root:
+        raise RecordingError(f"{where} resolves to {real}, outside the recording's folder {real_root}; every path in "
+                             "recording.json must lie inside it")
+    return target
+
+
 def read_recording_meta(root) -> RecordingMeta:
     """Read and check ``root/recording.json``; a :class:`RecordingError` names the key and the problem."""
     root = Path(root)
@@ -114,12 +132,20 @@ def read_recording_meta(root) -> RecordingMeta:
     for side in ("left", "right"):
         if not isinstance(meta[side], str) or not meta[side]:
             raise RecordingError(f"{meta_path}: '{side}' must be a file pattern or video name, got {meta[side]!r}")
+        try:
+            first = meta[side] % 0 if "%" in meta[side] else meta[side]
+        except (TypeError, ValueError):
+            raise RecordingError(f"{meta_path}: '{side}' = {meta[side]!r} is not a valid printf pattern") from None
+        inside(root, first, side, meta[side])
     ts = meta.get("timestamps")
     if ts is not None and (not isinstance(ts, str) or not ts):
         raise RecordingError(f"{meta_path}: 'timestamps' must be a CSV file name or null, got {ts!r}")
+    if ts is not None:
+        inside(root, ts, "timestamps")
     cal = meta.get("calibration", "calibration.yaml")
     if not isinstance(cal, str) or not cal:
         raise RecordingError(f"{meta_path}: 'calibration' must be a file name, got {cal!r}")
+    inside(root, cal, "calibration")
     membrane = meta.get("membrane") or {}
     if not isinstance(membrane, dict):
         raise RecordingError(f"{meta_path}: 'membrane' must be an object of hints, got {membrane!r}")
@@ -129,6 +155,9 @@ def read_recording_meta(root) -> RecordingMeta:
     hz = meta.get("excitation_hz")
     if hz is not None and not _positive_number(hz):
         raise RecordingError(f"{meta_path}: 'excitation_hz' must be a positive number, got {hz!r}")
+    if hz is not None and not hz < 0.5 * float(meta["fps"]):
+        raise RecordingError(f"{meta_path}: 'excitation_hz' = {hz:g} Hz is at or above half the frame rate "
+                             f"({0.5 * float(meta['fps']):g} Hz): frames at {float(meta['fps']):g} fps cannot show it")
     desc = meta.get("description", "")
     return RecordingMeta(
         path=root, fps=float(meta["fps"]), frame_count=n, left=meta["left"], right=meta["right"], timestamps=ts,
@@ -158,7 +187,7 @@ def read_timestamps(meta: RecordingMeta) -> np.ndarray:
     """Frame times, s: the timestamps CSV (one time per line) or ``k / fps``."""
     if meta.timestamps is None:
         return np.arange(meta.frame_count) / meta.fps
-    file = meta.path / meta.timestamps
+    file = inside(meta.path, meta.timestamps, "timestamps")
     if not file.is_file():
         raise RecordingError(f"{file}: timestamps file missing")
     try:

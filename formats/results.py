@@ -198,6 +198,8 @@ def save_results(path, results: Results) -> None:
 def load_results(path) -> Results:
     """Read and check a results file; a :class:`FormatError` names the file and what is wrong."""
     data = read_npz(path)
+    if "prior_mm" not in data and "position_mm" in data:
+        raise FormatError(f"{path}: a tracks file (it has 'position_mm'), not a results file ('prior_mm')")
     t = check_times(path, require(path, data, "t", 1))
     frame = frame_from_arrays(path, data)
     if frame is None:

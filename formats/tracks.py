@@ -95,6 +95,9 @@ def _check_positions(path, pos: np.ndarray, n_frames: int) -> np.ndarray:
 def load_tracks(path) -> Tracks:
     """Read and check a tracks file; a :class:`FormatError` names the file and what is wrong."""
     data = read_npz(path)
+    if "position_mm" not in data and "prior_mm" in data:
+        raise FormatError(f"{path}: a results file (it has 'prior_mm'), not a tracks file ('position_mm'): this command "
+                          "reads tracks or a recording")
     t = check_times(path, require(path, data, "t", 1))
     pos = _check_positions(path, require(path, data, "position_mm", 3), t.size)
     frame = frame_from_arrays(path, data)

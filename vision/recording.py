@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from formats import RecordingError, RecordingMeta, Truth, load_truth, read_recording_meta, read_timestamps
+from formats.recording import inside
 from formats.calibration import CalibrationError, StereoCalibration, load_calibration
 
 from .png import read_gray8
@@ -34,23 +35,25 @@ class _Source:
         self._next = None
         if "%" in spec:
             try:
-                names = [spec % k for k in (0, n - 1, n)]
+                spec % 0
             except (TypeError, ValueError):
                 raise RecordingError(f"{root / 'recording.json'}: '{side}' = {spec!r} is not a valid printf pattern") from None
-            missing = [k for k in range(n) if not (root / (spec % k)).is_file()]
-            if missing:
-                raise RecordingError(
-                    f"{root}: {side} frame file {spec % missing[0]} missing "
-                    f"({len(missing)} of frame_count={n} frames missing)"
-                )
-            if (root / names[2]).is_file():
+            # the frames present, counted up from 0 (the cost is the frames there, not the count declared),
+            # each inside the recording's folder after its symlinks
+            present = 0
+            while present <= n and inside(root, spec % present, side, spec).is_file():
+                present += 1
+            if present < n:
+                raise RecordingError(f"{root}: {side} frame file {spec % present} missing (frame_count is {n}; "
+                                     f"{present} frame files before it)")
+            if present > n:
                 extra = n
                 while (root / (spec % extra)).is_file():
                     extra += 1
                 raise RecordingError(f"{root}: {side} has {extra} frame files but frame_count is {n}")
             self.kind = "images"
         else:
-            path = root / spec
+            path = inside(root, spec, side)
             if not path.is_file():
                 raise RecordingError(f"{root}: {side} video {spec} missing")
             cap = cv2.VideoCapture(str(path))
@@ -128,18 +131,22 @@ class Recording:
         self._shape = left.shape[:2]
         self.image_size = (left.shape[1], left.shape[0])
         cal_name = self.meta.calibration
+        cal_file = inside(root, cal_name, "calibration")
         cal_dir = root / "calibration"
         self.calibration_dir = cal_dir if cal_dir.is_dir() else None
         self.calibration: StereoCalibration | None = None
-        if (root / cal_name).is_file() and read_calibration:
+        if cal_file.is_file() and read_calibration:
             try:
-                self.calibration = load_calibration(root / cal_name)
+                self.calibration = load_calibration(cal_file)
             except CalibrationError as e:
                 raise RecordingError(str(e)) from None
             if tuple(self.calibration.image_size) != self.image_size:
                 raise RecordingError(f"{root / cal_name}: calibrated for {self.calibration.image_size} px, "
                                      f"but frames are {self.image_size} px")
         elif self.calibration_dir is None:
+            if cal_file.is_file():               # (not read: the chessboard pairs were asked for)
+                raise RecordingError(f"{root}: no calibration/ folder of chessboard pairs to calibrate from "
+                                     f"({cal_name} is there: it is what a calibration writes)")
             raise RecordingError(f"{root}: neither {cal_name} nor calibration/ present")
         self.board = self.meta.board
         self._truth: Truth | None = None

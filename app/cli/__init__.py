@@ -39,8 +39,30 @@ class Terminated(KeyboardInterrupt):
     partial file (the previous file stays), and the command ends with 143."""
 
 
+#: Set by SIGTERM: a Terminated raised where Python cannot raise it (a finalizer, a thread's
+#: callback: "Exception ignored") still ends the command as terminated.
+_TERMINATED = [False]
+
+
 def _on_sigterm(signum, frame):
+    _TERMINATED[0] = True
     raise Terminated()
+
+
+def _unraisable(hook):
+    """``sys.unraisablehook`` for a command: a Ctrl-C or SIGTERM that landed in a finalizer is not
+    printed as "Exception ignored"; it ends the command when the command returns."""
+    def on_unraisable(u):
+        if isinstance(u.exc_value, Terminated):
+            _TERMINATED[0] = True
+        elif isinstance(u.exc_value, KeyboardInterrupt):
+            _INTERRUPTED[0] = True
+        else:
+            hook(u)
+    return on_unraisable
+
+
+_INTERRUPTED = [False]
 
 
 def main(argv=None) -> int:
@@ -49,8 +71,15 @@ def main(argv=None) -> int:
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    _TERMINATED[0] = _INTERRUPTED[0] = False
+    unraisable, sys.unraisablehook = sys.unraisablehook, _unraisable(sys.unraisablehook)
     try:
-        return args.func(args)
+        rc = args.func(args)
+        if _TERMINATED[0]:                      # the signal was swallowed on the way: it still ends the run
+            raise Terminated()
+        if _INTERRUPTED[0]:
+            raise KeyboardInterrupt
+        return rc
     except (ValueError, OSError) as e:
         print(f"membrane {args.command}: error: {e}", file=sys.stderr)
         return 2
@@ -61,5 +90,6 @@ def main(argv=None) -> int:
         print(f"membrane {args.command}: interrupted", file=sys.stderr)
         return 130
     finally:
+        sys.unraisablehook = unraisable
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from common.progress import Progress  # the commands' progress report (a tqdm bar, or a line every 10 s)
 
-from .outputs import check_inputs_exist, check_output
+from .outputs import RECORDING_PARTS, check_inputs_exist, check_output, check_replaceable, folder_written_whole
 
 #: The longest recording ``membrane simulate`` makes, s.
 MAX_SIMULATE_S = 3600.0
@@ -20,8 +20,13 @@ def cmd_simulate(args) -> int:
         raise ValueError(f"--seconds {args.seconds:g}: a simulated recording lasts more than 0 and at most "
                          f"{MAX_SIMULATE_S:g} s (an hour of 72 fps stereo PNGs is about 13 GB and hours of rendering)")
     check_output(args.out, "--out", folder=True)
-
-    simulate_recording(args.out, preset_name=args.preset, seconds=args.seconds, seed=args.seed, workers=args.workers)
+    check_replaceable(args.out, "--out", RECORDING_PARTS)
+    if (Path(args.out) / "recording.json").exists():
+        raise ValueError(f"--out {args.out}: a recording is already there (remove it or choose another --out)")
+    # written whole: an interrupted simulation leaves the folder as it was (a half-made one is replaced)
+    with folder_written_whole(args.out, "--out", ours=RECORDING_PARTS) as tmp:
+        simulate_recording(tmp, preset_name=args.preset, seconds=args.seconds, seed=args.seed, workers=args.workers)
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -21,10 +20,11 @@ def cmd_fit(args) -> int:
     from estimator import select_measurement
     from estimator.fit.identify import fit
     from estimator.fit.orders import select_order
-    from formats import load_tracks, write_text_atomic
+    from formats import load_tracks
     from vision.recording import Recording
 
     from ..pipeline import MarkerGeometry, marker_geometry
+    from ..pipeline.geometry import seen_markers
     from ..pipeline.run import run_plan
 
     out = Path(args.params_out)
@@ -44,7 +44,7 @@ def cmd_fit(args) -> int:
         geo = MarkerGeometry(res.frame, res.marker_xy_mm, res.measured_mm, rimless=False)
         t, meas = res.t, tuple(run.config.measurement)
     else:
-        tracks = load_tracks(src)
+        tracks = seen_markers(load_tracks(src), source=src)
         geo = marker_geometry(tracks)
         kind = args.model if args.model != "auto" else ("points" if geo.rimless else "membrane")
         if kind == "points":
@@ -69,6 +69,10 @@ def cmd_fit(args) -> int:
         print("comparing model orders by BIC on the training span ...")
         selection = select_order(model, build, t, geo.measured_mm, train_until=args.train_until,
                                  progress=Progress("orders"), workers=os.cpu_count() or 1)
+        if selection.interrupted:               # the best so far: the best candidate fitted, no final fit
+            print(f"interrupted: the best order so far {selection.chosen.changes} (of {len(selection.candidates)} "
+                  "fitted), without the final fit")
+            return _write_fit(args, out, src, build, geo, meas, selection.chosen.fit, selection)
         # the chosen candidate's fitted values start the final fit, which then needs only the
         # candidates' short design (8 points, one local search) instead of a search from scratch
         model = selection.chosen.fit.params
@@ -91,12 +95,19 @@ def cmd_fit(args) -> int:
                  max_evaluations=args.max_evaluations, objective=args.objective or "innovations", progress=progress,
                  workers=os.cpu_count() or 1, **design)
     sys.stderr.write("\n")
+    return _write_fit(args, out, src, build, geo, meas, result, selection)
+
+
+def _write_fit(args, out, src, build, geo, meas, result, selection) -> int:
+    """The parameters file of a fit (strict JSON: NaN and infinities as null) and its summary."""
+    from formats import strict_json, write_text_atomic
+
     doc = {"input": str(src), **result.to_json(),
            "geometry": {"radius_mm": build(result.params).radius_mm, "rimless": geo.rimless,
                         "measurement_markers": list(meas)}}
     if selection is not None:
         doc["order_selection"] = selection.to_json()
-    write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
+    write_text_atomic(out, strict_json(doc, indent=2) + "\n")
     print(f"{'parameter':18s} {'value':>12s} {'std error':>12s}")
     for name in result.free:
         se = result.std_errors[name]
@@ -117,7 +128,7 @@ def cmd_fit(args) -> int:
 
 def _fit_points(args, tracks, out, meas) -> int:
     from estimator.points.fit import default_fit_horizons_s, fit_points
-    from formats import write_text_atomic
+    from formats import strict_json, write_text_atomic
 
     horizons = args.fit_horizons or default_fit_horizons_s(tracks.t)
     ignored = membrane_only(args, "--free", "--M", "--N", "--n-tp", "--n-tr", "--omega-hz", "--params")
@@ -137,7 +148,7 @@ def _fit_points(args, tracks, out, meas) -> int:
                      fit_horizons_s=horizons, max_evaluations=min(args.max_evaluations, 150), direct=args.direct)
     doc = {"input": str(args.input), "model": "points", "objective": res.objective,
            "objective_value": res.objective_value, "report": res.report, "params": res.model.to_dict()}
-    write_text_atomic(out, json.dumps(doc, indent=1) + "\n")
+    write_text_atomic(out, strict_json(doc, indent=1) + "\n")
     print(f"{res.evaluations} evaluations in {res.seconds:.1f} s; the parameters were set by the {res.objective!r} "
           f"objective; wrote {out}")
     return 0

@@ -1,10 +1,13 @@
-"""The one output policy of every command (:func:`check_output`), and the inputs' first check
-(:func:`check_inputs_exist`)."""
+"""The one output policy of every command: a file or folder output checked before any work
+(:func:`check_output`), a folder output written whole (:func:`folder_written_whole`), and the inputs'
+first check (:func:`check_inputs_exist`)."""
 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -54,3 +57,54 @@ def check_inputs_exist(*paths) -> None:
     for p in paths:
         if p is not None and not Path(p).exists():
             raise ValueError(f"{p}: no such file or folder")
+
+
+#: The files that make a folder one command's output (it may then be replaced whole).
+REPORT_FILES = ("report.md", "metrics.json", "results.npz")
+EXPORT_FILES = ("membrane.viser", "index.html", "viewer.html")
+RECORDING_PARTS = ("left", "right", "calibration")
+#: Hidden siblings of an output folder while it is being written, and of the old one being replaced.
+PARTIAL, REPLACED = ".partial-", ".replaced-"
+
+
+def check_replaceable(path, option: str, ours) -> None:
+    """Refuse (before any work) an output folder that exists, is not empty, and holds none of the
+    files ``ours`` of the command that would replace it: it is not ours to replace."""
+    out = Path(path)
+    if out.is_dir() and any(out.iterdir()) and not any((out / name).exists() for name in ours):
+        raise ValueError(f"{option} {out}: exists and holds files that are not this command's output "
+                         f"(none of {', '.join(ours)}): choose a new folder, or empty it")
+
+
+@contextmanager
+def folder_written_whole(path, option: str, *, ours=()):
+    """An output folder written as one unit: the block writes into a new hidden sibling
+    (``.NAME.partial-XXXX``), which replaces ``path`` whole when the block ends; an interrupted or
+    failed block removes it, and ``path`` stays as it was (the old folder, or nothing). Never a mix.
+
+    An existing ``path`` is replaced only where it is empty or one of this command's outputs (it
+    holds one of the files ``ours``, e.g. ``recording.json``); a folder of other files is refused,
+    before any work, with a ValueError naming ``option``. Siblings left by a killed process are
+    removed first."""
+    out = Path(path)
+    parent = out.parent if str(out.parent) else Path(".")
+    check_replaceable(out, option, ours)
+    for stale in list(parent.glob(f".{out.name}{PARTIAL}*")) + list(parent.glob(f".{out.name}{REPLACED}*")):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = Path(tempfile.mkdtemp(dir=parent, prefix=f".{out.name}{PARTIAL}"))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)                       # as a folder made by mkdir (mkdtemp's is 0700)
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(dir=parent, prefix=f".{out.name}{REPLACED}"))
+        os.rmdir(old)
+        os.rename(out, old)
+    os.rename(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

@@ -12,7 +12,7 @@ from common.progress import Progress  # the commands' progress report (a tqdm ba
 
 from ..pipeline.plan import DEFAULT_HORIZONS_S
 from .options import plan_for, point_params
-from .outputs import check_inputs_exist, check_output
+from .outputs import REPORT_FILES, check_inputs_exist, check_output, check_replaceable, folder_written_whole
 
 
 def cmd_run(args) -> int:
@@ -21,6 +21,7 @@ def cmd_run(args) -> int:
     from formats import load_tracks, save_results, save_tracks
     from vision.recording import Recording
 
+    from ..pipeline.geometry import seen_markers
     from ..pipeline.run import run_plan  # the runs' modules loaded before the clock starts (start-up)
 
     check_output(args.out, "--out", inputs=[args.input, args.params])
@@ -34,7 +35,8 @@ def cmd_run(args) -> int:
     points = point_params(args)
     if points is not None:
         return _run_points(args, points, t0)
-    source = Recording(args.input) if Path(args.input).is_dir() else load_tracks(args.input)
+    source = Recording(args.input) if Path(args.input).is_dir() else seen_markers(load_tracks(args.input),
+                                                                                   source=args.input)
     run = run_plan(plan_for(args, source), source, progress=Progress("run"))
     n_frames, duration = source.n_frames, source.t[-1] - source.t[0]
     elapsed = time.perf_counter() - t0
@@ -79,11 +81,12 @@ def cmd_run(args) -> int:
 def _run_points(args, model, t0) -> int:
     from formats import load_tracks, save_results
 
+    from ..pipeline.geometry import seen_markers
     from ..points import run_point_tracks
 
     if Path(args.input).is_dir():
         raise ValueError(f"{args.params} holds a point model, which runs on tracks files (membrane track REC first)")
-    tracks = load_tracks(args.input)
+    tracks = seen_markers(load_tracks(args.input), source=args.input)
     results, run = run_point_tracks(tracks, model, horizons_s=args.horizons or DEFAULT_HORIZONS_S)
     save_results(args.out, results)
     elapsed = time.perf_counter() - t0
@@ -97,15 +100,18 @@ def _run_points(args, model, t0) -> int:
 def cmd_evaluate(args) -> int:
     check_inputs_exist(args.input, getattr(args, "truth", None), getattr(args, "params", None))
 
-    from formats import load_results, load_tracks, load_truth, read_npz, save_results
+    from formats import load_results, load_tracks, load_truth, save_results
+    from formats.npz import npz_kind
     from vision.recording import Recording
 
     from ..evaluation import evaluate, print_table, write_report
     from ..pipeline import scored_horizons_s
+    from ..pipeline.geometry import seen_markers
     from ..pipeline.run import run_plan
 
     src = Path(args.input)
     check_output(args.report, "--report", inputs=[args.input, args.truth, args.params], folder=True)
+    check_replaceable(args.report, "--report", REPORT_FILES)
     if args.point is not None and args.point < 0:
         raise ValueError(f"--point {args.point}: marker indices start at 0")
     truth = None
@@ -120,9 +126,9 @@ def cmd_evaluate(args) -> int:
     if points is not None:
         from ..points import run_point_tracks
 
-        if src.is_dir() or "prior_mm" in read_npz(src):
+        if src.is_dir() or npz_kind(src) == "results":
             raise ValueError(f"{args.params} holds a point model, which runs on tracks files")
-        tracks = load_tracks(src)
+        tracks = seen_markers(load_tracks(src), source=src)
         results, _ = run_point_tracks(tracks, points, horizons_s=leads(tracks.t))
         tracks_pos = tracks.position_mm
         ran = True
@@ -133,22 +139,26 @@ def cmd_evaluate(args) -> int:
         ran = True
         truth = rec.truth
         title = f"Evaluation of {src}"
-    elif "prior_mm" in read_npz(src):
+    elif npz_kind(src) == "results":
         results = load_results(src)
         title = f"Evaluation of {src.name}"
     else:  # a tracks file: run the estimator over it first, then score against the measurements
-        tracks = load_tracks(src)
+        tracks = seen_markers(load_tracks(src), source=src)
         results = run_plan(plan_for(args, tracks), tracks, horizons_s=leads(tracks.t)).results
         tracks_pos = tracks.position_mm
         ran = True
         title = f"Evaluation of the tracks {src.name}"
     if args.truth:
         truth = load_truth(args.truth, results.t.size)
+    if truth is not None and not np.isfinite(truth.position_mm).any():
+        raise ValueError(f"{args.truth or Path(args.input) / 'truth.npz'}: the truth has no finite position in any "
+                         "frame: nothing to score against")
     ev = evaluate(results, truth, horizons=given, skip_s=args.skip, point=args.point, tracks_position_mm=tracks_pos)
-    Path(args.report).mkdir(parents=True, exist_ok=True)
-    if ran:
-        save_results(Path(args.report) / "results.npz", results)
-    path = write_report(results, ev, args.report, title=title)
+    # the report's folder written whole: an interrupted or failed report leaves the old one (or none)
+    with folder_written_whole(args.report, "--report", ours=REPORT_FILES) as tmp:
+        if ran:
+            save_results(tmp / "results.npz", results)
+        write_report(results, ev, tmp, title=title)
     print_table(ev)
-    print(f"wrote {path}, {Path(args.report) / 'metrics.json'} and figures")
+    print(f"wrote {Path(args.report) / 'report.md'}, {Path(args.report) / 'metrics.json'} and figures")
     return 0

@@ -15,7 +15,7 @@ from pathlib import Path
 from common.progress import Progress  # the commands' progress report (a tqdm bar, or a line every 10 s)
 
 from .options import plan_for, point_params
-from .outputs import check_inputs_exist, check_output
+from .outputs import EXPORT_FILES, check_inputs_exist, check_output, check_replaceable, folder_written_whole
 
 
 def cmd_app(args) -> int:
@@ -48,6 +48,9 @@ def cmd_app(args) -> int:
     path, model, n_meas = app_model(args)
     save_dir = None
     if args.save_dir:
+        if Path(args.save_dir).exists() and not Path(args.save_dir).is_dir():
+            raise ValueError(f"--save-dir {args.save_dir}: is a file, not a folder (the panel's 'Save model' writes "
+                             "fitted.json into it)")
         check_output(Path(args.save_dir) / "fitted.json", "--save-dir", inputs=[path, args.params])
         save_dir = Path(args.save_dir)
     from ..session import Selection
@@ -64,6 +67,7 @@ def app_model(args):
     from formats import load_tracks
     from vision.recording import Recording
 
+    from ..pipeline.geometry import seen_markers
     from ..sample import ensure_sample_recording
 
     if args.measurement_markers:
@@ -74,7 +78,7 @@ def app_model(args):
     path = Path(args.recording) if args.recording is not None else ensure_sample_recording()
     if not path.exists():
         raise ValueError(f"{path}: no such recording directory or tracks file")
-    source = Recording(path) if path.is_dir() else load_tracks(path)
+    source = Recording(path) if path.is_dir() else seen_markers(load_tracks(path), source=path)
     plan = plan_for(args, source, few_markers=True)
     return path, plan.model, plan.n_measurement
 
@@ -86,6 +90,7 @@ def cmd_export(args) -> int:
     from ..session import Session
 
     check_output(args.out, "--out", inputs=[args.recording], folder=True)
+    check_replaceable(args.out, "--out", EXPORT_FILES)
     if Path(args.recording).resolve() in Path(args.out).resolve().parents:
         raise ValueError(f"--out {args.out} lies inside the recording {args.recording}: choose a folder outside it "
                          "(a recording is other people's data; nothing is written into it)")
@@ -100,9 +105,10 @@ def cmd_export(args) -> int:
     if args.color_by not in COLOR_BY:
         raise ValueError(f"--color-by must be one of {', '.join(COLOR_BY)}, got {args.color_by!r}")
     session = Session(args.recording, log=print)
-    out = export_playback(session, args.out, every=args.every, seconds=args.seconds, images=args.images,
-                          color_by=args.color_by, exaggerate=args.exaggerate, progress=Progress("export"))
-    p = out["paths"]
+    with folder_written_whole(args.out, "--out", ours=EXPORT_FILES) as tmp:
+        out = export_playback(session, tmp, every=args.every, seconds=args.seconds, images=args.images,
+                              color_by=args.color_by, exaggerate=args.exaggerate, progress=Progress("export"))
+    p = {k: Path(args.out) / Path(v).name for k, v in out["paths"].items()}
     print(f"{out['frames']} frames ({out['bytes'] / 1e6:.1f} MB): wrote {p['viser']}, {p['html']} (opens offline) "
           f"and {p['viewer']} (viewer.html?playbackPath=membrane.viser over HTTP)")
     return 0

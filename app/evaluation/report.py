@@ -8,12 +8,11 @@ needed (the ``evaluate`` extra).
 from __future__ import annotations
 
 import io
-import json
 from pathlib import Path
 
 import numpy as np
 
-from formats import Results, write_bytes_atomic, write_text_atomic
+from formats import Results, strict_json, write_bytes_atomic, write_text_atomic
 
 from .baselines import BASELINE_NAMES
 from .metrics import Evaluation
@@ -70,7 +69,10 @@ def figure_error_vs_horizon(ev: Evaluation) -> bytes:
         ax.plot(ev.horizons_s, ys, "o-", ms=3, label=f"{name} ({'measurement' if per_point else 'held-out'} pts)")
     ax.set_xlabel("prediction horizon [s]")
     ax.set_ylabel("mean |error| [mm]")
-    ax.legend(fontsize=7)
+    if ax.get_lines():
+        ax.legend(fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "no method has an error at these horizons", ha="center", va="center", transform=ax.transAxes)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     return _png(fig)
@@ -222,7 +224,7 @@ def write_report(results: Results, ev: Evaluation, report_dir, *, title: str = "
     figures = {"deflection.png": figure_deflection(results, ev), "error_vs_horizon.png": figure_error_vs_horizon(ev),
                "error_map.png": figure_error_map(results, ev), "consistency.png": figure_consistency(results, ev)}
     text = report_markdown(ev, title=title)
-    write_text_atomic(out / "metrics.json", json.dumps(ev.to_json(), indent=2))
+    write_text_atomic(out / "metrics.json", strict_json(ev.to_json(), indent=2))
     for name, png in figures.items():
         write_bytes_atomic(out / name, png)
     return write_text_atomic(out / "report.md", text)

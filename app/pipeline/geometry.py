@@ -15,7 +15,37 @@ import numpy as np
 from estimator import MembraneConfig, ModelParams
 from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Tracks, fit_frame_to_points
 
-__all__ = ["MarkerGeometry", "make_config", "marker_geometry"]
+__all__ = ["MarkerGeometry", "make_config", "marker_geometry", "seen_markers"]
+
+
+def seen_markers(tracks: Tracks, *, source="the tracks", log=print) -> Tracks:
+    """The tracks without the markers that have no finite position in any frame (a marker the
+    vision never measured: the spec allows it, and a run cannot place it), said in a note; a
+    ValueError where fewer than two markers are left. The kept markers' indices in the file are
+    the ``marker_index`` of the tracks (and of the results written from them)."""
+    seen = tracks.available().any(axis=0)
+    if seen.all():
+        return tracks
+    never = np.flatnonzero(~seen)
+    kept = np.flatnonzero(seen)
+    if kept.size < 2:
+        raise ValueError(f"{source}: {kept.size} of {tracks.n_markers} markers have a finite position in any frame; a "
+                         "run needs at least two")
+    log(f"note: {source}: markers {never.tolist()} have no finite position in any frame: left out ({kept.size} markers "
+        "run; the results' marker_index gives each one's index in the file)")
+    M = tracks.n_markers
+    extra = {}
+    for k, v in tracks.extra.items():
+        v = np.asarray(v)
+        if v.ndim >= 1 and v.shape[0] == M and v.shape[0] != tracks.n_frames:
+            extra[k] = v[kept]                                   # (M, ...)
+        elif v.ndim >= 2 and v.shape[:2] == (tracks.n_frames, M):
+            extra[k] = v[:, kept]                                # (F, M, ...)
+        else:
+            extra[k] = v
+    prev = np.asarray(tracks.extra.get("marker_index", np.arange(M)))
+    extra["marker_index"] = prev[kept]
+    return Tracks(tracks.t, tracks.position_mm[:, kept], tracks.frame, extra)
 
 
 @dataclass(frozen=True, eq=False)

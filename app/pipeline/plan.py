@@ -360,7 +360,7 @@ def params_mapping(path):
         raise ValueError(f"{p}: no such parameters file")
     try:
         data = json.loads(p.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    except (UnicodeDecodeError, ValueError) as e:        # JSONDecodeError, and a number beyond Python's limits
         raise ValueError(f"{p}: not valid JSON ({e})") from None
     except RecursionError:
         raise ValueError(f"{p}: nested too deeply to be a parameters file") from None

@@ -181,7 +181,10 @@ def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, 
     else:
         run, sm = run_filter(config, tracks.t, geo.measured_mm, horizons_s=horizons_s), None
     frame = geo.frame_for(model)
-    return RunResult(assemble_results(run, frame, geo.xy_mm, geo.measured_mm, smoothed=sm), run, config, tracks)
+    results = assemble_results(run, frame, geo.xy_mm, geo.measured_mm, smoothed=sm)
+    if "marker_index" in tracks.extra:          # markers left out of the file's (seen_markers)
+        results.extra["marker_index"] = np.asarray(tracks.extra["marker_index"])
+    return RunResult(results, run, config, tracks)
 
 
 # ----------------------------------------------------------------------------- recordings

@@ -10,7 +10,6 @@ GUI reads :meth:`Session.frame_view`, :meth:`Session.point_series` and
 
 from __future__ import annotations
 
-import json
 import threading
 from dataclasses import replace
 from pathlib import Path
@@ -29,11 +28,11 @@ from estimator import (
 )
 from estimator.filter.estimator import readout_index
 from estimator.fit.identify import fit as ml_fit
-from formats import load_tracks, write_text_atomic
+from formats import load_tracks, strict_json, write_text_atomic
 from vision.recording import Recording
 
 from ..evaluation.stats import marker_truth
-from ..pipeline.geometry import make_config, marker_geometry
+from ..pipeline.geometry import make_config, marker_geometry, seen_markers
 from ..pipeline.plan import DEFAULT_HORIZONS_S, InputFacts, RunOptions, after_fit, for_fit, resolve_plan
 from ..pipeline.run import run_recording
 from .reading import ReadingMixin
@@ -131,7 +130,7 @@ class Session(ReadingMixin):
     def _open_tracks(self, model):
         """A tracks file (the spec's): its markers' 3-D positions are the measurements, in its membrane
         frame, or, without one, in a plane fitted through the markers (``membrane run``'s rule)."""
-        tracks = load_tracks(self.source)
+        tracks = seen_markers(load_tracks(self.source), source=self.source, log=self.log)
         geo = marker_geometry(tracks)
         if model is None:
             model = resolve_plan(RunOptions(), InputFacts.of_tracks(tracks, geo), log=self.log).model
@@ -354,7 +353,7 @@ class Session(ReadingMixin):
                "source": "membrane app", "input": str(self.source),
                "geometry": {"radius_mm": cur.config.radius_mm, "measurement_markers": list(cur.config.measurement)},
                "held_out_one_frame_mm": {"mean": finite_or_none(held.mean), "max": finite_or_none(held.max)}}
-        return write_text_atomic(Path(path), json.dumps(doc, indent=2) + "\n")
+        return write_text_atomic(Path(path), strict_json(doc, indent=2) + "\n")
 
     # ------------------------------------------------------------------- reading
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from pathlib import Path
 
 from .spec import SweepSpec
@@ -11,6 +12,36 @@ from .tasks import run_task, sweep_tasks
 
 #: How long a sweep waits for the scheduler it is given, s.
 SCHEDULER_TIMEOUT_S = 10.0
+
+
+def connect_scheduler(address: str, timeout_s: float = SCHEDULER_TIMEOUT_S):
+    """A ``dask.distributed.Client`` of the scheduler at ``address``, the whole handshake bounded by
+    ``timeout_s`` (a listener that accepts the connection and never answers is named as unreachable,
+    not waited for): the client is made in a thread that is left behind if it does not finish."""
+    from dask.distributed import Client
+
+    box: dict = {}
+
+    def connect():
+        try:
+            box["client"] = Client(address, timeout=timeout_s)
+        except BaseException as e:           # reported below, in the caller's thread
+            box["error"] = e
+
+    worker = threading.Thread(target=connect, name="membrane-dask-connect", daemon=True)
+    worker.start()
+    worker.join(timeout_s + 1.0)
+    if worker.is_alive() or ("client" not in box and "error" not in box):
+        raise ValueError(f"--scheduler {address}: no Dask scheduler answered within {timeout_s:g} s (the connection "
+                         "was accepted but the handshake never completed: is it a Dask scheduler?)")
+    e = box.get("error")
+    if isinstance(e, (ValueError, TypeError)):
+        raise ValueError(f"--scheduler {address}: not a Dask scheduler's address ({e}); e.g. tcp://host:8786") from None
+    if isinstance(e, (OSError, TimeoutError)):
+        raise ValueError(f"--scheduler {address}: no Dask scheduler answered within {timeout_s:g} s ({e})") from None
+    if e is not None:
+        raise e
+    return box["client"]
 
 
 def run_sweep(spec: SweepSpec, out_dir, *, scheduler: str | None = None, n_workers: int | None = None,
@@ -47,14 +78,7 @@ def run_sweep(spec: SweepSpec, out_dir, *, scheduler: str | None = None, n_worke
     if todo:
         if client is None:
             if scheduler:
-                try:
-                    own = client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
-                except (ValueError, TypeError) as e:
-                    raise ValueError(f"--scheduler {scheduler}: not a Dask scheduler's address ({e}); e.g. "
-                                     "tcp://host:8786") from None
-                except (OSError, TimeoutError) as e:
-                    raise ValueError(f"--scheduler {scheduler}: no Dask scheduler answered within "
-                                     f"{SCHEDULER_TIMEOUT_S:g} s ({e})") from None
+                own = client = connect_scheduler(scheduler)
             else:
                 cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
                                        processes=True, dashboard_address=":0")

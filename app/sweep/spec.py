@@ -15,8 +15,10 @@ import numpy as np
 
 from common.units import rad_s_to_hz
 from estimator import ModelParams
+from estimator.fit.identify import FITTABLE
+from estimator.fit.identify import OBJECTIVES as FIT_OBJECTIVES
 
-from ..pipeline.plan import DEFAULT_HORIZONS_S, DEFAULT_SKIP_S, RunOptions, model_from_options
+from ..pipeline.plan import DEFAULT_HORIZONS_S, DEFAULT_SKIP_S, RunOptions, frequency_policy, model_from_options
 
 TASKS = ("run", "fit")
 
@@ -133,13 +135,15 @@ def read_spec(path, *, max_tasks: int = MAX_TASKS) -> SweepSpec:
     if not settings:
         raise ValueError(f"{path}: the sweep is empty: give a [grid] and/or [random] with at least one setting")
     fit = doc.get("fit", {})
-    if not isinstance(fit, dict) or set(fit) - _FIT_KEYS:
-        raise ValueError(f"{path}: [fit] takes {sorted(_FIT_KEYS)}")
+    _check_fit(path, fit)
     # every setting must make a valid model now, not in a worker an hour from now
     for s in settings:
         try:
-            model_from_options(setting_options(s))
-        except (ValueError, TypeError) as e:
+            opts = setting_options(s)
+            model = model_from_options(opts)
+            if opts.omega_hz is not None and opts.omega_hz != "auto":       # what the plan does with it
+                frequency_policy(model, _as_hz(opts.omega_hz))
+        except (ValueError, TypeError, OverflowError) as e:
             raise ValueError(f"{path}: setting {s}: {e}") from None
         if s.get("fitted") not in (None, True, False):
             raise ValueError(f"{path}: fitted must be true or false, got {s['fitted']!r}")
@@ -148,6 +152,37 @@ def read_spec(path, *, max_tasks: int = MAX_TASKS) -> SweepSpec:
     return SweepSpec(path=path, inputs=tuple(inputs), settings=tuple(settings), horizons_s=horizons,
                      skip_s=float(doc.get("skip_s", DEFAULT_SKIP_S)), n_measurement=n_meas, seed=int(doc.get("seed", 0)),
                      task=task, fit=dict(fit))
+
+
+def _as_hz(v) -> float:
+    """A setting's frequency: a finite number > 0 (Hz), else a ValueError saying so."""
+    if not (_finite(v) and v > 0):
+        raise ValueError(f"the cardiac frequency must be a number > 0 Hz (or 'auto'), got {v!r}")
+    return float(v)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_fit(path, fit: dict) -> None:
+    """``[fit]``: each key of the type and in the range the fit takes (checked before any task)."""
+    if not isinstance(fit, dict) or set(fit) - _FIT_KEYS:
+        raise ValueError(f"{path}: [fit] takes {sorted(_FIT_KEYS)}")
+    free = fit.get("free")
+    if free is not None:
+        if not (isinstance(free, list) and free and all(isinstance(f, str) for f in free)):
+            raise ValueError(f"{path}: [fit] free must be a list of parameter names, e.g. [\"mu\", \"d\"], got {free!r}")
+        unknown = [f for f in free if f not in FITTABLE]
+        if unknown:
+            raise ValueError(f"{path}: [fit] free: cannot fit {unknown}; the fittable parameters are {list(FITTABLE)}")
+    if "objective" in fit and fit["objective"] not in FIT_OBJECTIVES:
+        raise ValueError(f"{path}: [fit] objective must be one of {list(FIT_OBJECTIVES)}, got {fit['objective']!r}")
+    if "train_until" in fit and not (_finite(fit["train_until"]) and fit["train_until"] > 0):
+        raise ValueError(f"{path}: [fit] train_until must be a time > 0 s, got {fit['train_until']!r}")
+    m = fit.get("max_evaluations")
+    if m is not None and not (isinstance(m, int) and not isinstance(m, bool) and m >= 1):
+        raise ValueError(f"{path}: [fit] max_evaluations must be a positive integer, got {m!r}")
 
 
 def _random_settings(path, rnd, allowed, seed) -> list[dict]:
@@ -162,9 +197,12 @@ def _random_settings(path, rnd, allowed, seed) -> list[dict]:
         if isinstance(v, list) and v:
             draws[k] = lambda v=v: v[int(rng.integers(len(v)))]
         elif isinstance(v, dict) and len(v) == 1 and next(iter(v)) in ("uniform", "log_uniform"):
-            kind, (lo, hi) = next(iter(v.items()))
+            kind, rng_ = next(iter(v.items()))
+            if not (isinstance(rng_, list) and len(rng_) == 2 and all(_finite(x) for x in rng_)):
+                raise ValueError(f"{path}: [random] {k}: {kind} needs [lo, hi], two finite numbers, got {rng_!r}")
+            lo, hi = rng_
             if not (lo < hi and (kind == "uniform" or lo > 0)):
-                raise ValueError(f"{path}: [random] {k}: bad range {v}")
+                raise ValueError(f"{path}: [random] {k}: bad range {v} (lo < hi{', lo > 0' if kind != 'uniform' else ''})")
             draws[k] = ((lambda lo=lo, hi=hi: float(rng.uniform(lo, hi))) if kind == "uniform" else
                         (lambda lo=lo, hi=hi: float(np.exp(rng.uniform(np.log(lo), np.log(hi))))))
         else:

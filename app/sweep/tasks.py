@@ -16,11 +16,11 @@ import numpy as np
 from common.threads import one_blas_thread
 from estimator import select_measurement
 from estimator.fit.identify import fit as ml_fit
-from formats import load_tracks, write_text_atomic
+from formats import load_tracks, strict_json, write_text_atomic
 from vision.recording import Recording
 
 from ..evaluation.metrics import error_stats, reference_deflection, scored_frames
-from ..pipeline.geometry import marker_geometry
+from ..pipeline.geometry import marker_geometry, seen_markers
 from ..pipeline.plan import InputFacts, after_fit, for_fit, resolve_plan
 from ..pipeline.run import run_plan, track_only
 from .spec import SweepSpec, setting_options
@@ -103,7 +103,7 @@ def _run_task(task: dict, spec: SweepSpec, cache_dir: str) -> dict:
             truth = rec.truth
             tracks = None
         else:
-            tracks = load_tracks(src)
+            tracks = seen_markers(load_tracks(src), source=src, log=quiet)
         source = rec if tracks is None else tracks
         plan = resolve_plan(setting_options(setting, spec), InputFacts.of(source), log=quiet)
         model = plan.model                       # a swept mu is run as given (the plan's rule)
@@ -151,7 +151,8 @@ def _cache_row(cache: Path, row: dict) -> dict:
     completion the lost worker did not get to log; where the lost worker died before writing the
     row, this run writes it and counts."""
     target = cache / f"{row['key']}.json"
-    text = json.dumps(row, default=_json_default)
+    text = strict_json({k: _json_default(v) if not isinstance(v, (int, float, str, bool, type(None), list, dict)) else v
+                        for k, v in row.items()})
     try:
         fd = os.open(str(target) + ".claim", os.O_CREAT | os.O_EXCL | os.O_WRONLY)
     except FileExistsError:

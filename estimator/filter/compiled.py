@@ -23,6 +23,7 @@ from estimator.filter import kalman, kernel, kernel_run
 from estimator.filter.estimator import MembraneEstimator
 from estimator.filter.frames import FrameRecord, Online
 from estimator.filter.health import HealthMonitor, act_on_divergence
+from estimator.model.bounds import MAX_GAP_S
 
 __all__ = ["run_compiled", "CHUNK_FRAMES"]
 
@@ -96,7 +97,9 @@ def run_compiled(est: MembraneEstimator, t, measured, *, online: Online | None =
     keys = np.zeros(F, np.int64)
     if F > 1:
         est.dynamics.key(float(np.diff(t).min()))          # checks the steps (finite, not backwards)
-        keys[1:] = np.round(np.diff(t) * 1e12).astype(np.int64)
+        # a step's key in picoseconds; a pause (longer than max_gap_s, at most a day) is never tabulated,
+        # so its key is only kept within int64
+        keys[1:] = np.round(np.minimum(np.diff(t), 2 * MAX_GAP_S) * 1e12).astype(np.int64)
     est.start_segment(float(t[0]))
     monitor = HealthMonitor(F)
     stacked: dict = {}                        # the kernel's table sets by step keys and references

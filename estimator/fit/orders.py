@@ -5,9 +5,13 @@ frames after the span as a check."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
+import os
+import signal
+from concurrent.futures import CancelledError, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Callable
 
@@ -39,9 +43,10 @@ class OrderSelection:
 
     candidates: list[OrderCandidate]
     chosen: OrderCandidate
+    interrupted: bool = False
 
     def to_json(self) -> dict:
-        return {"chosen": self.chosen.changes, "candidates": [
+        return {"chosen": self.chosen.changes, "interrupted": self.interrupted, "candidates": [
             {"order": c.changes, "n_states": c.n_states, "bic": finite_or_none(c.bic),
              "aic": None if c.fit is None else c.fit.aic,
              "log_likelihood": None if c.fit is None else c.fit.log_likelihood,
@@ -70,7 +75,24 @@ def default_orders(base: ModelParams) -> list[dict]:
 _JOB: tuple | None = None
 
 
+def _quiet_worker() -> None:
+    """A worker process ignores Ctrl-C while it waits for a candidate (no traceback from an idle
+    worker); :func:`_fit_candidate` hears it while it fits."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _fit_candidate(i: int) -> OrderCandidate:
+    in_worker = multiprocessing.parent_process() is not None
+    if in_worker:
+        signal.signal(signal.SIGINT, signal.default_int_handler)      # a fit stops with its best so far
+    try:
+        return _fit_one(i)
+    finally:
+        if in_worker:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _fit_one(i: int) -> OrderCandidate:
     base, build, t, measured, train_until, fit_options, candidates = _JOB
     changes = candidates[i]
     try:
@@ -100,27 +122,63 @@ def select_order(base: ModelParams, build: Callable[[ModelParams], MembraneConfi
     if workers > 1 and "fork" not in multiprocessing.get_all_start_methods():
         workers = 1                                   # the job is inherited, not pickled: fork only
     _JOB = (base, build, t, measured, train_until, fit_options, candidates)
-    out = []
+    out: list[OrderCandidate] = []
+    interrupted = False
     try:
         if progress is not None:
             progress(0, len(candidates))
         if workers == 1:
-            results = map(_fit_candidate, range(len(candidates)))
-            pool = None
+            try:
+                for i in range(len(candidates)):
+                    out.append(_fit_candidate(i))
+                    if progress is not None:
+                        progress(len(out), len(candidates))
+            except KeyboardInterrupt:
+                interrupted = True                    # the candidates fitted so far (a fit stops with its best)
         else:
-            pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
-            results = pool.map(_fit_candidate, range(len(candidates)))
-        try:
-            for c in results:
-                out.append(c)
-                if progress is not None:
-                    progress(len(out), len(candidates))
-        finally:
-            if pool is not None:
-                pool.shutdown(cancel_futures=True)
+            out, interrupted = _fit_in_processes(len(candidates), workers, progress)
     finally:
         _JOB = None
+    if interrupted and not out:
+        raise KeyboardInterrupt
     out.sort(key=lambda c: c.bic)
     if not math.isfinite(out[0].bic):
+        if interrupted:
+            raise KeyboardInterrupt
         raise ValueError("no candidate order could be fitted: " + "; ".join(f"{c.changes}: {c.error}" for c in out))
-    return OrderSelection(out, out[0])
+    return OrderSelection(out, out[0], interrupted)
+
+
+def _fit_in_processes(n: int, workers: int, progress) -> tuple[list[OrderCandidate], bool]:
+    """The candidates fitted in ``workers`` forked processes. Ctrl-C (SIGINT to the process group:
+    each worker's fit stops with its best so far and returns it) or SIGTERM to this process (the
+    workers are sent SIGINT) stops the selection: the candidates not started are cancelled, those
+    running return their best so far, and ``(fitted, True)`` is returned."""
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"), initializer=_quiet_worker)
+    futures = [pool.submit(_fit_candidate, i) for i in range(n)]
+    done: list[OrderCandidate] = []
+    interrupted = False
+    try:
+        for f in futures:
+            while True:
+                try:
+                    c = f.result()
+                    break
+                except KeyboardInterrupt:
+                    if not interrupted:
+                        interrupted = True
+                        for g in futures:
+                            g.cancel()
+                        for p in multiprocessing.active_children():      # a SIGTERM reached this process only
+                            with contextlib.suppress(ProcessLookupError):
+                                os.kill(p.pid, signal.SIGINT)
+                except (CancelledError, BrokenProcessPool):
+                    c = None
+                    break
+            if c is not None:
+                done.append(c)
+                if progress is not None:
+                    progress(len(done), n)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    return done, interrupted

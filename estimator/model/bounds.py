@@ -9,10 +9,10 @@ from typing import Literal, get_args
 
 import numpy as np
 
-from common.units import hz_to_rad_s, period_s
+from common.units import hz_to_rad_s, period_s, rad_s_to_hz
 
 __all__ = ["Method", "FrequencyMode", "ExcitationShape", "OnDivergence", "METHODS", "FREQUENCY_MODES",
-           "EXCITATION_SHAPES", "ON_DIVERGENCE", "MAX_VALUE", "MAX_ORDER", "MAX_STATES", "is_number",
+           "EXCITATION_SHAPES", "ON_DIVERGENCE", "MAX_VALUE", "MAX_ORDER", "MAX_STATES", "MAX_GAP_S", "is_number",
            "check_params", "CARDIAC_BAND_HZ", "RESPIRATORY_BAND_HZ"]
 
 #: The modes of the model, as types (checked once, where a :class:`~estimator.ModelParams` is made).
@@ -43,6 +43,8 @@ MAX_VALUE = dict(mu=1e12, rho=1e12, omega=hz_to_rad_s(1e4), initial_std_mm=1e6, 
                  sigma_theta=1e9, sigma_omega=1e4, sigma_omega_rate=1e4, omega_std=1e4, sigma_static=1e6)
 #: Largest model orders.
 MAX_ORDER = dict(M=12, N=12, n_te=100, n_tp=40, n_tr=20, n_sb=8)
+#: The longest pause a run may step across as a frame (a day), s: longer ones always start afresh.
+MAX_GAP_S = 86400.0
 #: Largest filter state (dense covariance: 800 states are 5 MB and about 1 GFLOP a frame).
 MAX_STATES = 800
 
@@ -55,6 +57,10 @@ def check_params(p, set_) -> None:
         if not (is_number(v) and v > 0):
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if v > MAX_VALUE[name]:
+            if name == "omega":                  # said in the unit the user gives it in
+                raise ValueError(f"the cardiac frequency {rad_s_to_hz(v):g} Hz (omega = {v:g} rad/s) is beyond "
+                                 f"{rad_s_to_hz(MAX_VALUE[name]):g} Hz, where the model's arithmetic no longer stays "
+                                 "finite")
             raise ValueError(f"{name} = {v!r} is beyond {MAX_VALUE[name]:g}, where the model's arithmetic (its "
                              "squares and products) no longer stays finite")
         set_(name, float(v))
@@ -123,8 +129,9 @@ def check_params(p, set_) -> None:
         set_(name, float(v))
     if p.on_divergence not in ON_DIVERGENCE:
         raise ValueError(f"on_divergence must be one of {ON_DIVERGENCE}, got {p.on_divergence!r}")
-    if not (is_number(p.max_gap_s) and p.max_gap_s > 0):
-        raise ValueError(f"max_gap_s must be a number of seconds > 0, got {p.max_gap_s!r}")
+    if not (is_number(p.max_gap_s) and 0 < p.max_gap_s <= MAX_GAP_S):
+        raise ValueError(f"max_gap_s must be a number of seconds > 0 and at most {MAX_GAP_S:g} (a day), got "
+                         f"{p.max_gap_s!r}")
     if not (is_number(p.omega_bin) and 1e-5 <= p.omega_bin <= 0.1):
         raise ValueError(f"omega_bin must be a relative width in [1e-5, 0.1], got {p.omega_bin!r}")
     if p.radius_margin is not None:

@@ -241,7 +241,8 @@ class PointModel:
                 kw["direct"] = DirectPredictor.from_mapping(kw["direct"])
             return cls(**kw)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{source}: point model: {e}") from None
+            msg = str(e)
+            raise ValueError(f"{source}: {msg if msg.startswith('point model') else 'point model: ' + msg}") from None
 
 
 def is_point_params(data) -> bool:
