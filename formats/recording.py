@@ -80,12 +80,14 @@ class RecordingMeta:
     raw: dict = field(default_factory=dict)
 
 
-def inside(root: Path, rel: str, key: str, given: str | None = None) -> Path:
+def inside(root: Path, rel: str, key: str | None, given: str | None = None) -> Path:
     """``root / rel``, where ``rel`` is a path of ``recording.json``'s key ``key``: relative to the
     recording's folder (the spec) and, after symlinks, inside it. A :class:`RecordingError` names the
     key and the path otherwise: a recording from elsewhere must not make the program read the user's
-    other files. ``given`` is the value as written where ``rel`` is made from it (a frame of a pattern)."""
-    where = f"{root / 'recording.json'}: '{key}' = {(rel if given is None else given)!r}"
+    other files. ``given`` is the value as written where ``rel`` is made from it (a frame of a pattern);
+    ``key`` None: a file the spec names itself (``truth.npz``, ``calibration/``), held to the same rule."""
+    where = (f"{root / 'recording.json'}: '{key}' = {(rel if given is None else given)!r}" if key is not None
+             else f"{root / rel}")
     p = Path(rel)
     if p.is_absolute():
         raise RecordingError(f"{where} is an absolute path; every path in recording.json is relative to the "

@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 
 from formats import RecordingError, RecordingMeta, Truth, load_truth, read_recording_meta, read_timestamps
-from formats.recording import inside
 from formats.calibration import CalibrationError, StereoCalibration, load_calibration
+from formats.recording import inside
 
 from .png import read_gray8
 
@@ -48,7 +48,7 @@ class _Source:
                                      f"{present} frame files before it)")
             if present > n:
                 extra = n
-                while (root / (spec % extra)).is_file():
+                while inside(root, spec % extra, side, spec).is_file():
                     extra += 1
                 raise RecordingError(f"{root}: {side} has {extra} frame files but frame_count is {n}")
             self.kind = "images"
@@ -132,7 +132,7 @@ class Recording:
         self.image_size = (left.shape[1], left.shape[0])
         cal_name = self.meta.calibration
         cal_file = inside(root, cal_name, "calibration")
-        cal_dir = root / "calibration"
+        cal_dir = inside(root, "calibration", None)
         self.calibration_dir = cal_dir if cal_dir.is_dir() else None
         self.calibration: StereoCalibration | None = None
         if cal_file.is_file() and read_calibration:
@@ -204,7 +204,7 @@ class Recording:
     @property
     def truth(self) -> Truth | None:
         """``truth.npz`` when present (read on first access)."""
-        if self._truth is None and (self.path / "truth.npz").is_file():
+        if self._truth is None and inside(self.path, "truth.npz", None).is_file():
             self._truth = load_truth(self.path / "truth.npz", self.n_frames)
         return self._truth
 
@@ -215,6 +215,8 @@ class Recording:
         pairs = []
         for left in sorted(self.calibration_dir.glob("left_*.png")):
             right = left.with_name("right_" + left.name[len("left_"):])
+            for p in (left, right):
+                inside(self.path, str(p.relative_to(self.path)), None)
             if not right.is_file():
                 raise RecordingError(f"{left}: has no partner {right.name}")
             pairs.append((left, right))

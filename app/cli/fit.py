@@ -120,9 +120,13 @@ def _write_fit(args, out, src, build, geo, meas, result, selection) -> int:
         print(f"held-out-marker log score {result.marker_score:.3f} per value (objective: {result.objective})")
     for w in result.warnings:
         print(f"warning: {w}")
+    interrupted = result.interrupted or (selection is not None and selection.interrupted)
     print(f"{result.n_evaluations} likelihood evaluations in {result.seconds:.1f} s "
           f"({1e3 * result.seconds / max(result.n_evaluations, 1):.0f} ms each)"
-          + ("; interrupted: the best so far" if result.interrupted else "") + f"; wrote {out}")
+          + ("; interrupted: the best so far" if interrupted else "") + f"; wrote {out}")
+    if interrupted:                  # Ctrl-C's exit code, after the best so far is written
+        print(f"membrane fit: interrupted; {out} holds the best so far", file=sys.stderr)
+        return 130
     return 0
 
 

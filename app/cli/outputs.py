@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -77,6 +79,20 @@ def check_replaceable(path, option: str, ours) -> None:
 
 
 @contextmanager
+def _signals_held():
+    """SIGINT and SIGTERM held back (delivered when the block ends), in the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+@contextmanager
 def folder_written_whole(path, option: str, *, ours=()):
     """An output folder written as one unit: the block writes into a new hidden sibling
     (``.NAME.partial-XXXX``), which replaces ``path`` whole when the block ends; an interrupted or
@@ -89,7 +105,12 @@ def folder_written_whole(path, option: str, *, ours=()):
     out = Path(path)
     parent = out.parent if str(out.parent) else Path(".")
     check_replaceable(out, option, ours)
-    for stale in list(parent.glob(f".{out.name}{PARTIAL}*")) + list(parent.glob(f".{out.name}{REPLACED}*")):
+    for stale in parent.glob(f".{out.name}{REPLACED}*"):
+        if not out.exists():               # killed between the two renames of a swap: the old folder back
+            os.rename(stale, out)
+        else:
+            shutil.rmtree(stale, ignore_errors=True)
+    for stale in parent.glob(f".{out.name}{PARTIAL}*"):
         shutil.rmtree(stale, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(dir=parent, prefix=f".{out.name}{PARTIAL}"))
     umask = os.umask(0)
@@ -101,10 +122,11 @@ def folder_written_whole(path, option: str, *, ours=()):
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     old = None
-    if out.exists():
-        old = Path(tempfile.mkdtemp(dir=parent, prefix=f".{out.name}{REPLACED}"))
-        os.rmdir(old)
-        os.rename(out, old)
-    os.rename(tmp, out)
+    with _signals_held():                  # the swap's two renames are not parted by Ctrl-C or SIGTERM
+        if out.exists():
+            old = Path(tempfile.mkdtemp(dir=parent, prefix=f".{out.name}{REPLACED}"))
+            os.rmdir(old)
+            os.rename(out, old)
+        os.rename(tmp, out)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)

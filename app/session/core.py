@@ -159,6 +159,11 @@ class Session(ReadingMixin):
         return self.current.model
 
     @property
+    def generation(self) -> int:
+        """The number of the latest model change, fit or undo asked for (its run may be in progress)."""
+        return self._generation
+
+    @property
     def selection(self) -> Selection:
         return self.current.selection
 

@@ -18,7 +18,7 @@ from estimator import METHODS, ModelParams
 from ..pipeline.plan import with_user_changes
 from ..session import COLOR_BY, COORDINATES, ESTIMATES, Selection
 from .drawing import colorbar
-from .patches import reported
+from .patches import gui_guard, latest_wins, reported
 from .plots import BAND, plot_scales
 
 #: Exports of a recording the app keeps in its export folder (older ones are removed).
@@ -61,9 +61,12 @@ class PanelMixin:
         self.g_next_occlusion.on_click(reported(self, lambda _: self._step_occlusion(1)))
         b1.on_click(reported(self, lambda _: self.show(self.frame - 1)))
         b2.on_click(reported(self, lambda _: self.show(self.frame + 1)))
-        self.g_frame.on_update(reported(
-            self, lambda _: None if self._suppress else self.show(int(self.g_frame.value))))
-        self.g_play.on_update(reported(self, lambda _: self._set_playing(bool(self.g_play.value))))
+        # value widgets run latest-wins (a flood of changes is one run at a time, the newest;
+        # app.viewer.patches.GuiGuard); the model's widgets share one group, as each change
+        # re-reads them all
+        on = self._on_value
+        on(self.g_frame, lambda _: None if self._suppress else self.show(int(self.g_frame.value)))
+        on(self.g_play, lambda _: self._set_playing(bool(self.g_play.value)))
         p, sel = s.model, s.selection
         with gui.add_folder("Model"):
             self.g_M = gui.add_number("M (radial modes)", initial_value=p.M, min=1, max=12, step=1)
@@ -107,10 +110,11 @@ class PanelMixin:
         self.g_fit.on_click(reported(self, self._on_fit))
         self.g_undo.on_click(reported(self, self._on_undo))
         self.g_apply_fit.on_click(reported(self, self._on_apply_fit))
-        for h in (self.g_M, self.g_N, self.g_mu, self.g_damping, self.g_rho, self.g_omega_hz, self.g_n_tp, self.g_n_te,
-                  self.g_sigma_w, self.g_sigma_v_mm, self.g_sigma_theta, self.g_method, self.g_n_measurement,
-                  self.g_seed):
-            h.on_update(reported(self, self._on_model_change))
+        for h in self._model_widgets():
+            on(h, self._on_model_change, group="model")
+        guard = gui_guard(self.server)
+        if guard is not None:
+            guard.on_dropped = self._on_dropped_change
         with gui.add_folder("View"):
             with gui.add_folder("Camera", expand_by_default=False):
                 self.g_view_membrane = gui.add_button("Frame the membrane")
@@ -130,10 +134,10 @@ class PanelMixin:
         self.g_view_membrane.on_click(reported(self, lambda e: self._set_view(e, "membrane")))
         self.g_view_left.on_click(reported(self, lambda e: self._set_view(e, "left")))
         self.g_view_timeline.on_click(reported(self, lambda e: self._set_view(e, "timeline")))
-        self.g_color.on_update(reported(self, lambda _: self._recolor()))
-        self.g_estimate.on_update(reported(self, self._on_estimate))
-        self.g_exaggerate.on_update(reported(self, lambda _: self.show(self.frame)))
-        self.g_marker.on_update(reported(self, lambda _: self._select_marker(int(self.g_marker.value))))
+        on(self.g_color, lambda _: self._recolor())
+        on(self.g_estimate, self._on_estimate)
+        on(self.g_exaggerate, lambda _: self.show(self.frame))
+        on(self.g_marker, lambda _: self._select_marker(int(self.g_marker.value)))
         with gui.add_folder("Compare (A/B)", expand_by_default=False):
             self.g_pin = gui.add_button("Pin the current model as B",
                                         hint="B's predictions stay in the scene (purple), the plot and the metrics "
@@ -166,7 +170,7 @@ class PanelMixin:
                                                  hint="a marker's deflection along the normal, or its world (left "
                                                       "camera) x, y or z: measured and true positions move "
                                                       "sideways too, the membrane model's only along the normal")
-            self.g_coordinate.on_update(reported(self, self._on_coordinate))
+            on(self.g_coordinate, self._on_coordinate)
             data = self._plot_data()
             self.g_deflection_plot = gui.add_uplot(data, self._plot_series(), title="deflection [mm]", aspect=1.6,
                                         scales=plot_scales(data, BAND), bands=(uplot.Band(series=BAND,
@@ -188,7 +192,23 @@ class PanelMixin:
                 bands=(uplot.Band(series=(3, 2), fill="rgba(0,128,0,0.12)"),))
             self.g_metrics = gui.add_markdown(self._metrics_md())
 
-    def _model_from_gui(self) -> tuple[ModelParams, Selection]:
+    def _on_value(self, handle, fn, group: str | None = None) -> None:
+        """``fn`` as ``handle``'s update callback: its failures the sender's notification, run
+        latest-wins in ``group`` (app.viewer.patches.latest_wins)."""
+        latest_wins(self.server, handle, reported(self, fn), group)
+
+    def _model_widgets(self) -> tuple:
+        return (self.g_M, self.g_N, self.g_mu, self.g_damping, self.g_rho, self.g_omega_hz, self.g_n_tp, self.g_n_te,
+                self.g_sigma_w, self.g_sigma_v_mm, self.g_sigma_theta, self.g_method, self.g_n_measurement,
+                self.g_seed)
+
+    def _on_dropped_change(self, group: str) -> None:
+        """A change whose client left before its turn is not run: the widgets show again the
+        model asked for last (the session's, or the re-run in progress)."""
+        if group == "model":
+            self._sync_widgets(*self._requested) if getattr(self, "_requested", None) else self._sync_widgets()
+
+    def panel_model(self) -> tuple[ModelParams, Selection]:
         def as_int(h, name):
             v = h.value
             if v is None or not np.isfinite(v) or float(v) != int(v):
@@ -325,10 +345,11 @@ class PanelMixin:
         self._refresh_plots()
         self.show(self.frame)
 
-    def _sync_widgets(self) -> None:
-        """The model's widgets show the session's model (after a fit or an undo), without
-        triggering a re-run."""
-        p, sel = self.s.model, self.s.selection
+    def _sync_widgets(self, model: ModelParams | None = None, selection: Selection | None = None) -> None:
+        """The model's widgets show the session's model (after a fit or an undo) or ``model``
+        and ``selection``, without triggering a re-run."""
+        p = self.s.model if model is None else model
+        sel = self.s.selection if selection is None else selection
         self._syncing = True
         try:
             for h, v in ((self.g_M, p.M), (self.g_N, p.N), (self.g_n_tp, p.n_tp), (self.g_n_te, p.n_te),
@@ -345,15 +366,24 @@ class PanelMixin:
     def _on_model_change(self, event) -> None:
         if self._syncing:
             return
+        targets = [event.client] if getattr(event, "client", None) is not None else self.server.get_clients().values()
+        if getattr(self, "_fitting", False):
+            # a change now would stop the fit and be overwritten by what it installs: refused, said
+            self._sync_widgets(*self._requested) if getattr(self, "_requested", None) else self._sync_widgets()
+            for c in targets:
+                c.add_notification("Fit running", "the model cannot be changed while Fit runs (or its result is "
+                                   "installed); the panel shows the model again. Change it when the fit has ended.",
+                                   color="yellow", auto_close_seconds=8.0)
+            return
         try:
-            model, selection = self._model_from_gui()
+            model, selection = self.panel_model()
             self.s.set_model(model, selection)
         except Exception as e:  # noqa: BLE001 - any refusal is the sender's notification, not a traceback
             self.g_status.content = f"**invalid, last valid model kept:** {e}"
-            targets = [event.client] if getattr(event, "client", None) is not None else self.server.get_clients().values()
             for c in targets:
                 c.add_notification("Invalid model", str(e), color="red", auto_close_seconds=8.0)
             return
+        self._requested = (model, selection)
         self.g_status.content = "re-running the estimator ..."
         threading.Thread(target=self._watch_progress, daemon=True).start()
 
@@ -366,6 +396,7 @@ class PanelMixin:
 
     def _on_results(self, generation: int, error: str | None = None) -> None:
         self.g_progress.value = 100.0
+        self._requested = None            # the session's model is the one asked for last (or the last valid)
         if error is not None:
             if getattr(self, "_fitting", False):
                 self._fitting = False

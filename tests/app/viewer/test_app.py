@@ -326,12 +326,12 @@ def test_a_mu_set_by_hand_is_not_identified(app_server):
     searched for): a mu the user chose is the one the run uses."""
     _, app = app_server
     _wait(lambda: not app.s.busy, what="the app to be idle")
-    model, _ = app._model_from_gui()
+    model, _ = app.panel_model()
     assert model.identify_mu == app.s.model.identify_mu and model.mu == app.s.model.mu
     mu0 = app.g_mu.value
     try:
         app.g_mu.value = float(mu0) * 1.6
-        model, _ = app._model_from_gui()
+        model, _ = app.panel_model()
         assert model.identify_mu is False and model.mu == pytest.approx(float(mu0) * 1.6)
     finally:
         app.g_mu.value = mu0
