@@ -7,7 +7,8 @@
 
 The optional hints of ``recording.json`` are decided here, once: ``membrane.radius_mm``,
 ``membrane.marker_diameter_mm`` (default :data:`DEFAULT_MARKER_DIAMETER_MM`, the paper's
-5 mm markers) and ``excitation_hz``.
+5 mm markers), ``membrane.surface`` (``"markers"``, the default, or ``"texture"``), ``points_xy_mm``
+(points of interest, membrane coordinates) and ``excitation_hz``.
 """
 
 from __future__ import annotations
@@ -23,13 +24,17 @@ import numpy as np
 from .npz import FormatError, read_npz
 
 __all__ = ["inside", "RecordingError", "RecordingMeta", "read_recording_meta", "read_timestamps", "Truth", "load_truth",
-           "REQUIRED_KEYS", "DEFAULT_MARKER_DIAMETER_MM"]
+           "REQUIRED_KEYS", "DEFAULT_MARKER_DIAMETER_MM", "SURFACES", "check_points_xy"]
 
 #: The most frames a recording may declare.
 MAX_FRAMES = 10_000_000
 REQUIRED_KEYS = ("format", "version", "fps", "frame_count", "left", "right")
 #: Marker diameter when ``recording.json`` gives none (the paper's markers).
 DEFAULT_MARKER_DIAMETER_MM = 5.0
+#: What ``membrane.surface`` may say: dark glued markers (the default) or the surface's own texture.
+SURFACES = ("markers", "texture")
+#: The most points of interest a recording (or ``--points-xy``) may name.
+MAX_POINTS = 10_000
 
 
 class RecordingError(FormatError):
@@ -60,6 +65,10 @@ class RecordingMeta:
         ``{"cols", "rows", "square_mm"}`` of the chessboard in ``calibration/``.
     radius_mm, marker_diameter_mm, excitation_hz : float or None
         The optional hints (``marker_diameter_mm`` falls back to the default).
+    surface : {"markers", "texture"}
+        ``membrane.surface`` (default "markers").
+    points_xy_mm : ndarray of shape (P, 2) or None
+        The points of interest (membrane coordinates, mm), in the given order.
     description : str
     raw : dict
         The whole JSON object (extra keys included).
@@ -76,6 +85,8 @@ class RecordingMeta:
     radius_mm: float | None
     marker_diameter_mm: float
     excitation_hz: float | None
+    surface: str = "markers"
+    points_xy_mm: np.ndarray | None = None
     description: str = ""
     raw: dict = field(default_factory=dict)
 
@@ -98,6 +109,35 @@ def inside(root: Path, rel: str, key: str | None, given: str | None = None) -> P
         raise RecordingError(f"{where} resolves to {real}, outside the recording's folder {real_root}; every path in "
                              "recording.json must lie inside it")
     return target
+
+
+def check_points_xy(value, where: str, radius_mm: float | None = None) -> np.ndarray:
+    """Points of interest ``[[x, y], ...]`` (mm, membrane coordinates) as a (P, 2) float array; a
+    :class:`RecordingError` says what is wrong, prefixed by ``where`` (the file and key, or the option).
+    With ``radius_mm``, every point must lie on the membrane (within its radius)."""
+    rows = value if isinstance(value, (list, tuple)) else None
+    if rows is None or not rows or len(rows) > MAX_POINTS or not all(
+            isinstance(r, (list, tuple)) and len(r) == 2 and all(_finite_number(v) for v in r) for r in rows):
+        raise RecordingError(f"{where} must be a non-empty list (at most {MAX_POINTS}) of [x, y] pairs of finite "
+                             f"numbers in mm, got {_short(value)}")
+    a = np.array(rows, float).reshape(-1, 2)
+    if radius_mm is not None:
+        r = np.hypot(a[:, 0], a[:, 1])
+        far = np.flatnonzero(r > radius_mm)
+        if far.size:
+            i = int(far[0])
+            raise RecordingError(f"{where}: point {i} ({a[i, 0]:g}, {a[i, 1]:g}) mm lies {r[i]:.4g} mm from the "
+                                 f"centre, beyond the membrane's radius {radius_mm:g} mm ({far.size} such points)")
+    return a
+
+
+def _finite_number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def _short(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def read_recording_meta(root) -> RecordingMeta:
@@ -154,6 +194,13 @@ def read_recording_meta(root) -> RecordingMeta:
     for k in ("radius_mm", "marker_diameter_mm"):
         if k in membrane and not _positive_number(membrane[k]):
             raise RecordingError(f"{meta_path}: membrane '{k}' must be a positive number, got {membrane[k]!r}")
+    surface = membrane.get("surface", "markers")
+    if surface not in SURFACES:
+        raise RecordingError(f"{meta_path}: membrane 'surface' must be 'markers' or 'texture', got {_short(surface)}")
+    points = meta.get("points_xy_mm")
+    if points is not None:
+        points = check_points_xy(points, f"{meta_path}: 'points_xy_mm'",
+                                 float(membrane["radius_mm"]) if "radius_mm" in membrane else None)
     hz = meta.get("excitation_hz")
     if hz is not None and not _positive_number(hz):
         raise RecordingError(f"{meta_path}: 'excitation_hz' must be a positive number, got {hz!r}")
@@ -166,7 +213,7 @@ def read_recording_meta(root) -> RecordingMeta:
         calibration=cal, board=_board(meta_path, meta.get("board")),
         radius_mm=float(membrane["radius_mm"]) if "radius_mm" in membrane else None,
         marker_diameter_mm=float(membrane.get("marker_diameter_mm", DEFAULT_MARKER_DIAMETER_MM)),
-        excitation_hz=None if hz is None else float(hz), description=desc if isinstance(desc, str) else str(desc),
+        excitation_hz=None if hz is None else float(hz), surface=surface, points_xy_mm=points, description=desc if isinstance(desc, str) else str(desc),
         raw=meta,
     )
 

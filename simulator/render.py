@@ -132,12 +132,18 @@ class MembraneScene:
         Filled discs, or printed annuli (inner radius 0.55 of the outer one).
     marker_contrast : float
         How dark the markers are (1: the default near-black print).
+    texture : (grain_mm, mottle_mm, contrast) or None
+        A markerless, tissue-like surface: no markers drawn (``marker_xy`` are then invisible
+        points), the albedo modulated by a fine grain and a coarse mottle of these sizes (mm, the
+        filtered noise's twice sigma) with this relative contrast, painted in material coordinates so
+        that it moves with the membrane. The same texture in both cameras (seeded by ``texture_seed``).
+    texture_seed : int
     """
 
     def __init__(self, cam: Camera, center, rotation, radius_mm, marker_xy, marker_radius_mm, grid, *, ss=2,
                  light_world=(60.0, -90.0, -10.0), seed=0, aperture="shadow", ring_mm=0.9, bevel_mm=1.4,
                  plate_height_mm=0.0, light_gain=1.0, specular=0.55, shininess=120.0, marker_style="disc",
-                 marker_contrast=1.0):
+                 marker_contrast=1.0, texture=None, texture_seed=0):
         self.cam, self.ss, self.a = cam, ss, float(radius_mm)
         self.center, self.Rm = np.asarray(center, float), np.asarray(rotation, float)
         self.grid_min, self.grid_step, self.grid_n = grid
@@ -170,6 +176,17 @@ class MembraneScene:
             cover = cover * np.clip(0.5 + (d_marker - 0.55 * marker_radius_mm) / ramp, 0, 1)
         tex = cv2.GaussianBlur(rng.normal(0, 1, (n, n)).astype(np.float32), (0, 0), 6)
         tex = 1 + 0.03 * tex / max(float(tex.std()), 1e-6)
+        if texture is not None:         # markerless: the surface's own texture, the same seen from both cameras
+            grain_mm, mottle_mm, contrast = (float(v) for v in texture)
+            trng = np.random.default_rng(texture_seed)
+            parts = []
+            for size_mm in (grain_mm, mottle_mm):
+                sigma = 0.5 * size_mm / self.grid_step
+                layer = cv2.GaussianBlur(trng.normal(0, 1, (n, n)).astype(np.float32), (0, 0), sigma)
+                parts.append(layer / max(float(layer.std()), 1e-6))
+            tissue = 0.75 * parts[0] + 0.65 * parts[1]
+            tex = tex * np.clip(1 + contrast * tissue, 0.2, 2.0)
+            cover = np.zeros_like(cover)
         self.cover = cover.astype(np.float32)
         self.albedo = (tex * (0.78 - 0.71 * min(marker_contrast, 1.09) * cover)).astype(np.float32)
         self.light_gain, self.specular, self.shininess = float(light_gain), float(specular), float(shininess)

@@ -17,8 +17,9 @@ import numpy as np
 #: The looks of the aperture's edge the renderer can draw (see simulator/render.py).
 APERTURES = ("shadow", "dark_ring", "bevel", "flat")
 MARKER_STYLES = ("disc", "ring")
+SURFACES = ("markers", "texture")
 
-__all__ = ["APERTURES", "MARKER_STYLES", "ROBUSTNESS_MATRIX", "SimPreset", "SIM_PRESETS", "sim_preset", "Camera", "make_cameras", "heart_pulse_coefficients", "Excitation",
+__all__ = ["APERTURES", "MARKER_STYLES", "SURFACES", "TEXTURED_LOOKS", "ROBUSTNESS_MATRIX", "SimPreset", "SIM_PRESETS", "sim_preset", "Camera", "make_cameras", "heart_pulse_coefficients", "Excitation",
            "place_markers", "Instrument", "make_instruments", "membrane_pose"]
 
 
@@ -66,6 +67,12 @@ class SimPreset:
     marker_style: str = "disc"                   # disc | ring (a printed annulus, inner radius 0.55 r)
     marker_contrast: float = 1.0                 # 1: near-black markers; 0.5: half as dark
     instrument_radius_scale: float = 1.0         # scales the rods' radii (8 and 6 mm)
+    # a markerless surface: no markers are drawn; the membrane carries a tissue-like texture that moves
+    # with it, and the markers' places are its points of interest (recording.json's points_xy_mm)
+    surface: str = "markers"                     # markers | texture
+    texture_grain_mm: float = 1.0                # the fine grain's size (a Gaussian-filtered noise's sigma x 2)
+    texture_contrast: float = 0.25               # the grain's and the mottle's relative albedo modulation
+    texture_mottle_mm: float = 6.0               # the coarse mottle's size
     calibration_pairs: int = 14
     board: tuple[int, int, float] = (8, 6, 10.0)  # inner corners per row, per column, square mm
     description: str = ""
@@ -107,6 +114,21 @@ ROBUSTNESS_MATRIX = {
                          instrument_radius_scale=1.3, blur_px=1.0, noise_gray=2.5),
 }
 
+#: Markerless, textured looks (:data:`SURFACES`): overrides of the ``paper`` preset, the instrument kept
+#: in all. A fine grain; a low-contrast texture; a wet one, with strong, broad highlights that move with
+#: the surface's slope. Also presets of ``membrane simulate`` and rows of the robustness matrix.
+TEXTURED_LOOKS = {
+    "texture fine grain": dict(surface="texture", texture_grain_mm=0.7, texture_contrast=0.25),
+    "texture low contrast": dict(surface="texture", texture_grain_mm=1.0, texture_contrast=0.08, noise_gray=2.0),
+    "texture wet": dict(surface="texture", texture_grain_mm=1.0, texture_contrast=0.2, specular=1.6,
+                        shininess=35.0),
+}
+ROBUSTNESS_MATRIX.update(TEXTURED_LOOKS)
+SIM_PRESETS.update({
+    name.replace(" ", "-"): SimPreset(name=name.replace(" ", "-"), **look,
+                                      description=f"the paper's testbed without markers: {name[8:]} texture")
+    for name, look in TEXTURED_LOOKS.items()})
+
 
 def sim_preset(name: str, **overrides) -> SimPreset:
     """A simulator preset by name, with fields overridden."""
@@ -115,6 +137,13 @@ def sim_preset(name: str, **overrides) -> SimPreset:
     p = replace(SIM_PRESETS[name], **overrides)
     if p.aperture not in APERTURES:
         raise ValueError(f"aperture must be one of {APERTURES}, got {p.aperture!r}")
+    if p.surface not in SURFACES:
+        raise ValueError(f"surface must be one of {SURFACES}, got {p.surface!r}")
+    for k in ("texture_grain_mm", "texture_mottle_mm"):
+        if not (math.isfinite(getattr(p, k)) and getattr(p, k) > 0):
+            raise ValueError(f"{k} must be a finite number > 0, got {getattr(p, k)!r}")
+    if not (math.isfinite(p.texture_contrast) and 0 <= p.texture_contrast < 1):
+        raise ValueError(f"texture_contrast must be in [0, 1), got {p.texture_contrast!r}")
     if p.marker_style not in MARKER_STYLES:
         raise ValueError(f"marker_style must be one of {MARKER_STYLES}, got {p.marker_style!r}")
     for k in ("ring_mm", "bevel_mm", "plate_height_mm", "specular"):

@@ -58,6 +58,8 @@ class SimulatedScene:
         self.frame = MembraneFrame.from_plane(center, normal, p.radius_mm)
         self.cameras: tuple[Camera, Camera] = make_cameras(p)
         self.marker_xy = place_markers(p, rng)
+        if p.surface != "markers":         # points of interest: written to recording.json to the micrometre
+            self.marker_xy = np.round(self.marker_xy, 3)
         self.instruments = make_instruments(p, rng)
         self.mesh = disk_fem_mesh(p.radius_mm, p.fem_h_mm)
         ext = p.radius_mm + 3.0
@@ -158,7 +160,10 @@ def _init_worker(scene: SimulatedScene, out_dir: str, seed: int) -> None:
                              0.5 * p.marker_diameter_mm, scene.grid, ss=RENDER_SUPERSAMPLING, seed=seed + 11 * i,
                              aperture=p.aperture, ring_mm=p.ring_mm, bevel_mm=p.bevel_mm,
                              plate_height_mm=p.plate_height_mm, light_gain=p.light_gain, specular=p.specular,
-                             shininess=p.shininess, marker_style=p.marker_style, marker_contrast=p.marker_contrast)
+                             shininess=p.shininess, marker_style=p.marker_style, marker_contrast=p.marker_contrast,
+                             texture=None if p.surface == "markers" else (p.texture_grain_mm, p.texture_mottle_mm,
+                                                                          p.texture_contrast),
+                             texture_seed=seed + 101)
                for i, cam in enumerate(scene.cameras)],
         I_grid=scene.mesh.interpolation(np.column_stack([X.ravel(), Y.ravel()])),
     )
@@ -284,7 +289,9 @@ def simulate_recording(out_dir, *, preset_name: str = "paper", seconds: float = 
         "format": "membrane-recording", "version": 1, "fps": p.fps, "frame_count": n_frames,
         "left": "left/%06d.png", "right": "right/%06d.png", "timestamps": None, "calibration": "calibration.yaml",
         "board": {"cols": p.board[0], "rows": p.board[1], "square_mm": p.board[2]},
-        "membrane": {"radius_mm": p.radius_mm, "marker_diameter_mm": p.marker_diameter_mm},
+        "membrane": ({"radius_mm": p.radius_mm, "marker_diameter_mm": p.marker_diameter_mm} if p.surface == "markers"
+                     else {"radius_mm": p.radius_mm, "surface": "texture"}),
+        **({} if p.surface == "markers" else {"points_xy_mm": np.round(scene.marker_xy, 3).tolist()}),
         "excitation_hz": p.heart_hz,
         "description": f"membrane simulate --preset {p.name} --seconds {seconds:g} --seed {seed}: {p.description}"
                        + (f" (overrides: {', '.join(f'{k}={v!r}' for k, v in sorted(overrides.items()))})"

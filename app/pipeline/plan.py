@@ -87,6 +87,11 @@ class RunOptions:
     few_markers : bool
         The app's rule for tracks of few markers (a heart's): all but one measured (the one held
         out scores the predictions), and the preset's modes lowered to what the points support.
+    surface : {'auto', 'markers', 'texture'}
+        What a recording's tracker follows (``--surface``): auto reads ``membrane.surface`` and,
+        where it is not said, looks at the images.
+    points_xy : sequence of (x, y) or None
+        Points of interest (``--points-xy``, mm), replacing a recording's ``points_xy_mm``.
     """
 
     preset: str = "default"
@@ -105,6 +110,12 @@ class RunOptions:
     skip_s: float | None = None
     smooth: bool = True
     few_markers: bool = False
+    surface: str = "auto"
+    points_xy: object = None
+
+
+#: What ``--surface`` may say.
+SURFACE_OPTIONS = ("auto", "markers", "texture")
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,6 +186,9 @@ class RunPlan:
         Start-up an evaluation does not score.
     smooth : bool
         Also the RTS-smoothed deflection.
+    surface : {'auto', 'markers', 'texture'}
+    points_xy : tuple of (x, y) or None
+        Recordings: what the tracker follows, and the points of interest given on the command line.
     """
 
     model: ModelParams
@@ -184,11 +198,18 @@ class RunPlan:
     horizons_s: tuple = DEFAULT_HORIZONS_S
     skip_s: float = DEFAULT_SKIP_S
     smooth: bool = True
+    surface: str = "auto"
+    points_xy: object = None
 
     @property
     def selection(self) -> dict:
         """The measurement selection as keyword arguments of :func:`app.pipeline.run_tracks`."""
         return dict(measurement_markers=self.measurement_markers, n_measurement=self.n_measurement, seed=self.seed)
+
+    @property
+    def vision(self) -> dict:
+        """What a recording's tracker follows, as keyword arguments of :func:`app.pipeline.run_recording`."""
+        return dict(surface=self.surface, points_xy=self.points_xy)
 
 
 def model_from_options(opts: RunOptions) -> ModelParams:
@@ -276,7 +297,11 @@ def resolve_plan(opts: RunOptions, facts: InputFacts, *, log=print) -> RunPlan:
     horizons = DEFAULT_HORIZONS_S if opts.horizons_s is None else tuple(float(h) for h in opts.horizons_s)
     skip = DEFAULT_SKIP_S if opts.skip_s is None else float(opts.skip_s)
     markers = None if opts.measurement_markers is None else tuple(int(i) for i in opts.measurement_markers)
-    return RunPlan(model, markers, n_measurement, int(opts.seed), horizons, skip, bool(opts.smooth))
+    if opts.surface not in SURFACE_OPTIONS:
+        raise ValueError(f"--surface must be one of {', '.join(SURFACE_OPTIONS)}, got {opts.surface!r}")
+    points = None if opts.points_xy is None else tuple(tuple(float(v) for v in row) for row in opts.points_xy)
+    return RunPlan(model, markers, n_measurement, int(opts.seed), horizons, skip, bool(opts.smooth), opts.surface,
+                   points)
 
 
 def frequency_policy(model: ModelParams, omega_option=None, *, hint_hz: float | None = None,
