@@ -84,7 +84,7 @@ class TextureParams:
 
     patch_half_px: int = 6
     min_ncc: float = 0.8
-    min_ref_ncc: float = 0.6
+    min_ref_ncc: float = 0.7
     saturated: float = 250.0
     max_masked: float = 0.25
     search_sigmas: float = 4.0
@@ -261,6 +261,8 @@ class TextureTracker:
         self.xy_mm = np.vstack([extra, texture.xy_mm])
         offsets = patch_offsets(cal, frame, params.patch_half_px)
         self._centre = int(np.argmin(np.hypot(offsets[:, 0], offsets[:, 1])))
+        self._quadrants = [((offsets[:, 0] >= 0) == sx) & ((offsets[:, 1] >= 0) == sy)
+                           for sx in (False, True) for sy in (False, True)]
         self._proj = Projector(cal, frame, self.xy_mm, offsets, params.max_deflection_mm, params.node_step_mm)
         S = offsets.shape[0]
         ref = np.full((self.xy_mm.shape[0], S), np.nan)
@@ -310,13 +312,16 @@ class TextureTracker:
         ok = matched & ~edge
         # each image's samples at the match must look like the point's reference texture
         uu = np.where(np.isfinite(u), u, 0.0)
-        ref_ok = np.ones(n, bool)
         has_ref = np.isfinite(self.reference).all(axis=1)
+        ref = np.nan_to_num(self.reference)
+        score = np.full(n, np.inf)
         for side, img in enumerate((L, R)):
             vals, m = sample_side(self._proj, img, side, uu, p.saturated)
-            r = masked_ncc(vals, np.nan_to_num(self.reference), m)
-            ref_ok &= ~has_ref | (np.nan_to_num(r, nan=-1.0) >= p.min_ref_ncc)
-        good = ok & ref_ok
+            for q in self._quadrants:      # each quarter of the patch: an edge cutting one shows there
+                score = np.minimum(score, np.nan_to_num(masked_ncc(vals, ref, m & q), nan=-1.0))
+        score = np.where(has_ref, score, np.inf)
+        good = ok & (score >= p.min_ref_ncc)
+        self.last_ref_score = score
         position = np.full((n, 3), np.nan)
         position[good] = self.frame.to_world(self.xy_mm[good], u[good])
         pl, pr = self._proj.centre(np.where(good, u, centre), self._centre)

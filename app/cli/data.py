@@ -82,7 +82,7 @@ def cmd_track(args) -> int:
 
     check_output(args.out, "--out", inputs=[args.recording])
     rec = Recording(args.recording)
-    tracks = track_only(rec, progress=Progress("track"))
+    tracks = track_only(rec, progress=Progress("track"), surface=args.surface, points_xy=args.points_xy)
     save_tracks(args.out, tracks)
     seen = tracks.available()
     print(f"{rec.n_frames} frames, {tracks.n_markers} markers, {seen.sum(axis=1).mean():.1f} measured per frame; "

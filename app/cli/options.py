@@ -17,6 +17,34 @@ def int_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
+def points_xy_value(text: str) -> list[list[float]]:
+    """``--points-xy``: points of interest ``x,y;x,y;...`` (mm, membrane coordinates), or a JSON file
+    holding a list of ``[x, y]`` (``recording.json``'s ``points_xy_mm`` form)."""
+    from formats.recording import RecordingError, check_points_xy
+
+    if text.strip().endswith(".json"):
+        import json
+
+        try:
+            value = json.loads(open(text).read())
+        except OSError as e:
+            raise argparse.ArgumentTypeError(f"--points-xy: cannot read {text}: {e.strerror}") from None
+        except (ValueError, RecursionError) as e:
+            raise argparse.ArgumentTypeError(f"--points-xy: {text} is not valid JSON ({e})") from None
+        where = f"--points-xy {text}"
+    else:
+        try:
+            value = [[float(v) for v in pair.split(",")] for pair in text.split(";") if pair.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"--points-xy: expected x,y;x,y;... in mm (or a .json file), got "
+                                             f"{text!r}") from None
+        where = "--points-xy"
+    try:
+        return check_points_xy(value, where).tolist()
+    except RecordingError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def float_list(text: str) -> list[float]:
     try:
         vals = [float(v) for v in text.split(",") if v.strip()]
@@ -152,6 +180,18 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
                    help="prediction horizons, s (default 0.05,0.1,0.2; evaluate: one frame period, 0.05 .. 0.5)")
     s.add_argument("--radius-margin", type=float, default=None,
                    help="without a membrane frame in the tracks: radius = margin x largest marker radius (1.25)")
+    add_vision_options(p)
+
+
+def add_vision_options(p) -> None:
+    """What a recording's tracker follows: ``--surface`` and ``--points-xy``."""
+    v = p.add_argument_group("surface and points of interest (recordings)")
+    v.add_argument("--surface", choices=("auto", "markers", "texture"), default="auto",
+                   help="follow glued markers or the surface's own texture; auto (default): recording.json's "
+                        "membrane.surface, else markers, else the texture where no marker is found")
+    v.add_argument("--points-xy", type=points_xy_value, default=None,
+                   help="points of interest x,y;x,y;... in mm, membrane coordinates (or a .json file of [x, y] "
+                        "pairs): predicted, scored, never measurements; replace recording.json's points_xy_mm")
 
 
 #: ModelParams fields that the model options set (attribute of the parsed options -> field).
@@ -174,7 +214,8 @@ def run_options(args, **extra):
                       measurement_markers=None if args.measurement_markers is None else tuple(args.measurement_markers),
                       n_measurement=args.n_measurement, seed=args.seed,
                       horizons_s=None if getattr(args, "horizons", None) is None else tuple(args.horizons),
-                      smooth=getattr(args, "smooth", True), **extra)
+                      smooth=getattr(args, "smooth", True), surface=getattr(args, "surface", "auto"),
+                      points_xy=getattr(args, "points_xy", None), **extra)
 
 
 def plan_for(args, source, geometry=None, **extra):

@@ -7,7 +7,16 @@ import argparse
 from ..pipeline.plan import DEFAULT_SKIP_S
 from .data import cmd_calibrate, cmd_simulate, cmd_track
 from .fit import cmd_fit
-from .options import add_model_options, float_list, free_list, on_off, port_number, positive_int, seed_value
+from .options import (
+    add_model_options,
+    add_vision_options,
+    float_list,
+    free_list,
+    on_off,
+    port_number,
+    positive_int,
+    seed_value,
+)
 from .run import cmd_evaluate, cmd_run
 from .serve import cmd_app, cmd_export, cmd_sweep
 
@@ -43,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     trk = sub.add_parser("track", help="vision only: 3-D marker tracks of a recording")
     trk.add_argument("recording")
     trk.add_argument("--out", required=True, help="tracks .npz to write")
+    add_vision_options(trk)
     trk.set_defaults(func=cmd_track)
 
     ev = sub.add_parser("evaluate", help="the paper's table and figures, against baselines")

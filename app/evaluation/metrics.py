@@ -113,7 +113,8 @@ def reference_deflection(results: Results, truth=None, *, tol_mm: float = 3.0) -
         return results.measured_mm, "measured"
     if truth.t.shape != results.t.shape or not np.allclose(truth.t, results.t):
         raise ValueError("the truth's frame times differ from the results' (is it the same recording?)")
-    return marker_truth(results.frame, results.marker_xy_mm, truth, tol_mm=tol_mm)[2], "truth"
+    return marker_truth(results.frame, results.marker_xy_mm, truth, tol_mm=tol_mm,
+                        points_of_interest=results.extra.get("is_point_of_interest"))[2], "truth"
 
 
 def _model_of(results: Results) -> ModelParams | None:

@@ -34,7 +34,8 @@ def distance_stats(pred: np.ndarray, ref: np.ndarray, columns: np.ndarray, rows:
 def reference_positions(results: Results, truth=None, tracks_position_mm=None, *, tol_mm: float = 3.0):
     """(F, M, 3) positions to score 3-D predictions against, and their name, or (None, None)."""
     if truth is not None:
-        return marker_truth(results.frame, results.marker_xy_mm, truth, tol_mm=tol_mm)[1], "truth"
+        return marker_truth(results.frame, results.marker_xy_mm, truth, tol_mm=tol_mm,
+                            points_of_interest=results.extra.get("is_point_of_interest"))[1], "truth"
     if tracks_position_mm is not None:
         ref = np.asarray(tracks_position_mm, dtype=np.float64)
         if ref.shape != (results.n_frames, results.n_markers, 3):

@@ -77,12 +77,23 @@ def coverage(pred: np.ndarray, std: np.ndarray, ref: np.ndarray, columns: np.nda
     return Coverage(float(np.mean(z <= 1.0)), float(np.mean(z <= 2.0)), int(ok.sum()))
 
 
-def marker_truth(frame, xy: np.ndarray, truth, *, tol_mm: float = 3.0):
+def marker_truth(frame, xy: np.ndarray, truth, *, tol_mm: float = 3.0, points_of_interest=None):
     """The truth at markers at membrane coordinates ``xy`` (n, 2) of ``frame``: each marker's truth
     index (-1 where none lies within ``tol_mm``), true positions (F, n, 3) and true deflections
     along ``frame``'s normal (F, n), NaN for the unmatched. The one place a truth is put beside
-    markers (the evaluation's deflections and 3-D positions, the app's session)."""
+    markers (the evaluation's deflections and 3-D positions, the app's session).
+
+    ``points_of_interest`` (n,) bool: which markers are points of interest. Where the truth's points
+    are those points (a markerless recording: each matches its own truth point), only they are
+    matched, not the texture points tracked near them; else they are not matched (a marker
+    recording's truth is of its markers)."""
     ids = match_markers_to_truth(frame, xy, truth, tol_mm=tol_mm)
+    if points_of_interest is not None and np.asarray(points_of_interest, bool).any():
+        poi = np.asarray(points_of_interest, bool)
+        theirs = ids[poi]
+        truth_is_poi = (theirs.size == truth.marker_xy_mm.shape[0] and (theirs >= 0).all()
+                        and np.unique(theirs).size == theirs.size)
+        ids = np.where(poi == truth_is_poi, ids, -1)
     ok = ids >= 0
     pos = np.full((truth.position_mm.shape[0], ids.size, 3), np.nan)
     pos[:, ok] = truth.position_mm[:, ids[ok]]

@@ -21,7 +21,7 @@ from formats import MembraneFrame, Results, Tracks
 from vision.calibrate import calibrate_stereo
 from vision.rim import find_rim
 from vision.texture import TextureTracker, initialise_texture
-from vision.tracking import FrameTracks, StereoTracker, initialise, track_recording
+from vision.tracking import FrameTracks, StereoTracker, initialise
 
 from ..points import membrane_positions
 from .geometry import MarkerGeometry, make_config, marker_geometry
@@ -187,7 +187,22 @@ def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, 
     Without a membrane frame in the file, the rim radius is ``model.radius_margin`` times the
     farthest marker's distance (default 1.25)."""
     geo = marker_geometry(tracks)
-    meas = select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement, seed=seed)
+    poi = np.asarray(tracks.extra.get("is_point_of_interest", np.zeros(tracks.n_markers, bool)), bool)
+    if poi.shape != (tracks.n_markers,):
+        raise ValueError(f"the tracks' is_point_of_interest has shape {poi.shape}, expected ({tracks.n_markers},)")
+    pool = np.flatnonzero(~poi)
+    if poi.any() and measurement_markers is not None:
+        asked = [i for i in measurement_markers if 0 <= int(i) < poi.size and poi[int(i)]]
+        if asked:
+            raise ValueError(f"markers {asked} are points of interest (the tracks' is_point_of_interest): they are "
+                             "predicted, never measurements")
+        meas = select_measurement(tracks.n_markers, markers=measurement_markers, seed=seed)
+    elif poi.any():          # a textured surface's tracks: every texture point measured unless asked otherwise
+        n = pool.size if n_measurement is None else n_measurement
+        meas = tuple(int(pool[i]) for i in select_measurement(pool.size, n_measurement=n, seed=seed))
+    else:
+        meas = select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement,
+                                  seed=seed)
     config = geo.config(meas, model)
     if smooth:          # one forward pass for both where the compiled kernel applies
         run, sm = filter_and_smooth(config, tracks.t, geo.measured_mm, horizons_s=horizons_s, log=log)
@@ -197,6 +212,8 @@ def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, 
     results = assemble_results(run, frame, geo.xy_mm, geo.measured_mm, smoothed=sm)
     if "marker_index" in tracks.extra:          # markers left out of the file's (seen_markers)
         results.extra["marker_index"] = np.asarray(tracks.extra["marker_index"])
+    if poi.any():
+        results.extra["is_point_of_interest"] = poi
     return RunResult(results, run, config, tracks)
 
 
@@ -225,14 +242,29 @@ def _tracks_from(frame, markers, t, frame_tracks) -> Tracks:
     return Tracks(np.asarray(t, float), np.stack([f.position_mm for f in frame_tracks]), frame, extra)
 
 
-def track_only(rec, *, progress=None, log=print) -> Tracks:
-    """``membrane track``: vision only (each marker predicted by its own last measurement)."""
+def track_only(rec, *, progress=None, log=print, surface: str = "auto", points_xy=None) -> Tracks:
+    """``membrane track``: vision only (each point predicted by its own last measurement). The points
+    of interest (texture surfaces: measured too) come first."""
     cal, _ = recording_calibration(rec, log=log)
-    frame, markers, params = initialise(rec, cal)
+    vis = recording_vision(rec, cal, surface=surface, points_xy=points_xy, log=log)
+    if vis.surface == "markers" and vis.n_poi:      # tracks hold what was measured; markers do not see them
+        log(f"note: the {vis.n_poi} points of interest are predicted by 'membrane run', not tracked on a marker "
+            "surface: the tracks hold the markers")
+        vis = RecordingVision("markers", vis.frame, vis.xy_mm[vis.n_poi:], 0, vis.tracker, vis.markers)
+    frame = vis.frame
     log(f"rim: centre {np.round(frame.center_mm, 2).tolist()} mm, radius {frame.radius_mm:.2f} mm; "
-        f"{len(markers)} markers")
-    ft = track_recording(rec, cal, frame, markers, params, progress=progress)
-    return _tracks_from(frame, markers, rec.t, ft)
+        + (f"{len(vis.markers)} markers" if vis.surface == "markers" else f"{len(vis.markers)} texture points")
+        + (f", {vis.n_poi} points of interest" if vis.n_poi else ""))
+    ft = []
+    for k, (left, right) in enumerate(rec.iter_gray()):
+        f = vis.tracker.track(left, right, float(rec.t[k]))
+        ft.append(f if vis.tracks_all else _padded(f, vis.n_poi))
+        if progress is not None:
+            progress(k + 1, rec.n_frames)
+    tracks = _tracks_from(frame, _Points(vis.xy_mm), rec.t, ft)
+    if vis.n_poi:
+        tracks.extra["is_point_of_interest"] = np.arange(vis.xy_mm.shape[0]) < vis.n_poi
+    return tracks
 
 
 @dataclass(frozen=True, eq=False)
