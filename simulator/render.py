@@ -138,12 +138,17 @@ class MembraneScene:
         filtered noise's twice sigma) with this relative contrast, painted in material coordinates so
         that it moves with the membrane. The same texture in both cameras (seeded by ``texture_seed``).
     texture_seed : int
+    wet_relief : float
+        A wet surface's micro-relief: slopes of this size (a smoothed noise of about 2 mm, the same
+        surface for both cameras) tilt the normal of the specular lobe only, so that glints sit
+        where the relief faces the half vector: at other material points in each camera, moving as
+        the membrane's own slope changes. 0: none.
     """
 
     def __init__(self, cam: Camera, center, rotation, radius_mm, marker_xy, marker_radius_mm, grid, *, ss=2,
                  light_world=(60.0, -90.0, -10.0), seed=0, aperture="shadow", ring_mm=0.9, bevel_mm=1.4,
                  plate_height_mm=0.0, light_gain=1.0, specular=0.55, shininess=120.0, marker_style="disc",
-                 marker_contrast=1.0, texture=None, texture_seed=0):
+                 marker_contrast=1.0, texture=None, texture_seed=0, wet_relief=0.0):
         self.cam, self.ss, self.a = cam, ss, float(radius_mm)
         self.center, self.Rm = np.asarray(center, float), np.asarray(rotation, float)
         self.grid_min, self.grid_step, self.grid_n = grid
@@ -189,6 +194,13 @@ class MembraneScene:
             cover = np.zeros_like(cover)
         self.cover = cover.astype(np.float32)
         self.albedo = (tex * (0.78 - 0.71 * min(marker_contrast, 1.09) * cover)).astype(np.float32)
+        self.relief_x = self.relief_y = np.float32(0.0)
+        if wet_relief > 0:
+            h = cv2.GaussianBlur(np.random.default_rng(texture_seed + 1).normal(0, 1, (n, n)).astype(np.float32),
+                                 (0, 0), 1.0 / self.grid_step)
+            gy, gx = np.gradient(h)
+            scale = float(wet_relief) / max(float(np.hypot(gx, gy).std()), 1e-9)
+            self.relief_x, self.relief_y = (scale * gx).astype(np.float32), (scale * gy).astype(np.float32)
         self.light_gain, self.specular, self.shininess = float(light_gain), float(specular), float(shininess)
         self.disk = np.clip(0.5 + (self.a - np.hypot(X, Y)) / ramp, 0, 1).astype(np.float32)
         L = self.Rm @ (np.asarray(light_world, float) - self.center)
@@ -247,7 +259,8 @@ class MembraneScene:
         Lx, Ly, Lz = self.light
         Hx, Hy, Hz = self.half
         lambert = np.clip((Lz - ux_grid * Lx - uy_grid * Ly) * inv, 0, None)
-        spec = np.clip((Hz - ux_grid * Hx - uy_grid * Hy) * inv, 0, None) ** self.shininess
+        sx, sy = ux_grid + self.relief_x, uy_grid + self.relief_y
+        spec = np.clip((Hz - sx * Hx - sy * Hy) / np.sqrt(sx * sx + sy * sy + 1), 0, None) ** self.shininess
         return self.light_gain * (self.albedo * (0.25 + 0.75 * lambert) + self.specular * spec * (1 - 0.6 * self.cover))
 
     def render(self, u_grid: np.ndarray, ux_grid: np.ndarray, uy_grid: np.ndarray, rods=()) -> np.ndarray:

@@ -73,6 +73,7 @@ class SimPreset:
     texture_grain_mm: float = 1.0                # the fine grain's size (a Gaussian-filtered noise's sigma x 2)
     texture_contrast: float = 0.25               # the grain's and the mottle's relative albedo modulation
     texture_mottle_mm: float = 6.0               # the coarse mottle's size
+    wet_relief: float = 0.0                      # a wet surface's micro-relief slopes (glints; 0: none)
     calibration_pairs: int = 14
     board: tuple[int, int, float] = (8, 6, 10.0)  # inner corners per row, per column, square mm
     description: str = ""
@@ -120,8 +121,8 @@ ROBUSTNESS_MATRIX = {
 TEXTURED_LOOKS = {
     "texture fine grain": dict(surface="texture", texture_grain_mm=0.7, texture_contrast=0.25),
     "texture low contrast": dict(surface="texture", texture_grain_mm=1.0, texture_contrast=0.08, noise_gray=2.0),
-    "texture wet": dict(surface="texture", texture_grain_mm=1.0, texture_contrast=0.2, specular=1.6,
-                        shininess=35.0),
+    "texture wet": dict(surface="texture", texture_grain_mm=1.0, texture_contrast=0.2, specular=1.2,
+                        shininess=600, wet_relief=0.1),
 }
 ROBUSTNESS_MATRIX.update(TEXTURED_LOOKS)
 SIM_PRESETS.update({

@@ -163,7 +163,7 @@ def _init_worker(scene: SimulatedScene, out_dir: str, seed: int) -> None:
                              shininess=p.shininess, marker_style=p.marker_style, marker_contrast=p.marker_contrast,
                              texture=None if p.surface == "markers" else (p.texture_grain_mm, p.texture_mottle_mm,
                                                                           p.texture_contrast),
-                             texture_seed=seed + 101)
+                             texture_seed=seed + 101, wet_relief=p.wet_relief)
                for i, cam in enumerate(scene.cameras)],
         I_grid=scene.mesh.interpolation(np.column_stack([X.ravel(), Y.ravel()])),
     )

@@ -18,6 +18,7 @@ import pytest
 SHARED = Path(os.environ.get("MEMBRANE_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 VALIDATOR = SHARED / "checks" / "validate_format.py"
 FOREIGN_DEV = SHARED / "data" / "foreign-paper-4s"
+FOREIGN_TEXTURE = SHARED / "data" / "foreign-texture-4s"
 DATA = Path(__file__).resolve().parent / "data"
 HEART_PHANTOM = DATA / "heart-phantom" / "tracks.npz"
 HEART_INVIVO_TRAIN = DATA / "heart-invivo-train" / "tracks.npz"
@@ -55,6 +56,16 @@ def short_recording(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("sim") / "rec"
     simulate_recording(out, preset_name="paper", seconds=1.5, seed=3, workers=2, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def textured_recording(tmp_path_factory):
+    """A 2 s markerless `texture-fine-grain` recording with truth at its points of interest (about 15 s)."""
+    from simulator import simulate_recording
+
+    out = tmp_path_factory.mktemp("sim") / "textured"
+    simulate_recording(out, preset_name="texture-fine-grain", seconds=2.0, seed=5, workers=2, progress=False)
     return out
 
 

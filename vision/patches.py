@@ -138,10 +138,35 @@ def _sample_py(img, tab, u0, du, u, out, mask, saturated):
 try:
     from numba import njit
 
-    ncc_sweep = njit(cache=True, nogil=True)(_ncc_sweep_py)
+    _ncc_sweep = njit(cache=True, nogil=True)(_ncc_sweep_py)
     _sample = njit(cache=True, nogil=True)(_sample_py)
 except ImportError:  # pragma: no cover - exercised only without numba
-    ncc_sweep, _sample = _ncc_sweep_py, _sample_py
+    _ncc_sweep, _sample = _ncc_sweep_py, _sample_py
+
+#: Points from which a sweep is split over two threads (the compiled pass releases the GIL; numba's
+#: own parallel loops are not used: their default threading layer may not be entered by two threads
+#: at once, and the app tracks for several sessions at once).
+SPLIT_POINTS = 48
+_POOL: list = []
+
+
+def ncc_sweep(left, right, tab_l, tab_r, u0, du, cand, n_cand, saturated, out_ncc, out_valid) -> None:
+    """NCC of the left and right samples of every point at its candidate deflections, in place on
+    ``out_ncc`` and ``out_valid`` (:func:`_ncc_sweep_py`), the points split over two threads."""
+    N = tab_l.shape[0]
+    if N < SPLIT_POINTS:
+        _ncc_sweep(left, right, tab_l, tab_r, u0, du, cand, n_cand, saturated, out_ncc, out_valid)
+        return
+    if not _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="ncc-sweep"))
+    h = N // 2
+    other = _POOL[0].submit(_ncc_sweep, left, right, tab_l[h:], tab_r[h:], u0, du, cand[h:], n_cand[h:], saturated,
+                            out_ncc[h:], out_valid[h:])
+    _ncc_sweep(left, right, tab_l[:h], tab_r[:h], u0, du, cand[:h], n_cand[:h], saturated, out_ncc[:h],
+               out_valid[:h])
+    other.result()
 
 
 def sample_side(proj: "Projector", img, side: int, u, saturated: float):
@@ -193,6 +218,15 @@ class Projector:
         self.tab_l = np.ascontiguousarray(pl.reshape(shape))
         self.tab_r = np.ascontiguousarray(pr.reshape(shape))
         self.n_points, self.n_samples = X.shape[0], X.shape[1]
+
+    def subset(self, idx) -> "Projector":
+        """The same tables for the points ``idx`` only."""
+        out = object.__new__(Projector)
+        out.u0, out.du = self.u0, self.du
+        out.tab_l = np.ascontiguousarray(self.tab_l[idx])
+        out.tab_r = np.ascontiguousarray(self.tab_r[idx])
+        out.n_points, out.n_samples = out.tab_l.shape[0], self.n_samples
+        return out
 
     def centre(self, u: np.ndarray, centre_index: int) -> tuple[np.ndarray, np.ndarray]:
         """Each point's centre sample in both images (N, 2) at deflections ``u`` (N,)."""

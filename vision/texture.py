@@ -30,8 +30,10 @@ pass (numba).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from formats import MembraneFrame
@@ -64,6 +66,12 @@ class TextureParams:
         Gray level from which a sample counts as a highlight and is left out (8-bit images).
     max_masked : float
         Largest fraction of a patch's samples left out (highlights, outside the image).
+    smooth_sigma_px, fine_sigma_px : float
+        The images are correlated after a difference of Gaussians of these sigmas (0: the image
+        itself): shading and the lobe of a broad highlight, smooth and seen at other surface points
+        by each camera, would pull a low-contrast texture's match. ``smooth_sigma_px`` None: chosen
+        per recording at the initialisation (:data:`SMOOTH_CHOICES`), the one under which the
+        points' patches agree with their own median texture in more frames.
     search_sigmas, min_search_mm, max_deflection_mm : float
         The search range around the prediction: ``max(search_sigmas std, min_search_mm)``, at most
         ``max_deflection_mm`` (the whole range where no prediction exists).
@@ -80,6 +88,28 @@ class TextureParams:
         Least initialisation frames in which a texture point must match for it to be kept.
     coast_growth_mm_per_s : float
         Without an estimator: growth of a point's deflection uncertainty while unmeasured.
+    innovation_weight, unseen_spread_mm : float
+        The search range is ``search_sigmas`` times the prediction's standard deviation combined with
+        the point's recent innovations (an exponential mean of their squares with this weight;
+        ``unseen_spread_mm`` before the point's first measurement): an estimator still converging is
+        overconfident, and its misses show in the innovations.
+    adopt_ncc : float
+        A point without a reference texture is measured only where its left/right NCC reaches this and
+        the deflection agrees with the prediction (within three of its spreads); that patch then
+        becomes its reference.
+    coherence_mm, coherence_radius : float
+        A measurement's innovation must lie within ``max(coherence_mm, 4 MAD)`` of its neighbours'
+        (those within ``coherence_radius`` grid spacings; :meth:`TextureTracker._coherent`).
+    min_agree_ncc : float
+        An initialisation frame's patch enters a point's reference where its NCC with the median over
+        the frames reaches this.
+    init_coherence_mm : float
+        In the initialisation frames (no prediction yet), a match must lie within this of the median
+        deflection of its matched neighbours (1.2 grid spacings).
+    research_per_frame : int
+        Points whose best match lay at the edge of the range the prediction bounds (the prediction
+        is off, not the point hidden) searched again over three times that range (at least 3 mm),
+        at most this many a frame (those measured longest ago first).
     """
 
     patch_half_px: int = 6
@@ -87,6 +117,8 @@ class TextureParams:
     min_ref_ncc: float = 0.7
     saturated: float = 250.0
     max_masked: float = 0.25
+    smooth_sigma_px: float | None = None
+    fine_sigma_px: float = 0.0
     search_sigmas: float = 4.0
     min_search_mm: float = 0.75
     max_deflection_mm: float = 15.0
@@ -96,12 +128,25 @@ class TextureParams:
     max_radius: float = 0.85
     min_frames: int = 2
     coast_growth_mm_per_s: float = 20.0
+    research_per_frame: int = 16
+    innovation_weight: float = 0.2
+    adopt_ncc: float = 0.9
+    coherence_mm: float = 1.0
+    init_coherence_mm: float = 3.0
+    min_agree_ncc: float = 0.5
+    coherence_radius: float = 2.0
+    unseen_spread_mm: float = 1.0
+
+
+def p_spacing(frame: MembraneFrame, params: TextureParams) -> float:
+    """The texture points' grid spacing, mm."""
+    return params.spacing_mm if params.spacing_mm is not None else frame.radius_mm / 7.0
 
 
 def texture_grid(frame: MembraneFrame, params: TextureParams = TextureParams()) -> np.ndarray:
     """Candidate texture points (T, 2): a hexagonal grid within ``max_radius`` of the radius."""
     a = frame.radius_mm
-    s = params.spacing_mm if params.spacing_mm is not None else a / 7.0
+    s = p_spacing(frame, params)
     r = params.max_radius * a
     ys = np.arange(-np.floor(r / (s * 0.866)), np.floor(r / (s * 0.866)) + 1) * s * 0.866
     pts = []
@@ -137,74 +182,132 @@ class TextureMap:
         return self.xy_mm.shape[0]
 
 
-def _gray_f32(img: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(img, dtype=np.float32)
+#: The choices of ``smooth_sigma_px`` when it is None: the image itself, or its detail finer than 4 px.
+SMOOTH_CHOICES = (0.0, 4.0)
+
+#: What the prepared images hold where the raw image was saturated (the compiled pass leaves it out).
+SATURATED = 1e9
 
 
-def _search(proj: Projector, left, right, centre: np.ndarray, half_range: np.ndarray, params: TextureParams):
-    """Coarse then fine NCC search per point. Returns ``(u (N,), ncc (N,), valid (N,), at_edge (N,))``;
-    ``u`` is NaN where no candidate correlated."""
-    N = proj.n_points
-    step = np.minimum(params.coarse_step_mm, half_range / 3.0)
-    k = np.ceil(half_range / step).astype(int)
-    n_c = (2 * k + 1).astype(np.int64)
-    C = int(n_c.max()) if N else 1
-    offs = np.arange(C)[None, :] - k[:, None]
-    cand = centre[:, None] + offs * step[:, None]
-    ncc = np.full((N, C), -2.0)
-    valid = np.zeros((N, C))
-    ncc_sweep(left, right, proj.tab_l, proj.tab_r, proj.u0, proj.du, cand, n_c, float(params.saturated), ncc, valid)
-    col = np.arange(C)[None, :]
-    ncc = np.where(col < n_c[:, None], ncc, -2.0)
-    best = ncc.argmax(axis=1)
-    rows = np.arange(N)
-    at_edge = (best == 0) | (best == n_c - 1)
-    u_best = cand[rows, best]
-    # fine: five candidates a quarter of the coarse step apart around the best, then a parabola
-    fine_step = step / 4.0
-    fc = u_best[:, None] + np.arange(-2, 3)[None, :] * fine_step[:, None]
-    fn = np.full((N, 5), -2.0)
-    fv = np.zeros((N, 5))
-    ncc_sweep(left, right, proj.tab_l, proj.tab_r, proj.u0, proj.du, fc, np.full(N, 5, np.int64),
-               float(params.saturated), fn, fv)
-    j = np.clip(fn.argmax(axis=1), 1, 3)
-    y0, y1, y2 = fn[rows, j - 1], fn[rows, j], fn[rows, j + 1]
+def _prepared(img: np.ndarray, params: TextureParams) -> np.ndarray:
+    """The image the correlations read: float32, its smooth part (shading, a broad highlight's
+    lobe: seen at other surface points by each camera) taken away by a difference of Gaussians,
+    and :data:`SATURATED` where the raw image reaches ``params.saturated`` or lies next to
+    such a pixel (a glint and its halo)."""
+    g = img.astype(np.float32)
+    fine = cv2.GaussianBlur(g, (0, 0), params.fine_sigma_px) if params.fine_sigma_px > 0 else g
+    sigma = params.smooth_sigma_px or 0.0
+    out = fine - cv2.GaussianBlur(g, (0, 0), sigma) if sigma > 0 else fine
+    hot = (img >= params.saturated).astype(np.uint8)
+    if hot.any():
+        hot = cv2.dilate(hot, np.ones((3, 3), np.uint8))
+        out[hot > 0] = SATURATED
+    return out
+
+
+def _parabola(y0, y1, y2):
+    """Offset (in steps, within +-1) and height of the vertex of the parabola through three equally
+    spaced values; 0 and the middle value where they do not bend down."""
     den = y0 - 2 * y1 + y2
     with np.errstate(invalid="ignore", divide="ignore"):
         delta = np.where(den < 0, 0.5 * (y0 - y2) / den, 0.0)
     delta = np.clip(np.nan_to_num(delta), -1.0, 1.0)
-    u = fc[rows, j] + delta * fine_step
-    peak = np.where(den < 0, y1 - 0.25 * (y0 - y2) * delta, y1)
-    ok = fn[rows, j] > -2
-    return np.where(ok, u, np.nan), np.where(ok, peak, -2.0), fv[rows, j], at_edge
+    return delta, np.where(den < 0, y1 - 0.25 * (y0 - y2) * delta, y1)
 
 
-def _accumulate(proj: Projector, frames, params: TextureParams):
-    """Each point searched over the whole deflection range in each frame; the standardised samples
-    of both images summed where the match is good. Returns ``(sum (N, S), count (N, S), frames
-    matched (N,), best NCC (N,), frames)``."""
+def _search(proj: Projector, left, right, centre: np.ndarray, half_range: np.ndarray, params: TextureParams):
+    """Coarse then fine NCC search per point. Returns ``(u (N,), ncc (N,), valid (N,), at_edge (N,))``;
+    ``u`` is NaN where no candidate correlated.
+
+    The coarse grid spans the range in steps of at most ``coarse_step_mm`` (five candidates for a
+    confident prediction); a parabola through the best and its neighbours, then three candidates a
+    quarter step apart around its vertex and a parabola through them (the NCC's peak along the
+    normal is a few mm wide: the disparity changes by about half a pixel per mm at 300 mm)."""
+    N = proj.n_points
+    rows = np.arange(N)
+    step = np.minimum(params.coarse_step_mm, half_range / 2.0)
+    k = np.ceil(half_range / step - 1e-9).astype(int)
+    n_c = (2 * k + 1).astype(np.int64)
+    C = int(n_c.max()) if N else 1
+    cand = centre[:, None] + (np.arange(C)[None, :] - k[:, None]) * step[:, None]
+    ncc = np.full((N, C), -2.0)
+    valid = np.zeros((N, C))
+    ncc_sweep(left, right, proj.tab_l, proj.tab_r, proj.u0, proj.du, cand, n_c, SATURATED, ncc, valid)
+    ncc = np.where(np.arange(C)[None, :] < n_c[:, None], ncc, -2.0)
+    best = ncc.argmax(axis=1)
+    at_edge = (best == 0) | (best == n_c - 1)
+    j = np.clip(best, 1, np.maximum(n_c - 2, 1))
+    delta, _ = _parabola(ncc[rows, j - 1], ncc[rows, j], ncc[rows, np.minimum(j + 1, C - 1)])
+    u1 = cand[rows, j] + delta * step
+    fine = step / 4.0
+    fc = u1[:, None] + np.arange(-1, 2)[None, :] * fine[:, None]
+    fn = np.full((N, 3), -2.0)
+    fv = np.zeros((N, 3))
+    ncc_sweep(left, right, proj.tab_l, proj.tab_r, proj.u0, proj.du, fc, np.full(N, 3, np.int64),
+              SATURATED, fn, fv)
+    delta, peak = _parabola(fn[:, 0], fn[:, 1], fn[:, 2])
+    u = u1 + delta * fine
+    ok = (fn > -2).all(axis=1)
+    return np.where(ok, u, np.nan), np.where(ok, peak, -2.0), fv[:, 1], at_edge
+
+
+def _agrees_with_neighbours(u: np.ndarray, good: np.ndarray, neighbours, tol_mm: float) -> np.ndarray:
+    """Which deflections lie within ``tol_mm`` of the median of their matched neighbours' (kept where
+    fewer than two neighbours matched): the membrane is smooth, an instrument above it is not."""
+    out = good.copy()
+    for i in np.flatnonzero(good):
+        nb = neighbours[i][good[neighbours[i]]]
+        if nb.size >= 2 and abs(u[i] - np.median(u[nb])) > tol_mm:
+            out[i] = False
+    return out
+
+
+def _neighbour_lists(xy: np.ndarray, radius_mm: float) -> list:
+    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    np.fill_diagonal(d, np.inf)
+    return [np.flatnonzero(row <= radius_mm) for row in d]
+
+
+def _accumulate(proj: Projector, frames, params: TextureParams, neighbours=None):
+    """Each point searched over the whole deflection range in each frame; its reference texture the
+    mean of the standardised samples of both images where the match is good and agrees with the
+    others (a median over the frames first, then the frames within ``min_agree_ncc`` of it: what an
+    instrument passing over the point showed in a few frames is left out). Returns ``(sum (N, S),
+    count (N, S), frames matched (N,), best NCC (N,), frames)``."""
     N, S = proj.n_points, proj.n_samples
-    acc = np.zeros((N, S))
-    cnt = np.zeros((N, S))
-    seen = np.zeros(N, int)
+    per_frame, masks = [], []
     best_ncc = np.full(N, -2.0)
     n_frames = 0
     for left, right in frames:
         n_frames += 1
-        L, R = _gray_f32(left), _gray_f32(right)
+        L, R = _prepared(left, params), _prepared(right, params)
         u, ncc, valid, edge = _search(proj, L, R, np.zeros(N), np.full(N, params.max_deflection_mm), params)
         good = np.isfinite(u) & (ncc >= params.min_ncc) & (valid >= 1 - params.max_masked) & ~edge
+        if neighbours is not None:
+            good &= _agrees_with_neighbours(u, good, neighbours, params.init_coherence_mm)
         best_ncc = np.maximum(best_ncc, np.where(np.isfinite(ncc), ncc, -2.0))
-        if not good.any():
-            continue
         uu = np.where(good, u, 0.0)
-        for side, img in enumerate((L, R)):
-            vals, m = sample_side(proj, img, side, uu, params.saturated)
-            m &= good[:, None]
-            acc += standardised(vals, m) * m
-            cnt += m
-        seen += good
-    return acc, cnt, seen, best_ncc, n_frames
+        vals_l, m_l = sample_side(proj, L, 0, uu, SATURATED)
+        vals_r, m_r = sample_side(proj, R, 1, uu, SATURATED)
+        m = m_l & m_r & good[:, None]
+        per_frame.append(0.5 * (standardised(vals_l, m) + standardised(vals_r, m)))
+        masks.append(m)
+    if not per_frame:
+        return np.zeros((N, S)), np.zeros((N, S)), np.zeros(N, int), best_ncc, 0
+    z = np.stack(per_frame, axis=1)                     # (N, F, S)
+    mk = np.stack(masks, axis=1)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(np.where(mk, z, np.nan), axis=1)            # (N, S)
+    med = np.nan_to_num(med)
+    agree = np.zeros(mk.shape[:2], bool)
+    for f in range(z.shape[1]):
+        r = masked_ncc(z[:, f], med, mk[:, f])
+        agree[:, f] = np.nan_to_num(r, nan=-1.0) >= params.min_agree_ncc
+    use = mk & agree[:, :, None]
+    acc = (z * use).sum(axis=1)
+    cnt = use.sum(axis=1).astype(float)
+    return acc, cnt, agree.sum(axis=1), best_ncc, n_frames
 
 
 def build_texture_map(cal: StereoCalibration, frame: MembraneFrame, frames, params: TextureParams = TextureParams(),
@@ -219,7 +322,8 @@ def build_texture_map(cal: StereoCalibration, frame: MembraneFrame, frames, para
     offsets = patch_offsets(cal, frame, params.patch_half_px)
     proj = Projector(cal, frame, xy, offsets, params.max_deflection_mm, params.node_step_mm)
     N = proj.n_points
-    acc, cnt, seen, best_ncc, n_frames = _accumulate(proj, frames, params)
+    acc, cnt, seen, best_ncc, n_frames = _accumulate(proj, frames, params,
+                                                     _neighbour_lists(xy, 1.2 * p_spacing(frame, params)))
     keep = seen >= max(1, params.min_frames if n_frames >= params.min_frames else 1)
     if keep.sum() < 6:
         r = np.hypot(xy[:, 0], xy[:, 1])
@@ -271,11 +375,35 @@ class TextureTracker:
         ref[self.n_extra:] = texture.reference
         self.reference = ref
         n = self.xy_mm.shape[0]
+        spacing = p_spacing(frame, params)
+        d = np.hypot(*(self.xy_mm[:, None, :] - self.xy_mm[None, :, :]).transpose(2, 0, 1))
+        np.fill_diagonal(d, np.inf)
+        self._neighbours = [np.flatnonzero(row <= params.coherence_radius * spacing) for row in d]
         self._last_u = np.full(n, np.nan)
         self._last_t = np.full(n, -np.inf)
+        self._innovation_ms = np.full(n, np.nan)      # each point's recent squared innovation, mm^2
 
     def __len__(self) -> int:
         return self.xy_mm.shape[0]
+
+    def _coherent(self, innovation: np.ndarray, good: np.ndarray) -> np.ndarray:
+        """Which measurements agree with their neighbours' (the surface is smooth, so a prediction's
+        error is too): each innovation within ``max(coherence_mm, 4 MAD)`` of the median of the
+        measured points' innovations within ``coherence_radius`` grid spacings (kept where fewer
+        than three neighbours were measured). What the instrument shows, centimetres above the
+        membrane, falls out here when its own look-alike passed the other checks."""
+        p = self.params
+        out = np.ones(len(innovation), bool)
+        for i in np.flatnonzero(good):
+            nb = self._neighbours[i]
+            nb = nb[good[nb]]
+            if nb.size < 3:
+                continue
+            d = innovation[nb]
+            med = np.median(d)
+            mad = 1.4826 * np.median(np.abs(d - med))
+            out[i] = abs(innovation[i] - med) <= max(p.coherence_mm, 4 * mad)
+        return out
 
     def _prediction(self, t, predicted_u, predicted_std):
         p = self.params
@@ -303,11 +431,22 @@ class TextureTracker:
         p = self.params
         n = len(self)
         u0, std = self._prediction(t, predicted_u, predicted_std)
-        half = np.clip(np.where(np.isfinite(std), p.search_sigmas * std, np.inf), p.min_search_mm,
+        # the range the prediction bounds, widened by how far off the predictions have been here
+        # (an estimator that has not converged is overconfident): the point's recent innovations
+        ms = np.where(np.isfinite(self._innovation_ms), self._innovation_ms, p.unseen_spread_mm ** 2)
+        spread = np.sqrt(std ** 2 + (ms if predicted_u is not None else 0.0))
+        half = np.clip(np.where(np.isfinite(spread), p.search_sigmas * spread, np.inf), p.min_search_mm,
                        p.max_deflection_mm)
         centre = np.where(np.isfinite(std), np.clip(u0, -p.max_deflection_mm, p.max_deflection_mm), 0.0)
-        L, R = _gray_f32(left), _gray_f32(right)
+        L, R = _prepared(left, p), _prepared(right, p)
         u, ncc, valid, edge = _search(self._proj, L, R, centre, half, p)
+        again = np.flatnonzero(edge & (half < p.max_deflection_mm))
+        if again.size and p.research_per_frame > 0:      # the prediction is off: the whole range, for a few
+            again = again[np.argsort(self._last_t[again], kind="stable")[:p.research_per_frame]]
+            sub = self._proj.subset(again)
+            wide = np.minimum(np.maximum(3.0 * half[again], 3.0), p.max_deflection_mm)
+            u2, n2, v2, e2 = _search(sub, L, R, centre[again], wide, p)
+            u[again], ncc[again], valid[again], edge[again] = u2, n2, v2, e2
         matched = np.isfinite(u) & (ncc >= p.min_ncc) & (valid >= 1 - p.max_masked)
         ok = matched & ~edge
         # each image's samples at the match must look like the point's reference texture
@@ -316,12 +455,25 @@ class TextureTracker:
         ref = np.nan_to_num(self.reference)
         score = np.full(n, np.inf)
         for side, img in enumerate((L, R)):
-            vals, m = sample_side(self._proj, img, side, uu, p.saturated)
+            vals, m = sample_side(self._proj, img, side, uu, SATURATED)
             for q in self._quadrants:      # each quarter of the patch: an edge cutting one shows there
                 score = np.minimum(score, np.nan_to_num(masked_ncc(vals, ref, m & q), nan=-1.0))
-        score = np.where(has_ref, score, np.inf)
+        # a point without a reference yet (hidden in every initialisation frame) is measured only where
+        # the match is strong and agrees with the prediction; that match then becomes its reference
+        fresh = ~has_ref & ok & (ncc >= p.adopt_ncc) & (np.abs(u - u0) <= 3 * spread)
+        score = np.where(has_ref, score, np.where(fresh, np.inf, -np.inf))
         good = ok & (score >= p.min_ref_ncc)
+        if fresh.any():
+            vals, m = sample_side(self._proj, L, 0, uu, SATURATED)
+            vals_r, m_r = sample_side(self._proj, R, 1, uu, SATURATED)
+            both = m & m_r
+            adopt = np.flatnonzero(fresh & (both.mean(axis=1) >= 1 - p.max_masked))
+            ref = 0.5 * (standardised(vals, both) + standardised(vals_r, both))
+            self.reference[adopt] = standardised(ref, both)[adopt]
+        if predicted_u is not None:
+            good &= self._coherent(u - u0, good)
         self.last_ref_score = score
+        self.last_edge = edge
         position = np.full((n, 3), np.nan)
         position[good] = self.frame.to_world(self.xy_mm[good], u[good])
         pl, pr = self._proj.centre(np.where(good, u, centre), self._centre)
@@ -329,6 +481,11 @@ class TextureTracker:
         uv_r = np.where(good[:, None], pr, np.nan)
         ppl, ppr = self._proj.centre(centre, self._centre)
         source = good.astype(np.int8)
+        if predicted_u is not None:
+            inn2 = (u[good] - u0[good]) ** 2
+            prev = self._innovation_ms[good]
+            self._innovation_ms[good] = np.where(np.isfinite(prev), (1 - p.innovation_weight) * prev
+                                                 + p.innovation_weight * inn2, inn2)
         self._last_u[good] = u[good]
         self._last_t[good] = t
         self.last_ncc = ncc
@@ -336,28 +493,58 @@ class TextureTracker:
 
 
 def initialise_texture(rec, cal: StereoCalibration, frame: MembraneFrame, *, params: TextureParams | None = None,
-                       n_frames: int = 12, points_xy=None):
+                       n_frames: int = 12, points_xy=None, log=None):
     """The texture map of a recording and, for the points of interest ``points_xy`` (P, 2), their
-    reference textures, from ``n_frames`` frames spread evenly over it. Returns ``(texture_map,
-    params, poi_reference (P, S) or None)``."""
+    reference textures, from ``n_frames`` frames spread evenly over it. Where ``params.smooth_sigma_px``
+    is None, each of :data:`SMOOTH_CHOICES` is tried and the one whose points agree with their median
+    texture in more frames on average is kept (said to ``log``). Returns ``(texture_map, params,
+    poi_reference (P, S) or None)``."""
     params = TextureParams() if params is None else params
     ks = np.unique(np.linspace(0, rec.n_frames - 1, min(n_frames, rec.n_frames)).astype(int))
     frames = [rec.gray(int(k)) for k in ks]
-    texture = build_texture_map(cal, frame, frames, params)
+    if params.smooth_sigma_px is None:
+        tried = []
+        for sigma in SMOOTH_CHOICES:
+            p = replace(params, smooth_sigma_px=sigma)
+            try:
+                tmap = build_texture_map(cal, frame, frames, p)
+            except TextureTooWeak as e:
+                tried.append((-1.0, sigma, p, None, e))
+                continue
+            agree = float(np.sum(tmap.seen)) / tmap.candidates
+            tried.append((agree, sigma, p, tmap, None))
+        best = max(tried, key=lambda c: (c[0], -c[1]))
+        if best[3] is None:
+            raise best[4]
+        if log is not None:
+            log("texture: matched on " + ("the images as they are" if best[1] == 0 else
+                                          f"their detail finer than {best[1]:g} px (shading and broad highlights "
+                                          "taken away)")
+                + " (a point's patch agreed with its texture in " + ", ".join(
+                    f"{a:.2f}" for a, *_ in tried) + " frames on average)")
+        params, texture = best[2], best[3]
+    else:
+        texture = build_texture_map(cal, frame, frames, params)
     poi_ref = None
     if points_xy is not None and len(points_xy):
-        poi_ref = reference_textures(cal, frame, frames, np.asarray(points_xy, float).reshape(-1, 2), params)
+        poi_ref = reference_textures(cal, frame, frames, np.asarray(points_xy, float).reshape(-1, 2), params,
+                                     support_xy=texture.xy_mm)
     return texture, params, poi_ref
 
 
 def reference_textures(cal: StereoCalibration, frame: MembraneFrame, frames, xy: np.ndarray,
-                       params: TextureParams = TextureParams()) -> np.ndarray:
-    """Reference textures (P, S) of the points ``xy``, from the frames where each matched (NaN rows
-    where a point never matched: it is then checked by its left/right match alone)."""
+                       params: TextureParams = TextureParams(), *, support_xy=None) -> np.ndarray:
+    """Reference textures (P, S) of the points ``xy``, from the frames where each matched and agreed
+    with its neighbours (among ``xy`` and the texture points ``support_xy``); NaN rows where a point
+    never did (it gets its reference from its first strong match that agrees with the prediction)."""
+    support = np.zeros((0, 2)) if support_xy is None else np.asarray(support_xy, float).reshape(-1, 2)
+    allxy = np.vstack([xy, support])
     offsets = patch_offsets(cal, frame, params.patch_half_px)
-    proj = Projector(cal, frame, xy, offsets, params.max_deflection_mm, params.node_step_mm)
-    acc, cnt, seen, _, _ = _accumulate(proj, frames, params)
+    proj = Projector(cal, frame, allxy, offsets, params.max_deflection_mm, params.node_step_mm)
+    acc, cnt, seen, _, _ = _accumulate(proj, frames, params, _neighbour_lists(allxy, 1.2 * p_spacing(frame, params)))
+    P = xy.shape[0]
+    acc, cnt, seen = acc[:P], cnt[:P], seen[:P]
     ref = np.where(cnt > 0, acc / np.maximum(cnt, 1), 0.0)
     ref = standardised(ref, cnt > 0)
-    ref[seen == 0] = np.nan
+    ref[seen < max(1, params.min_frames)] = np.nan
     return ref

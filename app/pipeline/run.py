@@ -20,7 +20,7 @@ from estimator.run.smoother import filter_and_smooth, smooth
 from formats import MembraneFrame, Results, Tracks
 from vision.calibrate import calibrate_stereo
 from vision.rim import find_rim
-from vision.texture import TextureTracker, initialise_texture
+from vision.texture import TextureParams, TextureTracker, initialise_texture
 from vision.tracking import FrameTracks, StereoTracker, initialise
 
 from ..points import membrane_positions
@@ -334,9 +334,8 @@ def recording_vision(rec, cal, *, surface: str = "auto", points_xy=None, tracker
     grays = [rec.gray(int(k)) for k in ks]
     frame, _ = find_rim(cal, [g[0] for g in grays], [g[1] for g in grays])
     _check_on_membrane(pois, frame)
-    texture, tparams, poi_ref = initialise_texture(rec, cal, frame, points_xy=pois)
-    if tracker_options:
-        tparams = replace(tparams, **tracker_options)
+    tparams = replace(TextureParams(), **(tracker_options or {}))
+    texture, tparams, poi_ref = initialise_texture(rec, cal, frame, params=tparams, points_xy=pois, log=log)
     log(f"texture: {len(texture)} of {texture.candidates} surface points followed by their texture")
     tracker = TextureTracker(cal, frame, texture, tparams, extra_xy=pois, extra_reference=poi_ref)
     return RecordingVision("texture", frame, tracker.xy_mm, pois.shape[0], tracker, texture)

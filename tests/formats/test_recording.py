@@ -45,3 +45,29 @@ def test_truth_is_checked(tmp_path):
     np.savez(tmp_path / "truth.npz", t=np.arange(4.0))
     with pytest.raises(FormatError, match="truth.npz: required array 'radius_mm' missing"):
         load_truth(tmp_path / "truth.npz")
+
+
+def test_surface_and_points_of_interest(tmp_path):
+    m = read_recording_meta(_meta(tmp_path / "a"))
+    assert m.surface == "markers" and m.points_xy_mm is None
+    pts = [[10.5, -3.25], [0, 0], [-44.0, 12]]
+    m = read_recording_meta(_meta(tmp_path / "b", membrane={"radius_mm": 50, "surface": "texture"}, points_xy_mm=pts))
+    assert m.surface == "texture"
+    assert m.points_xy_mm.dtype == np.float64 and np.array_equal(m.points_xy_mm, np.array(pts, float))
+
+
+@pytest.mark.parametrize("changes, match", [
+    (dict(membrane={"surface": "tissue"}), "'surface' must be 'markers' or 'texture', got 'tissue'"),
+    (dict(membrane={"surface": ["texture"]}), "'surface' must be 'markers' or 'texture'"),
+    (dict(points_xy_mm=[[1, 2, 3]]), "'points_xy_mm' must be a non-empty list"),
+    (dict(points_xy_mm=[]), "'points_xy_mm' must be a non-empty list"),
+    (dict(points_xy_mm={"x": 1}), "'points_xy_mm' must be a non-empty list"),
+    (dict(points_xy_mm=[[1, "a"]]), "'points_xy_mm' must be a non-empty list"),
+    (dict(points_xy_mm=[[1, True]]), "'points_xy_mm' must be a non-empty list"),
+    (dict(points_xy_mm=[[1e400, 0]]), "'points_xy_mm' must be a non-empty list"),
+    (dict(membrane={"radius_mm": 30}, points_xy_mm=[[1, 2], [25, 20]]),
+     r"point 1 \(25, 20\) mm lies 32.02 mm from the centre, beyond the membrane's radius 30 mm"),
+])
+def test_bad_surface_or_points_name_the_key(tmp_path, changes, match):
+    with pytest.raises(RecordingError, match=match):
+        read_recording_meta(_meta(tmp_path / "r", **changes))

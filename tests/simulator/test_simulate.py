@@ -31,3 +31,31 @@ def test_truth_deflections_agree_with_a_finer_solver(short_recording):
     u_fine = fields @ fine.mesh.interpolation(tr.marker_xy_mm).T.toarray()
     assert np.abs(tr.deflection_mm).max() > 5
     np.testing.assert_allclose(tr.deflection_mm[::12], u_fine, atol=0.05)
+
+
+def test_a_textured_recording_names_its_points_and_draws_no_markers(textured_recording, validate_format):
+    import json
+
+    from vision.markers import MarkerParams, detect_markers
+
+    rec = Recording(textured_recording)
+    meta = json.loads((textured_recording / "recording.json").read_text())
+    assert meta["membrane"]["surface"] == "texture" and rec.meta.surface == "texture"
+    truth = rec.truth
+    assert np.array_equal(rec.meta.points_xy_mm, truth.marker_xy_mm)     # the truth is at the points of interest
+    left, right = rec.gray(10)
+    assert len(detect_markers(left, MarkerParams(diameter_px=10.9))) <= 2
+    # the texture moves with the membrane: the same material point looks the same in both cameras
+    from vision.patches import Projector, masked_ncc, patch_offsets, sample_side
+    from formats import MembraneFrame
+
+    tf = MembraneFrame(truth.membrane_center_mm, truth.membrane_normal, truth.membrane_x_axis, truth.radius_mm)
+    cal = rec.calibration
+    off = patch_offsets(cal, tf, 6)
+    proj = Projector(cal, tf, truth.marker_xy_mm, off, 15.0, 1.0)
+    both = truth.visible_left[10] & truth.visible_right[10]
+    a, ma = sample_side(proj, left.astype(np.float32), 0, truth.deflection_mm[10], 250)
+    b, mb = sample_side(proj, right.astype(np.float32), 1, truth.deflection_mm[10], 250)
+    r = masked_ncc(a, b, ma & mb)
+    assert np.median(r[both]) > 0.9
+    validate_format(textured_recording)

@@ -89,3 +89,30 @@ def test_results_report_the_plane_the_markers_rest_on_when_the_rim_is_found_off(
     # the 3-D positions are the same as those of the frame the deflections were measured in
     p3 = np.linalg.norm(res.position_prior_mm[late][:, held] - pos[late][:, held], axis=-1).mean()
     assert p3 < 0.12
+
+
+def test_a_rim_found_off_along_the_line_of_sight_is_moved_back_along_it():
+    """A rim triangulated 2.2 mm too deep along the line of sight (a disparity bias), and tilted: the
+    plane the frame states give is the true one (closed form), and the reported centre is the true
+    centre only when moved along the line of sight; along the normal it lands beside it."""
+    from types import SimpleNamespace
+
+    from app.pipeline.run import reported_frame
+    from formats import MembraneFrame
+
+    eye = np.array([40.0, 0.0, 0.0])
+    true = MembraneFrame.from_plane([-1.6, -2.3, 301.3], [-0.074, 0.033, -0.997], 60.0)
+    sight = (true.center_mm - eye) / np.linalg.norm(true.center_mm - eye)
+    rim = MembraneFrame.from_plane(true.center_mm + 2.2 * sight, [-0.108, 0.026, -0.994], 60.0)
+    # the true plane in the rim's coordinates: u = o + tx x / a + ty y / a, exactly (a plane)
+    xy = np.random.default_rng(0).uniform(-40, 40, (50, 2))
+    rxy, ru = rim.to_membrane(true.to_world(xy))
+    A = np.column_stack([np.ones(len(xy)), rxy / rim.radius_mm])
+    o, tx, ty = np.linalg.lstsq(A, ru, rcond=None)[0]
+    run = SimpleNamespace(config=SimpleNamespace(frame_states=True), states=np.array([[0.0, o, tx, ty]]))
+    moved, _, _ = reported_frame(run, rim, xy, seen_from=eye)
+    assert np.degrees(np.arccos(min(1.0, moved.normal @ true.normal))) < 1e-6
+    assert np.linalg.norm(moved.center_mm - true.center_mm) < 1e-6
+    along_normal, _, _ = reported_frame(run, rim, xy)
+    assert abs((along_normal.center_mm - true.center_mm) @ true.normal) < 1e-6      # the same plane ...
+    assert np.linalg.norm(along_normal.center_mm - true.center_mm) > 0.1             # ... another centre
