@@ -24,8 +24,17 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from common.units import hz_to_rad_s, period_s
-from estimator.model.bounds import (EXCITATION_SHAPES, FREQUENCY_MODES, METHODS, ExcitationShape, FrequencyMode, Method,
-                                    OnDivergence, check_params, is_number)
+from estimator.model.bounds import (
+    EXCITATION_SHAPES,
+    FREQUENCY_MODES,
+    METHODS,
+    ExcitationShape,
+    FrequencyMode,
+    Method,
+    OnDivergence,
+    check_params,
+    is_number,
+)
 
 __all__ = ["ModelParams", "MembraneConfig", "METHODS", "FREQUENCY_MODES", "EXCITATION_SHAPES", "PRESETS",
            "PAPER_N_MEASUREMENT", "preset", "choose_measurement_markers", "select_measurement"]

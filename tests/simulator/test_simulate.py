@@ -46,8 +46,8 @@ def test_a_textured_recording_names_its_points_and_draws_no_markers(textured_rec
     left, right = rec.gray(10)
     assert len(detect_markers(left, MarkerParams(diameter_px=10.9))) <= 2
     # the texture moves with the membrane: the same material point looks the same in both cameras
-    from vision.patches import Projector, masked_ncc, patch_offsets, sample_side
     from formats import MembraneFrame
+    from vision.patches import Projector, masked_ncc, patch_offsets, sample_side
 
     tf = MembraneFrame(truth.membrane_center_mm, truth.membrane_normal, truth.membrane_x_axis, truth.radius_mm)
     cal = rec.calibration
