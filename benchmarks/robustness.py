@@ -65,12 +65,15 @@ def score(rec: Recording, run, seconds_skip: float = 3.0) -> dict:
     if run.config.frame_states:    # the plane the results report: the rim moved by the residual frame states
         out["rim_offset_corrected_mm"], out["rim_tilt_corrected_deg"] = plane_errors(fr.center_mm, fr.normal, truth)
     out["radius_error_mm"] = float(fr.radius_mm - truth.radius_mm)
-    acc = tracking_accuracy(fr, res.marker_xy_mm, run.tracks.position_mm, truth)
+    # a markerless recording's truth is at its points of interest: the tracking is scored there
+    poi = np.asarray(res.extra.get("is_point_of_interest", np.zeros(res.n_markers, bool)), bool)
+    cols = np.flatnonzero(poi) if poi.any() else np.arange(res.n_markers)
+    acc = tracking_accuracy(fr, res.marker_xy_mm[cols], run.tracks.position_mm[:, cols], truth)
     out["hidden_measured_pct"] = 100 * acc["hidden_measured_fraction"]
     out["visible_missed_pct"] = 100 * (1 - acc["detection_rate"])
     out["swaps"] = acc["swaps"]
-    ids = match_markers_to_truth(fr, res.marker_xy_mm, truth)
-    pos = run.tracks.position_mm
+    ids = match_markers_to_truth(fr, res.marker_xy_mm[cols], truth)
+    pos = run.tracks.position_mm[:, cols]
     ok = ids >= 0
     err = np.linalg.norm(pos[:, ok] - truth.position_mm[:, ids[ok]], axis=2)
     e = err[np.isfinite(err)]
@@ -80,7 +83,7 @@ def score(rec: Recording, run, seconds_skip: float = 3.0) -> dict:
     out["beyond_2mm"] = int((e > 2.0).sum())
     # the measurements that reached the filter (gate passed) and were more than 2 mm off
     used = res.used if res.used is not None else np.isfinite(res.measured_mm)
-    err_used = np.where(used[:, ok], err, np.nan)
+    err_used = np.where(used[:, cols][:, ok], err, np.nan)
     out["beyond_2mm_used"] = int((err_used > 2.0).sum())
     out["gate_rejected_pct"] = float(100 * res.rejected.sum() / max(np.isfinite(res.measured_mm[:, res.is_measurement]).sum(), 1))
     ev = evaluate(res, truth, skip_s=seconds_skip, baselines=False, methods=())
@@ -120,6 +123,8 @@ def run_variant(name: str, overrides: dict, cache: Path, seconds: float, before:
     if not (path / "recording.json").exists():
         t0 = time.perf_counter()
         simulate_recording(path, preset_name="paper", seconds=seconds, seed=seed, progress=False, **overrides)
+    # (a textured look's points of interest are scored as its held-out markers: benchmarks/markerless.py
+    # has the markerless columns)
         print(f"  rendered {name} in {time.perf_counter() - t0:.0f} s", flush=True)
     rec = Recording(path)
     quiet = lambda *a: None  # noqa: E731

@@ -12,6 +12,8 @@ saturated in either image; :func:`sample_side` reads one image's samples at give
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
 
@@ -158,8 +160,6 @@ def ncc_sweep(left, right, tab_l, tab_r, u0, du, cand, n_cand, saturated, out_nc
         _ncc_sweep(left, right, tab_l, tab_r, u0, du, cand, n_cand, saturated, out_ncc, out_valid)
         return
     if not _POOL:
-        from concurrent.futures import ThreadPoolExecutor
-
         _POOL.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="ncc-sweep"))
     h = N // 2
     other = _POOL[0].submit(_ncc_sweep, left, right, tab_l[h:], tab_r[h:], u0, du, cand[h:], n_cand[h:], saturated,

@@ -18,7 +18,7 @@ time (Collins' space-sweep, with the membrane's own geometry):
    the instrument, or its shadow, cutting the patch in either image) gives none either.
 
 The reference texture of each point, and which points carry texture enough to be followed, come
-from frames spread over the recording (:func:`build_texture_map`): each point's patch, found by a
+from frames spread over the recording (:mod:`vision.texture_map`): each point's patch, found by a
 search over the whole deflection range, is kept where its left/right match is strong, and the
 point is kept where that happened in enough frames.
 
@@ -30,8 +30,7 @@ pass (numba).
 
 from __future__ import annotations
 
-import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -42,12 +41,7 @@ from formats.calibration import StereoCalibration
 from .patches import Projector, masked_ncc, ncc_sweep, patch_offsets, sample_side, standardised
 from .tracking import FrameTracks
 
-__all__ = ["TextureParams", "TextureMap", "TextureTracker", "TextureTooWeak", "texture_grid", "build_texture_map",
-           "initialise_texture", "reference_textures"]
-
-
-class TextureTooWeak(ValueError):
-    """The membrane carries too little texture to be followed (says where, and how much was)."""
+__all__ = ["TextureParams", "TextureTracker", "SATURATED", "grid_spacing", "prepared", "search"]
 
 
 @dataclass(frozen=True)
@@ -138,58 +132,16 @@ class TextureParams:
     unseen_spread_mm: float = 1.0
 
 
-def p_spacing(frame: MembraneFrame, params: TextureParams) -> float:
+def grid_spacing(frame: MembraneFrame, params: TextureParams) -> float:
     """The texture points' grid spacing, mm."""
     return params.spacing_mm if params.spacing_mm is not None else frame.radius_mm / 7.0
 
-
-def texture_grid(frame: MembraneFrame, params: TextureParams = TextureParams()) -> np.ndarray:
-    """Candidate texture points (T, 2): a hexagonal grid within ``max_radius`` of the radius."""
-    a = frame.radius_mm
-    s = p_spacing(frame, params)
-    r = params.max_radius * a
-    ys = np.arange(-np.floor(r / (s * 0.866)), np.floor(r / (s * 0.866)) + 1) * s * 0.866
-    pts = []
-    for i, y in enumerate(ys):
-        xs = np.arange(-np.ceil(r / s) - 1, np.ceil(r / s) + 2) * s + (0.5 * s if i % 2 else 0.0)
-        for x in xs:
-            if np.hypot(x, y) <= r:
-                pts.append((x, y))
-    return np.array(pts, float).reshape(-1, 2)
-
-
-@dataclass(frozen=True, eq=False)
-class TextureMap:
-    """The texture points: membrane coordinates, reference patches, and how often each matched.
-
-    Attributes
-    ----------
-    xy_mm : ndarray of shape (T, 2)
-    reference : ndarray of shape (T, S)
-        Each point's reference texture (standardised samples of its patch).
-    seen : ndarray of int, shape (T,)
-        In how many initialisation frames the point matched.
-    candidates : int
-        How many grid points were tried (the trackable share is ``T / candidates``).
-    """
-
-    xy_mm: np.ndarray
-    reference: np.ndarray
-    seen: np.ndarray
-    candidates: int
-
-    def __len__(self) -> int:
-        return self.xy_mm.shape[0]
-
-
-#: The choices of ``smooth_sigma_px`` when it is None: the image itself, or its detail finer than 4 px.
-SMOOTH_CHOICES = (0.0, 4.0)
 
 #: What the prepared images hold where the raw image was saturated (the compiled pass leaves it out).
 SATURATED = 1e9
 
 
-def _prepared(img: np.ndarray, params: TextureParams) -> np.ndarray:
+def prepared(img: np.ndarray, params: TextureParams) -> np.ndarray:
     """The image the correlations read: float32, its smooth part (shading, a broad highlight's
     lobe: seen at other surface points by each camera) taken away by a difference of Gaussians,
     and :data:`SATURATED` where the raw image reaches ``params.saturated`` or lies next to
@@ -215,7 +167,7 @@ def _parabola(y0, y1, y2):
     return delta, np.where(den < 0, y1 - 0.25 * (y0 - y2) * delta, y1)
 
 
-def _search(proj: Projector, left, right, centre: np.ndarray, half_range: np.ndarray, params: TextureParams):
+def search(proj: Projector, left, right, centre: np.ndarray, half_range: np.ndarray, params: TextureParams):
     """Coarse then fine NCC search per point. Returns ``(u (N,), ncc (N,), valid (N,), at_edge (N,))``;
     ``u`` is NaN where no candidate correlated.
 
@@ -251,93 +203,6 @@ def _search(proj: Projector, left, right, centre: np.ndarray, half_range: np.nda
     return np.where(ok, u, np.nan), np.where(ok, peak, -2.0), fv[:, 1], at_edge
 
 
-def _agrees_with_neighbours(u: np.ndarray, good: np.ndarray, neighbours, tol_mm: float) -> np.ndarray:
-    """Which deflections lie within ``tol_mm`` of the median of their matched neighbours' (kept where
-    fewer than two neighbours matched): the membrane is smooth, an instrument above it is not."""
-    out = good.copy()
-    for i in np.flatnonzero(good):
-        nb = neighbours[i][good[neighbours[i]]]
-        if nb.size >= 2 and abs(u[i] - np.median(u[nb])) > tol_mm:
-            out[i] = False
-    return out
-
-
-def _neighbour_lists(xy: np.ndarray, radius_mm: float) -> list:
-    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
-    np.fill_diagonal(d, np.inf)
-    return [np.flatnonzero(row <= radius_mm) for row in d]
-
-
-def _accumulate(proj: Projector, frames, params: TextureParams, neighbours=None):
-    """Each point searched over the whole deflection range in each frame; its reference texture the
-    mean of the standardised samples of both images where the match is good and agrees with the
-    others (a median over the frames first, then the frames within ``min_agree_ncc`` of it: what an
-    instrument passing over the point showed in a few frames is left out). Returns ``(sum (N, S),
-    count (N, S), frames matched (N,), best NCC (N,), frames)``."""
-    N, S = proj.n_points, proj.n_samples
-    per_frame, masks = [], []
-    best_ncc = np.full(N, -2.0)
-    n_frames = 0
-    for left, right in frames:
-        n_frames += 1
-        L, R = _prepared(left, params), _prepared(right, params)
-        u, ncc, valid, edge = _search(proj, L, R, np.zeros(N), np.full(N, params.max_deflection_mm), params)
-        good = np.isfinite(u) & (ncc >= params.min_ncc) & (valid >= 1 - params.max_masked) & ~edge
-        if neighbours is not None:
-            good &= _agrees_with_neighbours(u, good, neighbours, params.init_coherence_mm)
-        best_ncc = np.maximum(best_ncc, np.where(np.isfinite(ncc), ncc, -2.0))
-        uu = np.where(good, u, 0.0)
-        vals_l, m_l = sample_side(proj, L, 0, uu, SATURATED)
-        vals_r, m_r = sample_side(proj, R, 1, uu, SATURATED)
-        m = m_l & m_r & good[:, None]
-        per_frame.append(0.5 * (standardised(vals_l, m) + standardised(vals_r, m)))
-        masks.append(m)
-    if not per_frame:
-        return np.zeros((N, S)), np.zeros((N, S)), np.zeros(N, int), best_ncc, 0
-    z = np.stack(per_frame, axis=1)                     # (N, F, S)
-    mk = np.stack(masks, axis=1)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(np.where(mk, z, np.nan), axis=1)            # (N, S)
-    med = np.nan_to_num(med)
-    agree = np.zeros(mk.shape[:2], bool)
-    for f in range(z.shape[1]):
-        r = masked_ncc(z[:, f], med, mk[:, f])
-        agree[:, f] = np.nan_to_num(r, nan=-1.0) >= params.min_agree_ncc
-    use = mk & agree[:, :, None]
-    acc = (z * use).sum(axis=1)
-    cnt = use.sum(axis=1).astype(float)
-    return acc, cnt, agree.sum(axis=1), best_ncc, n_frames
-
-
-def build_texture_map(cal: StereoCalibration, frame: MembraneFrame, frames, params: TextureParams = TextureParams(),
-                      *, xy: np.ndarray | None = None) -> TextureMap:
-    """The texture points that can be followed, with their reference textures, from initialisation
-    frames ``frames`` (pairs of gray images): each candidate point (``xy``, default
-    :func:`texture_grid`) searched over the whole deflection range in each frame; kept where its
-    left/right match reaches ``min_ncc`` in at least ``min_frames`` frames. Raises
-    :class:`TextureTooWeak` (saying where and how much of the membrane could be followed) when fewer
-    than 6 points are kept."""
-    xy = texture_grid(frame, params) if xy is None else np.asarray(xy, float).reshape(-1, 2)
-    offsets = patch_offsets(cal, frame, params.patch_half_px)
-    proj = Projector(cal, frame, xy, offsets, params.max_deflection_mm, params.node_step_mm)
-    N = proj.n_points
-    acc, cnt, seen, best_ncc, n_frames = _accumulate(proj, frames, params,
-                                                     _neighbour_lists(xy, 1.2 * p_spacing(frame, params)))
-    keep = seen >= max(1, params.min_frames if n_frames >= params.min_frames else 1)
-    if keep.sum() < 6:
-        r = np.hypot(xy[:, 0], xy[:, 1])
-        raise TextureTooWeak(
-            f"the membrane's texture is too weak to follow: {int(keep.sum())} of {N} points within "
-            f"{params.max_radius * frame.radius_mm:.1f} mm of the rim's centre matched between the cameras "
-            f"(NCC >= {params.min_ncc:g}) in at least {params.min_frames} of {n_frames} frames; the best match "
-            f"reached NCC {np.nanmax(best_ncc):.2f}; points out to {r.max():.1f} mm were tried. A markerless "
-            "surface needs a visible texture (grain, vessels, speckle) that moves with it")
-    ref = np.where(cnt > 0, acc / np.maximum(cnt, 1), 0.0)[keep]
-    ref = standardised(ref, cnt[keep] > 0)
-    return TextureMap(xy[keep], ref, seen[keep], N)
-
-
 class TextureTracker:
     """Measures the deflection at fixed membrane points by their texture, frame by frame.
 
@@ -350,14 +215,14 @@ class TextureTracker:
     ----------
     cal : StereoCalibration
     frame : MembraneFrame
-    texture : TextureMap
+    texture : vision.texture_map.TextureMap
     params : TextureParams
     extra_xy : ndarray of shape (P, 2), optional
         Points measured first (their reference textures are taken from the frames given to
         ``extra_frames``, like the map's; without those, only the left/right match is checked).
     """
 
-    def __init__(self, cal: StereoCalibration, frame: MembraneFrame, texture: TextureMap,
+    def __init__(self, cal: StereoCalibration, frame: MembraneFrame, texture,
                  params: TextureParams = TextureParams(), *, extra_xy=None, extra_reference=None):
         self.cal, self.frame, self.texture, self.params = cal, frame, texture, params
         extra = np.zeros((0, 2)) if extra_xy is None else np.asarray(extra_xy, float).reshape(-1, 2)
@@ -375,7 +240,7 @@ class TextureTracker:
         ref[self.n_extra:] = texture.reference
         self.reference = ref
         n = self.xy_mm.shape[0]
-        spacing = p_spacing(frame, params)
+        spacing = grid_spacing(frame, params)
         d = np.hypot(*(self.xy_mm[:, None, :] - self.xy_mm[None, :, :]).transpose(2, 0, 1))
         np.fill_diagonal(d, np.inf)
         self._neighbours = [np.flatnonzero(row <= params.coherence_radius * spacing) for row in d]
@@ -438,14 +303,14 @@ class TextureTracker:
         half = np.clip(np.where(np.isfinite(spread), p.search_sigmas * spread, np.inf), p.min_search_mm,
                        p.max_deflection_mm)
         centre = np.where(np.isfinite(std), np.clip(u0, -p.max_deflection_mm, p.max_deflection_mm), 0.0)
-        L, R = _prepared(left, p), _prepared(right, p)
-        u, ncc, valid, edge = _search(self._proj, L, R, centre, half, p)
+        L, R = prepared(left, p), prepared(right, p)
+        u, ncc, valid, edge = search(self._proj, L, R, centre, half, p)
         again = np.flatnonzero(edge & (half < p.max_deflection_mm))
         if again.size and p.research_per_frame > 0:      # the prediction is off: the whole range, for a few
             again = again[np.argsort(self._last_t[again], kind="stable")[:p.research_per_frame]]
             sub = self._proj.subset(again)
             wide = np.minimum(np.maximum(3.0 * half[again], 3.0), p.max_deflection_mm)
-            u2, n2, v2, e2 = _search(sub, L, R, centre[again], wide, p)
+            u2, n2, v2, e2 = search(sub, L, R, centre[again], wide, p)
             u[again], ncc[again], valid[again], edge[again] = u2, n2, v2, e2
         matched = np.isfinite(u) & (ncc >= p.min_ncc) & (valid >= 1 - p.max_masked)
         ok = matched & ~edge
@@ -490,61 +355,3 @@ class TextureTracker:
         self._last_t[good] = t
         self.last_ncc = ncc
         return FrameTracks(position, uv_l, uv_r, ppl, ppr, np.zeros(n, int), source, matched & ~good)
-
-
-def initialise_texture(rec, cal: StereoCalibration, frame: MembraneFrame, *, params: TextureParams | None = None,
-                       n_frames: int = 12, points_xy=None, log=None):
-    """The texture map of a recording and, for the points of interest ``points_xy`` (P, 2), their
-    reference textures, from ``n_frames`` frames spread evenly over it. Where ``params.smooth_sigma_px``
-    is None, each of :data:`SMOOTH_CHOICES` is tried and the one whose points agree with their median
-    texture in more frames on average is kept (said to ``log``). Returns ``(texture_map, params,
-    poi_reference (P, S) or None)``."""
-    params = TextureParams() if params is None else params
-    ks = np.unique(np.linspace(0, rec.n_frames - 1, min(n_frames, rec.n_frames)).astype(int))
-    frames = [rec.gray(int(k)) for k in ks]
-    if params.smooth_sigma_px is None:
-        tried = []
-        for sigma in SMOOTH_CHOICES:
-            p = replace(params, smooth_sigma_px=sigma)
-            try:
-                tmap = build_texture_map(cal, frame, frames, p)
-            except TextureTooWeak as e:
-                tried.append((-1.0, sigma, p, None, e))
-                continue
-            agree = float(np.sum(tmap.seen)) / tmap.candidates
-            tried.append((agree, sigma, p, tmap, None))
-        best = max(tried, key=lambda c: (c[0], -c[1]))
-        if best[3] is None:
-            raise best[4]
-        if log is not None:
-            log("texture: matched on " + ("the images as they are" if best[1] == 0 else
-                                          f"their detail finer than {best[1]:g} px (shading and broad highlights "
-                                          "taken away)")
-                + " (a point's patch agreed with its texture in " + ", ".join(
-                    f"{a:.2f}" for a, *_ in tried) + " frames on average)")
-        params, texture = best[2], best[3]
-    else:
-        texture = build_texture_map(cal, frame, frames, params)
-    poi_ref = None
-    if points_xy is not None and len(points_xy):
-        poi_ref = reference_textures(cal, frame, frames, np.asarray(points_xy, float).reshape(-1, 2), params,
-                                     support_xy=texture.xy_mm)
-    return texture, params, poi_ref
-
-
-def reference_textures(cal: StereoCalibration, frame: MembraneFrame, frames, xy: np.ndarray,
-                       params: TextureParams = TextureParams(), *, support_xy=None) -> np.ndarray:
-    """Reference textures (P, S) of the points ``xy``, from the frames where each matched and agreed
-    with its neighbours (among ``xy`` and the texture points ``support_xy``); NaN rows where a point
-    never did (it gets its reference from its first strong match that agrees with the prediction)."""
-    support = np.zeros((0, 2)) if support_xy is None else np.asarray(support_xy, float).reshape(-1, 2)
-    allxy = np.vstack([xy, support])
-    offsets = patch_offsets(cal, frame, params.patch_half_px)
-    proj = Projector(cal, frame, allxy, offsets, params.max_deflection_mm, params.node_step_mm)
-    acc, cnt, seen, _, _ = _accumulate(proj, frames, params, _neighbour_lists(allxy, 1.2 * p_spacing(frame, params)))
-    P = xy.shape[0]
-    acc, cnt, seen = acc[:P], cnt[:P], seen[:P]
-    ref = np.where(cnt > 0, acc / np.maximum(cnt, 1), 0.0)
-    ref = standardised(ref, cnt > 0)
-    ref[seen < max(1, params.min_frames)] = np.nan
-    return ref

@@ -4,6 +4,7 @@ their translation into the run plan's :class:`app.pipeline.RunOptions` (parsing 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 
@@ -23,8 +24,6 @@ def points_xy_value(text: str) -> list[list[float]]:
     from formats.recording import RecordingError, check_points_xy
 
     if text.strip().endswith(".json"):
-        import json
-
         try:
             value = json.loads(open(text).read())
         except OSError as e:

@@ -1,5 +1,5 @@
 """The names of :mod:`app.pipeline` (the lazy face of ``__init__.py`` reads them from here)."""
-from .geometry import MarkerGeometry, make_config, marker_geometry
+from .geometry import MarkerGeometry, make_config, marker_geometry, reported_frame
 from .plan import (
     DEFAULT_ACQUIRE_S,
     DEFAULT_FREQUENCY,
@@ -27,7 +27,6 @@ from .run import (
     RunResult,
     assemble_results,
     recording_calibration,
-    reported_frame,
     run_plan,
     run_recording,
     run_tracks,

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator import MembraneConfig, ModelParams
+from estimator import FilterRun, MembraneConfig, ModelParams
 from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Tracks, fit_frame_to_points
 
 __all__ = ["MarkerGeometry", "make_config", "marker_geometry", "seen_markers"]
@@ -112,3 +112,39 @@ def make_config(xy: np.ndarray, frame: MembraneFrame, measurement, model: ModelP
         )
     return MembraneConfig.from_model(model, marker_r_mm=r, marker_phi=np.arctan2(xy[:, 1], xy[:, 0]),
                                      measurement=tuple(measurement), radius_mm=frame.radius_mm)
+
+
+def reported_frame(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, *, seen_from=None):
+    """The membrane frame a results file reports, the markers' coordinates in it, and the shift (n_markers,)
+    of every deflection from ``frame`` to it.
+
+    The rim plane that vision finds from the aperture's edge is known only to about 0.2 mm along
+    its normal on renders that are not the simulator's (the disparity of an edge profile is biased
+    by a few hundredths of a pixel, 2.2 mm of depth per pixel at this rig's baseline), while the
+    markers triangulate to about 0.02 mm. With the residual frame states the filter estimates the
+    plane the markers' motion rests on (the modes are zero at the rim): ``offset + tilt_x x / a +
+    tilt_y y / a`` is what every deflection measured from ``frame`` carries. Those states do not
+    move, so their estimate after the last frame is also the smoothed one; the results report the
+    plane moved by it, and deflections from that plane. Without frame states (or with a
+    non-finite estimate) ``frame`` as it is.
+
+    ``seen_from`` (3,): where the rim was triangulated from (the middle of the stereo baseline). A
+    depth bias of the rim moves its centre along the line of sight, so the new centre is where that
+    line meets the new plane (on a foreign render, 0.28 mm off the true axis when moved along the
+    normal instead, 0.12 mm this way); without it, the centre moves along the normal."""
+    n = xy.shape[0]
+    if not run.config.frame_states or run.states.shape[0] == 0:
+        return frame, xy, np.zeros(n)
+    o, tx, ty = run.states[-1, -3:]
+    if not np.all(np.isfinite([o, tx, ty])):
+        return frame, xy, np.zeros(n)
+    a = frame.radius_mm
+    new = frame.moved(o, tx, ty)
+    if seen_from is not None:
+        d = frame.center_mm - np.asarray(seen_from, float)
+        d /= np.linalg.norm(d)
+        if abs(d @ new.normal) > 0.5:
+            c = frame.center_mm + ((new.center_mm - frame.center_mm) @ new.normal) / (d @ new.normal) * d
+            new = MembraneFrame.from_plane(c, new.normal, a)
+    new_xy, _ = new.to_membrane(frame.to_world(xy))
+    return new, new_xy, o + tx * xy[:, 0] / a + ty * xy[:, 1] / a

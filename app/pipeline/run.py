@@ -9,7 +9,7 @@ this module places the markers (:func:`marker_geometry`), runs, and assembles th
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -19,13 +19,11 @@ from estimator.run.calibration import run_ahead_std, run_scale
 from estimator.run.smoother import filter_and_smooth, smooth
 from formats import MembraneFrame, Results, Tracks
 from vision.calibrate import calibrate_stereo
-from vision.rim import find_rim
-from vision.texture import TextureParams, TextureTracker, initialise_texture
-from vision.tracking import FrameTracks, StereoTracker, initialise
 
 from ..points import membrane_positions
-from .geometry import MarkerGeometry, make_config, marker_geometry
+from .geometry import MarkerGeometry, make_config, marker_geometry, reported_frame
 from .plan import RunPlan, is_recording
+from .surfaces import Points, RecordingVision, padded, placed_points, recording_vision
 
 __all__ = ["MarkerGeometry", "RunResult", "marker_geometry", "make_config", "assemble_results", "reported_frame",
            "run_warnings", "smoothed_run", "run_tracks", "run_recording", "run_plan", "recording_calibration",
@@ -145,42 +143,6 @@ def _mu_rows(run: FilterRun) -> np.ndarray | None:
                     float)
 
 
-def reported_frame(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, *, seen_from=None):
-    """The membrane frame a results file reports, the markers' coordinates in it, and the shift (n_markers,)
-    of every deflection from ``frame`` to it.
-
-    The rim plane that vision finds from the aperture's edge is known only to about 0.2 mm along
-    its normal on renders that are not the simulator's (the disparity of an edge profile is biased
-    by a few hundredths of a pixel, 2.2 mm of depth per pixel at this rig's baseline), while the
-    markers triangulate to about 0.02 mm. With the residual frame states the filter estimates the
-    plane the markers' motion rests on (the modes are zero at the rim): ``offset + tilt_x x / a +
-    tilt_y y / a`` is what every deflection measured from ``frame`` carries. Those states do not
-    move, so their estimate after the last frame is also the smoothed one; the results report the
-    plane moved by it, and deflections from that plane. Without frame states (or with a
-    non-finite estimate) ``frame`` as it is.
-
-    ``seen_from`` (3,): where the rim was triangulated from (the middle of the stereo baseline). A
-    depth bias of the rim moves its centre along the line of sight, so the new centre is where that
-    line meets the new plane (on a foreign render, 0.28 mm off the true axis when moved along the
-    normal instead, 0.12 mm this way); without it, the centre moves along the normal."""
-    n = xy.shape[0]
-    if not run.config.frame_states or run.states.shape[0] == 0:
-        return frame, xy, np.zeros(n)
-    o, tx, ty = run.states[-1, -3:]
-    if not np.all(np.isfinite([o, tx, ty])):
-        return frame, xy, np.zeros(n)
-    a = frame.radius_mm
-    new = frame.moved(o, tx, ty)
-    if seen_from is not None:
-        d = frame.center_mm - np.asarray(seen_from, float)
-        d /= np.linalg.norm(d)
-        if abs(d @ new.normal) > 0.5:
-            c = frame.center_mm + ((new.center_mm - frame.center_mm) @ new.normal) / (d @ new.normal) * d
-            new = MembraneFrame.from_plane(c, new.normal, a)
-    new_xy, _ = new.to_membrane(frame.to_world(xy))
-    return new, new_xy, o + tx * xy[:, 0] / a + ty * xy[:, 1] / a
-
-
 def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
                seed: int = 0, horizons_s, smooth: bool = True, log=print) -> RunResult:
     """``membrane run`` on tracks: frame, measurement selection, filter, (smoother,) results.
@@ -258,95 +220,13 @@ def track_only(rec, *, progress=None, log=print, surface: str = "auto", points_x
     ft = []
     for k, (left, right) in enumerate(rec.iter_gray()):
         f = vis.tracker.track(left, right, float(rec.t[k]))
-        ft.append(f if vis.tracks_all else _padded(f, vis.n_poi))
+        ft.append(f if vis.tracks_all else padded(f, vis.n_poi))
         if progress is not None:
             progress(k + 1, rec.n_frames)
-    tracks = _tracks_from(frame, _Points(vis.xy_mm), rec.t, ft)
+    tracks = _tracks_from(frame, Points(vis.xy_mm), rec.t, ft)
     if vis.n_poi:
         tracks.extra["is_point_of_interest"] = np.arange(vis.xy_mm.shape[0]) < vis.n_poi
     return tracks
-
-
-@dataclass(frozen=True, eq=False)
-class RecordingVision:
-    """What a recording's run tracks: the points in the results' order and the tracker.
-
-    Attributes
-    ----------
-    surface : {'markers', 'texture'}
-    frame : formats.MembraneFrame
-        The rim's frame.
-    xy_mm : ndarray of shape (P + T, 2)
-        The points of interest (first, in the given order), then the tracked markers or texture points.
-    n_poi : int
-        P: points of interest (predicted, never measurements).
-    tracker : vision.tracking.StereoTracker or vision.texture.TextureTracker
-        Measures the T tracked points (the marker tracker) or all P + T (the texture tracker).
-    markers : vision.MarkerMap or vision.texture.TextureMap
-    """
-
-    surface: str
-    frame: MembraneFrame
-    xy_mm: np.ndarray
-    n_poi: int
-    tracker: object
-    markers: object
-
-    @property
-    def tracks_all(self) -> bool:
-        """Whether the tracker measures the points of interest too (the texture tracker does)."""
-        return isinstance(self.tracker, TextureTracker)
-
-
-def points_of_interest(rec, points_xy=None) -> np.ndarray:
-    """The run's points of interest (P, 2): ``points_xy`` (``--points-xy``) where given, else the
-    recording's ``points_xy_mm``, else none."""
-    if points_xy is not None:
-        return np.asarray(points_xy, float).reshape(-1, 2)
-    meta = getattr(rec, "meta", None)
-    pts = None if meta is None else meta.points_xy_mm
-    return np.zeros((0, 2)) if pts is None else np.asarray(pts, float).reshape(-1, 2)
-
-
-def recording_vision(rec, cal, *, surface: str = "auto", points_xy=None, tracker_options: dict | None = None,
-                     log=print) -> RecordingVision:
-    """The rim, what is tracked and its tracker, for ``surface`` ('auto': the recording's
-    ``membrane.surface``; where it says nothing, markers, and the texture where no marker is found)."""
-    pois = points_of_interest(rec, points_xy)
-    said = (rec.meta.raw.get("membrane") or {}).get("surface") if hasattr(rec, "meta") else None
-    kind = surface if surface != "auto" else (said or "markers")
-    if kind == "markers":
-        try:
-            frame, markers, tparams = initialise(rec, cal)
-        except ValueError as e:
-            if surface != "auto" or said is not None or "no markers were found" not in str(e):
-                raise
-            log("no markers found: following the membrane's own texture (--surface texture; --surface markers "
-                "to insist on markers)")
-            kind = "texture"
-        else:
-            if tracker_options:
-                tparams = replace(tparams, **tracker_options)
-            tracker = StereoTracker(cal, frame, markers, tparams, marker_diameter_mm=rec.marker_diameter_mm)
-            return RecordingVision("markers", frame, np.vstack([pois, markers.xy_mm]), pois.shape[0], tracker,
-                                   markers)
-    ks = np.unique(np.linspace(0, rec.n_frames - 1, min(30, rec.n_frames)).astype(int))
-    grays = [rec.gray(int(k)) for k in ks]
-    frame, _ = find_rim(cal, [g[0] for g in grays], [g[1] for g in grays])
-    _check_on_membrane(pois, frame)
-    tparams = replace(TextureParams(), **(tracker_options or {}))
-    texture, tparams, poi_ref = initialise_texture(rec, cal, frame, params=tparams, points_xy=pois, log=log)
-    log(f"texture: {len(texture)} of {texture.candidates} surface points followed by their texture")
-    tracker = TextureTracker(cal, frame, texture, tparams, extra_xy=pois, extra_reference=poi_ref)
-    return RecordingVision("texture", frame, tracker.xy_mm, pois.shape[0], tracker, texture)
-
-
-def _check_on_membrane(pois: np.ndarray, frame: MembraneFrame) -> None:
-    r = np.hypot(pois[:, 0], pois[:, 1]) if pois.size else np.zeros(0)
-    if (r > frame.radius_mm).any():
-        i = int(np.argmax(r))
-        raise ValueError(f"point of interest {i} ({pois[i, 0]:g}, {pois[i, 1]:g}) mm lies {r[i]:.4g} mm from the "
-                         f"rim's centre, beyond the membrane found ({frame.radius_mm:.2f} mm radius)")
 
 
 def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
@@ -384,7 +264,7 @@ def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measur
     def measure(k, prior, prior_std):
         left, right = next(images)
         ft = tracker.track(left, right, float(rec.t[k]), prior[cols], prior_std[cols])
-        ft = ft if vis.tracks_all else _padded(ft, P)
+        ft = ft if vis.tracks_all else padded(ft, P)
         frame_tracks.append(ft)
         if ft.measured.any():
             measured[k, ft.measured] = frame.to_membrane(ft.position_mm[ft.measured])[1]
@@ -402,58 +282,15 @@ def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measur
     eye = 0.5 * cal.right_center
     xy = vis.xy_mm
     if P:       # the points of interest are where the user named them in the plane the run found
-        xy, run = _placed_points(run, model, frame, xy, P, measured, horizons_s, eye, log)
+        xy, run = placed_points(run, model, frame, xy, P, measured, horizons_s, eye, log)
         config = run.config
     sm = smoothed_run(config, rec.t, measured, log=log) if smooth else None
     results = assemble_results(run, frame, xy, measured, tracking_rejected=np.stack([f.rejected for f in frame_tracks]),
                                smoothed=sm, seen_from=eye)
     if P:
         results.extra["is_point_of_interest"] = np.arange(n_markers) < P
-    return RunResult(results, run, config, _tracks_from(frame, _Points(vis.xy_mm), rec.t, frame_tracks), frame_tracks,
+    return RunResult(results, run, config, _tracks_from(frame, Points(vis.xy_mm), rec.t, frame_tracks), frame_tracks,
                      cal, vis.markers)
-
-
-def _placed_points(run: FilterRun, model: ModelParams, frame: MembraneFrame, xy: np.ndarray, P: int,
-                   measured: np.ndarray, horizons_s, eye, log):
-    """The points of interest placed in the plane the run found (:func:`reported_frame`), not in the
-    rim's: the given ``(x, y)`` are the spec's membrane coordinates, whose plane the rim's edge gives
-    only to a few tenths of a mm. The run is repeated on the same measurements with the points moved
-    there; they are never measurements, so every state is the same and only their read-out moves.
-    This uses the frame states' estimate after the last frame (as the results' frame does)."""
-    new, _, _ = reported_frame(run, frame, xy, seen_from=eye)
-    if new is frame:
-        return xy, run
-    moved_xy = xy.copy()
-    moved_xy[:P] = frame.to_membrane(new.to_world(xy[:P]))[0]
-    shift = float(np.max(np.hypot(*(moved_xy[:P] - xy[:P]).T)))
-    if shift < 1e-3:
-        return xy, run
-    cfg = make_config(moved_xy, frame, run.config.measurement, model)
-    again = run_filter(cfg, run.t, measured, horizons_s=horizons_s)
-    if not np.allclose(again.states, run.states, rtol=1e-6, atol=1e-6, equal_nan=True):
-        log("warning: placing the points of interest changed the filter's states; kept them in the rim's plane")
-        return xy, run
-    log(f"points of interest placed in the plane the run found (moved up to {shift:.3f} mm from the rim's)")
-    return moved_xy, again
-
-
-@dataclass(frozen=True)
-class _Points:
-    xy_mm: np.ndarray
-
-
-def _padded(ft, P: int):
-    """A marker tracker's frame tracks with P unmeasured rows (the points of interest) first."""
-    if P == 0:
-        return ft
-
-    def pad(a, fill):
-        extra = np.full((P,) + a.shape[1:], fill, dtype=a.dtype)
-        return np.concatenate([extra, a])
-
-    return FrameTracks(pad(ft.position_mm, np.nan), pad(ft.uv_left, np.nan), pad(ft.uv_right, np.nan),
-                       pad(ft.predicted_left, np.nan), pad(ft.predicted_right, np.nan), pad(ft.window_half, 0),
-                       pad(ft.source, 0), pad(ft.rejected, False))
 
 
 def run_plan(plan: RunPlan, source, *, progress=None, log=print, horizons_s=None, smooth=None) -> RunResult:

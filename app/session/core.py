@@ -78,6 +78,7 @@ class Session(ReadingMixin):
         self.truth_deflection = None
         self.truth_positions = None
         self.truth_visible = None                # (F, n_markers): wholly visible in both cameras (truth)
+        self.poi = None                          # (n_markers,) bool: the points of interest (first)
         if self.source.is_dir():
             model = self._open_recording(model, selection, progress)
         else:
@@ -119,12 +120,17 @@ class Session(ReadingMixin):
         self.measured = self.frame.to_membrane(self.positions)[1]     # (F, n_markers) the cached measurements
         self.frame_tracks = run.frame_tracks
         self.tracking_rejected = run.results.tracking_rejected
-        self.xy = run.markers.xy_mm
+        self.xy = np.asarray(run.tracks.extra["marker_rest_xy_mm"], float)   # points of interest first
+        self.poi = np.asarray(run.results.extra.get("is_point_of_interest", np.zeros(self.xy.shape[0], bool)), bool)
         if rec.truth is not None and rec.truth.t.shape == self.t.shape:
-            ids, pos, u = marker_truth(self.frame, self.xy, rec.truth)
-            if np.all(ids >= 0):
+            ids, pos, u = marker_truth(self.frame, self.xy, rec.truth, points_of_interest=self.poi)
+            # a markerless recording's truth is at its points of interest only (NaN at the texture points)
+            scored = self.poi if (self.poi.any() and (ids[~self.poi] < 0).all()) else np.ones(ids.size, bool)
+            if np.all(ids[scored] >= 0):
                 self.truth_positions, self.truth_deflection = pos, u                # (F, n_markers, 3), (F, n_markers)
-                self.truth_visible = (rec.truth.visible_left & rec.truth.visible_right)[:, ids]
+                visible = np.ones((self.t.size, ids.size), bool)
+                visible[:, ids >= 0] = (rec.truth.visible_left & rec.truth.visible_right)[:, ids[ids >= 0]]
+                self.truth_visible = visible
         return model
 
     def _open_tracks(self, model):
@@ -143,6 +149,7 @@ class Session(ReadingMixin):
         self.frame_tracks = None
         self.tracking_rejected = None
         self.xy = geo.xy_mm
+        self.poi = np.asarray(tracks.extra.get("is_point_of_interest", np.zeros(self.xy.shape[0], bool)), bool)
         return model
 
     # --------------------------------------------------------------------- model
@@ -172,7 +179,11 @@ class Session(ReadingMixin):
         when they are invalid."""
         if not isinstance(model, ModelParams):
             raise ValueError(f"expected ModelParams, got {type(model).__name__}")
-        meas = select_measurement(self.n_markers, n_measurement=selection.n_measurement, seed=selection.seed)
+        pool = np.flatnonzero(~self.poi)             # points of interest are predicted, never measurements
+        n = selection.n_measurement
+        if n is None and self.poi.any():            # a textured surface's run: every texture point measured
+            n = pool.size
+        meas = tuple(int(pool[i]) for i in select_measurement(pool.size, n_measurement=n, seed=selection.seed))
         cfg = make_config(self.xy, self.frame, meas, model.model())
         MembraneEstimator(cfg)  # builds the collocation system: a degenerate arrangement is an error here
         return cfg, replace(selection, n_measurement=len(meas))

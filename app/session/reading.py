@@ -26,6 +26,8 @@ class ReadingMixin:
         """``membrane evaluate``'s numbers for this run (the same function on the same results),
         with the start-up shortened on a short recording (``skip_s``, shown in the panel)."""
         results = assemble_results(run, self.frame, self.xy, self.measured)
+        if self.poi is not None and self.poi.any():
+            results.extra["is_point_of_interest"] = self.poi
         return self.results_metrics(results, is_meas)
 
     def results_metrics(self, results, is_meas: np.ndarray) -> PanelMetrics:

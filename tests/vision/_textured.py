@@ -63,3 +63,11 @@ def render(cal, frame, u_of_xy, albedo, side, *, noise=0.0, seed=0, occluder=Non
     if noise:
         img = img + np.random.default_rng(seed).normal(0, noise, img.shape)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def bump(amplitude):
+    """A smooth deflection (mm) of the membrane: a raised cosine bump off-centre."""
+    def u(x, y):
+        r = np.hypot(x - 10, y + 5)
+        return amplitude * np.where(r < 70, 0.5 * (1 + np.cos(np.pi * r / 70)), 0.0)
+    return u

@@ -5,41 +5,15 @@ patch, a highlight sits on it, or the texture is too weak."""
 import numpy as np
 import pytest
 
-from vision.texture import TextureParams, TextureTooWeak, TextureTracker, build_texture_map, texture_grid
+from vision.texture import TextureParams, TextureTracker
 
-from ._textured import render, rig, texture
-
-
-def _bump(amplitude):
-    """A smooth deflection (mm) of the membrane: a raised cosine bump off-centre."""
-    def u(x, y):
-        r = np.hypot(x - 10, y + 5)
-        return amplitude * np.where(r < 70, 0.5 * (1 + np.cos(np.pi * r / 70)), 0.0)
-    return u
-
-
-@pytest.fixture(scope="module")
-def scene():
-    cal, frame = rig()
-    alb = texture(seed=4)
-    frames = [(render(cal, frame, _bump(a), alb, "left", noise=1.0, seed=i),
-               render(cal, frame, _bump(a), alb, "right", noise=1.0, seed=i + 50)) for i, a in enumerate((0.0, 2.0, -1.5))]
-    tmap = build_texture_map(cal, frame, frames)
-    return cal, frame, alb, tmap
-
-
-def test_the_map_keeps_the_textured_membrane(scene):
-    cal, frame, alb, tmap = scene
-    grid = texture_grid(frame)
-    assert tmap.candidates == len(grid) and len(tmap) >= 0.9 * len(grid)
-    assert np.all(np.hypot(*tmap.xy_mm.T) <= 0.85 * frame.radius_mm + 1e-9)
-    assert np.allclose(tmap.reference.mean(axis=1), 0, atol=1e-9)
+from ._textured import bump, render
 
 
 @pytest.mark.parametrize("amplitude", [-3.1, 0.6, 4.2])
 def test_measured_deflection_is_the_drawn_one(scene, amplitude):
     cal, frame, alb, tmap = scene
-    u_true = _bump(amplitude)
+    u_true = bump(amplitude)
     left = render(cal, frame, u_true, alb, "left", noise=1.0, seed=7)
     right = render(cal, frame, u_true, alb, "right", noise=1.0, seed=8)
     tr = TextureTracker(cal, frame, tmap)
@@ -57,7 +31,7 @@ def test_measured_deflection_is_the_drawn_one(scene, amplitude):
 
 def test_no_prediction_searches_the_whole_range(scene):
     cal, frame, alb, tmap = scene
-    u_true = _bump(5.0)
+    u_true = bump(5.0)
     left, right = (render(cal, frame, u_true, alb, s, noise=1.0, seed=3) for s in ("left", "right"))
     ft = TextureTracker(cal, frame, tmap).track(left, right, 0.0)
     truth = u_true(tmap.xy_mm[:, 0], tmap.xy_mm[:, 1])
@@ -72,7 +46,7 @@ def _project(cal, frame, xy, u, side):
 
 def test_an_instrument_in_one_image_gives_no_measurement_there(scene):
     cal, frame, alb, tmap = scene
-    u_true = _bump(1.0)
+    u_true = bump(1.0)
     # a dark rod across the right image only (in front of the membrane, seen by one camera)
     def rod(uu, vv):
         return np.abs((uu - 160) * 0.6 + (vv - 160) * 0.8) < 14
@@ -96,7 +70,7 @@ def test_an_instrument_in_one_image_gives_no_measurement_there(scene):
 
 def test_a_highlight_never_pulls_a_match(scene):
     cal, frame, alb, tmap = scene
-    u_true = _bump(-2.0)
+    u_true = bump(-2.0)
     left = render(cal, frame, u_true, alb, "left", noise=1.0, seed=5)
     right = render(cal, frame, u_true, alb, "right", noise=1.0, seed=6)
     truth = u_true(tmap.xy_mm[:, 0], tmap.xy_mm[:, 1])
@@ -113,18 +87,9 @@ def test_a_highlight_never_pulls_a_match(scene):
     assert ft.measured[~hit].mean() > 0.9
 
 
-def test_a_plain_membrane_is_refused_saying_how_much_was_trackable():
-    cal, frame = rig()
-    plain = texture(seed=1, contrast=0.0)
-    frames = [(render(cal, frame, _bump(0.5), plain, "left", noise=1.0, seed=i),
-               render(cal, frame, _bump(0.5), plain, "right", noise=1.0, seed=i + 9)) for i in range(3)]
-    with pytest.raises(TextureTooWeak, match=r"too weak to follow: \d+ of \d+ points"):
-        build_texture_map(cal, frame, frames)
-
-
 def test_points_of_interest_come_first_and_are_measured(scene):
     cal, frame, alb, tmap = scene
-    u_true = _bump(2.5)
+    u_true = bump(2.5)
     pois = np.array([[5.0, -7.0], [-20.0, 18.0], [31.0, 4.0]])
     left, right = (render(cal, frame, u_true, alb, s, noise=1.0, seed=11) for s in ("left", "right"))
     tr = TextureTracker(cal, frame, tmap, extra_xy=pois)

@@ -97,7 +97,7 @@ def test_a_rim_found_off_along_the_line_of_sight_is_moved_back_along_it():
     centre only when moved along the line of sight; along the normal it lands beside it."""
     from types import SimpleNamespace
 
-    from app.pipeline.run import reported_frame
+    from app.pipeline.geometry import reported_frame
     from formats import MembraneFrame
 
     eye = np.array([40.0, 0.0, 0.0])

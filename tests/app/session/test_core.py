@@ -145,3 +145,24 @@ def test_with_too_few_markers_for_held_out_markers_the_fit_says_it_fitted_the_in
     assert s.last_fit.objective == "innovations"
     assert s.fit_comparison[0] == pytest.approx(before)
     assert s.current.metrics.held_out.mean <= before
+
+
+def test_a_markerless_session_predicts_its_points_of_interest_and_scores_them(textured_recording):
+    """A textured recording in the app's session: the points of interest first, never measurement
+    points (also after a model change), and the panel's held-out numbers are theirs, against the
+    truth (the texture points have none)."""
+    from vision.recording import Recording
+
+    s = Session(textured_recording, log=lambda *a: None)
+    P = Recording(textured_recording).meta.points_xy_mm.shape[0]
+    assert s.poi[:P].all() and not s.poi[P:].any()
+    cur = s.current
+    assert not cur.is_measurement[:P].any() and cur.is_measurement[P:].all()
+    m = cur.metrics
+    assert m.reference == "truth"
+    scored = int(np.isfinite(s.truth_deflection).all(axis=0).sum())
+    assert scored == P and m.held_out.n % P == 0 and m.held_out.mean < 0.3
+    s.set_model(s.model.replace(sigma_w=0.7), Selection(n_measurement=10, seed=2), wait=True)
+    assert not s.current.is_measurement[:P].any() and s.current.is_measurement.sum() == 10
+    codes = s.occlusion_states()
+    assert codes.shape == (s.n_frames, s.n_markers) and (codes[:, :P] != 0).all()     # measured, never used

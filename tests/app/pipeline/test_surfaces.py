@@ -42,7 +42,8 @@ def test_points_of_interest_come_first_and_are_predicted_to_the_truth(textured_r
     assert np.nanmean(p3) < 0.15
     # what the tracker saw at the points of interest is kept, never used
     seen = np.isfinite(res.measured_mm[:, :P])
-    assert seen.mean() > 0.3 and not res.used[:, :P].any()
+    visible = truth.visible_left & truth.visible_right
+    assert seen.sum() > 0.3 * visible.sum() and not res.used[:, :P].any()
     wrong = np.abs(res.measured_mm[:, :P] - u_true) > 1.0
     assert wrong.sum() == 0
     from formats import save_results
@@ -80,11 +81,15 @@ def test_points_of_interest_given_replace_the_recordings(textured_recording):
 
 
 def test_a_markerless_tracks_file_runs_with_its_points_held_out(textured_recording):
+    from app.pipeline.geometry import seen_markers
+
     rec = Recording(textured_recording)
     tracks = track_only(rec, log=lambda *a: None)
-    poi = tracks.extra["is_point_of_interest"]
     P = rec.meta.points_xy_mm.shape[0]
-    assert poi[:P].all() and not poi[P:].any()
+    assert tracks.extra["is_point_of_interest"][:P].all() and not tracks.extra["is_point_of_interest"][P:].any()
+    tracks = seen_markers(tracks, log=lambda *a: None)             # as `membrane run TRACKS` reads them
+    poi = tracks.extra["is_point_of_interest"]
+    P = int(poi.sum())
     out = run_tracks(tracks, resolve_plan(RunOptions(), InputFacts.of(tracks)).model, horizons_s=(0.1,),
                      smooth=False, log=lambda *a: None)
     assert not out.results.is_measurement[poi].any() and out.results.is_measurement[~poi].all()
