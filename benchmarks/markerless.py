@@ -15,7 +15,8 @@ preset (its held-out markers). Each recording runs as ``membrane run REC --horiz
 - one frame ahead (deflection) mean / max, 0.1 s ahead mean, the 3-D position one frame ahead, the
   largest 0.5 s error after the warm-up, at the points of interest (at the held-out markers for the
   marker recording);
-- the rim plane the results report: its centre's offset along the true normal;
+- the rim plane the results report: its height above the true one along the true normal through the
+  true centre;
 - tracking: ms of the tracker per stereo frame (the run's frame loop, decoding and the filter excluded).
 """
 
@@ -35,6 +36,13 @@ from simulator import TEXTURED_LOOKS, simulate_recording
 from vision.recording import Recording
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "foreign-texture-4s"
+
+
+def _plane_height(frame: MembraneFrame, true: MembraneFrame) -> float:
+    """How far the plane of ``frame`` lies from the true rim plane, along the true normal through the
+    true centre (mm)."""
+    n = frame.normal if frame.normal @ true.normal > 0 else -frame.normal
+    return float((frame.center_mm - true.center_mm) @ n / (true.normal @ n))
 
 
 def score(rec: Recording, res, skip_s: float) -> dict:
@@ -63,7 +71,7 @@ def score(rec: Recording, res, skip_s: float) -> dict:
         hidden_measured=int((np.isfinite(meas) & ~vis).sum()),
         one_mean=float(np.nanmean(one)), one_max=float(np.nanmax(one)), ahead01_mean=float(np.nanmean(a01)),
         p3_mean=float(np.nanmean(p3)), ahead05_max=float(np.nanmax(a05)),
-        rim_offset_mm=float((res.frame.center_mm - tf.center_mm) @ tf.normal),
+        rim_offset_mm=_plane_height(res.frame, tf),
         scored_points=int(scored.sum()))
 
 

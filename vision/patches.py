@@ -20,7 +20,8 @@ import numpy as np
 from formats import MembraneFrame
 from formats.calibration import StereoCalibration
 
-__all__ = ["patch_offsets", "Projector", "ncc_sweep", "sample_side", "masked_ncc", "standardised"]
+__all__ = ["patch_offsets", "Projector", "ncc_sweep", "sample_side", "masked_ncc", "standardised", "reference_scores",
+           "coherent"]
 
 
 def patch_offsets(cal: StereoCalibration, frame: MembraneFrame, half: int) -> np.ndarray:
@@ -137,13 +138,87 @@ def _sample_py(img, tab, u0, du, u, out, mask, saturated):
             out[i, s] = (1 - fy) * ((1 - fx) * a00 + fx * a01) + fy * ((1 - fx) * a10 + fx * a11)
 
 
+def _ref_scores_py(vals, ref, mask, quarter, out):
+    """Per point, the NCC of its samples ``vals`` (N, S) with its reference ``ref`` (N, S) over the
+    valid samples ``mask``: over the whole patch (``out[:, 0]``) and over each of its four quarters
+    (``out[:, 1:5]``, ``quarter`` (S,) numbering each sample's, 0-3); -1 where fewer than 3 samples."""
+    N, S = vals.shape
+    for i in range(N):
+        for q in range(5):
+            sa = 0.0
+            sb = 0.0
+            saa = 0.0
+            sbb = 0.0
+            sab = 0.0
+            n = 0
+            for s in range(S):
+                if not mask[i, s] or (q > 0 and quarter[s] != q - 1):
+                    continue
+                a = vals[i, s]
+                b = ref[i, s]
+                sa += a
+                sb += b
+                saa += a * a
+                sbb += b * b
+                sab += a * b
+                n += 1
+            if n < 3:
+                out[i, q] = -1.0
+                continue
+            va = saa - sa * sa / n
+            vb = sbb - sb * sb / n
+            out[i, q] = (sab - sa * sb / n) / np.sqrt(va * vb) if va > 1e-12 and vb > 1e-12 else -1.0
+
+
+def _coherent_py(innovation, good, neighbours, floor, out):
+    """``out[i]`` False where point ``i``'s innovation lies beyond ``max(floor, 4 MAD)`` of the median
+    of its measured neighbours' (``neighbours`` (N, K), -1 padded; kept with fewer than three)."""
+    N, K = neighbours.shape
+    d = np.empty(K)
+    for i in range(N):
+        out[i] = True
+        if not good[i]:
+            continue
+        n = 0
+        for k in range(K):
+            j = neighbours[i, k]
+            if j >= 0 and good[j]:
+                d[n] = innovation[j]
+                n += 1
+        if n < 3:
+            continue
+        med = np.median(d[:n])
+        mad = 1.4826 * np.median(np.abs(d[:n] - med))
+        out[i] = abs(innovation[i] - med) <= max(floor, 4.0 * mad)
+
+
 try:
     from numba import njit
 
     _ncc_sweep = njit(cache=True, nogil=True)(_ncc_sweep_py)
     _sample = njit(cache=True, nogil=True)(_sample_py)
+    _ref_scores = njit(cache=True, nogil=True)(_ref_scores_py)
+    _coherent = njit(cache=True, nogil=True)(_coherent_py)
 except ImportError:  # pragma: no cover - exercised only without numba
-    _ncc_sweep, _sample = _ncc_sweep_py, _sample_py
+    _ncc_sweep, _sample, _ref_scores, _coherent = _ncc_sweep_py, _sample_py, _ref_scores_py, _coherent_py
+
+
+def reference_scores(vals: np.ndarray, ref: np.ndarray, mask: np.ndarray, quarter: np.ndarray) -> np.ndarray:
+    """(N, 5): each point's NCC with its reference over the whole patch and over each quarter
+    (:func:`_ref_scores_py`)."""
+    out = np.empty((vals.shape[0], 5))
+    _ref_scores(np.ascontiguousarray(vals, float), np.ascontiguousarray(ref, float), np.ascontiguousarray(mask),
+                np.ascontiguousarray(quarter, np.int64), out)
+    return out
+
+
+def coherent(innovation: np.ndarray, good: np.ndarray, neighbours: np.ndarray, floor: float) -> np.ndarray:
+    """Which of the ``good`` points' innovations agree with their measured neighbours'
+    (:func:`_coherent_py`)."""
+    out = np.ones(innovation.shape[0], np.bool_)
+    _coherent(np.ascontiguousarray(np.nan_to_num(innovation), float), np.ascontiguousarray(good, np.bool_),
+              np.ascontiguousarray(neighbours, np.int64), float(floor), out)
+    return out
 
 #: Points from which a sweep is split over two threads (the compiled pass releases the GIL; numba's
 #: own parallel loops are not used: their default threading layer may not be entered by two threads
@@ -218,15 +293,6 @@ class Projector:
         self.tab_l = np.ascontiguousarray(pl.reshape(shape))
         self.tab_r = np.ascontiguousarray(pr.reshape(shape))
         self.n_points, self.n_samples = X.shape[0], X.shape[1]
-
-    def subset(self, idx) -> "Projector":
-        """The same tables for the points ``idx`` only."""
-        out = object.__new__(Projector)
-        out.u0, out.du = self.u0, self.du
-        out.tab_l = np.ascontiguousarray(self.tab_l[idx])
-        out.tab_r = np.ascontiguousarray(self.tab_r[idx])
-        out.n_points, out.n_samples = out.tab_l.shape[0], self.n_samples
-        return out
 
     def centre(self, u: np.ndarray, centre_index: int) -> tuple[np.ndarray, np.ndarray]:
         """Each point's centre sample in both images (N, 2) at deflections ``u`` (N,)."""

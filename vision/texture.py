@@ -38,7 +38,7 @@ import numpy as np
 from formats import MembraneFrame
 from formats.calibration import StereoCalibration
 
-from .patches import Projector, masked_ncc, ncc_sweep, patch_offsets, sample_side, standardised
+from .patches import Projector, coherent, ncc_sweep, patch_offsets, reference_scores, sample_side, standardised
 from .tracking import FrameTracks
 
 __all__ = ["TextureParams", "TextureTracker", "SATURATED", "grid_spacing", "prepared", "search"]
@@ -100,6 +100,9 @@ class TextureParams:
     init_coherence_mm : float
         In the initialisation frames (no prediction yet), a match must lie within this of the median
         deflection of its matched neighbours (1.2 grid spacings).
+    hidden_ncc : float
+        A point whose patch at the prediction correlates less than this with its reference texture in
+        either image is taken as hidden and not searched (the instrument lies over it).
     research_per_frame : int
         Points whose best match lay at the edge of the range the prediction bounds (the prediction
         is off, not the point hidden) searched again over three times that range (at least 3 mm),
@@ -116,13 +119,14 @@ class TextureParams:
     search_sigmas: float = 4.0
     min_search_mm: float = 0.75
     max_deflection_mm: float = 15.0
-    coarse_step_mm: float = 0.5
+    coarse_step_mm: float = 1.0
     node_step_mm: float = 1.0
     spacing_mm: float | None = None
     max_radius: float = 0.85
     min_frames: int = 2
     coast_growth_mm_per_s: float = 20.0
     research_per_frame: int = 16
+    hidden_ncc: float = 0.3
     innovation_weight: float = 0.2
     adopt_ncc: float = 0.9
     coherence_mm: float = 1.0
@@ -167,20 +171,23 @@ def _parabola(y0, y1, y2):
     return delta, np.where(den < 0, y1 - 0.25 * (y0 - y2) * delta, y1)
 
 
-def search(proj: Projector, left, right, centre: np.ndarray, half_range: np.ndarray, params: TextureParams):
+def search(proj: Projector, left, right, centre: np.ndarray, half_range: np.ndarray, params: TextureParams,
+           active: np.ndarray | None = None):
     """Coarse then fine NCC search per point. Returns ``(u (N,), ncc (N,), valid (N,), at_edge (N,))``;
-    ``u`` is NaN where no candidate correlated.
+    ``u`` is NaN where no candidate correlated, and for the points not ``active`` (not searched).
 
-    The coarse grid spans the range in steps of at most ``coarse_step_mm`` (five candidates for a
-    confident prediction); a parabola through the best and its neighbours, then three candidates a
+    The coarse grid spans the range in steps of at most ``coarse_step_mm`` (seven candidates up to a
+    range of three of those steps); a parabola through the best and its neighbours, then three candidates a
     quarter step apart around its vertex and a parabola through them (the NCC's peak along the
     normal is a few mm wide: the disparity changes by about half a pixel per mm at 300 mm)."""
     N = proj.n_points
     rows = np.arange(N)
-    step = np.minimum(params.coarse_step_mm, half_range / 2.0)
+    step = np.minimum(params.coarse_step_mm, half_range / 3.0)
     k = np.ceil(half_range / step - 1e-9).astype(int)
     n_c = (2 * k + 1).astype(np.int64)
-    C = int(n_c.max()) if N else 1
+    if active is not None:
+        n_c[~active] = 0
+    C = max(int(n_c.max()), 1) if N else 1
     cand = centre[:, None] + (np.arange(C)[None, :] - k[:, None]) * step[:, None]
     ncc = np.full((N, C), -2.0)
     valid = np.zeros((N, C))
@@ -195,8 +202,8 @@ def search(proj: Projector, left, right, centre: np.ndarray, half_range: np.ndar
     fc = u1[:, None] + np.arange(-1, 2)[None, :] * fine[:, None]
     fn = np.full((N, 3), -2.0)
     fv = np.zeros((N, 3))
-    ncc_sweep(left, right, proj.tab_l, proj.tab_r, proj.u0, proj.du, fc, np.full(N, 3, np.int64),
-              SATURATED, fn, fv)
+    ncc_sweep(left, right, proj.tab_l, proj.tab_r, proj.u0, proj.du, fc,
+              np.full(N, 3, np.int64) if active is None else np.where(active, 3, 0).astype(np.int64), SATURATED, fn, fv)
     delta, peak = _parabola(fn[:, 0], fn[:, 1], fn[:, 2])
     u = u1 + delta * fine
     ok = (fn > -2).all(axis=1)
@@ -230,8 +237,7 @@ class TextureTracker:
         self.xy_mm = np.vstack([extra, texture.xy_mm])
         offsets = patch_offsets(cal, frame, params.patch_half_px)
         self._centre = int(np.argmin(np.hypot(offsets[:, 0], offsets[:, 1])))
-        self._quadrants = [((offsets[:, 0] >= 0) == sx) & ((offsets[:, 1] >= 0) == sy)
-                           for sx in (False, True) for sy in (False, True)]
+        self._quarter = ((offsets[:, 0] >= 0).astype(np.int64) + 2 * (offsets[:, 1] >= 0))   # each sample's
         self._proj = Projector(cal, frame, self.xy_mm, offsets, params.max_deflection_mm, params.node_step_mm)
         S = offsets.shape[0]
         ref = np.full((self.xy_mm.shape[0], S), np.nan)
@@ -243,7 +249,10 @@ class TextureTracker:
         spacing = grid_spacing(frame, params)
         d = np.hypot(*(self.xy_mm[:, None, :] - self.xy_mm[None, :, :]).transpose(2, 0, 1))
         np.fill_diagonal(d, np.inf)
-        self._neighbours = [np.flatnonzero(row <= params.coherence_radius * spacing) for row in d]
+        lists = [np.flatnonzero(row <= params.coherence_radius * spacing) for row in d]
+        self._neighbours = np.full((n, max([len(x) for x in lists] + [1])), -1)
+        for i, x in enumerate(lists):
+            self._neighbours[i, :len(x)] = x
         self._last_u = np.full(n, np.nan)
         self._last_t = np.full(n, -np.inf)
         self._innovation_ms = np.full(n, np.nan)      # each point's recent squared innovation, mm^2
@@ -255,20 +264,10 @@ class TextureTracker:
         """Which measurements agree with their neighbours' (the surface is smooth, so a prediction's
         error is too): each innovation within ``max(coherence_mm, 4 MAD)`` of the median of the
         measured points' innovations within ``coherence_radius`` grid spacings (kept where fewer
-        than three neighbours were measured). What the instrument shows, centimetres above the
-        membrane, falls out here when its own look-alike passed the other checks."""
-        p = self.params
-        out = np.ones(len(innovation), bool)
-        for i in np.flatnonzero(good):
-            nb = self._neighbours[i]
-            nb = nb[good[nb]]
-            if nb.size < 3:
-                continue
-            d = innovation[nb]
-            med = np.median(d)
-            mad = 1.4826 * np.median(np.abs(d - med))
-            out[i] = abs(innovation[i] - med) <= max(p.coherence_mm, 4 * mad)
-        return out
+        than three neighbours were measured; :func:`vision.patches.coherent`). What the instrument
+        shows, centimetres above the membrane, falls out here when its own look-alike passed the other
+        checks."""
+        return coherent(innovation, good, self._neighbours, self.params.coherence_mm)
 
     def _prediction(self, t, predicted_u, predicted_std):
         p = self.params
@@ -304,25 +303,32 @@ class TextureTracker:
                        p.max_deflection_mm)
         centre = np.where(np.isfinite(std), np.clip(u0, -p.max_deflection_mm, p.max_deflection_mm), 0.0)
         L, R = prepared(left, p), prepared(right, p)
-        u, ncc, valid, edge = search(self._proj, L, R, centre, half, p)
-        again = np.flatnonzero(edge & (half < p.max_deflection_mm))
-        if again.size and p.research_per_frame > 0:      # the prediction is off: the whole range, for a few
+        has_ref = np.isfinite(self.reference).all(axis=1)
+        ref = np.nan_to_num(self.reference)
+        # a patch that looks nothing like its texture at the prediction is hidden (the instrument is over
+        # it): not searched
+        hidden = np.zeros(n, bool)
+        for side, img in enumerate((L, R)):
+            vals, m = sample_side(self._proj, img, side, centre, SATURATED)
+            hidden |= has_ref & (reference_scores(vals, ref, m, self._quarter)[:, 0] < p.hidden_ncc)
+        u, ncc, valid, edge = search(self._proj, L, R, centre, half, p, active=~hidden)
+        again = np.flatnonzero(edge & ~hidden & (half < p.max_deflection_mm))
+        if again.size and p.research_per_frame > 0:      # the prediction is off: three times the range, for a few
             again = again[np.argsort(self._last_t[again], kind="stable")[:p.research_per_frame]]
-            sub = self._proj.subset(again)
-            wide = np.minimum(np.maximum(3.0 * half[again], 3.0), p.max_deflection_mm)
-            u2, n2, v2, e2 = search(sub, L, R, centre[again], wide, p)
-            u[again], ncc[again], valid[again], edge[again] = u2, n2, v2, e2
+            wide = half.copy()
+            wide[again] = np.minimum(np.maximum(3.0 * half[again], 3.0), p.max_deflection_mm)
+            sel = np.zeros(n, bool)
+            sel[again] = True
+            u2, n2, v2, e2 = search(self._proj, L, R, centre, wide, p, active=sel)
+            u[again], ncc[again], valid[again], edge[again] = u2[again], n2[again], v2[again], e2[again]
         matched = np.isfinite(u) & (ncc >= p.min_ncc) & (valid >= 1 - p.max_masked)
         ok = matched & ~edge
         # each image's samples at the match must look like the point's reference texture
         uu = np.where(np.isfinite(u), u, 0.0)
-        has_ref = np.isfinite(self.reference).all(axis=1)
-        ref = np.nan_to_num(self.reference)
         score = np.full(n, np.inf)
-        for side, img in enumerate((L, R)):
+        for side, img in enumerate((L, R)):      # each quarter of the patch: an edge cutting one shows there
             vals, m = sample_side(self._proj, img, side, uu, SATURATED)
-            for q in self._quadrants:      # each quarter of the patch: an edge cutting one shows there
-                score = np.minimum(score, np.nan_to_num(masked_ncc(vals, ref, m & q), nan=-1.0))
+            score = np.minimum(score, reference_scores(vals, ref, m, self._quarter)[:, 1:].min(axis=1))
         # a point without a reference yet (hidden in every initialisation frame) is measured only where
         # the match is strong and agrees with the prediction; that match then becomes its reference
         fresh = ~has_ref & ok & (ncc >= p.adopt_ncc) & (np.abs(u - u0) <= 3 * spread)

@@ -91,3 +91,33 @@ def test_sample_side_and_masked_correlation():
         assert abs(r[k] - np.corrcoef(a[k, m[k]], b[k, m[k]])[0, 1]) < 1e-12
     z = standardised(a, m)
     assert np.allclose([z[k, m[k]].mean() for k in range(5)], 0) and np.allclose([z[k, m[k]].std() for k in range(5)], 1)
+
+
+def test_reference_scores_and_coherence_equal_numpy():
+    from vision.patches import coherent, reference_scores
+
+    rng = np.random.default_rng(5)
+    vals, ref = rng.normal(size=(30, 49)), rng.normal(size=(30, 49))
+    ref[::3] = vals[::3] + 0.3 * ref[::3]
+    mask = rng.uniform(size=vals.shape) < 0.9
+    quarter = rng.integers(0, 4, 49)
+    out = reference_scores(vals, ref, mask, quarter)
+    for i in range(30):
+        assert abs(out[i, 0] - np.corrcoef(vals[i, mask[i]], ref[i, mask[i]])[0, 1]) < 1e-12
+        for q in range(4):
+            m = mask[i] & (quarter == q)
+            assert abs(out[i, 1 + q] - np.corrcoef(vals[i, m], ref[i, m])[0, 1]) < 1e-12
+    innov = rng.normal(0, 0.1, 40)
+    innov[7] = 3.0                                        # one far from its neighbours
+    good = rng.uniform(size=40) < 0.8
+    good[7] = True
+    nb = np.array([[(i + k) % 40 for k in (-2, -1, 1, 2, 3)] for i in range(40)])
+    ok = coherent(innov, good, nb, 0.5)
+    for i in range(40):
+        d = innov[[j for j in nb[i] if good[j]]]
+        expect = True
+        if good[i] and d.size >= 3:
+            med = np.median(d)
+            expect = abs(innov[i] - med) <= max(0.5, 4 * 1.4826 * np.median(np.abs(d - med)))
+        assert ok[i] == expect
+    assert not ok[7]
