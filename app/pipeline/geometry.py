@@ -9,11 +9,15 @@ measured deflections (:func:`marker_geometry`), and the estimator config of a mo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from estimator import FilterRun, MembraneConfig, ModelParams
+from estimator import MembraneConfig, ModelParams
 from formats import DEFAULT_RADIUS_MARGIN, MembraneFrame, Tracks, fit_frame_to_points
+
+if TYPE_CHECKING:              # (annotations only: the run's module loads the filter)
+    from estimator import FilterRun
 
 __all__ = ["MarkerGeometry", "make_config", "marker_geometry", "seen_markers"]
 
