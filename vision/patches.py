@@ -35,22 +35,48 @@ def patch_offsets(cal: StereoCalibration, frame: MembraneFrame, half: int) -> np
     return np.column_stack([gx.ravel(), gy.ravel()])
 
 
+def _node_py(u, u0, du, U):
+    """The table node below deflection ``u`` and the weight of the one above."""
+    x = (u - u0) / du
+    j = int(np.floor(x))
+    if j < 0:
+        j = 0
+    if j > U - 2:
+        j = U - 2
+    return j, x - j
+
+
+def _bilinear_py(img, tab, i, s, j, w, saturated):
+    """The bilinear sample of ``img`` at sample ``s`` of point ``i`` (its pixel interpolated between
+    nodes ``j`` and ``j + 1`` with weight ``w``), and whether it is valid: inside the image and no
+    pixel of its footprint at or above ``saturated``."""
+    H, W = img.shape[0], img.shape[1]
+    px = (1.0 - w) * tab[i, s, j, 0] + w * tab[i, s, j + 1, 0]
+    py = (1.0 - w) * tab[i, s, j, 1] + w * tab[i, s, j + 1, 1]
+    ix = int(np.floor(px))
+    iy = int(np.floor(py))
+    if ix < 0 or iy < 0 or ix >= W - 1 or iy >= H - 1:
+        return 0.0, False
+    fx = px - ix
+    fy = py - iy
+    a00 = img[iy, ix]
+    a01 = img[iy, ix + 1]
+    a10 = img[iy + 1, ix]
+    a11 = img[iy + 1, ix + 1]
+    if a00 >= saturated or a01 >= saturated or a10 >= saturated or a11 >= saturated:
+        return 0.0, False
+    return (1 - fy) * ((1 - fx) * a00 + fx * a01) + fy * ((1 - fx) * a10 + fx * a11), True
+
+
 def _ncc_sweep_py(left, right, tab_l, tab_r, u0, du, cand, n_cand, saturated, out_ncc, out_valid):
     """NCC of the left and right samples of every point ``i`` at its candidate deflections
     ``cand[i, :n_cand[i]]``. ``tab_*`` (N, S, U, 2): each sample's pixel at the nodes ``u0 + j du``.
     Writes ``out_ncc`` (N, C) (-2 where nothing was valid) and ``out_valid`` (N, C), the fraction of
     samples used."""
     N, S, U = tab_l.shape[0], tab_l.shape[1], tab_l.shape[2]
-    H, W = left.shape[0], left.shape[1]
     for i in range(N):
         for c in range(n_cand[i]):
-            x = (cand[i, c] - u0) / du
-            j = int(np.floor(x))
-            if j < 0:
-                j = 0
-            if j > U - 2:
-                j = U - 2
-            w = x - j
+            j, w = _node(cand[i, c], u0, du, U)
             sl = 0.0
             sr = 0.0
             sll = 0.0
@@ -58,36 +84,12 @@ def _ncc_sweep_py(left, right, tab_l, tab_r, u0, du, cand, n_cand, saturated, ou
             slr = 0.0
             n = 0
             for s in range(S):
-                px = (1.0 - w) * tab_l[i, s, j, 0] + w * tab_l[i, s, j + 1, 0]
-                py = (1.0 - w) * tab_l[i, s, j, 1] + w * tab_l[i, s, j + 1, 1]
-                ix = int(np.floor(px))
-                iy = int(np.floor(py))
-                if ix < 0 or iy < 0 or ix >= W - 1 or iy >= H - 1:
+                a, ok = _bilinear(left, tab_l, i, s, j, w, saturated)
+                if not ok:
                     continue
-                fx = px - ix
-                fy = py - iy
-                a00 = left[iy, ix]
-                a01 = left[iy, ix + 1]
-                a10 = left[iy + 1, ix]
-                a11 = left[iy + 1, ix + 1]
-                if a00 >= saturated or a01 >= saturated or a10 >= saturated or a11 >= saturated:
+                b, ok = _bilinear(right, tab_r, i, s, j, w, saturated)
+                if not ok:
                     continue
-                a = (1 - fy) * ((1 - fx) * a00 + fx * a01) + fy * ((1 - fx) * a10 + fx * a11)
-                px = (1.0 - w) * tab_r[i, s, j, 0] + w * tab_r[i, s, j + 1, 0]
-                py = (1.0 - w) * tab_r[i, s, j, 1] + w * tab_r[i, s, j + 1, 1]
-                ix = int(np.floor(px))
-                iy = int(np.floor(py))
-                if ix < 0 or iy < 0 or ix >= W - 1 or iy >= H - 1:
-                    continue
-                fx = px - ix
-                fy = py - iy
-                a00 = right[iy, ix]
-                a01 = right[iy, ix + 1]
-                a10 = right[iy + 1, ix]
-                a11 = right[iy + 1, ix + 1]
-                if a00 >= saturated or a01 >= saturated or a10 >= saturated or a11 >= saturated:
-                    continue
-                b = (1 - fy) * ((1 - fx) * a00 + fx * a01) + fy * ((1 - fx) * a10 + fx * a11)
                 sl += a
                 sr += b
                 sll += a * a
@@ -110,32 +112,10 @@ def _sample_py(img, tab, u0, du, u, out, mask, saturated):
     """Bilinear samples (N, S) of every point's patch at deflection ``u`` (N,); ``mask`` False
     where outside the image or saturated."""
     N, S, U = tab.shape[0], tab.shape[1], tab.shape[2]
-    H, W = img.shape[0], img.shape[1]
     for i in range(N):
-        x = (u[i] - u0) / du
-        j = int(np.floor(x))
-        if j < 0:
-            j = 0
-        if j > U - 2:
-            j = U - 2
-        w = x - j
+        j, w = _node(u[i], u0, du, U)
         for s in range(S):
-            px = (1.0 - w) * tab[i, s, j, 0] + w * tab[i, s, j + 1, 0]
-            py = (1.0 - w) * tab[i, s, j, 1] + w * tab[i, s, j + 1, 1]
-            ix = int(np.floor(px))
-            iy = int(np.floor(py))
-            if ix < 0 or iy < 0 or ix >= W - 1 or iy >= H - 1:
-                mask[i, s] = False
-                out[i, s] = 0.0
-                continue
-            fx = px - ix
-            fy = py - iy
-            a00 = img[iy, ix]
-            a01 = img[iy, ix + 1]
-            a10 = img[iy + 1, ix]
-            a11 = img[iy + 1, ix + 1]
-            mask[i, s] = not (a00 >= saturated or a01 >= saturated or a10 >= saturated or a11 >= saturated)
-            out[i, s] = (1 - fy) * ((1 - fx) * a00 + fx * a01) + fy * ((1 - fx) * a10 + fx * a11)
+            out[i, s], mask[i, s] = _bilinear(img, tab, i, s, j, w, saturated)
 
 
 def _ref_scores_py(vals, ref, mask, quarter, out):
@@ -195,11 +175,14 @@ def _coherent_py(innovation, good, neighbours, floor, out):
 try:
     from numba import njit
 
+    _node = njit(cache=True, nogil=True, inline="always")(_node_py)
+    _bilinear = njit(cache=True, nogil=True, inline="always")(_bilinear_py)
     _ncc_sweep = njit(cache=True, nogil=True)(_ncc_sweep_py)
     _sample = njit(cache=True, nogil=True)(_sample_py)
     _ref_scores = njit(cache=True, nogil=True)(_ref_scores_py)
     _coherent = njit(cache=True, nogil=True)(_coherent_py)
 except ImportError:  # pragma: no cover - exercised only without numba
+    _node, _bilinear = _node_py, _bilinear_py
     _ncc_sweep, _sample, _ref_scores, _coherent = _ncc_sweep_py, _sample_py, _ref_scores_py, _coherent_py
 
 

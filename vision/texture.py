@@ -39,7 +39,7 @@ from formats import MembraneFrame
 from formats.calibration import StereoCalibration
 
 from .patches import Projector, coherent, ncc_sweep, patch_offsets, reference_scores, sample_side, standardised
-from .tracking import FrameTracks
+from .tracking import FrameTracks, prediction_or_coast
 
 __all__ = ["TextureParams", "TextureTracker", "SATURATED", "grid_spacing", "prepared", "search"]
 
@@ -270,16 +270,8 @@ class TextureTracker:
         return coherent(innovation, good, self._neighbours, self.params.coherence_mm)
 
     def _prediction(self, t, predicted_u, predicted_std):
-        p = self.params
-        if predicted_u is None:
-            known = np.isfinite(self._last_u)
-            u = np.where(known, self._last_u, 0.0)
-            std = np.where(known, 0.1 + p.coast_growth_mm_per_s * (t - self._last_t), np.inf)
-            return u, std
-        u = np.asarray(predicted_u, float)
-        std = np.asarray(predicted_std, float)
-        bad = ~np.isfinite(u) | ~np.isfinite(std)
-        return np.where(bad, 0.0, u), np.where(bad, np.inf, std)
+        return prediction_or_coast(t, predicted_u, predicted_std, self._last_u, self._last_t, 0.1,
+                                   self.params.coast_growth_mm_per_s)
 
     def track(self, left: np.ndarray, right: np.ndarray, t: float, predicted_u=None, predicted_std=None):
         """Measure every point in one stereo frame.

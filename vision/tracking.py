@@ -37,7 +37,7 @@ from .stereo import match_stereo, sampson_distance, triangulate, undistort
 from .surround import cut_fraction, surround_arc
 
 __all__ = ["TrackerParams", "MarkerMap", "FrameTracks", "StereoTracker", "build_marker_map", "marker_params_for",
-           "detect_and_triangulate", "initialise", "track_recording"]
+           "detect_and_triangulate", "initialise", "track_recording", "prediction_or_coast"]
 
 
 @dataclass(frozen=True)
@@ -248,16 +248,8 @@ class StereoTracker:
 
     def _prediction(self, t: float, predicted_u, predicted_std) -> tuple[np.ndarray, np.ndarray]:
         """Predicted deflection and its standard deviation per marker (inf where unknown)."""
-        p = self.params
-        if predicted_u is None:  # no estimator: each marker's own last measurement, growing uncertain
-            known = np.isfinite(self._last_u)
-            u = np.where(known, self._last_u, 0.0)
-            std = np.where(known, 0.3 + p.coast_growth_mm_per_s * (t - self._last_t), np.inf)
-            return u, std
-        u = np.asarray(predicted_u, float)
-        std = np.asarray(predicted_std, float)
-        bad = ~np.isfinite(u) | ~np.isfinite(std)
-        return np.where(bad, 0.0, u), np.where(bad, np.inf, std)
+        return prediction_or_coast(t, predicted_u, predicted_std, self._last_u, self._last_t, 0.3,
+                                   self.params.coast_growth_mm_per_s)
 
     def _measure_windows(self, left, right, idx, pred, bg, out: dict) -> None:
         """Step 2: measure markers ``idx`` in their search windows, gate, check epipolar, triangulate."""
@@ -362,6 +354,22 @@ class StereoTracker:
             self._last_t[measured] = t
         return FrameTracks(out["position"], out["uv_left"], out["uv_right"], pl, pr, out["window_half"], out["source"],
                            out["rejected"])
+
+
+def prediction_or_coast(t: float, predicted_u, predicted_std, last_u: np.ndarray, last_t: np.ndarray, floor_mm: float,
+                        growth_mm_per_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A tracker's prediction per point: the estimator's deflection and standard deviation (0 and inf
+    where not finite), or, without an estimator, each point's own last measurement ``last_u`` (at
+    ``last_t``) with a standard deviation of ``floor_mm`` growing by ``growth_mm_per_s`` while it is
+    not measured (0 and inf where never measured)."""
+    if predicted_u is None:
+        known = np.isfinite(last_u)
+        return (np.where(known, last_u, 0.0),
+                np.where(known, floor_mm + growth_mm_per_s * (t - last_t), np.inf))
+    u = np.asarray(predicted_u, float)
+    std = np.asarray(predicted_std, float)
+    bad = ~np.isfinite(u) | ~np.isfinite(std)
+    return np.where(bad, 0.0, u), np.where(bad, np.inf, std)
 
 
 def _mahalanobis2(d: np.ndarray, cov: np.ndarray) -> np.ndarray:

@@ -121,3 +121,20 @@ def test_reference_scores_and_coherence_equal_numpy():
             expect = abs(innov[i] - med) <= max(0.5, 4 * 1.4826 * np.median(np.abs(d - med)))
         assert ok[i] == expect
     assert not ok[7]
+
+
+def test_the_compiled_passes_equal_their_python():
+    from vision import patches
+
+    cal, frame, xy, off, proj = _setup(12)
+    alb = texture(seed=6)
+    left = render(cal, frame, lambda x, y: 0 * x + 0.4, alb, "left").astype(np.float32)
+    right = render(cal, frame, lambda x, y: 0 * x + 0.4, alb, "right").astype(np.float32)
+    cand = np.tile(np.linspace(-1, 2, 5), (len(xy), 1))
+    outs = []
+    for fn in (patches._ncc_sweep, patches._ncc_sweep_py):
+        ncc, valid = np.full(cand.shape, -2.0), np.zeros(cand.shape)
+        fn(left, right, proj.tab_l, proj.tab_r, proj.u0, proj.du, cand, np.full(len(xy), 5, np.int64), 250.0, ncc,
+           valid)
+        outs.append((ncc, valid))
+    assert np.allclose(outs[0][0], outs[1][0], atol=1e-12) and np.array_equal(outs[0][1], outs[1][1])
