@@ -12,7 +12,8 @@ colours of its deflection or standard deviation (the colour bar in the panel giv
 in mm; ``error`` colours the held-out markers by their prediction's error), measured markers (green),
 predicted markers (blue, the prediction made before the frame's update), held-out markers
 (orange, their measured or true position with an error segment to the prediction),
-markers not measured (grey) or rejected (red), the rim circle and membrane frame, and the
+markers not measured (grey) or rejected (red), the points of interest of a markerless recording
+(cyan diamonds at their predictions; they are held-out markers too), the rim circle and membrane frame, and the
 two cameras as frusta showing their current images, and the occlusion timeline (markers x
 frames) below the membrane, which a click on jumps to that frame and marker.
 

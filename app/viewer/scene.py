@@ -52,6 +52,9 @@ class SceneMixin:
                    for name, col in (("measured", (30, 170, 60)), ("predicted", (40, 90, 230)),
                                      ("held_out", (245, 140, 20)), ("missing", (150, 150, 150)),
                                      ("rejected", (220, 30, 30)), ("b_predicted", (150, 40, 200)))}
+        # the points of interest (a tool's targets): their predictions, as diamonds (rows first in the timeline)
+        self.poi_pc = sc.add_point_cloud("/markers/points_of_interest", empty, colors=(0, 190, 220), point_size=0.004,
+                                         point_shape="diamond", precision="float32")
         self.err_lines = sc.add_line_segments("/markers/errors", np.zeros((1, 2, 3), np.float32), colors=(245, 140, 20),
                                               thickness=2.0, thickness_units="screen")
         self.selected_pc = sc.add_point_cloud("/selected", empty, colors=(250, 0, 200), point_size=0.004,
@@ -271,6 +274,9 @@ class SceneMixin:
             elif self._held_out_coloured:      # back to one colour: sent once, not per frame
                 self.pc["held_out"].colors = np.array([(245, 140, 20)], np.uint8)
             self._held_out_coloured = self._color_by == "error"
+            poi = s.poi if s.poi is not None and s.poi.size == v.predicted.shape[0] else None
+            if poi is not None and poi.any():
+                self.poi_pc.points = ((ex(v.predicted[poi]) + 2 * lift) * M_PER_MM).astype(np.float32)
             missing = ~measured_ok & v.is_measurement & ~v.rejected
             set_points(self.pc["missing"], ((ex(v.predicted[missing]) + lift) * M_PER_MM).astype(np.float32))
             set_points(self.pc["rejected"], ((ex(v.predicted[v.rejected]) + lift) * M_PER_MM).astype(np.float32))

@@ -47,3 +47,27 @@ def test_an_exports_membrane_is_updated_in_place(headless_app):
     assert app.membrane is node
     np.testing.assert_allclose(np.asarray(node.vertices, float), s.frame_view(11).mesh_vertices * M_PER_MM,
                                rtol=1e-6, atol=1e-9)
+
+
+def test_the_points_of_interest_are_drawn_at_their_predictions(textured_recording):
+    """A markerless recording: its points of interest as diamonds at their predicted positions, the
+    texture points as the measured markers."""
+    import viser
+
+    from app.session import Session
+    from app.viewer import MembraneApp
+
+    s = Session(textured_recording, log=lambda *a: None)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    app = MembraneApp(server, s, scene_images=False, headless=True)
+    try:
+        k = 60
+        app.render_frame(k)
+        v = s.frame_view(k)
+        lift = s.frame.normal * 1.0
+        np.testing.assert_allclose(app.poi_pc.points, (v.predicted[s.poi] + 2 * lift) * M_PER_MM, rtol=1e-6,
+                                   atol=1e-9)
+        assert app.poi_pc.points.shape == (int(s.poi.sum()), 3)
+    finally:
+        app.close()
+        server.stop()
