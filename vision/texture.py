@@ -39,7 +39,8 @@ from formats import MembraneFrame
 from formats.calibration import StereoCalibration
 
 from .patches import Projector, coherent, ncc_sweep, patch_offsets, reference_scores, sample_side, standardised
-from .tracking import FrameTracks, prediction_or_coast
+from .prediction import prediction_or_coast
+from .tracking import FrameTracks
 
 __all__ = ["TextureParams", "TextureTracker", "SATURATED", "grid_spacing", "prepared", "search"]
 

@@ -32,12 +32,13 @@ from formats import MembraneFrame
 from formats.calibration import StereoCalibration
 
 from .markers import MarkerParams, background, detect_markers, measure_in_windows, print_style, surround_radius
+from .prediction import prediction_or_coast
 from .rim import find_rim
 from .stereo import match_stereo, sampson_distance, triangulate, undistort
 from .surround import cut_fraction, surround_arc
 
 __all__ = ["TrackerParams", "MarkerMap", "FrameTracks", "StereoTracker", "build_marker_map", "marker_params_for",
-           "detect_and_triangulate", "initialise", "track_recording", "prediction_or_coast"]
+           "detect_and_triangulate", "initialise", "track_recording"]
 
 
 @dataclass(frozen=True)
@@ -354,22 +355,6 @@ class StereoTracker:
             self._last_t[measured] = t
         return FrameTracks(out["position"], out["uv_left"], out["uv_right"], pl, pr, out["window_half"], out["source"],
                            out["rejected"])
-
-
-def prediction_or_coast(t: float, predicted_u, predicted_std, last_u: np.ndarray, last_t: np.ndarray, floor_mm: float,
-                        growth_mm_per_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """A tracker's prediction per point: the estimator's deflection and standard deviation (0 and inf
-    where not finite), or, without an estimator, each point's own last measurement ``last_u`` (at
-    ``last_t``) with a standard deviation of ``floor_mm`` growing by ``growth_mm_per_s`` while it is
-    not measured (0 and inf where never measured)."""
-    if predicted_u is None:
-        known = np.isfinite(last_u)
-        return (np.where(known, last_u, 0.0),
-                np.where(known, floor_mm + growth_mm_per_s * (t - last_t), np.inf))
-    u = np.asarray(predicted_u, float)
-    std = np.asarray(predicted_std, float)
-    bad = ~np.isfinite(u) | ~np.isfinite(std)
-    return np.where(bad, 0.0, u), np.where(bad, np.inf, std)
 
 
 def _mahalanobis2(d: np.ndarray, cov: np.ndarray) -> np.ndarray:
