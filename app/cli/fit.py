@@ -25,7 +25,7 @@ def cmd_fit(args) -> int:
 
     from ..pipeline import MarkerGeometry, marker_geometry
     from ..pipeline.geometry import seen_markers
-    from ..pipeline.run import run_plan
+    from ..pipeline.run import run_plan, tracks_measurement
 
     out = Path(args.params_out)
     check_output(out, "--params-out", inputs=[args.input, args.params])
@@ -56,8 +56,8 @@ def cmd_fit(args) -> int:
         if args.objective == "ahead":
             raise ValueError("--objective ahead is the point model's (tracks without a rim, --model points)")
         model = plan_for(args, tracks, geo).model
-        meas = select_measurement(tracks.n_markers, markers=args.measurement_markers, n_measurement=args.n_measurement,
-                                  seed=args.seed)
+        meas = tracks_measurement(tracks, measurement_markers=args.measurement_markers,
+                                  n_measurement=args.n_measurement, seed=args.seed)
         t = tracks.t
     from estimator.fit.identify import default_free
 

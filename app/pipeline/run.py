@@ -25,7 +25,7 @@ from .geometry import MarkerGeometry, make_config, marker_geometry, reported_fra
 from .plan import RunPlan, is_recording
 from .surfaces import Points, RecordingVision, padded, placed_points, recording_vision
 
-__all__ = ["MarkerGeometry", "RunResult", "marker_geometry", "make_config", "assemble_results", "reported_frame",
+__all__ = ["tracks_measurement", "MarkerGeometry", "RunResult", "marker_geometry", "make_config", "assemble_results", "reported_frame",
            "run_warnings", "smoothed_run", "run_tracks", "run_recording", "run_plan", "recording_calibration",
            "track_only"]
 
@@ -143,28 +143,36 @@ def _mu_rows(run: FilterRun) -> np.ndarray | None:
                     float)
 
 
+def tracks_measurement(tracks: Tracks, *, measurement_markers=None, n_measurement: int | None = None,
+                       seed: int = 0) -> tuple[int, ...]:
+    """The measurement markers of a run over ``tracks``: :func:`estimator.select_measurement`, never a
+    point of interest (the tracks' ``is_point_of_interest``); with points of interest (a textured
+    surface's tracks) every other marker unless a number or the markers are given."""
+    poi = np.asarray(tracks.extra.get("is_point_of_interest", np.zeros(tracks.n_markers, bool)), bool)
+    if poi.shape != (tracks.n_markers,):
+        raise ValueError(f"the tracks' is_point_of_interest has shape {poi.shape}, expected ({tracks.n_markers},)")
+    if not poi.any():
+        return select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement,
+                                  seed=seed)
+    if measurement_markers is not None:
+        asked = [int(i) for i in measurement_markers if 0 <= int(i) < poi.size and poi[int(i)]]
+        if asked:
+            raise ValueError(f"markers {asked} are points of interest (the tracks' is_point_of_interest): they are "
+                             "predicted, never measurements")
+        return select_measurement(tracks.n_markers, markers=measurement_markers, seed=seed)
+    pool = np.flatnonzero(~poi)
+    n = pool.size if n_measurement is None else n_measurement
+    return tuple(int(pool[i]) for i in select_measurement(pool.size, n_measurement=n, seed=seed))
+
+
 def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
                seed: int = 0, horizons_s, smooth: bool = True, log=print) -> RunResult:
     """``membrane run`` on tracks: frame, measurement selection, filter, (smoother,) results.
     Without a membrane frame in the file, the rim radius is ``model.radius_margin`` times the
     farthest marker's distance (default 1.25)."""
     geo = marker_geometry(tracks)
+    meas = tracks_measurement(tracks, measurement_markers=measurement_markers, n_measurement=n_measurement, seed=seed)
     poi = np.asarray(tracks.extra.get("is_point_of_interest", np.zeros(tracks.n_markers, bool)), bool)
-    if poi.shape != (tracks.n_markers,):
-        raise ValueError(f"the tracks' is_point_of_interest has shape {poi.shape}, expected ({tracks.n_markers},)")
-    pool = np.flatnonzero(~poi)
-    if poi.any() and measurement_markers is not None:
-        asked = [i for i in measurement_markers if 0 <= int(i) < poi.size and poi[int(i)]]
-        if asked:
-            raise ValueError(f"markers {asked} are points of interest (the tracks' is_point_of_interest): they are "
-                             "predicted, never measurements")
-        meas = select_measurement(tracks.n_markers, markers=measurement_markers, seed=seed)
-    elif poi.any():          # a textured surface's tracks: every texture point measured unless asked otherwise
-        n = pool.size if n_measurement is None else n_measurement
-        meas = tuple(int(pool[i]) for i in select_measurement(pool.size, n_measurement=n, seed=seed))
-    else:
-        meas = select_measurement(tracks.n_markers, markers=measurement_markers, n_measurement=n_measurement,
-                                  seed=seed)
     config = geo.config(meas, model)
     if smooth:          # one forward pass for both where the compiled kernel applies
         run, sm = filter_and_smooth(config, tracks.t, geo.measured_mm, horizons_s=horizons_s, log=log)
