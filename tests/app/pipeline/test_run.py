@@ -116,3 +116,24 @@ def test_a_rim_found_off_along_the_line_of_sight_is_moved_back_along_it():
     along_normal, _, _ = reported_frame(run, rim, xy)
     assert abs((along_normal.center_mm - true.center_mm) @ true.normal) < 1e-6      # the same plane ...
     assert np.linalg.norm(along_normal.center_mm - true.center_mm) > 0.1             # ... another centre
+
+
+def test_tracks_measurement_never_picks_a_point_of_interest():
+    import pytest
+
+    from app.pipeline.run import tracks_measurement
+
+    tracks, *_ = synthetic_tracks(F=30, n=12)
+    assert tracks_measurement(tracks, n_measurement=5, seed=1) == __import__("estimator").select_measurement(
+        12, n_measurement=5, seed=1)                              # without points of interest: as before
+    poi = np.zeros(12, bool)
+    poi[:4] = True
+    tracks.extra["is_point_of_interest"] = poi
+    assert tracks_measurement(tracks) == tuple(range(4, 12))      # a textured surface's: every other marker
+    some = tracks_measurement(tracks, n_measurement=3, seed=2)
+    assert len(some) == 3 and min(some) >= 4
+    with pytest.raises(ValueError, match=r"markers \[1\] are points of interest"):
+        tracks_measurement(tracks, measurement_markers=[1, 6])
+    tracks.extra["is_point_of_interest"] = poi[:5]
+    with pytest.raises(ValueError, match="is_point_of_interest has shape"):
+        tracks_measurement(tracks)
