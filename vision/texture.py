@@ -319,8 +319,8 @@ class TextureTracker:
         # each image's samples at the match must look like the point's reference texture
         uu = np.where(np.isfinite(u), u, 0.0)
         score = np.full(n, np.inf)
-        for side, img in enumerate((L, R)):      # each quarter of the patch: an edge cutting one shows there
-            vals, m = sample_side(self._proj, img, side, uu, SATURATED)
+        samples = [sample_side(self._proj, img, side, uu, SATURATED) for side, img in enumerate((L, R))]
+        for vals, m in samples:                  # each quarter of the patch: an edge cutting one shows there
             score = np.minimum(score, reference_scores(vals, ref, m, self._quarter)[:, 1:].min(axis=1))
         # a point without a reference yet (hidden in every initialisation frame) is measured only where
         # the match is strong and agrees with the prediction; that match then becomes its reference
@@ -328,16 +328,13 @@ class TextureTracker:
         score = np.where(has_ref, score, np.where(fresh, np.inf, -np.inf))
         good = ok & (score >= p.min_ref_ncc)
         if fresh.any():
-            vals, m = sample_side(self._proj, L, 0, uu, SATURATED)
-            vals_r, m_r = sample_side(self._proj, R, 1, uu, SATURATED)
+            (vals, m), (vals_r, m_r) = samples
             both = m & m_r
             adopt = np.flatnonzero(fresh & (both.mean(axis=1) >= 1 - p.max_masked))
             ref = 0.5 * (standardised(vals, both) + standardised(vals_r, both))
             self.reference[adopt] = standardised(ref, both)[adopt]
         if predicted_u is not None:
             good &= self._coherent(u - u0, good)
-        self.last_ref_score = score
-        self.last_edge = edge
         position = np.full((n, 3), np.nan)
         position[good] = self.frame.to_world(self.xy_mm[good], u[good])
         pl, pr = self._proj.centre(np.where(good, u, centre), self._centre)
@@ -352,5 +349,4 @@ class TextureTracker:
                                                  + p.innovation_weight * inn2, inn2)
         self._last_u[good] = u[good]
         self._last_t[good] = t
-        self.last_ncc = ncc
         return FrameTracks(position, uv_l, uv_r, ppl, ppr, np.zeros(n, int), source, matched & ~good)
