@@ -35,9 +35,10 @@ class Online(Protocol):
     def next_due(self, est) -> float:
         """When a decision is next due, s (inf: none)."""
 
-    def offer(self, est, t: float, used: np.ndarray, offered: np.ndarray) -> bool:
+    def offer(self, est, t: float, used: np.ndarray, offered: np.ndarray, *, decide: bool = True) -> bool:
         """A frame's measurements after its update (``used`` those that entered the filter, NaN
-        elsewhere; ``offered`` all that were offered); True where the state was restarted."""
+        elsewhere; ``offered`` all that were offered); True where the state was restarted.
+        ``decide=False``: kept only, no decision taken (a live run takes it on a copy)."""
 
     def decide(self, est, t: float, ts: np.ndarray, used: np.ndarray,
                offered: np.ndarray) -> bool:

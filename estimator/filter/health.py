@@ -47,6 +47,12 @@ class HealthMonitor:
         self._sum = np.zeros(2)
         self._bad = False
 
+    def ensure(self, k: int) -> None:
+        """Room in :attr:`codes` for frame ``k`` (a live run does not know its length: it doubles)."""
+        if k >= self.codes.size:
+            self.codes = np.concatenate([self.codes, np.zeros(max(k + 1, 2 * self.codes.size) - self.codes.size,
+                                                              np.int8)])
+
     def restart(self) -> None:
         """After a re-initialisation: the window starts empty."""
         self._hist.clear()

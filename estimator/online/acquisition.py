@@ -113,10 +113,12 @@ class Acquisition:
             due.append(max(t0 + max(c.acquire_s, RESPIRATION_ACQUIRE_S), tried["final"] + 1.0))
         return min(due)
 
-    def offer(self, est, t: float, used: np.ndarray, offered: np.ndarray) -> bool:
+    def offer(self, est, t: float, used: np.ndarray, offered: np.ndarray, *, decide: bool = True) -> bool:
         """A frame's measurements after its update (``used`` those the filter used, NaN elsewhere;
         ``offered`` all those offered), buffered since the segment's start until the fundamentals
-        can be found, then :meth:`decide`. True where the excitation's states were restarted."""
+        can be found, then :meth:`decide`. True where the excitation's states were restarted.
+        ``decide=False`` buffers only (a live run decides on a copy beside its frame path,
+        :class:`estimator.run.live.LiveFilter`)."""
         if self.done:
             return False
         if est.segment_start != self._segment:          # a new segment (a pause, a reset): a spectrum
@@ -125,7 +127,7 @@ class Acquisition:
         self._acq_t.append(t)
         self._acq_u.append(np.array(used, dtype=np.float64))
         self._acq_o.append(np.array(offered, dtype=np.float64))
-        if t < self.next_due(est):
+        if not decide or t < self.next_due(est):
             return False
         return self.decide(est, t, np.array(self._acq_t), np.array(self._acq_u), np.array(self._acq_o))
 

@@ -23,7 +23,7 @@ from estimator.online.acquisition import Acquisition
 from estimator.run.ahead import ahead_and_lock, ahead_predictions
 from estimator.run.horizon import RunHistory, lead_source_frames, regime_starts
 
-__all__ = ["FilterRun", "run_filter", "ahead_predictions", "lead_source_frames", "deflection_series", "point_rows",
+__all__ = ["FilterRun", "run_filter", "filter_run_of", "ahead_predictions", "lead_source_frames", "deflection_series", "point_rows",
            "readout_index"]
 
 
@@ -161,6 +161,14 @@ def run_filter(config: MembraneConfig, t: np.ndarray, measured: np.ndarray | Non
     if done is None:
         return None
     est, acquisition, rec = done
+    return filter_run_of(config, est, acquisition, rec, horizons_s)
+
+
+def filter_run_of(config: MembraneConfig, est, acquisition, rec, horizons_s) -> FilterRun:
+    """The :class:`FilterRun` of a frame loop's record ``rec`` (:class:`estimator.filter.frames.FrameRecord`)
+    of a run of ``config`` that ended with ``est`` and its ``acquisition``: the predictions ahead and
+    ``locked`` made from it (one home for :func:`run_filter` and a live run's results so far)."""
+    t = rec.t
     history = RunHistory.of(config, est, acquisition)
     horizons = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
     ahead, locked = ahead_and_lock(est, history, t, rec.states, rec.posterior_mm, rec.omega_hz, rec.omega_ref,

@@ -19,8 +19,8 @@ from estimator.filter.kernel import HAVE_NUMBA
 if HAVE_NUMBA:
     from numba import njit
 
-__all__ = ["RunHistory", "lead_source_frames", "locked_frames", "safe_ahead", "frequency_known", "regime_starts",
-           "LOCK_PERIODS"]
+__all__ = ["RunHistory", "lead_source_frames", "locked_frames", "safe_ahead", "safe_ahead_last", "frequency_known",
+           "regime_starts", "LOCK_PERIODS"]
 
 
 @dataclass(frozen=True)
@@ -222,6 +222,34 @@ def safe_ahead(t: np.ndarray, ahead: np.ndarray, posterior: np.ndarray, locked: 
         _combine(t, j, bad, known_period, float(guess_period), float(lead), dt, starts, regimes, posterior,
                  ahead[h], sq_filter, n_filter, out[h], MIN_SCORED_PERIODS, SHORT_LEAD_PERIODS)
     return out
+
+
+def safe_ahead_last(t: np.ndarray, model: np.ndarray, posterior: np.ndarray, lead: float, dt: float,
+                    period: float | None, guess_period: float, reinit_times=(), restart_times=()) -> np.ndarray:
+    """:func:`safe_ahead`'s prediction made at the last frame of a run so far (a live run,
+    :class:`estimator.run.live.LiveFilter`), the same as the whole run's where the frames given
+    reach far enough back (a few cardiac periods and the lead).
+
+    ``t`` (W,) are the frames so far and, after them, the frames up to the one predicted (its
+    time last); ``posterior`` (W, M) their posteriors (NaN for those not yet seen); ``model``
+    (W, M) each frame's prediction by the model made at its source frame (the horizon rule, NaN
+    where none), the predicted frame's last; ``period`` the cardiac period known at the source
+    frame (None: not known yet, then it is from the motion, :func:`provisional_period`, which the
+    caller gives, or the posterior held). Returns the predicted frame's (M,)."""
+    j = lead_source_frames(t, lead)
+    k = t.size - 1
+    out = model.copy()
+    if j[k] < 0 or t[k] - t[j[k]] < 1.5 * dt or not np.isfinite(model[k]).any():
+        return out[k]
+    d = model - posterior
+    ok = np.isfinite(d)
+    sq_filter, n_filter = np.where(ok, d * d, 0.0).sum(axis=1), ok.sum(axis=1).astype(np.float64)
+    starts = np.sort(np.asarray([r for r in reinit_times if r is not None], dtype=np.float64))
+    regimes = np.sort(np.asarray([r for r in (*reinit_times, *restart_times) if r is not None], dtype=np.float64))
+    known = np.array([np.nan if period is None else float(period)])
+    _combine(t, j, np.array([k], np.int64), known, float(guess_period), float(lead), float(dt), starts, regimes,
+             posterior, model, sq_filter, n_filter, out, MIN_SCORED_PERIODS, SHORT_LEAD_PERIODS)
+    return out[k]
 
 
 def _back_frame(i: int, ji: int, T: float, t: np.ndarray, seg_last: float):

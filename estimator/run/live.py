@@ -1,0 +1,477 @@
+"""A live run: the estimator stepped frame by frame as the frames arrive.
+
+:class:`LiveFilter` is the frame path of ``membrane live``. Each frame (:meth:`LiveFilter.step`)
+it predicts the frame (the prior at every marker, which the tracker searches with), takes the
+frame's measured deflections, updates, and makes the predictions ahead at the run's horizons as a
+whole run's results make them (:func:`estimator.run.filter_run.run_filter`: the model's
+prediction combined with the motion a period before, :func:`estimator.run.horizon.safe_ahead_last`,
+and ``locked``), from the frames so far::
+
+    live = LiveFilter(config, horizons_s=(0.1,), frame_interval_s=1 / 72)
+    frame = live.step(t, lambda prior, prior_std: measured_now)
+    frame.ahead_mm[0]          # every marker at t + 0.1 s (the first frame at or after it)
+
+The decisions that take longer than a frame (the acquisition's spectrum, the re-filter of its span,
+``mu``'s identification: 0.1-0.4 s) never run on the frame path. Where one is due, the estimator,
+its acquisition and its health monitor are copied, the decision is taken on the copy in a thread
+beside the frame path, and the copy is stepped on through the frames that arrived meanwhile, on
+their measurements. At the first frame boundary after it is done, the copy replaces the running
+estimator (:attr:`LiveFilter.handovers`): from there on, every state and prediction is the one a
+whole run over the same measurements has. The frames between a decision and its handover
+(``LiveFrame.pending``) were predicted by the estimator before the decision.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.threads import one_blas_thread
+from common.units import period_s, rad_s_to_hz
+from estimator.filter.estimator import MembraneEstimator
+from estimator.filter.frames import FrameRecord
+from estimator.filter.health import HealthMonitor, act_on_divergence
+from estimator.model.config import MembraneConfig
+from estimator.online.acquisition import Acquisition
+from estimator.run.filter_run import FilterRun, filter_run_of
+from estimator.run.horizon import RunHistory, frequency_known, locked_frames, provisional_period, safe_ahead_last
+
+__all__ = ["LiveFilter", "LiveFrame", "lead_frames"]
+
+
+def lead_frames(horizon_s: float, frame_interval_s: float) -> int:
+    """The frames ahead a horizon predicts at a steady frame rate: the first frame at least
+    ``horizon_s`` after the one it is made at (the results' rule,
+    :func:`estimator.run.horizon.lead_source_frames`)."""
+    return max(0, math.ceil((float(horizon_s) - 1e-9) / float(frame_interval_s) - 1e-9))
+
+
+@dataclass(frozen=True, eq=False)
+class LiveFrame:
+    """What a live run knows after frame ``k`` (M markers, H horizons).
+
+    Attributes
+    ----------
+    k : int
+        The frame's index in the run (frames stepped, the dropped ones not counted).
+    t : float
+        Its time, s.
+    prior_mm, prior_std_mm, posterior_mm, posterior_std_mm : ndarray of shape (M,)
+    used, rejected : ndarray of bool, shape (M,)
+    t_target_s : ndarray of shape (H,)
+        The times the predictions ahead are for: ``t`` plus each horizon's whole frames.
+    ahead_mm : ndarray of shape (H, M)
+        The deflections predicted there (as the results' ``ahead_mm`` of those frames).
+    ahead_std_mm : ndarray of shape (H, M)
+        The model's standard deviation of the prediction there (not calibrated).
+    locked : bool
+        The results' ``locked`` of this frame.
+    pending : bool
+        A decision was being taken beside the frame path (its result not yet handed over).
+    handed_over : bool
+        The estimator was replaced by a decision's result at the start of this frame.
+    """
+
+    k: int
+    t: float
+    prior_mm: np.ndarray
+    prior_std_mm: np.ndarray
+    posterior_mm: np.ndarray
+    posterior_std_mm: np.ndarray
+    used: np.ndarray
+    rejected: np.ndarray
+    t_target_s: np.ndarray
+    ahead_mm: np.ndarray
+    ahead_std_mm: np.ndarray
+    locked: bool
+    pending: bool
+    handed_over: bool
+
+
+@dataclass(eq=False)
+class _Row:
+    """One frame as the frame loop records it (:class:`estimator.filter.frames.FrameRecord`'s
+    fields), with the model's predictions made at it."""
+
+    t: float
+    prior: np.ndarray
+    prior_std: np.ndarray
+    post: np.ndarray
+    post_std: np.ndarray
+    used: np.ndarray
+    rejected: np.ndarray
+    ll: float
+    nis: float
+    state: np.ndarray
+    omega_hz: np.ndarray
+    omega_std_hz: np.ndarray
+    omega_ref: np.ndarray
+    health: int
+    model: np.ndarray          # (H, M) the model's prediction of each horizon's frame, made here
+    model_std: np.ndarray      # (H, M)
+
+
+class _Window:
+    """The last ``cap`` frames' times, posteriors, fundamentals and model predictions, in arrays
+    (twice the room, moved back when full: a frame costs no allocation)."""
+
+    def __init__(self, cap: int, n_markers: int, n_horizons: int, n_fund: int):
+        self.cap, self.s, self.n = cap, 0, 0
+        self.t = np.empty(2 * cap)
+        self.post = np.empty((2 * cap, n_markers))
+        self.omega = np.empty((2 * cap, n_fund))
+        self.model = np.empty((n_horizons, 2 * cap, n_markers))
+
+    def push(self, row: _Row) -> None:
+        if self.s + self.n == self.t.size:                  # full: the last cap - 1 frames moved back
+            keep = self.cap - 1
+            a = self.s + self.n - keep
+            for arr in (self.t, self.post, self.omega):
+                arr[:keep] = arr[a:a + keep]
+            self.model[:, :keep] = self.model[:, a:a + keep]
+            self.s, self.n = 0, keep
+        self._put(self.s + self.n, row)
+        self.n += 1
+        if self.n > self.cap:
+            self.s, self.n = self.s + 1, self.cap
+
+    def _put(self, i: int, row: _Row) -> None:
+        self.t[i], self.post[i], self.omega[i], self.model[:, i] = row.t, row.post, row.omega_hz, row.model
+
+    def replace_last(self, rows: list) -> None:
+        """The last ``len(rows)`` frames' entries replaced (those the window still holds)."""
+        w = min(len(rows), self.n)
+        for q, row in enumerate(rows[len(rows) - w:]):
+            self._put(self.s + self.n - w + q, row)
+
+    def view(self, arr):
+        return arr[:, self.s:self.s + self.n] if arr is self.model else arr[self.s:self.s + self.n]
+
+
+class _Bundle:
+    """A run's estimator, acquisition and health monitor: what a decision copies."""
+
+    def __init__(self, est: MembraneEstimator, online: Acquisition, monitor: HealthMonitor):
+        self.est, self.online, self.monitor = est, online, monitor
+        self.phi: dict = {}            # the model's transitions over the leads, per fundamentals
+        self.phi_of = None             # the dynamics they are of
+
+    def copy(self) -> _Bundle:
+        other = copy.deepcopy(self)
+        other.phi, other.phi_of = {}, None
+        return other
+
+
+class _Decision:
+    """A decision taken on a copy beside the frame path, and the frames stepped on after it."""
+
+    def __init__(self, bundle: _Bundle, k0: int):
+        self.bundle, self.k0 = bundle, k0
+        self.rows: list[_Row] = []
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+
+
+class LiveFilter:
+    """The estimator of ``config`` stepped as frames arrive (see the module docstring).
+
+    Parameters
+    ----------
+    config : MembraneConfig
+    horizons_s : sequence of float
+        The leads predicted at every frame, s.
+    frame_interval_s : float
+        The frame rate's interval: the predictions ahead are for whole frames ahead
+        (:func:`lead_frames`), and the combination with the motion a period before reads it.
+    background : bool
+        Take the decisions beside the frame path (default); False: on it, as a whole run does.
+    keep_record : bool
+        Keep every frame for :meth:`filter_run` (the results so far; memory grows with the run).
+    window_s : float, optional
+        How far back the predictions ahead read the past (default: 10 s and twice the longest
+        horizon; the whole run's reads a few cardiac periods and the lead).
+    backend : str, optional
+        The estimator's (:class:`MembraneEstimator`).
+    """
+
+    def __init__(self, config: MembraneConfig, horizons_s, frame_interval_s: float, *, background: bool = True,
+                 keep_record: bool = False, window_s: float | None = None, backend: str | None = None):
+        dt = float(frame_interval_s)
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"frame_interval_s must be a positive number of seconds, got {frame_interval_s!r}")
+        h = np.asarray(horizons_s, dtype=np.float64).reshape(-1)
+        if not np.all(np.isfinite(h)) or np.any(h < 0):
+            raise ValueError(f"horizons_s must be non-negative seconds, got {list(horizons_s)!r}")
+        self.config, self.horizons_s, self.dt = config, h, dt
+        self.leads = np.array([lead_frames(x, dt) for x in h], dtype=np.int64)
+        self.background, self.keep_record = bool(background), bool(keep_record)
+        span = (10.0 if window_s is None else float(window_s)) + 2 * float(h.max(initial=0.0))
+        self._cap = int(math.ceil(span / dt)) + int(self.leads.max(initial=0)) + 2
+        self._meas = np.array(config.measurement, dtype=np.int64)
+        self._b = _Bundle(MembraneEstimator(config, backend=backend), Acquisition(config), HealthMonitor(64))
+        self._guess_period = period_s(config.omega)
+        self.k = 0
+        self._win = _Window(self._cap, config.n_markers, h.size, 2 if config.respiratory else 1)
+        self._rows: list[_Row] = []                # every frame (keep_record)
+        self._motion: list[tuple[float, float]] = []   # (t, mean posterior) of the segment, until known
+        self._periods: dict[int, float | None] = {}
+        self._job: _Decision | None = None
+        self._log: list[tuple[int, float, np.ndarray]] = []     # frames measured while a decision runs
+        self._lock = threading.Lock()
+        self.handovers: list[tuple[int, int]] = []      # (frame decided at, frame handed over at)
+
+    # ----------------------------------------------------------------- public
+    @property
+    def estimator(self) -> MembraneEstimator:
+        """The running estimator (replaced at each handover)."""
+        return self._b.est
+
+    @property
+    def acquisition(self) -> Acquisition:
+        return self._b.online
+
+    @property
+    def pending(self) -> bool:
+        """Whether a decision is being taken beside the frame path."""
+        return self._job is not None
+
+    def step(self, t: float, measure) -> LiveFrame:
+        """Frame ``k`` at time ``t`` (s, after the last): ``measure(prior_mm, prior_std_mm)`` (every
+        marker's) returns the frame's measured deflections (n_markers,), NaN where missing."""
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"frame time {t!r} is not finite")
+        handed = self._take_decision()
+        b, k = self._b, self.k
+        if b.est.t is not None and t <= b.est.t:
+            raise ValueError(f"frame time {t:.6f} s is not after the last frame's ({b.est.t:.6f} s)")
+        with one_blas_thread():
+            prior, prior_std = b.est.estimate(t, return_std=True)
+            u_all = np.array(measure(prior.copy(), prior_std.copy()), dtype=np.float64).reshape(-1)
+            if u_all.shape != (self.config.n_markers,):
+                raise ValueError(f"the frame's measurements have shape {u_all.shape}, expected "
+                                 f"({self.config.n_markers},)")
+            report = b.est.update(u_all[self._meas], None, t)
+            due = (b.online is not None and not b.online.done and t >= b.online.next_due(b.est))
+            decide = not self.background or (not due and self._job is None)
+            if self.background and due and self._job is None:
+                self._start_decision(b, k, t, u_all, report, prior, prior_std)
+            elif self._job is not None:
+                with self._lock:
+                    self._log.append((k, t, u_all))
+            row = self._finish(b, k, t, u_all, report, prior, prior_std, decide=decide)
+        return self._publishable(row, handed)
+
+    def filter_run(self) -> FilterRun:
+        """The run so far as :func:`estimator.run.filter_run.run_filter` gives it (``keep_record``):
+        the same states and predictions as a whole run over the frames' measurements (a decision
+        still running beside is waited for)."""
+        if not self.keep_record:
+            raise ValueError("this live run keeps no record (keep_record=False)")
+        if self._job is not None:
+            self._job.done.wait()
+            self._take_decision()
+        rows = self._rows
+        if not rows:
+            raise ValueError("no frame has been stepped yet")
+        codes = self._b.monitor.codes[: len(rows)].copy()
+        rec = FrameRecord(t=np.array([r.t for r in rows]), prior_mm=np.stack([r.prior for r in rows]),
+                          prior_std_mm=np.stack([r.prior_std for r in rows]), posterior_mm=np.stack([r.post for r in rows]),
+                          posterior_std_mm=np.stack([r.post_std for r in rows]), used=np.stack([r.used for r in rows]),
+                          rejected=np.stack([r.rejected for r in rows]), log_likelihood=np.array([r.ll for r in rows]),
+                          nis=np.array([r.nis for r in rows]), states=np.stack([r.state for r in rows]), alpha_cov=None,
+                          omega_hz=np.stack([r.omega_hz for r in rows]),
+                          omega_std_hz=np.stack([r.omega_std_hz for r in rows]),
+                          omega_ref=np.stack([r.omega_ref for r in rows]), health=codes,
+                          health_events=tuple(self._b.monitor.events))
+        return filter_run_of(self.config, self._b.est, self._b.online, rec, self.horizons_s)
+
+    def close(self, timeout: float | None = None) -> None:
+        """Wait for a decision being taken beside (up to ``timeout`` s) and take it."""
+        if self._job is not None and self._job.done.wait(timeout):
+            self._take_decision()
+
+    # -------------------------------------------------------------- a frame
+    def _finish(self, b: _Bundle, k: int, t: float, u_all, report, prior, prior_std, *, decide: bool) -> _Row:
+        """Frame ``k`` after its update, as :func:`estimator.filter.loop.step_frames` does it: the
+        acquisition offered the measurements, the posterior read out, the health monitor; the
+        model's predictions made here; the row kept."""
+        est, c, n = b.est, self.config, self.config.n_markers
+        u = u_all[self._meas]
+        if b.online is not None:
+            b.online.offer(est, t, np.where(report.used, u, np.nan), u, decide=decide)
+        post, post_std = est.deflection_at(est.H_markers)
+        used, rejected = np.zeros(n, bool), np.zeros(n, bool)
+        used[self._meas], rejected[self._meas] = report.used, report.rejected
+        n_fund = 2 if c.respiratory else 1
+        state, omega_ref = est.x.copy(), est.omega_ref.copy()
+        model, model_std = self._model_ahead(b, t, state, omega_ref)
+        finite = bool(np.isfinite(est.x).all() and np.isfinite(np.diag(est.P)).all())
+        b.monitor.ensure(k)
+        reason = b.monitor.check(k, t, report.nis, int(used.sum()), float(np.nanmax(np.abs(post), initial=0.0)), finite)
+        if reason is not None:
+            act_on_divergence(est, b.monitor, k, {k: t}, reason)
+        row = _Row(t, prior, prior_std, post, post_std, used, rejected, float(report.log_likelihood), float(report.nis),
+                   state, rad_s_to_hz(est.omegas[:n_fund]).copy(), rad_s_to_hz(est.omegas_std[:n_fund]).copy(),
+                   omega_ref, int(b.monitor.codes[k]), model, model_std)
+        if b is self._b:
+            self._keep(row, k)
+        return row
+
+    def _model_ahead(self, b: _Bundle, t: float, state, omega_ref):
+        """The model's prediction of each horizon's frame from this frame's posterior ``state``, as
+        :func:`estimator.run.ahead.ahead_predictions` makes it (the one-frame transition to the
+        lead's power), and its standard deviation (the filter's prediction to that time)."""
+        est = b.est
+        dyn = est.dynamics
+        if b.phi_of is not dyn:
+            b.phi, b.phi_of = {}, dyn
+        om = tuple(float(w) for w in omega_ref)
+        om_arg = None if om == tuple(dyn.omegas) else om
+        H, M = self.leads.size, self.config.n_markers
+        mean, std = np.full((H, M), np.nan), np.full((H, M), np.nan)
+        static = est.H_markers[:, est.n_ef:]
+        for h, L in enumerate(self.leads):
+            key = (om, int(L))
+            G = b.phi.get(key)
+            if G is None:
+                if L == 0:
+                    Phi = dyn.transition(0.0, om_arg)
+                else:
+                    one = b.phi.get((om, "one"))
+                    if one is None:
+                        one = b.phi[(om, "one")] = dyn.transition(self.dt, om_arg)
+                    Phi = np.linalg.matrix_power(one, int(L))
+                G = b.phi[key] = Phi[: est.n_ef].T @ est.psi_markers.T
+                if len(b.phi) > 64 * (H + 1):          # a tracked frequency's rebins: keep the recent ones
+                    for old in list(b.phi)[: len(b.phi) // 2]:
+                        del b.phi[old]
+                    b.phi[key] = G
+            mean[h] = state[: est.n_base] @ G
+            if static.shape[1]:
+                mean[h] += state[est.static_start:] @ static.T
+            if L == 0:
+                std[h] = est.deflection_at(est.H_markers)[1]
+            elif not est.config.is_pause(L * self.dt):
+                std[h] = est.estimate(t + L * self.dt, return_std=True)[1]
+        return mean, std
+
+    def _keep(self, row: _Row, k: int) -> None:
+        self._win.push(row)
+        if self.keep_record:
+            self._rows.append(row)
+        self.k = k + 1
+
+    # ------------------------------------------------------- predictions
+    def _publishable(self, row: _Row, handed: bool) -> LiveFrame:
+        """The frame's predictions ahead, combined as the whole run's (:func:`safe_ahead_last`)."""
+        b = self._b
+        history = RunHistory.of(self.config, b.est, b.online)
+        win = self._win
+        tw, post = win.view(win.t), win.view(win.post)
+        known = bool(frequency_known(tw[-1:], history)[0])
+        if not known:
+            self._motion.append((row.t, float(np.nanmean(row.post)) if np.isfinite(row.post).any() else np.nan))
+        elif self._motion:
+            self._motion = []
+        omega0 = row.omega_hz[0]
+        period = 1.0 / omega0 if known and np.isfinite(omega0) and omega0 > 0 else self._provisional(history)
+        ahead = row.model.copy()
+        t_target = row.t + self.leads * self.dt
+        n, M = tw.size, post.shape[1]
+        models = win.view(win.model)
+        for h, (lead, L) in enumerate(zip(self.horizons_s, self.leads)):
+            if L < 2:
+                continue
+            t_all = np.concatenate([tw, row.t + self.dt * np.arange(1, L + 1)])
+            model = np.full((n + L, M), np.nan)
+            if n > L:
+                model[L:n] = models[h, : n - L]          # frame i's prediction, made at frame i - L
+            model[-1] = row.model[h]
+            posterior = np.concatenate([post, np.full((L, M), np.nan)])
+            ahead[h] = safe_ahead_last(t_all, model, posterior, float(lead), self.dt, period, self._guess_period,
+                                       b.est.reinit_times, history.restart_times)
+        locked = bool(locked_frames(tw, history, win.view(win.omega))[-1])
+        return LiveFrame(k=self.k - 1, t=row.t, prior_mm=row.prior, prior_std_mm=row.prior_std, posterior_mm=row.post,
+                         posterior_std_mm=row.post_std, used=row.used, rejected=row.rejected, t_target_s=t_target,
+                         ahead_mm=ahead, ahead_std_mm=row.model_std, locked=locked, pending=self._job is not None,
+                         handed_over=handed)
+
+    def _provisional(self, history) -> float | None:
+        """The period of the motion so far while the fundamental is not known (the whole run's
+        :func:`estimator.run.horizon.safe_ahead`: per block of 16 frames, from the segment's start)."""
+        block = (self.k - 1) // 16
+        if block not in self._periods:
+            reinit = [r for r in self._b.est.reinit_times if r is not None]
+            m = [(tm, x) for tm, x in self._motion if not reinit or tm > reinit[-1]]
+            self._periods = {block: provisional_period(np.array([tm for tm, _ in m]), np.array([x for _, x in m]))
+                             if len(m) else None}
+        return self._periods[block]
+
+    # ---------------------------------------------------------- decisions
+    def _start_decision(self, b: _Bundle, k: int, t: float, u_all, report, prior, prior_std) -> None:
+        """A copy of the run after frame ``k``'s update decides, beside the frame path, and steps on
+        through the frames logged meanwhile."""
+        job = _Decision(b.copy(), k)
+        self._job = job
+        self._log = []
+        args = (k, t, u_all.copy(), copy.deepcopy(report), prior.copy(), prior_std.copy())
+        threading.Thread(target=self._decide, args=(job, args), name="membrane-decision", daemon=True).start()
+
+    def _decide(self, job: _Decision, args) -> None:
+        try:
+            with one_blas_thread():
+                k, t, u_all, report, prior, prior_std = args
+                job.rows.append(self._finish(job.bundle, k, t, u_all, report, prior, prior_std, decide=True))
+                self._catch_up(job, stop_short=True)
+        except BaseException as e:             # handed to the frame path, which raises it
+            job.error = e
+        finally:
+            job.done.set()
+
+    def _catch_up(self, job: _Decision, *, stop_short: bool) -> None:
+        """Step the decision's copy through the logged frames it has not seen (on their
+        measurements, deciding where a decision is due)."""
+        while True:
+            with self._lock:
+                todo = self._log[len(job.rows) - 1:]
+            if not todo:
+                return
+            for k, t, u_all in todo:
+                b = job.bundle
+                prior, prior_std = b.est.estimate(t, return_std=True)
+                report = b.est.update(u_all[self._meas], None, t)
+                job.rows.append(self._finish(b, k, t, u_all, report, prior, prior_std, decide=True))
+            if not stop_short:
+                return
+
+    def _take_decision(self) -> bool:
+        """At a frame boundary: a decision that is done replaces the running estimator (stepped
+        through the last logged frames here); True where it did."""
+        job = self._job
+        if job is None or not job.done.is_set():
+            return False
+        self._job = None
+        if job.error is not None:
+            raise RuntimeError(f"the decision at frame {job.k0} failed: {job.error}") from job.error
+        with one_blas_thread():
+            self._catch_up(job, stop_short=False)
+        self._b = job.bundle
+        # the frames from the decision on are the copy's: the window's and the record's rows replaced
+        n = len(job.rows)
+        first = self.k - n
+        if self.keep_record:
+            self._rows[first:] = job.rows
+        self._win.replace_last(job.rows)
+        replaced = {r.t: r for r in job.rows}
+        self._motion = [(tm, float(np.nanmean(replaced[tm].post)) if tm in replaced and
+                         np.isfinite(replaced[tm].post).any() else (np.nan if tm in replaced else x))
+                        for tm, x in self._motion]
+        self._periods = {}
+        self._log = []
+        self.handovers.append((job.k0, self.k))
+        return True
