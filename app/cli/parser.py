@@ -7,6 +7,7 @@ import argparse
 from ..pipeline.plan import DEFAULT_SKIP_S
 from .data import cmd_calibrate, cmd_simulate, cmd_track
 from .fit import cmd_fit
+from .live import add_live_arguments, cmd_live
 from .options import (
     add_model_options,
     add_vision_options,
@@ -113,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--color-by", default="deflection", help="deflection or std (default deflection)")
     ex.add_argument("--exaggerate", type=float, default=1.0, help="deflection exaggeration, 1..50 (default 1)")
     ex.set_defaults(func=cmd_export)
+
+    lv = sub.add_parser("live", help="follow a stereo stream (or a replayed recording) as it arrives; publish each "
+                                     "frame's predictions on ZeroMQ")
+    add_live_arguments(lv)
+    add_model_options(lv)
+    lv.set_defaults(func=cmd_live)
 
     ap = sub.add_parser("app", help="the web app: play back a recording or tracks, inspect tracking, tune the model")
     ap.add_argument("recording", nargs="?", help="recording directory or tracks .npz (default: the sample recording)")

@@ -25,7 +25,7 @@ from .geometry import MarkerGeometry, make_config, marker_geometry, reported_fra
 from .plan import RunPlan, is_recording
 from .surfaces import Points, RecordingVision, padded, placed_points, recording_vision
 
-__all__ = ["tracks_measurement", "MarkerGeometry", "RunResult", "marker_geometry", "make_config", "assemble_results", "reported_frame",
+__all__ = ["tracks_measurement", "recording_setup", "measured_deflections", "MarkerGeometry", "RunResult", "marker_geometry", "make_config", "assemble_results", "reported_frame",
            "run_warnings", "smoothed_run", "run_tracks", "run_recording", "run_plan", "recording_calibration",
            "track_only"]
 
@@ -237,6 +237,34 @@ def track_only(rec, *, progress=None, log=print, surface: str = "auto", points_x
     return tracks
 
 
+def recording_setup(rec, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
+                    seed: int = 0, tracker_options: dict | None = None, surface: str = "auto", points_xy=None,
+                    log=print):
+    """What a run of ``rec`` starts from (:func:`run_recording` and a live run): the calibration, the
+    vision (:func:`recording_vision`: the rim, the tracked points, the tracker) and the estimator's
+    config, its measurement markers chosen among the tracked points (with a textured surface, all of
+    them unless asked otherwise)."""
+    cal, _ = recording_calibration(rec, log=log)
+    vis = recording_vision(rec, cal, surface=surface, points_xy=points_xy, tracker_options=tracker_options, log=log)
+    P = vis.n_poi
+    n_tracked = vis.xy_mm.shape[0] - P
+    if vis.surface == "texture" and measurement_markers is None and n_measurement is None:
+        n_measurement = n_tracked
+    meas = tuple(P + i for i in select_measurement(n_tracked, markers=measurement_markers,
+                                                   n_measurement=n_measurement, seed=seed))
+    return cal, vis, make_config(vis.xy_mm, vis.frame, meas, model)
+
+
+def measured_deflections(frame: MembraneFrame, ft) -> np.ndarray:
+    """A frame's measured deflection of every point (NaN where missing) from its tracks ``ft`` (a
+    :class:`vision.FrameTracks` of every point, :func:`padded` where the tracker does not measure
+    the points of interest)."""
+    out = np.full(ft.measured.shape[0], np.nan)
+    if ft.measured.any():
+        out[ft.measured] = frame.to_membrane(ft.position_mm[ft.measured])[1]
+    return out
+
+
 def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measurement: int | None = None,
                   seed: int = 0, horizons_s, progress=None, smooth: bool = True,
                   log=print, tracker_options: dict | None = None, surface: str = "auto",
@@ -252,16 +280,11 @@ def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measur
     selection picks among the tracked points after them (with a textured surface, all of them unless
     asked otherwise).
     """
-    cal, _ = recording_calibration(rec, log=log)
-    vis = recording_vision(rec, cal, surface=surface, points_xy=points_xy, tracker_options=tracker_options, log=log)
+    cal, vis, config = recording_setup(rec, model, measurement_markers=measurement_markers,
+                                       n_measurement=n_measurement, seed=seed, tracker_options=tracker_options,
+                                       surface=surface, points_xy=points_xy, log=log)
     frame, P = vis.frame, vis.n_poi
     n_markers = vis.xy_mm.shape[0]
-    n_tracked = n_markers - P
-    if vis.surface == "texture" and measurement_markers is None and n_measurement is None:
-        n_measurement = n_tracked
-    meas = tuple(P + i for i in select_measurement(n_tracked, markers=measurement_markers,
-                                                   n_measurement=n_measurement, seed=seed))
-    config = make_config(vis.xy_mm, frame, meas, model)
     tracker = vis.tracker
     F = rec.n_frames
     measured = np.full((F, n_markers), np.nan)
@@ -274,8 +297,7 @@ def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measur
         ft = tracker.track(left, right, float(rec.t[k]), prior[cols], prior_std[cols])
         ft = ft if vis.tracks_all else padded(ft, P)
         frame_tracks.append(ft)
-        if ft.measured.any():
-            measured[k, ft.measured] = frame.to_membrane(ft.position_mm[ft.measured])[1]
+        measured[k] = measured_deflections(frame, ft)
         if progress is not None:
             progress(k + 1, F)
         return measured[k]

@@ -102,13 +102,13 @@ class Workspace:
 
 
 if HAVE_NUMBA:
-    @njit(cache=True, fastmath=_FM)
+    @njit(cache=True, fastmath=_FM, nogil=True)
     def predict(x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch):  # pragma: no cover - compiled
         """In place: ``x = Phi x`` and ``P = Phi P Phi^T + Q`` on the leading ``nf`` states
         (``nf = nb``: the states ``g`` are a known input, the setpoint method)."""
         return predict_from(x, P, x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch)
 
-    @njit(cache=True, fastmath=_FM)
+    @njit(cache=True, fastmath=_FM, nogil=True)
     def predict_from(x0, P0, x, P, nf, Bd, C, D, Q, U, V, T, Pg, xg, iw, dw, ch):  # pragma: no cover - compiled
         """:func:`predict` of ``(x0, P0)`` into ``(x, P)``, without copying them first (they may be
         the same arrays): every entry of ``P0`` is read before the entry of ``P`` it gives is written."""
@@ -201,7 +201,7 @@ if HAVE_NUMBA:
                     P[j, i] = v
         return 0
 
-    @njit(cache=True, fastmath=_FM)
+    @njit(cache=True, fastmath=_FM, nogil=True)
     def update(x, P, nf, z, offered, H, cols, r_var, gate, used, rejected, Wt, Hs, Pc, S, y, idx, iw, dw, ch):  # pragma: no cover
         """In place: the filter step with the offered measurements ``z[offered]``, ``y = H x[cols]``.
 
@@ -310,7 +310,7 @@ if HAVE_NUMBA:
             used[idx[k]] = True
         return m, -0.5 * (nis + 2.0 * logdet + m * LOG_2PI), nis
 
-    @njit(cache=True)
+    @njit(cache=True, nogil=True)
     def offered_measurements(z, mask, offered):  # pragma: no cover - compiled
         """``offered = mask & ~isnan(z)`` in place; returns the offered NaN count, or -1 when an
         offered measurement is infinite."""
@@ -324,7 +324,7 @@ if HAVE_NUMBA:
             offered[r] = mask[r] and not nan
         return n_nan
 
-    @njit(cache=True, fastmath=_FM)
+    @njit(cache=True, fastmath=_FM, nogil=True)
     def readout_mean(x, Hm, cols, mean):  # pragma: no cover - compiled
         """Deflection mean ``Hm x[cols]`` at the points (rows of ``Hm``), into ``mean``."""
         K, nc = Hm.shape
@@ -335,7 +335,7 @@ if HAVE_NUMBA:
             mean[k] = s
         return 0
 
-    @njit(cache=True, fastmath=_FM)
+    @njit(cache=True, fastmath=_FM, nogil=True)
     def readout(x, P, Hm, cols, mean, std, G, Pcc, iw, dw, ch):  # pragma: no cover - compiled
         """Deflection mean ``Hm x[cols]`` and its standard deviation at the points (rows of ``Hm``)."""
         K, nc = Hm.shape
@@ -356,7 +356,7 @@ if HAVE_NUMBA:
             std[k] = math.sqrt(v) if v > 0.0 else 0.0
         return 0
 
-    @njit(cache=True, fastmath=_FM)
+    @njit(cache=True, fastmath=_FM, nogil=True)
     def step(x0, P0, x, P, Bd, C, D, Q, z, mask, mean, nf, Hm, H, cols, r_var, gate, used, rejected,
              offered, U, V, T, Pg, xg, Wt, Hs, Pc, S, y, idx, iw, dw, ch):  # pragma: no cover - compiled
         """One frame of the per-frame API in one call: the prior ``(x, P)`` of ``(x0, P0)``

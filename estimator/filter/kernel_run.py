@@ -120,7 +120,7 @@ if HAVE_NUMBA:
 
     from estimator.filter.kernel import predict, readout, update
 
-    @njit(cache=True)
+    @njit(cache=True, nogil=True)
     def pack_lower(P, out):  # pragma: no cover - compiled
         """The lower triangle of the symmetric ``P`` packed by rows into ``out``: ``P[i, j]``
         (``j <= i``) at ``i (i + 1) / 2 + j`` (BLAS's column-major upper packing of ``P``)."""
@@ -132,7 +132,7 @@ if HAVE_NUMBA:
             o += i + 1
         return 0
 
-    @njit(cache=True)
+    @njit(cache=True, nogil=True)
     def _store_transition(k, stab, sDf, tab, Dk, nz):  # pragma: no cover - compiled
         """Frame ``k``'s transition for the smoother: its entry ``tab`` of the run's tables and,
         with tracked frequencies, the columns of ``D`` this frame filled (``sDf[k]``)."""
@@ -142,7 +142,7 @@ if HAVE_NUMBA:
                 sDf[k, i, c] = Dk[i, nz + c]
         return 0
 
-    @njit(cache=True)
+    @njit(cache=True, nogil=True)
     def _store_update(k, m, sW, sHb, sy, sm, soff, Wt, H, S, y, idx):  # pragma: no cover - compiled
         """Frame ``k``'s update as the smoother needs it, from :func:`estimator.filter.kernel.update`'s
         workspace: ``m`` measurements used (rows ``idx``), ``W^T = L^-1 H P^-`` (``Wt``), the
@@ -170,7 +170,7 @@ if HAVE_NUMBA:
                 ha[c] *= inv
         return 0
 
-    @njit(cache=True)
+    @njit(cache=True, nogil=True)
     def _run(x, P, nf, Z, offered, step, Bds, Cs, Ds, Qs, dts, Gf, n_rate, omega_ref, rebin_at, grid_step, grid_n0,
             n_grid, band_lo, band_hi, ref_out, H, cols, r_var, gate,
             Hm, rcols, prior, prior_std, post, post_std, states, used, rejected, ll, nis, cov, cidx, omega_hz,

@@ -25,22 +25,30 @@ from __future__ import annotations
 
 import copy
 import math
+import multiprocessing
+import sys
 import threading
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.threads import one_blas_thread
-from common.units import period_s, rad_s_to_hz
+from common.units import period_s
 from estimator.filter.estimator import MembraneEstimator
 from estimator.filter.frames import FrameRecord
-from estimator.filter.health import HealthMonitor, act_on_divergence
+from estimator.filter.health import HealthMonitor
 from estimator.model.config import MembraneConfig
 from estimator.online.acquisition import Acquisition
 from estimator.run.filter_run import FilterRun, filter_run_of
 from estimator.run.horizon import RunHistory, frequency_known, locked_frames, provisional_period, safe_ahead_last
+from estimator.run.live_step import Bundle, FrameRow, FrameStepper, Window, decide_in_process, warm_worker
 
-__all__ = ["LiveFilter", "LiveFrame", "lead_frames"]
+__all__ = ["LiveFilter", "LiveFrame", "lead_frames", "SWITCH_INTERVAL_S"]
+
+#: The interpreter's switch interval while a decision runs beside the frame path, s (Python's
+#: default 5 ms: the frame path would wait up to that for the decision's thread at each switch).
+SWITCH_INTERVAL_S = 0.0005
 
 
 def lead_frames(horizon_s: float, frame_interval_s: float) -> int:
@@ -92,86 +100,12 @@ class LiveFrame:
     handed_over: bool
 
 
-@dataclass(eq=False)
-class _Row:
-    """One frame as the frame loop records it (:class:`estimator.filter.frames.FrameRecord`'s
-    fields), with the model's predictions made at it."""
-
-    t: float
-    prior: np.ndarray
-    prior_std: np.ndarray
-    post: np.ndarray
-    post_std: np.ndarray
-    used: np.ndarray
-    rejected: np.ndarray
-    ll: float
-    nis: float
-    state: np.ndarray
-    omega_hz: np.ndarray
-    omega_std_hz: np.ndarray
-    omega_ref: np.ndarray
-    health: int
-    model: np.ndarray          # (H, M) the model's prediction of each horizon's frame, made here
-    model_std: np.ndarray      # (H, M)
-
-
-class _Window:
-    """The last ``cap`` frames' times, posteriors, fundamentals and model predictions, in arrays
-    (twice the room, moved back when full: a frame costs no allocation)."""
-
-    def __init__(self, cap: int, n_markers: int, n_horizons: int, n_fund: int):
-        self.cap, self.s, self.n = cap, 0, 0
-        self.t = np.empty(2 * cap)
-        self.post = np.empty((2 * cap, n_markers))
-        self.omega = np.empty((2 * cap, n_fund))
-        self.model = np.empty((n_horizons, 2 * cap, n_markers))
-
-    def push(self, row: _Row) -> None:
-        if self.s + self.n == self.t.size:                  # full: the last cap - 1 frames moved back
-            keep = self.cap - 1
-            a = self.s + self.n - keep
-            for arr in (self.t, self.post, self.omega):
-                arr[:keep] = arr[a:a + keep]
-            self.model[:, :keep] = self.model[:, a:a + keep]
-            self.s, self.n = 0, keep
-        self._put(self.s + self.n, row)
-        self.n += 1
-        if self.n > self.cap:
-            self.s, self.n = self.s + 1, self.cap
-
-    def _put(self, i: int, row: _Row) -> None:
-        self.t[i], self.post[i], self.omega[i], self.model[:, i] = row.t, row.post, row.omega_hz, row.model
-
-    def replace_last(self, rows: list) -> None:
-        """The last ``len(rows)`` frames' entries replaced (those the window still holds)."""
-        w = min(len(rows), self.n)
-        for q, row in enumerate(rows[len(rows) - w:]):
-            self._put(self.s + self.n - w + q, row)
-
-    def view(self, arr):
-        return arr[:, self.s:self.s + self.n] if arr is self.model else arr[self.s:self.s + self.n]
-
-
-class _Bundle:
-    """A run's estimator, acquisition and health monitor: what a decision copies."""
-
-    def __init__(self, est: MembraneEstimator, online: Acquisition, monitor: HealthMonitor):
-        self.est, self.online, self.monitor = est, online, monitor
-        self.phi: dict = {}            # the model's transitions over the leads, per fundamentals
-        self.phi_of = None             # the dynamics they are of
-
-    def copy(self) -> _Bundle:
-        other = copy.deepcopy(self)
-        other.phi, other.phi_of = {}, None
-        return other
-
-
 class _Decision:
     """A decision taken on a copy beside the frame path, and the frames stepped on after it."""
 
-    def __init__(self, bundle: _Bundle, k0: int):
+    def __init__(self, bundle: Bundle, k0: int):
         self.bundle, self.k0 = bundle, k0
-        self.rows: list[_Row] = []
+        self.rows: list[FrameRow] = []
         self.done = threading.Event()
         self.error: BaseException | None = None
 
@@ -187,8 +121,10 @@ class LiveFilter:
     frame_interval_s : float
         The frame rate's interval: the predictions ahead are for whole frames ahead
         (:func:`lead_frames`), and the combination with the motion a period before reads it.
-    background : bool
-        Take the decisions beside the frame path (default); False: on it, as a whole run does.
+    decisions : {'process', 'thread', 'inline'}
+        Where the decisions are taken: in a worker process (default: the frame path never waits
+        for the interpreter's lock), a thread of this process, or on the frame path as a whole
+        run takes them (the frame that decides is late).
     keep_record : bool
         Keep every frame for :meth:`filter_run` (the results so far; memory grows with the run).
     window_s : float, optional
@@ -198,7 +134,7 @@ class LiveFilter:
         The estimator's (:class:`MembraneEstimator`).
     """
 
-    def __init__(self, config: MembraneConfig, horizons_s, frame_interval_s: float, *, background: bool = True,
+    def __init__(self, config: MembraneConfig, horizons_s, frame_interval_s: float, *, decisions: str = "process",
                  keep_record: bool = False, window_s: float | None = None, backend: str | None = None):
         dt = float(frame_interval_s)
         if not (math.isfinite(dt) and dt > 0):
@@ -208,21 +144,33 @@ class LiveFilter:
             raise ValueError(f"horizons_s must be non-negative seconds, got {list(horizons_s)!r}")
         self.config, self.horizons_s, self.dt = config, h, dt
         self.leads = np.array([lead_frames(x, dt) for x in h], dtype=np.int64)
-        self.background, self.keep_record = bool(background), bool(keep_record)
+        if decisions not in ("process", "thread", "inline"):
+            raise ValueError(f"decisions must be 'process', 'thread' or 'inline', got {decisions!r}")
+        self.decisions, self.keep_record = decisions, bool(keep_record)
+        self.background = decisions != "inline"
+        self._stepper = FrameStepper(config, self.leads, dt)
         span = (10.0 if window_s is None else float(window_s)) + 2 * float(h.max(initial=0.0))
         self._cap = int(math.ceil(span / dt)) + int(self.leads.max(initial=0)) + 2
-        self._meas = np.array(config.measurement, dtype=np.int64)
-        self._b = _Bundle(MembraneEstimator(config, backend=backend), Acquisition(config), HealthMonitor(64))
+        self._b = Bundle(MembraneEstimator(config, backend=backend), Acquisition(config), HealthMonitor(64))
         self._guess_period = period_s(config.omega)
         self.k = 0
-        self._win = _Window(self._cap, config.n_markers, h.size, 2 if config.respiratory else 1)
-        self._rows: list[_Row] = []                # every frame (keep_record)
+        self._win = Window(self._cap, config.n_markers, h.size, 2 if config.respiratory else 1)
+        self._rows: list[FrameRow] = []                # every frame (keep_record)
         self._motion: list[tuple[float, float]] = []   # (t, mean posterior) of the segment, until known
-        self._periods: dict[int, float | None] = {}
+        self._periods: dict[int, tuple] = {}     # block -> (period, time it was found at)
         self._job: _Decision | None = None
         self._log: list[tuple[int, float, np.ndarray]] = []     # frames measured while a decision runs
         self._lock = threading.Lock()
         self.handovers: list[tuple[int, int]] = []      # (frame decided at, frame handed over at)
+        self._pool = None
+        if decisions == "process":             # started now, its kernels loaded before the first decision
+            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("forkserver"))
+            self._warm = self._pool.submit(warm_worker, config)
+
+    def ready(self, timeout: float | None = None) -> None:
+        """Wait until the decisions' worker process is ready (its kernels loaded)."""
+        if self._pool is not None:
+            self._warm.result(timeout)
 
     # ----------------------------------------------------------------- public
     @property
@@ -255,7 +203,7 @@ class LiveFilter:
             if u_all.shape != (self.config.n_markers,):
                 raise ValueError(f"the frame's measurements have shape {u_all.shape}, expected "
                                  f"({self.config.n_markers},)")
-            report = b.est.update(u_all[self._meas], None, t)
+            report = b.est.update(u_all[self._stepper.meas], None, t)
             due = (b.online is not None and not b.online.done and t >= b.online.next_due(b.est))
             decide = not self.background or (not due and self._job is None)
             if self.background and due and self._job is None:
@@ -291,83 +239,29 @@ class LiveFilter:
         return filter_run_of(self.config, self._b.est, self._b.online, rec, self.horizons_s)
 
     def close(self, timeout: float | None = None) -> None:
-        """Wait for a decision being taken beside (up to ``timeout`` s) and take it."""
+        """Wait for a decision being taken beside (up to ``timeout`` s) and take it; the worker
+        process stopped."""
         if self._job is not None and self._job.done.wait(timeout):
             self._take_decision()
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
 
     # -------------------------------------------------------------- a frame
-    def _finish(self, b: _Bundle, k: int, t: float, u_all, report, prior, prior_std, *, decide: bool) -> _Row:
-        """Frame ``k`` after its update, as :func:`estimator.filter.loop.step_frames` does it: the
-        acquisition offered the measurements, the posterior read out, the health monitor; the
-        model's predictions made here; the row kept."""
-        est, c, n = b.est, self.config, self.config.n_markers
-        u = u_all[self._meas]
-        if b.online is not None:
-            b.online.offer(est, t, np.where(report.used, u, np.nan), u, decide=decide)
-        post, post_std = est.deflection_at(est.H_markers)
-        used, rejected = np.zeros(n, bool), np.zeros(n, bool)
-        used[self._meas], rejected[self._meas] = report.used, report.rejected
-        n_fund = 2 if c.respiratory else 1
-        state, omega_ref = est.x.copy(), est.omega_ref.copy()
-        model, model_std = self._model_ahead(b, t, state, omega_ref)
-        finite = bool(np.isfinite(est.x).all() and np.isfinite(np.diag(est.P)).all())
-        b.monitor.ensure(k)
-        reason = b.monitor.check(k, t, report.nis, int(used.sum()), float(np.nanmax(np.abs(post), initial=0.0)), finite)
-        if reason is not None:
-            act_on_divergence(est, b.monitor, k, {k: t}, reason)
-        row = _Row(t, prior, prior_std, post, post_std, used, rejected, float(report.log_likelihood), float(report.nis),
-                   state, rad_s_to_hz(est.omegas[:n_fund]).copy(), rad_s_to_hz(est.omegas_std[:n_fund]).copy(),
-                   omega_ref, int(b.monitor.codes[k]), model, model_std)
+    def _finish(self, b: Bundle, k: int, t: float, u_all, report, prior, prior_std, *, decide: bool) -> FrameRow:
+        row = self._stepper.finish(b, k, t, u_all, report, prior, prior_std, decide=decide)
         if b is self._b:
             self._keep(row, k)
         return row
 
-    def _model_ahead(self, b: _Bundle, t: float, state, omega_ref):
-        """The model's prediction of each horizon's frame from this frame's posterior ``state``, as
-        :func:`estimator.run.ahead.ahead_predictions` makes it (the one-frame transition to the
-        lead's power), and its standard deviation (the filter's prediction to that time)."""
-        est = b.est
-        dyn = est.dynamics
-        if b.phi_of is not dyn:
-            b.phi, b.phi_of = {}, dyn
-        om = tuple(float(w) for w in omega_ref)
-        om_arg = None if om == tuple(dyn.omegas) else om
-        H, M = self.leads.size, self.config.n_markers
-        mean, std = np.full((H, M), np.nan), np.full((H, M), np.nan)
-        static = est.H_markers[:, est.n_ef:]
-        for h, L in enumerate(self.leads):
-            key = (om, int(L))
-            G = b.phi.get(key)
-            if G is None:
-                if L == 0:
-                    Phi = dyn.transition(0.0, om_arg)
-                else:
-                    one = b.phi.get((om, "one"))
-                    if one is None:
-                        one = b.phi[(om, "one")] = dyn.transition(self.dt, om_arg)
-                    Phi = np.linalg.matrix_power(one, int(L))
-                G = b.phi[key] = Phi[: est.n_ef].T @ est.psi_markers.T
-                if len(b.phi) > 64 * (H + 1):          # a tracked frequency's rebins: keep the recent ones
-                    for old in list(b.phi)[: len(b.phi) // 2]:
-                        del b.phi[old]
-                    b.phi[key] = G
-            mean[h] = state[: est.n_base] @ G
-            if static.shape[1]:
-                mean[h] += state[est.static_start:] @ static.T
-            if L == 0:
-                std[h] = est.deflection_at(est.H_markers)[1]
-            elif not est.config.is_pause(L * self.dt):
-                std[h] = est.estimate(t + L * self.dt, return_std=True)[1]
-        return mean, std
-
-    def _keep(self, row: _Row, k: int) -> None:
+    def _keep(self, row: FrameRow, k: int) -> None:
         self._win.push(row)
         if self.keep_record:
             self._rows.append(row)
         self.k = k + 1
 
     # ------------------------------------------------------- predictions
-    def _publishable(self, row: _Row, handed: bool) -> LiveFrame:
+    def _publishable(self, row: FrameRow, handed: bool) -> LiveFrame:
         """The frame's predictions ahead, combined as the whole run's (:func:`safe_ahead_last`)."""
         b = self._b
         history = RunHistory.of(self.config, b.est, b.online)
@@ -384,18 +278,25 @@ class LiveFilter:
         t_target = row.t + self.leads * self.dt
         n, M = tw.size, post.shape[1]
         models = win.view(win.model)
+        # the past the whole run's rule reads: a period of scored frames, each a lead and a period
+        # before its fallback (the frames before cost time, not a different answer)
+        T = period if period is not None and np.isfinite(period) else self._guess_period
         for h, (lead, L) in enumerate(zip(self.horizons_s, self.leads)):
             if L < 2:
                 continue
-            t_all = np.concatenate([tw, row.t + self.dt * np.arange(1, L + 1)])
-            model = np.full((n + L, M), np.nan)
-            if n > L:
-                model[L:n] = models[h, : n - L]          # frame i's prediction, made at frame i - L
+            a = int(np.searchsorted(tw, row.t - (2 * T + 2 * lead + 0.5)))
+            m = n - a
+            t_all = np.concatenate([tw[a:], row.t + self.dt * np.arange(1, L + 1)])
+            model = np.full((m + L, M), np.nan)
+            lo = max(a, int(L))                         # frames whose source frame is in the window
+            if n > lo:
+                model[lo - a:m] = models[h, lo - L:n - L]    # frame i's prediction, made at frame i - L
             model[-1] = row.model[h]
-            posterior = np.concatenate([post, np.full((L, M), np.nan)])
+            posterior = np.concatenate([post[a:], np.full((L, M), np.nan)])
             ahead[h] = safe_ahead_last(t_all, model, posterior, float(lead), self.dt, period, self._guess_period,
                                        b.est.reinit_times, history.restart_times)
-        locked = bool(locked_frames(tw, history, win.view(win.omega))[-1])
+        a = int(np.searchsorted(tw, row.t - (3 * T + 1.0)))     # LOCK_PERIODS (2) and a margin
+        locked = bool(locked_frames(tw[a:], history, win.view(win.omega)[a:])[-1])
         return LiveFrame(k=self.k - 1, t=row.t, prior_mm=row.prior, prior_std_mm=row.prior_std, posterior_mm=row.post,
                          posterior_std_mm=row.post_std, used=row.used, rejected=row.rejected, t_target_s=t_target,
                          ahead_mm=ahead, ahead_std_mm=row.model_std, locked=locked, pending=self._job is not None,
@@ -403,30 +304,40 @@ class LiveFilter:
 
     def _provisional(self, history) -> float | None:
         """The period of the motion so far while the fundamental is not known (the whole run's
-        :func:`estimator.run.horizon.safe_ahead`: per block of 16 frames, from the segment's start)."""
+        :func:`estimator.run.horizon.safe_ahead`: per block of 16 frames, from the segment's start
+        up to the block's first frame that asks)."""
         block = (self.k - 1) // 16
         if block not in self._periods:
-            reinit = [r for r in self._b.est.reinit_times if r is not None]
-            m = [(tm, x) for tm, x in self._motion if not reinit or tm > reinit[-1]]
-            self._periods = {block: provisional_period(np.array([tm for tm, _ in m]), np.array([x for _, x in m]))
-                             if len(m) else None}
-        return self._periods[block]
+            self._periods = {block: (self._motion_period(self._win.view(self._win.t)[-1]),
+                                     self._win.view(self._win.t)[-1])}
+        return self._periods[block][0]
+
+    def _motion_period(self, t_upto: float) -> float | None:
+        reinit = [r for r in self._b.est.reinit_times if r is not None]
+        m = [(tm, x) for tm, x in self._motion if tm <= t_upto and (not reinit or tm > reinit[-1])]
+        return provisional_period(np.array([tm for tm, _ in m]), np.array([x for _, x in m])) if m else None
 
     # ---------------------------------------------------------- decisions
-    def _start_decision(self, b: _Bundle, k: int, t: float, u_all, report, prior, prior_std) -> None:
+    def _start_decision(self, b: Bundle, k: int, t: float, u_all, report, prior, prior_std) -> None:
         """A copy of the run after frame ``k``'s update decides, beside the frame path, and steps on
         through the frames logged meanwhile."""
         job = _Decision(b.copy(), k)
         self._job = job
         self._log = []
         args = (k, t, u_all.copy(), copy.deepcopy(report), prior.copy(), prior_std.copy())
+        if self._pool is None and sys.getswitchinterval() > SWITCH_INTERVAL_S:       # the frame path waits less for the interpreter
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         threading.Thread(target=self._decide, args=(job, args), name="membrane-decision", daemon=True).start()
 
     def _decide(self, job: _Decision, args) -> None:
         try:
+            if self._pool is not None:          # pickled here, off the frame path
+                job.bundle, row = self._pool.submit(decide_in_process, self._stepper, job.bundle, args).result()
+                job.rows.append(row)
+            else:
+                with one_blas_thread():
+                    job.rows.append(self._stepper.finish(job.bundle, *args, decide=True))
             with one_blas_thread():
-                k, t, u_all, report, prior, prior_std = args
-                job.rows.append(self._finish(job.bundle, k, t, u_all, report, prior, prior_std, decide=True))
                 self._catch_up(job, stop_short=True)
         except BaseException as e:             # handed to the frame path, which raises it
             job.error = e
@@ -444,7 +355,7 @@ class LiveFilter:
             for k, t, u_all in todo:
                 b = job.bundle
                 prior, prior_std = b.est.estimate(t, return_std=True)
-                report = b.est.update(u_all[self._meas], None, t)
+                report = b.est.update(u_all[self._stepper.meas], None, t)
                 job.rows.append(self._finish(b, k, t, u_all, report, prior, prior_std, decide=True))
             if not stop_short:
                 return
@@ -471,7 +382,9 @@ class LiveFilter:
         self._motion = [(tm, float(np.nanmean(replaced[tm].post)) if tm in replaced and
                          np.isfinite(replaced[tm].post).any() else (np.nan if tm in replaced else x))
                         for tm, x in self._motion]
-        self._periods = {}
+        for block, (_, at) in list(self._periods.items()):     # found from frames the copy replaced: again
+            if at >= job.rows[0].t:
+                self._periods[block] = (self._motion_period(at), at)
         self._log = []
         self.handovers.append((job.k0, self.k))
         return True
