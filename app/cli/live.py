@@ -40,8 +40,9 @@ def add_live_arguments(p) -> None:
     p.add_argument("--publish", default=None, help="ZeroMQ PUB address of the stream (default tcp://127.0.0.1:5556)")
     p.add_argument("--out", help="results .npz of the run so far, written at its end (as run --smooth off)")
     p.add_argument("--summary", help="also write the end's summary (frames, drops, latency) as JSON here")
-    p.add_argument("--queue", type=int, default=2, help="frames waiting at most; beyond, the oldest is dropped "
-                                                        "(default 2)")
+    p.add_argument("--queue", type=int, default=4, help="frames waiting at most; beyond, the oldest is dropped "
+                                                        "(default 4: the first frames, searched with the widest "
+                                                        "windows, take up to 30 ms)")
     p.add_argument("--stall-s", type=float, default=1.0, help="cameras: a source silent this long is named (1 s)")
     p.add_argument("--give-up-s", type=float, default=10.0, help="cameras: ... and after this long the run ends "
                                                                  "(10 s)")

@@ -74,10 +74,12 @@ def live_setup(source, plan, *, log=print) -> LiveSetup:
             ft = ft if vis.tracks_all else padded(ft, P)
             return measured_deflections(vis.frame, ft), ft.rejected
 
-        def warm_up():                  # the tracker's first frame, on a copy (its compiled parts loaded)
-            left, right = source.gray(0)
+        def warm_up():                  # the tracker's first frames, on a copy (its compiled parts loaded)
             m = cols.stop - cols.start
-            copy.deepcopy(vis.tracker).track(left, right, float(source.t[0]), np.zeros(m), np.full(m, 5.0))
+            spare = copy.deepcopy(vis.tracker)
+            for k in range(min(4, source.n_frames)):
+                left, right = source.gray(k)
+                spare.track(left, right, float(source.t[k]), np.zeros(m), np.full(m, 5.0))
 
         pub = np.arange(P) if P else np.arange(n)
         return LiveSetup(config, vis.frame, vis.xy_mm, P, pub, measure, 0.5 * cal.right_center, dt, warm_up)
@@ -192,8 +194,9 @@ def _warm_up(setup: LiveSetup, live: LiveFilter) -> None:
     live.ready(timeout=120.0)
     spare = LiveFilter(setup.config, live.horizons_s, setup.frame_interval_s, decisions="inline")
     n = setup.config.n_markers
-    spare.step(0.0, lambda p, s: np.full(n, np.nan))
-    spare.step(setup.frame_interval_s, lambda p, s: np.zeros(n))
+    rng = np.random.default_rng(0)
+    for k in range(int(live.leads.max(initial=0)) + 8):      # far enough for every horizon's combination
+        spare.step(k * setup.frame_interval_s, lambda p, s: rng.normal(0.0, 0.1, n))
     if setup.warm_up is not None:
         setup.warm_up()
 

@@ -25,7 +25,9 @@ import collections
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
+import cv2
 import numpy as np
 
 __all__ = ["Grabbed", "Ended", "FrameQueue", "ReplayRecording", "ReplayTracks", "Cameras", "CameraFrames"]
@@ -116,10 +118,10 @@ class _Source(threading.Thread):
     def __init__(self, queue: FrameQueue, *, log=print):
         super().__init__(name=f"membrane-{type(self).__name__}", daemon=True)
         self.queue, self.log = queue, log
-        self._stop = threading.Event()
+        self._halt = threading.Event()
 
     def stop(self) -> None:
-        self._stop.set()
+        self._halt.set()
 
     def run(self) -> None:
         try:
@@ -137,8 +139,8 @@ class _Source(threading.Thread):
         while True:
             left = wall - time.monotonic()
             if left <= 0:
-                return not self._stop.is_set()
-            if self._stop.wait(min(left, 0.05)):
+                return not self._halt.is_set()
+            if self._halt.wait(min(left, 0.05)):
                 return False
 
 
@@ -186,12 +188,10 @@ class ReplayTracks(_Replay):
         self.tracks = tracks
 
     def frame(self, k: int, t: float, t_capture: float) -> Grabbed:
-        return Grabbed(k, t, t_capture, positions_mm=np.asarray(self.tracks.positions_mm[k], float))
+        return Grabbed(k, t, t_capture, positions_mm=np.asarray(self.tracks.position_mm[k], float))
 
 
 def _open(device: str):
-    import cv2
-
     dev = int(device) if str(device).isdigit() else str(device)
     cap = cv2.VideoCapture(dev)
     if not cap.isOpened():
@@ -200,24 +200,25 @@ def _open(device: str):
 
 
 def _gray(img):
-    import cv2
-
     return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
 
 
 class Cameras(_Source):
     """Two OpenCV sources grabbed together (``left``, ``right``), or one side-by-side source
-    (``right=None``: its left half the left camera's). A source that delivers nothing for ``stall_s``
-    is named (once) and reopened every ``stall_s``; after ``give_up_s`` without a frame the stream ends."""
+    (``right=None``: its left half the left camera's). A camera that delivers nothing for ``stall_s``
+    is named (once) and reopened; after ``give_up_s`` without a frame the stream ends. Video files
+    end at their end. (``opener``: what opens a source, OpenCV's ``VideoCapture`` by default.)"""
 
     def __init__(self, left: str, right: str | None, queue: FrameQueue, *, stall_s: float = 1.0,
-                 give_up_s: float = 10.0, log=print):
+                 give_up_s: float = 10.0, log=print, opener=None):
         super().__init__(queue, log=log)
         if not (stall_s > 0 and give_up_s >= stall_s):
             raise ValueError(f"need 0 < stall_s <= give_up_s, got {stall_s!r}, {give_up_s!r}")
         self.devices = (left, right)
         self.stall_s, self.give_up_s = float(stall_s), float(give_up_s)
-        self.caps = [_open(left)] + ([] if right is None else [_open(right)])
+        self._open = _open if opener is None else opener
+        self.files = all(d is None or Path(str(d)).is_file() for d in self.devices)   # a file ends; a camera stalls
+        self.caps = [self._open(left)] + ([] if right is None else [self._open(right)])
 
     def read(self):
         """One stereo pair (gray), or None where a source gave nothing."""
@@ -233,9 +234,11 @@ class Cameras(_Source):
 
     def produce(self) -> str:
         k, first, last_ok, named = 0, None, time.monotonic(), False
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             pair = self.read()
             now = time.monotonic()
+            if pair is None and self.files:
+                return f"end of video: {self._names()}"
             if pair is None:
                 silent = now - last_ok
                 if silent >= self.give_up_s:
@@ -246,7 +249,7 @@ class Cameras(_Source):
                     named = True
                 if silent >= self.stall_s:
                     self._reopen()
-                self._stop.wait(0.01)
+                self._halt.wait(0.01)
                 continue
             t_capture = time.time()
             if named:
@@ -265,7 +268,7 @@ class Cameras(_Source):
         for i, d in enumerate(d for d in self.devices if d is not None):
             try:
                 self.caps[i].release()
-                self.caps[i] = _open(d)
+                self.caps[i] = self._open(d)
             except ValueError:
                 pass
 

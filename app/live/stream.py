@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 import orjson
+import zmq
 
 __all__ = ["FORMAT", "VERSION", "DEFAULT_ADDRESS", "Publisher", "subscribe", "finite_lists", "check_address",
            "latency_summary"]
@@ -48,8 +49,6 @@ class Publisher:
     messages per subscriber, new ones are dropped for that subscriber)."""
 
     def __init__(self, address: str = DEFAULT_ADDRESS, *, hwm: int = 64):
-        import zmq
-
         self._zmq = zmq
         self.address = check_address(address)
         self.ctx = zmq.Context.instance()
@@ -80,8 +79,6 @@ class Publisher:
 def subscribe(address: str, *, timeout_s: float = 10.0, until_end: bool = True):
     """Messages of the live stream at ``address`` as dicts, until an ``end`` message (included)
     or ``timeout_s`` without any (then a TimeoutError naming the address)."""
-    import zmq
-
     check_address(address)
     ctx = zmq.Context.instance()
     sock = ctx.socket(zmq.SUB)

@@ -22,6 +22,7 @@ from common.units import rad_s_to_hz
 from estimator.filter.estimator import MembraneEstimator
 from estimator.filter.health import HealthMonitor, act_on_divergence
 from estimator.online.acquisition import Acquisition
+from estimator.run.filter_run import run_filter
 
 __all__ = ["FrameRow", "Window", "Bundle", "FrameStepper", "decide_in_process", "warm_worker"]
 
@@ -189,8 +190,6 @@ def decide_in_process(stepper: FrameStepper, bundle: Bundle, args) -> tuple[Bund
 def warm_worker(config) -> int:
     """A worker process made ready for decisions: its compiled kernels loaded (a short run of
     ``config``), and a lower priority than the frame path's process."""
-    from estimator.run.filter_run import run_filter
-
     try:
         os.nice(5)
     except OSError:

@@ -146,3 +146,34 @@ def test_compiled_fallback_loop_is_the_interpreted_one():
     assert changed.sum() > 1000                                  # the fallback acted
     np.testing.assert_allclose(compiled, interpreted, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(np.isnan(compiled), np.isnan(interpreted))
+
+
+def test_safe_ahead_last_is_the_whole_runs_prediction_made_at_the_last_frame():
+    """:func:`safe_ahead_last` from the frames up to j (and the predicted frame's time) gives what
+    :func:`safe_ahead` over the whole run gives for frame j + L (the reference)."""
+    from app.pipeline import marker_geometry
+    from app.pipeline.run import tracks_measurement
+    from common.units import period_s
+    from estimator import MembraneEstimator, ModelParams, run_filter
+    from estimator.run.ahead import ahead_predictions
+    from estimator.run.horizon import safe_ahead_last
+    from tests.conftest import synthetic_tracks
+
+    tracks, *_ = synthetic_tracks(F=700, n=16, seed=6)
+    geo = marker_geometry(tracks)
+    cfg = geo.config(tracks_measurement(tracks, n_measurement=10), ModelParams(acquire_s=6.0))
+    run = run_filter(cfg, tracks.t, geo.measured_mm, horizons_s=(0.2,))
+    t, L = tracks.t, 15
+    model = ahead_predictions(MembraneEstimator(cfg), t, run.states, (0.2,), omega_ref=run.omega_ref)[0]
+    guess = period_s(cfg.omega)
+    checked = 0
+    for j in range(510, 680, 11):           # after the acquisitions (before them the fallback's period is the
+                                            # motion's: tested through the live run, tests/estimator/run/test_live.py)
+        tt = np.concatenate([t[: j + 1], t[j + 1: j + L + 1]])
+        m = np.full((j + L + 1, model.shape[1]), np.nan)
+        m[: j + L + 1] = model[: j + L + 1]
+        post = np.vstack([run.posterior_mm[: j + 1], np.full((L, model.shape[1]), np.nan)])
+        got = safe_ahead_last(tt, m, post, 0.2, 1 / 72, 1.0 / run.omega_hz[j, 0], guess, (), run.regime_starts)
+        np.testing.assert_allclose(got, run.ahead_mm[0, j + L], rtol=0, atol=1e-9)
+        checked += 1
+    assert checked >= 10

@@ -1,0 +1,88 @@
+"""The live loop over a replayed tracks file: every message as docs/formats.md says, the results so
+far equal ``membrane run --smooth off``'s (the reference, app.pipeline.run.run_tracks), the 3-D
+covariance in closed form, and a stop at a frame boundary."""
+
+import numpy as np
+import pytest
+
+from app.live.loop import live_setup, run_live
+from app.live.source import FrameQueue, ReplayTracks
+from app.pipeline.plan import InputFacts, RunOptions, resolve_plan
+from app.pipeline.run import run_tracks
+from tests.conftest import synthetic_tracks
+
+KEYS = {"format", "version", "kind", "frame", "step", "t_s", "t_capture_s", "t_publish_s", "locked", "pending",
+        "dropped", "horizons_s", "t_target_s", "points", "point_xy_mm", "position_mm", "position_cov_mm2",
+        "deflection_mm", "deflection_std_mm", "measured", "rejected", "tracking_rejected", "n_measurement"}
+
+
+class Collect:
+    def __init__(self):
+        self.messages = []
+
+    def send(self, m):
+        self.messages.append(m)
+
+
+@pytest.fixture(scope="module")
+def tracks():
+    return synthetic_tracks(F=330, n=16, seed=8)[0]
+
+
+def test_the_results_so_far_are_the_whole_runs(tracks):
+    plan = resolve_plan(RunOptions(), InputFacts.of(tracks, None))
+    setup = live_setup(tracks, plan)
+    q = FrameQueue(100_000)
+    pub = Collect()
+    run = run_live(setup, ReplayTracks(tracks, q, speed=4.0), q, pub, horizons_s=plan.horizons_s, keep=True,
+                   decisions="thread")
+    assert run.reason == "end of recording" and run.frames == tracks.t.size and run.dropped == 0
+    ref = run_tracks(tracks, plan.model, horizons_s=plan.horizons_s, smooth=False, **plan.selection).results
+    got = run.results()
+    for key in ("prior_mm", "posterior_mm", "ahead_mm", "position_ahead_mm", "prior_std_mm", "measured_mm"):
+        np.testing.assert_allclose(getattr(got, key), getattr(ref, key), rtol=0, atol=1e-9, err_msg=key)
+    assert np.array_equal(got.locked, ref.locked)
+    frames, end = pub.messages[:-1], pub.messages[-1]
+    assert end["kind"] == "end" and end["reason"] == "end of recording" and end["frames"] == run.frames
+    assert [m["frame"] for m in frames] == list(range(tracks.t.size))
+    H, P = len(plan.horizons_s), tracks.n_markers
+    for m in frames[::37]:
+        assert set(m) == KEYS and m["format"] == "membrane-live" and m["version"] == 1
+        pos, cov = np.array(m["position_mm"], float), np.array(m["position_cov_mm2"], float)
+        assert pos.shape == (H, P, 3) and cov.shape == (H, P, 3, 3)
+        assert m["t_publish_s"] >= m["t_capture_s"]
+        # the membrane model moves a point along the normal only: covariance sigma^2 n n^T + sigma_v^2 (I - n n^T)
+        n = setup.frame.normal
+        std = np.array(m["deflection_std_mm"], float)
+        want = std[..., None, None] ** 2 * np.outer(n, n) + setup.config.sigma_v_mm ** 2 * (np.eye(3) - np.outer(n, n))
+        np.testing.assert_allclose(cov, want, atol=1e-12)
+        rest = setup.frame.to_world(setup.xy_mm)
+        np.testing.assert_allclose(pos, rest + np.array(m["deflection_mm"])[..., None] * n, atol=1e-9)
+    # published at frame k for frame k + L: the results' position_ahead_mm there, where no decision was pending
+    T = ref.t
+    for m in frames:
+        if m["pending"]:
+            continue
+        for h, tt in enumerate(m["t_target_s"]):
+            k = int(np.searchsorted(T, tt - 1e-6))
+            if k < T.size and abs(T[k] - tt) < 1e-6 and np.isfinite(ref.position_ahead_mm[h, k]).all():
+                np.testing.assert_allclose(m["position_mm"][h], ref.position_ahead_mm[h, k], atol=1e-9)
+
+
+def test_a_stop_ends_at_a_frame_boundary_with_its_reason(tracks):
+    plan = resolve_plan(RunOptions(), InputFacts.of(tracks, None))
+    setup = live_setup(tracks, plan)
+    q = FrameQueue(4)
+    pub = Collect()
+    calls = [0]
+
+    def should_stop():
+        calls[0] += 1
+        return "SIGTERM" if calls[0] > 40 else None
+
+    run = run_live(setup, ReplayTracks(tracks, q, speed=1.0), q, pub, horizons_s=(0.1,), keep=True,
+                   should_stop=should_stop, decisions="inline")
+    assert run.reason == "SIGTERM" and 0 < run.frames <= 40
+    assert pub.messages[-1]["kind"] == "end" and pub.messages[-1]["reason"] == "SIGTERM"
+    res = run.results()
+    assert res.t.size == run.frames and np.isfinite(res.prior_mm).any()
