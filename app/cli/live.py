@@ -38,6 +38,8 @@ def add_live_arguments(p) -> None:
     p.add_argument("--warm-up-s", type=float, default=1.0, help="cameras: seconds of frames the rim and the "
                                                                  "markers are found in before going live (default 1)")
     p.add_argument("--publish", default=None, help="ZeroMQ PUB address of the stream (default tcp://127.0.0.1:5556)")
+    p.add_argument("--control", help="a ZeroMQ address to take model changes at (the app's sliders, "
+                                      "'membrane app --live ADDR --control ADDR'; default: none)")
     p.add_argument("--out", help="results .npz of the run so far, written at its end (as run --smooth off)")
     p.add_argument("--summary", help="also write the end's summary (frames, drops, latency) as JSON here")
     p.add_argument("--queue", type=int, default=4, help="frames waiting at most; beyond, the oldest is dropped "
@@ -104,17 +106,28 @@ def cmd_live(args) -> int:
         source = ReplayTracks(input_, queue, speed=args.speed, log=log)
     plan = plan_for(args, input_)
     setup = live_setup(input_, plan, log=log)
+    from ..live.stream import Control
+
     pub = Publisher(address)
+    control = None
+    if args.control:
+        try:
+            control = Control(args.control)
+        except ValueError:
+            pub.close(0)
+            raise
     should_stop, restore = _stop_on_signals()
     log(f"live: publishing on {address}, {len(setup.published)} points at horizons "
         f"{', '.join(f'{h:g}' for h in plan.horizons_s)} s" + (f", replay at {args.speed:g}x" if not cameras else ""))
     time.sleep(0.3)                    # a subscriber that connects at once gets the first frame
     try:
         run = run_live(setup, source, queue, pub, horizons_s=plan.horizons_s, keep=bool(args.out),
-                       should_stop=should_stop, log=log)
+                       should_stop=should_stop, control=control, log=log)
     finally:
         restore()
         pub.close()
+        if control is not None:
+            control.close()
     s = run.summary()
     lat = s["latency"]
     print(f"live: {run.frames} frames, {run.dropped} dropped ({100 * run.dropped / max(run.frames + run.dropped, 1):.2f} "

@@ -125,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("recording", nargs="?", help="recording directory or tracks .npz (default: the sample recording)")
     ap.add_argument("--port", type=port_number, default=8080, help="TCP port, 1..65535 (default 8080)")
     ap.add_argument("--host", default="127.0.0.1", help="address to listen on (default: this machine only)")
+    ap.add_argument("--live", help="follow a live run instead: the ZeroMQ address 'membrane live' publishes on "
+                                   "(e.g. tcp://127.0.0.1:5556)")
+    ap.add_argument("--control", help="with --live: the run's control address ('membrane live --control'); the "
+                                      "model's sliders then ask the run to change its model")
     ap.add_argument("--save-dir", help="folder where the panel's 'Save model' writes fitted.json (the parameters "
                                        "file that run --params reads); default: no saving")
     add_model_options(ap)

@@ -18,11 +18,9 @@ from .options import plan_for, point_params
 from .outputs import EXPORT_FILES, check_inputs_exist, check_output, check_replaceable, folder_written_whole
 
 
-def cmd_app(args) -> int:
-    check_inputs_exist(args.recording)
-
-    from ..viewer import serve
-
+def _check_port(args) -> None:
+    """The app's address refused now (taken, not this machine's) rather than after the work, with a
+    warning where it listens beyond this machine."""
     try:
         infos = socket.getaddrinfo(args.host, args.port, type=socket.SOCK_STREAM)
     except (socket.gaierror, UnicodeError) as e:
@@ -45,6 +43,34 @@ def cmd_app(args) -> int:
         print(f"warning: --host {args.host} listens on {addr[0]}, not only this machine: anyone who can reach "
               "it on the network can open the app, change the shared model and write exports on this server. Use the default "
               "127.0.0.1 (and an SSH tunnel) unless that is what you want.", file=sys.stderr)
+
+
+def _app_live(args) -> int:
+    """``membrane app --live ADDR [--control ADDR]``: the app following a live run."""
+    from ..live.stream import check_address
+
+    if args.recording:
+        raise ValueError("--live follows a live run: give no recording beside it")
+    check_address(args.live)
+    if args.control:
+        check_address(args.control)
+    from ..viewer.live import serve_live
+
+    _check_port(args)
+    serve_live(args.live, control=args.control, host=args.host, port=args.port)
+    return 0
+
+
+def cmd_app(args) -> int:
+    if getattr(args, "live", None):
+        return _app_live(args)
+    if getattr(args, "control", None):
+        raise ValueError("--control is for following a live run (with --live ADDR)")
+    check_inputs_exist(args.recording)
+
+    from ..viewer import serve
+
+    _check_port(args)
     path, model, n_meas = app_model(args)
     save_dir = None
     if args.save_dir:

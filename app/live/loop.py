@@ -25,7 +25,7 @@ from ..pipeline.geometry import marker_geometry
 from ..pipeline.run import assemble_results, measured_deflections, recording_setup, tracks_measurement
 from ..pipeline.surfaces import padded
 from .source import Ended, FrameQueue
-from .stream import FORMAT, VERSION, finite_lists, latency_summary
+from .stream import FORMAT, MODEL_KEYS, VERSION, finite_lists, latency_summary, model_changes
 
 __all__ = ["LiveSetup", "LiveRun", "live_setup", "run_live", "frame_message"]
 
@@ -145,15 +145,17 @@ class LiveRun:
         return out
 
 
-def frame_message(setup: LiveSetup, f: LiveFrame, g, dropped: int, horizons_s, tracking_rejected=None) -> dict:
+def frame_message(setup: LiveSetup, f: LiveFrame, g, dropped: int, horizons_s, tracking_rejected=None,
+                  model=None) -> dict:
     """The stream's message of frame ``f`` (docs/formats.md, "The live stream"), without its
     ``t_publish_s``."""
     fr = setup.frame
+    model = setup.config if model is None else model
     n = np.asarray(fr.normal, float)
     pts = setup.published
     rest = fr.to_world(setup.xy_mm[pts])                                   # (P, 3)
     pos = rest[None] + f.ahead_mm[:, pts, None] * n                        # (H, P, 3)
-    lateral = setup.config.sigma_v_mm ** 2 * (np.eye(3) - np.outer(n, n))
+    lateral = model.sigma_v_mm ** 2 * (np.eye(3) - np.outer(n, n))
     cov = (f.ahead_std_mm[:, pts] ** 2)[..., None, None] * np.outer(n, n) + lateral
     meas = np.asarray(setup.config.measurement)
     return {
@@ -168,7 +170,13 @@ def frame_message(setup: LiveSetup, f: LiveFrame, g, dropped: int, horizons_s, t
         "rejected": np.flatnonzero(f.rejected).tolist(),
         "tracking_rejected": [] if tracking_rejected is None else np.flatnonzero(tracking_rejected).tolist(),
         "n_measurement": int(meas.size),
+        "model": {k: float(getattr(model, k)) for k in MODEL_KEYS},
     }
+
+
+def notice(text: str) -> dict:
+    """A message of the stream that says something happened (a model change asked, refused, taken)."""
+    return {"format": FORMAT, "version": VERSION, "kind": "notice", "text": text, "t_publish_s": time.time()}
 
 
 def end_message(run: LiveRun) -> dict:
@@ -201,10 +209,27 @@ def _warm_up(setup: LiveSetup, live: LiveFilter) -> None:
         setup.warm_up()
 
 
+def _serve_control(control, live: LiveFilter, publisher, log) -> None:
+    """A model change asked on the control channel, started (or refused, saying why, on the stream)."""
+    req = control.poll()
+    if req is None:
+        return
+    try:
+        changes = model_changes(req)
+        live.rebuild(live.config.replace(**changes))
+    except (ValueError, TypeError) as e:
+        publisher.send(notice(f"model change refused: {e}"))
+        log(f"live: model change refused: {e}")
+        return
+    publisher.send(notice("model change asked: " + ", ".join(f"{k} = {v:g}" for k, v in changes.items())))
+
+
 def run_live(setup: LiveSetup, source, queue: FrameQueue, publisher, *, horizons_s, keep: bool = False,
-             should_stop=lambda: None, decisions: str = "process", log=print) -> LiveRun:
+             should_stop=lambda: None, decisions: str = "process", control=None, log=print) -> LiveRun:
     """Follow ``source`` (started here) frame by frame until it ends or ``should_stop()`` returns a
-    reason; publish every frame's message, then the end message (see the module docstring)."""
+    reason; publish every frame's message, then the end message (see the module docstring).
+    ``control`` (:class:`app.live.stream.Control`): model changes asked for, taken at frame
+    boundaries (:meth:`estimator.run.live.LiveFilter.rebuild`)."""
     live = LiveFilter(setup.config, horizons_s, setup.frame_interval_s, keep_record=keep, decisions=decisions)
     _warm_up(setup, live)
     run = LiveRun(setup, live)
@@ -216,6 +241,9 @@ def run_live(setup: LiveSetup, source, queue: FrameQueue, publisher, *, horizons
             if why:
                 run.reason = why
                 break
+            if control is not None:
+                _serve_control(control, live, publisher, log)
+            n_rebuilt = len(live.rebuilds)
             g = queue.get(timeout=0.2)
             if g is None:
                 continue
@@ -235,7 +263,12 @@ def run_live(setup: LiveSetup, source, queue: FrameQueue, publisher, *, horizons
 
             f = live.step(g.t, measure)
             run.dropped = queue.dropped
-            msg = frame_message(setup, f, g, run.dropped, live.horizons_s, rej[0])
+            if len(live.rebuilds) != n_rebuilt:
+                k0, k1 = live.rebuilds[-1]
+                publisher.send(notice(f"model changed at frame {g.index} (re-run from step {k0})"))
+                log(f"live: model changed at frame {g.index}: " + ", ".join(
+                    f"{k} {getattr(live.config, k):g}" for k in MODEL_KEYS))
+            msg = frame_message(setup, f, g, run.dropped, live.horizons_s, rej[0], model=live.config)
             msg["t_publish_s"] = t_pub = time.time()
             publisher.send(msg)
             run.frames += 1

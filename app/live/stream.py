@@ -20,7 +20,10 @@ import orjson
 import zmq
 
 __all__ = ["FORMAT", "VERSION", "DEFAULT_ADDRESS", "Publisher", "subscribe", "finite_lists", "check_address",
-           "latency_summary"]
+           "latency_summary", "Control", "send_control", "MODEL_KEYS", "model_changes"]
+
+#: The model parameters a live run's control channel changes (the app's sliders).
+MODEL_KEYS = ("mu", "d", "rho", "sigma_w", "sigma_v_mm", "sigma_theta")
 
 FORMAT, VERSION = "membrane-live", 1
 DEFAULT_ADDRESS = "tcp://127.0.0.1:5556"
@@ -74,6 +77,75 @@ class Publisher:
         """Close, giving the last messages ``linger_s`` to leave."""
         self.sock.setsockopt(self._zmq.LINGER, int(1000 * linger_s))
         self.sock.close()
+
+
+class Control:
+    """A live run's control channel: a ZeroMQ PULL socket bound at ``address``, read without
+    waiting at each frame boundary (:meth:`poll`: one request or None). A request is a JSON
+    object ``{"set": {"mu": 1500.0, ...}}`` (:data:`MODEL_KEYS`)."""
+
+    def __init__(self, address: str):
+        self.address = check_address(address)
+        self.sock = zmq.Context.instance().socket(zmq.PULL)
+        self.sock.setsockopt(zmq.RCVHWM, 16)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        try:
+            self.sock.bind(self.address)
+        except zmq.ZMQError as e:
+            self.sock.close()
+            raise ValueError(f"--control {address}: cannot bind: {e}") from None
+
+    def poll(self):
+        """The newest waiting request (older ones are superseded), None where none; a request that
+        is not a JSON object comes back as ``{"error": ...}``."""
+        got = None
+        while True:
+            try:
+                raw = self.sock.recv(flags=zmq.NOBLOCK)
+            except zmq.Again:
+                return got
+            try:
+                got = orjson.loads(raw)
+                if not isinstance(got, dict):
+                    raise ValueError("not a JSON object")
+            except ValueError as e:
+                got = {"error": f"a control message that is not a JSON object ({e})"}
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def send_control(address: str, changes: dict, *, timeout_s: float = 2.0) -> None:
+    """Ask the live run whose control channel is at ``address`` to change its model."""
+    sock = zmq.Context.instance().socket(zmq.PUSH)
+    sock.setsockopt(zmq.LINGER, int(1000 * timeout_s))
+    sock.setsockopt(zmq.SNDTIMEO, int(1000 * timeout_s))
+    try:
+        sock.connect(check_address(address))
+        sock.send(orjson.dumps({"set": changes}))
+    except zmq.Again:
+        raise TimeoutError(f"the live run's control channel {address} did not take the request in {timeout_s:g} s")
+    finally:
+        sock.close()
+
+
+def model_changes(request: dict) -> dict:
+    """The model changes of a control request, checked: known keys, finite positive numbers
+    (``sigma_theta`` may be 0); else a ValueError naming what is wrong."""
+    if "error" in request:
+        raise ValueError(request["error"])
+    changes = request.get("set")
+    if not isinstance(changes, dict) or not changes:
+        raise ValueError(f"a control request is {{\"set\": {{name: value}}}}, got {str(request)[:200]}")
+    out = {}
+    for k, v in changes.items():
+        if k not in MODEL_KEYS:
+            raise ValueError(f"{k!r} cannot be changed live (these can: {', '.join(MODEL_KEYS)})")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (
+                v == 0 and k != "sigma_theta"):
+            raise ValueError(f"{k} = {v!r}: expected a finite number > 0" + (" (or 0)" if k == "sigma_theta" else ""))
+        out[k] = float(v)
+    return out
 
 
 def subscribe(address: str, *, timeout_s: float = 10.0, until_end: bool = True):

@@ -23,13 +23,13 @@ whole run over the same measurements has. The frames between a decision and its 
 
 from __future__ import annotations
 
+import collections
 import copy
 import math
 import multiprocessing
 import sys
 import threading
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -42,7 +42,18 @@ from estimator.model.config import MembraneConfig
 from estimator.online.acquisition import Acquisition
 from estimator.run.filter_run import FilterRun, filter_run_of
 from estimator.run.horizon import RunHistory, frequency_known, locked_frames, provisional_period, safe_ahead_last
-from estimator.run.live_step import Bundle, FrameRow, FrameStepper, Window, decide_in_process, warm_worker
+from estimator.run.live_step import (
+    Bundle,
+    FrameRow,
+    FrameStepper,
+    LiveFrame,
+    Window,
+    decide_in_process,
+    fresh_bundle,
+    lead_frames,
+    rebuild_in_process,
+    warm_worker,
+)
 
 __all__ = ["LiveFilter", "LiveFrame", "lead_frames", "SWITCH_INTERVAL_S"]
 
@@ -51,61 +62,15 @@ __all__ = ["LiveFilter", "LiveFrame", "lead_frames", "SWITCH_INTERVAL_S"]
 SWITCH_INTERVAL_S = 0.0005
 
 
-def lead_frames(horizon_s: float, frame_interval_s: float) -> int:
-    """The frames ahead a horizon predicts at a steady frame rate: the first frame at least
-    ``horizon_s`` after the one it is made at (the results' rule,
-    :func:`estimator.run.horizon.lead_source_frames`)."""
-    return max(0, math.ceil((float(horizon_s) - 1e-9) / float(frame_interval_s) - 1e-9))
-
-
-@dataclass(frozen=True, eq=False)
-class LiveFrame:
-    """What a live run knows after frame ``k`` (M markers, H horizons).
-
-    Attributes
-    ----------
-    k : int
-        The frame's index in the run (frames stepped, the dropped ones not counted).
-    t : float
-        Its time, s.
-    prior_mm, prior_std_mm, posterior_mm, posterior_std_mm : ndarray of shape (M,)
-    used, rejected : ndarray of bool, shape (M,)
-    t_target_s : ndarray of shape (H,)
-        The times the predictions ahead are for: ``t`` plus each horizon's whole frames.
-    ahead_mm : ndarray of shape (H, M)
-        The deflections predicted there (as the results' ``ahead_mm`` of those frames).
-    ahead_std_mm : ndarray of shape (H, M)
-        The model's standard deviation of the prediction there (not calibrated).
-    locked : bool
-        The results' ``locked`` of this frame.
-    pending : bool
-        A decision was being taken beside the frame path (its result not yet handed over).
-    handed_over : bool
-        The estimator was replaced by a decision's result at the start of this frame.
-    """
-
-    k: int
-    t: float
-    prior_mm: np.ndarray
-    prior_std_mm: np.ndarray
-    posterior_mm: np.ndarray
-    posterior_std_mm: np.ndarray
-    used: np.ndarray
-    rejected: np.ndarray
-    t_target_s: np.ndarray
-    ahead_mm: np.ndarray
-    ahead_std_mm: np.ndarray
-    locked: bool
-    pending: bool
-    handed_over: bool
-
-
 class _Decision:
     """A decision taken on a copy beside the frame path, and the frames stepped on after it."""
 
     def __init__(self, bundle: Bundle, k0: int):
         self.bundle, self.k0 = bundle, k0
         self.rows: list[FrameRow] = []
+        self.n_before_log = 1                 # rows before the logged frames': the decision's frame (a model
+        self.config: MembraneConfig | None = None    # change: the kept frames); and its new model
+        self.stepper: FrameStepper | None = None
         self.done = threading.Event()
         self.error: BaseException | None = None
 
@@ -160,6 +125,9 @@ class LiveFilter:
         self._periods: dict[int, tuple] = {}     # block -> (period, time it was found at)
         self._job: _Decision | None = None
         self._log: list[tuple[int, float, np.ndarray]] = []     # frames measured while a decision runs
+        self._kept: collections.deque = collections.deque(maxlen=self._cap)   # (k, t, u_all) of the window
+        self._rebuild_next: MembraneConfig | None = None
+        self.rebuilds: list[tuple[int, int]] = []       # (first frame re-run, frame handed over at)
         self._lock = threading.Lock()
         self.handovers: list[tuple[int, int]] = []      # (frame decided at, frame handed over at)
         self._pool = None
@@ -194,6 +162,8 @@ class LiveFilter:
         if not math.isfinite(t):
             raise ValueError(f"frame time {t!r} is not finite")
         handed = self._take_decision()
+        if self._rebuild_next is not None and self._job is None:
+            self._start_rebuild(self._rebuild_next)
         b, k = self._b, self.k
         if b.est.t is not None and t <= b.est.t:
             raise ValueError(f"frame time {t:.6f} s is not after the last frame's ({b.est.t:.6f} s)")
@@ -212,7 +182,56 @@ class LiveFilter:
                 with self._lock:
                     self._log.append((k, t, u_all))
             row = self._finish(b, k, t, u_all, report, prior, prior_std, decide=decide)
+        self._kept.append((k, t, u_all))
         return self._publishable(row, handed)
+
+    def rebuild(self, config: MembraneConfig) -> None:
+        """Change the model: a run of ``config`` over the frames the window keeps (their
+        measurements), beside the frame path like a decision and stepped on through the frames that
+        arrive meanwhile, replaces the running estimator at the first frame boundary after it is
+        ready (:attr:`rebuilds`). It starts from the fundamentals found so far (no acquisition
+        again, ``mu`` as given). The record (:meth:`filter_run`) is then the new model's run, from
+        the first frame it re-ran: a run's results are of one model. A change asked while another
+        is being made replaces it."""
+        if config.n_markers != self.config.n_markers or tuple(config.measurement) != tuple(self.config.measurement):
+            raise ValueError("a model change keeps the markers and the measurement markers")
+        omegas = self._b.est.omegas
+        self._rebuild_next = config.replace(
+            omega=float(omegas[0]), acquire_s=None, identify_mu=False,
+            omega_resp=float(omegas[1]) if config.respiratory and len(omegas) > 1 else config.omega_resp)
+
+    def _start_rebuild(self, cfg: MembraneConfig) -> None:
+        self._rebuild_next = None
+        frames = [(k, t, u.copy()) for k, t, u in self._kept]
+        job = _Decision(fresh_bundle(cfg), frames[0][0] if frames else self.k)
+        job.config, job.stepper = cfg, FrameStepper(cfg, self.leads, self.dt)
+        self._job = job
+        self._log = []
+        if not self.background:                   # on the frame path, as the decisions are
+            self._rebuild(job, frames)
+            self._take_decision()
+            return
+        threading.Thread(target=self._rebuild, args=(job, frames), name="membrane-rebuild", daemon=True).start()
+
+    def _rebuild(self, job: _Decision, frames) -> None:
+        try:
+            if self._pool is not None:
+                job.bundle, rows = self._pool.submit(rebuild_in_process, job.stepper, job.bundle, frames).result()
+            else:
+                job.bundle, rows = rebuild_in_process(job.stepper, job.bundle, frames)
+            job.rows.extend(rows)
+            job.n_before_log = len(rows)
+            with one_blas_thread():
+                self._catch_up(job, stop_short=True)
+        except BaseException as e:
+            job.error = e
+        finally:
+            job.done.set()
+
+    def _switch_config(self, cfg: MembraneConfig) -> None:
+        self.config = cfg
+        self._stepper = FrameStepper(cfg, self.leads, self.dt)
+        self._guess_period = period_s(cfg.omega)
 
     def filter_run(self) -> FilterRun:
         """The run so far as :func:`estimator.run.filter_run.run_filter` gives it (``keep_record``):
@@ -347,16 +366,16 @@ class LiveFilter:
     def _catch_up(self, job: _Decision, *, stop_short: bool) -> None:
         """Step the decision's copy through the logged frames it has not seen (on their
         measurements, deciding where a decision is due)."""
+        stepper = job.stepper or self._stepper
         while True:
             with self._lock:
-                todo = self._log[len(job.rows) - 1:]
+                todo = self._log[len(job.rows) - job.n_before_log:]
             if not todo:
                 return
             for k, t, u_all in todo:
                 b = job.bundle
-                prior, prior_std = b.est.estimate(t, return_std=True)
-                report = b.est.update(u_all[self._stepper.meas], None, t)
-                job.rows.append(self._finish(b, k, t, u_all, report, prior, prior_std, decide=True))
+                prior, prior_std, report = stepper.update(b, t, u_all)
+                job.rows.append(stepper.finish(b, k, t, u_all, report, prior, prior_std, decide=True))
             if not stop_short:
                 return
 
@@ -371,12 +390,17 @@ class LiveFilter:
             raise RuntimeError(f"the decision at frame {job.k0} failed: {job.error}") from job.error
         with one_blas_thread():
             self._catch_up(job, stop_short=False)
+        if job.config is not None:                    # a model change: the record is the new model's run
+            self._switch_config(job.config)
+            if self.keep_record:
+                self._rows = []
+            self.rebuilds.append((job.k0, self.k))
         self._b = job.bundle
         # the frames from the decision on are the copy's: the window's and the record's rows replaced
         n = len(job.rows)
         first = self.k - n
         if self.keep_record:
-            self._rows[first:] = job.rows
+            self._rows[max(first, 0):] = job.rows
         self._win.replace_last(job.rows)
         replaced = {r.t: r for r in job.rows}
         self._motion = [(tm, float(np.nanmean(replaced[tm].post)) if tm in replaced and
@@ -386,5 +410,6 @@ class LiveFilter:
             if at >= job.rows[0].t:
                 self._periods[block] = (self._motion_period(at), at)
         self._log = []
-        self.handovers.append((job.k0, self.k))
+        if job.config is None:
+            self.handovers.append((job.k0, self.k))
         return True

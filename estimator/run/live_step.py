@@ -12,6 +12,7 @@ beside it (:class:`estimator.run.live.LiveFilter`).
 from __future__ import annotations
 
 import copy
+import math
 import os
 from dataclasses import dataclass
 
@@ -24,7 +25,57 @@ from estimator.filter.health import HealthMonitor, act_on_divergence
 from estimator.online.acquisition import Acquisition
 from estimator.run.filter_run import run_filter
 
-__all__ = ["FrameRow", "Window", "Bundle", "FrameStepper", "decide_in_process", "warm_worker"]
+__all__ = ["LiveFrame", "lead_frames", "FrameRow", "Window", "Bundle", "FrameStepper", "decide_in_process", "rebuild_in_process", "warm_worker",
+           "fresh_bundle"]
+
+
+def lead_frames(horizon_s: float, frame_interval_s: float) -> int:
+    """The frames ahead a horizon predicts at a steady frame rate: the first frame at least
+    ``horizon_s`` after the one it is made at (the results' rule,
+    :func:`estimator.run.horizon.lead_source_frames`)."""
+    return max(0, math.ceil((float(horizon_s) - 1e-9) / float(frame_interval_s) - 1e-9))
+
+
+@dataclass(frozen=True, eq=False)
+class LiveFrame:
+    """What a live run knows after frame ``k`` (M markers, H horizons).
+
+    Attributes
+    ----------
+    k : int
+        The frame's index in the run (frames stepped, the dropped ones not counted).
+    t : float
+        Its time, s.
+    prior_mm, prior_std_mm, posterior_mm, posterior_std_mm : ndarray of shape (M,)
+    used, rejected : ndarray of bool, shape (M,)
+    t_target_s : ndarray of shape (H,)
+        The times the predictions ahead are for: ``t`` plus each horizon's whole frames.
+    ahead_mm : ndarray of shape (H, M)
+        The deflections predicted there (as the results' ``ahead_mm`` of those frames).
+    ahead_std_mm : ndarray of shape (H, M)
+        The model's standard deviation of the prediction there (not calibrated).
+    locked : bool
+        The results' ``locked`` of this frame.
+    pending : bool
+        A decision was being taken beside the frame path (its result not yet handed over).
+    handed_over : bool
+        The estimator was replaced by a decision's result at the start of this frame.
+    """
+
+    k: int
+    t: float
+    prior_mm: np.ndarray
+    prior_std_mm: np.ndarray
+    posterior_mm: np.ndarray
+    posterior_std_mm: np.ndarray
+    used: np.ndarray
+    rejected: np.ndarray
+    t_target_s: np.ndarray
+    ahead_mm: np.ndarray
+    ahead_std_mm: np.ndarray
+    locked: bool
+    pending: bool
+    handed_over: bool
 
 
 @dataclass(eq=False)
@@ -185,6 +236,22 @@ def decide_in_process(stepper: FrameStepper, bundle: Bundle, args) -> tuple[Bund
     with one_blas_thread():
         row = stepper.finish(bundle, k, t, u_all, report, prior, prior_std, decide=True)
     return bundle, row
+
+
+def fresh_bundle(config) -> Bundle:
+    """A new run's estimator, acquisition and health monitor."""
+    return Bundle(MembraneEstimator(config), Acquisition(config), HealthMonitor(64))
+
+
+def rebuild_in_process(stepper: FrameStepper, bundle: Bundle, frames) -> tuple[Bundle, list[FrameRow]]:
+    """A new model's run (``bundle``, fresh) over the kept frames ``(k, t, u_all)``: the bundle after
+    them and their rows (in a worker process: a model change takes effect at a frame boundary)."""
+    rows = []
+    with one_blas_thread():
+        for k, t, u_all in frames:
+            prior, prior_std, report = stepper.update(bundle, t, u_all)
+            rows.append(stepper.finish(bundle, k, t, u_all, report, prior, prior_std, decide=True))
+    return bundle, rows
 
 
 def warm_worker(config) -> int:

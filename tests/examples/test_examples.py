@@ -89,3 +89,34 @@ def test_the_predictions_read_are_the_results_files(tmp_path):
             np.testing.assert_equal(a["std_mm"], raw["ahead_std_mm"][i, k, 3])
     with pytest.raises(ValueError, match="markers 0 .. 11"):
         _example("03_read_predictions").main(tmp_path / "r.npz", marker=12)
+
+
+def test_a_controller_follows_the_live_stream(tmp_path):
+    """The example subscribes to a real ``membrane live`` and its position at an instant is the
+    messages' horizons interpolated there (the message itself is the reference)."""
+    import socket
+    import subprocess
+    import sys
+    import threading
+
+    tracks, _, _, _ = synthetic_tracks(F=72 * 6, n=12)
+    save_tracks(tmp_path / "t.npz", tracks)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        addr = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    ex = _example("04_follow_a_live_stream")
+    out = {}
+    th = threading.Thread(target=lambda: out.update(ex.main(addr, point=2, frames=10_000, timeout_s=120)))
+    th.start()
+    proc = subprocess.run([sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())", "live",
+                           str(tmp_path / "t.npz"), "--replay", "--speed", "3", "--publish", addr,
+                           "--horizons", "0.05,0.1,0.2"], capture_output=True, text=True, timeout=240)
+    th.join(60)
+    assert proc.returncode == 0, proc.stderr
+    assert out["end"]["reason"] == "end of recording" and len(out["ages_s"]) == out["end"]["frames"]
+    assert all(a > 0 for a in out["ages_s"])
+    msg = {"locked": True, "t_s": 1.0, "t_capture_s": 100.0, "t_target_s": [1.05, 1.1, 1.2],
+           "position_mm": [[[0, 0, 0]] * 3, [[1, 2, 3]] * 3, [[3, 2, 1]] * 3]}
+    np.testing.assert_allclose(ex.where_at(msg, 2, 100.075), [0.5, 1.0, 1.5])
+    np.testing.assert_allclose(ex.where_at(msg, 0, 100.15), [2.0, 2.0, 2.0])
+    assert ex.where_at(msg, 0, 100.3) is None and ex.where_at({**msg, "locked": False}, 0, 100.075) is None

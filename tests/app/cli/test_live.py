@@ -20,7 +20,7 @@ from tests.conftest import synthetic_tracks
 CLI = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())"]
 KEYS = {"format", "version", "kind", "frame", "step", "t_s", "t_capture_s", "t_publish_s", "locked", "pending",
         "dropped", "horizons_s", "t_target_s", "points", "point_xy_mm", "position_mm", "position_cov_mm2",
-        "deflection_mm", "deflection_std_mm", "measured", "rejected", "tracking_rejected", "n_measurement"}
+        "deflection_mm", "deflection_std_mm", "measured", "rejected", "tracking_rejected", "n_measurement", "model"}
 
 
 def _port() -> int:

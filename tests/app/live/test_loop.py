@@ -13,7 +13,7 @@ from tests.conftest import synthetic_tracks
 
 KEYS = {"format", "version", "kind", "frame", "step", "t_s", "t_capture_s", "t_publish_s", "locked", "pending",
         "dropped", "horizons_s", "t_target_s", "points", "point_xy_mm", "position_mm", "position_cov_mm2",
-        "deflection_mm", "deflection_std_mm", "measured", "rejected", "tracking_rejected", "n_measurement"}
+        "deflection_mm", "deflection_std_mm", "measured", "rejected", "tracking_rejected", "n_measurement", "model"}
 
 
 class Collect:
@@ -86,3 +86,39 @@ def test_a_stop_ends_at_a_frame_boundary_with_its_reason(tracks):
     assert pub.messages[-1]["kind"] == "end" and pub.messages[-1]["reason"] == "SIGTERM"
     res = run.results()
     assert res.t.size == run.frames and np.isfinite(res.prior_mm).any()
+
+
+def test_a_model_change_on_the_control_channel_is_taken_at_a_frame_boundary(tracks, tmp_path):
+    from app.live.stream import Control, send_control
+
+    plan = resolve_plan(RunOptions(), InputFacts.of(tracks, None))
+    setup = live_setup(tracks, plan)
+    q = FrameQueue(100_000)
+    pub = Collect()
+    addr = f"ipc://{tmp_path}/control"
+    control = Control(addr)
+    sent = []
+
+    def should_stop():           # the requests go out while the replay runs
+        n = sum(m.get("kind") == "frame" for m in pub.messages)
+        if n == 60 and "bad" not in sent:
+            send_control(addr, {"gate": 2.0})
+            sent.append("bad")
+        if n == 120 and "good" not in sent:
+            send_control(addr, {"sigma_v_mm": 0.37})
+            sent.append("good")
+        return None
+
+    run = run_live(setup, ReplayTracks(tracks, q, speed=3.0), q, pub, horizons_s=(0.1,), should_stop=should_stop,
+                   control=control, decisions="thread")
+    control.close()
+    notices = [m["text"] for m in pub.messages if m["kind"] == "notice"]
+    assert any("refused" in n and "'gate' cannot be changed live" in n for n in notices)
+    assert any(n.startswith("model change asked: sigma_v_mm = 0.37") for n in notices)
+    assert any(n.startswith("model changed at frame") for n in notices)
+    frames = [m for m in pub.messages if m["kind"] == "frame"]
+    sv = [m["model"]["sigma_v_mm"] for m in frames]
+    assert sv[0] == setup.config.sigma_v_mm and sv[-1] == 0.37
+    switch = sv.index(0.37)
+    assert 120 <= switch < len(frames) and all(v == 0.37 for v in sv[switch:])
+    assert len(run.live.rebuilds) == 1

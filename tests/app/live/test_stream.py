@@ -92,3 +92,36 @@ def test_latency_summary_is_numpys_percentiles():
     assert s["max_ms"] == pytest.approx(1e3 * lat.max())
     assert s["max_after_ms"] == pytest.approx(1e3 * lat[t >= 1.0].max())
     assert latency_summary([]) == {"n": 0}
+
+
+def test_model_changes_are_checked():
+    from app.live.stream import model_changes
+
+    assert model_changes({"set": {"mu": 1500, "sigma_theta": 0}}) == {"mu": 1500.0, "sigma_theta": 0.0}
+    for bad, said in (({"set": {"M": 3}}, "cannot be changed live"), ({"set": {"mu": float("nan")}}, "finite"),
+                      ({"set": {"mu": -1}}, "finite number > 0"), ({"set": {"sigma_w": True}}, "finite"),
+                      ({"set": {}}, "a control request is"), ({"other": 1}, "a control request is"),
+                      ({"error": "a control message that is not a JSON object"}, "not a JSON object")):
+        with pytest.raises(ValueError, match=said):
+            model_changes(bad)
+
+
+def test_the_control_channel_keeps_the_newest_request_and_names_a_broken_one(tmp_path):
+    from app.live.stream import Control, send_control
+
+    addr = f"ipc://{tmp_path}/c"
+    c = Control(addr)
+    try:
+        assert c.poll() is None
+        send_control(addr, {"mu": 1.0})
+        send_control(addr, {"mu": 2.0})
+        time.sleep(0.2)
+        assert c.poll() == {"set": {"mu": 2.0}} and c.poll() is None
+        s = zmq.Context.instance().socket(zmq.PUSH)
+        s.connect(addr)
+        s.send(b"[1, 2")
+        time.sleep(0.2)
+        s.close(0)
+        assert "not a JSON object" in c.poll()["error"]
+    finally:
+        c.close()

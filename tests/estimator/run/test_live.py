@@ -106,3 +106,29 @@ def test_bad_frames_and_options_are_refused(case):
         live.step(t[0], lambda p, s: measured[0])
     with pytest.raises(ValueError, match="keeps no record"):
         live.filter_run()
+
+
+@pytest.mark.parametrize("decisions", ["inline", "process"])
+def test_a_model_change_is_a_run_of_the_new_model_over_the_kept_frames(case, decisions):
+    """After a model change, the estimator is the new model's run over the frames the window kept
+    (the reference: run_filter of that model, its fundamentals the ones found, over those frames)."""
+    cfg, t, measured, _ = case
+    live = LiveFilter(cfg, H, 1 / 72, decisions=decisions, keep_record=True, window_s=3.0)
+    live.ready(60)
+    for k in range(700):
+        if k == 600:
+            omega = float(live.estimator.omegas[0])
+            live.rebuild(cfg.replace(sigma_v_mm=2 * cfg.sigma_v_mm))
+        live.step(t[k], lambda p, s, k=k: measured[k])
+        if decisions != "inline":
+            time.sleep(0.002)
+    live.close(10)
+    (first, at), = live.rebuilds
+    assert 600 <= at < 700 and first < 600 and live.config.sigma_v_mm == 2 * cfg.sigma_v_mm
+    new = cfg.replace(sigma_v_mm=2 * cfg.sigma_v_mm, omega=omega, acquire_s=None, identify_mu=False)
+    ref = run_filter(new, t[first:700], measured[first:700], horizons_s=H)
+    run = live.filter_run()
+    assert run.t.size == 700 - first
+    np.testing.assert_allclose(run.states, ref.states, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="keeps the markers"):
+        live.rebuild(cfg.replace(measurement=tuple(cfg.measurement[:-1])))
