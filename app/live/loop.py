@@ -15,13 +15,14 @@ import collections
 import copy
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
 from estimator.run.live import LiveFilter, LiveFrame
 from formats import MembraneFrame
 
-from ..pipeline.geometry import marker_geometry
+from ..pipeline.geometry import marker_geometry, reported_frame
 from ..pipeline.run import assemble_results, measured_deflections, recording_setup, tracks_measurement
 from ..pipeline.surfaces import padded
 from .source import Ended, FrameQueue
@@ -58,6 +59,13 @@ class LiveSetup:
     eye: np.ndarray | None = None
     frame_interval_s: float = 1 / 72
     warm_up: object = None
+    placed_xy: np.ndarray | None = None
+
+    @property
+    def read_xy(self) -> np.ndarray:
+        """Where the points are read out now: the points of interest placed in the plane the run
+        found so far (:func:`place_points`), the others as found."""
+        return self.xy_mm if self.placed_xy is None else self.placed_xy
 
 
 def live_setup(source, plan, *, log=print) -> LiveSetup:
@@ -128,7 +136,7 @@ class LiveRun:
         rej = None
         if self.tracking_rejected and self.tracking_rejected[0] is not None:
             rej = np.stack(self.tracking_rejected)
-        res = assemble_results(run, s.frame, s.xy_mm, np.stack(self.measured), tracking_rejected=rej,
+        res = assemble_results(run, s.frame, s.read_xy, np.stack(self.measured), tracking_rejected=rej,
                                seen_from=s.eye)
         if s.n_poi:
             res.extra["is_point_of_interest"] = np.arange(s.xy_mm.shape[0]) < s.n_poi
@@ -153,7 +161,7 @@ def frame_message(setup: LiveSetup, f: LiveFrame, g, dropped: int, horizons_s, t
     model = setup.config if model is None else model
     n = np.asarray(fr.normal, float)
     pts = setup.published
-    rest = fr.to_world(setup.xy_mm[pts])                                   # (P, 3)
+    rest = fr.to_world(setup.read_xy[pts])                                 # (P, 3)
     pos = rest[None] + f.ahead_mm[:, pts, None] * n                        # (H, P, 3)
     lateral = model.sigma_v_mm ** 2 * (np.eye(3) - np.outer(n, n))
     cov = (f.ahead_std_mm[:, pts] ** 2)[..., None, None] * np.outer(n, n) + lateral
@@ -163,7 +171,7 @@ def frame_message(setup: LiveSetup, f: LiveFrame, g, dropped: int, horizons_s, t
         "frame": int(g.index), "step": int(f.k), "t_s": float(f.t), "t_capture_s": float(g.t_capture_s),
         "locked": bool(f.locked), "pending": bool(f.pending), "dropped": int(dropped),
         "horizons_s": finite_lists(horizons_s), "t_target_s": finite_lists(f.t_target_s),
-        "points": pts.tolist(), "point_xy_mm": finite_lists(setup.xy_mm[pts]),
+        "points": pts.tolist(), "point_xy_mm": finite_lists(setup.read_xy[pts]),
         "position_mm": finite_lists(pos), "position_cov_mm2": finite_lists(cov),
         "deflection_mm": finite_lists(f.ahead_mm[:, pts]), "deflection_std_mm": finite_lists(f.ahead_std_mm[:, pts]),
         "measured": int(f.used.sum()),
@@ -194,6 +202,31 @@ def _rss_mb() -> float:
     except OSError:
         pass
     return float("nan")
+
+
+#: A live run's points of interest are placed again in the plane it found every this many seconds.
+PLACE_EVERY_S = 1.0
+
+
+def place_points(setup: LiveSetup, live: LiveFilter) -> bool:
+    """The points of interest placed in the plane the run found so far, as a whole run places them
+    at its end (:func:`app.pipeline.surfaces.placed_points`, from the residual frame states'
+    estimate; here the current one): their read-out moves, the state does not. True where they moved."""
+    if not setup.n_poi or not live.config.frame_states:
+        return False
+    P = setup.n_poi
+    new, _, _ = reported_frame(SimpleNamespace(config=live.config, states=live.estimator.x[None]), setup.frame,
+                               setup.xy_mm, seen_from=setup.eye)
+    if new is setup.frame:
+        return False
+    xy = setup.xy_mm.copy()
+    xy[:P] = setup.frame.to_membrane(new.to_world(setup.xy_mm[:P]))[0]
+    if np.any(np.hypot(xy[:P, 0], xy[:P, 1]) >= setup.frame.radius_mm):
+        return False
+    live.move_points(live.config.replace(marker_r_mm=np.hypot(xy[:, 0], xy[:, 1]),
+                                         marker_phi=np.arctan2(xy[:, 1], xy[:, 0])))
+    setup.placed_xy = xy
+    return True
 
 
 def _warm_up(setup: LiveSetup, live: LiveFilter) -> None:
@@ -230,11 +263,13 @@ def run_live(setup: LiveSetup, source, queue: FrameQueue, publisher, *, horizons
     reason; publish every frame's message, then the end message (see the module docstring).
     ``control`` (:class:`app.live.stream.Control`): model changes asked for, taken at frame
     boundaries (:meth:`estimator.run.live.LiveFilter.rebuild`)."""
-    live = LiveFilter(setup.config, horizons_s, setup.frame_interval_s, keep_record=keep, decisions=decisions)
+    live = LiveFilter(setup.config, horizons_s, setup.frame_interval_s, keep_record=keep, decisions=decisions,
+                      std_points=setup.published)
     _warm_up(setup, live)
     run = LiveRun(setup, live)
     source.start()
     next_rss = time.monotonic()
+    next_place = -np.inf
     try:
         while True:
             why = should_stop()
@@ -262,6 +297,9 @@ def run_live(setup: LiveSetup, source, queue: FrameQueue, publisher, *, horizons
                 return u
 
             f = live.step(g.t, measure)
+            if setup.n_poi and g.t >= next_place:
+                place_points(setup, live)              # read out from the next frame on
+                next_place = g.t + PLACE_EVERY_S
             run.dropped = queue.dropped
             if len(live.rebuilds) != n_rebuilt:
                 k0, k1 = live.rebuilds[-1]

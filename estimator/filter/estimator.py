@@ -339,6 +339,26 @@ class MembraneEstimator:
         self.tables = TransitionTables(config, self.dynamics, self.layout)
         self._cached = None
 
+    def move_read_out(self, config: MembraneConfig) -> None:
+        """The markers that are not measurements read out at new positions (``config``: this model
+        with only their ``marker_r_mm`` / ``marker_phi`` changed): the state and every step are the
+        same, only their prior and posterior move (a live run's points of interest placed in the
+        plane it found, as :func:`app.pipeline.surfaces.placed_points` does after a whole run)."""
+        c = self.config
+        meas = list(c.measurement)
+        r, phi = np.asarray(config.marker_r_mm, float), np.asarray(config.marker_phi, float)
+        if (r.shape != np.shape(c.marker_r_mm) or tuple(config.measurement) != tuple(c.measurement)
+                or not np.array_equal(r[meas], np.asarray(c.marker_r_mm)[meas])
+                or not np.array_equal(phi[meas], np.asarray(c.marker_phi)[meas])):
+            raise ValueError("move_read_out moves the markers that are not measurements, and only those")
+        self.psi_markers = eigenfunctions_at(self.basis, r, phi)[0]
+        self.H_markers = readout_rows(config, self.psi_markers, r, phi)
+        if self.backend == "numba":                   # the kernel's step arguments hold the read-out rows
+            self._Hm = np.ascontiguousarray(self.H_markers)
+            self._step_args = (self._step_args[0], self._Hm, *self._step_args[2:])
+        self.config = config
+        self._cached = None
+
     # ---------------------------------------------------------------- steps
     def _check_time(self, t) -> float:
         t = float(t)

@@ -97,10 +97,14 @@ class LiveFilter:
         horizon; the whole run's reads a few cardiac periods and the lead).
     backend : str, optional
         The estimator's (:class:`MembraneEstimator`).
+    std_points : sequence of int, optional
+        The markers whose predictions' standard deviations :class:`LiveFrame` reads out (default
+        every one; the others' NaN): the ones a live run publishes.
     """
 
     def __init__(self, config: MembraneConfig, horizons_s, frame_interval_s: float, *, decisions: str = "process",
-                 keep_record: bool = False, window_s: float | None = None, backend: str | None = None):
+                 keep_record: bool = False, window_s: float | None = None, backend: str | None = None,
+                 std_points=None):
         dt = float(frame_interval_s)
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"frame_interval_s must be a positive number of seconds, got {frame_interval_s!r}")
@@ -113,7 +117,8 @@ class LiveFilter:
             raise ValueError(f"decisions must be 'process', 'thread' or 'inline', got {decisions!r}")
         self.decisions, self.keep_record = decisions, bool(keep_record)
         self.background = decisions != "inline"
-        self._stepper = FrameStepper(config, self.leads, dt)
+        self.std_points = std_points
+        self._stepper = FrameStepper(config, self.leads, dt, std_points)
         span = (10.0 if window_s is None else float(window_s)) + 2 * float(h.max(initial=0.0))
         self._cap = int(math.ceil(span / dt)) + int(self.leads.max(initial=0)) + 2
         self._b = Bundle(MembraneEstimator(config, backend=backend), Acquisition(config), HealthMonitor(64))
@@ -127,6 +132,7 @@ class LiveFilter:
         self._log: list[tuple[int, float, np.ndarray]] = []     # frames measured while a decision runs
         self._kept: collections.deque = collections.deque(maxlen=self._cap)   # (k, t, u_all) of the window
         self._rebuild_next: MembraneConfig | None = None
+        self._move_next: MembraneConfig | None = None
         self.rebuilds: list[tuple[int, int]] = []       # (first frame re-run, frame handed over at)
         self._lock = threading.Lock()
         self.handovers: list[tuple[int, int]] = []      # (frame decided at, frame handed over at)
@@ -164,6 +170,8 @@ class LiveFilter:
         handed = self._take_decision()
         if self._rebuild_next is not None and self._job is None:
             self._start_rebuild(self._rebuild_next)
+        if self._move_next is not None and self._job is None:
+            self._move_points()
         b, k = self._b, self.k
         if b.est.t is not None and t <= b.est.t:
             raise ValueError(f"frame time {t:.6f} s is not after the last frame's ({b.est.t:.6f} s)")
@@ -200,11 +208,25 @@ class LiveFilter:
             omega=float(omegas[0]), acquire_s=None, identify_mu=False,
             omega_resp=float(omegas[1]) if config.respiratory and len(omegas) > 1 else config.omega_resp)
 
+    def move_points(self, config: MembraneConfig) -> None:
+        """Read the markers that are not measurements out at ``config``'s positions from the next
+        frame boundary on (when no decision is pending): the state is unchanged
+        (:meth:`estimator.MembraneEstimator.move_read_out`)."""
+        if tuple(config.measurement) != tuple(self.config.measurement):
+            raise ValueError("move_points moves the markers that are not measurements, and only those")
+        self._move_next = config
+
+    def _move_points(self) -> None:
+        cfg, self._move_next = self._move_next, None
+        self._b.est.move_read_out(cfg)
+        self._b.phi, self._b.phi_of = {}, None
+        self._switch_config(cfg)
+
     def _start_rebuild(self, cfg: MembraneConfig) -> None:
         self._rebuild_next = None
         frames = [(k, t, u.copy()) for k, t, u in self._kept]
         job = _Decision(fresh_bundle(cfg), frames[0][0] if frames else self.k)
-        job.config, job.stepper = cfg, FrameStepper(cfg, self.leads, self.dt)
+        job.config, job.stepper = cfg, FrameStepper(cfg, self.leads, self.dt, self.std_points)
         self._job = job
         self._log = []
         if not self.background:                   # on the frame path, as the decisions are
@@ -230,7 +252,7 @@ class LiveFilter:
 
     def _switch_config(self, cfg: MembraneConfig) -> None:
         self.config = cfg
-        self._stepper = FrameStepper(cfg, self.leads, self.dt)
+        self._stepper = FrameStepper(cfg, self.leads, self.dt, self.std_points)
         self._guess_period = period_s(cfg.omega)
 
     def filter_run(self) -> FilterRun:

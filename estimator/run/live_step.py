@@ -156,9 +156,12 @@ class FrameStepper:
     """A frame of a run of ``config`` after its update, with the model's predictions at the
     leads ``leads`` (whole frames of ``dt`` s)."""
 
-    def __init__(self, config, leads: np.ndarray, dt: float):
+    def __init__(self, config, leads: np.ndarray, dt: float, std_points=None):
         self.config, self.leads, self.dt = config, np.asarray(leads, np.int64), float(dt)
         self.meas = np.array(config.measurement, dtype=np.int64)
+        #: the markers whose predictions' standard deviations are read out (None: every one; the
+        #: others' are NaN): a live run needs those it publishes
+        self.std_points = None if std_points is None else np.asarray(std_points, np.int64)
 
     def update(self, b: Bundle, t: float, u_all: np.ndarray):
         """The prior at every marker and the update by the frame's measurements ``u_all`` (every marker's)."""
@@ -221,10 +224,18 @@ class FrameStepper:
             mean[h] = state[: est.n_base] @ G
             if static.shape[1]:
                 mean[h] += state[est.static_start:] @ static.T
+            pts = self.std_points
             if L == 0:
-                std[h] = est.deflection_at(est.H_markers)[1]
+                rows = est.H_markers if pts is None else est.H_markers[pts]
+                if pts is None:
+                    std[h] = est.deflection_at(rows)[1]
+                else:
+                    std[h, pts] = est.deflection_at(rows)[1]
             elif not est.config.is_pause(L * self.dt):
-                std[h] = est.estimate(t + L * self.dt, return_std=True)[1]
+                if pts is None:
+                    std[h] = est.estimate(t + L * self.dt, return_std=True)[1]
+                else:
+                    std[h, pts] = est.deflection_at(est.H_markers[pts], t + L * self.dt)[1]
         return mean, std
 
 

@@ -122,3 +122,31 @@ def test_a_model_change_on_the_control_channel_is_taken_at_a_frame_boundary(trac
     switch = sv.index(0.37)
     assert 120 <= switch < len(frames) and all(v == 0.37 for v in sv[switch:])
     assert len(run.live.rebuilds) == 1
+
+
+def test_points_of_interest_are_placed_as_the_whole_run_places_them(tracks):
+    """At the end of a live run, its points of interest are placed where the whole run's
+    :func:`app.pipeline.surfaces.placed_points` puts them (the reference), and their read-out follows."""
+    from app.live.loop import place_points
+    from app.pipeline.geometry import reported_frame
+    from formats import Tracks
+
+    P = 3
+    extra = dict(tracks.extra, is_point_of_interest=np.arange(tracks.n_markers) < P)
+    poi_tracks = Tracks(tracks.t, tracks.position_mm, tracks.frame, extra)
+    plan = resolve_plan(RunOptions(), InputFacts.of(poi_tracks, None))
+    setup = live_setup(poi_tracks, plan)
+    assert setup.n_poi == P and setup.config.frame_states and list(setup.published) == [0, 1, 2]
+    q = FrameQueue(100_000)
+    run = run_live(setup, ReplayTracks(poi_tracks, q, speed=4.0), q, Collect(), horizons_s=plan.horizons_s,
+                   keep=True, decisions="inline")
+    live = run.live
+    assert place_points(setup, live)
+    ref = run_tracks(poi_tracks, plan.model, horizons_s=plan.horizons_s, smooth=False, **plan.selection)
+    geo_xy = setup.xy_mm
+    new, _, _ = reported_frame(ref.filter, setup.frame, geo_xy)     # what placed_points moves them by
+    want_xy = setup.frame.to_membrane(new.to_world(geo_xy[:P]))[0]
+    np.testing.assert_allclose(setup.placed_xy[:P], want_xy, atol=1e-9)
+    np.testing.assert_array_equal(setup.placed_xy[P:], geo_xy[P:])
+    live.step(tracks.t[-1] + 1 / 72, lambda p, s: np.full(tracks.n_markers, np.nan))     # taken at the boundary
+    np.testing.assert_allclose(live.config.marker_r_mm[:P], np.hypot(*want_xy.T), atol=1e-9)

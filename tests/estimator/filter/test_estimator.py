@@ -396,3 +396,41 @@ def test_the_gate_does_not_lock_the_filter_out_when_most_measurements_disagree()
     assert report.rejected[[3, 9, 17]].all() and report.rejected.sum() == 3
     report = est.update(rng.normal(0, 0.3, 30) + 6.0, None, 101 / 72)   # all of them moved
     assert report.rejected.sum() == 0 and report.n_used == 30
+
+
+def test_moving_the_held_out_markers_read_out_moves_only_their_read_out():
+    """After move_read_out, the markers that are not measurements read out where the new config puts
+    them: the same numbers as an estimator of that config from the start (the reference), the state
+    untouched."""
+    from estimator import MembraneConfig, ModelParams
+
+    rng = np.random.default_rng(3)
+    n = 14
+    r, phi = 60 * np.sqrt(rng.uniform(0.02, 0.8, n)), rng.uniform(-np.pi, np.pi, n)
+    model = ModelParams(M=2, N=1, acquire_s=None)
+    a = MembraneConfig.from_model(model, marker_r_mm=r, marker_phi=phi, radius_mm=60.0, measurement=tuple(range(10)))
+    r2, phi2 = r.copy(), phi.copy()
+    r2[10:], phi2[10:] = r[10:] * 0.9 + 1.0, phi[10:] + 0.1
+    b = a.replace(marker_r_mm=r2, marker_phi=phi2)
+    t = np.arange(120) / 72
+    u = 2 * np.sin(2 * np.pi * 1.1 * t)[:, None] * rng.uniform(0.5, 1.0, 10) + rng.normal(0, 0.05, (120, 10))
+    for backend in ("numba", "numpy"):
+        moved, ref = MembraneEstimator(a, backend=backend), MembraneEstimator(b, backend=backend)
+        for k in range(120):
+            if k == 60:
+                x = moved.x.copy()
+                moved.move_read_out(b)
+                np.testing.assert_array_equal(moved.x, x)
+            pm, sm = moved.estimate(t[k], return_std=True)
+            pr, sr = ref.estimate(t[k], return_std=True)
+            if k >= 60:
+                np.testing.assert_allclose(pm, pr, atol=1e-10)
+                np.testing.assert_allclose(sm, sr, atol=1e-10)
+            moved.update(u[k], None, t[k])
+            ref.update(u[k], None, t[k])
+        np.testing.assert_allclose(moved.deflection_at(moved.H_markers)[0], ref.deflection_at(ref.H_markers)[0],
+                                   atol=1e-10)
+    r3 = r2.copy()
+    r3[0] += 1.0
+    with pytest.raises(ValueError, match="not measurements, and only those"):
+        moved.move_read_out(a.replace(marker_r_mm=r3))
