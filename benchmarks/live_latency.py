@@ -150,7 +150,10 @@ def main() -> None:
                 r = replay(inp, s)
                 report(Path(inp).name, s, r)
                 if args.compare and s == args.speeds[0] and r.get("frames"):
-                    compare(inp, r["frames"], Path(tmp))
+                    if r["frames"][-1]["dropped"]:
+                        print("  (frames were dropped: not the same run as membrane run's; not compared)")
+                    else:
+                        compare(inp, r["frames"], Path(tmp))
 
 
 if __name__ == "__main__":

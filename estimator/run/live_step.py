@@ -161,7 +161,8 @@ class FrameStepper:
         self.meas = np.array(config.measurement, dtype=np.int64)
         #: the markers whose predictions' standard deviations are read out (None: every one; the
         #: others' are NaN): a live run needs those it publishes
-        self.std_points = None if std_points is None else np.asarray(std_points, np.int64)
+        pts = None if std_points is None else np.asarray(std_points, np.int64)
+        self.std_points = None if pts is None or np.array_equal(pts, np.arange(config.n_markers)) else pts
 
     def update(self, b: Bundle, t: float, u_all: np.ndarray):
         """The prior at every marker and the update by the frame's measurements ``u_all`` (every marker's)."""
