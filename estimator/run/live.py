@@ -89,7 +89,9 @@ class LiveFilter:
     decisions : {'process', 'thread', 'inline'}
         Where the decisions are taken: in a worker process (default: the frame path never waits
         for the interpreter's lock), a thread of this process, or on the frame path as a whole
-        run takes them (the frame that decides is late).
+        run takes them (the frame that decides is late). The worker process is started by
+        ``multiprocessing``'s forkserver: a script that makes a ``LiveFilter`` must keep its own
+        work under ``if __name__ == "__main__":`` (the standard rule).
     keep_record : bool
         Keep every frame for :meth:`filter_run` (the results so far; memory grows with the run).
     window_s : float, optional
