@@ -31,7 +31,7 @@ from ..pipeline import make_config
 from ..pipeline.plan import DEFAULT_SKIP_S, SCORED_HORIZONS_S, scored_horizons_s
 from .baselines import BASELINE_NAMES, baseline_predictions
 from .positions import position_scores, reference_positions
-from .stats import Coverage, ErrorStats, coverage, error_stats, marker_truth
+from .stats import Coverage, ErrorStats, coverage, error_stats, interval_coverage, marker_truth
 
 __all__ = ["ErrorStats", "HorizonScores", "Evaluation", "Coverage", "Consistency", "error_stats", "coverage",
            "consistency", "scored_frames", "reference_deflection", "marker_truth", "method_predictions", "evaluate", "DEFAULT_HORIZONS",
@@ -196,6 +196,10 @@ class Evaluation:
     reconstruction : dict of str to ErrorStats
         The deflection now (horizon 0) at the held-out and measurement markers: ``filtered``
         (the posterior) and, when the run was smoothed, ``smoothed`` (RTS, all frames).
+    intervals : dict of str to Coverage
+        The coverage of the calibrated intervals (the spec's ``*_q68_mm``, ``*_q95_mm``) at the
+        held-out markers, where the results have them: ``within_1sigma`` is within ``q68``,
+        ``within_2sigma`` within ``q95``.
     calibration : dict of str to Coverage
         Coverage of the one-frame-ahead prediction's standard deviation (``prior``) and of the
         smoothed one, at held-out and measurement markers.
@@ -233,6 +237,7 @@ class Evaluation:
     positions: dict = field(default_factory=dict)
     position_reference: str | None = None
     frames_locked: int | None = None
+    intervals: dict = field(default_factory=dict)
 
     def scores(self, method: str, horizon_s: float) -> HorizonScores:
         """The scores of ``method`` at the horizon nearest ``horizon_s``."""
@@ -255,6 +260,8 @@ class Evaluation:
             "horizons_s": list(self.horizons_s), "paper_table": {k: v.to_dict() for k, v in self.paper_table.items()},
             "methods": methods, "reconstruction": {k: v.to_dict() for k, v in self.reconstruction.items()},
             "calibration": {k: v.to_dict() for k, v in self.calibration.items()},
+            "intervals": {k: {"within_q68": v.within_1sigma, "within_q95": v.within_2sigma, "n": v.n}
+                          for k, v in self.intervals.items()},
             "consistency": self.consistency.summary(self.rows),
             "per_marker_mean_error": [None if not np.isfinite(v) else float(v)
                                                           for v in self.per_marker_mean_error],
@@ -270,6 +277,30 @@ def _default_point(results: Results) -> int:
     cand = np.flatnonzero(held) if held.any() else np.arange(held.size)
     r = np.hypot(*results.marker_xy_mm[cand].T)
     return int(cand[np.argmin(np.abs(r - 0.7 * results.frame.radius_mm))])
+
+
+def _interval_coverage(results, ref, pos_ref, held_i, rows) -> dict:
+    """The coverage of the calibrated intervals (the spec's ``*_q68_mm`` / ``*_q95_mm``, where the
+    results have them) at the held-out markers: deflections against ``ref``, 3-D balls against
+    ``pos_ref``."""
+    x = results.extra
+    out = {}
+    if "prior_q68_mm" in x:
+        out["prior_held_out"] = interval_coverage(results.prior_mm, x["prior_q68_mm"], x["prior_q95_mm"], ref, held_i,
+                                                  rows)
+    for h, lead in enumerate(np.asarray(results.horizons_s, float).reshape(-1)):
+        if "ahead_q68_mm" in x:
+            out[f"ahead_{lead:g}_s_held_out"] = interval_coverage(results.ahead_mm[h], x["ahead_q68_mm"][h],
+                                                                  x["ahead_q95_mm"][h], ref, held_i, rows)
+    if pos_ref is not None and "position_prior_q68_mm" in x and results.position_prior_mm is not None:
+        out["3-D prior_held_out"] = interval_coverage(results.position_prior_mm, x["position_prior_q68_mm"],
+                                                      x["position_prior_q95_mm"], pos_ref, held_i, rows)
+        if "position_ahead_q68_mm" in x:
+            for h, lead in enumerate(np.asarray(results.horizons_s, float).reshape(-1)):
+                out[f"3-D ahead_{lead:g}_s_held_out"] = interval_coverage(
+                    results.position_ahead_mm[h], x["position_ahead_q68_mm"][h], x["position_ahead_q95_mm"][h],
+                    pos_ref, held_i, rows)
+    return out
 
 
 def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEFAULT_SKIP_S, baselines: bool = True,
@@ -325,6 +356,7 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
 
     pos_ref, pos_name = reference_positions(results, truth, tracks_position_mm)
     positions = position_scores(results, pos_ref, rows)
+    intervals = _interval_coverage(results, ref, pos_ref, held_i, rows)
     with np.errstate(invalid="ignore"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a marker never measured: NaN
@@ -336,5 +368,5 @@ def evaluate(results: Results, truth=None, *, horizons=None, skip_s: float = DEF
         reconstruction=recon, calibration=calib, consistency=consistency(results, ref, extra_variance=noise),
         per_marker_mean_error=per_marker, point=_default_point(results) if point is None else int(point),
         predictions=preds, reference_mm=ref, rows=rows, positions=positions, position_reference=pos_name,
-        frames_locked=None if results.locked is None else int((rows & results.locked).sum()),
+        frames_locked=None if results.locked is None else int((rows & results.locked).sum()), intervals=intervals,
     )

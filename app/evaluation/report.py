@@ -209,6 +209,14 @@ def report_markdown(ev: Evaluation, *, title: str = "Evaluation") -> str:
               "| prediction | within 1 sigma | within 2 sigma | values |", "| --- | ---: | ---: | ---: |"]
     for name, cv in ev.calibration.items():
         lines.append(f"| {name.replace('_', ' ')} | {_pct(cv.within_1sigma)} | {_pct(cv.within_2sigma)} | {cv.n} |")
+    if ev.intervals:
+        lines += ["", "## Calibrated intervals (online conformal calibration)", "",
+                  "Share of the held-out markers' errors within the results' calibrated half-widths (`*_q68_mm`, "
+                  "`*_q95_mm`: adaptive conformal inference on the run's own measured markers; for 3-D, balls of those "
+                  "radii). Target 63-73 % and 92-98 %.", "",
+                  "| prediction | within q68 | within q95 | values |", "| --- | ---: | ---: | ---: |"]
+        for name, cv in ev.intervals.items():
+            lines.append(f"| {name.replace('_', ' ')} | {_pct(cv.within_1sigma)} | {_pct(cv.within_2sigma)} | {cv.n} |")
     lines += ["", f"NIS per degree of freedom: mean {_fmt(cons['mean_nis_per_dof'])} (consistent: 1), "
               f"{_pct(cons['nis_within_95'])} of frames inside the 95 % band; held-out NEES per marker: mean "
               f"{_fmt(cons['mean_nees_per_marker'])} (consistent: 1).", "",

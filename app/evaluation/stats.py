@@ -15,7 +15,7 @@ import numpy as np
 
 from vision.accuracy import match_markers_to_truth
 
-__all__ = ["Coverage", "ErrorStats", "coverage", "error_stats", "marker_truth"]
+__all__ = ["Coverage", "ErrorStats", "coverage", "interval_coverage", "error_stats", "marker_truth"]
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,22 @@ def coverage(pred: np.ndarray, std: np.ndarray, ref: np.ndarray, columns: np.nda
         return Coverage(None, None, 0)
     z = np.abs(e[ok]) / s[ok]
     return Coverage(float(np.mean(z <= 1.0)), float(np.mean(z <= 2.0)), int(ok.sum()))
+
+
+def interval_coverage(pred: np.ndarray, q68: np.ndarray, q95: np.ndarray, ref: np.ndarray, columns: np.ndarray,
+                      rows: np.ndarray) -> Coverage:
+    """The coverage of the calibrated intervals ``pred +- q68`` and ``pred +- q95`` (the spec's
+    half-widths; for 3-D positions (..., 3), balls of those radii) over the chosen rows and columns,
+    where both exist: in the fields of :class:`Coverage` (``within_1sigma``: within ``q68``,
+    ``within_2sigma``: within ``q95``)."""
+    d = np.asarray(pred, float) - np.asarray(ref, float)
+    e = np.linalg.norm(d, axis=-1) if d.ndim == 3 else np.abs(d)
+    e = e[np.ix_(rows, columns)]
+    a, b = q68[np.ix_(rows, columns)], q95[np.ix_(rows, columns)]
+    ok = np.isfinite(e) & np.isfinite(a) & np.isfinite(b)
+    if not ok.any():
+        return Coverage(None, None, 0)
+    return Coverage(float(np.mean(e[ok] <= a[ok])), float(np.mean(e[ok] <= b[ok])), int(ok.sum()))
 
 
 def marker_truth(frame, xy: np.ndarray, truth, *, tol_mm: float = 3.0, points_of_interest=None):

@@ -16,6 +16,7 @@ import numpy as np
 
 from estimator import FilterRun, MembraneConfig, ModelParams, run_filter, select_measurement
 from estimator.run.calibration import run_ahead_std, run_scale
+from estimator.run.conformal import run_intervals
 from estimator.run.smoother import filter_and_smooth, smooth
 from formats import MembraneFrame, Results, Tracks
 from vision.calibrate import calibrate_stereo
@@ -103,8 +104,11 @@ def smoothed_run(config: MembraneConfig, t: np.ndarray, measured: np.ndarray, *,
 
 
 def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measured: np.ndarray, *,
-                     tracking_rejected: np.ndarray | None = None, smoothed=None, seen_from=None) -> Results:
-    """The results file of a run: the one place it is assembled."""
+                     tracking_rejected: np.ndarray | None = None, smoothed=None, seen_from=None,
+                     measured_positions: np.ndarray | None = None) -> Results:
+    """The results file of a run: the one place it is assembled. ``measured_positions`` (F, M, 3):
+    the measured 3-D positions, which the calibrated 3-D balls are scored against
+    (:func:`estimator.run.conformal.run_intervals`)."""
     cfg = run.config
     is_meas = np.zeros(cfg.n_markers, bool)
     is_meas[list(cfg.measurement)] = True
@@ -120,6 +124,9 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
     def moved(u):
         return None if u is None else u - shift
 
+    intervals = run_intervals(run.t, run.horizons_s, measured, run.prior_mm, run.ahead_mm, cfg.measurement,
+                              measured_positions=measured_positions, position_prior=positions["position_prior_mm"],
+                              position_ahead=positions["position_ahead_mm"])
     return Results(
         t=run.t, frame=out_frame, marker_xy_mm=out_xy, marker_rest_mm=out_frame.to_world(out_xy),
         is_measurement=is_meas, measured_mm=moved(measured), prior_mm=moved(run.prior_mm),
@@ -131,7 +138,7 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
         tracking_rejected=tracking_rejected, omega_hz=run.omega_hz, omega_std_hz=run.omega_std_hz, nis=run.nis,
         health=run.health, smoothed_mm=None if smoothed is None else moved(smoothed.mean_mm),
         smoothed_std_mm=None if smoothed is None else smoothed.std_mm,
-        locked=run.locked, mu_identified=_mu_rows(run), **positions,
+        locked=run.locked, mu_identified=_mu_rows(run), **positions, extra=intervals,
     )
 
 
@@ -179,7 +186,8 @@ def run_tracks(tracks: Tracks, model: ModelParams, *, measurement_markers=None, 
     else:
         run, sm = run_filter(config, tracks.t, geo.measured_mm, horizons_s=horizons_s), None
     frame = geo.frame_for(model)
-    results = assemble_results(run, frame, geo.xy_mm, geo.measured_mm, smoothed=sm)
+    results = assemble_results(run, frame, geo.xy_mm, geo.measured_mm, smoothed=sm,
+                               measured_positions=tracks.position_mm)
     if "marker_index" in tracks.extra:          # markers left out of the file's (seen_markers)
         results.extra["marker_index"] = np.asarray(tracks.extra["marker_index"])
     if poi.any():
@@ -316,7 +324,8 @@ def run_recording(rec, model: ModelParams, *, measurement_markers=None, n_measur
         config = run.config
     sm = smoothed_run(config, rec.t, measured, log=log) if smooth else None
     results = assemble_results(run, frame, xy, measured, tracking_rejected=np.stack([f.rejected for f in frame_tracks]),
-                               smoothed=sm, seen_from=eye)
+                               smoothed=sm, seen_from=eye,
+                               measured_positions=np.stack([f.position_mm for f in frame_tracks]))
     if P:
         results.extra["is_point_of_interest"] = np.arange(n_markers) < P
     return RunResult(results, run, config, _tracks_from(frame, Points(vis.xy_mm), rec.t, frame_tracks), frame_tracks,
