@@ -21,6 +21,7 @@ at most a few: when the frame path falls behind, the oldest waiting frame is dro
 
 from __future__ import annotations
 
+import abc
 import collections
 import threading
 import time
@@ -112,7 +113,7 @@ class FrameQueue:
             return len(self._q)
 
 
-class _Source(threading.Thread):
+class _Source(threading.Thread, metaclass=abc.ABCMeta):
     """A thread that puts frames into ``queue`` until it ends or :meth:`stop` is called."""
 
     def __init__(self, queue: FrameQueue, *, log=print):
@@ -131,8 +132,9 @@ class _Source(threading.Thread):
             return
         self.queue.end(Ended(reason))
 
+    @abc.abstractmethod
     def produce(self) -> str:
-        raise NotImplementedError
+        """Put frames into the queue until the source ends or is stopped; why it ended."""
 
     def _sleep_until(self, wall: float) -> bool:
         """Sleep until the ``time.monotonic()`` instant ``wall``; False where stopped first."""
@@ -164,8 +166,9 @@ class _Replay(_Source):
             self.queue.put(frame)
         return "end of recording"
 
+    @abc.abstractmethod
     def frame(self, k: int, t: float, t_capture: float) -> Grabbed:
-        raise NotImplementedError
+        """Frame ``k`` (at ``t`` on the source's clock), stamped ``t_capture``."""
 
 
 class ReplayRecording(_Replay):

@@ -46,6 +46,7 @@ class LiveView:
         self._drawn = -1
         self.drawn: dict | None = None            # the message drawn last
         self.drawing = True                       # False: the view keeps listening, draws nothing
+        self._framed = False
         self._stop = threading.Event()
         self.point = 0
         self._build()
@@ -71,7 +72,7 @@ class LiveView:
         if self.control is not None:
             with gui.add_folder("Model (asks the live run)"):
                 for k in MODEL_KEYS:
-                    self.sliders[k] = gui.add_number(k, initial_value=0.0, min=0.0)
+                    self.sliders[k] = gui.add_number(k, initial_value=0.0, min=0.0, step=1e-4)
                 self.g_apply = gui.add_button("Apply")
                 self.g_apply.on_click(lambda _: self.apply())
         self._sc = sc
@@ -153,6 +154,8 @@ class LiveView:
             return False
         self._drawn, self.drawn = n, m
         pos = np.asarray(m["position_mm"], np.float64)            # (H, P, 3)
+        if not self._framed:
+            self._framed = self._frame_camera(pos[0])
         with self.server.atomic():
             for h in range(pos.shape[0]):
                 pts = (np.nan_to_num(pos[h]) * M_PER_MM).astype(np.float32)
@@ -173,6 +176,27 @@ class LiveView:
                 for k, h in self.sliders.items():
                     h.value = float(m["model"][k])
                 self._sliders_set = True
+        return True
+
+    def _frame_camera(self, pts_mm: np.ndarray) -> bool:
+        """The first view framed on the points: from the cameras' side of their plane (the world's
+        origin is the left camera), 20 degrees off its normal, far enough to show them all."""
+        p = pts_mm[np.isfinite(pts_mm).all(axis=1)]
+        if p.shape[0] < 3:
+            return False
+        c = p.mean(axis=0)
+        n = np.linalg.svd(p - c)[2][2]
+        n = n if n @ (np.zeros(3) - c) > 0 else -n
+        side = np.cross(n, [1.0, 0.0, 0.0])
+        side = side / (np.linalg.norm(side) or 1.0)
+        r = float(np.max(np.linalg.norm(p - c, axis=1))) + 5.0
+        view = np.cos(np.radians(20.0)) * n + np.sin(np.radians(20.0)) * side
+        pos, look = tuple((c + 1.6 * r / np.tan(np.radians(25.0)) * view) * M_PER_MM), tuple(c * M_PER_MM)
+        self.server.scene.set_up_direction("-y")
+        self.server.initial_camera.position, self.server.initial_camera.look_at = pos, look
+        self.server.initial_camera.up = (0.0, -1.0, 0.0)
+        for client in self.server.get_clients().values():
+            client.camera.position, client.camera.look_at = pos, look
         return True
 
     def _status(self, m: dict, lat: np.ndarray, ended, notices) -> str:

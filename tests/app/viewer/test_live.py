@@ -6,6 +6,7 @@ plot draws its line."""
 import os
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,8 @@ from benchmarks.browser_probes import CHROMIUM
 from benchmarks.browser_probes import PLOT_PIXELS_JS as _PLOT_PIXELS_JS
 from benchmarks.browser_probes import free_port as _free_port
 from tests.conftest import synthetic_tracks
+
+ARTIFACTS = Path(__file__).resolve().parents[3] / "artifacts"
 
 
 def _wait(cond, timeout=60.0, what="condition"):
@@ -105,6 +108,10 @@ def test_the_live_view_in_chromium(live_run):
             page.get_by_text("dropped", exact=False).first.wait_for(timeout=10000)
             _wait(lambda: dict(page.evaluate(_PLOT_PIXELS_JS)).get("latency [ms]", {}).get("blue", 0) > 30,
                   what="the latency plot's line")
+            _wait(lambda: dict(page.evaluate(_PLOT_PIXELS_JS)).get("deflection [mm]", {}).get("red", 0) > 30,
+                  what="the deflection plot's line")
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "live_view.png"))
             browser.close()
     finally:
         view.close()
