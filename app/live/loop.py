@@ -133,10 +133,11 @@ class LiveRun:
             return None
         s = self.setup
         run = self.live.filter_run()
+        n = run.t.size                  # (after a model change, the record is the new model's last frames)
         rej = None
         if self.tracking_rejected and self.tracking_rejected[0] is not None:
-            rej = np.stack(self.tracking_rejected)
-        res = assemble_results(run, s.frame, s.read_xy, np.stack(self.measured), tracking_rejected=rej,
+            rej = np.stack(self.tracking_rejected[-n:])
+        res = assemble_results(run, s.frame, s.read_xy, np.stack(self.measured[-n:]), tracking_rejected=rej,
                                seen_from=s.eye)
         if s.n_poi:
             res.extra["is_point_of_interest"] = np.arange(s.xy_mm.shape[0]) < s.n_poi

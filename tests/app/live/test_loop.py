@@ -110,7 +110,7 @@ def test_a_model_change_on_the_control_channel_is_taken_at_a_frame_boundary(trac
         return None
 
     run = run_live(setup, ReplayTracks(tracks, q, speed=3.0), q, pub, horizons_s=(0.1,), should_stop=should_stop,
-                   control=control, decisions="thread")
+                   control=control, decisions="thread", keep=True)
     control.close()
     notices = [m["text"] for m in pub.messages if m["kind"] == "notice"]
     assert any("refused" in n and "'gate' cannot be changed live" in n for n in notices)
@@ -122,6 +122,10 @@ def test_a_model_change_on_the_control_channel_is_taken_at_a_frame_boundary(trac
     switch = sv.index(0.37)
     assert 120 <= switch < len(frames) and all(v == 0.37 for v in sv[switch:])
     assert len(run.live.rebuilds) == 1
+    res = run.results()                               # the new model's run, from the first frame it re-ran
+    first = run.live.rebuilds[0][0]
+    assert res.t.size == tracks.t.size - first and res.measured_mm.shape == (res.t.size, tracks.n_markers)
+    np.testing.assert_array_equal(res.t, tracks.t[first:])
 
 
 def test_points_of_interest_are_placed_as_the_whole_run_places_them(tracks):
