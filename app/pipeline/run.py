@@ -125,8 +125,9 @@ def assemble_results(run: FilterRun, frame: MembraneFrame, xy: np.ndarray, measu
         return None if u is None else u - shift
 
     intervals = run_intervals(run.t, run.horizons_s, measured, run.prior_mm, run.ahead_mm, cfg.measurement,
-                              measured_positions=measured_positions, position_prior=positions["position_prior_mm"],
-                              position_ahead=positions["position_ahead_mm"])
+                              posterior=run.posterior_mm, measured_positions=measured_positions,
+                              position_prior=positions["position_prior_mm"], position_ahead=positions["position_ahead_mm"],
+                              position_posterior=positions["position_posterior_mm"])
     return Results(
         t=run.t, frame=out_frame, marker_xy_mm=out_xy, marker_rest_mm=out_frame.to_world(out_xy),
         is_measurement=is_meas, measured_mm=moved(measured), prior_mm=moved(run.prior_mm),

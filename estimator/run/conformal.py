@@ -28,8 +28,8 @@ from estimator.run.horizon import lead_source_frames
 if HAVE_NUMBA:
     from numba import njit
 
-__all__ = ["LEVELS", "GAMMA", "WINDOW_S", "MIN_SCORES", "BLOCK", "conformal_halfwidths", "aci_halfwidths",
-           "run_intervals"]
+__all__ = ["LEVELS", "GAMMA", "WINDOW_S", "MIN_SCORES", "BLOCK", "BIAS_S", "conformal_halfwidths", "aci_halfwidths",
+           "run_intervals", "persistent_offset"]
 
 #: The levels of the intervals the results report (the spec's ``*_q68_mm``, ``*_q95_mm``).
 LEVELS = (0.68, 0.95)
@@ -39,6 +39,10 @@ GAMMA = 0.005
 WINDOW_S = 5.0
 #: Fewer scores than this in the window: no interval yet (NaN).
 MIN_SCORES = 50
+#: The past over which a marker's persistent offset between its measured value and the posterior
+#: (the vision's bias at that marker: a triangulation offset, a texture patch off its point) is
+#: taken, s: two cardiac periods at 1 Hz.
+BIAS_S = 2.0
 #: The window's scores are sorted once per block of this many frames (0.22 s at 72 fps).
 BLOCK = 16
 
@@ -155,14 +159,42 @@ def _at_source(issued: np.ndarray, source: np.ndarray) -> np.ndarray:
     return out
 
 
+def persistent_offset(t: np.ndarray, residual: np.ndarray, window_s: float = BIAS_S) -> np.ndarray:
+    """(F, ...) each frame's causal estimate of a persistent offset in ``residual`` (F, ...; the
+    measured values minus the posterior, NaN where none): the median of each column over the
+    ``window_s`` before the frame's block of ``BLOCK`` frames (NaN where there is none)."""
+    r = np.asarray(residual, dtype=np.float64)
+    F = r.shape[0]
+    dt = float(np.median(np.diff(t))) if F > 1 else 1.0
+    W = max(1, int(np.ceil(window_s / max(dt, 1e-9))))
+    out = np.full(r.shape, np.nan)
+    flat = r.reshape(F, -1)
+    o = out.reshape(F, -1)
+    for b in range(BLOCK, F, BLOCK):          # once per block, from the frames before it
+        seg = flat[max(0, b - W):b]
+        ok = np.isfinite(seg).any(axis=0)
+        if ok.any():
+            o[b:b + BLOCK, ok] = np.nanmedian(seg[:, ok], axis=0)
+    return out
+
+
 def run_intervals(t: np.ndarray, horizons_s, measured: np.ndarray, prior: np.ndarray, ahead: np.ndarray,
-                  measurement, *, measured_positions=None, position_prior=None, position_ahead=None) -> dict:
+                  measurement, *, posterior=None, measured_positions=None, position_prior=None, position_ahead=None,
+                  position_posterior=None) -> dict:
     """The spec's calibrated intervals of a run ("Calibrated intervals": ``prior_q68_mm``,
     ``ahead_q95_mm``, ``position_prior_q68_mm``, ...): deflections scored against the measured
     deflections ``measured`` (F, M); the 3-D balls against ``measured_positions`` (F, M, 3) where
     given (else the deflection's scores: the distance along the normal only). Groups: the held-out
     markers that are measured, and the measurement markers; points never measured take the
-    held-out markers'."""
+    held-out markers'.
+
+    With ``posterior`` (F, M) (and ``position_posterior`` (F, M, 3)), each marker's persistent
+    offset between its measured values and the posterior (:func:`persistent_offset`, known at the
+    frame the prediction is made at) is taken out of its scores: a measured value stands in for the
+    truth, and a marker the vision sees a tenth of a millimetre off its point for seconds would
+    otherwise widen every interval by that (measured: the coverage at held-out markers of the own
+    paper render, one frame ahead, 0.796 / 0.981 without, 0.626 / 0.935 with). What is left of the
+    model's own persistent error at a point is taken out with it."""
     t = np.asarray(t, dtype=np.float64)
     measured = np.asarray(measured, float)
     F, M = measured.shape
@@ -172,28 +204,43 @@ def run_intervals(t: np.ndarray, horizons_s, measured: np.ndarray, prior: np.nda
     groups = [np.flatnonzero(~meas & seen), np.flatnonzero(meas)]
     prior_src = np.arange(F) - 1
     srcs = [lead_source_frames(t, h) for h in np.asarray(horizons_s, float).reshape(-1)]
+    bias = None if posterior is None else persistent_offset(t, measured - np.asarray(posterior, float))
     out = {}
 
-    def put(name, pred, src, distance=None):
-        q = conformal_halfwidths(t, measured, pred, src, groups, distance=distance)
-        for level in LEVELS:
-            out[f"{name}_q{round(100 * level)}_mm"] = q[level]
+    def seen_as(src):
+        """The measured values less each marker's offset known at the predictions' source frames."""
+        if bias is None:
+            return measured
+        b = bias[np.maximum(src, 0)]
+        return measured - np.where(np.isfinite(b) & (src >= 0)[:, None], b, 0.0)
 
-    put("prior", prior, prior_src)
+    q = conformal_halfwidths(t, seen_as(prior_src), prior, prior_src, groups)
+    for level in LEVELS:
+        out[f"prior_q{round(100 * level)}_mm"] = q[level]
     if srcs:
-        per = [conformal_halfwidths(t, measured, ahead[h], s, groups) for h, s in enumerate(srcs)]
+        per = [conformal_halfwidths(t, seen_as(s), ahead[h], s, groups) for h, s in enumerate(srcs)]
         for level in LEVELS:
             out[f"ahead_q{round(100 * level)}_mm"] = np.stack([p[level] for p in per])
     pos = None if measured_positions is None else np.asarray(measured_positions, float)
+    bias3 = None if pos is None or position_posterior is None else persistent_offset(
+        t, pos - np.asarray(position_posterior, float))
 
-    def dist(pred3):
-        return np.linalg.norm(pos - pred3, axis=-1)
+    def dist(pred3, src):
+        if pos is None:
+            return None
+        p = pos
+        if bias3 is not None:
+            b = bias3[np.maximum(src, 0)]
+            p = pos - np.where(np.isfinite(b) & (src >= 0)[:, None, None], b, 0.0)
+        return np.linalg.norm(p - pred3, axis=-1)
 
     if position_prior is not None:
-        put("position_prior", prior, prior_src, None if pos is None else dist(position_prior))
+        q = conformal_halfwidths(t, seen_as(prior_src), prior, prior_src, groups,
+                                 distance=dist(position_prior, prior_src))
+        for level in LEVELS:
+            out[f"position_prior_q{round(100 * level)}_mm"] = q[level]
     if position_ahead is not None and srcs:
-        per = [conformal_halfwidths(t, measured, ahead[h], s, groups,
-                                    distance=None if pos is None else dist(position_ahead[h]))
+        per = [conformal_halfwidths(t, seen_as(s), ahead[h], s, groups, distance=dist(position_ahead[h], s))
                for h, s in enumerate(srcs)]
         for level in LEVELS:
             out[f"position_ahead_q{round(100 * level)}_mm"] = np.stack([p[level] for p in per])

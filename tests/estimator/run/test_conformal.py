@@ -77,3 +77,25 @@ def test_a_runs_intervals_have_the_specs_keys_and_shapes():
     late = slice(200, None)
     assert np.all(out["prior_q95_mm"][late] >= out["prior_q68_mm"][late])
     np.testing.assert_allclose(np.nanmedian(out["position_prior_q68_mm"][late]), np.sqrt(3) * 0.1, rtol=0.05)
+
+
+def test_a_markers_persistent_offset_in_its_measurements_is_taken_out():
+    """Measured values that sit a fixed 0.4 mm off each marker's truth (a vision bias): without the
+    posterior the intervals cover the truth far more often than they claim; with it (here the truth
+    itself stands for the posterior) as often as they claim."""
+    from estimator.run.conformal import persistent_offset
+
+    rng = np.random.default_rng(5)
+    F, M = 4000, 8
+    t = np.arange(F) / 72
+    truth = np.sin(2 * np.pi * 1.1 * t)[:, None] * rng.uniform(1, 3, M)
+    measured = truth + rng.choice([-0.4, 0.4], M) + rng.normal(0, 0.01, (F, M))
+    prior = truth + rng.laplace(0, 0.1, (F, M))
+    late = slice(1000, None)
+    for posterior, lo, hi in ((None, 0.95, 1.0), (truth, 0.64, 0.72)):
+        q = run_intervals(t, (), measured, prior, np.zeros((0, F, M)), range(4), posterior=posterior)
+        e = np.abs(prior - truth)[late, 4:]
+        assert lo <= np.mean(e <= q["prior_q68_mm"][late, 4:]) <= hi
+    off = persistent_offset(t, measured - truth)
+    np.testing.assert_allclose(off[500], np.median((measured - truth)[496 - 144:496], axis=0))   # (its block: 496)
+    assert np.isnan(off[0]).all()
