@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.live.stream import subscribe
+from app.live.stream import collect
 from formats import load_results
 
 PORT = 5571
@@ -48,20 +48,7 @@ def replay(inp: str, speed: float, *, port: int = PORT, extra=()) -> dict:
     addr = f"tcp://127.0.0.1:{port}"
     cmd = [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())", "live", inp, "--replay",
            "--speed", str(speed), "--publish", addr, *extra]
-    msgs: list = []
-    ready = threading.Event()
-
-    def listen():
-        ready.set()
-        try:
-            for m in subscribe(addr, timeout_s=120.0):
-                msgs.append(m)
-        except TimeoutError:
-            pass
-
-    th = threading.Thread(target=listen, daemon=True)
-    th.start()
-    ready.wait()
+    msgs, th = collect(addr, timeout_s=120.0)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     rss: list = []
     stop = threading.Event()

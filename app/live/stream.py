@@ -13,6 +13,7 @@ A PUB socket never waits for its subscribers: a slow one loses messages beyond i
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -20,7 +21,7 @@ import orjson
 import zmq
 
 __all__ = ["FORMAT", "VERSION", "DEFAULT_ADDRESS", "Publisher", "subscribe", "finite_lists", "check_address",
-           "latency_summary", "Control", "send_control", "MODEL_KEYS", "model_changes"]
+           "latency_summary", "Control", "send_control", "MODEL_KEYS", "model_changes", "collect"]
 
 #: The model parameters a live run's control channel changes (the app's sliders).
 MODEL_KEYS = ("mu", "d", "rho", "sigma_w", "sigma_v_mm", "sigma_theta")
@@ -171,6 +172,26 @@ def subscribe(address: str, *, timeout_s: float = 10.0, until_end: bool = True):
                 return
     finally:
         sock.close()
+
+
+def collect(address: str, *, timeout_s: float = 120.0) -> tuple[list, threading.Thread]:
+    """Subscribe to ``address`` in a thread (started here) that appends each message to the list
+    it returns, until an ``end`` message or ``timeout_s`` without any: ``(messages, thread)``."""
+    messages: list = []
+    started = threading.Event()
+
+    def listen():
+        started.set()
+        try:
+            for m in subscribe(address, timeout_s=timeout_s):
+                messages.append(m)
+        except TimeoutError:
+            pass
+
+    th = threading.Thread(target=listen, name="membrane-live-collect", daemon=True)
+    th.start()
+    started.wait()
+    return messages, th
 
 
 def latency_summary(latencies_s, *, skip_until_s=None, t=None) -> dict:

@@ -7,13 +7,12 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 import pytest
 
-from app.live.stream import subscribe
+from app.live.stream import collect
 from formats import load_results, save_tracks
 from tests.conftest import synthetic_tracks
 
@@ -32,19 +31,7 @@ def _port() -> int:
 def _live(args, *, kill_after=None, timeout=240):
     """Run ``membrane live ARGS`` while subscribed; its messages, return code and output."""
     addr = f"tcp://127.0.0.1:{_port()}"
-    msgs, ready = [], threading.Event()
-
-    def listen():
-        ready.set()
-        try:
-            for m in subscribe(addr, timeout_s=timeout):
-                msgs.append(m)
-        except TimeoutError:
-            pass
-
-    th = threading.Thread(target=listen, daemon=True)
-    th.start()
-    ready.wait()
+    msgs, th = collect(addr, timeout_s=timeout)
     proc = subprocess.Popen(CLI + ["live", *map(str, args), "--publish", addr], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     if kill_after is not None:
